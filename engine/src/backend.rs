@@ -1,0 +1,222 @@
+//! The backend trait: the fused ops the models are written against.
+//!
+//! A backend owns device memory and kernels and knows nothing of the model:
+//! the forward passes in [`crate::model`] call these ops in order, once, for
+//! every backend. Tensors are 2-D and row-major (`[rows, cols]`, one token a
+//! row); a weight matrix is `[out, in]` as in Hugging Face checkpoints.
+//!
+//! Storage precision is the backend's choice (the CPU reference keeps f32,
+//! device backends fp16 with fp32 accumulation).
+
+use crate::error::Result;
+use fastslow_loader::TensorView;
+
+/// Elementwise activation applied in a projection's epilogue.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Act {
+    None,
+    Relu,
+    Silu,
+}
+
+impl Act {
+    #[inline]
+    pub fn apply(self, x: f32) -> f32 {
+        match self {
+            Act::None => x,
+            Act::Relu => x.max(0.0),
+            Act::Silu => x / (1.0 + (-x).exp()),
+        }
+    }
+}
+
+/// Attention geometry shared by the backbone and the expert: `heads` query
+/// heads, `kv_heads` key/value heads (query head `h` reads kv head
+/// `h / (heads / kv_heads)`), each `head_dim` wide. A fused QKV row holds the
+/// `heads` query heads, then the `kv_heads` key heads, then the value heads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AttnShape {
+    pub heads: usize,
+    pub kv_heads: usize,
+    pub head_dim: usize,
+}
+
+impl AttnShape {
+    pub fn q_width(&self) -> usize {
+        self.heads * self.head_dim
+    }
+    pub fn kv_width(&self) -> usize {
+        self.kv_heads * self.head_dim
+    }
+    pub fn qkv_width(&self) -> usize {
+        self.q_width() + 2 * self.kv_width()
+    }
+    pub fn group(&self) -> usize {
+        self.heads / self.kv_heads
+    }
+    pub fn scale(&self) -> f32 {
+        1.0 / (self.head_dim as f32).sqrt()
+    }
+}
+
+/// Rotary embedding, Hugging Face half-split layout: pairs are `(i, i + d/2)`,
+/// `inv_freq[i] = theta^(-2i/d)`, angle `= (pos / linear_factor) * inv_freq[i]`,
+/// all in fp32.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Rope {
+    pub inv_freq: Vec<f32>,
+}
+
+impl Rope {
+    pub fn new(head_dim: usize, theta: f32, linear_factor: f32) -> Rope {
+        let inv_freq = (0..head_dim / 2)
+            .map(|i| {
+                // As Hugging Face: base ** (arange(0, d, 2) / d) in fp32, then 1/x,
+                // and linear scaling divides the frequencies by the factor.
+                let exponent = (2 * i) as f32 / head_dim as f32;
+                (1.0 / theta.powf(exponent)) / linear_factor
+            })
+            .collect();
+        Rope { inv_freq }
+    }
+
+    /// `(cos, sin)` of pair `i` at absolute position `pos`.
+    #[inline]
+    pub fn cos_sin(&self, pos: usize, i: usize) -> (f32, f32) {
+        let angle = pos as f32 * self.inv_freq[i];
+        (angle.cos(), angle.sin())
+    }
+}
+
+/// Shape of one KV cache buffer: every layer, `capacity` positions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct KvShape {
+    pub layers: usize,
+    pub kv_heads: usize,
+    pub head_dim: usize,
+    pub capacity: usize,
+}
+
+impl KvShape {
+    /// Bytes of keys and values at `bytes_per_value`.
+    pub fn bytes(&self, bytes_per_value: usize) -> usize {
+        2 * self.layers * self.kv_heads * self.head_dim * self.capacity * bytes_per_value
+    }
+}
+
+/// What every tensor of a backend can say about itself.
+pub trait DeviceTensor {
+    fn rows(&self) -> usize;
+    fn cols(&self) -> usize;
+}
+
+/// The ops the models are written against.
+pub trait Backend: Send + Sync + 'static {
+    /// A 2-D row-major tensor in device memory (weights and activations).
+    type Tensor: DeviceTensor + Send + Sync;
+    /// One KV cache buffer (all layers); keys are stored after rotary.
+    type Kv: Send + Sync;
+
+    /// A short name for logs and reports ("cpu", "cuda:0 NVIDIA H100", ...).
+    fn name(&self) -> String;
+
+    /// Uploads a checkpoint tensor (F16, BF16 or F32) as `[rows, cols]`; a 1-D
+    /// tensor becomes one row.
+    fn upload(&self, t: &TensorView<'_>) -> Result<Self::Tensor>;
+    /// Uploads several checkpoint tensors stacked by rows (fused projections).
+    fn upload_stacked(&self, parts: &[TensorView<'_>]) -> Result<Self::Tensor>;
+    /// A new tensor (contents unspecified).
+    fn alloc(&self, rows: usize, cols: usize) -> Result<Self::Tensor>;
+    /// Writes host values into rows `row..row + data.len() / cols`.
+    fn write_rows(&self, dst: &mut Self::Tensor, row: usize, data: &[f32]) -> Result<()>;
+    /// Reads a whole tensor back as f32.
+    fn read(&self, t: &Self::Tensor) -> Result<Vec<f32>>;
+    /// A new KV cache buffer (contents unspecified).
+    fn alloc_kv(&self, shape: KvShape) -> Result<Self::Kv>;
+    /// Reads keys and values of `layer` at positions `0..len`, each as
+    /// `[len, kv_heads * head_dim]`.
+    fn read_kv(&self, kv: &Self::Kv, layer: usize, len: usize) -> Result<(Vec<f32>, Vec<f32>)>;
+    /// Waits until all queued work is done (timings; a no-op on the CPU).
+    fn synchronize(&self) -> Result<()> {
+        Ok(())
+    }
+
+    /// `dst[dst_row + i] = src[rows[i]]`: the embedding gather, and picking the
+    /// rows the heads read.
+    fn gather_rows(
+        &self,
+        src: &Self::Tensor,
+        rows: &[usize],
+        dst: &mut Self::Tensor,
+        dst_row: usize,
+    ) -> Result<()>;
+    /// `x += y`, same shape.
+    fn add(&self, x: &mut Self::Tensor, y: &Self::Tensor) -> Result<()>;
+    /// `out = rmsnorm(x) * w` per row (fp32 statistics).
+    fn rmsnorm(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Tensor,
+        eps: f32,
+        out: &mut Self::Tensor,
+    ) -> Result<()>;
+    /// `x += delta; out = rmsnorm(x) * w`: the residual add fused with the next norm.
+    fn add_rmsnorm(
+        &self,
+        x: &mut Self::Tensor,
+        delta: &Self::Tensor,
+        w: &Self::Tensor,
+        eps: f32,
+        out: &mut Self::Tensor,
+    ) -> Result<()>;
+    /// `out = act(x · wᵀ + bias)` with `w` `[out, in]`.
+    fn linear(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Tensor,
+        bias: Option<&Self::Tensor>,
+        act: Act,
+        out: &mut Self::Tensor,
+    ) -> Result<()>;
+    /// `out = silu(x · gateᵀ) * (x · upᵀ)` where `gate_up` stacks `[gate; up]`.
+    fn swiglu(
+        &self,
+        x: &Self::Tensor,
+        gate_up: &Self::Tensor,
+        out: &mut Self::Tensor,
+    ) -> Result<()>;
+    /// Rotates the query and key heads of `qkv` (rows at absolute positions
+    /// `start..`) in place and writes the rotated keys and the values into
+    /// `kv[layer]` at positions `start..start + rows`.
+    fn rope_kv_append(
+        &self,
+        qkv: &mut Self::Tensor,
+        shape: AttnShape,
+        rope: &Rope,
+        kv: &mut Self::Kv,
+        layer: usize,
+        start: usize,
+    ) -> Result<()>;
+    /// Causal attention of the query heads of `qkv` (rows at positions
+    /// `start..`) over `kv[layer]` positions `0..=own position`.
+    fn causal_attention(
+        &self,
+        qkv: &Self::Tensor,
+        shape: AttnShape,
+        kv: &Self::Kv,
+        layer: usize,
+        start: usize,
+        out: &mut Self::Tensor,
+    ) -> Result<()>;
+    /// The expert's attention: every query row of `qkv` over the keys
+    /// `[kv[layer][0..n_visible]; k of qkv]` and values likewise, no mask.
+    fn expert_attention(
+        &self,
+        qkv: &Self::Tensor,
+        shape: AttnShape,
+        kv: &Self::Kv,
+        layer: usize,
+        n_visible: usize,
+        out: &mut Self::Tensor,
+    ) -> Result<()>;
+}

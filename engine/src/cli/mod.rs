@@ -1,0 +1,562 @@
+//! The `fastslow` command line: `demo`, `synth`, `inspect`, `prefill`, `replay`.
+
+pub mod demo;
+pub mod inputs;
+pub mod summary;
+
+use crate::agent::{Agent, AgentConfig, EgoState, Mode};
+use crate::backend::{Backend, DeviceTensor};
+use crate::cache::{plan, FrameRef};
+use crate::checkpoint::Checkpoint;
+use crate::cpu::CpuBackend;
+use crate::error::{EngineError, Result};
+use crate::model::{Model, Workspace};
+use crate::synth::{self, Preset};
+use clap::{Parser, Subcommand, ValueEnum};
+use fastslow_loader::{write_safetensors, DType, TensorHeader};
+use inputs::{Dim, InputFile};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "fastslow",
+    version,
+    about = "Asynchronous fast-slow VLA inference for closed-loop driving"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum BackendArg {
+    /// The f32 CPU reference.
+    Cpu,
+    /// Hand-written CUDA kernels (not built yet).
+    Cuda,
+    /// WGSL kernels through wgpu (not built yet).
+    Wgpu,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ModeArg {
+    Fastslow,
+    Legacy,
+    Frameskip,
+}
+
+impl From<ModeArg> for Mode {
+    fn from(m: ModeArg) -> Mode {
+        match m {
+            ModeArg::Fastslow => Mode::FastSlow,
+            ModeArg::Legacy => Mode::Legacy,
+            ModeArg::Frameskip => Mode::FrameSkip,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PresetArg {
+    Tiny,
+    Llama7b,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum DTypeArg {
+    F16,
+    Bf16,
+    F32,
+}
+
+impl From<DTypeArg> for DType {
+    fn from(d: DTypeArg) -> DType {
+        match d {
+            DTypeArg::F16 => DType::F16,
+            DTypeArg::Bf16 => DType::BF16,
+            DTypeArg::F32 => DType::F32,
+        }
+    }
+}
+
+/// Schedule options shared by `demo` and `replay`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ScheduleArgs {
+    #[arg(long, value_enum, default_value = "fastslow")]
+    pub mode: ModeArg,
+    /// Ticks between cache appends.
+    #[arg(long, default_value_t = 4)]
+    pub k: usize,
+    /// Frames the cache holds before a rebuild.
+    #[arg(long, default_value_t = 40)]
+    pub window_cap: usize,
+    /// Frames kept (the current one included) on a window-cap rebuild.
+    #[arg(long, default_value_t = 20)]
+    pub keep_on_cap: usize,
+    /// end_predictor probability above which the history resets.
+    #[arg(long, default_value_t = 0.75)]
+    pub end_threshold: f32,
+}
+
+impl ScheduleArgs {
+    pub fn agent_config(&self) -> AgentConfig {
+        AgentConfig {
+            mode: self.mode.into(),
+            k: self.k,
+            window_cap: self.window_cap,
+            keep_on_cap: self.keep_on_cap,
+            end_threshold: self.end_threshold,
+            ..AgentConfig::default()
+        }
+    }
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Drive a scripted 200-tick episode on a small random model built in memory.
+    Demo {
+        #[command(flatten)]
+        schedule: ScheduleArgs,
+        #[arg(long, default_value_t = 200)]
+        ticks: usize,
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+        #[arg(long, value_enum, default_value = "cpu")]
+        backend: BackendArg,
+        /// Print only the summary.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Write a random checkpoint in the real formats.
+    Synth {
+        #[arg(long, value_enum)]
+        preset: PresetArg,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, value_enum, default_value = "f16")]
+        dtype: DTypeArg,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Validate a checkpoint and print its config and sizes, or every problem.
+    Inspect { dir: PathBuf },
+    /// Run the backbone over a whole input sequence.
+    Prefill {
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        output: PathBuf,
+        #[arg(long, value_enum, default_value = "cpu")]
+        backend: BackendArg,
+    },
+    /// Run the agent over a recorded episode, tick by tick.
+    Replay {
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        episode: PathBuf,
+        #[arg(long)]
+        output: PathBuf,
+        #[command(flatten)]
+        schedule: ScheduleArgs,
+        /// Open-loop protocol: the expert sees the cache only up to the frame D frames back.
+        #[arg(long, default_value_t = 0)]
+        staleness: usize,
+        #[arg(long, value_enum, default_value = "cpu")]
+        backend: BackendArg,
+    },
+}
+
+/// Runs one command.
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Demo {
+            schedule,
+            ticks,
+            seed,
+            backend,
+            quiet,
+        } => {
+            check_backend(backend)?;
+            demo::run(CpuBackend, &schedule.agent_config(), ticks, seed, quiet)
+        }
+        Command::Synth {
+            preset,
+            out,
+            dtype,
+            seed,
+        } => {
+            let preset = match preset {
+                PresetArg::Tiny => Preset::Tiny,
+                PresetArg::Llama7b => Preset::Llama7b,
+            };
+            let cfg = preset.config();
+            let t0 = std::time::Instant::now();
+            synth::write_checkpoint(&out, &cfg, seed, dtype.into())?;
+            let ck = Checkpoint::open(&out)?;
+            let [(_, bp, bb), (_, ep, eb)] = ck.sizes();
+            println!(
+                "wrote {} ({:?}, {}, seed {seed}) in {:.1} s: backbone {:.1}M params / {:.1} MB, expert {:.1}M params / {:.1} MB",
+                out.display(),
+                preset,
+                DType::from(dtype),
+                t0.elapsed().as_secs_f64(),
+                bp as f64 / 1e6,
+                bb as f64 / 1e6,
+                ep as f64 / 1e6,
+                eb as f64 / 1e6
+            );
+            Ok(())
+        }
+        Command::Inspect { dir } => inspect(&dir),
+        Command::Prefill {
+            model,
+            input,
+            output,
+            backend,
+        } => {
+            check_backend(backend)?;
+            prefill(CpuBackend, &model, &input, &output)
+        }
+        Command::Replay {
+            model,
+            episode,
+            output,
+            schedule,
+            staleness,
+            backend,
+        } => {
+            check_backend(backend)?;
+            let cfg = AgentConfig {
+                visible_lag_frames: staleness,
+                ..schedule.agent_config()
+            };
+            replay(CpuBackend, &model, &episode, &output, cfg)
+        }
+    }
+}
+
+fn check_backend(b: BackendArg) -> Result<()> {
+    match b {
+        BackendArg::Cpu => Ok(()),
+        BackendArg::Cuda => Err(EngineError::input(
+            "the CUDA backend is not built yet (issue 3); use --backend cpu",
+        )),
+        BackendArg::Wgpu => Err(EngineError::input(
+            "the wgpu backend is not built yet (issue 4); use --backend cpu",
+        )),
+    }
+}
+
+fn open_model<B: Backend>(backend: B, dir: &Path) -> Result<Model<B>> {
+    let ck = Checkpoint::open(dir)?;
+    Model::load(backend, &ck, &ck.config)
+}
+
+fn inspect(dir: &Path) -> Result<()> {
+    let ck = Checkpoint::open(dir)?;
+    let b = &ck.config.backbone;
+    let e = &ck.config.expert;
+    println!("checkpoint {}: valid", dir.display());
+    println!(
+        "backbone: {} layers, hidden {}, ffn {}, {} heads ({} kv) x {}, vocab {}, eps {:e}, rope theta {} (linear factor {}), max positions {}",
+        b.num_hidden_layers, b.hidden_size, b.intermediate_size, b.num_attention_heads, b.num_key_value_heads, b.head_dim,
+        b.vocab_size, b.rms_norm_eps, b.rope_theta, b.rope_linear_factor, b.max_position_embeddings
+    );
+    println!(
+        "expert:   {} layers, d_model {}, d_ff {}, {} heads ({} kv) x {}, {} waypoints, {} visual tokens, state {}",
+        e.layers, e.d_model, e.d_ff, e.heads, e.kv_heads, e.head_dim, e.n_waypoints, e.n_visual, e.state_dim
+    );
+    let [(bn, bp, bb), (en, ep, eb)] = ck.sizes();
+    let dtypes = |s: &fastslow_loader::TensorStore| {
+        s.dtype_counts()
+            .iter()
+            .map(|(d, n)| format!("{n} {d}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    println!(
+        "backbone + heads: {bn} tensors ({}) in {} file(s), {:.3}M parameters, {:.1} MB",
+        dtypes(&ck.backbone),
+        ck.backbone.files().len(),
+        bp as f64 / 1e6,
+        bb as f64 / 1e6
+    );
+    println!(
+        "expert:           {en} tensors ({}), {:.3}M parameters, {:.1} MB",
+        dtypes(&ck.expert),
+        ep as f64 / 1e6,
+        eb as f64 / 1e6
+    );
+    println!(
+        "tensor names: {}",
+        if ck.names.prefix.is_empty() {
+            "bare LlamaModel (no `model.` prefix)"
+        } else {
+            "LlamaForCausalLM (`model.` prefix)"
+        }
+    );
+    Ok(())
+}
+
+fn f32_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+fn i32_bytes(v: &[i32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// Writes output tensors atomically (a temporary file renamed into place).
+fn write_output(path: &Path, tensors: Vec<(TensorHeader, Vec<u8>)>) -> Result<()> {
+    let refs: Vec<(TensorHeader, &[u8])> = tensors
+        .iter()
+        .map(|(h, b)| (h.clone(), b.as_slice()))
+        .collect();
+    write_safetensors(path, &BTreeMap::new(), &refs).map_err(|source| EngineError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// `fastslow prefill`: the backbone over `[instruction | frames (notice)]`.
+pub fn prefill<B: Backend>(
+    backend: B,
+    model_dir: &Path,
+    input: &Path,
+    output: &Path,
+) -> Result<()> {
+    let model = open_model(backend, model_dir)?;
+    let c = &model.config;
+    let (hidden, nv) = (c.backbone.hidden_size, c.expert.n_visual);
+    let mut f = InputFile::open(input)?;
+    let mut sizes = Vec::new();
+    let has_instr = f.ints("instruction", &[Dim::Any("T")], &mut sizes);
+    let has_frames = f.floats(
+        "frames",
+        &[Dim::Any("F"), Dim::Is(nv), Dim::Is(hidden)],
+        &mut sizes,
+    );
+    let has_notice = f.optional("notice", false, &[Dim::Any("M")], &mut sizes);
+    let has_notice_frame = f.optional("notice_frame", false, &[Dim::Is(1)], &mut sizes);
+    if f.store.contains("notice") != f.store.contains("notice_frame") {
+        f.problems.push(fastslow_loader::Problem::file(
+            input,
+            "`notice` and `notice_frame` go together",
+        ));
+    }
+    f.finish()?;
+    let _ = (has_instr, has_frames);
+    let vocab = c.backbone.vocab_size;
+    let instruction = f.token_ids("instruction", vocab);
+    if instruction.is_empty() {
+        f.problems.push(fastslow_loader::Problem::tensor(
+            Some(input),
+            "instruction",
+            "is empty",
+        ));
+    }
+    let frames = f.f32s("frames");
+    f.finite("frames", &frames);
+    let notice = if has_notice && has_notice_frame {
+        let tokens = f.token_ids("notice", vocab);
+        let at = f.view("notice_frame").to_i64().unwrap()[0];
+        let n_frames = frames.len() / (nv * hidden);
+        if at < 0 || at as usize > n_frames {
+            f.problems.push(fastslow_loader::Problem::tensor(
+                Some(input),
+                "notice_frame",
+                format!("{at} is not a frame index in 0..={n_frames}"),
+            ));
+        }
+        Some((tokens, at.max(0) as usize))
+    } else {
+        None
+    };
+    f.finish()?;
+
+    let frame_refs: Vec<FrameRef<'_>> = frames
+        .chunks_exact(nv * hidden)
+        .enumerate()
+        .map(|(i, t)| FrameRef {
+            tick: i as u64,
+            tokens: t,
+        })
+        .collect();
+    let (pieces, layout) = plan(
+        &instruction,
+        &frame_refs,
+        notice.as_ref().map(|(t, i)| (t.as_slice(), *i)),
+        nv,
+    );
+    let n = layout.len();
+    if n > c.backbone.max_position_embeddings {
+        return Err(EngineError::input(format!(
+            "{}: the sequence has {n} positions, more than max_position_embeddings {}",
+            input.display(),
+            c.backbone.max_position_embeddings
+        )));
+    }
+    let b = &model.backend;
+    let mut kv = b.alloc_kv(model.kv_shape(n))?;
+    let mut ws = Workspace::new(b, &model.backbone.stack, n)?;
+    let t0 = std::time::Instant::now();
+    model.backbone.forward(b, &pieces, &mut kv, 0, &mut ws)?;
+    let heads = model.heads.run(b, &ws.h, &layout.frame_last_tokens())?;
+    b.synchronize()?;
+    let elapsed = t0.elapsed();
+    let h = b.read(&ws.h)?;
+    let nf = layout.frames();
+    let wp: Vec<f32> = heads
+        .waypoints
+        .iter()
+        .flatten()
+        .flatten()
+        .copied()
+        .collect();
+    let end: Vec<f32> = heads.end_logits.iter().flatten().copied().collect();
+    write_output(
+        output,
+        vec![
+            (
+                TensorHeader::new("hidden", DType::F32, &[n, ws.h.cols()]),
+                f32_bytes(&h),
+            ),
+            (
+                TensorHeader::new("waypoints", DType::F32, &[nf, 5, 2]),
+                f32_bytes(&wp),
+            ),
+            (
+                TensorHeader::new("end_logits", DType::F32, &[nf, 2]),
+                f32_bytes(&end),
+            ),
+        ],
+    )?;
+    println!(
+        "prefill on {}: {n} tokens ({} instruction, {nf} frames{}) in {:.2} ms -> {}",
+        b.name(),
+        instruction.len(),
+        notice.as_ref().map_or(String::new(), |(t, i)| format!(
+            ", notice of {} before frame {i}",
+            t.len()
+        )),
+        elapsed.as_secs_f64() * 1e3,
+        output.display()
+    );
+    Ok(())
+}
+
+/// `fastslow replay`: the agent over a recorded episode.
+pub fn replay<B: Backend>(
+    backend: B,
+    model_dir: &Path,
+    episode: &Path,
+    output: &Path,
+    cfg: AgentConfig,
+) -> Result<()> {
+    let model = Arc::new(open_model(backend, model_dir)?);
+    let c = model.config.clone();
+    let (hidden, nv, nw) = (
+        c.backbone.hidden_size,
+        c.expert.n_visual,
+        c.expert.n_waypoints,
+    );
+    let mut f = InputFile::open(episode)?;
+    let mut sizes = Vec::new();
+    f.ints("instruction", &[Dim::Any("T")], &mut sizes);
+    f.floats(
+        "frames",
+        &[Dim::Any("ticks"), Dim::Is(nv), Dim::Is(hidden)],
+        &mut sizes,
+    );
+    f.floats("speed", &[Dim::Any("ticks")], &mut sizes);
+    f.floats("target", &[Dim::Any("ticks"), Dim::Is(2)], &mut sizes);
+    f.floats("control", &[Dim::Any("ticks"), Dim::Is(3)], &mut sizes);
+    let teacher = f.optional(
+        "prev_waypoints",
+        true,
+        &[Dim::Any("ticks"), Dim::Is(nw), Dim::Is(2)],
+        &mut sizes,
+    );
+    f.finish()?;
+    let instruction = f.token_ids("instruction", c.backbone.vocab_size);
+    let frames = f.f32s("frames");
+    let speed = f.f32s("speed");
+    let target = f.f32s("target");
+    let control = f.f32s("control");
+    let prev = teacher.then(|| f.f32s("prev_waypoints"));
+    for (name, v) in [
+        ("frames", &frames),
+        ("speed", &speed),
+        ("target", &target),
+        ("control", &control),
+    ] {
+        f.finite(name, v);
+    }
+    if let Some(p) = &prev {
+        f.finite("prev_waypoints", p);
+    }
+    f.finish()?;
+    let ticks = speed.len();
+
+    let mut agent = Agent::new(model.clone(), cfg.clone())?;
+    agent.set_instruction(&instruction).map_err(|e| {
+        EngineError::input(format!("{}: tensor `instruction`: {e}", episode.display()))
+    })?;
+    let mut outs = Vec::with_capacity(ticks);
+    for t in 0..ticks {
+        let ego = EgoState {
+            prev_waypoints: prev.as_ref().map(|p| {
+                p[t * nw * 2..(t + 1) * nw * 2]
+                    .chunks_exact(2)
+                    .map(|c| [c[0], c[1]])
+                    .collect()
+            }),
+            control: [control[3 * t], control[3 * t + 1], control[3 * t + 2]],
+            speed: speed[t],
+            target: [target[2 * t], target[2 * t + 1]],
+        };
+        outs.push(agent.tick(&frames[t * nv * hidden..(t + 1) * nv * hidden], &ego)?);
+    }
+    let wp: Vec<f32> = outs
+        .iter()
+        .flat_map(|o| o.waypoints.iter().flatten().copied())
+        .collect();
+    let visible: Vec<i32> = outs.iter().map(|o| o.visible_frames as i32).collect();
+    let appended: Vec<u8> = outs.iter().map(|o| o.slow.code()).collect();
+    let end: Vec<f32> = outs
+        .iter()
+        .map(|o| o.end_prob.unwrap_or(f32::NAN))
+        .collect();
+    write_output(
+        output,
+        vec![
+            (
+                TensorHeader::new("waypoints", DType::F32, &[ticks, nw, 2]),
+                f32_bytes(&wp),
+            ),
+            (
+                TensorHeader::new("visible_frames", DType::I32, &[ticks]),
+                i32_bytes(&visible),
+            ),
+            (TensorHeader::new("appended", DType::U8, &[ticks]), appended),
+            (
+                TensorHeader::new("end_prob", DType::F32, &[ticks]),
+                f32_bytes(&end),
+            ),
+        ],
+    )?;
+    println!(
+        "replay on {} ({} mode, k {}, staleness {}): {ticks} ticks -> {}",
+        model.backend.name(),
+        cfg.mode,
+        cfg.k,
+        cfg.visible_lag_frames,
+        output.display()
+    );
+    summary::print(&outs);
+    Ok(())
+}

@@ -1,0 +1,473 @@
+//! The CPU reference backend: plain f32 loops, parallel over rows with rayon.
+//! It is the oracle every device kernel is tested against, so it favours
+//! obviously-right code over speed. Dot products accumulate in f32 in a fixed
+//! order that does not depend on how many rows a call holds, so a prefill and
+//! an incremental append give bit-identical results.
+
+use crate::backend::{Act, AttnShape, Backend, DeviceTensor, KvShape, Rope};
+use crate::error::{EngineError, Result};
+use fastslow_loader::TensorView;
+use rayon::prelude::*;
+
+/// A row-major f32 matrix.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CpuTensor {
+    pub rows: usize,
+    pub cols: usize,
+    pub data: Vec<f32>,
+}
+
+impl CpuTensor {
+    fn row(&self, r: usize) -> &[f32] {
+        &self.data[r * self.cols..(r + 1) * self.cols]
+    }
+}
+
+impl DeviceTensor for CpuTensor {
+    fn rows(&self) -> usize {
+        self.rows
+    }
+    fn cols(&self) -> usize {
+        self.cols
+    }
+}
+
+/// One KV cache buffer, laid out `[layer][kv_head][position][head_dim]`.
+#[derive(Debug, Clone)]
+pub struct CpuKv {
+    pub shape: KvShape,
+    k: Vec<f32>,
+    v: Vec<f32>,
+}
+
+impl CpuKv {
+    fn at(&self, layer: usize, head: usize, pos: usize) -> usize {
+        let s = &self.shape;
+        ((layer * s.kv_heads + head) * s.capacity + pos) * s.head_dim
+    }
+}
+
+#[derive(Debug, Default, Clone)]
+pub struct CpuBackend;
+
+fn mismatch(op: &str, what: String) -> EngineError {
+    EngineError::Backend(format!("cpu {op}: shape mismatch: {what}"))
+}
+
+/// Dot product with eight partial sums (vectorises; fixed order).
+#[inline]
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let chunks = a.len() / 8;
+    for c in 0..chunks {
+        for l in 0..8 {
+            acc[l] += a[c * 8 + l] * b[c * 8 + l];
+        }
+    }
+    let mut tail = 0f32;
+    for i in chunks * 8..a.len() {
+        tail += a[i] * b[i];
+    }
+    ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7])) + tail
+}
+
+fn rmsnorm_row(x: &[f32], w: &[f32], eps: f32, out: &mut [f32]) {
+    let ms = x.iter().map(|v| (*v as f64) * (*v as f64)).sum::<f64>() / x.len() as f64;
+    let inv = 1.0 / ((ms as f32) + eps).sqrt();
+    for ((o, xv), wv) in out.iter_mut().zip(x).zip(w) {
+        *o = xv * inv * wv;
+    }
+}
+
+/// `out[r][o] = act(x[r] · w[o] + b[o])`, parallel over output features.
+fn matmul(x: &CpuTensor, w: &CpuTensor, bias: Option<&CpuTensor>, act: Act, out: &mut [f32]) {
+    let (n, o) = (x.rows, w.rows);
+    let mut by_feature = vec![0f32; n * o];
+    by_feature
+        .par_chunks_mut(n)
+        .enumerate()
+        .for_each(|(j, col)| {
+            let wj = w.row(j);
+            let b = bias.map_or(0.0, |b| b.data[j]);
+            for (r, c) in col.iter_mut().enumerate() {
+                *c = act.apply(dot(x.row(r), wj) + b);
+            }
+        });
+    for r in 0..n {
+        for j in 0..o {
+            out[r * o + j] = by_feature[j * n + r];
+        }
+    }
+}
+
+/// Softmax-weighted sum over `keys` scored against `q`; `keys(i)` and
+/// `values(i)` give the i-th key and value vector.
+fn attend<'a>(
+    q: &[f32],
+    scale: f32,
+    n: usize,
+    keys: impl Fn(usize) -> &'a [f32],
+    values: impl Fn(usize) -> &'a [f32],
+    out: &mut [f32],
+) {
+    let scores: Vec<f32> = (0..n).map(|i| dot(q, keys(i)) * scale).collect();
+    let max = scores.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+    let weights: Vec<f32> = scores.iter().map(|s| (s - max).exp()).collect();
+    let total: f32 = weights.iter().sum();
+    out.iter_mut().for_each(|o| *o = 0.0);
+    for (i, w) in weights.iter().enumerate() {
+        let p = w / total;
+        for (o, v) in out.iter_mut().zip(values(i)) {
+            *o += p * v;
+        }
+    }
+}
+
+impl Backend for CpuBackend {
+    type Tensor = CpuTensor;
+    type Kv = CpuKv;
+
+    fn name(&self) -> String {
+        format!(
+            "cpu (f32 reference, {} threads)",
+            rayon::current_num_threads()
+        )
+    }
+
+    fn upload(&self, t: &TensorView<'_>) -> Result<CpuTensor> {
+        let data = t.to_f32()?;
+        let cols = *t.shape.last().unwrap_or(&1);
+        let rows = data.len().checked_div(cols).unwrap_or(0);
+        Ok(CpuTensor { rows, cols, data })
+    }
+
+    fn upload_stacked(&self, parts: &[TensorView<'_>]) -> Result<CpuTensor> {
+        let mut out: Option<CpuTensor> = None;
+        for p in parts {
+            let t = self.upload(p)?;
+            match &mut out {
+                None => out = Some(t),
+                Some(o) if o.cols == t.cols => {
+                    o.rows += t.rows;
+                    o.data.extend_from_slice(&t.data);
+                }
+                Some(o) => {
+                    return Err(mismatch(
+                        "upload_stacked",
+                        format!("{} vs {} columns", o.cols, t.cols),
+                    ))
+                }
+            }
+        }
+        out.ok_or_else(|| EngineError::Backend("upload_stacked of nothing".into()))
+    }
+
+    fn alloc(&self, rows: usize, cols: usize) -> Result<CpuTensor> {
+        Ok(CpuTensor {
+            rows,
+            cols,
+            data: vec![f32::NAN; rows * cols],
+        })
+    }
+
+    fn write_rows(&self, dst: &mut CpuTensor, row: usize, data: &[f32]) -> Result<()> {
+        let start = row * dst.cols;
+        if !data.len().is_multiple_of(dst.cols.max(1)) || start + data.len() > dst.data.len() {
+            return Err(mismatch(
+                "write_rows",
+                format!(
+                    "{} values at row {row} of [{}, {}]",
+                    data.len(),
+                    dst.rows,
+                    dst.cols
+                ),
+            ));
+        }
+        dst.data[start..start + data.len()].copy_from_slice(data);
+        Ok(())
+    }
+
+    fn read(&self, t: &CpuTensor) -> Result<Vec<f32>> {
+        Ok(t.data.clone())
+    }
+
+    fn alloc_kv(&self, shape: KvShape) -> Result<CpuKv> {
+        let n = shape.layers * shape.kv_heads * shape.capacity * shape.head_dim;
+        Ok(CpuKv {
+            shape,
+            k: vec![f32::NAN; n],
+            v: vec![f32::NAN; n],
+        })
+    }
+
+    fn read_kv(&self, kv: &CpuKv, layer: usize, len: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+        let s = kv.shape;
+        if layer >= s.layers || len > s.capacity {
+            return Err(mismatch(
+                "read_kv",
+                format!("layer {layer}, len {len} of {s:?}"),
+            ));
+        }
+        let width = s.kv_heads * s.head_dim;
+        let (mut k, mut v) = (vec![0f32; len * width], vec![0f32; len * width]);
+        for p in 0..len {
+            for h in 0..s.kv_heads {
+                let src = kv.at(layer, h, p);
+                let dst = p * width + h * s.head_dim;
+                k[dst..dst + s.head_dim].copy_from_slice(&kv.k[src..src + s.head_dim]);
+                v[dst..dst + s.head_dim].copy_from_slice(&kv.v[src..src + s.head_dim]);
+            }
+        }
+        Ok((k, v))
+    }
+
+    fn gather_rows(
+        &self,
+        src: &CpuTensor,
+        rows: &[usize],
+        dst: &mut CpuTensor,
+        dst_row: usize,
+    ) -> Result<()> {
+        if src.cols != dst.cols || dst_row + rows.len() > dst.rows {
+            return Err(mismatch(
+                "gather_rows",
+                format!(
+                    "{} rows into [{}, {}] at {dst_row}",
+                    rows.len(),
+                    dst.rows,
+                    dst.cols
+                ),
+            ));
+        }
+        for (i, &r) in rows.iter().enumerate() {
+            if r >= src.rows {
+                return Err(mismatch("gather_rows", format!("row {r} of {}", src.rows)));
+            }
+            let d = (dst_row + i) * dst.cols;
+            dst.data[d..d + dst.cols].copy_from_slice(src.row(r));
+        }
+        Ok(())
+    }
+
+    fn add(&self, x: &mut CpuTensor, y: &CpuTensor) -> Result<()> {
+        if (x.rows, x.cols) != (y.rows, y.cols) {
+            return Err(mismatch(
+                "add",
+                format!("[{}, {}] + [{}, {}]", x.rows, x.cols, y.rows, y.cols),
+            ));
+        }
+        x.data.iter_mut().zip(&y.data).for_each(|(a, b)| *a += b);
+        Ok(())
+    }
+
+    fn rmsnorm(&self, x: &CpuTensor, w: &CpuTensor, eps: f32, out: &mut CpuTensor) -> Result<()> {
+        if w.data.len() != x.cols || (out.rows, out.cols) != (x.rows, x.cols) {
+            return Err(mismatch(
+                "rmsnorm",
+                format!("x [{}, {}], w {}", x.rows, x.cols, w.data.len()),
+            ));
+        }
+        out.data
+            .par_chunks_mut(x.cols)
+            .zip(x.data.par_chunks(x.cols))
+            .for_each(|(o, r)| rmsnorm_row(r, &w.data, eps, o));
+        Ok(())
+    }
+
+    fn add_rmsnorm(
+        &self,
+        x: &mut CpuTensor,
+        delta: &CpuTensor,
+        w: &CpuTensor,
+        eps: f32,
+        out: &mut CpuTensor,
+    ) -> Result<()> {
+        self.add(x, delta)?;
+        self.rmsnorm(x, w, eps, out)
+    }
+
+    fn linear(
+        &self,
+        x: &CpuTensor,
+        w: &CpuTensor,
+        bias: Option<&CpuTensor>,
+        act: Act,
+        out: &mut CpuTensor,
+    ) -> Result<()> {
+        if x.cols != w.cols
+            || (out.rows, out.cols) != (x.rows, w.rows)
+            || bias.is_some_and(|b| b.data.len() != w.rows)
+        {
+            return Err(mismatch(
+                "linear",
+                format!(
+                    "x [{}, {}] · w [{}, {}]ᵀ into [{}, {}]",
+                    x.rows, x.cols, w.rows, w.cols, out.rows, out.cols
+                ),
+            ));
+        }
+        matmul(x, w, bias, act, &mut out.data);
+        Ok(())
+    }
+
+    fn swiglu(&self, x: &CpuTensor, gate_up: &CpuTensor, out: &mut CpuTensor) -> Result<()> {
+        let f = gate_up.rows / 2;
+        if x.cols != gate_up.cols
+            || !gate_up.rows.is_multiple_of(2)
+            || (out.rows, out.cols) != (x.rows, f)
+        {
+            return Err(mismatch(
+                "swiglu",
+                format!(
+                    "x [{}, {}], gate_up [{}, {}]",
+                    x.rows, x.cols, gate_up.rows, gate_up.cols
+                ),
+            ));
+        }
+        let mut both = vec![0f32; x.rows * 2 * f];
+        matmul(x, gate_up, None, Act::None, &mut both);
+        for r in 0..x.rows {
+            for j in 0..f {
+                let (g, u) = (both[r * 2 * f + j], both[r * 2 * f + f + j]);
+                out.data[r * f + j] = Act::Silu.apply(g) * u;
+            }
+        }
+        Ok(())
+    }
+
+    fn rope_kv_append(
+        &self,
+        qkv: &mut CpuTensor,
+        shape: AttnShape,
+        rope: &Rope,
+        kv: &mut CpuKv,
+        layer: usize,
+        start: usize,
+    ) -> Result<()> {
+        let s = kv.shape;
+        if qkv.cols != shape.qkv_width()
+            || s.kv_heads != shape.kv_heads
+            || s.head_dim != shape.head_dim
+            || layer >= s.layers
+            || start + qkv.rows > s.capacity
+        {
+            return Err(mismatch(
+                "rope_kv_append",
+                format!("qkv [{}, {}] at {start} into {s:?}", qkv.rows, qkv.cols),
+            ));
+        }
+        let (d, half) = (shape.head_dim, shape.head_dim / 2);
+        let cols = qkv.cols;
+        for r in 0..qkv.rows {
+            let pos = start + r;
+            let row = &mut qkv.data[r * cols..(r + 1) * cols];
+            // Query heads then key heads: both rotate (rotate_half pairs i, i + d/2).
+            for head in row[..shape.q_width() + shape.kv_width()].chunks_mut(d) {
+                for i in 0..half {
+                    let (c, sn) = rope.cos_sin(pos, i);
+                    let (a, b) = (head[i], head[i + half]);
+                    head[i] = a * c - b * sn;
+                    head[i + half] = b * c + a * sn;
+                }
+            }
+            for h in 0..shape.kv_heads {
+                let at = kv.at(layer, h, pos);
+                let k0 = shape.q_width() + h * d;
+                let v0 = shape.q_width() + shape.kv_width() + h * d;
+                kv.k[at..at + d].copy_from_slice(&row[k0..k0 + d]);
+                kv.v[at..at + d].copy_from_slice(&row[v0..v0 + d]);
+            }
+        }
+        Ok(())
+    }
+
+    fn causal_attention(
+        &self,
+        qkv: &CpuTensor,
+        shape: AttnShape,
+        kv: &CpuKv,
+        layer: usize,
+        start: usize,
+        out: &mut CpuTensor,
+    ) -> Result<()> {
+        let s = kv.shape;
+        if qkv.cols != shape.qkv_width()
+            || (out.rows, out.cols) != (qkv.rows, shape.q_width())
+            || start + qkv.rows > s.capacity
+        {
+            return Err(mismatch(
+                "causal_attention",
+                format!("qkv [{}, {}] at {start}", qkv.rows, qkv.cols),
+            ));
+        }
+        let d = shape.head_dim;
+        out.data.par_chunks_mut(d).enumerate().for_each(|(i, o)| {
+            let (r, h) = (i / shape.heads, i % shape.heads);
+            let g = h / shape.group();
+            let q = &qkv.row(r)[h * d..(h + 1) * d];
+            let base = kv.at(layer, g, 0);
+            attend(
+                q,
+                shape.scale(),
+                start + r + 1,
+                |p| &kv.k[base + p * d..base + (p + 1) * d],
+                |p| &kv.v[base + p * d..base + (p + 1) * d],
+                o,
+            );
+        });
+        Ok(())
+    }
+
+    fn expert_attention(
+        &self,
+        qkv: &CpuTensor,
+        shape: AttnShape,
+        kv: &CpuKv,
+        layer: usize,
+        n_visible: usize,
+        out: &mut CpuTensor,
+    ) -> Result<()> {
+        let s = kv.shape;
+        if qkv.cols != shape.qkv_width()
+            || (out.rows, out.cols) != (qkv.rows, shape.q_width())
+            || n_visible > s.capacity
+            || layer >= s.layers
+        {
+            return Err(mismatch(
+                "expert_attention",
+                format!("qkv [{}, {}], n_visible {n_visible}", qkv.rows, qkv.cols),
+            ));
+        }
+        let d = shape.head_dim;
+        let n_own = qkv.rows;
+        out.data.par_chunks_mut(d).enumerate().for_each(|(i, o)| {
+            let (r, h) = (i / shape.heads, i % shape.heads);
+            let g = h / shape.group();
+            let q = &qkv.row(r)[h * d..(h + 1) * d];
+            let base = kv.at(layer, g, 0);
+            let k0 = shape.q_width() + g * d;
+            let v0 = shape.q_width() + shape.kv_width() + g * d;
+            attend(
+                q,
+                shape.scale(),
+                n_visible + n_own,
+                |p| {
+                    if p < n_visible {
+                        &kv.k[base + p * d..base + (p + 1) * d]
+                    } else {
+                        &qkv.row(p - n_visible)[k0..k0 + d]
+                    }
+                },
+                |p| {
+                    if p < n_visible {
+                        &kv.v[base + p * d..base + (p + 1) * d]
+                    } else {
+                        &qkv.row(p - n_visible)[v0..v0 + d]
+                    }
+                },
+                o,
+            );
+        });
+        Ok(())
+    }
+}

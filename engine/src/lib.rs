@@ -1,0 +1,26 @@
+//! fastslow: asynchronous fast-slow inference for vision-language-action
+//! driving agents (a frozen LLaMA backbone caching its KV state every K ticks,
+//! a small action expert reading that cache at every 50 ms tick).
+//!
+//! - [`backend`]: the op trait every backend implements; [`cpu`]: the reference.
+//! - [`model`]: the backbone, the LMDrive heads and the expert, written once.
+//! - [`cache`]: the double-buffered KV cache with published lengths.
+//! - [`agent`]: the per-tick schedule of the `fastslow`, `legacy` and `frameskip` modes.
+//! - [`checkpoint`]: opening and validating a checkpoint directory; [`synth`]: random ones.
+
+pub mod agent;
+pub mod backend;
+pub mod cache;
+pub mod checkpoint;
+pub mod cli;
+pub mod cpu;
+pub mod error;
+pub mod model;
+pub mod synth;
+
+pub use agent::{Agent, AgentConfig, EgoState, Invalidation, Mode, SlowWork, TickOutput};
+pub use backend::Backend;
+pub use checkpoint::{Checkpoint, ModelConfig};
+pub use cpu::CpuBackend;
+pub use error::{EngineError, Result};
+pub use model::Model;

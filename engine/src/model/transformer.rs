@@ -1,0 +1,143 @@
+//! The pre-norm transformer layer stack shared by the backbone and the
+//! expert. Both use the same layer (RMSNorm, fused QKV, attention, output
+//! projection, RMSNorm, SwiGLU); they differ only in the attention: the
+//! backbone's is causal over its own cache with rotary, the expert's reads
+//! the backbone's cache plus its own keys with no rotary.
+
+use crate::backend::{Act, AttnShape, Backend, Rope};
+use crate::checkpoint::WeightSource;
+use crate::error::{EngineError, Result};
+
+/// The weights of one layer, fused for the ops.
+pub struct LayerWeights<B: Backend> {
+    pub attn_norm: B::Tensor,
+    /// `[q; k; v]` stacked by rows.
+    pub wqkv: B::Tensor,
+    pub wo: B::Tensor,
+    pub ffn_norm: B::Tensor,
+    /// `[gate; up]` stacked by rows.
+    pub w_gate_up: B::Tensor,
+    pub w_down: B::Tensor,
+}
+
+/// Names of one layer's tensors.
+pub struct LayerNames {
+    pub attn_norm: String,
+    pub qkv: [String; 3],
+    pub o: String,
+    pub ffn_norm: String,
+    pub gate: String,
+    pub up: String,
+    pub down: String,
+}
+
+pub(crate) fn require<'a>(
+    src: &'a dyn WeightSource,
+    name: &str,
+) -> Result<fastslow_loader::TensorView<'a>> {
+    src.tensor(name).ok_or_else(|| {
+        EngineError::Load(fastslow_loader::LoadError::one(
+            fastslow_loader::Problem::tensor(None, name, "missing"),
+        ))
+    })
+}
+
+impl<B: Backend> LayerWeights<B> {
+    pub fn load(b: &B, src: &dyn WeightSource, n: &LayerNames) -> Result<Self> {
+        let qkv: Vec<_> = n
+            .qkv
+            .iter()
+            .map(|q| require(src, q))
+            .collect::<Result<_>>()?;
+        Ok(LayerWeights {
+            attn_norm: b.upload(&require(src, &n.attn_norm)?)?,
+            wqkv: b.upload_stacked(&qkv)?,
+            wo: b.upload(&require(src, &n.o)?)?,
+            ffn_norm: b.upload(&require(src, &n.ffn_norm)?)?,
+            w_gate_up: b.upload_stacked(&[require(src, &n.gate)?, require(src, &n.up)?])?,
+            w_down: b.upload(&require(src, &n.down)?)?,
+        })
+    }
+}
+
+/// A layer stack and its final norm.
+pub struct Transformer<B: Backend> {
+    pub layers: Vec<LayerWeights<B>>,
+    pub final_norm: B::Tensor,
+    pub eps: f32,
+    pub shape: AttnShape,
+    pub d_ff: usize,
+    pub width: usize,
+}
+
+/// Activations of one forward over `rows` tokens.
+pub struct Workspace<B: Backend> {
+    /// The residual stream; the caller fills it with the input tokens.
+    pub x: B::Tensor,
+    /// Normed activations; after `forward`, the final normed hidden states.
+    pub h: B::Tensor,
+    pub qkv: B::Tensor,
+    pub attn: B::Tensor,
+    pub delta: B::Tensor,
+    pub ffn: B::Tensor,
+}
+
+impl<B: Backend> Workspace<B> {
+    pub fn new(b: &B, stack: &Transformer<B>, rows: usize) -> Result<Self> {
+        Ok(Workspace {
+            x: b.alloc(rows, stack.width)?,
+            h: b.alloc(rows, stack.width)?,
+            qkv: b.alloc(rows, stack.shape.qkv_width())?,
+            attn: b.alloc(rows, stack.shape.q_width())?,
+            delta: b.alloc(rows, stack.width)?,
+            ffn: b.alloc(rows, stack.d_ff)?,
+        })
+    }
+}
+
+/// Which attention the layers run.
+pub enum Attention<'a, B: Backend> {
+    /// The backbone: rows sit at absolute positions `start..`; their rotated
+    /// keys and values are written into `kv` first, then they attend causally.
+    Causal {
+        kv: &'a mut B::Kv,
+        start: usize,
+        rope: &'a Rope,
+    },
+    /// The expert: rows attend to `kv[0..n_visible]` and to each other.
+    Expert { kv: &'a B::Kv, n_visible: usize },
+}
+
+impl<B: Backend> Transformer<B> {
+    /// Runs every layer on `ws.x`; leaves the final normed states in `ws.h`.
+    pub fn forward(
+        &self,
+        b: &B,
+        ws: &mut Workspace<B>,
+        mut attention: Attention<'_, B>,
+    ) -> Result<()> {
+        b.rmsnorm(&ws.x, &self.layers[0].attn_norm, self.eps, &mut ws.h)?;
+        for (i, layer) in self.layers.iter().enumerate() {
+            b.linear(&ws.h, &layer.wqkv, None, Act::None, &mut ws.qkv)?;
+            match &mut attention {
+                Attention::Causal { kv, start, rope } => {
+                    b.rope_kv_append(&mut ws.qkv, self.shape, rope, kv, i, *start)?;
+                    b.causal_attention(&ws.qkv, self.shape, kv, i, *start, &mut ws.attn)?;
+                }
+                Attention::Expert { kv, n_visible } => {
+                    b.expert_attention(&ws.qkv, self.shape, kv, i, *n_visible, &mut ws.attn)?;
+                }
+            }
+            b.linear(&ws.attn, &layer.wo, None, Act::None, &mut ws.delta)?;
+            b.add_rmsnorm(&mut ws.x, &ws.delta, &layer.ffn_norm, self.eps, &mut ws.h)?;
+            b.swiglu(&ws.h, &layer.w_gate_up, &mut ws.ffn)?;
+            b.linear(&ws.ffn, &layer.w_down, None, Act::None, &mut ws.delta)?;
+            let next_norm = self
+                .layers
+                .get(i + 1)
+                .map_or(&self.final_norm, |l| &l.attn_norm);
+            b.add_rmsnorm(&mut ws.x, &ws.delta, next_norm, self.eps, &mut ws.h)?;
+        }
+        Ok(())
+    }
+}

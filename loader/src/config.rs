@@ -1,0 +1,267 @@
+//! The two configs: the backbone's Hugging Face `config.json` and the
+//! expert's JSON in its safetensors `__metadata__` under `fastslow.expert`.
+
+use crate::error::{LoadError, Problem};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// The metadata key holding the expert's config.
+pub const EXPERT_METADATA_KEY: &str = "fastslow.expert";
+
+/// The backbone's geometry, from a Hugging Face LLaMA `config.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BackboneConfig {
+    pub hidden_size: usize,
+    pub intermediate_size: usize,
+    pub num_hidden_layers: usize,
+    pub num_attention_heads: usize,
+    pub num_key_value_heads: usize,
+    pub head_dim: usize,
+    pub rms_norm_eps: f32,
+    pub rope_theta: f32,
+    /// Linear rope scaling: positions are divided by this (1 = none).
+    pub rope_linear_factor: f32,
+    pub vocab_size: usize,
+    pub max_position_embeddings: usize,
+}
+
+impl BackboneConfig {
+    /// Reads and checks `config.json`; every problem is reported at once.
+    pub fn from_file(path: &Path) -> Result<BackboneConfig, LoadError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| LoadError::one(Problem::file(path, format!("cannot read: {e}"))))?;
+        Self::from_json(path, &text)
+    }
+
+    pub fn from_json(path: &Path, text: &str) -> Result<BackboneConfig, LoadError> {
+        let json: serde_json::Value = serde_json::from_str(text).map_err(|e| {
+            LoadError::one(Problem::file(
+                path,
+                format!("bad config: not valid JSON ({e})"),
+            ))
+        })?;
+        let mut problems = Vec::new();
+        let mut get = |key: &str, default: Option<f64>| -> f64 {
+            match json.get(key) {
+                Some(v) if v.is_number() => v.as_f64().unwrap(),
+                Some(serde_json::Value::Null) | None => match default {
+                    Some(d) => d,
+                    None => {
+                        problems.push(Problem::file(
+                            path,
+                            format!("bad config: `{key}` is missing"),
+                        ));
+                        0.0
+                    }
+                },
+                Some(v) => {
+                    problems.push(Problem::file(
+                        path,
+                        format!("bad config: `{key}` is {v}, not a number"),
+                    ));
+                    0.0
+                }
+            }
+        };
+        let hidden = get("hidden_size", None);
+        let inter = get("intermediate_size", None);
+        let layers = get("num_hidden_layers", None);
+        let heads = get("num_attention_heads", None);
+        let kv_heads = get("num_key_value_heads", Some(heads));
+        let head_dim = get(
+            "head_dim",
+            Some(if heads > 0.0 { hidden / heads } else { 0.0 }),
+        );
+        let eps = get("rms_norm_eps", Some(1e-6));
+        let vocab = get("vocab_size", None);
+        let max_pos = get("max_position_embeddings", Some(2048.0));
+        let mut theta = get("rope_theta", Some(10000.0));
+        let mut factor = 1.0;
+        // Older files say `rope_scaling`; newer transformers write `rope_parameters`
+        // (which also carries `rope_theta`).
+        for key in ["rope_scaling", "rope_parameters"] {
+            let Some(rs) = json.get(key).filter(|v| !v.is_null()) else {
+                continue;
+            };
+            let kind = rs
+                .get("rope_type")
+                .or_else(|| rs.get("type"))
+                .and_then(|v| v.as_str())
+                .unwrap_or("default");
+            if let Some(t) = rs.get("rope_theta").and_then(|v| v.as_f64()) {
+                theta = t;
+            }
+            match kind {
+                "default" => {}
+                "linear" => match rs.get("factor").and_then(|v| v.as_f64()) {
+                    Some(f) if f > 0.0 => factor = f,
+                    _ => problems.push(Problem::file(
+                        path,
+                        format!("bad config: `{key}` is linear but has no positive `factor`"),
+                    )),
+                },
+                other => problems.push(Problem::file(
+                    path,
+                    format!("bad config: `{key}` type `{other}` is not supported (only linear scaling is)"),
+                )),
+            }
+        }
+        let as_count = |v: f64| v as usize;
+        let cfg = BackboneConfig {
+            hidden_size: as_count(hidden),
+            intermediate_size: as_count(inter),
+            num_hidden_layers: as_count(layers),
+            num_attention_heads: as_count(heads),
+            num_key_value_heads: as_count(kv_heads),
+            head_dim: as_count(head_dim),
+            rms_norm_eps: eps as f32,
+            rope_theta: theta as f32,
+            rope_linear_factor: factor as f32,
+            vocab_size: as_count(vocab),
+            max_position_embeddings: as_count(max_pos),
+        };
+        if problems.is_empty() {
+            problems.extend(cfg.geometry_problems(path));
+        }
+        LoadError::check(problems)?;
+        Ok(cfg)
+    }
+
+    fn geometry_problems(&self, path: &Path) -> Vec<Problem> {
+        let mut p = Vec::new();
+        let mut bad = |m: String| p.push(Problem::file(path, format!("bad config: {m}")));
+        for (k, v) in [
+            ("hidden_size", self.hidden_size),
+            ("intermediate_size", self.intermediate_size),
+            ("num_hidden_layers", self.num_hidden_layers),
+            ("num_attention_heads", self.num_attention_heads),
+            ("num_key_value_heads", self.num_key_value_heads),
+            ("head_dim", self.head_dim),
+            ("vocab_size", self.vocab_size),
+            ("max_position_embeddings", self.max_position_embeddings),
+        ] {
+            if v == 0 {
+                bad(format!("`{k}` must be positive"));
+            }
+        }
+        if self.num_key_value_heads > 0
+            && !self
+                .num_attention_heads
+                .is_multiple_of(self.num_key_value_heads)
+        {
+            bad(format!(
+                "num_attention_heads {} is not a multiple of num_key_value_heads {}",
+                self.num_attention_heads, self.num_key_value_heads
+            ));
+        }
+        if !self.head_dim.is_multiple_of(2) {
+            bad(format!(
+                "head_dim {} must be even for rotary",
+                self.head_dim
+            ));
+        }
+        if self.rms_norm_eps.is_nan()
+            || self.rms_norm_eps <= 0.0
+            || self.rope_theta.is_nan()
+            || self.rope_theta <= 1.0
+        {
+            bad("rms_norm_eps must be positive and rope_theta above 1".into());
+        }
+        p
+    }
+
+    /// The Hugging Face `config.json` this engine writes for a synthetic checkpoint.
+    pub fn to_hf_json(&self, torch_dtype: &str) -> serde_json::Value {
+        let mut v = serde_json::json!({
+            "architectures": ["LlamaForCausalLM"],
+            "model_type": "llama",
+            "hidden_act": "silu",
+            "hidden_size": self.hidden_size,
+            "intermediate_size": self.intermediate_size,
+            "num_hidden_layers": self.num_hidden_layers,
+            "num_attention_heads": self.num_attention_heads,
+            "num_key_value_heads": self.num_key_value_heads,
+            "head_dim": self.head_dim,
+            "rms_norm_eps": self.rms_norm_eps,
+            "rope_theta": self.rope_theta,
+            "vocab_size": self.vocab_size,
+            "max_position_embeddings": self.max_position_embeddings,
+            "attention_bias": false,
+            "mlp_bias": false,
+            "tie_word_embeddings": false,
+            "bos_token_id": 1,
+            "eos_token_id": 2,
+            "torch_dtype": torch_dtype,
+        });
+        if self.rope_linear_factor != 1.0 {
+            v["rope_scaling"] = serde_json::json!({"type": "linear", "rope_type": "linear", "factor": self.rope_linear_factor});
+        }
+        v
+    }
+}
+
+/// The action expert's geometry (DESIGN.md section 2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExpertConfig {
+    pub layers: usize,
+    pub d_model: usize,
+    pub d_ff: usize,
+    pub heads: usize,
+    pub kv_heads: usize,
+    pub head_dim: usize,
+    pub n_waypoints: usize,
+    pub n_visual: usize,
+    pub state_dim: usize,
+    pub rms_norm_eps: f32,
+}
+
+impl ExpertConfig {
+    /// Parses the `fastslow.expert` metadata value of `file`.
+    pub fn from_metadata(file: &Path, value: Option<&str>) -> Result<ExpertConfig, LoadError> {
+        let fail = |m: String| LoadError::one(Problem::file(file, m));
+        let value = value.ok_or_else(|| {
+            fail(format!(
+                "no `{EXPERT_METADATA_KEY}` entry in the safetensors __metadata__"
+            ))
+        })?;
+        let cfg: ExpertConfig = serde_json::from_str(value)
+            .map_err(|e| fail(format!("bad `{EXPERT_METADATA_KEY}` metadata: {e}")))?;
+        let mut problems = Vec::new();
+        for (k, v) in [
+            ("layers", cfg.layers),
+            ("d_model", cfg.d_model),
+            ("d_ff", cfg.d_ff),
+            ("heads", cfg.heads),
+            ("kv_heads", cfg.kv_heads),
+            ("head_dim", cfg.head_dim),
+            ("n_waypoints", cfg.n_waypoints),
+            ("n_visual", cfg.n_visual),
+            ("state_dim", cfg.state_dim),
+        ] {
+            if v == 0 {
+                problems.push(Problem::file(
+                    file,
+                    format!("bad `{EXPERT_METADATA_KEY}` metadata: `{k}` must be positive"),
+                ));
+            }
+        }
+        if cfg.rms_norm_eps.is_nan() || cfg.rms_norm_eps <= 0.0 {
+            problems.push(Problem::file(
+                file,
+                format!("bad `{EXPERT_METADATA_KEY}` metadata: `rms_norm_eps` must be positive"),
+            ));
+        }
+        LoadError::check(problems)?;
+        Ok(cfg)
+    }
+
+    pub fn to_metadata(&self) -> String {
+        serde_json::to_string(self).unwrap()
+    }
+
+    /// Tokens per tick: state, visual tokens, waypoint queries.
+    pub fn tokens(&self) -> usize {
+        1 + self.n_visual + self.n_waypoints
+    }
+}
