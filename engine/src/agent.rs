@@ -16,10 +16,10 @@
 //! Execution is synchronous: an append scheduled for a tick completes before
 //! the expert reads, so staleness in `fastslow` runs 0..K-1 ticks.
 
-use crate::backend::Backend;
+use crate::backend::{Backend, DeviceTensor};
 use crate::cache::{FrameRef, KvCache};
 use crate::error::{EngineError, Result};
-use crate::model::{ExpertWorkspace, Model, Workspace};
+use crate::model::{ExpertWorkspace, HeadsOut, Model, Workspace};
 use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::Instant;
@@ -267,6 +267,19 @@ fn ms(since: Instant) -> f64 {
     since.elapsed().as_secs_f64() * 1e3
 }
 
+/// The LMDrive heads at row `row` of the final hidden states.
+fn run_heads<B: Backend>(
+    model: &Model<B>,
+    hidden: &B::Tensor,
+    row: usize,
+    times: &mut StageTimes,
+) -> Result<HeadsOut> {
+    let t0 = Instant::now();
+    let heads = model.heads.run(&model.backend, hidden, &[row])?;
+    times.heads_ms = Some(ms(t0));
+    Ok(heads)
+}
+
 impl<B: Backend> Agent<B> {
     pub fn new(model: Arc<Model<B>>, cfg: AgentConfig) -> Result<Self> {
         cfg.validate()?;
@@ -412,8 +425,6 @@ impl<B: Backend> Agent<B> {
         self.check_tick_input(frame, ego)?;
         let t = self.tick;
         let mut times = StageTimes::default();
-        let mut end_prob = None;
-        let mut backbone_waypoints = None;
         let current = Frame {
             tick: t,
             tokens: Arc::from(frame),
@@ -443,29 +454,26 @@ impl<B: Backend> Agent<B> {
 
         let mut slow = SlowWork::None;
         let mut legacy_command = None;
+        let mut heads = None;
+        let model = self.model.clone();
         match self.cfg.mode {
             Mode::FastSlow | Mode::FrameSkip => {
                 if let Some(reason) = invalidation.or(cap_hit.then_some(Invalidation::WindowCap)) {
                     let t0 = Instant::now();
                     let ws = self.rebuild_from_history(None)?;
                     times.rebuild_ms = Some(ms(t0));
-                    let t0 = Instant::now();
-                    let rows = [self
+                    let row = self
                         .cache
                         .layout(self.cache.snapshot().buffer)
                         .frame_ends
                         .last()
-                        .unwrap()
-                        - 1];
-                    let heads = self.model.heads.run(&self.model.backend, &ws.h, &rows)?;
-                    times.heads_ms = Some(ms(t0));
-                    end_prob = Some(heads.end_prob(0));
-                    backbone_waypoints = Some(heads.waypoints[0]);
+                        .expect("the current frame")
+                        - 1;
+                    heads = Some(run_heads(&model, &ws.h, row, &mut times)?);
                     self.grid_origin = t;
                     slow = SlowWork::Rebuild(reason);
                 } else if on_grid {
                     let t0 = Instant::now();
-                    let model = self.model.clone();
                     let ws = self.cache.append(
                         &model,
                         FrameRef {
@@ -473,17 +481,8 @@ impl<B: Backend> Agent<B> {
                             tokens: frame,
                         },
                     )?;
-                    let hidden = &ws.h;
                     times.append_ms = Some(ms(t0));
-                    let t0 = Instant::now();
-                    let heads = model.heads.run(
-                        &model.backend,
-                        hidden,
-                        &[model.config.expert.n_visual - 1],
-                    )?;
-                    times.heads_ms = Some(ms(t0));
-                    end_prob = Some(heads.end_prob(0));
-                    backbone_waypoints = Some(heads.waypoints[0]);
+                    heads = Some(run_heads(&model, &ws.h, ws.h.rows() - 1, &mut times)?);
                     slow = SlowWork::Append;
                 }
             }
@@ -491,32 +490,32 @@ impl<B: Backend> Agent<B> {
                 if invalidation.is_some() || cap_hit {
                     self.grid_origin = t;
                 }
-                let due = t.is_multiple_of(self.cfg.replay_period as u64) || self.last.is_none();
-                if due {
+                if t.is_multiple_of(self.cfg.replay_period as u64) || self.last.is_none() {
                     let t0 = Instant::now();
                     let extra = (!in_history).then_some(&current);
                     let ws = self.rebuild_from_history(extra)?;
                     times.recompute_ms = Some(ms(t0));
-                    let t0 = Instant::now();
                     let layout = self.cache.layout(self.cache.snapshot().buffer);
-                    let rows = [layout.frame_ends.last().unwrap() - 1];
-                    let visible_frames = layout.frames();
-                    let heads = self.model.heads.run(&self.model.backend, &ws.h, &rows)?;
-                    times.heads_ms = Some(ms(t0));
-                    end_prob = Some(heads.end_prob(0));
-                    backbone_waypoints = Some(heads.waypoints[0]);
+                    let (row, visible_frames) = (
+                        layout.frame_ends.last().expect("the current frame") - 1,
+                        layout.frames(),
+                    );
+                    let h = run_heads(&model, &ws.h, row, &mut times)?;
                     legacy_command = Some(Command {
-                        waypoints: heads.waypoints[0].to_vec(),
+                        waypoints: h.waypoints[0].to_vec(),
                         tick: t,
                         staleness: 0,
                         visible_frames,
                     });
+                    heads = Some(h);
                     slow = SlowWork::Recompute(
                         invalidation.or(cap_hit.then_some(Invalidation::WindowCap)),
                     );
                 }
             }
         }
+        let end_prob = heads.as_ref().map(|h| h.end_prob(0));
+        let backbone_waypoints = heads.as_ref().map(|h| h.waypoints[0]);
         if end_prob.is_some_and(|p| p > self.cfg.end_threshold) {
             // LMDrive resets its history on an episode boundary.
             self.history.clear();
