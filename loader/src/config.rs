@@ -182,8 +182,8 @@ impl BackboneConfig {
             "num_attention_heads": self.num_attention_heads,
             "num_key_value_heads": self.num_key_value_heads,
             "head_dim": self.head_dim,
-            "rms_norm_eps": self.rms_norm_eps,
-            "rope_theta": self.rope_theta,
+            "rms_norm_eps": shortest(self.rms_norm_eps),
+            "rope_theta": shortest(self.rope_theta),
             "vocab_size": self.vocab_size,
             "max_position_embeddings": self.max_position_embeddings,
             "attention_bias": false,
@@ -194,10 +194,15 @@ impl BackboneConfig {
             "torch_dtype": torch_dtype,
         });
         if self.rope_linear_factor != 1.0 {
-            v["rope_scaling"] = serde_json::json!({"type": "linear", "rope_type": "linear", "factor": self.rope_linear_factor});
+            v["rope_scaling"] = serde_json::json!({"type": "linear", "rope_type": "linear", "factor": shortest(self.rope_linear_factor)});
         }
         v
     }
+}
+
+/// `v` as the f64 with the same shortest decimal form (1e-6, not 9.99999997e-7).
+fn shortest(v: f32) -> f64 {
+    v.to_string().parse().unwrap_or(v as f64)
 }
 
 /// The action expert's geometry (DESIGN.md section 2).

@@ -120,6 +120,7 @@ pub enum Command {
         schedule: ScheduleArgs,
         #[arg(long, default_value_t = 200)]
         ticks: usize,
+        /// Seed of the random model and the scripted inputs.
         #[arg(long, default_value_t = 7)]
         seed: u64,
         #[arg(long, value_enum, default_value = "cpu")]
@@ -132,6 +133,7 @@ pub enum Command {
     Synth {
         #[arg(long, value_enum)]
         preset: PresetArg,
+        /// Directory to write (created if absent).
         #[arg(long)]
         out: PathBuf,
         #[arg(long, value_enum, default_value = "f16")]
@@ -140,13 +142,19 @@ pub enum Command {
         seed: u64,
     },
     /// Validate a checkpoint and print its config and sizes, or every problem.
-    Inspect { dir: PathBuf },
+    Inspect {
+        /// Checkpoint directory.
+        dir: PathBuf,
+    },
     /// Run the backbone over a whole input sequence.
     Prefill {
+        /// Checkpoint directory.
         #[arg(long)]
         model: PathBuf,
+        /// safetensors with `instruction` I32 [T], `frames` [F, 4, hidden], optional `notice` I32 [M] and `notice_frame` I32 [1].
         #[arg(long)]
         input: PathBuf,
+        /// safetensors written with `hidden` F32 [N, hidden], `waypoints` [F, 5, 2], `end_logits` [F, 2].
         #[arg(long)]
         output: PathBuf,
         #[arg(long, value_enum, default_value = "cpu")]
@@ -154,10 +162,13 @@ pub enum Command {
     },
     /// Run the agent over a recorded episode, tick by tick.
     Replay {
+        /// Checkpoint directory.
         #[arg(long)]
         model: PathBuf,
+        /// safetensors with `instruction` I32 [T], `frames` [ticks, 4, hidden], `speed` [ticks], `target` [ticks, 2], `control` [ticks, 3], optional `prev_waypoints` [ticks, 5, 2].
         #[arg(long)]
         episode: PathBuf,
+        /// safetensors written with `waypoints`, `visible_frames`, `appended` (0 none, 1 append, 2 rebuild, 3 recompute), `end_prob`.
         #[arg(long)]
         output: PathBuf,
         #[command(flatten)]
