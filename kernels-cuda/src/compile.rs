@@ -1,0 +1,123 @@
+//! NVRTC compilation of every `.cu` source. Needs `libnvrtc` and the CUDA
+//! headers (`cuda_fp16.h`, ...), not a GPU.
+
+use crate::{CudaError, Result};
+use cudarc::nvrtc::{compile_ptx_with_opts, CompileOptions, Ptx};
+use std::path::PathBuf;
+
+/// One CUDA C source and the kernels it defines.
+#[derive(Debug, Clone, Copy)]
+pub struct Source {
+    pub name: &'static str,
+    pub code: &'static str,
+    pub kernels: &'static [&'static str],
+}
+
+/// Every kernel source of the backend.
+pub const SOURCES: &[Source] = &[
+    Source {
+        name: "rmsnorm.cu",
+        code: include_str!("rmsnorm.cu"),
+        kernels: &["rmsnorm_f16", "add_rmsnorm_f16"],
+    },
+    Source {
+        name: "elementwise.cu",
+        code: include_str!("elementwise.cu"),
+        kernels: &["gather_rows_f16", "add_f16"],
+    },
+    Source {
+        name: "linear_skinny.cu",
+        code: include_str!("linear_skinny.cu"),
+        kernels: &["linear_skinny_f16", "swiglu_skinny_f16"],
+    },
+    Source {
+        name: "linear_tc.cu",
+        code: include_str!("linear_tc.cu"),
+        kernels: &["linear_tc_f16", "swiglu_tc_f16"],
+    },
+    Source {
+        name: "rope_append.cu",
+        code: include_str!("rope_append.cu"),
+        kernels: &["rope_kv_append_f16"],
+    },
+    Source {
+        name: "causal_attention.cu",
+        code: include_str!("causal_attention.cu"),
+        kernels: &["causal_attention_f16"],
+    },
+    Source {
+        name: "expert_attention.cu",
+        code: include_str!("expert_attention.cu"),
+        kernels: &["expert_attention_split_f16", "expert_attention_merge_f16"],
+    },
+];
+
+/// Where the CUDA headers are looked for: `FASTSLOW_CUDA_INCLUDE` (a
+/// `:`-separated list), then `$CUDA_PATH/include`, then `/usr/local/cuda/include`.
+pub fn cuda_include_dirs() -> Vec<PathBuf> {
+    let mut dirs: Vec<PathBuf> = Vec::new();
+    if let Ok(list) = std::env::var("FASTSLOW_CUDA_INCLUDE") {
+        dirs.extend(list.split(':').filter(|s| !s.is_empty()).map(PathBuf::from));
+    }
+    if let Ok(p) = std::env::var("CUDA_PATH") {
+        dirs.push(PathBuf::from(p).join("include"));
+    }
+    dirs.push(PathBuf::from("/usr/local/cuda/include"));
+    dirs.into_iter().filter(|d| d.is_dir()).collect()
+}
+
+/// Whether `libnvrtc` can be loaded (from the library path).
+pub fn nvrtc_available() -> bool {
+    // SAFETY: only tries to dlopen the library.
+    unsafe { cudarc::nvrtc::sys::is_culib_present() }
+}
+
+fn static_arch(arch: &str) -> Result<&'static str> {
+    Ok(match arch {
+        "sm_80" => "sm_80",
+        "sm_86" => "sm_86",
+        "sm_87" => "sm_87",
+        "sm_89" => "sm_89",
+        "sm_90" => "sm_90",
+        "sm_100" => "sm_100",
+        "sm_120" => "sm_120",
+        other => {
+            return Err(CudaError::NoNvrtc(format!(
+                "architecture {other} is not one fastslow builds for (sm_80 and newer)"
+            )))
+        }
+    })
+}
+
+/// Compiles one source to PTX for `arch` (`"sm_86"`, `"sm_90"`, ...).
+pub fn compile_source(src: &Source, arch: &str) -> Result<Ptx> {
+    if !nvrtc_available() {
+        return Err(CudaError::NoNvrtc(
+            "libnvrtc.so.13 was not found on the library path (LD_LIBRARY_PATH)".into(),
+        ));
+    }
+    let opts = CompileOptions {
+        arch: Some(static_arch(arch)?),
+        include_paths: cuda_include_dirs()
+            .iter()
+            .map(|d| d.display().to_string())
+            .collect(),
+        options: vec!["--std=c++17".into(), "-default-device".into()],
+        name: Some(src.name.into()),
+        ..Default::default()
+    };
+    compile_ptx_with_opts(src.code, opts).map_err(|e| CudaError::Compile {
+        source_name: src.name.into(),
+        arch: arch.into(),
+        log: format!("{e:?}"),
+    })
+}
+
+/// Compiles every source for `arch`, in parallel; returns `(source, ptx)` pairs.
+pub fn compile_all(arch: &str) -> Result<Vec<(&'static Source, Ptx)>> {
+    use rayon::prelude::*;
+    SOURCES
+        .par_iter()
+        .map(|s| Ok((s, compile_source(s, arch)?)))
+        .collect()
+}

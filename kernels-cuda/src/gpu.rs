@@ -1,0 +1,254 @@
+//! One CUDA device: its context, the stream every launch goes on, the
+//! compiled kernels, and plain device buffers addressed by raw pointers.
+
+use crate::compile::{compile_all, SOURCES};
+use crate::{CudaError, Result};
+use cudarc::driver::{
+    result, sys, CudaContext, CudaEvent, CudaFunction, CudaGraph, CudaModule, CudaSlice,
+    CudaStream, DevicePtr,
+};
+use std::collections::HashMap;
+use std::sync::Arc;
+
+/// Whether the CUDA driver library can be loaded. cudarc panics when it
+/// cannot, so this is asked before any context is made.
+pub fn driver_available() -> bool {
+    // SAFETY: only tries to dlopen the library.
+    unsafe { sys::is_culib_present() }
+}
+
+/// Device memory, freed on drop; `ptr` is its address for kernel arguments.
+pub struct DevBuf {
+    _slice: CudaSlice<u8>,
+    pub ptr: u64,
+    pub bytes: usize,
+}
+
+impl std::fmt::Debug for DevBuf {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "DevBuf({:#x}, {} bytes)", self.ptr, self.bytes)
+    }
+}
+
+/// A captured sequence of launches, replayed with one call.
+pub struct GpuGraph {
+    graph: CudaGraph,
+}
+
+impl GpuGraph {
+    pub fn replay(&self) -> Result<()> {
+        Ok(self.graph.launch()?)
+    }
+}
+
+/// Device-side timing of the work issued between `start` and `stop`.
+pub struct Timer {
+    start: CudaEvent,
+}
+
+pub struct Gpu {
+    pub ctx: Arc<CudaContext>,
+    pub stream: Arc<CudaStream>,
+    funcs: HashMap<&'static str, CudaFunction>,
+    _modules: Vec<Arc<CudaModule>>,
+    /// The device's name, e.g. "NVIDIA H100 80GB HBM3".
+    pub name: String,
+    /// The NVRTC target the kernels were compiled for, e.g. "sm_90".
+    pub arch: String,
+    pub sm_count: usize,
+    /// Wall-clock time NVRTC took for all sources (in parallel).
+    pub compile_ms: f64,
+}
+
+impl Gpu {
+    /// Opens device `ordinal` and compiles every kernel for its architecture.
+    pub fn new(ordinal: usize) -> Result<Gpu> {
+        if !driver_available() {
+            return Err(CudaError::NoDriver(
+                "libcuda.so.1 could not be loaded (is the NVIDIA driver installed?)".into(),
+            ));
+        }
+        let count = CudaContext::device_count().map_err(|e| CudaError::NoDriver(format!("{e}")))?;
+        if ordinal >= count.max(0) as usize {
+            return Err(CudaError::NoDriver(format!(
+                "device {ordinal} requested, {count} present"
+            )));
+        }
+        let ctx = CudaContext::new(ordinal)?;
+        // Launches are ordered on one stream and graph capture must not see
+        // cudarc's per-buffer events.
+        // SAFETY: every buffer of this crate is used on `stream` only.
+        unsafe { ctx.disable_event_tracking() };
+        let stream = ctx.new_stream()?;
+        let (major, minor) = ctx.compute_capability()?;
+        if major < 8 {
+            return Err(CudaError::NoDriver(format!(
+                "compute capability {major}.{minor}: fastslow's kernels need sm_80 or newer"
+            )));
+        }
+        let arch = format!("sm_{major}{minor}");
+        let t0 = std::time::Instant::now();
+        let compiled = compile_all(&arch)?;
+        let compile_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let mut funcs = HashMap::new();
+        let mut modules = Vec::new();
+        for (src, ptx) in compiled {
+            let module = ctx.load_module(ptx)?;
+            for k in src.kernels {
+                funcs.insert(*k, module.load_function(k)?);
+            }
+            modules.push(module);
+        }
+        debug_assert_eq!(
+            funcs.len(),
+            SOURCES.iter().map(|s| s.kernels.len()).sum::<usize>()
+        );
+        let sm_count = ctx
+            .attribute(sys::CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MULTIPROCESSOR_COUNT)?
+            as usize;
+        let name = ctx.name()?;
+        tracing::info!("cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms", funcs.len());
+        Ok(Gpu {
+            ctx,
+            stream,
+            funcs,
+            _modules: modules,
+            name,
+            arch,
+            sm_count,
+            compile_ms,
+        })
+    }
+
+    pub fn func(&self, name: &str) -> Result<&CudaFunction> {
+        self.funcs
+            .get(name)
+            .ok_or_else(|| CudaError::Shape(format!("no kernel named {name}")))
+    }
+
+    /// `(free, total)` device memory in bytes.
+    pub fn mem_info(&self) -> Result<(usize, usize)> {
+        Ok(self.ctx.mem_get_info()?)
+    }
+
+    /// `bytes` of device memory (at least 1), contents unspecified.
+    pub fn alloc(&self, bytes: usize) -> Result<DevBuf> {
+        // SAFETY: the contents are written before they are read by every user.
+        let slice = unsafe { self.stream.alloc::<u8>(bytes.max(1)) }?;
+        let ptr = slice.device_ptr(&self.stream).0;
+        Ok(DevBuf {
+            _slice: slice,
+            ptr,
+            bytes,
+        })
+    }
+
+    fn check(&self, buf: &DevBuf, offset: usize, len: usize, what: &str) -> Result<()> {
+        if offset.checked_add(len).is_none_or(|end| end > buf.bytes) {
+            return Err(CudaError::Shape(format!(
+                "{what}: {len} bytes at {offset} of a {}-byte buffer",
+                buf.bytes
+            )));
+        }
+        Ok(())
+    }
+
+    /// Host to device, `offset` bytes into `dst`.
+    pub fn upload<T: Copy>(&self, dst: &DevBuf, offset: usize, data: &[T]) -> Result<()> {
+        self.check(dst, offset, std::mem::size_of_val(data), "upload")?;
+        // SAFETY: the range was checked; the host slice outlives the call
+        // (pageable memory is staged before the call returns).
+        unsafe {
+            result::memcpy_htod_async(dst.ptr + offset as u64, data, self.stream.cu_stream())
+        }?;
+        Ok(())
+    }
+
+    /// Device to host, `offset` bytes into `src`; waits for the stream.
+    pub fn download<T: Copy>(&self, src: &DevBuf, offset: usize, out: &mut [T]) -> Result<()> {
+        self.check(src, offset, std::mem::size_of_val(out), "download")?;
+        // SAFETY: the range was checked; the stream is synchronized before return.
+        unsafe {
+            result::memcpy_dtoh_async(out, src.ptr + offset as u64, self.stream.cu_stream())
+        }?;
+        self.sync()
+    }
+
+    /// Device to device on the stream.
+    pub fn copy(
+        &self,
+        dst: &DevBuf,
+        dst_offset: usize,
+        src: &DevBuf,
+        src_offset: usize,
+        bytes: usize,
+    ) -> Result<()> {
+        self.check(dst, dst_offset, bytes, "copy (destination)")?;
+        self.check(src, src_offset, bytes, "copy (source)")?;
+        // SAFETY: both ranges were checked.
+        unsafe {
+            result::memcpy_dtod_async(
+                dst.ptr + dst_offset as u64,
+                src.ptr + src_offset as u64,
+                bytes,
+                self.stream.cu_stream(),
+            )
+        }?;
+        Ok(())
+    }
+
+    /// Fills with a byte value (tests poison outputs with 0xFF: fp16 NaN).
+    pub fn memset(&self, dst: &DevBuf, value: u8) -> Result<()> {
+        // SAFETY: the whole buffer.
+        unsafe { result::memset_d8_async(dst.ptr, value, dst.bytes, self.stream.cu_stream()) }?;
+        Ok(())
+    }
+
+    pub fn sync(&self) -> Result<()> {
+        Ok(self.stream.synchronize()?)
+    }
+
+    pub fn timer(&self) -> Result<Timer> {
+        Ok(Timer {
+            start: self
+                .stream
+                .record_event(Some(sys::CUevent_flags::CU_EVENT_DEFAULT))?,
+        })
+    }
+
+    /// Milliseconds of device time since `timer` was made; waits for the work.
+    pub fn elapsed_ms(&self, timer: &Timer) -> Result<f32> {
+        let end = self
+            .stream
+            .record_event(Some(sys::CUevent_flags::CU_EVENT_DEFAULT))?;
+        end.synchronize()?;
+        Ok(timer.start.elapsed_ms(&end)?)
+    }
+
+    /// Records the launches `issue` makes on the stream into a graph.
+    pub fn capture(&self, issue: impl FnOnce() -> Result<()>) -> Result<GpuGraph> {
+        self.stream
+            .begin_capture(sys::CUstreamCaptureMode::CU_STREAM_CAPTURE_MODE_THREAD_LOCAL)?;
+        let issued = issue();
+        let ended = self.stream.end_capture(sys::CUgraphInstantiate_flags(0));
+        issued?;
+        let graph = ended?.ok_or_else(|| CudaError::Shape("captured an empty graph".into()))?;
+        graph.upload()?;
+        Ok(GpuGraph { graph })
+    }
+}
+
+/// Launches kernel `$name` with `cfg`; every argument must be a place
+/// (a variable), so that it outlives the launch call.
+#[macro_export]
+macro_rules! launch {
+    ($gpu:expr, $name:expr, $cfg:expr; $($arg:expr),* $(,)?) => {{
+        use cudarc::driver::PushKernelArg;
+        let f = $gpu.func($name)?;
+        let mut builder = $gpu.stream.launch_builder(f);
+        $( builder.arg(&$arg); )*
+        // SAFETY: argument types match the kernel's signature (each wrapper is
+        // written beside its .cu source) and every pointer was range-checked.
+        unsafe { builder.launch($cfg) }.map(|_| ()).map_err($crate::CudaError::from)
+    }};
+}

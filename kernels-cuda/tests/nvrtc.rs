@@ -1,0 +1,46 @@
+//! Every `.cu` source compiles with NVRTC for the paper's card (sm_86) and
+//! ours (sm_90), and for the oldest supported target (sm_80). Needs
+//! `libnvrtc.so.13` and the CUDA headers, not a GPU. When NVRTC is absent the
+//! test says so and skips, unless `FASTSLOW_REQUIRE_NVRTC=1` (set by `.ci/run`,
+//! which installs NVRTC), in which case absence fails.
+
+use fastslow_kernels_cuda::{compile_source, cuda_include_dirs, nvrtc_available, SOURCES};
+
+#[test]
+fn every_source_compiles_for_sm80_sm86_sm90() {
+    if !nvrtc_available() {
+        assert!(
+            std::env::var("FASTSLOW_REQUIRE_NVRTC").as_deref() != Ok("1"),
+            "FASTSLOW_REQUIRE_NVRTC=1 but libnvrtc.so.13 is not on LD_LIBRARY_PATH"
+        );
+        println!("SKIPPED: libnvrtc.so.13 not found on LD_LIBRARY_PATH; the .cu sources were not compiled");
+        return;
+    }
+    println!("CUDA include dirs: {:?}", cuda_include_dirs());
+    let mut failures = Vec::new();
+    for arch in ["sm_80", "sm_86", "sm_90"] {
+        for src in SOURCES {
+            match compile_source(src, arch) {
+                Ok(ptx) => {
+                    let text = ptx.to_src();
+                    for k in src.kernels {
+                        if !text.contains(&format!(".entry {k}")) {
+                            failures.push(format!(
+                                "{} for {arch}: kernel {k} missing from the PTX",
+                                src.name
+                            ));
+                        }
+                    }
+                    println!(
+                        "{} for {arch}: ok ({} kernels, {} bytes of PTX)",
+                        src.name,
+                        src.kernels.len(),
+                        text.len()
+                    );
+                }
+                Err(e) => failures.push(e.to_string()),
+            }
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
