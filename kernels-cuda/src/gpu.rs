@@ -244,11 +244,12 @@ impl Gpu {
 macro_rules! launch {
     ($gpu:expr, $name:expr, $cfg:expr; $($arg:expr),* $(,)?) => {{
         use cudarc::driver::PushKernelArg;
+        let cfg: cudarc::driver::LaunchConfig = $cfg;
         let f = $gpu.func($name)?;
         let mut builder = $gpu.stream.launch_builder(f);
         $( builder.arg(&$arg); )*
         // SAFETY: argument types match the kernel's signature (each wrapper is
         // written beside its .cu source) and every pointer was range-checked.
-        unsafe { builder.launch($cfg) }.map(|_| ()).map_err($crate::CudaError::from)
+        unsafe { builder.launch(cfg) }.map(|_| ()).map_err($crate::CudaError::from)
     }};
 }

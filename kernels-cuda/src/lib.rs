@@ -13,6 +13,9 @@
 //! Nothing here needs a GPU to compile: [`compile_all`] runs NVRTC alone,
 //! which is how CI checks every source for sm_86 and sm_90.
 
+// Launch wrappers take every pointer and size of their kernel.
+#![allow(clippy::too_many_arguments)]
+
 mod compile;
 mod gpu;
 pub mod ops;

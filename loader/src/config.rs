@@ -40,6 +40,12 @@ impl BackboneConfig {
                 format!("bad config: not valid JSON ({e})"),
             ))
         })?;
+        if !json.is_object() {
+            return Err(LoadError::one(Problem::file(
+                path,
+                "bad config: not a JSON object",
+            )));
+        }
         let mut problems = Vec::new();
         let mut get = |key: &str, default: Option<f64>| -> f64 {
             match json.get(key) {
@@ -106,19 +112,39 @@ impl BackboneConfig {
                 )),
             }
         }
-        let as_count = |v: f64| v as usize;
+        let mut as_count = |key: &str, v: f64| -> usize {
+            if v < 0.0 || v.fract() != 0.0 || v > (1u64 << 53) as f64 {
+                problems.push(Problem::file(
+                    path,
+                    format!("bad config: `{key}` is {v}, not a whole number of at most 2^53"),
+                ));
+                0
+            } else {
+                v as usize
+            }
+        };
+        let counts = [
+            as_count("hidden_size", hidden),
+            as_count("intermediate_size", inter),
+            as_count("num_hidden_layers", layers),
+            as_count("num_attention_heads", heads),
+            as_count("num_key_value_heads", kv_heads),
+            as_count("head_dim", head_dim),
+            as_count("vocab_size", vocab),
+            as_count("max_position_embeddings", max_pos),
+        ];
         let cfg = BackboneConfig {
-            hidden_size: as_count(hidden),
-            intermediate_size: as_count(inter),
-            num_hidden_layers: as_count(layers),
-            num_attention_heads: as_count(heads),
-            num_key_value_heads: as_count(kv_heads),
-            head_dim: as_count(head_dim),
+            hidden_size: counts[0],
+            intermediate_size: counts[1],
+            num_hidden_layers: counts[2],
+            num_attention_heads: counts[3],
+            num_key_value_heads: counts[4],
+            head_dim: counts[5],
             rms_norm_eps: eps as f32,
             rope_theta: theta as f32,
             rope_linear_factor: factor as f32,
-            vocab_size: as_count(vocab),
-            max_position_embeddings: as_count(max_pos),
+            vocab_size: counts[6],
+            max_position_embeddings: counts[7],
         };
         if problems.is_empty() {
             problems.extend(cfg.geometry_problems(path));
@@ -153,6 +179,38 @@ impl BackboneConfig {
                 "num_attention_heads {} is not a multiple of num_key_value_heads {}",
                 self.num_attention_heads, self.num_key_value_heads
             ));
+        }
+        // The expected shapes multiply these counts; no real model is near the limit.
+        for (what, a, b) in [
+            (
+                "num_attention_heads * head_dim",
+                self.num_attention_heads,
+                self.head_dim,
+            ),
+            (
+                "num_key_value_heads * head_dim",
+                self.num_key_value_heads,
+                self.head_dim,
+            ),
+            (
+                "vocab_size * hidden_size",
+                self.vocab_size,
+                self.hidden_size,
+            ),
+            (
+                "intermediate_size * hidden_size",
+                self.intermediate_size,
+                self.hidden_size,
+            ),
+            (
+                "num_hidden_layers * hidden_size",
+                self.num_hidden_layers,
+                self.hidden_size,
+            ),
+        ] {
+            if !plausible(a, b) {
+                bad(format!("{what} = {a} * {b} is implausibly large"));
+            }
         }
         if !self.head_dim.is_multiple_of(2) {
             bad(format!(
@@ -200,6 +258,11 @@ impl BackboneConfig {
     }
 }
 
+/// Whether `a * b` stays under 2^40 elements (expected shapes multiply counts).
+fn plausible(a: usize, b: usize) -> bool {
+    a.checked_mul(b).is_some_and(|p| p <= 1 << 40)
+}
+
 /// `v` as the f64 with the same shortest decimal form (1e-6, not 9.99999997e-7).
 fn shortest(v: f32) -> f64 {
     v.to_string().parse().unwrap_or(v as f64)
@@ -230,7 +293,14 @@ impl ExpertConfig {
                 "no `{EXPERT_METADATA_KEY}` entry in the safetensors __metadata__"
             ))
         })?;
-        let cfg: ExpertConfig = serde_json::from_str(value)
+        let json: serde_json::Value = serde_json::from_str(value)
+            .map_err(|e| fail(format!("bad `{EXPERT_METADATA_KEY}` metadata: {e}")))?;
+        if !json.is_object() {
+            return Err(fail(format!(
+                "bad `{EXPERT_METADATA_KEY}` metadata: not a JSON object"
+            )));
+        }
+        let cfg: ExpertConfig = serde_json::from_value(json)
             .map_err(|e| fail(format!("bad `{EXPERT_METADATA_KEY}` metadata: {e}")))?;
         let mut problems = Vec::new();
         for (k, v) in [
@@ -249,6 +319,17 @@ impl ExpertConfig {
                     file,
                     format!("bad `{EXPERT_METADATA_KEY}` metadata: `{k}` must be positive"),
                 ));
+            }
+        }
+        for (what, a, b) in [
+            ("heads * head_dim", cfg.heads, cfg.head_dim),
+            ("kv_heads * head_dim", cfg.kv_heads, cfg.head_dim),
+            ("d_ff * d_model", cfg.d_ff, cfg.d_model),
+            ("n_waypoints + n_visual", cfg.n_waypoints, cfg.n_visual),
+            ("state_dim * d_model", cfg.state_dim, cfg.d_model),
+        ] {
+            if !plausible(a, b) {
+                problems.push(Problem::file(file, format!("bad `{EXPERT_METADATA_KEY}` metadata: {what} = {a} * {b} is implausibly large")));
             }
         }
         if cfg.rms_norm_eps.is_nan() || cfg.rms_norm_eps <= 0.0 {

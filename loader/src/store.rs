@@ -87,7 +87,12 @@ impl TensorStore {
                 ));
                 continue;
             };
-            if shard.contains('/') || shard.contains('\\') || shard == ".." {
+            if shard.is_empty()
+                || shard == "."
+                || shard == ".."
+                || shard.contains('/')
+                || shard.contains('\\')
+            {
                 problems.push(Problem::tensor(
                     Some(index),
                     tensor,

@@ -90,7 +90,7 @@ fn fastslow_appends_every_k_and_rebuilds_on_each_event() {
                 *work != SlowWork::None,
                 "heads run after every append and rebuild"
             );
-            assert_eq!(out.times.expert_ms.is_some(), true);
+            assert!(out.times.expert_ms.is_some());
             if let SlowWork::Rebuild(r) = work {
                 seen.insert(format!("{r}"));
             }
@@ -231,15 +231,13 @@ fn api_misuse_is_a_typed_error_and_changes_nothing() {
     assert!(msg(agent.tick(frame, &ego).unwrap_err()).contains("tick before set_instruction"));
     assert!(msg(agent.notice(&[1, 2]).unwrap_err()).contains("notice before set_instruction"));
     assert!(msg(agent.set_instruction(&[]).unwrap_err()).contains("empty"));
-    assert!(
-        msg(agent.set_instruction(&vec![3; 65]).unwrap_err()).contains("more than the 64 reserved")
-    );
+    assert!(msg(agent.set_instruction(&[3; 65]).unwrap_err()).contains("more than the 64 reserved"));
     assert!(msg(agent
         .set_instruction(&[1, c.backbone.vocab_size as u32])
         .unwrap_err())
     .contains("outside the vocabulary"));
     agent.set_instruction(&[1, 5, 9]).unwrap();
-    assert!(msg(agent.notice(&vec![3; 33]).unwrap_err()).contains("more than the 32 reserved"));
+    assert!(msg(agent.notice(&[3; 33]).unwrap_err()).contains("more than the 32 reserved"));
     assert!(msg(agent.tick(&frame[1..], &ego).unwrap_err()).contains("expected 512"));
     let mut bad = frame.clone();
     bad[7] = f32::NAN;

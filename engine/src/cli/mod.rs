@@ -262,11 +262,6 @@ fn check_backend(b: BackendArg) -> Result<()> {
     }
 }
 
-fn open_model<B: Backend>(backend: B, dir: &Path) -> Result<Model<B>> {
-    let ck = Checkpoint::open(dir)?;
-    Model::load(backend, &ck, &ck.config)
-}
-
 fn inspect(dir: &Path) -> Result<()> {
     let ck = Checkpoint::open(dir)?;
     let b = &ck.config.backbone;
@@ -340,8 +335,9 @@ pub fn prefill<B: Backend>(
     input: &Path,
     output: &Path,
 ) -> Result<()> {
-    let model = open_model(backend, model_dir)?;
-    let c = &model.config;
+    // Validate the checkpoint and the input before uploading any weight.
+    let ck = Checkpoint::open(model_dir)?;
+    let c = ck.config.clone();
     let (hidden, nv) = (c.backbone.hidden_size, c.expert.n_visual);
     let mut f = InputFile::open(input)?;
     let mut sizes = Vec::new();
@@ -411,6 +407,7 @@ pub fn prefill<B: Backend>(
             c.backbone.max_position_embeddings
         )));
     }
+    let model = Model::load(backend, &ck, &ck.config)?;
     let b = &model.backend;
     let mut kv = b.alloc_kv(model.kv_shape(n))?;
     let mut ws = Workspace::new(b, &model.backbone.stack, n)?;
@@ -468,8 +465,8 @@ pub fn replay<B: Backend>(
     output: &Path,
     cfg: AgentConfig,
 ) -> Result<()> {
-    let model = Arc::new(open_model(backend, model_dir)?);
-    let c = model.config.clone();
+    let ck = Checkpoint::open(model_dir)?;
+    let c = ck.config.clone();
     let (hidden, nv, nw) = (
         c.backbone.hidden_size,
         c.expert.n_visual,
@@ -513,6 +510,7 @@ pub fn replay<B: Backend>(
     f.finish()?;
     let ticks = speed.len();
 
+    let model = Arc::new(Model::load(backend, &ck, &ck.config)?);
     let mut agent = Agent::new(model.clone(), cfg.clone())?;
     agent.set_instruction(&instruction).map_err(|e| {
         EngineError::input(format!("{}: tensor `instruction`: {e}", episode.display()))
