@@ -116,6 +116,14 @@ pub trait Backend: Send + Sync + 'static {
     type Tensor: DeviceTensor + Send + Sync;
     /// One KV cache buffer (all layers); keys are stored after rotary.
     type Kv: Send + Sync;
+    /// A count the device reads when the work runs rather than when it is
+    /// issued (the expert's visible cache length), so that captured work
+    /// serves every value.
+    type Scalar: Send + Sync;
+    /// Recorded work, replayed with one call (a CUDA graph).
+    type Graph: Send + Sync;
+    /// A started device-side timer.
+    type Timer;
 
     /// A short name for logs and reports ("cpu", "cuda:0 NVIDIA H100", ...).
     fn name(&self) -> String;
@@ -140,6 +148,19 @@ pub trait Backend: Send + Sync + 'static {
     fn synchronize(&self) -> Result<()> {
         Ok(())
     }
+    /// A stable identity of a cache buffer (its device address), for keying
+    /// work captured against it.
+    fn kv_id(&self, kv: &Self::Kv) -> usize;
+    fn alloc_scalar(&self) -> Result<Self::Scalar>;
+    fn set_scalar(&self, s: &Self::Scalar, value: usize) -> Result<()>;
+    /// Records the work `issue` enqueues, without running it, into a graph.
+    /// `None` where the backend has no graphs: then the caller runs the work directly.
+    fn capture(&self, issue: &mut dyn FnMut() -> Result<()>) -> Result<Option<Self::Graph>>;
+    fn replay(&self, graph: &Self::Graph) -> Result<()>;
+    /// Starts timing the work issued from now on.
+    fn start_timer(&self) -> Result<Self::Timer>;
+    /// Milliseconds the work issued since `start_timer` took; waits for it.
+    fn elapsed_ms(&self, timer: &Self::Timer) -> Result<f64>;
 
     /// `dst[dst_row + i] = src[rows[i]]`: the embedding gather, and picking the
     /// rows the heads read.
@@ -209,14 +230,15 @@ pub trait Backend: Send + Sync + 'static {
         out: &mut Self::Tensor,
     ) -> Result<()>;
     /// The expert's attention: every query row of `qkv` over the keys
-    /// `[kv[layer][0..n_visible]; k of qkv]` and values likewise, no mask.
+    /// `[kv[layer][0..n_visible]; k of qkv]` and values likewise, no mask;
+    /// `n_visible` is read when the work runs.
     fn expert_attention(
         &self,
         qkv: &Self::Tensor,
         shape: AttnShape,
         kv: &Self::Kv,
         layer: usize,
-        n_visible: usize,
+        n_visible: &Self::Scalar,
         out: &mut Self::Tensor,
     ) -> Result<()>;
 }

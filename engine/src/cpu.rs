@@ -8,6 +8,8 @@ use crate::backend::{Act, AttnShape, Backend, DeviceTensor, KvShape, Rope};
 use crate::error::{EngineError, Result};
 use fastslow_loader::TensorView;
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
 
 /// A row-major f32 matrix.
 #[derive(Debug, Clone, PartialEq)]
@@ -126,6 +128,9 @@ fn attend<'a>(
 impl Backend for CpuBackend {
     type Tensor = CpuTensor;
     type Kv = CpuKv;
+    type Scalar = AtomicUsize;
+    type Graph = ();
+    type Timer = Instant;
 
     fn name(&self) -> String {
         format!(
@@ -219,6 +224,35 @@ impl Backend for CpuBackend {
             }
         }
         Ok((k, v))
+    }
+
+    fn kv_id(&self, kv: &CpuKv) -> usize {
+        kv.k.as_ptr() as usize
+    }
+
+    fn alloc_scalar(&self) -> Result<AtomicUsize> {
+        Ok(AtomicUsize::new(0))
+    }
+
+    fn set_scalar(&self, s: &AtomicUsize, value: usize) -> Result<()> {
+        s.store(value, Ordering::Relaxed);
+        Ok(())
+    }
+
+    fn capture(&self, _issue: &mut dyn FnMut() -> Result<()>) -> Result<Option<()>> {
+        Ok(None)
+    }
+
+    fn replay(&self, _graph: &()) -> Result<()> {
+        Ok(())
+    }
+
+    fn start_timer(&self) -> Result<Instant> {
+        Ok(Instant::now())
+    }
+
+    fn elapsed_ms(&self, timer: &Instant) -> Result<f64> {
+        Ok(timer.elapsed().as_secs_f64() * 1e3)
     }
 
     fn gather_rows(
@@ -424,9 +458,10 @@ impl Backend for CpuBackend {
         shape: AttnShape,
         kv: &CpuKv,
         layer: usize,
-        n_visible: usize,
+        n_visible: &AtomicUsize,
         out: &mut CpuTensor,
     ) -> Result<()> {
+        let n_visible = n_visible.load(Ordering::Relaxed);
         let s = kv.shape;
         if qkv.cols != shape.qkv_width()
             || (out.rows, out.cols) != (qkv.rows, shape.q_width())

@@ -26,8 +26,15 @@ pub struct Expert<B: Backend> {
     pub hidden: usize,
 }
 
-/// Buffers of one expert tick, allocated once and reused every tick.
+/// Buffers of one expert tick, allocated once and reused every tick, and
+/// the tick's work captured as a graph per cache buffer (where the backend
+/// has graphs).
 pub struct ExpertWorkspace<B: Backend> {
+    bufs: ExpertBuffers<B>,
+    graphs: Vec<(usize, B::Graph)>,
+}
+
+struct ExpertBuffers<B: Backend> {
     state: B::Tensor,
     state_hidden: B::Tensor,
     state_token: B::Tensor,
@@ -37,6 +44,7 @@ pub struct ExpertWorkspace<B: Backend> {
     at_queries: B::Tensor,
     head_hidden: B::Tensor,
     out: B::Tensor,
+    n_visible: B::Scalar,
 }
 
 impl<B: Backend> Expert<B> {
@@ -83,15 +91,19 @@ impl<B: Backend> Expert<B> {
     pub fn workspace(&self, b: &B) -> Result<ExpertWorkspace<B>> {
         let c = &self.config;
         Ok(ExpertWorkspace {
-            state: b.alloc(1, c.state_dim)?,
-            state_hidden: b.alloc(1, c.d_model)?,
-            state_token: b.alloc(1, c.d_model)?,
-            frame: b.alloc(c.n_visual, self.hidden)?,
-            visual: b.alloc(c.n_visual, c.d_model)?,
-            tokens: Workspace::new(b, &self.stack, c.tokens())?,
-            at_queries: b.alloc(c.n_waypoints, c.d_model)?,
-            head_hidden: b.alloc(c.n_waypoints, c.d_model)?,
-            out: b.alloc(c.n_waypoints, 2)?,
+            bufs: ExpertBuffers {
+                state: b.alloc(1, c.state_dim)?,
+                state_hidden: b.alloc(1, c.d_model)?,
+                state_token: b.alloc(1, c.d_model)?,
+                frame: b.alloc(c.n_visual, self.hidden)?,
+                visual: b.alloc(c.n_visual, c.d_model)?,
+                tokens: Workspace::new(b, &self.stack, c.tokens())?,
+                at_queries: b.alloc(c.n_waypoints, c.d_model)?,
+                head_hidden: b.alloc(c.n_waypoints, c.d_model)?,
+                out: b.alloc(c.n_waypoints, 2)?,
+                n_visible: b.alloc_scalar()?,
+            },
+            graphs: Vec::new(),
         })
     }
 
@@ -119,10 +131,31 @@ impl<B: Backend> Expert<B> {
                 self.hidden
             )));
         }
-        b.write_rows(&mut ws.state, 0, state)?;
+        let bufs = &mut ws.bufs;
+        b.write_rows(&mut bufs.state, 0, state)?;
+        b.write_rows(&mut bufs.frame, 0, frame)?;
+        b.set_scalar(&bufs.n_visible, n_visible)?;
+        let id = b.kv_id(kv);
+        match ws.graphs.iter().find(|(k, _)| *k == id) {
+            Some((_, graph)) => b.replay(graph)?,
+            None => match b.capture(&mut || self.compute(b, kv, bufs))? {
+                Some(graph) => {
+                    b.replay(&graph)?;
+                    ws.graphs.push((id, graph));
+                }
+                None => self.compute(b, kv, bufs)?,
+            },
+        }
+        let out = b.read(&bufs.out)?;
+        Ok(out.chunks_exact(2).map(|p| [p[0], p[1]]).collect())
+    }
+
+    /// The device work of a tick, from the staged inputs to `out`: no host
+    /// transfer, so it can be captured.
+    fn compute(&self, b: &B, kv: &B::Kv, ws: &mut ExpertBuffers<B>) -> Result<()> {
+        let c = &self.config;
         self.state_in
             .forward(b, &ws.state, &mut ws.state_hidden, &mut ws.state_token)?;
-        b.write_rows(&mut ws.frame, 0, frame)?;
         b.linear(
             &ws.frame,
             &self.visual_in_w,
@@ -138,14 +171,18 @@ impl<B: Backend> Expert<B> {
         b.gather_rows(&self.queries, &(0..nw).collect::<Vec<_>>(), x, 1 + nv)?;
         b.add(x, &self.pos_emb)?;
 
-        self.stack
-            .forward(b, &mut ws.tokens, Attention::Expert { kv, n_visible })?;
+        self.stack.forward(
+            b,
+            &mut ws.tokens,
+            Attention::Expert {
+                kv,
+                n_visible: &ws.n_visible,
+            },
+        )?;
 
         let query_rows: Vec<usize> = (1 + nv..1 + nv + nw).collect();
         b.gather_rows(&ws.tokens.h, &query_rows, &mut ws.at_queries, 0)?;
         self.head
-            .forward(b, &ws.at_queries, &mut ws.head_hidden, &mut ws.out)?;
-        let out = b.read(&ws.out)?;
-        Ok(out.chunks_exact(2).map(|p| [p[0], p[1]]).collect())
+            .forward(b, &ws.at_queries, &mut ws.head_hidden, &mut ws.out)
     }
 }

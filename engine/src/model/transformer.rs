@@ -104,8 +104,12 @@ pub enum Attention<'a, B: Backend> {
         start: usize,
         rope: &'a Rope,
     },
-    /// The expert: rows attend to `kv[0..n_visible]` and to each other.
-    Expert { kv: &'a B::Kv, n_visible: usize },
+    /// The expert: rows attend to `kv[0..n_visible]` and to each other
+    /// (`n_visible` is read on the device when the work runs).
+    Expert {
+        kv: &'a B::Kv,
+        n_visible: &'a B::Scalar,
+    },
 }
 
 impl<B: Backend> Transformer<B> {
@@ -125,7 +129,7 @@ impl<B: Backend> Transformer<B> {
                     b.causal_attention(&ws.qkv, self.shape, kv, i, *start, &mut ws.attn)?;
                 }
                 Attention::Expert { kv, n_visible } => {
-                    b.expert_attention(&ws.qkv, self.shape, kv, i, *n_visible, &mut ws.attn)?;
+                    b.expert_attention(&ws.qkv, self.shape, kv, i, n_visible, &mut ws.attn)?;
                 }
             }
             b.linear(&ws.attn, &layer.wo, None, Act::None, &mut ws.delta)?;
