@@ -2,7 +2,8 @@
 //! driving agents (a frozen LLaMA backbone caching its KV state every K ticks,
 //! a small action expert reading that cache at every 50 ms tick).
 //!
-//! - [`backend`]: the op trait every backend implements; [`cpu`]: the reference.
+//! - [`backend`]: the op trait every backend implements; [`cpu`]: the reference;
+//!   [`cuda`]: hand-written CUDA kernels.
 //! - [`model`]: the backbone, the LMDrive heads and the expert, written once.
 //! - [`cache`]: the double-buffered KV cache with published lengths.
 //! - [`agent`]: the per-tick schedule of the `fastslow`, `legacy` and `frameskip` modes.
@@ -14,6 +15,7 @@ pub mod cache;
 pub mod checkpoint;
 pub mod cli;
 pub mod cpu;
+pub mod cuda;
 pub mod error;
 pub mod model;
 pub mod synth;

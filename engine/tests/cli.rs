@@ -618,14 +618,26 @@ fn prefill_with_a_broken_model_writes_nothing() {
 }
 
 #[test]
-fn an_unbuilt_backend_is_refused() {
+fn an_unavailable_backend_is_a_clear_error() {
     let m = model();
     let sc = scratch();
     let input = sc.input.join("in.safetensors");
     write_input(&input, &prefill_input(3, 1));
     let output = sc.out.join("out.safetensors");
-    for (backend, what) in [("cuda", "CUDA"), ("wgpu", "wgpu")] {
-        let msg = format!("error: invalid input: the {what} backend is not built yet");
+    // wgpu is not built yet; cuda needs a driver, which this machine may lack.
+    let mut cases = vec![(
+        "wgpu",
+        2,
+        "error: invalid input: the wgpu backend is not built yet",
+    )];
+    if !fastslow_kernels_cuda::driver_available() {
+        cases.push((
+            "cuda",
+            1,
+            "error: backend: no CUDA driver: libcuda.so.1 could not be loaded",
+        ));
+    }
+    for (backend, code, msg) in cases {
         let o = fastslow(&[
             "prefill",
             "--model",
@@ -637,13 +649,13 @@ fn an_unbuilt_backend_is_refused() {
             "--backend",
             backend,
         ]);
-        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
-        assert!(stderr(&o).contains(&msg), "{}", stderr(&o));
-        assert!(stderr(&o).contains("use --backend cpu"), "{}", stderr(&o));
+        assert_eq!(o.status.code(), Some(code), "{}", stderr(&o));
+        assert!(stderr(&o).contains(msg), "{}", stderr(&o));
+        assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
         assert!(entries(&sc.out).is_empty());
         let o = fastslow(&["demo", "--ticks", "3", "--backend", backend]);
-        assert_eq!(o.status.code(), Some(2));
-        assert!(stderr(&o).contains(&msg), "{}", stderr(&o));
+        assert_eq!(o.status.code(), Some(code));
+        assert!(stderr(&o).contains(msg), "{}", stderr(&o));
         assert!(!stdout(&o).contains("schedule:"), "{}", stdout(&o));
     }
 }
@@ -843,12 +855,12 @@ fn replay_refuses_bad_episodes() {
         "token id 600 is outside the vocabulary of 512",
     );
 
-    // --backend cuda, even with a good episode.
+    // --backend wgpu, even with a good episode.
     write_input(&ep, &episode(30));
-    let o = run_replay(m.path(), &ep, &output, &["--backend", "cuda"]);
+    let o = run_replay(m.path(), &ep, &output, &["--backend", "wgpu"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(
-        stderr(&o).contains("the CUDA backend is not built yet"),
+        stderr(&o).contains("the wgpu backend is not built yet"),
         "{}",
         stderr(&o)
     );

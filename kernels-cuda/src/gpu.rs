@@ -35,6 +35,12 @@ pub struct GpuGraph {
     graph: CudaGraph,
 }
 
+// SAFETY: a graph exec handle may be launched from any thread; the driver
+// orders each launch behind earlier work on the stream and earlier launches
+// of the same graph.
+unsafe impl Send for GpuGraph {}
+unsafe impl Sync for GpuGraph {}
+
 impl GpuGraph {
     pub fn replay(&self) -> Result<()> {
         Ok(self.graph.launch()?)

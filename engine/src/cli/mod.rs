@@ -34,7 +34,7 @@ pub struct Cli {
 pub enum BackendArg {
     /// The f32 CPU reference.
     Cpu,
-    /// Hand-written CUDA kernels (not built yet).
+    /// Hand-written CUDA kernels (device 0).
     Cuda,
     /// WGSL kernels through wgpu (not built yet).
     Wgpu,
@@ -181,6 +181,25 @@ pub enum Command {
     },
 }
 
+/// Runs `$body` with `$b` bound to the chosen backend, opened here.
+macro_rules! with_backend {
+    ($arg:expr, |$b:ident| $body:expr) => {
+        match $arg {
+            BackendArg::Cpu => {
+                let $b = CpuBackend;
+                $body
+            }
+            BackendArg::Cuda => {
+                let $b = crate::cuda::CudaBackend::new(0)?;
+                $body
+            }
+            BackendArg::Wgpu => Err(EngineError::input(
+                "the wgpu backend is not built yet (issue 4); use --backend cpu or cuda",
+            )),
+        }
+    };
+}
+
 /// Runs one command.
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
@@ -191,8 +210,13 @@ pub fn run(cli: Cli) -> Result<()> {
             backend,
             quiet,
         } => {
-            check_backend(backend)?;
-            demo::run(CpuBackend, &schedule.agent_config(), ticks, seed, quiet)
+            with_backend!(backend, |b| demo::run(
+                b,
+                &schedule.agent_config(),
+                ticks,
+                seed,
+                quiet
+            ))
         }
         Command::Synth {
             preset,
@@ -228,10 +252,7 @@ pub fn run(cli: Cli) -> Result<()> {
             input,
             output,
             backend,
-        } => {
-            check_backend(backend)?;
-            prefill(CpuBackend, &model, &input, &output)
-        }
+        } => with_backend!(backend, |b| prefill(b, &model, &input, &output)),
         Command::Replay {
             model,
             episode,
@@ -240,25 +261,12 @@ pub fn run(cli: Cli) -> Result<()> {
             staleness,
             backend,
         } => {
-            check_backend(backend)?;
             let cfg = AgentConfig {
                 visible_lag_frames: staleness,
                 ..schedule.agent_config()
             };
-            replay(CpuBackend, &model, &episode, &output, cfg)
+            with_backend!(backend, |b| replay(b, &model, &episode, &output, cfg))
         }
-    }
-}
-
-fn check_backend(b: BackendArg) -> Result<()> {
-    match b {
-        BackendArg::Cpu => Ok(()),
-        BackendArg::Cuda => Err(EngineError::input(
-            "the CUDA backend is not built yet (issue 3); use --backend cpu",
-        )),
-        BackendArg::Wgpu => Err(EngineError::input(
-            "the wgpu backend is not built yet (issue 4); use --backend cpu",
-        )),
     }
 }
 

@@ -1,0 +1,521 @@
+//! The CUDA backend: adapts `fastslow-kernels-cuda`'s launches to the
+//! [`Backend`] trait. Storage is fp16 with fp32 accumulation; every op is
+//! enqueued on the device's one stream, so the expert's tick can be
+//! captured into a CUDA graph and replayed.
+
+use crate::backend::{Act, AttnShape, Backend, DeviceTensor, KvShape, Rope};
+use crate::error::{EngineError, Result};
+use fastslow_kernels_cuda::ops::attention::{self, AttnGeom, ExpertScratch, KvLayer};
+use fastslow_kernels_cuda::ops::{elementwise, linear, norm, rope};
+use fastslow_kernels_cuda::{
+    CudaError, DevBuf, Gpu, GpuGraph, Timer, ACT_NONE, ACT_RELU, ACT_SILU,
+};
+use fastslow_loader::TensorView;
+use half::f16;
+use std::sync::Mutex;
+
+impl From<CudaError> for EngineError {
+    fn from(e: CudaError) -> EngineError {
+        EngineError::Backend(e.to_string())
+    }
+}
+
+/// A row-major fp16 matrix on the device.
+pub struct CudaTensor {
+    pub buf: DevBuf,
+    pub rows: usize,
+    pub cols: usize,
+}
+
+impl DeviceTensor for CudaTensor {
+    fn rows(&self) -> usize {
+        self.rows
+    }
+    fn cols(&self) -> usize {
+        self.cols
+    }
+}
+
+/// One cache buffer: keys and values `[layer][kv_head][position][head_dim]`,
+/// and the scratch of the split expert attention that reads it.
+pub struct CudaKv {
+    pub shape: KvShape,
+    pub k: DevBuf,
+    pub v: DevBuf,
+    scratch: Mutex<Option<ExpertScratch>>,
+}
+
+impl CudaKv {
+    fn layer(&self, layer: usize) -> KvLayer<'_> {
+        KvLayer {
+            k: &self.k,
+            v: &self.v,
+            layer,
+            capacity: self.shape.capacity,
+        }
+    }
+}
+
+pub struct CudaBackend {
+    pub gpu: Gpu,
+    /// Rotary frequencies uploaded once per distinct table.
+    rope_tables: Mutex<Vec<(Vec<f32>, DevBuf)>>,
+}
+
+/// Most query rows the expert attention takes at once.
+const EXPERT_MAX_QUERIES: usize = 16;
+
+fn geom(s: AttnShape) -> AttnGeom {
+    AttnGeom {
+        heads: s.heads,
+        kv_heads: s.kv_heads,
+        head_dim: s.head_dim,
+    }
+}
+
+fn act_code(a: Act) -> i32 {
+    match a {
+        Act::None => ACT_NONE,
+        Act::Relu => ACT_RELU,
+        Act::Silu => ACT_SILU,
+    }
+}
+
+fn f16_bytes(v: &[f16]) -> &[u16] {
+    // SAFETY: f16 is a transparent u16.
+    unsafe { std::slice::from_raw_parts(v.as_ptr() as *const u16, v.len()) }
+}
+
+impl CudaBackend {
+    /// Opens device `ordinal`: a clear error, never a panic, when there is no
+    /// driver or no device; compiles every kernel with NVRTC.
+    pub fn new(ordinal: usize) -> Result<CudaBackend> {
+        let gpu = Gpu::new(ordinal)?;
+        Ok(CudaBackend {
+            gpu,
+            rope_tables: Mutex::new(Vec::new()),
+        })
+    }
+
+    fn tensor(&self, rows: usize, cols: usize) -> Result<CudaTensor> {
+        let buf = self.gpu.alloc(2 * rows * cols)?;
+        // Poison: fp16 NaN everywhere, so an unwritten output never passes a check.
+        self.gpu.memset(&buf, 0xFF)?;
+        Ok(CudaTensor { buf, rows, cols })
+    }
+
+    fn inv_freq(&self, rope: &Rope) -> Result<u64> {
+        let mut tables = self.rope_tables.lock().unwrap();
+        if let Some((_, buf)) = tables.iter().find(|(t, _)| *t == rope.inv_freq) {
+            return Ok(buf.ptr);
+        }
+        let buf = self.gpu.alloc(4 * rope.inv_freq.len())?;
+        self.gpu.upload(&buf, 0, &rope.inv_freq)?;
+        let ptr = buf.ptr;
+        tables.push((rope.inv_freq.clone(), buf));
+        Ok(ptr)
+    }
+}
+
+fn shape_err(op: &str, what: String) -> EngineError {
+    EngineError::Backend(format!("cuda {op}: shape mismatch: {what}"))
+}
+
+impl Backend for CudaBackend {
+    type Tensor = CudaTensor;
+    type Kv = CudaKv;
+    type Scalar = DevBuf;
+    type Graph = GpuGraph;
+    type Timer = Timer;
+
+    fn name(&self) -> String {
+        format!(
+            "cuda:{} {} ({})",
+            self.gpu.ctx.ordinal(),
+            self.gpu.name,
+            self.gpu.arch
+        )
+    }
+
+    fn upload(&self, t: &TensorView<'_>) -> Result<CudaTensor> {
+        let cols = *t.shape.last().unwrap_or(&1);
+        let rows = t.numel().checked_div(cols).unwrap_or(0);
+        let vals = t.to_f16()?;
+        let out = self.tensor(rows, cols)?;
+        self.gpu.upload(&out.buf, 0, f16_bytes(&vals))?;
+        Ok(out)
+    }
+
+    fn upload_stacked(&self, parts: &[TensorView<'_>]) -> Result<CudaTensor> {
+        let cols = parts.first().map_or(0, |p| *p.shape.last().unwrap_or(&1));
+        let mut vals = Vec::new();
+        for p in parts {
+            if *p.shape.last().unwrap_or(&1) != cols {
+                return Err(shape_err(
+                    "upload_stacked",
+                    format!("{} columns among {cols}", p.shape.last().unwrap_or(&1)),
+                ));
+            }
+            vals.extend(p.to_f16()?);
+        }
+        let out = self.tensor(vals.len().checked_div(cols).unwrap_or(0), cols)?;
+        self.gpu.upload(&out.buf, 0, f16_bytes(&vals))?;
+        Ok(out)
+    }
+
+    fn alloc(&self, rows: usize, cols: usize) -> Result<CudaTensor> {
+        self.tensor(rows, cols)
+    }
+
+    fn write_rows(&self, dst: &mut CudaTensor, row: usize, data: &[f32]) -> Result<()> {
+        if data.len() % dst.cols.max(1) != 0 || (row * dst.cols + data.len()) > dst.rows * dst.cols
+        {
+            return Err(shape_err(
+                "write_rows",
+                format!(
+                    "{} values at row {row} of [{}, {}]",
+                    data.len(),
+                    dst.rows,
+                    dst.cols
+                ),
+            ));
+        }
+        let vals: Vec<f16> = data.iter().map(|&v| f16::from_f32(v)).collect();
+        self.gpu
+            .upload(&dst.buf, 2 * row * dst.cols, f16_bytes(&vals))?;
+        Ok(())
+    }
+
+    fn read(&self, t: &CudaTensor) -> Result<Vec<f32>> {
+        let mut raw = vec![0u16; t.rows * t.cols];
+        self.gpu.download(&t.buf, 0, &mut raw)?;
+        Ok(raw
+            .into_iter()
+            .map(|b| f16::from_bits(b).to_f32())
+            .collect())
+    }
+
+    fn alloc_kv(&self, shape: KvShape) -> Result<CudaKv> {
+        let n = shape.layers * shape.kv_heads * shape.capacity * shape.head_dim;
+        let (k, v) = (self.gpu.alloc(2 * n)?, self.gpu.alloc(2 * n)?);
+        self.gpu.memset(&k, 0xFF)?;
+        self.gpu.memset(&v, 0xFF)?;
+        Ok(CudaKv {
+            shape,
+            k,
+            v,
+            scratch: Mutex::new(None),
+        })
+    }
+
+    fn read_kv(&self, kv: &CudaKv, layer: usize, len: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+        let s = kv.shape;
+        if layer >= s.layers || len > s.capacity {
+            return Err(shape_err(
+                "read_kv",
+                format!("layer {layer}, len {len} of {s:?}"),
+            ));
+        }
+        let per_layer = s.kv_heads * s.capacity * s.head_dim;
+        let (mut k, mut v) = (vec![0u16; per_layer], vec![0u16; per_layer]);
+        self.gpu.download(&kv.k, 2 * layer * per_layer, &mut k)?;
+        self.gpu.download(&kv.v, 2 * layer * per_layer, &mut v)?;
+        let width = s.kv_heads * s.head_dim;
+        let reorder = |src: &[u16]| {
+            let mut out = vec![0f32; len * width];
+            for p in 0..len {
+                for h in 0..s.kv_heads {
+                    for d in 0..s.head_dim {
+                        out[p * width + h * s.head_dim + d] =
+                            f16::from_bits(src[(h * s.capacity + p) * s.head_dim + d]).to_f32();
+                    }
+                }
+            }
+            out
+        };
+        Ok((reorder(&k), reorder(&v)))
+    }
+
+    fn synchronize(&self) -> Result<()> {
+        Ok(self.gpu.sync()?)
+    }
+
+    fn kv_id(&self, kv: &CudaKv) -> usize {
+        kv.k.ptr as usize
+    }
+
+    fn alloc_scalar(&self) -> Result<DevBuf> {
+        Ok(self.gpu.alloc(4)?)
+    }
+
+    fn set_scalar(&self, s: &DevBuf, value: usize) -> Result<()> {
+        let v = i32::try_from(value)
+            .map_err(|_| shape_err("set_scalar", format!("{value} does not fit i32")))?;
+        Ok(self.gpu.upload(s, 0, &[v])?)
+    }
+
+    fn capture(&self, issue: &mut dyn FnMut() -> Result<()>) -> Result<Option<GpuGraph>> {
+        let mut failure = None;
+        let graph = self.gpu.capture(|| {
+            issue().map_err(|e| {
+                let msg = e.to_string();
+                failure = Some(e);
+                CudaError::Shape(msg)
+            })
+        });
+        match (graph, failure) {
+            (_, Some(e)) => Err(e),
+            (g, None) => Ok(Some(g?)),
+        }
+    }
+
+    fn replay(&self, graph: &GpuGraph) -> Result<()> {
+        Ok(graph.replay()?)
+    }
+
+    fn start_timer(&self) -> Result<Timer> {
+        Ok(self.gpu.timer()?)
+    }
+
+    fn elapsed_ms(&self, timer: &Timer) -> Result<f64> {
+        Ok(self.gpu.elapsed_ms(timer)? as f64)
+    }
+
+    fn gather_rows(
+        &self,
+        src: &CudaTensor,
+        rows: &[usize],
+        dst: &mut CudaTensor,
+        dst_row: usize,
+    ) -> Result<()> {
+        if src.cols != dst.cols || dst_row + rows.len() > dst.rows {
+            return Err(shape_err(
+                "gather_rows",
+                format!(
+                    "{} rows into [{}, {}] at {dst_row}",
+                    rows.len(),
+                    dst.rows,
+                    dst.cols
+                ),
+            ));
+        }
+        Ok(elementwise::gather_rows(
+            &self.gpu, &src.buf, src.rows, rows, &dst.buf, dst_row, dst.cols,
+        )?)
+    }
+
+    fn add(&self, x: &mut CudaTensor, y: &CudaTensor) -> Result<()> {
+        if (x.rows, x.cols) != (y.rows, y.cols) {
+            return Err(shape_err(
+                "add",
+                format!("[{}, {}] + [{}, {}]", x.rows, x.cols, y.rows, y.cols),
+            ));
+        }
+        Ok(elementwise::add(
+            &self.gpu,
+            &x.buf,
+            &y.buf,
+            x.rows * x.cols,
+        )?)
+    }
+
+    fn rmsnorm(
+        &self,
+        x: &CudaTensor,
+        w: &CudaTensor,
+        eps: f32,
+        out: &mut CudaTensor,
+    ) -> Result<()> {
+        if w.rows * w.cols != x.cols || (out.rows, out.cols) != (x.rows, x.cols) {
+            return Err(shape_err("rmsnorm", format!("x [{}, {}]", x.rows, x.cols)));
+        }
+        Ok(norm::rmsnorm(
+            &self.gpu, &x.buf, &w.buf, &out.buf, x.rows, x.cols, eps,
+        )?)
+    }
+
+    fn add_rmsnorm(
+        &self,
+        x: &mut CudaTensor,
+        delta: &CudaTensor,
+        w: &CudaTensor,
+        eps: f32,
+        out: &mut CudaTensor,
+    ) -> Result<()> {
+        if (delta.rows, delta.cols) != (x.rows, x.cols)
+            || w.rows * w.cols != x.cols
+            || (out.rows, out.cols) != (x.rows, x.cols)
+        {
+            return Err(shape_err(
+                "add_rmsnorm",
+                format!("x [{}, {}]", x.rows, x.cols),
+            ));
+        }
+        Ok(norm::add_rmsnorm(
+            &self.gpu, &x.buf, &delta.buf, &w.buf, &out.buf, x.rows, x.cols, eps,
+        )?)
+    }
+
+    fn linear(
+        &self,
+        x: &CudaTensor,
+        w: &CudaTensor,
+        bias: Option<&CudaTensor>,
+        act: Act,
+        out: &mut CudaTensor,
+    ) -> Result<()> {
+        if x.cols != w.cols
+            || (out.rows, out.cols) != (x.rows, w.rows)
+            || bias.is_some_and(|b| b.rows * b.cols != w.rows)
+        {
+            return Err(shape_err(
+                "linear",
+                format!(
+                    "x [{}, {}] · w [{}, {}]ᵀ into [{}, {}]",
+                    x.rows, x.cols, w.rows, w.cols, out.rows, out.cols
+                ),
+            ));
+        }
+        Ok(linear::linear(
+            &self.gpu,
+            &x.buf,
+            &w.buf,
+            bias.map(|b| &b.buf),
+            act_code(act),
+            &out.buf,
+            x.rows,
+            x.cols,
+            w.rows,
+        )?)
+    }
+
+    fn swiglu(&self, x: &CudaTensor, gate_up: &CudaTensor, out: &mut CudaTensor) -> Result<()> {
+        let f = gate_up.rows / 2;
+        if x.cols != gate_up.cols || gate_up.rows % 2 != 0 || (out.rows, out.cols) != (x.rows, f) {
+            return Err(shape_err(
+                "swiglu",
+                format!(
+                    "x [{}, {}], gate_up [{}, {}]",
+                    x.rows, x.cols, gate_up.rows, gate_up.cols
+                ),
+            ));
+        }
+        Ok(linear::swiglu(
+            &self.gpu,
+            &x.buf,
+            &gate_up.buf,
+            &out.buf,
+            x.rows,
+            x.cols,
+            f,
+        )?)
+    }
+
+    fn rope_kv_append(
+        &self,
+        qkv: &mut CudaTensor,
+        shape: AttnShape,
+        rope: &Rope,
+        kv: &mut CudaKv,
+        layer: usize,
+        start: usize,
+    ) -> Result<()> {
+        let s = kv.shape;
+        if qkv.cols != shape.qkv_width()
+            || s.kv_heads != shape.kv_heads
+            || s.head_dim != shape.head_dim
+            || layer >= s.layers
+            || start + qkv.rows > s.capacity
+        {
+            return Err(shape_err(
+                "rope_kv_append",
+                format!("qkv [{}, {}] at {start} into {s:?}", qkv.rows, qkv.cols),
+            ));
+        }
+        let table = self.inv_freq(rope)?;
+        let tables = self.rope_tables.lock().unwrap();
+        let buf = &tables.iter().find(|(_, b)| b.ptr == table).unwrap().1;
+        Ok(rope::rope_kv_append(
+            &self.gpu,
+            &qkv.buf,
+            qkv.rows,
+            geom(shape),
+            buf,
+            kv.layer(layer),
+            start,
+        )?)
+    }
+
+    fn causal_attention(
+        &self,
+        qkv: &CudaTensor,
+        shape: AttnShape,
+        kv: &CudaKv,
+        layer: usize,
+        start: usize,
+        out: &mut CudaTensor,
+    ) -> Result<()> {
+        let s = kv.shape;
+        if qkv.cols != shape.qkv_width()
+            || (out.rows, out.cols) != (qkv.rows, shape.q_width())
+            || start + qkv.rows > s.capacity
+            || layer >= s.layers
+        {
+            return Err(shape_err(
+                "causal_attention",
+                format!("qkv [{}, {}] at {start}", qkv.rows, qkv.cols),
+            ));
+        }
+        Ok(attention::causal_attention(
+            &self.gpu,
+            &qkv.buf,
+            qkv.rows,
+            geom(shape),
+            kv.layer(layer),
+            start,
+            &out.buf,
+        )?)
+    }
+
+    fn expert_attention(
+        &self,
+        qkv: &CudaTensor,
+        shape: AttnShape,
+        kv: &CudaKv,
+        layer: usize,
+        n_visible: &DevBuf,
+        out: &mut CudaTensor,
+    ) -> Result<()> {
+        let s = kv.shape;
+        if qkv.cols != shape.qkv_width()
+            || (out.rows, out.cols) != (qkv.rows, shape.q_width())
+            || layer >= s.layers
+            || qkv.rows > EXPERT_MAX_QUERIES
+        {
+            return Err(shape_err(
+                "expert_attention",
+                format!("qkv [{}, {}]", qkv.rows, qkv.cols),
+            ));
+        }
+        let mut scratch = kv.scratch.lock().unwrap();
+        if scratch.is_none() {
+            *scratch = Some(attention::expert_scratch(
+                &self.gpu,
+                EXPERT_MAX_QUERIES,
+                geom(shape),
+                s.capacity,
+            )?);
+        }
+        let scratch = scratch.as_ref().unwrap();
+        Ok(attention::expert_attention(
+            &self.gpu,
+            &qkv.buf,
+            qkv.rows,
+            geom(shape),
+            kv.layer(layer),
+            n_visible,
+            scratch,
+            &out.buf,
+        )?)
+    }
+}
