@@ -1,5 +1,7 @@
 //! Shared helpers of the cross-crate tests.
 
+pub mod ops;
+
 use fastslow::checkpoint::ModelConfig;
 use fastslow::synth::{self, Preset, Rng};
 use fastslow::{CpuBackend, Model};

@@ -1,0 +1,343 @@
+//! Every op of a backend against the CPU reference (as ggml's
+//! `test-backend-ops`): fresh random inputs rounded to fp16 (so both sides
+//! see the same values), outputs poisoned with NaN before each run, relative
+//! L2 under [`OP_TOL`], NaN never passes.
+
+use crate::rel_l2;
+use fastslow::backend::{Act, AttnShape, Backend, KvShape, Rope};
+use fastslow::cpu::{CpuKv, CpuTensor};
+use fastslow::synth::Rng;
+use fastslow::CpuBackend;
+
+/// fp16 storage, fp32 accumulation.
+pub const OP_TOL: f64 = 2e-3;
+
+fn round16(v: f32) -> f32 {
+    half::f16::from_f32(v).to_f32()
+}
+
+/// One tensor on both backends, with the same fp16-representable values.
+struct Pair<B: Backend> {
+    cpu: CpuTensor,
+    dev: B::Tensor,
+}
+
+fn pair<B: Backend>(b: &B, rows: usize, cols: usize, rng: &mut Rng, std: f32) -> Pair<B> {
+    let data: Vec<f32> = rng.vec(rows * cols, std).into_iter().map(round16).collect();
+    with_data(b, rows, cols, data)
+}
+
+fn with_data<B: Backend>(b: &B, rows: usize, cols: usize, data: Vec<f32>) -> Pair<B> {
+    let mut dev = b.alloc(rows, cols).unwrap();
+    b.write_rows(&mut dev, 0, &data).unwrap();
+    Pair {
+        cpu: CpuTensor { rows, cols, data },
+        dev,
+    }
+}
+
+/// An output on both backends, poisoned with NaN.
+fn out<B: Backend>(b: &B, rows: usize, cols: usize) -> Pair<B> {
+    with_data(b, rows, cols, vec![f32::NAN; rows * cols])
+}
+
+/// Results of one op check.
+#[derive(Debug, Clone)]
+pub struct OpResult {
+    pub op: String,
+    pub rel_l2: f64,
+}
+
+pub struct Checker<'a, B: Backend> {
+    pub b: &'a B,
+    pub cpu: CpuBackend,
+    pub rng: Rng,
+    pub results: Vec<OpResult>,
+}
+
+impl<'a, B: Backend> Checker<'a, B> {
+    pub fn new(b: &'a B, seed: u64) -> Self {
+        Checker {
+            b,
+            cpu: CpuBackend,
+            rng: Rng::new(seed),
+            results: Vec::new(),
+        }
+    }
+
+    fn compare(&mut self, op: String, dev: &B::Tensor, cpu: &CpuTensor) {
+        let got = self.b.read(dev).unwrap();
+        assert!(
+            got.iter().all(|v| v.is_finite()),
+            "{op}: NaN or infinity in the output (unwritten or overflowed)"
+        );
+        let e = rel_l2(&got, &cpu.data);
+        self.results.push(OpResult {
+            op: op.clone(),
+            rel_l2: e,
+        });
+        assert!(e < OP_TOL, "{op}: relative L2 {e:.3e} over {OP_TOL:e}");
+    }
+
+    fn compare_kv(&mut self, op: String, dev: &B::Kv, cpu: &CpuKv, layers: usize, len: usize) {
+        for layer in 0..layers {
+            let (dk, dv) = self.b.read_kv(dev, layer, len).unwrap();
+            let (ck, cv) = self.cpu.read_kv(cpu, layer, len).unwrap();
+            for (what, d, c) in [("k", dk, ck), ("v", dv, cv)] {
+                let e = rel_l2(&d, &c);
+                self.results.push(OpResult {
+                    op: format!("{op} cache {what} layer {layer}"),
+                    rel_l2: e,
+                });
+                assert!(e < OP_TOL, "{op} cache {what} layer {layer}: {e:.3e}");
+            }
+        }
+    }
+
+    pub fn rmsnorm(&mut self, rows: usize, cols: usize) {
+        let (b, c) = (self.b, CpuBackend);
+        let x = pair(b, rows, cols, &mut self.rng, 1.5);
+        let w = pair(b, 1, cols, &mut self.rng, 1.0);
+        let mut o = out(b, rows, cols);
+        b.rmsnorm(&x.dev, &w.dev, 1e-6, &mut o.dev).unwrap();
+        c.rmsnorm(&x.cpu, &w.cpu, 1e-6, &mut o.cpu).unwrap();
+        self.compare(format!("rmsnorm [{rows}, {cols}]"), &o.dev, &o.cpu);
+
+        let mut x = pair(b, rows, cols, &mut self.rng, 1.5);
+        let d = pair(b, rows, cols, &mut self.rng, 0.5);
+        let mut o = out(b, rows, cols);
+        b.add_rmsnorm(&mut x.dev, &d.dev, &w.dev, 1e-5, &mut o.dev)
+            .unwrap();
+        c.add_rmsnorm(&mut x.cpu, &d.cpu, &w.cpu, 1e-5, &mut o.cpu)
+            .unwrap();
+        self.compare(
+            format!("add_rmsnorm [{rows}, {cols}] (sum)"),
+            &x.dev,
+            &x.cpu,
+        );
+        self.compare(
+            format!("add_rmsnorm [{rows}, {cols}] (norm)"),
+            &o.dev,
+            &o.cpu,
+        );
+    }
+
+    pub fn linear(&mut self, n: usize, in_f: usize, out_f: usize, bias: bool, act: Act) {
+        let (b, c) = (self.b, CpuBackend);
+        let x = pair(b, n, in_f, &mut self.rng, 1.0);
+        let w = pair(b, out_f, in_f, &mut self.rng, 1.0 / (in_f as f32).sqrt());
+        let bs = bias.then(|| pair(b, 1, out_f, &mut self.rng, 0.5));
+        let mut o = out(b, n, out_f);
+        b.linear(&x.dev, &w.dev, bs.as_ref().map(|p| &p.dev), act, &mut o.dev)
+            .unwrap();
+        c.linear(&x.cpu, &w.cpu, bs.as_ref().map(|p| &p.cpu), act, &mut o.cpu)
+            .unwrap();
+        self.compare(
+            format!("linear n {n} [{in_f} -> {out_f}] bias {bias} {act:?}"),
+            &o.dev,
+            &o.cpu,
+        );
+    }
+
+    pub fn swiglu(&mut self, n: usize, in_f: usize, d_ff: usize) {
+        let (b, c) = (self.b, CpuBackend);
+        let x = pair(b, n, in_f, &mut self.rng, 1.0);
+        let w = pair(b, 2 * d_ff, in_f, &mut self.rng, 1.0 / (in_f as f32).sqrt());
+        let mut o = out(b, n, d_ff);
+        b.swiglu(&x.dev, &w.dev, &mut o.dev).unwrap();
+        c.swiglu(&x.cpu, &w.cpu, &mut o.cpu).unwrap();
+        self.compare(format!("swiglu n {n} [{in_f} -> {d_ff}]"), &o.dev, &o.cpu);
+    }
+
+    pub fn gather_add(&mut self, rows: usize, cols: usize) {
+        let (b, c) = (self.b, CpuBackend);
+        let src = pair(b, rows, cols, &mut self.rng, 1.0);
+        for picks in [
+            vec![rows - 1, 0, rows / 2, rows / 2],
+            (1..rows.min(5)).collect::<Vec<_>>(),
+        ] {
+            let mut o = out(b, picks.len() + 2, cols);
+            b.gather_rows(&src.dev, &picks, &mut o.dev, 1).unwrap();
+            c.gather_rows(&src.cpu, &picks, &mut o.cpu, 1).unwrap();
+            // Rows 0 and last stay unwritten (NaN): compare the written ones.
+            let got = b.read(&o.dev).unwrap();
+            let want = &o.cpu.data;
+            let span = cols..(picks.len() + 1) * cols;
+            let e = rel_l2(&got[span.clone()], &want[span]);
+            assert!(
+                got[..cols].iter().all(|v| v.is_nan()),
+                "gather_rows wrote outside its rows"
+            );
+            self.results.push(OpResult {
+                op: format!("gather_rows {picks:?} of [{rows}, {cols}]"),
+                rel_l2: e,
+            });
+            assert!(e < OP_TOL);
+        }
+        let mut x = pair(b, rows, cols, &mut self.rng, 1.0);
+        let y = pair(b, rows, cols, &mut self.rng, 1.0);
+        b.add(&mut x.dev, &y.dev).unwrap();
+        c.add(&mut x.cpu, &y.cpu).unwrap();
+        self.compare(format!("add [{rows}, {cols}]"), &x.dev, &x.cpu);
+    }
+
+    /// Fills positions `0..len` of both caches through `rope_kv_append` with
+    /// random rows (checking the rotated rows and the cache as it goes).
+    fn fill_cache(
+        &mut self,
+        shape: AttnShape,
+        rope: &Rope,
+        kv: &mut (B::Kv, CpuKv),
+        layers: usize,
+        len: usize,
+        chunk: usize,
+    ) {
+        let (b, c) = (self.b, CpuBackend);
+        let mut start = 0;
+        while start < len {
+            let n = chunk.min(len - start);
+            for layer in 0..layers {
+                let mut qkv = pair(b, n, shape.qkv_width(), &mut self.rng, 1.0);
+                b.rope_kv_append(&mut qkv.dev, shape, rope, &mut kv.0, layer, start)
+                    .unwrap();
+                c.rope_kv_append(&mut qkv.cpu, shape, rope, &mut kv.1, layer, start)
+                    .unwrap();
+                let op = format!("rope_kv_append {n} rows at {start} {shape:?}");
+                self.compare(op, &qkv.dev, &qkv.cpu);
+            }
+            start += n;
+        }
+        self.compare_kv(
+            format!("rope_kv_append to {len}"),
+            &kv.0,
+            &kv.1,
+            layers,
+            len,
+        );
+    }
+
+    fn caches(&self, shape: AttnShape, layers: usize, capacity: usize) -> (B::Kv, CpuKv) {
+        let ks = KvShape {
+            layers,
+            kv_heads: shape.kv_heads,
+            head_dim: shape.head_dim,
+            capacity,
+        };
+        (self.b.alloc_kv(ks).unwrap(), self.cpu.alloc_kv(ks).unwrap())
+    }
+
+    /// Rotary append, then causal attention of `n` new rows at `start`.
+    pub fn causal(&mut self, shape: AttnShape, start: usize, n: usize) {
+        let rope = Rope::new(shape.head_dim, 10000.0, 2.0);
+        let mut kv = self.caches(shape, 2, start + n + 3);
+        self.fill_cache(shape, &rope, &mut kv, 2, start, 37);
+        let (b, c) = (self.b, CpuBackend);
+        let mut qkv = pair(b, n, shape.qkv_width(), &mut self.rng, 1.0);
+        b.rope_kv_append(&mut qkv.dev, shape, &rope, &mut kv.0, 1, start)
+            .unwrap();
+        c.rope_kv_append(&mut qkv.cpu, shape, &rope, &mut kv.1, 1, start)
+            .unwrap();
+        let mut o = out(b, n, shape.q_width());
+        b.causal_attention(&qkv.dev, shape, &kv.0, 1, start, &mut o.dev)
+            .unwrap();
+        c.causal_attention(&qkv.cpu, shape, &kv.1, 1, start, &mut o.cpu)
+            .unwrap();
+        self.compare(
+            format!("causal_attention {n} rows at {start} {shape:?}"),
+            &o.dev,
+            &o.cpu,
+        );
+    }
+
+    /// The expert's attention of `n_q` rows over `n_visible` cache positions
+    /// (and themselves), the same captured-style scalar set to each length.
+    pub fn expert(&mut self, shape: AttnShape, capacity: usize, visible: &[usize], n_q: usize) {
+        let rope = Rope::new(shape.head_dim, 10000.0, 1.0);
+        let max = *visible.iter().max().unwrap();
+        let mut kv = self.caches(shape, 1, capacity);
+        self.fill_cache(shape, &rope, &mut kv, 1, max, 64);
+        let (b, c) = (self.b, CpuBackend);
+        let (sd, sc) = (b.alloc_scalar().unwrap(), c.alloc_scalar().unwrap());
+        for &n_visible in visible {
+            let qkv = pair(b, n_q, shape.qkv_width(), &mut self.rng, 1.0);
+            b.set_scalar(&sd, n_visible).unwrap();
+            c.set_scalar(&sc, n_visible).unwrap();
+            let mut o = out(b, n_q, shape.q_width());
+            b.expert_attention(&qkv.dev, shape, &kv.0, 0, &sd, &mut o.dev)
+                .unwrap();
+            c.expert_attention(&qkv.cpu, shape, &kv.1, 0, &sc, &mut o.cpu)
+                .unwrap();
+            self.compare(
+                format!("expert_attention {n_q} rows over {n_visible} of {capacity} {shape:?}"),
+                &o.dev,
+                &o.cpu,
+            );
+        }
+    }
+
+    /// The whole suite at the shapes the engine uses (tiny preset, the HF
+    /// fixture, LLaMA-7B and its expert).
+    pub fn all(&mut self) {
+        for (rows, cols) in [(1, 64), (4, 128), (10, 512), (37, 4096), (200, 4096)] {
+            self.rmsnorm(rows, cols);
+        }
+        self.gather_add(10, 512);
+        self.gather_add(40, 4096);
+        let acts = [Act::None, Act::Relu, Act::Silu];
+        for n in [1, 2, 4, 5, 10, 16, 17, 64, 200] {
+            for (in_f, out_f) in [(128, 256), (172, 64), (64, 172), (4096, 4096)] {
+                self.linear(n, in_f, out_f, false, Act::None);
+            }
+        }
+        for (i, (in_f, out_f)) in [
+            (16, 512),
+            (512, 512),
+            (512, 2),
+            (4096, 10),
+            (4096, 2),
+            (4096, 512),
+            (512, 12288),
+            (4096, 12288),
+            (11008, 4096),
+            (1376, 512),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            for n in [1, 4, 10, 16] {
+                self.linear(n, in_f, out_f, i % 2 == 0, acts[(i + n) % 3]);
+            }
+        }
+        for n in [33, 200, 300] {
+            self.linear(n, 4096, 4096, true, Act::Silu);
+            self.linear(n, 11008, 4096, false, Act::None);
+        }
+        for (in_f, d_ff) in [(128, 344), (64, 172), (32, 88), (512, 1376), (4096, 11008)] {
+            for n in [1, 4, 10, 16, 17, 200] {
+                self.swiglu(n, in_f, d_ff);
+            }
+        }
+        let tiny = AttnShape {
+            heads: 4,
+            kv_heads: 2,
+            head_dim: 32,
+        };
+        let fixture = AttnShape {
+            heads: 4,
+            kv_heads: 2,
+            head_dim: 16,
+        };
+        let llama = AttnShape {
+            heads: 32,
+            kv_heads: 32,
+            head_dim: 128,
+        };
+        for shape in [tiny, fixture, llama] {
+            self.causal(shape, 0, 1);
+            self.causal(shape, 0, 57);
+            self.causal(shape, 100, 4);
+            self.causal(shape, 163, 200);
+            self.expert(shape, 1088, &[0, 1, 5, 64, 137, 416, 1088], 10);
+        }
+    }
+}
