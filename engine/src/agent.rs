@@ -19,7 +19,7 @@
 use crate::backend::{Backend, DeviceTensor};
 use crate::cache::{FrameRef, KvCache};
 use crate::error::{EngineError, Result};
-use crate::model::{ExpertWorkspace, HeadsOut, Model, Workspace};
+use crate::model::{ExpertWorkspace, HeadsOut, HeadsWorkspace, Model, Workspace};
 use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::Instant;
@@ -251,6 +251,7 @@ pub struct Agent<B: Backend> {
     cfg: AgentConfig,
     cache: KvCache<B>,
     expert_ws: ExpertWorkspace<B>,
+    heads_ws: HeadsWorkspace<B>,
     instruction: Option<Vec<u32>>,
     /// Notice tokens and the index of the history frame they precede.
     notice: Option<(Vec<u32>, usize)>,
@@ -272,10 +273,11 @@ fn run_heads<B: Backend>(
     model: &Model<B>,
     hidden: &B::Tensor,
     row: usize,
+    ws: &mut HeadsWorkspace<B>,
     times: &mut StageTimes,
 ) -> Result<HeadsOut> {
     let t0 = Instant::now();
-    let heads = model.heads.run(&model.backend, hidden, &[row])?;
+    let heads = model.heads.run_in(&model.backend, hidden, &[row], ws)?;
     times.heads_ms = Some(ms(t0));
     Ok(heads)
 }
@@ -293,12 +295,14 @@ impl<B: Backend> Agent<B> {
         }
         let cache = KvCache::new(&model, capacity)?;
         let expert_ws = model.expert.workspace(&model.backend)?;
+        let heads_ws = model.heads.workspace(&model.backend, 1)?;
         let n_wp = model.config.expert.n_waypoints;
         Ok(Agent {
             model,
             cfg,
             cache,
             expert_ws,
+            heads_ws,
             instruction: None,
             notice: None,
             history: VecDeque::new(),
@@ -469,7 +473,13 @@ impl<B: Backend> Agent<B> {
                         .last()
                         .expect("the current frame")
                         - 1;
-                    heads = Some(run_heads(&model, &ws.h, row, &mut times)?);
+                    heads = Some(run_heads(
+                        &model,
+                        &ws.h,
+                        row,
+                        &mut self.heads_ws,
+                        &mut times,
+                    )?);
                     self.grid_origin = t;
                     slow = SlowWork::Rebuild(reason);
                 } else if on_grid {
@@ -482,7 +492,13 @@ impl<B: Backend> Agent<B> {
                         },
                     )?;
                     times.append_ms = Some(ms(t0));
-                    heads = Some(run_heads(&model, &ws.h, ws.h.rows() - 1, &mut times)?);
+                    heads = Some(run_heads(
+                        &model,
+                        &ws.h,
+                        ws.h.rows() - 1,
+                        &mut self.heads_ws,
+                        &mut times,
+                    )?);
                     slow = SlowWork::Append;
                 }
             }
@@ -500,7 +516,7 @@ impl<B: Backend> Agent<B> {
                         layout.frame_ends.last().expect("the current frame") - 1,
                         layout.frames(),
                     );
-                    let h = run_heads(&model, &ws.h, row, &mut times)?;
+                    let h = run_heads(&model, &ws.h, row, &mut self.heads_ws, &mut times)?;
                     legacy_command = Some(Command {
                         waypoints: h.waypoints[0].to_vec(),
                         tick: t,

@@ -168,7 +168,8 @@ impl Backend for CudaBackend {
     }
 
     fn write_rows(&self, dst: &mut CudaTensor, row: usize, data: &[f32]) -> Result<()> {
-        if !data.len().is_multiple_of(dst.cols.max(1)) || (row * dst.cols + data.len()) > dst.rows * dst.cols
+        if !data.len().is_multiple_of(dst.cols.max(1))
+            || (row * dst.cols + data.len()) > dst.rows * dst.cols
         {
             return Err(shape_err(
                 "write_rows",
@@ -391,7 +392,10 @@ impl Backend for CudaBackend {
 
     fn swiglu(&self, x: &CudaTensor, gate_up: &CudaTensor, out: &mut CudaTensor) -> Result<()> {
         let f = gate_up.rows / 2;
-        if x.cols != gate_up.cols || !gate_up.rows.is_multiple_of(2) || (out.rows, out.cols) != (x.rows, f) {
+        if x.cols != gate_up.cols
+            || !gate_up.rows.is_multiple_of(2)
+            || (out.rows, out.cols) != (x.rows, f)
+        {
             return Err(shape_err(
                 "swiglu",
                 format!(

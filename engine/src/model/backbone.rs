@@ -178,12 +178,38 @@ impl<B: Backend> LmdriveHeads<B> {
         })
     }
 
+    /// Buffers for reading `rows` tokens at a time, allocated once.
+    pub fn workspace(&self, b: &B, rows: usize) -> Result<HeadsWorkspace<B>> {
+        let hidden = self.waypoints.w1.cols();
+        Ok(HeadsWorkspace {
+            picked: b.alloc(rows, hidden)?,
+            wp_hidden: b.alloc(rows, self.waypoints.hidden_width())?,
+            wp_out: b.alloc(rows, self.waypoints.out_width())?,
+            end_hidden: b.alloc(rows, self.end.hidden_width())?,
+            end_out: b.alloc(rows, self.end.out_width())?,
+        })
+    }
+
     /// Runs both heads on rows `rows` of the final hidden states `hidden`.
     pub fn run(&self, b: &B, hidden: &B::Tensor, rows: &[usize]) -> Result<HeadsOut> {
-        let mut picked = b.alloc(rows.len(), hidden.cols())?;
-        b.gather_rows(hidden, rows, &mut picked, 0)?;
-        let wp = self.waypoints.run(b, &picked)?;
-        let end = self.end.run(b, &picked)?;
+        self.run_in(b, hidden, rows, &mut self.workspace(b, rows.len())?)
+    }
+
+    /// As [`Self::run`], in buffers made by [`Self::workspace`] for `rows.len()` rows.
+    pub fn run_in(
+        &self,
+        b: &B,
+        hidden: &B::Tensor,
+        rows: &[usize],
+        ws: &mut HeadsWorkspace<B>,
+    ) -> Result<HeadsOut> {
+        b.gather_rows(hidden, rows, &mut ws.picked, 0)?;
+        self.waypoints
+            .forward(b, &ws.picked, &mut ws.wp_hidden, &mut ws.wp_out)?;
+        self.end
+            .forward(b, &ws.picked, &mut ws.end_hidden, &mut ws.end_out)?;
+        let wp = b.read(&ws.wp_out)?;
+        let end = b.read(&ws.end_out)?;
         Ok(HeadsOut {
             waypoints: wp
                 .chunks_exact(10)
@@ -192,4 +218,13 @@ impl<B: Backend> LmdriveHeads<B> {
             end_logits: end.chunks_exact(2).map(|c| [c[0], c[1]]).collect(),
         })
     }
+}
+
+/// Buffers of the heads for a fixed number of read tokens.
+pub struct HeadsWorkspace<B: Backend> {
+    picked: B::Tensor,
+    wp_hidden: B::Tensor,
+    wp_out: B::Tensor,
+    end_hidden: B::Tensor,
+    end_out: B::Tensor,
 }

@@ -47,12 +47,4 @@ impl<B: Backend> Mlp2<B> {
         b.linear(x, &self.w1, Some(&self.b1), self.act, hidden)?;
         b.linear(hidden, &self.w2, Some(&self.b2), Act::None, out)
     }
-
-    /// Runs on `x` with scratch allocated here; returns the output on the host.
-    pub fn run(&self, b: &B, x: &B::Tensor) -> Result<Vec<f32>> {
-        let mut hidden = b.alloc(x.rows(), self.hidden_width())?;
-        let mut out = b.alloc(x.rows(), self.out_width())?;
-        self.forward(b, x, &mut hidden, &mut out)?;
-        b.read(&out)
-    }
 }

@@ -10,7 +10,7 @@ pub mod transformer;
 use crate::backend::{Backend, KvShape};
 use crate::checkpoint::{ModelConfig, WeightSource};
 use crate::error::Result;
-pub use backbone::{Backbone, HeadsOut, LmdriveHeads, Piece};
+pub use backbone::{Backbone, HeadsOut, HeadsWorkspace, LmdriveHeads, Piece};
 pub use expert::{Expert, ExpertWorkspace};
 pub use transformer::Workspace;
 
