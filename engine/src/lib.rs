@@ -11,6 +11,7 @@
 
 pub mod agent;
 pub mod backend;
+pub mod bench;
 pub mod cache;
 pub mod checkpoint;
 pub mod cli;

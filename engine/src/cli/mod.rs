@@ -160,6 +160,29 @@ pub enum Command {
         #[arg(long, value_enum, default_value = "cpu")]
         backend: BackendArg,
     },
+    /// Per-stage latency next to each stage's bandwidth and FLOP floors.
+    Bench {
+        /// Checkpoint directory (or use --preset).
+        #[arg(long, conflicts_with = "preset")]
+        model: Option<PathBuf>,
+        /// A random model of this preset built in memory (fp16).
+        #[arg(long, value_enum)]
+        preset: Option<PresetArg>,
+        /// History lengths in frames.
+        #[arg(long, value_delimiter = ',', default_value = "10,20,40,100")]
+        history: Vec<usize>,
+        #[arg(long, default_value_t = 40)]
+        instruction_tokens: usize,
+        #[arg(long, default_value_t = 100)]
+        runs: usize,
+        #[arg(long, default_value_t = 10)]
+        warmup: usize,
+        #[arg(long, value_enum, default_value = "cpu")]
+        backend: BackendArg,
+        /// Also write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Run the agent over a recorded episode, tick by tick.
     Replay {
         /// Checkpoint directory.
@@ -247,6 +270,30 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Inspect { dir } => inspect(&dir),
+        Command::Bench {
+            model,
+            preset,
+            history,
+            instruction_tokens,
+            runs,
+            warmup,
+            backend,
+            json,
+        } => {
+            let cfg = crate::bench::BenchConfig {
+                histories: history,
+                instruction_tokens,
+                warmup,
+                runs,
+            };
+            with_backend!(backend, |b| bench(
+                b,
+                model.as_deref(),
+                preset,
+                &cfg,
+                json.as_deref()
+            ))
+        }
         Command::Prefill {
             model,
             input,
@@ -268,6 +315,47 @@ pub fn run(cli: Cli) -> Result<()> {
             with_backend!(backend, |b| replay(b, &model, &episode, &output, cfg))
         }
     }
+}
+
+fn bench<B: Backend>(
+    backend: B,
+    dir: Option<&Path>,
+    preset: Option<PresetArg>,
+    cfg: &crate::bench::BenchConfig,
+    json: Option<&Path>,
+) -> Result<()> {
+    if cfg.runs == 0 || cfg.histories.is_empty() {
+        return Err(EngineError::input(
+            "bench needs at least one run and one history length",
+        ));
+    }
+    let t0 = std::time::Instant::now();
+    let model = match (dir, preset) {
+        (Some(dir), _) => {
+            let ck = Checkpoint::open(dir)?;
+            Model::load(backend, &ck, &ck.config)?
+        }
+        (None, p) => {
+            let preset = if p == Some(PresetArg::Llama7b) {
+                Preset::Llama7b
+            } else {
+                Preset::Tiny
+            };
+            let mc = preset.config();
+            let w = synth::in_memory(&mc, 0, DType::F16);
+            Model::load(backend, &w, &mc)?
+        }
+    };
+    println!("model loaded in {:.1} s", t0.elapsed().as_secs_f64());
+    let report = crate::bench::run(&model, cfg)?;
+    if let Some(path) = json {
+        let text = serde_json::to_string_pretty(&report).expect("report serializes");
+        fastslow_loader::write_text_atomic(path, &text).map_err(|source| EngineError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+    }
+    Ok(())
 }
 
 fn inspect(dir: &Path) -> Result<()> {

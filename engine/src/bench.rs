@@ -1,0 +1,367 @@
+//! `fastslow bench`: per-stage latency on any backend, each stage next to its
+//! floor: the bytes it must move over the copy bandwidth and the FLOPs it
+//! must do over the matrix rate, both measured in the same run on the same
+//! device with the backend's own ops (a device-to-device copy; its own
+//! GEMM). Timed with the backend's timers (CUDA events) after warm-up.
+
+use crate::backend::{Act, Backend, DeviceTensor};
+use crate::cache::{plan, FrameRef};
+use crate::checkpoint::ModelConfig;
+use crate::error::Result;
+use crate::model::{Model, Piece, Workspace};
+use crate::synth::Rng;
+use serde::Serialize;
+
+/// Bytes that must move and FLOPs that must be done by one stage.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct Cost {
+    pub bytes: f64,
+    pub flops: f64,
+}
+
+/// Parameters of one backbone layer, of all layers, and of the expert.
+fn params(c: &ModelConfig) -> (f64, f64, f64, f64) {
+    let b = &c.backbone;
+    let (h, qw, kvw) = (
+        b.hidden_size as f64,
+        (b.num_attention_heads * b.head_dim) as f64,
+        (b.num_key_value_heads * b.head_dim) as f64,
+    );
+    let layer = h * (qw + 2.0 * kvw) + qw * h + 3.0 * h * b.intermediate_size as f64 + 2.0 * h;
+    let heads = 2.0 * (h * h + h) + h * 12.0 + 12.0;
+    let e = &c.expert;
+    let (d, eq, ekv) = (
+        e.d_model as f64,
+        (e.heads * e.head_dim) as f64,
+        (e.kv_heads * e.head_dim) as f64,
+    );
+    let elayer = d * (eq + 2.0 * ekv) + eq * d + 3.0 * d * e.d_ff as f64 + 2.0 * d;
+    let expert = e.layers as f64 * elayer
+        + d * (e.state_dim as f64 + d + 2.0)
+        + d * (h + 1.0)
+        + (e.tokens() + e.n_waypoints) as f64 * d
+        + d * (d + 1.0)
+        + 2.0 * d
+        + 2.0;
+    (layer, b.num_hidden_layers as f64 * layer, heads, expert)
+}
+
+/// Cache bytes per position (keys and values, all layers, fp16).
+fn cache_bytes_per_pos(c: &ModelConfig, value_bytes: f64) -> f64 {
+    let b = &c.backbone;
+    2.0 * (b.num_hidden_layers * b.num_key_value_heads * b.head_dim) as f64 * value_bytes
+}
+
+/// The floors of each stage at `n_cached` cache positions (fp16 storage).
+pub struct Costs;
+
+impl Costs {
+    /// The expert's tick: its weights once, the visible cache once.
+    pub fn expert(c: &ModelConfig, n_visible: usize) -> Cost {
+        let (_, _, _, p) = params(c);
+        let e = &c.expert;
+        let attn = 4.0
+            * (e.layers * e.heads * e.head_dim) as f64
+            * e.tokens() as f64
+            * (n_visible + e.tokens()) as f64;
+        Cost {
+            bytes: 2.0 * p + cache_bytes_per_pos(c, 2.0) * n_visible as f64,
+            flops: 2.0 * p * e.tokens() as f64 + attn,
+        }
+    }
+
+    /// The expert's attention of one layer over `n_visible` positions.
+    pub fn expert_attention_layer(c: &ModelConfig, n_visible: usize) -> Cost {
+        let e = &c.expert;
+        Cost {
+            bytes: cache_bytes_per_pos(c, 2.0) / c.backbone.num_hidden_layers as f64
+                * n_visible as f64,
+            flops: 4.0 * (e.heads * e.head_dim) as f64 * e.tokens() as f64 * n_visible as f64,
+        }
+    }
+
+    /// `n` new tokens after `start` cached ones: the layer weights once, the
+    /// cache read once and the new keys and values written once.
+    pub fn backbone(c: &ModelConfig, start: usize, n: usize) -> Cost {
+        let (_, layers, _, _) = params(c);
+        let b = &c.backbone;
+        let attn = 2.0
+            * (b.num_hidden_layers * b.num_attention_heads * b.head_dim) as f64
+            * n as f64
+            * (2 * start + n) as f64;
+        Cost {
+            bytes: 2.0 * layers + cache_bytes_per_pos(c, 2.0) * (start + n) as f64,
+            flops: 2.0 * layers * n as f64 + attn,
+        }
+    }
+
+    pub fn heads(c: &ModelConfig) -> Cost {
+        let (_, _, p, _) = params(c);
+        Cost {
+            bytes: 2.0 * p,
+            flops: 2.0 * p,
+        }
+    }
+}
+
+/// Median, p90, p99 of `samples` (ms).
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Timing {
+    pub median_ms: f64,
+    pub p90_ms: f64,
+    pub p99_ms: f64,
+    pub runs: usize,
+}
+
+impl Timing {
+    pub fn of(mut samples: Vec<f64>) -> Timing {
+        samples.sort_by(|a, b| a.total_cmp(b));
+        let at = |q: f64| samples[((samples.len() - 1) as f64 * q).round() as usize];
+        Timing {
+            median_ms: at(0.5),
+            p90_ms: at(0.9),
+            p99_ms: at(0.99),
+            runs: samples.len(),
+        }
+    }
+}
+
+/// One row of the report.
+#[derive(Debug, Clone, Serialize)]
+pub struct StageReport {
+    pub stage: String,
+    pub history_frames: usize,
+    pub timing: Timing,
+    pub cost: Cost,
+    /// Bytes over the measured copy bandwidth (ms).
+    pub bytes_floor_ms: f64,
+    /// FLOPs over the measured matrix rate (ms).
+    pub flops_floor_ms: f64,
+    /// Median over the larger floor.
+    pub ratio: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub backend: String,
+    /// Device-to-device copy, bytes read plus written, GB/s.
+    pub copy_gbps: f64,
+    /// The backend's own GEMM on a large square problem, TFLOP/s.
+    pub matrix_tflops: f64,
+    pub instruction_tokens: usize,
+    pub stages: Vec<StageReport>,
+}
+
+/// Times `f` `runs` times after `warmup` untimed runs.
+pub fn time<B: Backend>(
+    b: &B,
+    warmup: usize,
+    runs: usize,
+    mut f: impl FnMut() -> Result<()>,
+) -> Result<Timing> {
+    for _ in 0..warmup {
+        f()?;
+    }
+    b.synchronize()?;
+    let mut samples = Vec::with_capacity(runs);
+    for _ in 0..runs {
+        let t = b.start_timer()?;
+        f()?;
+        samples.push(b.elapsed_ms(&t)?);
+    }
+    Ok(Timing::of(samples))
+}
+
+/// Measured copy bandwidth (GB/s, read + write) and matrix rate (TFLOP/s).
+pub fn ceilings<B: Backend>(b: &B, copy_values: usize, gemm: usize) -> Result<(f64, f64)> {
+    let cols = 4096;
+    let rows = copy_values / cols;
+    let src = b.alloc(rows, cols)?;
+    let mut dst = b.alloc(rows, cols)?;
+    let all: Vec<usize> = (0..rows).collect();
+    let t = time(b, 3, 20, || b.gather_rows(&src, &all, &mut dst, 0))?;
+    let value_bytes = if b.name().starts_with("cpu") {
+        4.0
+    } else {
+        2.0
+    };
+    let copy = 2.0 * (rows * cols) as f64 * value_bytes / (t.median_ms * 1e-3) / 1e9;
+
+    let mut rng = Rng::new(1);
+    let mut x = b.alloc(gemm, gemm)?;
+    let mut w = b.alloc(gemm, gemm)?;
+    let vals = rng.vec(gemm * gemm, 0.1);
+    b.write_rows(&mut x, 0, &vals)?;
+    b.write_rows(&mut w, 0, &vals)?;
+    let mut out = b.alloc(gemm, gemm)?;
+    let t = time(b, 2, 10, || b.linear(&x, &w, None, Act::None, &mut out))?;
+    let tflops = 2.0 * (gemm as f64).powi(3) / (t.median_ms * 1e-3) / 1e12;
+    Ok((copy, tflops))
+}
+
+pub struct BenchConfig {
+    pub histories: Vec<usize>,
+    pub instruction_tokens: usize,
+    pub warmup: usize,
+    pub runs: usize,
+}
+
+/// Every stage at every history length.
+pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
+    let b = &model.backend;
+    let c = &model.config;
+    let big = c.backbone.hidden_size >= 2048;
+    let (copy_gbps, matrix_tflops) = if big {
+        ceilings(b, 1 << 28, 8192)?
+    } else {
+        ceilings(b, 1 << 22, 512)?
+    };
+    tracing::info!(
+        "ceilings on {}: copy {copy_gbps:.0} GB/s, matrix {matrix_tflops:.1} TFLOP/s",
+        b.name()
+    );
+    let mut stages = Vec::new();
+    let mut report = |stage: &str, h: usize, timing: Timing, cost: Cost| {
+        let bytes_floor_ms = cost.bytes / (copy_gbps * 1e9) * 1e3;
+        let flops_floor_ms = cost.flops / (matrix_tflops * 1e12) * 1e3;
+        let row = StageReport {
+            stage: stage.into(),
+            history_frames: h,
+            timing,
+            cost,
+            bytes_floor_ms,
+            flops_floor_ms,
+            ratio: timing.median_ms / bytes_floor_ms.max(flops_floor_ms),
+        };
+        println!(
+            "{:<28} {:>4} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>6.2}x {:>8.0} GB/s {:>7.1} TFLOP/s",
+            row.stage,
+            h,
+            timing.median_ms,
+            timing.p99_ms,
+            bytes_floor_ms,
+            flops_floor_ms,
+            row.ratio,
+            cost.bytes / (timing.median_ms * 1e-3) / 1e9,
+            cost.flops / (timing.median_ms * 1e-3) / 1e12
+        );
+        stages.push(row);
+    };
+    println!(
+        "fastslow bench on {}: copy {copy_gbps:.0} GB/s (read + write), matrix {matrix_tflops:.1} TFLOP/s (fastslow's GEMM), {} runs after {} warm-up",
+        b.name(),
+        cfg.runs,
+        cfg.warmup
+    );
+    println!(
+        "{:<28} {:>4} {:>9} {:>9} {:>9} {:>9} {:>7} {:>13} {:>15}",
+        "stage",
+        "hist",
+        "median",
+        "p99",
+        "bytes fl",
+        "flop fl",
+        "ratio",
+        "implied bw",
+        "implied rate"
+    );
+
+    let nv = c.expert.n_visual;
+    let hidden = c.backbone.hidden_size;
+    let mut rng = Rng::new(7);
+    let instruction: Vec<u32> = (0..cfg.instruction_tokens)
+        .map(|i| 1 + (i as u32 * 7919) % (c.backbone.vocab_size as u32 - 1))
+        .collect();
+    let max_h = *cfg.histories.iter().max().unwrap_or(&0);
+    let frames: Vec<Vec<f32>> = (0..=max_h).map(|_| rng.vec(nv * hidden, 1.0)).collect();
+    let capacity = cfg.instruction_tokens + (max_h + 2) * nv;
+    let mut kv = b.alloc_kv(model.kv_shape(capacity))?;
+    let mut ws_append = Workspace::new(b, &model.backbone.stack, nv)?;
+    let mut ews = model.expert.workspace(b)?;
+    let mut heads_ws = model.heads.workspace(b, 1)?;
+    let state = rng.vec(c.expert.state_dim, 1.0);
+
+    for &h in &cfg.histories {
+        let refs: Vec<FrameRef<'_>> = frames[..h]
+            .iter()
+            .map(|f| FrameRef { tick: 0, tokens: f })
+            .collect();
+        let (pieces, layout) = plan(&instruction, &refs, None, nv);
+        let n = layout.len();
+        let mut ws = Workspace::new(b, &model.backbone.stack, n)?;
+        let t = time(b, cfg.warmup.min(3), cfg.runs, || {
+            model.backbone.forward(b, &pieces, &mut kv, 0, &mut ws)
+        })?;
+        report("prefill / rebuild", h, t, Costs::backbone(c, 0, n));
+
+        // Legacy: a full recompute over the history plus the current frame, and the heads.
+        let refs1: Vec<FrameRef<'_>> = frames[..=h]
+            .iter()
+            .map(|f| FrameRef { tick: 0, tokens: f })
+            .collect();
+        let (pieces1, layout1) = plan(&instruction, &refs1, None, nv);
+        let mut ws1 = Workspace::new(b, &model.backbone.stack, layout1.len())?;
+        let last = layout1.len() - 1;
+        let t = time(b, cfg.warmup.min(3), cfg.runs, || {
+            model.backbone.forward(b, &pieces1, &mut kv, 0, &mut ws1)?;
+            model
+                .heads
+                .run_in(b, &ws1.h, &[last], &mut heads_ws)
+                .map(|_| ())
+        })?;
+        let mut cost = Costs::backbone(c, 0, layout1.len());
+        let hc = Costs::heads(c);
+        cost.bytes += hc.bytes;
+        cost.flops += hc.flops;
+        report("legacy full recompute", h, t, cost);
+
+        // Restore the history in the cache, then append one frame after it
+        // (every run rewrites the same positions).
+        model.backbone.forward(b, &pieces, &mut kv, 0, &mut ws)?;
+        let t = time(b, cfg.warmup, cfg.runs, || {
+            model
+                .backbone
+                .forward(b, &[Piece::Embeds(&frames[h])], &mut kv, n, &mut ws_append)
+        })?;
+        report("append (1 frame)", h, t, Costs::backbone(c, n, nv));
+
+        let t = time(b, cfg.warmup, cfg.runs, || {
+            model
+                .expert
+                .forward(b, &state, &frames[h], &kv, n, &mut ews)
+                .map(|_| ())
+        })?;
+        report("expert tick", h, t, Costs::expert(c, n));
+
+        let shape = model.expert.stack.shape;
+        let qkv = b.alloc(c.expert.tokens(), shape.qkv_width())?;
+        let mut out = b.alloc(c.expert.tokens(), shape.q_width())?;
+        let visible = b.alloc_scalar()?;
+        b.set_scalar(&visible, n)?;
+        let t = time(b, cfg.warmup, cfg.runs, || {
+            b.expert_attention(&qkv, shape, &kv, 0, &visible, &mut out)
+        })?;
+        report(
+            "expert attention (1 layer)",
+            h,
+            t,
+            Costs::expert_attention_layer(c, n),
+        );
+        drop(ws);
+    }
+    let t = time(b, cfg.warmup, cfg.runs, || {
+        model
+            .heads
+            .run_in(b, &ws_append.h, &[nv - 1], &mut heads_ws)
+            .map(|_| ())
+    })?;
+    report("LMDrive heads", 0, t, Costs::heads(c));
+    let _ = ws_append.h.rows();
+    Ok(Report {
+        backend: b.name(),
+        copy_gbps,
+        matrix_tflops,
+        instruction_tokens: cfg.instruction_tokens,
+        stages,
+    })
+}
