@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Builds, here, everything the device machine runs (it has no Rust): the
+# release `fastslow` binary and the test executables that touch CUDA,
+# stripped, into .dev/bin (git-ignored). Then `scripts/device.sh` runs them
+# there; docs/DEVICE.md says how to call it.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out=.dev/bin
+rm -rf "$out" && mkdir -p "$out"
+cargo build --release --locked -p fastslow
+cp target/release/fastslow "$out/"
+cargo test --release --locked --no-run --message-format=json \
+    -p fastslow-tests -p fastslow-kernels-cuda 2>/dev/null \
+  | python3 -c '
+import json, sys, shutil
+wanted = {"backend_ops", "cuda_end_to_end", "nvrtc"}
+for line in sys.stdin:
+    m = json.loads(line)
+    exe = m.get("executable")
+    if exe and m.get("target", {}).get("name") in wanted:
+        shutil.copy(exe, sys.argv[1] + "/" + m["target"]["name"])
+' "$out"
+strip "$out"/*
+cp tests/fixtures/make_fixture.py "$out/"
+ls -la "$out"
+du -sh "$out"

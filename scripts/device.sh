@@ -1,0 +1,66 @@
+#!/usr/bin/env bash
+# Runs on the device machine, from the repository root, with .dev/bin carried
+# (see scripts/build-device.sh and docs/DEVICE.md). Writes logs under $OUT.
+#   scripts/device.sh tests       the CUDA op tests, NVRTC, end to end on tiny
+#   scripts/device.sh bench       fastslow bench --backend cuda on llama7b (and tiny)
+#   scripts/device.sh llama7b     llama7b end to end: synth, prefill cpu vs cuda, replay cpu vs cuda
+set -uo pipefail
+bin=.dev/bin
+OUT=${OUT:-/tmp/out}
+mkdir -p "$OUT"
+export LD_LIBRARY_PATH=/usr/local/cuda/lib64${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}
+export FASTSLOW_CUDA_INCLUDE=/usr/local/cuda/include
+export FASTSLOW_REQUIRE_NVRTC=1
+export RUST_BACKTRACE=1
+nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.sm,clocks.max.sm --format=csv | tee "$OUT/gpu.txt"
+status=0
+for what in "$@"; do
+  case "$what" in
+    tests)
+      for t in nvrtc backend_ops cuda_end_to_end; do
+        echo "=== $t"
+        "$bin/$t" --nocapture --test-threads 1 2>&1 | tee "$OUT/$t.log" | grep -E "rel L2|passed|failed|panicked|SKIPPED|mm|relative|error" | tail -40
+        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      done
+      ;;
+    bench)
+      "$bin/fastslow" bench --backend cuda --preset tiny --history 10,40 --json "$OUT/bench-tiny.json" 2>&1 | tee "$OUT/bench-tiny.log" | tail -14
+      "$bin/fastslow" bench --backend cuda --preset llama7b --history 10,20,40,100 --json "$OUT/bench-llama7b.json" 2>&1 | tee "$OUT/bench-llama7b.log"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      ;;
+    llama7b)
+      ck=/tmp/llama7b
+      [ -e "$ck/config.json" ] || "$bin/fastslow" synth --preset llama7b --out "$ck" --dtype f16 --seed 1
+      python3 - "$OUT" <<'PY'
+import sys, numpy as np
+from safetensors.numpy import save_file
+rng = np.random.default_rng(3)
+T, F = 40, 40
+save_file({"instruction": np.concatenate([[1], rng.integers(2, 32000, T - 1)]).astype(np.int32),
+           "frames": rng.standard_normal((F, 4, 4096)).astype(np.float16)}, "/tmp/prefill_in.safetensors")
+ticks = 200
+save_file({"instruction": np.concatenate([[1], rng.integers(2, 32000, 11)]).astype(np.int32),
+           "frames": rng.standard_normal((ticks, 4, 4096)).astype(np.float16),
+           "speed": np.full(ticks, 5.0, np.float32), "target": np.tile(np.float32([20, 1]), (ticks, 1)),
+           "control": np.tile(np.float32([0, 0.4, 0]), (ticks, 1)),
+           "prev_waypoints": np.tile(np.float32([1, 0.1]), (ticks, 5, 1))}, "/tmp/episode.safetensors")
+PY
+      for b in cuda cpu; do
+        /usr/bin/time -v "$bin/fastslow" prefill --backend $b --model "$ck" --input /tmp/prefill_in.safetensors --output /tmp/prefill_$b.safetensors 2>&1 | grep -E "prefill on|Maximum resident|Elapsed|error"
+        "$bin/fastslow" replay --backend $b --model "$ck" --episode /tmp/episode.safetensors --output /tmp/replay_$b.safetensors 2>&1 | tail -9
+      done
+      python3 - <<'PY' | tee "$OUT/llama7b-compare.txt"
+from safetensors.numpy import load_file
+import numpy as np
+def rel(a, b): return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+c, g = load_file("/tmp/prefill_cpu.safetensors"), load_file("/tmp/prefill_cuda.safetensors")
+print(f"llama7b prefill (40 instruction tokens, 40 frames): hidden rel L2 cuda vs cpu {rel(g['hidden'], c['hidden']):.3e} (tolerance 5e-3)")
+print(f"  waypoints_predictor rel L2 {rel(g['waypoints'], c['waypoints']):.3e}, end_logits {rel(g['end_logits'], c['end_logits']):.3e}")
+c, g = load_file("/tmp/replay_cpu.safetensors"), load_file("/tmp/replay_cuda.safetensors")
+d = np.abs(g["waypoints"] - c["waypoints"])
+print(f"llama7b 200-tick replay: waypoints rel L2 {rel(g['waypoints'], c['waypoints']):.3e}, largest difference {1000 * d.max():.2f} mm, schedule equal: {bool((g['appended'] == c['appended']).all())}")
+PY
+      ;;
+  esac
+done
+exit $status
