@@ -1,4 +1,282 @@
-// (being written)
+// Tensor-core projections for many tokens (prefill): out = x . w^T.
+//
+//   linear_tc_f16: out[t][o] = act(sum_k x[t][k] * w[o][k] + bias[o])
+//   swiglu_tc_f16: out[t][j] = silu(x_t . w[j]) * (x_t . w[d_ff + j])
+//
+// Same storage and arguments as the skinny kernels (linear_skinny.cu): x
+// [n, in_f], w [out_f, in_f], out [n, out_f], row-major fp16, fp32
+// accumulation, bias may be null, act 0 none / 1 ReLU / 2 SiLU after the bias.
+//
+// A "TN" GEMM: both operands are K-contiguous, which is exactly what
+// mma.sync m16n8k16 .row.col wants (A = x rows, B = weight rows), so both
+// are fed by ldmatrix without transposition.
+//
+// Block tile BM x 128 x 32 (BM = 128, or 64 for few tokens), 256 threads =
+// 8 warps as 2 (M) x 4 (N); warp tile (BM/2) x 32 = BM/32 m16 tiles x 4 n8
+// tiles. K is walked in 32-wide tiles through a 4-stage cp.async ring in
+// dynamic shared memory (BM=128: 64 KB, BM=64: 48 KB; the launcher must allow
+// 64 KB with CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES). Rows of a tile
+// are 64 bytes = four 16-byte chunks; chunk c of row r is stored at chunk
+// c ^ ((r >> 1) & 3), which makes both the cp.async writes and the ldmatrix
+// reads (8 rows of one chunk column) bank-conflict free.
+//
+// swiglu: a block's 128 weight rows are 64 gate rows and the 64 up rows of the
+// same j: warp column wn holds gate j0 + 16 wn .. +16 in its n8 tiles 0, 1 and
+// the up rows of the same j in n8 tiles 2, 3, so gate and up meet in one
+// thread's registers and the epilogue combines them directly.
+//
+// Tails: rows past n / out_f and k past in_f are zero-filled (cp.async with
+// src-size 0), and the epilogue stores only in-range outputs. When in_f % 8
+// != 0 (rows not 16-byte aligned) or a base pointer is misaligned, tiles are
+// filled with guarded element loads instead (slower, same pipeline).
+//
+// Configuration comes from the launch, so any launch is correct: BM = 64 iff
+// gridDim.x * 64 >= n; blocks stride over M tiles (gridDim.x) and N tiles
+// (gridDim.y). M tiles are on x so that consecutive blocks share one weight
+// tile: each weight tile is read from DRAM once and then hit in L2.
 #include <cuda_fp16.h>
-extern "C" __global__ void linear_tc_f16() {}
-extern "C" __global__ void swiglu_tc_f16() {}
+
+#define TC_BN 128
+#define TC_BK 32
+#define TC_STAGES 4
+#define TC_THREADS 256
+
+__device__ __forceinline__ unsigned smem_addr(const void* p) {
+    return static_cast<unsigned>(__cvta_generic_to_shared(p));
+}
+
+// 16-byte async copy; src_bytes = 0 writes zeros and reads nothing.
+__device__ __forceinline__ void cp_async16(unsigned dst, const void* src, int src_bytes) {
+    asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(dst), "l"(src), "r"(src_bytes));
+}
+__device__ __forceinline__ void cp_async_commit() { asm volatile("cp.async.commit_group;\n" ::); }
+template <int N>
+__device__ __forceinline__ void cp_async_wait() {
+    asm volatile("cp.async.wait_group %0;\n" ::"n"(N));
+}
+
+__device__ __forceinline__ void ldmatrix_x4(unsigned addr, unsigned& r0, unsigned& r1, unsigned& r2,
+                                            unsigned& r3) {
+    asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0,%1,%2,%3}, [%4];\n"
+                 : "=r"(r0), "=r"(r1), "=r"(r2), "=r"(r3)
+                 : "r"(addr));
+}
+
+__device__ __forceinline__ void mma_16816(float (&c)[4], const unsigned (&a)[4], unsigned b0, unsigned b1) {
+    asm volatile(
+        "mma.sync.aligned.m16n8k16.row.col.f32.f16.f16.f32 {%0,%1,%2,%3}, {%4,%5,%6,%7}, {%8,%9}, {%0,%1,%2,%3};\n"
+        : "+f"(c[0]), "+f"(c[1]), "+f"(c[2]), "+f"(c[3])
+        : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
+}
+
+// Byte offset of 16-byte chunk c (0..3) of row r in a [rows][32] fp16 tile.
+__device__ __forceinline__ unsigned tile_off(int r, int c) {
+    return (unsigned)(r * 64 + ((c ^ ((r >> 1) & 3)) << 4));
+}
+
+__device__ __forceinline__ float act_apply(float v, int act) {
+    if (act == 1) return fmaxf(v, 0.f);
+    if (act == 2) return v / (1.f + __expf(-v));  // exp overflow gives -0, never NaN
+    return v;
+}
+
+// One 16-byte chunk (8 halves at k .. k+7) of `row` into shared memory.
+// ok: the row exists. VEC: K % 8 == 0 and rows are 16-byte aligned, so the
+// chunk is either wholly inside the row or wholly past its end.
+template <bool VEC>
+__device__ __forceinline__ void load_chunk(unsigned dst, const __half* base, const __half* row, bool ok, int k,
+                                           int K) {
+    if constexpr (VEC) {
+        const bool in = ok && k < K;
+        cp_async16(dst, in ? (const void*)(row + k) : (const void*)base, in ? 16 : 0);
+    } else {
+        const unsigned short* s = reinterpret_cast<const unsigned short*>(row);
+        unsigned short h[8];
+#pragma unroll
+        for (int i = 0; i < 8; ++i) h[i] = (ok && k + i < K) ? s[k + i] : (unsigned short)0;
+        asm volatile("st.shared.v4.b32 [%0], {%1,%2,%3,%4};\n" ::"r"(dst), "r"(h[0] | ((unsigned)h[1] << 16)),
+                     "r"(h[2] | ((unsigned)h[3] << 16)), "r"(h[4] | ((unsigned)h[5] << 16)),
+                     "r"(h[6] | ((unsigned)h[7] << 16)));
+    }
+}
+
+// Global weight row held in row r (0..127) of the block's B tile.
+template <bool SWIGLU>
+__device__ __forceinline__ int b_row(int n0, int r, int nout, bool& ok) {
+    if constexpr (SWIGLU) {
+        // n0 is j0 here; r = 32 wn + s: s < 16 gate j0 + 16 wn + s, else up of j0 + 16 wn + s - 16.
+        const int s = r & 31, j = n0 + 16 * (r >> 5) + (s & 15);
+        ok = j < nout;
+        return s < 16 ? j : nout + j;
+    } else {
+        const int o = n0 + r;
+        ok = o < nout;
+        return o;
+    }
+}
+
+template <int BM, bool VEC, bool SWIGLU>
+__device__ __forceinline__ void tc_tile(const __half* __restrict__ x, const __half* __restrict__ w,
+                                        const __half* __restrict__ bias, __half* __restrict__ out, int n, int K,
+                                        int nout, int act, int m0, int n0, unsigned char* smem) {
+    constexpr int MT = BM / 32;  // m16 tiles per warp
+    constexpr int A_BYTES = BM * TC_BK * 2, B_BYTES = TC_BN * TC_BK * 2;
+    const int tid = threadIdx.x, lane = tid & 31, warp = tid >> 5;
+    const int wm = warp >> 2, wn = warp & 3;
+    const unsigned sA = smem_addr(smem), sB = sA + TC_STAGES * A_BYTES;
+    const int KT = (K + TC_BK - 1) / TC_BK;
+
+    // Fixed per thread: which rows/chunks it copies (A: BM*4 chunks, B: 512 chunks, 256 threads).
+    auto load_stage = [&](int stage, int kt) {
+        const int k0 = kt * TC_BK;
+#pragma unroll
+        for (int i = 0; i < (BM * 4) / TC_THREADS; ++i) {
+            const int idx = tid + i * TC_THREADS, r = idx >> 2, c = idx & 3;
+            const int m = m0 + r;
+            const bool ok = m < n;
+            load_chunk<VEC>(sA + stage * A_BYTES + tile_off(r, c), x, x + (size_t)(ok ? m : 0) * K, ok, k0 + 8 * c,
+                            K);
+        }
+#pragma unroll
+        for (int i = 0; i < (TC_BN * 4) / TC_THREADS; ++i) {
+            const int idx = tid + i * TC_THREADS, r = idx >> 2, c = idx & 3;
+            bool ok;
+            const int row = b_row<SWIGLU>(n0, r, nout, ok);
+            load_chunk<VEC>(sB + stage * B_BYTES + tile_off(r, c), w, w + (size_t)(ok ? row : 0) * K, ok,
+                            k0 + 8 * c, K);
+        }
+    };
+
+    float acc[MT][4][4];
+#pragma unroll
+    for (int i = 0; i < MT; ++i)
+#pragma unroll
+        for (int j = 0; j < 4; ++j) acc[i][j][0] = acc[i][j][1] = acc[i][j][2] = acc[i][j][3] = 0.f;
+
+#pragma unroll
+    for (int s = 0; s < TC_STAGES - 1; ++s) {
+        if (s < KT) load_stage(s, s);
+        cp_async_commit();
+    }
+    for (int kt = 0; kt < KT; ++kt) {
+        // Tile kt has landed (at most STAGES-2 younger groups pending), and the
+        // barrier also means every warp is done with tile kt-1, whose stage
+        // the prefetch below overwrites.
+        cp_async_wait<TC_STAGES - 2>();
+        __syncthreads();
+        const int pf = kt + TC_STAGES - 1;
+        if (pf < KT) load_stage(pf % TC_STAGES, pf);
+        cp_async_commit();
+
+        const int st = kt % TC_STAGES;
+        const unsigned a_base = sA + st * A_BYTES, b_base = sB + st * B_BYTES;
+#pragma unroll
+        for (int kk = 0; kk < 2; ++kk) {  // two k16 steps per 32-wide tile
+            unsigned a[MT][4], b[4][2];
+#pragma unroll
+            for (int mi = 0; mi < MT; ++mi) {
+                // x4: rows 0-7 / 8-15 at k 0-7, then rows 0-7 / 8-15 at k 8-15 = a0..a3.
+                const int r = wm * (BM / 2) + mi * 16 + (lane & 15);
+                ldmatrix_x4(a_base + tile_off(r, 2 * kk + (lane >> 4)), a[mi][0], a[mi][1], a[mi][2], a[mi][3]);
+            }
+#pragma unroll
+            for (int nj = 0; nj < 2; ++nj) {
+                // x4: n 0-7 at k 0-7, n 0-7 at k 8-15, n 8-15 at k 0-7, n 8-15 at k 8-15.
+                const int r = wn * 32 + nj * 16 + (lane & 7) + ((lane >> 4) << 3);
+                ldmatrix_x4(b_base + tile_off(r, 2 * kk + ((lane >> 3) & 1)), b[2 * nj][0], b[2 * nj][1],
+                            b[2 * nj + 1][0], b[2 * nj + 1][1]);
+            }
+#pragma unroll
+            for (int mi = 0; mi < MT; ++mi)
+#pragma unroll
+                for (int ni = 0; ni < 4; ++ni) mma_16816(acc[mi][ni], a[mi], b[ni][0], b[ni][1]);
+        }
+    }
+    // Nothing is pending but empty groups; the barrier lets the next tile's
+    // prologue overwrite the ring.
+    cp_async_wait<0>();
+    __syncthreads();
+
+    // C fragment: acc[mi][ni][0..1] = row g, cols 2q, 2q+1; [2..3] = row g + 8.
+    const int g = lane >> 2, q = lane & 3;
+    // half2 stores need 4-byte alignment: an even row length and base.
+    const bool pair_ok = (nout & 1) == 0 && (reinterpret_cast<size_t>(out) & 3) == 0;
+#pragma unroll
+    for (int mi = 0; mi < MT; ++mi) {
+#pragma unroll
+        for (int h = 0; h < 2; ++h) {
+            const int m = m0 + wm * (BM / 2) + mi * 16 + g + 8 * h;
+            if (m >= n) continue;
+            __half* orow = out + (size_t)m * nout;
+#pragma unroll
+            for (int ni = 0; ni < (SWIGLU ? 2 : 4); ++ni) {
+                float v0, v1;
+                int o;
+                if constexpr (SWIGLU) {
+                    o = n0 + wn * 16 + ni * 8 + 2 * q;
+                    const float g0 = acc[mi][ni][2 * h], g1 = acc[mi][ni][2 * h + 1];
+                    v0 = g0 / (1.f + __expf(-g0)) * acc[mi][ni + 2][2 * h];
+                    v1 = g1 / (1.f + __expf(-g1)) * acc[mi][ni + 2][2 * h + 1];
+                } else {
+                    o = n0 + wn * 32 + ni * 8 + 2 * q;
+                    v0 = acc[mi][ni][2 * h];
+                    v1 = acc[mi][ni][2 * h + 1];
+                    if (bias != nullptr) {
+                        if (o < nout) v0 += __half2float(bias[o]);
+                        if (o + 1 < nout) v1 += __half2float(bias[o + 1]);
+                    }
+                    v0 = act_apply(v0, act);
+                    v1 = act_apply(v1, act);
+                }
+                if (pair_ok && o + 1 < nout) {
+                    *reinterpret_cast<__half2*>(orow + o) = __floats2half2_rn(v0, v1);
+                } else {
+                    if (o < nout) orow[o] = __float2half_rn(v0);
+                    if (o + 1 < nout) orow[o + 1] = __float2half_rn(v1);
+                }
+            }
+        }
+    }
+}
+
+template <bool SWIGLU>
+__device__ __forceinline__ void tc_dispatch(const __half* x, const __half* w, const __half* bias, __half* out, int n,
+                                            int K, int nout, int act) {
+    extern __shared__ __align__(16) unsigned char tc_smem[];
+    if (blockDim.x != TC_THREADS || n <= 0 || nout <= 0) return;
+    unsigned dyn_smem;
+    asm("mov.u32 %0, %%dynamic_smem_size;\n" : "=r"(dyn_smem));
+    const bool vec = (K & 7) == 0 && ((reinterpret_cast<size_t>(x) | reinterpret_cast<size_t>(w)) & 15) == 0;
+    const bool bm64 = (long long)gridDim.x * 64 >= n;
+    const int BM = bm64 ? 64 : 128;
+    // Too little shared memory for the ring: leave the output untouched (the
+    // launcher passes TC_SMEM_BYTES, 64 KB).
+    if (dyn_smem < (unsigned)(TC_STAGES * (BM + TC_BN) * TC_BK * 2)) return;
+    const int mtiles = (n + BM - 1) / BM;
+    const int per_n = SWIGLU ? TC_BN / 2 : TC_BN;  // outputs per N tile
+    const int ntiles = (nout + per_n - 1) / per_n;
+    for (int nt = blockIdx.y; nt < ntiles; nt += gridDim.y) {
+        for (int mt = blockIdx.x; mt < mtiles; mt += gridDim.x) {
+            const int m0 = mt * BM, n0 = nt * per_n;
+            if (bm64) {
+                if (vec) tc_tile<64, true, SWIGLU>(x, w, bias, out, n, K, nout, act, m0, n0, tc_smem);
+                else tc_tile<64, false, SWIGLU>(x, w, bias, out, n, K, nout, act, m0, n0, tc_smem);
+            } else {
+                if (vec) tc_tile<128, true, SWIGLU>(x, w, bias, out, n, K, nout, act, m0, n0, tc_smem);
+                else tc_tile<128, false, SWIGLU>(x, w, bias, out, n, K, nout, act, m0, n0, tc_smem);
+            }
+        }
+    }
+}
+
+extern "C" __global__ void __launch_bounds__(TC_THREADS, 2)
+linear_tc_f16(const __half* __restrict__ x, const __half* __restrict__ w, const __half* __restrict__ bias,
+              __half* __restrict__ out, int n, int in_f, int out_f, int act) {
+    tc_dispatch<false>(x, w, bias, out, n, in_f, out_f, act);
+}
+
+extern "C" __global__ void __launch_bounds__(TC_THREADS, 2)
+swiglu_tc_f16(const __half* __restrict__ x, const __half* __restrict__ w_gate_up, __half* __restrict__ out, int n,
+              int in_f, int d_ff) {
+    tc_dispatch<true>(x, w_gate_up, nullptr, out, n, in_f, d_ff, 0);
+}

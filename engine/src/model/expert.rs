@@ -138,13 +138,15 @@ impl<B: Backend> Expert<B> {
         let id = b.kv_id(kv);
         match ws.graphs.iter().find(|(k, _)| *k == id) {
             Some((_, graph)) => b.replay(graph)?,
-            None => match b.capture(&mut || self.compute(b, kv, bufs))? {
-                Some(graph) => {
-                    b.replay(&graph)?;
+            None => {
+                // The first tick on a buffer runs directly (lazy device
+                // allocations happen outside any capture), then its work is
+                // captured for the ticks after.
+                self.compute(b, kv, bufs)?;
+                if let Some(graph) = b.capture(&mut || self.compute(b, kv, bufs))? {
                     ws.graphs.push((id, graph));
                 }
-                None => self.compute(b, kv, bufs)?,
-            },
+            }
         }
         let out = b.read(&bufs.out)?;
         Ok(out.chunks_exact(2).map(|p| [p[0], p[1]]).collect())

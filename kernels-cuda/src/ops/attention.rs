@@ -1,7 +1,10 @@
-//! `causal_attention.cu` and `expert_attention.cu`.
-//! (Stub signatures: the kernels are being written.)
+//! `causal_attention.cu` and `expert_attention.cu`: attention over the KV
+//! cache (prefill and append) and the action expert's split attention.
+//! Design, floors and timings: `docs/kernels/attention.md`.
 
-use crate::{DevBuf, Gpu, Result};
+use super::{f16_bytes, need};
+use crate::{launch, CudaError, DevBuf, Gpu, Result};
+use cudarc::driver::LaunchConfig;
 
 /// Attention geometry: a fused QKV row holds `heads` query heads, then
 /// `kv_heads` key heads, then `kv_heads` value heads, each `head_dim` wide;
@@ -17,6 +20,21 @@ impl AttnGeom {
     pub fn qkv_width(&self) -> usize {
         (self.heads + 2 * self.kv_heads) * self.head_dim
     }
+
+    /// Fails unless the kernels support this geometry: `head_dim` one of
+    /// 16, 32, 64, 128 and `heads` a positive multiple of `kv_heads`.
+    pub fn check(&self, what: &str) -> Result<()> {
+        if !matches!(self.head_dim, 16 | 32 | 64 | 128)
+            || self.kv_heads == 0
+            || self.heads == 0
+            || self.heads % self.kv_heads != 0
+        {
+            return Err(CudaError::Shape(format!(
+                "{what}: unsupported geometry {self:?} (head_dim 16, 32, 64 or 128; heads a multiple of kv_heads)"
+            )));
+        }
+        Ok(())
+    }
 }
 
 /// One layer of a KV cache: keys and values laid out
@@ -29,57 +47,213 @@ pub struct KvLayer<'a> {
     pub capacity: usize,
 }
 
+impl KvLayer<'_> {
+    /// Device pointers to this layer's keys and values, after checking that
+    /// both buffers hold the whole layer.
+    pub(crate) fn layer_ptrs(&self, geom: AttnGeom, what: &str) -> Result<(u64, u64)> {
+        let len = geom.kv_heads * self.capacity * geom.head_dim;
+        let offset = self.layer * len;
+        need(
+            self.k,
+            offset,
+            len,
+            &format!("{what} K cache layer {}", self.layer),
+        )?;
+        need(
+            self.v,
+            offset,
+            len,
+            &format!("{what} V cache layer {}", self.layer),
+        )?;
+        let bytes = f16_bytes(offset) as u64;
+        Ok((self.k.ptr + bytes, self.v.ptr + bytes))
+    }
+}
+
+/// A size as a kernel's `int` argument.
+pub(crate) fn as_i32(x: usize, what: &str) -> Result<i32> {
+    i32::try_from(x).map_err(|_| CudaError::Shape(format!("{what}: {x} does not fit an i32")))
+}
+
 /// Scratch of the split expert attention, sized once for a cache capacity.
+///
+/// `max_splits` is the number of cache splits S; every (head, query) row has
+/// S + 1 fp32 partials (the last one over the rows' own keys), partial
+/// `p = (s * heads + h) * n_q + i` for split `s`, head `h`, query `i` (`n_q`
+/// the launch's query count):
+/// `partial_ml[2p] = m` (running max of score * log2(e), -inf if the split
+/// is empty), `partial_ml[2p + 1] = l` (sum of exp2(score * log2(e) - m)),
+/// `partial_o[p * head_dim + d]` = sum of exp2(score * log2(e) - m) * v[d]
+/// (unnormalized; 0 if empty).
 pub struct ExpertScratch {
     pub partial_o: DevBuf,
     pub partial_ml: DevBuf,
     pub max_splits: usize,
+    /// The most query rows a launch may have.
+    pub n_q: usize,
+    /// The geometry the scratch was sized for.
+    pub geom: AttnGeom,
+}
+
+/// The expert's query rows at most (its 10 tokens, with room to spare).
+pub const EXPERT_MAX_QUERIES: usize = 16;
+
+/// Keys a cache split should hold at least (at full capacity): fewer makes
+/// the fixed per-block cost and the partials dominate.
+const MIN_KEYS_PER_SPLIT: usize = 64;
+
+/// Cache splits for `kv_heads` heads over `capacity` positions: enough
+/// blocks for two per SM, each split holding at least 64 keys at capacity.
+/// The splits share out `n_visible` evenly at run time, so every length
+/// keeps all of them busy.
+pub fn expert_splits(sm_count: usize, kv_heads: usize, capacity: usize) -> usize {
+    let fill = (2 * sm_count.max(1)).div_ceil(kv_heads.max(1));
+    let by_keys = (capacity / MIN_KEYS_PER_SPLIT).max(1);
+    fill.min(by_keys).max(1)
 }
 
 /// Causal attention of `n` query rows of `qkv` at positions `start..` over
 /// cache positions `0..=own position`; `out` is `[n, heads * head_dim]`.
 pub fn causal_attention(
-    _gpu: &Gpu,
-    _qkv: &DevBuf,
-    _n: usize,
-    _geom: AttnGeom,
-    _kv: KvLayer<'_>,
-    _start: usize,
-    _out: &DevBuf,
+    gpu: &Gpu,
+    qkv: &DevBuf,
+    n: usize,
+    geom: AttnGeom,
+    kv: KvLayer<'_>,
+    start: usize,
+    out: &DevBuf,
 ) -> Result<()> {
-    Err(crate::CudaError::Shape(
-        "causal_attention: not implemented yet".into(),
-    ))
+    geom.check("causal_attention")?;
+    if start + n > kv.capacity {
+        return Err(CudaError::Shape(format!(
+            "causal_attention: rows {start}..{} past the cache capacity {}",
+            start + n,
+            kv.capacity
+        )));
+    }
+    need(qkv, 0, n * geom.qkv_width(), "causal_attention qkv")?;
+    need(
+        out,
+        0,
+        n * geom.heads * geom.head_dim,
+        "causal_attention out",
+    )?;
+    let (kp, vp) = kv.layer_ptrs(geom, "causal_attention")?;
+    if n == 0 {
+        return Ok(());
+    }
+    // Warps per 16-row query tile: few rows (an append) split the keys of
+    // each tile 4 ways instead of leaving 3 warps idle.
+    let wk: i32 = match n {
+        0..=16 => 4,
+        17..=32 => 2,
+        _ => 1,
+    };
+    let rows_per_block = 64 / wk as usize;
+    let cfg = LaunchConfig {
+        grid_dim: (n.div_ceil(rows_per_block) as u32, geom.heads as u32, 1),
+        block_dim: (128, 1, 1),
+        shared_mem_bytes: 0,
+    };
+    let (qp, op) = (qkv.ptr, out.ptr);
+    let n_ = as_i32(n, "causal_attention n")?;
+    let heads = as_i32(geom.heads, "causal_attention heads")?;
+    let kv_heads = as_i32(geom.kv_heads, "causal_attention kv_heads")?;
+    let head_dim = geom.head_dim as i32;
+    let capacity = as_i32(kv.capacity, "causal_attention capacity")?;
+    let start_ = as_i32(start, "causal_attention start")?;
+    launch!(gpu, "causal_attention_f16", cfg;
+        qp, kp, vp, op, n_, heads, kv_heads, head_dim, capacity, start_, wk)
 }
 
 /// Scratch for queries of up to `n_q` rows over caches of up to `capacity` positions.
 pub fn expert_scratch(
-    _gpu: &Gpu,
-    _n_q: usize,
-    _geom: AttnGeom,
-    _capacity: usize,
+    gpu: &Gpu,
+    n_q: usize,
+    geom: AttnGeom,
+    capacity: usize,
 ) -> Result<ExpertScratch> {
-    Err(crate::CudaError::Shape(
-        "expert_scratch: not implemented yet".into(),
-    ))
+    geom.check("expert_scratch")?;
+    if n_q == 0 || n_q > EXPERT_MAX_QUERIES {
+        return Err(CudaError::Shape(format!(
+            "expert_scratch: {n_q} query rows (1..={EXPERT_MAX_QUERIES})"
+        )));
+    }
+    let splits = expert_splits(gpu.sm_count, geom.kv_heads, capacity);
+    let rows = (splits + 1) * geom.heads * n_q;
+    Ok(ExpertScratch {
+        partial_o: gpu.alloc(4 * rows * geom.head_dim)?,
+        partial_ml: gpu.alloc(4 * rows * 2)?,
+        max_splits: splits,
+        n_q,
+        geom,
+    })
 }
 
 /// The expert's attention: every query row of `qkv` (`n_q` rows) over keys
 /// `[cache 0..n_visible; the rows' own keys]`, no mask, split across the
 /// cache length with a log-sum-exp merge. `n_visible` is read on the device
-/// from `visible` (one i32), so a captured graph serves every length.
+/// from `visible` (one i32, clamped to `0..=capacity`), so a captured graph
+/// serves every length.
 #[allow(clippy::too_many_arguments)]
 pub fn expert_attention(
-    _gpu: &Gpu,
-    _qkv: &DevBuf,
-    _n_q: usize,
-    _geom: AttnGeom,
-    _kv: KvLayer<'_>,
-    _visible: &DevBuf,
-    _scratch: &ExpertScratch,
-    _out: &DevBuf,
+    gpu: &Gpu,
+    qkv: &DevBuf,
+    n_q: usize,
+    geom: AttnGeom,
+    kv: KvLayer<'_>,
+    visible: &DevBuf,
+    scratch: &ExpertScratch,
+    out: &DevBuf,
 ) -> Result<()> {
-    Err(crate::CudaError::Shape(
-        "expert_attention: not implemented yet".into(),
-    ))
+    geom.check("expert_attention")?;
+    if geom != scratch.geom {
+        return Err(CudaError::Shape(format!(
+            "expert_attention: geometry {geom:?}, scratch sized for {:?}",
+            scratch.geom
+        )));
+    }
+    if n_q == 0 || n_q > scratch.n_q {
+        return Err(CudaError::Shape(format!(
+            "expert_attention: {n_q} query rows, scratch holds 1..={}",
+            scratch.n_q
+        )));
+    }
+    need(qkv, 0, n_q * geom.qkv_width(), "expert_attention qkv")?;
+    need(
+        out,
+        0,
+        n_q * geom.heads * geom.head_dim,
+        "expert_attention out",
+    )?;
+    if visible.bytes < 4 {
+        return Err(CudaError::Shape(
+            "expert_attention: `visible` must hold one i32".into(),
+        ));
+    }
+    let (kp, vp) = kv.layer_ptrs(geom, "expert_attention")?;
+    let splits = scratch.max_splits;
+    let split_cfg = LaunchConfig {
+        grid_dim: (splits as u32 + 1, geom.kv_heads as u32, 1),
+        block_dim: (128, 1, 1),
+        shared_mem_bytes: 0,
+    };
+    let (qp, visp, pop, pmp, op) = (
+        qkv.ptr,
+        visible.ptr,
+        scratch.partial_o.ptr,
+        scratch.partial_ml.ptr,
+        out.ptr,
+    );
+    let n_q_ = n_q as i32;
+    let heads = as_i32(geom.heads, "expert_attention heads")?;
+    let kv_heads = as_i32(geom.kv_heads, "expert_attention kv_heads")?;
+    let head_dim = geom.head_dim as i32;
+    let capacity = as_i32(kv.capacity, "expert_attention capacity")?;
+    let splits_ = as_i32(splits, "expert_attention splits")?;
+    launch!(gpu, "expert_attention_split_f16", split_cfg;
+        qp, kp, vp, visp, pop, pmp, n_q_, heads, kv_heads, head_dim, capacity, splits_)?;
+    let merge_cfg = super::grid_1d(n_q * geom.heads * geom.head_dim / 4, 128);
+    launch!(gpu, "expert_attention_merge_f16", merge_cfg;
+        pop, pmp, op, n_q_, heads, head_dim, splits_)
 }
