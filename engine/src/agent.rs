@@ -465,6 +465,7 @@ impl<B: Backend> Agent<B> {
                 if let Some(reason) = invalidation.or(cap_hit.then_some(Invalidation::WindowCap)) {
                     let t0 = Instant::now();
                     let ws = self.rebuild_from_history(None)?;
+                    model.backend.synchronize()?;
                     times.rebuild_ms = Some(ms(t0));
                     let row = self
                         .cache
@@ -491,6 +492,7 @@ impl<B: Backend> Agent<B> {
                             tokens: frame,
                         },
                     )?;
+                    model.backend.synchronize()?;
                     times.append_ms = Some(ms(t0));
                     heads = Some(run_heads(
                         &model,
@@ -510,6 +512,7 @@ impl<B: Backend> Agent<B> {
                     let t0 = Instant::now();
                     let extra = (!in_history).then_some(&current);
                     let ws = self.rebuild_from_history(extra)?;
+                    model.backend.synchronize()?;
                     times.recompute_ms = Some(ms(t0));
                     let layout = self.cache.layout(self.cache.snapshot().buffer);
                     let (row, visible_frames) = (

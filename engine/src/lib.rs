@@ -20,6 +20,7 @@ pub mod cuda;
 pub mod error;
 pub mod model;
 pub mod synth;
+pub mod wgpu;
 
 pub use agent::{Agent, AgentConfig, EgoState, Invalidation, Mode, SlowWork, TickOutput};
 pub use backend::Backend;

@@ -624,12 +624,8 @@ fn an_unavailable_backend_is_a_clear_error() {
     let input = sc.input.join("in.safetensors");
     write_input(&input, &prefill_input(3, 1));
     let output = sc.out.join("out.safetensors");
-    // wgpu is not built yet; cuda needs a driver, which this machine may lack.
-    let mut cases = vec![(
-        "wgpu",
-        2,
-        "error: invalid input: the wgpu backend is not built yet",
-    )];
+    // cuda needs a driver, which this machine may lack.
+    let mut cases = vec![];
     if !fastslow_kernels_cuda::driver_available() {
         cases.push((
             "cuda",
@@ -855,15 +851,11 @@ fn replay_refuses_bad_episodes() {
         "token id 600 is outside the vocabulary of 512",
     );
 
-    // --backend wgpu, even with a good episode.
+    // An unknown backend is a usage error.
     write_input(&ep, &episode(30));
-    let o = run_replay(m.path(), &ep, &output, &["--backend", "wgpu"]);
+    let o = run_replay(m.path(), &ep, &output, &["--backend", "tpu"]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(
-        stderr(&o).contains("the wgpu backend is not built yet"),
-        "{}",
-        stderr(&o)
-    );
+    assert!(stderr(&o).contains("invalid value 'tpu'"), "{}", stderr(&o));
     assert!(entries(&sc.out).is_empty());
 }
 

@@ -204,9 +204,11 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
     __syncthreads();  // `red` is reused by the next row block
 }
 
+// Every row block and token chunk for one configuration. Not inlined: each
+// variant then gets its own register allocation.
 template <int G, bool VEC, bool SWIGLU>
-__device__ __forceinline__ void skinny_all(const __half* x, const __half* w, const __half* bias, __half* out, int n,
-                                           int K, int rows, int act, float* red) {
+__device__ __noinline__ void skinny_all(const __half* x, const __half* w, const __half* bias, __half* out, int n,
+                                        int K, int rows, int act, float* red) {
     const int per_block = SWIGLU ? 4 * G : 8 * G;
     const int nrb = (rows + per_block - 1) / per_block;
     for (int t0 = 0; t0 < n; t0 += 16)

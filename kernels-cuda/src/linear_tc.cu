@@ -13,9 +13,11 @@
 //
 // Block tile BM x 128 x 32 (BM = 128, or 64 for few tokens), 256 threads =
 // 8 warps as 2 (M) x 4 (N); warp tile (BM/2) x 32 = BM/32 m16 tiles x 4 n8
-// tiles. K is walked in 32-wide tiles through a 4-stage cp.async ring in
-// dynamic shared memory (BM=128: 64 KB, BM=64: 48 KB; the launcher must allow
-// 64 KB with CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES). Rows of a tile
+// tiles. K is walked in 32-wide tiles through a 6-stage cp.async ring in
+// dynamic shared memory (BM=128: 96 KB, BM=64: 72 KB; the launcher must allow
+// 96 KB with CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES). Five tiles in
+// flight per block (60-80 KB) are what it takes to cover L2/DRAM latency
+// with one or two blocks per SM. Rows of a tile
 // are 64 bytes = four 16-byte chunks; chunk c of row r is stored at chunk
 // c ^ ((r >> 1) & 3), which makes both the cp.async writes and the ldmatrix
 // reads (8 rows of one chunk column) bank-conflict free.
@@ -36,9 +38,10 @@
 // tile: each weight tile is read from DRAM once and then hit in L2.
 #include <cuda_fp16.h>
 
-#define TC_BN 128
 #define TC_BK 32
-#define TC_STAGES 4
+#ifndef TC_STAGES
+#define TC_STAGES 6
+#endif
 #define TC_THREADS 256
 
 __device__ __forceinline__ unsigned smem_addr(const void* p) {
@@ -100,14 +103,16 @@ __device__ __forceinline__ void load_chunk(unsigned dst, const __half* base, con
     }
 }
 
-// Global weight row held in row r (0..127) of the block's B tile.
-template <bool SWIGLU>
+// Global weight row held in row r (0..BN-1) of the block's B tile.
+template <int BN, bool SWIGLU>
 __device__ __forceinline__ int b_row(int n0, int r, int nout, bool& ok) {
     if constexpr (SWIGLU) {
-        // n0 is j0 here; r = 32 wn + s: s < 16 gate j0 + 16 wn + s, else up of j0 + 16 wn + s - 16.
-        const int s = r & 31, j = n0 + 16 * (r >> 5) + (s & 15);
+        // n0 is j0 here. Warp column wn owns rows WN wn .. WN wn + WN - 1:
+        // s < WN/2 is gate j0 + (WN/2) wn + s, the rest the up rows of the same j.
+        constexpr int WN = BN / 4, HALF = WN / 2;
+        const int s = (unsigned)r % WN, j = n0 + HALF * (int)((unsigned)r / WN) + (int)((unsigned)s % HALF);
         ok = j < nout;
-        return s < 16 ? j : nout + j;
+        return s < HALF ? j : nout + j;
     } else {
         const int o = n0 + r;
         ok = o < nout;
@@ -115,18 +120,19 @@ __device__ __forceinline__ int b_row(int n0, int r, int nout, bool& ok) {
     }
 }
 
-template <int BM, bool VEC, bool SWIGLU>
+template <int BM, int BN, bool VEC, bool SWIGLU>
 __device__ __forceinline__ void tc_tile(const __half* __restrict__ x, const __half* __restrict__ w,
                                         const __half* __restrict__ bias, __half* __restrict__ out, int n, int K,
                                         int nout, int act, int m0, int n0, unsigned char* smem) {
-    constexpr int MT = BM / 32;  // m16 tiles per warp
-    constexpr int A_BYTES = BM * TC_BK * 2, B_BYTES = TC_BN * TC_BK * 2;
+    constexpr int MT = BM / 32;          // m16 tiles per warp
+    constexpr int WN = BN / 4, NT = WN / 8;  // warp width, n8 tiles per warp
+    constexpr int A_BYTES = BM * TC_BK * 2, B_BYTES = BN * TC_BK * 2;
     const int tid = threadIdx.x, lane = tid & 31, warp = tid >> 5;
     const int wm = warp >> 2, wn = warp & 3;
     const unsigned sA = smem_addr(smem), sB = sA + TC_STAGES * A_BYTES;
     const int KT = (K + TC_BK - 1) / TC_BK;
 
-    // Fixed per thread: which rows/chunks it copies (A: BM*4 chunks, B: 512 chunks, 256 threads).
+    // Fixed per thread: which rows/chunks it copies (A: BM*4 chunks, B: BN*4 chunks, 256 threads).
     auto load_stage = [&](int stage, int kt) {
         const int k0 = kt * TC_BK;
 #pragma unroll
@@ -138,20 +144,20 @@ __device__ __forceinline__ void tc_tile(const __half* __restrict__ x, const __ha
                             K);
         }
 #pragma unroll
-        for (int i = 0; i < (TC_BN * 4) / TC_THREADS; ++i) {
+        for (int i = 0; i < (BN * 4) / TC_THREADS; ++i) {
             const int idx = tid + i * TC_THREADS, r = idx >> 2, c = idx & 3;
             bool ok;
-            const int row = b_row<SWIGLU>(n0, r, nout, ok);
+            const int row = b_row<BN, SWIGLU>(n0, r, nout, ok);
             load_chunk<VEC>(sB + stage * B_BYTES + tile_off(r, c), w, w + (size_t)(ok ? row : 0) * K, ok,
                             k0 + 8 * c, K);
         }
     };
 
-    float acc[MT][4][4];
+    float acc[MT][NT][4];
 #pragma unroll
     for (int i = 0; i < MT; ++i)
 #pragma unroll
-        for (int j = 0; j < 4; ++j) acc[i][j][0] = acc[i][j][1] = acc[i][j][2] = acc[i][j][3] = 0.f;
+        for (int j = 0; j < NT; ++j) acc[i][j][0] = acc[i][j][1] = acc[i][j][2] = acc[i][j][3] = 0.f;
 
 #pragma unroll
     for (int s = 0; s < TC_STAGES - 1; ++s) {
@@ -172,7 +178,7 @@ __device__ __forceinline__ void tc_tile(const __half* __restrict__ x, const __ha
         const unsigned a_base = sA + st * A_BYTES, b_base = sB + st * B_BYTES;
 #pragma unroll
         for (int kk = 0; kk < 2; ++kk) {  // two k16 steps per 32-wide tile
-            unsigned a[MT][4], b[4][2];
+            unsigned a[MT][4], b[NT][2];
 #pragma unroll
             for (int mi = 0; mi < MT; ++mi) {
                 // x4: rows 0-7 / 8-15 at k 0-7, then rows 0-7 / 8-15 at k 8-15 = a0..a3.
@@ -180,16 +186,16 @@ __device__ __forceinline__ void tc_tile(const __half* __restrict__ x, const __ha
                 ldmatrix_x4(a_base + tile_off(r, 2 * kk + (lane >> 4)), a[mi][0], a[mi][1], a[mi][2], a[mi][3]);
             }
 #pragma unroll
-            for (int nj = 0; nj < 2; ++nj) {
+            for (int nj = 0; nj < NT / 2; ++nj) {
                 // x4: n 0-7 at k 0-7, n 0-7 at k 8-15, n 8-15 at k 0-7, n 8-15 at k 8-15.
-                const int r = wn * 32 + nj * 16 + (lane & 7) + ((lane >> 4) << 3);
+                const int r = wn * WN + nj * 16 + (lane & 7) + ((lane >> 4) << 3);
                 ldmatrix_x4(b_base + tile_off(r, 2 * kk + ((lane >> 3) & 1)), b[2 * nj][0], b[2 * nj][1],
                             b[2 * nj + 1][0], b[2 * nj + 1][1]);
             }
 #pragma unroll
             for (int mi = 0; mi < MT; ++mi)
 #pragma unroll
-                for (int ni = 0; ni < 4; ++ni) mma_16816(acc[mi][ni], a[mi], b[ni][0], b[ni][1]);
+                for (int ni = 0; ni < NT; ++ni) mma_16816(acc[mi][ni], a[mi], b[ni][0], b[ni][1]);
         }
     }
     // Nothing is pending but empty groups; the barrier lets the next tile's
@@ -209,16 +215,16 @@ __device__ __forceinline__ void tc_tile(const __half* __restrict__ x, const __ha
             if (m >= n) continue;
             __half* orow = out + (size_t)m * nout;
 #pragma unroll
-            for (int ni = 0; ni < (SWIGLU ? 2 : 4); ++ni) {
+            for (int ni = 0; ni < (SWIGLU ? NT / 2 : NT); ++ni) {
                 float v0, v1;
                 int o;
                 if constexpr (SWIGLU) {
-                    o = n0 + wn * 16 + ni * 8 + 2 * q;
+                    o = n0 + wn * (WN / 2) + ni * 8 + 2 * q;
                     const float g0 = acc[mi][ni][2 * h], g1 = acc[mi][ni][2 * h + 1];
-                    v0 = g0 / (1.f + __expf(-g0)) * acc[mi][ni + 2][2 * h];
-                    v1 = g1 / (1.f + __expf(-g1)) * acc[mi][ni + 2][2 * h + 1];
+                    v0 = g0 / (1.f + __expf(-g0)) * acc[mi][ni + NT / 2][2 * h];
+                    v1 = g1 / (1.f + __expf(-g1)) * acc[mi][ni + NT / 2][2 * h + 1];
                 } else {
-                    o = n0 + wn * 32 + ni * 8 + 2 * q;
+                    o = n0 + wn * WN + ni * 8 + 2 * q;
                     v0 = acc[mi][ni][2 * h];
                     v1 = acc[mi][ni][2 * h + 1];
                     if (bias != nullptr) {
@@ -239,33 +245,46 @@ __device__ __forceinline__ void tc_tile(const __half* __restrict__ x, const __ha
     }
 }
 
+// Every tile of the output for one configuration. Not inlined: each
+// variant then gets its own register allocation.
+template <int BM, int BN, bool VEC, bool SWIGLU>
+__device__ __noinline__ void tc_run(const __half* x, const __half* w, const __half* bias, __half* out, int n, int K,
+                                    int nout, int act) {
+    extern __shared__ __align__(16) unsigned char tc_smem[];
+    const int mtiles = (n + BM - 1) / BM;
+    const int per_n = SWIGLU ? BN / 2 : BN;  // outputs per N tile
+    const int ntiles = (nout + per_n - 1) / per_n;
+    for (int nt = blockIdx.y; nt < ntiles; nt += gridDim.y)
+        for (int mt = blockIdx.x; mt < mtiles; mt += gridDim.x)
+            tc_tile<BM, BN, VEC, SWIGLU>(x, w, bias, out, n, K, nout, act, mt * BM, nt * per_n, tc_smem);
+}
+
 template <bool SWIGLU>
 __device__ __forceinline__ void tc_dispatch(const __half* x, const __half* w, const __half* bias, __half* out, int n,
                                             int K, int nout, int act) {
-    extern __shared__ __align__(16) unsigned char tc_smem[];
     if (blockDim.x != TC_THREADS || n <= 0 || nout <= 0) return;
+    const bool vec = (K & 7) == 0 && ((reinterpret_cast<size_t>(x) | reinterpret_cast<size_t>(w)) & 15) == 0;
+    // Tile shape from the grid: BM = 64 iff there is a block column per 64
+    // tokens, BN = 64 iff there is a block row per 64 outputs (32 j).
+    const bool bm64 = (long long)gridDim.x * 64 >= n;
+    const bool bn64 = (long long)gridDim.y * (SWIGLU ? 32 : 64) >= nout;
+    // Too little shared memory for the ring: leave the output untouched (the
+    // launcher passes TC_SMEM_BYTES, 96 KB).
     unsigned dyn_smem;
     asm("mov.u32 %0, %%dynamic_smem_size;\n" : "=r"(dyn_smem));
-    const bool vec = (K & 7) == 0 && ((reinterpret_cast<size_t>(x) | reinterpret_cast<size_t>(w)) & 15) == 0;
-    const bool bm64 = (long long)gridDim.x * 64 >= n;
-    const int BM = bm64 ? 64 : 128;
-    // Too little shared memory for the ring: leave the output untouched (the
-    // launcher passes TC_SMEM_BYTES, 64 KB).
-    if (dyn_smem < (unsigned)(TC_STAGES * (BM + TC_BN) * TC_BK * 2)) return;
-    const int mtiles = (n + BM - 1) / BM;
-    const int per_n = SWIGLU ? TC_BN / 2 : TC_BN;  // outputs per N tile
-    const int ntiles = (nout + per_n - 1) / per_n;
-    for (int nt = blockIdx.y; nt < ntiles; nt += gridDim.y) {
-        for (int mt = blockIdx.x; mt < mtiles; mt += gridDim.x) {
-            const int m0 = mt * BM, n0 = nt * per_n;
-            if (bm64) {
-                if (vec) tc_tile<64, true, SWIGLU>(x, w, bias, out, n, K, nout, act, m0, n0, tc_smem);
-                else tc_tile<64, false, SWIGLU>(x, w, bias, out, n, K, nout, act, m0, n0, tc_smem);
-            } else {
-                if (vec) tc_tile<128, true, SWIGLU>(x, w, bias, out, n, K, nout, act, m0, n0, tc_smem);
-                else tc_tile<128, false, SWIGLU>(x, w, bias, out, n, K, nout, act, m0, n0, tc_smem);
-            }
-        }
+    if (dyn_smem < (unsigned)(TC_STAGES * ((bm64 ? 64 : 128) + (bn64 ? 64 : 128)) * TC_BK * 2)) return;
+    // 128 x 128 only for the vector path with a grid sized for it; any other
+    // combination takes 64-row tiles (the block stride covers any grid). The
+    // general (unaligned) path needs registers for its element loads.
+    if (!vec) {
+        if (bn64) tc_run<64, 64, false, SWIGLU>(x, w, bias, out, n, K, nout, act);
+        else tc_run<64, 128, false, SWIGLU>(x, w, bias, out, n, K, nout, act);
+    } else if (bn64) {
+        tc_run<64, 64, true, SWIGLU>(x, w, bias, out, n, K, nout, act);
+    } else if (bm64) {
+        tc_run<64, 128, true, SWIGLU>(x, w, bias, out, n, K, nout, act);
+    } else {
+        tc_run<128, 128, true, SWIGLU>(x, w, bias, out, n, K, nout, act);
     }
 }
 

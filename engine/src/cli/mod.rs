@@ -36,7 +36,8 @@ pub enum BackendArg {
     Cpu,
     /// Hand-written CUDA kernels (device 0).
     Cuda,
-    /// WGSL kernels through wgpu (not built yet).
+    /// WGSL kernels through wgpu (any GPU, or a CPU adapter such as lavapipe);
+    /// WGPU_BACKEND and WGPU_ADAPTER_NAME choose the adapter.
     Wgpu,
 }
 
@@ -216,9 +217,10 @@ macro_rules! with_backend {
                 let $b = crate::cuda::CudaBackend::new(0)?;
                 $body
             }
-            BackendArg::Wgpu => Err(EngineError::input(
-                "the wgpu backend is not built yet (issue 4); use --backend cpu or cuda",
-            )),
+            BackendArg::Wgpu => {
+                let $b = crate::wgpu::WgpuBackend::new()?;
+                $body
+            }
         }
     };
 }

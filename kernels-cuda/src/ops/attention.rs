@@ -27,7 +27,7 @@ impl AttnGeom {
         if !matches!(self.head_dim, 16 | 32 | 64 | 128)
             || self.kv_heads == 0
             || self.heads == 0
-            || self.heads % self.kv_heads != 0
+            || !self.heads.is_multiple_of(self.kv_heads)
         {
             return Err(CudaError::Shape(format!(
                 "{what}: unsupported geometry {self:?} (head_dim 16, 32, 64 or 128; heads a multiple of kv_heads)"

@@ -1,0 +1,531 @@
+//! The portable backend: adapts `fastslow-kernels-wgsl`'s launches to the
+//! [`Backend`] trait. Storage is fp16 with fp32 accumulation where the
+//! adapter has `SHADER_F16`, f32 otherwise. Every op records its compute
+//! pass into one pending command encoder; the work is submitted only when
+//! the host needs a result (`read`, `read_kv`, `synchronize`, a timer), so
+//! a tick's passes go to the device in one command buffer. wgpu has no
+//! graphs: `capture` returns `None` and the expert runs its work directly
+//! every tick, reading `n_visible` from a device buffer all the same.
+
+use crate::backend::{Act, AttnShape, Backend, DeviceTensor, KvShape, Rope};
+use crate::error::{EngineError, Result};
+use fastslow_kernels_wgsl::ops::{self, AttnGeom, ExpertScratch, KvLayer};
+use fastslow_kernels_wgsl::{Buf, DevTensor, Gpu, GpuOptions, Storage, WgpuError};
+use fastslow_loader::TensorView;
+use std::sync::Mutex;
+use std::time::Instant;
+
+impl From<WgpuError> for EngineError {
+    fn from(e: WgpuError) -> EngineError {
+        EngineError::Backend(e.to_string())
+    }
+}
+
+/// A row-major matrix on the device (split into whole-row buffers when it
+/// is larger than the adapter's largest storage binding).
+pub struct WgpuTensor {
+    pub t: DevTensor,
+}
+
+impl DeviceTensor for WgpuTensor {
+    fn rows(&self) -> usize {
+        self.t.rows
+    }
+    fn cols(&self) -> usize {
+        self.t.cols
+    }
+}
+
+/// One cache buffer: per layer, keys and values `[kv_head][position][head_dim]`
+/// (a buffer each), and the scratch of the split expert attention.
+pub struct WgpuKv {
+    pub shape: KvShape,
+    pub k: Vec<Buf>,
+    pub v: Vec<Buf>,
+    id: usize,
+    scratch: Mutex<Option<ExpertScratch>>,
+}
+
+impl WgpuKv {
+    fn layer(&self, layer: usize) -> KvLayer<'_> {
+        KvLayer {
+            k: &self.k[layer],
+            v: &self.v[layer],
+            capacity: self.shape.capacity,
+        }
+    }
+}
+
+pub struct WgpuBackend {
+    pub gpu: Gpu,
+    /// Rotary frequencies uploaded once per distinct table.
+    rope_tables: Mutex<Vec<(Vec<f32>, Buf)>>,
+    kv_ids: std::sync::atomic::AtomicUsize,
+}
+
+fn geom(s: AttnShape) -> AttnGeom {
+    AttnGeom {
+        heads: s.heads,
+        kv_heads: s.kv_heads,
+        head_dim: s.head_dim,
+    }
+}
+
+fn act_code(a: Act) -> u32 {
+    match a {
+        Act::None => ops::ACT_NONE,
+        Act::Relu => ops::ACT_RELU,
+        Act::Silu => ops::ACT_SILU,
+    }
+}
+
+fn shape_err(op: &str, what: String) -> EngineError {
+    EngineError::Backend(format!("wgpu {op}: shape mismatch: {what}"))
+}
+
+impl WgpuBackend {
+    /// Opens the best adapter: `WGPU_BACKEND` (vulkan, metal, dx12, gl; a
+    /// comma list) and `WGPU_ADAPTER_NAME` (a case-insensitive substring of
+    /// the adapter's name) narrow the choice, and `FASTSLOW_WGPU_STORAGE`
+    /// (`f16` or `f32`) overrides the storage precision. A clear
+    /// [`EngineError::Backend`], never a panic, when there is no adapter.
+    pub fn new() -> Result<WgpuBackend> {
+        let storage = match std::env::var("FASTSLOW_WGPU_STORAGE").ok().as_deref() {
+            None | Some("") => None,
+            Some("f16") => Some(Storage::F16),
+            Some("f32") => Some(Storage::F32),
+            Some(other) => {
+                return Err(EngineError::input(format!(
+                    "FASTSLOW_WGPU_STORAGE={other}: expected f16 or f32"
+                )))
+            }
+        };
+        WgpuBackend::with_options(&GpuOptions {
+            storage,
+            ..GpuOptions::default()
+        })
+    }
+
+    /// As [`Self::new`] with explicit choices (storage precision, a smaller
+    /// buffer limit to exercise the split paths).
+    pub fn with_options(opts: &GpuOptions) -> Result<WgpuBackend> {
+        Ok(WgpuBackend {
+            gpu: Gpu::new(opts)?,
+            rope_tables: Mutex::new(Vec::new()),
+            kv_ids: std::sync::atomic::AtomicUsize::new(1),
+        })
+    }
+
+    fn tensor(&self, rows: usize, cols: usize) -> Result<WgpuTensor> {
+        Ok(WgpuTensor {
+            t: self.gpu.tensor(rows, cols, true)?,
+        })
+    }
+
+    fn encode(&self, t: &TensorView<'_>) -> Result<Vec<u8>> {
+        Ok(match self.gpu.storage {
+            Storage::F16 => self.gpu.encode_f16(&t.to_f16()?),
+            Storage::F32 => self.gpu.encode_f32(&t.to_f32()?),
+        })
+    }
+
+    /// Runs `f` with the inv_freq buffer of `rope` (uploaded on first use).
+    fn with_inv_freq<T>(&self, rope: &Rope, f: impl FnOnce(&Buf) -> Result<T>) -> Result<T> {
+        let mut tables = self.rope_tables.lock().unwrap();
+        let i = match tables.iter().position(|(t, _)| *t == rope.inv_freq) {
+            Some(i) => i,
+            None => {
+                let buf = self
+                    .gpu
+                    .buffer((4 * rope.inv_freq.len()) as u64, "inv_freq")?;
+                self.gpu
+                    .write_raw(&buf, 0, bytemuck::cast_slice(&rope.inv_freq))?;
+                tables.push((rope.inv_freq.clone(), buf));
+                tables.len() - 1
+            }
+        };
+        f(&tables[i].1)
+    }
+}
+
+impl Backend for WgpuBackend {
+    type Tensor = WgpuTensor;
+    type Kv = WgpuKv;
+    type Scalar = Buf;
+    type Graph = ();
+    type Timer = Instant;
+
+    fn name(&self) -> String {
+        format!("wgpu {}", self.gpu.name())
+    }
+
+    fn upload(&self, t: &TensorView<'_>) -> Result<WgpuTensor> {
+        let cols = *t.shape.last().unwrap_or(&1);
+        let rows = t.numel().checked_div(cols).unwrap_or(0);
+        let bytes = self.encode(t)?;
+        Ok(WgpuTensor {
+            t: self.gpu.tensor_from_bytes(rows, cols, &bytes)?,
+        })
+    }
+
+    fn upload_stacked(&self, parts: &[TensorView<'_>]) -> Result<WgpuTensor> {
+        let cols = parts.first().map_or(0, |p| *p.shape.last().unwrap_or(&1));
+        let mut bytes = Vec::new();
+        let mut rows = 0;
+        for p in parts {
+            if *p.shape.last().unwrap_or(&1) != cols {
+                return Err(shape_err(
+                    "upload_stacked",
+                    format!("{} columns among {cols}", p.shape.last().unwrap_or(&1)),
+                ));
+            }
+            rows += p.numel().checked_div(cols).unwrap_or(0);
+            bytes.extend(self.encode(p)?);
+        }
+        if parts.is_empty() {
+            return Err(EngineError::Backend("upload_stacked of nothing".into()));
+        }
+        Ok(WgpuTensor {
+            t: self.gpu.tensor_from_bytes(rows, cols, &bytes)?,
+        })
+    }
+
+    fn alloc(&self, rows: usize, cols: usize) -> Result<WgpuTensor> {
+        self.tensor(rows, cols)
+    }
+
+    fn write_rows(&self, dst: &mut WgpuTensor, row: usize, data: &[f32]) -> Result<()> {
+        Ok(self.gpu.write_rows(&dst.t, row, data)?)
+    }
+
+    fn read(&self, t: &WgpuTensor) -> Result<Vec<f32>> {
+        Ok(self.gpu.read_tensor(&t.t)?)
+    }
+
+    fn alloc_kv(&self, shape: KvShape) -> Result<WgpuKv> {
+        let bytes =
+            (shape.kv_heads * shape.capacity * shape.head_dim * self.gpu.storage.bytes()) as u64;
+        let mut k = Vec::with_capacity(shape.layers);
+        let mut v = Vec::with_capacity(shape.layers);
+        for _ in 0..shape.layers {
+            for side in [&mut k, &mut v] {
+                let b = self.gpu.buffer(bytes, "kv cache layer")?;
+                self.gpu.poison(&b)?;
+                side.push(b);
+            }
+        }
+        Ok(WgpuKv {
+            shape,
+            k,
+            v,
+            id: self
+                .kv_ids
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed),
+            scratch: Mutex::new(None),
+        })
+    }
+
+    fn read_kv(&self, kv: &WgpuKv, layer: usize, len: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+        let s = kv.shape;
+        if layer >= s.layers || len > s.capacity {
+            return Err(shape_err(
+                "read_kv",
+                format!("layer {layer}, len {len} of {s:?}"),
+            ));
+        }
+        let n = s.kv_heads * s.capacity * s.head_dim;
+        let bytes = (n * self.gpu.storage.bytes()) as u64;
+        let raw = self
+            .gpu
+            .read_buffers(&[(&kv.k[layer], bytes), (&kv.v[layer], bytes)])?;
+        let width = s.kv_heads * s.head_dim;
+        let reorder = |src: &[u8]| {
+            let vals = self.gpu.decode(src, n);
+            let mut out = vec![0f32; len * width];
+            for p in 0..len {
+                for h in 0..s.kv_heads {
+                    let from = (h * s.capacity + p) * s.head_dim;
+                    let to = p * width + h * s.head_dim;
+                    out[to..to + s.head_dim].copy_from_slice(&vals[from..from + s.head_dim]);
+                }
+            }
+            out
+        };
+        Ok((reorder(&raw[0]), reorder(&raw[1])))
+    }
+
+    fn synchronize(&self) -> Result<()> {
+        Ok(self.gpu.synchronize()?)
+    }
+
+    fn kv_id(&self, kv: &WgpuKv) -> usize {
+        kv.id
+    }
+
+    fn alloc_scalar(&self) -> Result<Buf> {
+        let b = self.gpu.buffer(4, "scalar")?;
+        self.gpu.write_raw(&b, 0, &0u32.to_le_bytes())?;
+        Ok(b)
+    }
+
+    fn set_scalar(&self, s: &Buf, value: usize) -> Result<()> {
+        let v = u32::try_from(value)
+            .map_err(|_| shape_err("set_scalar", format!("{value} does not fit u32")))?;
+        // Work recorded before this call is submitted first and sees the old value.
+        Ok(self.gpu.write_raw(s, 0, &v.to_le_bytes())?)
+    }
+
+    fn capture(&self, _issue: &mut dyn FnMut() -> Result<()>) -> Result<Option<()>> {
+        Ok(None)
+    }
+
+    fn replay(&self, _graph: &()) -> Result<()> {
+        Ok(())
+    }
+
+    fn start_timer(&self) -> Result<Instant> {
+        self.gpu.synchronize()?;
+        Ok(Instant::now())
+    }
+
+    fn elapsed_ms(&self, timer: &Instant) -> Result<f64> {
+        self.gpu.synchronize()?;
+        Ok(timer.elapsed().as_secs_f64() * 1e3)
+    }
+
+    fn gather_rows(
+        &self,
+        src: &WgpuTensor,
+        rows: &[usize],
+        dst: &mut WgpuTensor,
+        dst_row: usize,
+    ) -> Result<()> {
+        if src.t.cols != dst.t.cols || dst_row + rows.len() > dst.t.rows {
+            return Err(shape_err(
+                "gather_rows",
+                format!(
+                    "{} rows into [{}, {}] at {dst_row}",
+                    rows.len(),
+                    dst.t.rows,
+                    dst.t.cols
+                ),
+            ));
+        }
+        if let Some(&r) = rows.iter().find(|&&r| r >= src.t.rows) {
+            return Err(shape_err(
+                "gather_rows",
+                format!("row {r} of {}", src.t.rows),
+            ));
+        }
+        Ok(ops::gather_rows(&self.gpu, &src.t, rows, &dst.t, dst_row)?)
+    }
+
+    fn add(&self, x: &mut WgpuTensor, y: &WgpuTensor) -> Result<()> {
+        if (x.t.rows, x.t.cols) != (y.t.rows, y.t.cols) {
+            return Err(shape_err(
+                "add",
+                format!(
+                    "[{}, {}] + [{}, {}]",
+                    x.t.rows, x.t.cols, y.t.rows, y.t.cols
+                ),
+            ));
+        }
+        Ok(ops::add(&self.gpu, &x.t, &y.t)?)
+    }
+
+    fn rmsnorm(
+        &self,
+        x: &WgpuTensor,
+        w: &WgpuTensor,
+        eps: f32,
+        out: &mut WgpuTensor,
+    ) -> Result<()> {
+        if w.t.rows * w.t.cols != x.t.cols || (out.t.rows, out.t.cols) != (x.t.rows, x.t.cols) {
+            return Err(shape_err(
+                "rmsnorm",
+                format!("x [{}, {}]", x.t.rows, x.t.cols),
+            ));
+        }
+        Ok(ops::rmsnorm(&self.gpu, &x.t, None, &w.t, eps, &out.t)?)
+    }
+
+    fn add_rmsnorm(
+        &self,
+        x: &mut WgpuTensor,
+        delta: &WgpuTensor,
+        w: &WgpuTensor,
+        eps: f32,
+        out: &mut WgpuTensor,
+    ) -> Result<()> {
+        if (delta.t.rows, delta.t.cols) != (x.t.rows, x.t.cols)
+            || w.t.rows * w.t.cols != x.t.cols
+            || (out.t.rows, out.t.cols) != (x.t.rows, x.t.cols)
+        {
+            return Err(shape_err(
+                "add_rmsnorm",
+                format!("x [{}, {}]", x.t.rows, x.t.cols),
+            ));
+        }
+        Ok(ops::rmsnorm(
+            &self.gpu,
+            &x.t,
+            Some(&delta.t),
+            &w.t,
+            eps,
+            &out.t,
+        )?)
+    }
+
+    fn linear(
+        &self,
+        x: &WgpuTensor,
+        w: &WgpuTensor,
+        bias: Option<&WgpuTensor>,
+        act: Act,
+        out: &mut WgpuTensor,
+    ) -> Result<()> {
+        if x.t.cols != w.t.cols
+            || (out.t.rows, out.t.cols) != (x.t.rows, w.t.rows)
+            || bias.is_some_and(|b| b.t.rows * b.t.cols != w.t.rows)
+        {
+            return Err(shape_err(
+                "linear",
+                format!(
+                    "x [{}, {}] · w [{}, {}]ᵀ into [{}, {}]",
+                    x.t.rows, x.t.cols, w.t.rows, w.t.cols, out.t.rows, out.t.cols
+                ),
+            ));
+        }
+        Ok(ops::linear(
+            &self.gpu,
+            &x.t,
+            &w.t,
+            bias.map(|b| &b.t),
+            act_code(act),
+            &out.t,
+        )?)
+    }
+
+    fn swiglu(&self, x: &WgpuTensor, gate_up: &WgpuTensor, out: &mut WgpuTensor) -> Result<()> {
+        let f = gate_up.t.rows / 2;
+        if x.t.cols != gate_up.t.cols
+            || !gate_up.t.rows.is_multiple_of(2)
+            || (out.t.rows, out.t.cols) != (x.t.rows, f)
+        {
+            return Err(shape_err(
+                "swiglu",
+                format!(
+                    "x [{}, {}], gate_up [{}, {}]",
+                    x.t.rows, x.t.cols, gate_up.t.rows, gate_up.t.cols
+                ),
+            ));
+        }
+        Ok(ops::swiglu(&self.gpu, &x.t, &gate_up.t, &out.t)?)
+    }
+
+    fn rope_kv_append(
+        &self,
+        qkv: &mut WgpuTensor,
+        shape: AttnShape,
+        rope: &Rope,
+        kv: &mut WgpuKv,
+        layer: usize,
+        start: usize,
+    ) -> Result<()> {
+        let s = kv.shape;
+        if qkv.t.cols != shape.qkv_width()
+            || s.kv_heads != shape.kv_heads
+            || s.head_dim != shape.head_dim
+            || layer >= s.layers
+            || start + qkv.t.rows > s.capacity
+            || rope.inv_freq.len() != shape.head_dim / 2
+        {
+            return Err(shape_err(
+                "rope_kv_append",
+                format!("qkv [{}, {}] at {start} into {s:?}", qkv.t.rows, qkv.t.cols),
+            ));
+        }
+        self.with_inv_freq(rope, |table| {
+            Ok(ops::rope_kv_append(
+                &self.gpu,
+                &qkv.t,
+                geom(shape),
+                table,
+                kv.layer(layer),
+                start,
+            )?)
+        })
+    }
+
+    fn causal_attention(
+        &self,
+        qkv: &WgpuTensor,
+        shape: AttnShape,
+        kv: &WgpuKv,
+        layer: usize,
+        start: usize,
+        out: &mut WgpuTensor,
+    ) -> Result<()> {
+        let s = kv.shape;
+        if qkv.t.cols != shape.qkv_width()
+            || (out.t.rows, out.t.cols) != (qkv.t.rows, shape.q_width())
+            || start + qkv.t.rows > s.capacity
+            || layer >= s.layers
+            || s.kv_heads != shape.kv_heads
+            || s.head_dim != shape.head_dim
+        {
+            return Err(shape_err(
+                "causal_attention",
+                format!("qkv [{}, {}] at {start}", qkv.t.rows, qkv.t.cols),
+            ));
+        }
+        Ok(ops::causal_attention(
+            &self.gpu,
+            &qkv.t,
+            geom(shape),
+            kv.layer(layer),
+            start,
+            &out.t,
+        )?)
+    }
+
+    fn expert_attention(
+        &self,
+        qkv: &WgpuTensor,
+        shape: AttnShape,
+        kv: &WgpuKv,
+        layer: usize,
+        n_visible: &Buf,
+        out: &mut WgpuTensor,
+    ) -> Result<()> {
+        let s = kv.shape;
+        if qkv.t.cols != shape.qkv_width()
+            || (out.t.rows, out.t.cols) != (qkv.t.rows, shape.q_width())
+            || layer >= s.layers
+            || qkv.t.rows > ops::EXPERT_MAX_QUERIES
+            || s.kv_heads != shape.kv_heads
+            || s.head_dim != shape.head_dim
+        {
+            return Err(shape_err(
+                "expert_attention",
+                format!("qkv [{}, {}]", qkv.t.rows, qkv.t.cols),
+            ));
+        }
+        let mut scratch = kv.scratch.lock().unwrap();
+        if scratch
+            .as_ref()
+            .is_none_or(|sc| sc.heads != shape.heads || sc.head_dim != shape.head_dim)
+        {
+            *scratch = Some(ops::expert_scratch(&self.gpu, geom(shape), s.capacity)?);
+        }
+        Ok(ops::expert_attention(
+            &self.gpu,
+            &qkv.t,
+            geom(shape),
+            kv.layer(layer),
+            n_visible,
+            scratch.as_ref().unwrap(),
+            &out.t,
+        )?)
+    }
+}

@@ -1,0 +1,28 @@
+// Row gather: dst[pairs[2i]] = src[pairs[2i + 1]] for i < n, rows of `cols`
+// values (the embedding lookup; picking the rows the heads read). `src` is
+// one chunk of a row-split tensor: the host groups the picked rows by chunk
+// and dispatches once per chunk, with chunk-local source rows.
+// Grid: (ceil(cols / 256), n).
+
+struct Params {
+    n: u32,
+    cols: u32,
+    _a: u32,
+    _b: u32,
+    pairs: array<u32>,
+}
+
+@group(0) @binding(0) var<storage, read> p: Params;
+@group(0) @binding(1) var<storage, read> src: array<S>;
+@group(0) @binding(2) var<storage, read_write> dst: array<S>;
+
+@compute @workgroup_size(256)
+fn gather(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = wid.y;
+    let c = wid.x * 256u + lid;
+    if (i < p.n && c < p.cols) {
+        let d = p.pairs[2u * i];
+        let s = p.pairs[2u * i + 1u];
+        dst[d * p.cols + c] = src[s * p.cols + c];
+    }
+}

@@ -1,0 +1,875 @@
+//! The device: adapter selection, buffers split into whole-row chunks, and
+//! the recorder that turns kernel launches into compute passes of one
+//! pending command encoder, submitted only when the host needs a result.
+
+use crate::shaders::{compose, Kernel};
+use crate::{Result, WgpuError};
+use half::f16;
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+/// Element type of every tensor and cache buffer on the device.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Storage {
+    /// fp16 storage, fp32 math (adapters with `SHADER_F16`).
+    F16,
+    /// f32 storage and math.
+    F32,
+}
+
+impl Storage {
+    pub fn bytes(self) -> usize {
+        match self {
+            Storage::F16 => 2,
+            Storage::F32 => 4,
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Storage::F16 => "f16",
+            Storage::F32 => "f32",
+        }
+    }
+}
+
+/// Choices [`Gpu::new`] would otherwise make from the adapter.
+#[derive(Debug, Clone, Default)]
+pub struct GpuOptions {
+    /// Storage precision; `None`: f16 where the adapter has `SHADER_F16`, else f32.
+    pub storage: Option<Storage>,
+    /// Largest single buffer in bytes; `None`: the adapter's
+    /// `max_storage_buffer_binding_size` (and `max_buffer_size`). Tests set
+    /// it small to exercise the split paths.
+    pub max_buffer_bytes: Option<u64>,
+    /// A case-insensitive substring of the adapter's name; `None`: the
+    /// `WGPU_ADAPTER_NAME` environment variable, if set.
+    pub adapter_name: Option<String>,
+}
+
+/// Bytes of one argument block (the binding window of the argument ring).
+pub const ARGS_WINDOW: u64 = 4096;
+/// Bytes of the argument ring; when full, the pending work is submitted.
+const ARGS_RING: u64 = 1 << 20;
+
+type DeadList = Arc<Mutex<Vec<u64>>>;
+
+/// A device buffer with an identity (for the bind group cache). Dropping it
+/// evicts the bind groups that name it at the next submit.
+pub struct Buf {
+    pub id: u64,
+    pub buf: wgpu::Buffer,
+    /// Bytes (a multiple of 4).
+    pub size: u64,
+    dead: DeadList,
+}
+
+impl Drop for Buf {
+    fn drop(&mut self) {
+        if let Ok(mut d) = self.dead.lock() {
+            d.push(self.id);
+        }
+    }
+}
+
+/// Rows `row0 .. row0 + rows` of a tensor, in one buffer.
+pub struct Chunk {
+    pub row0: usize,
+    pub rows: usize,
+    pub buf: Buf,
+}
+
+/// A row-major `[rows, cols]` matrix of [`Storage`] elements, split into
+/// whole-row chunks no larger than the device's buffer limit (one chunk
+/// unless the tensor is larger).
+pub struct DevTensor {
+    pub rows: usize,
+    pub cols: usize,
+    pub chunks: Vec<Chunk>,
+}
+
+impl DevTensor {
+    /// The buffer of a tensor that is one chunk (every activation).
+    pub fn single(&self, what: &str) -> Result<&Buf> {
+        match self.chunks.as_slice() {
+            [c] => Ok(&c.buf),
+            _ => Err(WgpuError::Shape(format!(
+                "{what}: [{}, {}] is split into {} buffers; only weights and gather sources may be",
+                self.rows,
+                self.cols,
+                self.chunks.len()
+            ))),
+        }
+    }
+
+    /// Index of the chunk holding `row`.
+    pub fn chunk_of(&self, row: usize) -> usize {
+        self.chunks
+            .iter()
+            .position(|c| row < c.row0 + c.rows)
+            .unwrap_or(self.chunks.len().saturating_sub(1))
+    }
+}
+
+/// One kernel launch: the kernel, its variant, its argument words, its
+/// buffers (in [`Kernel::bindings`] order) and its grid.
+pub struct Dispatch<'a> {
+    pub kernel: Kernel,
+    /// `vec4` loads (projections whose reduced dimension is a multiple of 4).
+    pub vec4: bool,
+    /// Values of the kernel's pipeline constants ([`Kernel::overrides`]):
+    /// the token count of the skinny projections, the query count and
+    /// head_dim of the expert attention; unused elsewhere.
+    pub consts: [u32; 2],
+    pub args: Vec<u32>,
+    pub bufs: Vec<&'a Buf>,
+    pub groups: [u32; 3],
+}
+
+/// A pipeline's identity: kernel, vec4 loads, pipeline constants.
+type PipeKey = (Kernel, bool, [u32; 2]);
+
+struct Pipe {
+    pipeline: wgpu::ComputePipeline,
+}
+
+struct Recorder {
+    encoder: Option<wgpu::CommandEncoder>,
+    /// Host copy of the argument ring's used part, written before each submit.
+    args: Vec<u8>,
+    bind_groups: HashMap<Vec<u64>, wgpu::BindGroup>,
+    readback: Option<wgpu::Buffer>,
+    dispatches: u64,
+    submits: u64,
+}
+
+/// Counters of the work recorded so far.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct GpuStats {
+    pub dispatches: u64,
+    pub submits: u64,
+    pub pipelines: usize,
+    pub bind_groups: usize,
+}
+
+pub struct Gpu {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    pub storage: Storage,
+    /// Largest buffer in bytes (chunks are at most this).
+    pub max_buffer: u64,
+    pub limits: wgpu::Limits,
+    args_buf: wgpu::Buffer,
+    args_align: u64,
+    /// Bound where a kernel's optional input is absent (no bias).
+    dummy: Option<Buf>,
+    ids: AtomicU64,
+    dead: DeadList,
+    error: Arc<Mutex<Option<String>>>,
+    layouts: Mutex<HashMap<Kernel, (wgpu::BindGroupLayout, wgpu::PipelineLayout)>>,
+    modules: Mutex<HashMap<(&'static str, bool), wgpu::ShaderModule>>,
+    pipes: Mutex<HashMap<PipeKey, Arc<Pipe>>>,
+    rec: Mutex<Recorder>,
+}
+
+fn adapter_rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
+    let ty = match info.device_type {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Cpu => 3,
+        wgpu::DeviceType::Other => 4,
+    };
+    let backend = match info.backend {
+        wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12 => 0,
+        _ => 1,
+    };
+    (ty, backend)
+}
+
+fn describe(info: &wgpu::AdapterInfo) -> String {
+    format!("{} ({:?}, {:?})", info.name, info.backend, info.device_type)
+}
+
+/// Picks the adapter: `WGPU_BACKEND` (a comma list: vulkan, metal, dx12, gl)
+/// restricts the backends (default: Vulkan, Metal and DX12, then GL if
+/// those have none); `name` or else `WGPU_ADAPTER_NAME` (case-insensitive
+/// substring) restricts the names; among the rest, discrete before integrated before
+/// virtual before CPU adapters, native APIs before GL.
+fn pick_adapter(name: Option<&str>) -> Result<wgpu::Adapter> {
+    let from_env = wgpu::Backends::from_env();
+    let wanted_name = name
+        .map(str::to_string)
+        .or_else(|| std::env::var("WGPU_ADAPTER_NAME").ok())
+        .filter(|s| !s.is_empty())
+        .map(|s| s.to_lowercase());
+    let tries: Vec<wgpu::Backends> = match from_env {
+        Some(b) => vec![b],
+        None => vec![wgpu::Backends::PRIMARY, wgpu::Backends::GL],
+    };
+    let mut seen = Vec::new();
+    for backends in tries {
+        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        desc.backends = backends;
+        let instance = wgpu::Instance::new(desc);
+        let adapters = pollster::block_on(instance.enumerate_adapters(backends));
+        let mut usable: Vec<wgpu::Adapter> = adapters
+            .into_iter()
+            .filter(|a| {
+                let info = a.get_info();
+                seen.push(describe(&info));
+                a.get_downlevel_capabilities()
+                    .flags
+                    .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS)
+                    && wanted_name
+                        .as_ref()
+                        .is_none_or(|n| info.name.to_lowercase().contains(n))
+            })
+            .collect();
+        usable.sort_by_key(|a| adapter_rank(&a.get_info()));
+        if let Some(a) = usable.into_iter().next() {
+            return Ok(a);
+        }
+    }
+    let env = format!(
+        "WGPU_BACKEND={}, adapter name {}",
+        std::env::var("WGPU_BACKEND").unwrap_or_else(|_| "(unset)".into()),
+        wanted_name.as_deref().unwrap_or("(any)")
+    );
+    Err(WgpuError::NoAdapter(if seen.is_empty() {
+        format!("no adapter with compute shaders found ({env}); on Linux without a GPU, install Mesa's lavapipe (apt-get install mesa-vulkan-drivers)")
+    } else {
+        format!(
+            "none of the adapters found matches ({env}) with compute shaders: {}",
+            seen.join("; ")
+        )
+    }))
+}
+
+fn align_up(v: u64, a: u64) -> u64 {
+    v.div_ceil(a) * a
+}
+
+impl Gpu {
+    /// Opens the adapter [`pick_adapter`] chooses; a clear error (never a
+    /// panic) when there is none. Logs the adapter, the storage precision
+    /// and the reduction strategy.
+    pub fn new(opts: &GpuOptions) -> Result<Gpu> {
+        let adapter = pick_adapter(opts.adapter_name.as_deref())?;
+        let info = adapter.get_info();
+        let has_f16 = adapter.features().contains(wgpu::Features::SHADER_F16);
+        let storage = match opts.storage {
+            Some(Storage::F16) if !has_f16 => {
+                return Err(WgpuError::Device(format!(
+                    "f16 storage asked for, but {} lacks SHADER_F16",
+                    info.name
+                )))
+            }
+            Some(s) => s,
+            None if has_f16 => Storage::F16,
+            None => Storage::F32,
+        };
+        let features = if storage == Storage::F16 {
+            wgpu::Features::SHADER_F16
+        } else {
+            wgpu::Features::empty()
+        };
+        let limits = adapter.limits();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("fastslow"),
+            required_features: features,
+            required_limits: limits.clone(),
+            ..Default::default()
+        }))
+        .map_err(|e| WgpuError::Device(format!("{}: {e}", info.name)))?;
+        let error: Arc<Mutex<Option<String>>> = Arc::new(Mutex::new(None));
+        let sink = error.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            tracing::error!("wgpu: {e}");
+            let mut s = sink.lock().unwrap_or_else(|p| p.into_inner());
+            if s.is_none() {
+                *s = Some(e.to_string());
+            }
+        }));
+        let mut max_buffer = limits
+            .max_storage_buffer_binding_size
+            .min(limits.max_buffer_size);
+        if let Some(m) = opts.max_buffer_bytes {
+            max_buffer = max_buffer.min(m);
+        }
+        max_buffer = max_buffer / 4 * 4;
+        let args_align = (limits.min_storage_buffer_offset_alignment as u64).max(4);
+        let args_buf = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("fastslow args ring"),
+            size: ARGS_RING + ARGS_WINDOW,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        tracing::info!(
+            "wgpu adapter {} ({:?}, {:?}, driver {} {})",
+            info.name,
+            info.backend,
+            info.device_type,
+            info.driver,
+            info.driver_info
+        );
+        tracing::info!(
+            "wgpu storage {}: {}",
+            storage.as_str(),
+            match (storage, has_f16) {
+                (Storage::F16, _) => "fp16 storage, fp32 accumulation (adapter has SHADER_F16)",
+                (Storage::F32, true) => "f32 storage by request (the adapter has SHADER_F16)",
+                (Storage::F32, false) => "f32 storage: the adapter lacks SHADER_F16",
+            }
+        );
+        tracing::info!(
+            "wgpu reductions: workgroup-memory trees in every kernel (subgroup builtins not used{}); buffers split above {} bytes",
+            if adapter.features().contains(wgpu::Features::SUBGROUP) {
+                ", though the adapter has them"
+            } else {
+                ""
+            },
+            max_buffer
+        );
+        let mut gpu = Gpu {
+            device,
+            queue,
+            info,
+            storage,
+            max_buffer,
+            limits,
+            args_buf,
+            args_align,
+            dummy: None,
+            ids: AtomicU64::new(1),
+            dead: Arc::new(Mutex::new(Vec::new())),
+            error,
+            layouts: Mutex::new(HashMap::new()),
+            modules: Mutex::new(HashMap::new()),
+            pipes: Mutex::new(HashMap::new()),
+            rec: Mutex::new(Recorder {
+                encoder: None,
+                args: Vec::new(),
+                bind_groups: HashMap::new(),
+                readback: None,
+                dispatches: 0,
+                submits: 0,
+            }),
+        };
+        gpu.dummy = Some(gpu.buffer(16, "dummy")?);
+        Ok(gpu)
+    }
+
+    /// A small buffer bound in place of an absent optional input.
+    pub fn dummy(&self) -> &Buf {
+        self.dummy.as_ref().expect("created in new")
+    }
+
+    /// "llvmpipe (LLVM 15.0.6, 256 bits) Vulkan f16".
+    pub fn name(&self) -> String {
+        format!(
+            "{} {:?} {}",
+            self.info.name,
+            self.info.backend,
+            self.storage.as_str()
+        )
+    }
+
+    fn take_error(&self) -> Result<()> {
+        let mut e = self.error.lock().unwrap_or_else(|p| p.into_inner());
+        match e.take() {
+            Some(msg) => Err(WgpuError::Device(msg)),
+            None => Ok(()),
+        }
+    }
+
+    pub fn stats(&self) -> GpuStats {
+        let rec = self.rec.lock().unwrap();
+        GpuStats {
+            dispatches: rec.dispatches,
+            submits: rec.submits,
+            pipelines: self.pipes.lock().unwrap().len(),
+            bind_groups: rec.bind_groups.len(),
+        }
+    }
+
+    // ----- buffers -----
+
+    /// A new buffer of at least `bytes` (rounded up to 4, at least 4).
+    pub fn buffer(&self, bytes: u64, label: &str) -> Result<Buf> {
+        let size = align_up(bytes.max(4), 4);
+        if size > self.max_buffer {
+            return Err(WgpuError::Shape(format!(
+                "{label}: {size} bytes exceed the largest buffer of {} ({} bytes)",
+                self.info.name, self.max_buffer
+            )));
+        }
+        let buf = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size,
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_DST
+                | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        Ok(Buf {
+            id: self.ids.fetch_add(1, Ordering::Relaxed),
+            buf,
+            size,
+            dead: self.dead.clone(),
+        })
+    }
+
+    /// Fills a buffer with 0xFF bytes: NaN in f16 and f32.
+    pub fn poison(&self, b: &Buf) -> Result<()> {
+        const STEP: u64 = 16 << 20;
+        let ones = vec![0xFFu8; b.size.min(STEP) as usize];
+        let mut off = 0;
+        while off < b.size {
+            let n = (b.size - off).min(STEP);
+            self.write_raw(b, off, &ones[..n as usize])?;
+            off += n;
+        }
+        Ok(())
+    }
+
+    /// Writes `data` at byte `offset` (both multiples of 4). Work recorded
+    /// before the write is submitted first, so it sees the old contents.
+    pub fn write_raw(&self, b: &Buf, offset: u64, data: &[u8]) -> Result<()> {
+        if !offset.is_multiple_of(4)
+            || !(data.len() as u64).is_multiple_of(4)
+            || offset + data.len() as u64 > b.size
+        {
+            return Err(WgpuError::Shape(format!(
+                "write of {} bytes at {offset} into a buffer of {}",
+                data.len(),
+                b.size
+            )));
+        }
+        let mut rec = self.rec.lock().unwrap();
+        if rec.encoder.is_some() {
+            self.submit(&mut rec);
+        }
+        self.queue.write_buffer(&b.buf, offset, data);
+        Ok(())
+    }
+
+    /// Host values in the storage type, as bytes.
+    pub fn encode_f32(&self, v: &[f32]) -> Vec<u8> {
+        match self.storage {
+            Storage::F32 => bytemuck::cast_slice(v).to_vec(),
+            Storage::F16 => {
+                let h: Vec<u16> = v.iter().map(|x| f16::from_f32(*x).to_bits()).collect();
+                bytemuck::cast_slice(&h).to_vec()
+            }
+        }
+    }
+
+    pub fn encode_f16(&self, v: &[f16]) -> Vec<u8> {
+        match self.storage {
+            Storage::F16 => {
+                let h: Vec<u16> = v.iter().map(|x| x.to_bits()).collect();
+                bytemuck::cast_slice(&h).to_vec()
+            }
+            Storage::F32 => {
+                let f: Vec<f32> = v.iter().map(|x| x.to_f32()).collect();
+                bytemuck::cast_slice(&f).to_vec()
+            }
+        }
+    }
+
+    pub fn decode(&self, bytes: &[u8], n: usize) -> Vec<f32> {
+        match self.storage {
+            Storage::F32 => bytes[..4 * n]
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+            Storage::F16 => bytes[..2 * n]
+                .chunks_exact(2)
+                .map(|c| f16::from_bits(u16::from_le_bytes([c[0], c[1]])).to_f32())
+                .collect(),
+        }
+    }
+
+    /// Rows per chunk of a tensor `cols` wide.
+    fn rows_per_chunk(&self, cols: usize) -> Result<usize> {
+        let row = (cols.max(1) * self.storage.bytes()) as u64;
+        let n = self.max_buffer / row;
+        if n == 0 {
+            return Err(WgpuError::Shape(format!(
+                "one row of {cols} values is larger than the largest buffer ({} bytes)",
+                self.max_buffer
+            )));
+        }
+        Ok(n as usize)
+    }
+
+    /// A `[rows, cols]` tensor, poisoned (NaN) when `poison`.
+    pub fn tensor(&self, rows: usize, cols: usize, poison: bool) -> Result<DevTensor> {
+        let per = self.rows_per_chunk(cols)?;
+        let mut chunks = Vec::new();
+        let mut row0 = 0;
+        loop {
+            let n = per.min(rows - row0);
+            let buf = self.buffer((n * cols * self.storage.bytes()) as u64, "tensor")?;
+            if poison {
+                self.poison(&buf)?;
+            }
+            chunks.push(Chunk { row0, rows: n, buf });
+            row0 += n;
+            if row0 >= rows {
+                break;
+            }
+        }
+        Ok(DevTensor { rows, cols, chunks })
+    }
+
+    /// A tensor holding `bytes` (storage-encoded, `rows * cols` values).
+    pub fn tensor_from_bytes(&self, rows: usize, cols: usize, bytes: &[u8]) -> Result<DevTensor> {
+        let t = self.tensor(rows, cols, false)?;
+        let e = self.storage.bytes();
+        for c in &t.chunks {
+            let part = &bytes[c.row0 * cols * e..(c.row0 + c.rows) * cols * e];
+            let mut v = part.to_vec();
+            v.resize(align_up(v.len() as u64, 4) as usize, 0);
+            self.write_raw(&c.buf, 0, &v)?;
+        }
+        Ok(t)
+    }
+
+    /// Writes host rows `row..row + data.len() / cols` of `t`.
+    pub fn write_rows(&self, t: &DevTensor, row: usize, data: &[f32]) -> Result<()> {
+        let cols = t.cols.max(1);
+        if !data.len().is_multiple_of(cols) || row * t.cols + data.len() > t.rows * t.cols {
+            return Err(WgpuError::Shape(format!(
+                "write of {} values at row {row} of [{}, {}]",
+                data.len(),
+                t.rows,
+                t.cols
+            )));
+        }
+        let n = data.len() / cols;
+        let e = self.storage.bytes();
+        for c in &t.chunks {
+            let lo = row.max(c.row0);
+            let hi = (row + n).min(c.row0 + c.rows);
+            if lo >= hi {
+                continue;
+            }
+            let vals = &data[(lo - row) * t.cols..(hi - row) * t.cols];
+            let off = ((lo - c.row0) * t.cols * e) as u64;
+            let bytes = self.encode_f32(vals);
+            if off.is_multiple_of(4) && (bytes.len().is_multiple_of(4) || hi == c.row0 + c.rows) {
+                let mut b = bytes;
+                b.resize(align_up(b.len() as u64, 4) as usize, 0);
+                self.write_raw(&c.buf, off, &b)?;
+            } else {
+                // f16 rows of odd width at an odd row: read, patch, write the chunk.
+                let mut whole = self.read_buffers(&[(&c.buf, c.buf.size)])?.remove(0);
+                whole[off as usize..off as usize + bytes.len()].copy_from_slice(&bytes);
+                self.write_raw(&c.buf, 0, &whole)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Reads a whole tensor as f32.
+    pub fn read_tensor(&self, t: &DevTensor) -> Result<Vec<f32>> {
+        let e = self.storage.bytes();
+        let parts: Vec<(&Buf, u64)> = t
+            .chunks
+            .iter()
+            .map(|c| (&c.buf, (c.rows * t.cols * e) as u64))
+            .collect();
+        let raw = self.read_buffers(&parts)?;
+        let mut out = Vec::with_capacity(t.rows * t.cols);
+        for (c, bytes) in t.chunks.iter().zip(raw) {
+            out.extend(self.decode(&bytes, c.rows * t.cols));
+        }
+        Ok(out)
+    }
+
+    /// Submits the pending work with copies of the first `bytes` of each
+    /// buffer, waits, and returns those bytes.
+    pub fn read_buffers(&self, parts: &[(&Buf, u64)]) -> Result<Vec<Vec<u8>>> {
+        let mut rec = self.rec.lock().unwrap();
+        let sizes: Vec<u64> = parts.iter().map(|(_, n)| align_up(*n, 4)).collect();
+        let total: u64 = sizes.iter().sum::<u64>().max(4);
+        if rec.readback.as_ref().is_none_or(|b| b.size() < total) {
+            rec.readback = Some(self.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("fastslow readback"),
+                size: align_up(total, 1 << 16),
+                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            }));
+        }
+        let staging = rec.readback.clone().unwrap();
+        let mut enc = rec.encoder.take().unwrap_or_else(|| {
+            self.device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor::default())
+        });
+        let mut off = 0;
+        for ((b, _), n) in parts.iter().zip(&sizes) {
+            if *n > 0 {
+                enc.copy_buffer_to_buffer(&b.buf, 0, &staging, off, *n);
+            }
+            off += n;
+        }
+        rec.encoder = Some(enc);
+        self.submit(&mut rec);
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging.map_async(wgpu::MapMode::Read, 0..total, move |r| {
+            let _ = tx.send(r);
+        });
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| WgpuError::Device(format!("poll: {e}")))?;
+        let mapped = rx
+            .recv()
+            .map_err(|_| WgpuError::Device("readback never completed".into()))?;
+        self.take_error()?;
+        mapped.map_err(|e| WgpuError::Device(format!("readback map: {e}")))?;
+        let mut out = Vec::with_capacity(parts.len());
+        {
+            let view = staging
+                .get_mapped_range(0..total)
+                .map_err(|e| WgpuError::Device(format!("readback view: {e}")))?;
+            let mut off = 0usize;
+            for n in &sizes {
+                out.push(view[off..off + *n as usize].to_vec());
+                off += *n as usize;
+            }
+        }
+        staging.unmap();
+        Ok(out)
+    }
+
+    /// Submits the pending work and waits for it.
+    pub fn synchronize(&self) -> Result<()> {
+        {
+            let mut rec = self.rec.lock().unwrap();
+            self.submit(&mut rec);
+        }
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| WgpuError::Device(format!("poll: {e}")))?;
+        self.take_error()
+    }
+
+    /// Submits what `rec` holds: the argument blocks first, then the encoder.
+    fn submit(&self, rec: &mut Recorder) {
+        if !rec.args.is_empty() {
+            self.queue.write_buffer(&self.args_buf, 0, &rec.args);
+            rec.args.clear();
+        }
+        if let Some(enc) = rec.encoder.take() {
+            self.queue.submit([enc.finish()]);
+            rec.submits += 1;
+        }
+        let dead: Vec<u64> = std::mem::take(&mut *self.dead.lock().unwrap());
+        if !dead.is_empty() {
+            rec.bind_groups
+                .retain(|k, _| !k[1..].iter().any(|id| dead.contains(id)));
+        }
+    }
+
+    // ----- pipelines and dispatch -----
+
+    fn layout(&self, k: Kernel) -> (wgpu::BindGroupLayout, wgpu::PipelineLayout) {
+        let mut layouts = self.layouts.lock().unwrap();
+        layouts
+            .entry(k)
+            .or_insert_with(|| {
+                let mut entries = vec![wgpu::BindGroupLayoutEntry {
+                    binding: 0,
+                    visibility: wgpu::ShaderStages::COMPUTE,
+                    ty: wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Storage { read_only: true },
+                        has_dynamic_offset: true,
+                        min_binding_size: None,
+                    },
+                    count: None,
+                }];
+                for &(binding, read_only) in k.bindings() {
+                    entries.push(wgpu::BindGroupLayoutEntry {
+                        binding,
+                        visibility: wgpu::ShaderStages::COMPUTE,
+                        ty: wgpu::BindingType::Buffer {
+                            ty: wgpu::BufferBindingType::Storage { read_only },
+                            has_dynamic_offset: false,
+                            min_binding_size: None,
+                        },
+                        count: None,
+                    });
+                }
+                let bgl = self
+                    .device
+                    .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                        label: Some(k.entry()),
+                        entries: &entries,
+                    });
+                let pl = self
+                    .device
+                    .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                        label: Some(k.entry()),
+                        bind_group_layouts: &[Some(&bgl)],
+                        immediate_size: 0,
+                    });
+                (bgl, pl)
+            })
+            .clone()
+    }
+
+    fn pipe(&self, k: Kernel, vec4: bool, consts: [u32; 2]) -> Result<Arc<Pipe>> {
+        let names = k.overrides();
+        let consts = std::array::from_fn(|i| if i < names.len() { consts[i] } else { 0 });
+        let key = (k, vec4, consts);
+        if let Some(p) = self.pipes.lock().unwrap().get(&key) {
+            return Ok(p.clone());
+        }
+        let src = k.source();
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let module = {
+            let mut modules = self.modules.lock().unwrap();
+            modules
+                .entry((src.name, vec4 && src.vector))
+                .or_insert_with(|| {
+                    let text = compose(src, self.storage, vec4);
+                    self.device
+                        .create_shader_module(wgpu::ShaderModuleDescriptor {
+                            label: Some(src.name),
+                            source: wgpu::ShaderSource::Wgsl(text.into()),
+                        })
+                })
+                .clone()
+        };
+        let (_, layout) = self.layout(k);
+        let constants: Vec<(&str, f64)> = names
+            .iter()
+            .zip(consts)
+            .map(|(n, v)| (*n, v as f64))
+            .collect();
+        let pipeline = self
+            .device
+            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(k.entry()),
+                layout: Some(&layout),
+                module: &module,
+                entry_point: Some(k.entry()),
+                compilation_options: wgpu::PipelineCompilationOptions {
+                    constants: &constants,
+                    zero_initialize_workgroup_memory: false,
+                },
+                cache: None,
+            });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(WgpuError::Device(format!(
+                "building {} from {}: {e}",
+                k.entry(),
+                src.name
+            )));
+        }
+        let p = Arc::new(Pipe { pipeline });
+        self.pipes.lock().unwrap().insert(key, p.clone());
+        Ok(p)
+    }
+
+    /// A grid of `n` workgroups, 2-D when `n` exceeds the per-dimension
+    /// limit (the kernels linearise `wid.x + wid.y * nwg.x` and bound it).
+    pub fn grid(&self, n: u64) -> [u32; 3] {
+        let max = self.limits.max_compute_workgroups_per_dimension.max(1) as u64;
+        if n <= max {
+            [n.max(1) as u32, 1, 1]
+        } else {
+            [max as u32, n.div_ceil(max) as u32, 1]
+        }
+    }
+
+    /// Records `ds` as one compute pass of the pending encoder.
+    pub fn run(&self, ds: &[Dispatch<'_>]) -> Result<()> {
+        let pipes: Vec<Arc<Pipe>> = ds
+            .iter()
+            .map(|d| self.pipe(d.kernel, d.vec4, d.consts))
+            .collect::<Result<_>>()?;
+        let layouts: Vec<wgpu::BindGroupLayout> =
+            ds.iter().map(|d| self.layout(d.kernel).0).collect();
+        for d in ds {
+            if d.bufs.len() != d.kernel.bindings().len() || 4 * d.args.len() as u64 > ARGS_WINDOW {
+                return Err(WgpuError::Shape(format!(
+                    "{}: {} buffers, {} argument words",
+                    d.kernel.entry(),
+                    d.bufs.len(),
+                    d.args.len()
+                )));
+            }
+        }
+        let need: u64 = ds
+            .iter()
+            .map(|d| align_up(4 * d.args.len() as u64, self.args_align))
+            .sum();
+        if need > ARGS_RING {
+            return Err(WgpuError::Shape(format!(
+                "{} dispatches need {need} bytes of arguments, over the ring's {ARGS_RING}",
+                ds.len()
+            )));
+        }
+        let mut rec = self.rec.lock().unwrap();
+        if rec.args.len() as u64 + need > ARGS_RING {
+            self.submit(&mut rec);
+        }
+        let mut recorded = Vec::with_capacity(ds.len());
+        for (i, d) in ds.iter().enumerate() {
+            let offset = rec.args.len() as u32;
+            rec.args.extend_from_slice(bytemuck::cast_slice(&d.args));
+            let padded = align_up(rec.args.len() as u64, self.args_align) as usize;
+            rec.args.resize(padded, 0);
+            let mut key = Vec::with_capacity(1 + d.bufs.len());
+            key.push(d.kernel as u64);
+            key.extend(d.bufs.iter().map(|b| b.id));
+            let bg = match rec.bind_groups.get(&key) {
+                Some(bg) => bg.clone(),
+                None => {
+                    let mut entries = vec![wgpu::BindGroupEntry {
+                        binding: 0,
+                        resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                            buffer: &self.args_buf,
+                            offset: 0,
+                            size: wgpu::BufferSize::new(ARGS_WINDOW),
+                        }),
+                    }];
+                    for (&(binding, _), b) in d.kernel.bindings().iter().zip(&d.bufs) {
+                        entries.push(wgpu::BindGroupEntry {
+                            binding,
+                            resource: b.buf.as_entire_binding(),
+                        });
+                    }
+                    let bg = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                        label: Some(d.kernel.entry()),
+                        layout: &layouts[i],
+                        entries: &entries,
+                    });
+                    rec.bind_groups.insert(key, bg.clone());
+                    bg
+                }
+            };
+            recorded.push((offset, bg));
+        }
+        let mut enc = rec.encoder.take().unwrap_or_else(|| {
+            self.device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor::default())
+        });
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor::default());
+            for ((d, p), (offset, bg)) in ds.iter().zip(&pipes).zip(&recorded) {
+                pass.set_pipeline(&p.pipeline);
+                pass.set_bind_group(0, bg, &[*offset]);
+                pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
+            }
+        }
+        rec.encoder = Some(enc);
+        rec.dispatches += ds.len() as u64;
+        Ok(())
+    }
+}

@@ -1,0 +1,154 @@
+// Skinny projections for 1..16 tokens: every weight row is read once and
+// used for all tokens. `V` is the load type chosen by the host prelude:
+// `vec4<S>` when in_f % 4 == 0 (in_v = in_f / 4), `S` otherwise (in_v =
+// in_f); `vdot` multiplies two of them in fp32.
+//
+// Workgroup: 128 threads = RPW (4) weight rows x 32 lanes. Lane l of row
+// group g accumulates, for each of the NTOK tokens (a pipeline constant, so
+// the accumulators stay in registers), the partial dot product over
+// k = l, l + 32, ...; the 32 partials of each (row, token) are summed from
+// workgroup memory by one thread. Epilogues:
+//
+//   linear: out[t][col0 + r] = act(x[t] . w[w_row0 + r] + bias[col0 + r])
+//   swiglu: out[t][col0 + r] = silu(x[t] . w[w_row0 + r]) * (x[t] . u[up_row0 + r])
+//
+// `w` (and `u`) are one row chunk of a possibly split weight: the host
+// dispatches once per chunk with the chunk-local first rows.
+
+struct Params {
+    n: u32,
+    in_v: u32,
+    out_cols: u32,
+    col0: u32,
+    rows: u32,
+    w_row0: u32,
+    up_row0: u32,
+    has_bias: u32,
+    act: u32,
+    _a: u32,
+    _b: u32,
+    _c: u32,
+}
+
+@group(0) @binding(0) var<storage, read> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<V>;
+@group(0) @binding(2) var<storage, read> w: array<V>;
+@group(0) @binding(3) var<storage, read> bias: array<S>;
+@group(0) @binding(4) var<storage, read_write> out: array<S>;
+@group(0) @binding(5) var<storage, read> u: array<V>;
+
+override NTOK: u32 = 16u;
+const NT_MAX: u32 = 16u;
+const LANES: u32 = 32u;
+const RPW: u32 = 4u;
+const WG: u32 = 128u;
+
+var<workgroup> red: array<f32, 2048>; // NT_MAX * WG
+
+fn act(v: f32, code: u32) -> f32 {
+    if (code == 1u) {
+        return max(v, 0.0);
+    }
+    if (code == 2u) {
+        return v / (1.0 + exp(-v));
+    }
+    return v;
+}
+
+fn group_index(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return wid.x + wid.y * nwg.x;
+}
+
+// Sums the 32 lane partials of (row group g, token t) for thread lid < RPW * NTOK.
+fn lane_sum(lid: u32) -> f32 {
+    let g = lid % RPW;
+    let t = lid / RPW;
+    var s = 0.0;
+    for (var l = 0u; l < LANES; l++) {
+        s += red[t * WG + g * LANES + l];
+    }
+    return s;
+}
+
+@compute @workgroup_size(128)
+fn linear_skinny(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let g = lid / LANES;
+    let lane = lid % LANES;
+    let r = group_index(wid, nwg) * RPW + g;
+    var acc: array<f32, NT_MAX>;
+    if (r < p.rows) {
+        let wbase = (p.w_row0 + r) * p.in_v;
+        for (var k = lane; k < p.in_v; k += LANES) {
+            let wv = w[wbase + k];
+            for (var t = 0u; t < NTOK; t++) {
+                acc[t] += vdot(wv, x[t * p.in_v + k]);
+            }
+        }
+    }
+    for (var t = 0u; t < NTOK; t++) {
+        red[t * WG + lid] = acc[t];
+    }
+    workgroupBarrier();
+    if (lid < RPW * NTOK) {
+        let rr = group_index(wid, nwg) * RPW + lid % RPW;
+        let t = lid / RPW;
+        if (rr < p.rows) {
+            var v = lane_sum(lid);
+            if (p.has_bias != 0u) {
+                v += f32(bias[p.col0 + rr]);
+            }
+            out[t * p.out_cols + p.col0 + rr] = S(act(v, p.act));
+        }
+    }
+}
+
+@compute @workgroup_size(128)
+fn swiglu_skinny(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let g = lid / LANES;
+    let lane = lid % LANES;
+    let r = group_index(wid, nwg) * RPW + g;
+    var ag: array<f32, NT_MAX>;
+    var au: array<f32, NT_MAX>;
+    if (r < p.rows) {
+        let gbase = (p.w_row0 + r) * p.in_v;
+        let ubase = (p.up_row0 + r) * p.in_v;
+        for (var k = lane; k < p.in_v; k += LANES) {
+            let gv = w[gbase + k];
+            let uv = u[ubase + k];
+            for (var t = 0u; t < NTOK; t++) {
+                let xv = x[t * p.in_v + k];
+                ag[t] += vdot(gv, xv);
+                au[t] += vdot(uv, xv);
+            }
+        }
+    }
+    for (var t = 0u; t < NTOK; t++) {
+        red[t * WG + lid] = ag[t];
+    }
+    workgroupBarrier();
+    var gate = 0.0;
+    if (lid < RPW * NTOK) {
+        gate = lane_sum(lid);
+    }
+    workgroupBarrier();
+    for (var t = 0u; t < NTOK; t++) {
+        red[t * WG + lid] = au[t];
+    }
+    workgroupBarrier();
+    if (lid < RPW * NTOK) {
+        let rr = group_index(wid, nwg) * RPW + lid % RPW;
+        let t = lid / RPW;
+        if (rr < p.rows) {
+            let up = lane_sum(lid);
+            out[t * p.out_cols + p.col0 + rr] = S(act(gate, 2u) * up);
+        }
+    }
+}

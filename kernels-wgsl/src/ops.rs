@@ -1,0 +1,508 @@
+//! Launches: one function per kernel family. Each records its dispatches
+//! into the pending encoder (nothing is submitted here) and checks the
+//! limits of its kernel; the engine's adapter checks the shapes.
+
+use crate::gpu::{Buf, Chunk, DevTensor, Dispatch, Gpu, ARGS_WINDOW};
+use crate::shaders::Kernel;
+use crate::{Result, WgpuError};
+
+/// Activation codes of the projection epilogues.
+pub const ACT_NONE: u32 = 0;
+pub const ACT_RELU: u32 = 1;
+pub const ACT_SILU: u32 = 2;
+
+/// Most tokens the skinny projections take; more go to the tiled product.
+pub const SKINNY_MAX_TOKENS: usize = 16;
+/// Most query rows of the expert attention.
+pub const EXPERT_MAX_QUERIES: usize = 16;
+
+fn shape(msg: String) -> WgpuError {
+    WgpuError::Shape(msg)
+}
+
+fn u(v: usize) -> u32 {
+    v as u32
+}
+
+/// Chunk pairs of same-shape tensors (their row splits are identical).
+fn same_chunks<'a>(
+    what: &str,
+    a: &'a DevTensor,
+    b: &'a DevTensor,
+) -> Result<Vec<(&'a Chunk, &'a Chunk)>> {
+    if a.chunks.len() != b.chunks.len()
+        || a.chunks
+            .iter()
+            .zip(&b.chunks)
+            .any(|(x, y)| (x.row0, x.rows) != (y.row0, y.rows))
+    {
+        return Err(shape(format!("{what}: tensors split differently")));
+    }
+    Ok(a.chunks.iter().zip(&b.chunks).collect())
+}
+
+/// `out = rmsnorm(x) * w` per row, or with `delta`: `x += delta` first.
+/// Row-split activations run one dispatch per chunk.
+pub fn rmsnorm(
+    gpu: &Gpu,
+    x: &DevTensor,
+    delta: Option<&DevTensor>,
+    w: &DevTensor,
+    eps: f32,
+    out: &DevTensor,
+) -> Result<()> {
+    let wb = w.single("rmsnorm w")?;
+    let pairs = same_chunks("rmsnorm", x, out)?;
+    let deltas = match delta {
+        Some(d) => Some(same_chunks("add_rmsnorm", x, d)?),
+        None => None,
+    };
+    let mut ds = Vec::new();
+    for (i, (xc, oc)) in pairs.iter().enumerate() {
+        if xc.rows == 0 {
+            continue;
+        }
+        if xc.rows as u64 > gpu.limits.max_compute_workgroups_per_dimension as u64 {
+            return Err(shape(format!("rmsnorm: {} rows in one dispatch", xc.rows)));
+        }
+        let (kernel, bufs) = match &deltas {
+            None => (Kernel::Rmsnorm, vec![&xc.buf, wb, &oc.buf]),
+            Some(d) => (Kernel::AddRmsnorm, vec![&xc.buf, wb, &oc.buf, &d[i].1.buf]),
+        };
+        ds.push(Dispatch {
+            kernel,
+            vec4: false,
+            consts: [0; 2],
+            args: vec![u(xc.rows), u(x.cols), eps.to_bits(), 0],
+            bufs,
+            groups: [u(xc.rows), 1, 1],
+        });
+    }
+    if ds.is_empty() {
+        return Ok(());
+    }
+    gpu.run(&ds)
+}
+
+/// `x += y` elementwise (per chunk where the tensors are split).
+pub fn add(gpu: &Gpu, x: &DevTensor, y: &DevTensor) -> Result<()> {
+    let ds: Vec<Dispatch<'_>> = same_chunks("add", x, y)?
+        .into_iter()
+        .filter(|(xc, _)| xc.rows * x.cols > 0)
+        .map(|(xc, yc)| {
+            let n = xc.rows * x.cols;
+            Dispatch {
+                kernel: Kernel::Add,
+                vec4: false,
+                consts: [0; 2],
+                args: vec![u(n), 0, 0, 0],
+                bufs: vec![&xc.buf, &yc.buf],
+                groups: gpu.grid((n as u64).div_ceil(256)),
+            }
+        })
+        .collect();
+    if ds.is_empty() {
+        return Ok(());
+    }
+    gpu.run(&ds)
+}
+
+/// `dst[dst_row + i] = src[rows[i]]`; `src` may be split (one dispatch per
+/// chunk that holds picked rows).
+pub fn gather_rows(
+    gpu: &Gpu,
+    src: &DevTensor,
+    rows: &[usize],
+    dst: &DevTensor,
+    dst_row: usize,
+) -> Result<()> {
+    let db = dst.single("gather_rows dst")?;
+    let per_dispatch = ((ARGS_WINDOW as usize) / 4 - 4) / 2;
+    let mut ds = Vec::new();
+    for c in &src.chunks {
+        let pairs: Vec<u32> = rows
+            .iter()
+            .enumerate()
+            .filter(|(_, &r)| r >= c.row0 && r < c.row0 + c.rows)
+            .flat_map(|(i, &r)| [u(dst_row + i), u(r - c.row0)])
+            .collect();
+        for part in pairs.chunks(2 * per_dispatch) {
+            let n = part.len() / 2;
+            let mut args = vec![u(n), u(src.cols), 0, 0];
+            args.extend_from_slice(part);
+            ds.push(Dispatch {
+                kernel: Kernel::Gather,
+                vec4: false,
+                consts: [0; 2],
+                args,
+                bufs: vec![&c.buf, db],
+                groups: [u(src.cols.div_ceil(256)), u(n), 1],
+            });
+        }
+    }
+    if ds.is_empty() {
+        return Ok(());
+    }
+    for batch in ds.chunks(128) {
+        gpu.run(batch)?;
+    }
+    Ok(())
+}
+
+/// Argument words of the projection kernels.
+#[allow(clippy::too_many_arguments)]
+fn proj_args(
+    n: usize,
+    in_words: usize,
+    out_cols: usize,
+    col0: usize,
+    rows: usize,
+    w_row0: usize,
+    up_row0: usize,
+    bias: bool,
+    act: u32,
+) -> Vec<u32> {
+    vec![
+        u(n),
+        u(in_words),
+        u(out_cols),
+        u(col0),
+        u(rows),
+        u(w_row0),
+        u(up_row0),
+        bias as u32,
+        act,
+        0,
+        0,
+        0,
+    ]
+}
+
+/// The grid of a projection over `rows` weight rows and `n` tokens.
+fn proj_grid(gpu: &Gpu, n: usize, rows: usize) -> [u32; 3] {
+    if n <= SKINNY_MAX_TOKENS {
+        gpu.grid(rows.div_ceil(4) as u64)
+    } else {
+        [u(rows.div_ceil(64)), u(n.div_ceil(64)), 1]
+    }
+}
+
+/// `out = act(x · wᵀ + bias)`: skinny (each weight row read once for all
+/// tokens) for up to 16 tokens, tiled above; one dispatch per weight chunk.
+pub fn linear(
+    gpu: &Gpu,
+    x: &DevTensor,
+    w: &DevTensor,
+    bias: Option<&DevTensor>,
+    act: u32,
+    out: &DevTensor,
+) -> Result<()> {
+    let (n, in_f) = (x.rows, x.cols);
+    if n == 0 {
+        return Ok(());
+    }
+    let xb = x.single("linear x")?;
+    let ob = out.single("linear out")?;
+    let bb = match bias {
+        Some(b) => b.single("linear bias")?,
+        None => gpu.dummy(),
+    };
+    let skinny = n <= SKINNY_MAX_TOKENS;
+    let vec4 = skinny && in_f.is_multiple_of(4);
+    let (kernel, ntok, in_words) = if skinny {
+        (
+            Kernel::LinearSkinny,
+            u(n),
+            if vec4 { in_f / 4 } else { in_f },
+        )
+    } else {
+        (Kernel::LinearTiled, 0, in_f)
+    };
+    let ds: Vec<Dispatch<'_>> = w
+        .chunks
+        .iter()
+        .map(|c| Dispatch {
+            kernel,
+            vec4,
+            consts: [ntok, 0],
+            args: proj_args(
+                n,
+                in_words,
+                w.rows,
+                c.row0,
+                c.rows,
+                0,
+                0,
+                bias.is_some(),
+                act,
+            ),
+            bufs: vec![xb, &c.buf, bb, ob],
+            groups: proj_grid(gpu, n, c.rows),
+        })
+        .collect();
+    gpu.run(&ds)
+}
+
+/// `out = silu(x · gateᵀ) * (x · upᵀ)`, `gate_up` stacking `[gate; up]`
+/// (`2 f` rows). Where the weight is split, one dispatch per run of rows
+/// whose gate and up rows each lie in one chunk.
+pub fn swiglu(gpu: &Gpu, x: &DevTensor, gate_up: &DevTensor, out: &DevTensor) -> Result<()> {
+    let (n, in_f, f) = (x.rows, x.cols, gate_up.rows / 2);
+    if n == 0 || f == 0 {
+        return Ok(());
+    }
+    let xb = x.single("swiglu x")?;
+    let ob = out.single("swiglu out")?;
+    let skinny = n <= SKINNY_MAX_TOKENS;
+    let vec4 = skinny && in_f.is_multiple_of(4);
+    let (kernel, ntok, in_words) = if skinny {
+        (
+            Kernel::SwigluSkinny,
+            u(n),
+            if vec4 { in_f / 4 } else { in_f },
+        )
+    } else {
+        (Kernel::SwigluTiled, 0, in_f)
+    };
+    let mut ds = Vec::new();
+    let mut j = 0;
+    while j < f {
+        let cg = &gate_up.chunks[gate_up.chunk_of(j)];
+        let cu = &gate_up.chunks[gate_up.chunk_of(f + j)];
+        let len = (cg.row0 + cg.rows - j)
+            .min(cu.row0 + cu.rows - (f + j))
+            .min(f - j);
+        ds.push(Dispatch {
+            kernel,
+            vec4,
+            consts: [ntok, 0],
+            args: proj_args(
+                n,
+                in_words,
+                f,
+                j,
+                len,
+                j - cg.row0,
+                f + j - cu.row0,
+                false,
+                ACT_NONE,
+            ),
+            bufs: vec![xb, &cg.buf, ob, &cu.buf],
+            groups: proj_grid(gpu, n, len),
+        });
+        j += len;
+    }
+    gpu.run(&ds)
+}
+
+/// Attention geometry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AttnGeom {
+    pub heads: usize,
+    pub kv_heads: usize,
+    pub head_dim: usize,
+}
+
+impl AttnGeom {
+    pub fn qkv_cols(&self) -> usize {
+        (self.heads + 2 * self.kv_heads) * self.head_dim
+    }
+}
+
+/// One layer of a cache: `[kv_head][position][head_dim]` keys and values.
+pub struct KvLayer<'a> {
+    pub k: &'a Buf,
+    pub v: &'a Buf,
+    pub capacity: usize,
+}
+
+/// Rotates the q and k heads of `qkv` (rows at positions `start..`) in
+/// place and writes rotated keys and the values into `kv`.
+pub fn rope_kv_append(
+    gpu: &Gpu,
+    qkv: &DevTensor,
+    g: AttnGeom,
+    inv_freq: &Buf,
+    kv: KvLayer<'_>,
+    start: usize,
+) -> Result<()> {
+    if !g.head_dim.is_multiple_of(2) {
+        return Err(shape(format!("rope: odd head_dim {}", g.head_dim)));
+    }
+    let total = qkv.rows * (g.heads + 2 * g.kv_heads) * g.head_dim / 2;
+    if total == 0 {
+        return Ok(());
+    }
+    gpu.run(&[Dispatch {
+        kernel: Kernel::RopeKvAppend,
+        vec4: false,
+        consts: [0; 2],
+        args: vec![
+            u(qkv.rows),
+            u(g.heads),
+            u(g.kv_heads),
+            u(g.head_dim),
+            u(start),
+            u(kv.capacity),
+            u(g.qkv_cols()),
+            0,
+        ],
+        bufs: vec![qkv.single("rope qkv")?, inv_freq, kv.k, kv.v],
+        groups: gpu.grid((total as u64).div_ceil(128)),
+    }])
+}
+
+fn check_head_dim(op: &str, d: usize) -> Result<()> {
+    if d == 0 || d > 128 || !128usize.is_multiple_of(d) {
+        return Err(shape(format!(
+            "{op}: head_dim {d} unsupported (a divisor of 128)"
+        )));
+    }
+    Ok(())
+}
+
+/// Causal attention of the rows of `qkv` (positions `start..`) over the
+/// cache positions up to each row's own.
+pub fn causal_attention(
+    gpu: &Gpu,
+    qkv: &DevTensor,
+    g: AttnGeom,
+    kv: KvLayer<'_>,
+    start: usize,
+    out: &DevTensor,
+) -> Result<()> {
+    check_head_dim("causal_attention", g.head_dim)?;
+    if qkv.rows == 0 {
+        return Ok(());
+    }
+    let scale = 1.0 / (g.head_dim as f32).sqrt();
+    gpu.run(&[Dispatch {
+        kernel: Kernel::CausalAttention,
+        vec4: false,
+        consts: [0; 2],
+        args: vec![
+            u(qkv.rows),
+            u(g.heads),
+            u(g.kv_heads),
+            u(g.head_dim),
+            u(start),
+            u(kv.capacity),
+            u(g.qkv_cols()),
+            scale.to_bits(),
+        ],
+        bufs: vec![
+            qkv.single("causal qkv")?,
+            kv.k,
+            kv.v,
+            out.single("causal out")?,
+        ],
+        groups: [u(qkv.rows), u(g.heads), 1],
+    }])
+}
+
+/// Partials of the split expert attention, sized for a cache capacity.
+pub struct ExpertScratch {
+    pub splits: usize,
+    pub heads: usize,
+    pub head_dim: usize,
+    po: Buf,
+    ml: Buf,
+}
+
+/// Cache splits for a capacity: about 128 positions each, 1 to 8.
+pub fn expert_splits(capacity: usize) -> usize {
+    capacity.div_ceil(128).clamp(1, 8)
+}
+
+pub fn expert_scratch(gpu: &Gpu, g: AttnGeom, capacity: usize) -> Result<ExpertScratch> {
+    let splits = expert_splits(capacity);
+    let q = (splits + 1) * g.heads * EXPERT_MAX_QUERIES;
+    Ok(ExpertScratch {
+        splits,
+        heads: g.heads,
+        head_dim: g.head_dim,
+        po: gpu.buffer((4 * q * g.head_dim) as u64, "expert partial o")?,
+        ml: gpu.buffer((8 * q) as u64, "expert partial m, l")?,
+    })
+}
+
+/// The expert's attention of the rows of `qkv` over `[kv[0..n_visible]; own
+/// keys]`, `n_visible` read from `visible` (a u32) when the work runs.
+pub fn expert_attention(
+    gpu: &Gpu,
+    qkv: &DevTensor,
+    g: AttnGeom,
+    kv: KvLayer<'_>,
+    visible: &Buf,
+    scratch: &ExpertScratch,
+    out: &DevTensor,
+) -> Result<()> {
+    let nq = qkv.rows;
+    if nq == 0 || nq > EXPERT_MAX_QUERIES || g.head_dim > 128 || g.head_dim == 0 {
+        return Err(shape(format!(
+            "expert_attention: {nq} queries (1 to {EXPERT_MAX_QUERIES}), head_dim {} (at most 128)",
+            g.head_dim
+        )));
+    }
+    if scratch.heads != g.heads || scratch.head_dim != g.head_dim {
+        return Err(shape(
+            "expert_attention: scratch of another geometry".into(),
+        ));
+    }
+    let scale = 1.0 / (g.head_dim as f32).sqrt();
+    let d = g.head_dim;
+    let args = |own: bool| {
+        let (k_off, v_off, g_stride, key_stride) = if own {
+            (g.heads * d, (g.heads + g.kv_heads) * d, d, g.qkv_cols())
+        } else {
+            (0, 0, kv.capacity * d, d)
+        };
+        vec![
+            u(nq),
+            u(g.heads),
+            u(g.kv_heads),
+            u(d),
+            u(kv.capacity),
+            u(g.qkv_cols()),
+            u(scratch.splits),
+            scale.to_bits(),
+            own as u32,
+            u(k_off),
+            u(v_off),
+            u(g_stride),
+            u(key_stride),
+            0,
+            0,
+            0,
+        ]
+    };
+    let qb = qkv.single("expert qkv")?;
+    let ob = out.single("expert out")?;
+    let consts = [u(nq), u(d)];
+    gpu.run(&[
+        Dispatch {
+            kernel: Kernel::ExpertSplit,
+            vec4: false,
+            consts,
+            args: args(false),
+            bufs: vec![qb, kv.k, kv.v, visible, &scratch.po, &scratch.ml],
+            groups: [u(scratch.splits), u(g.heads), 1],
+        },
+        Dispatch {
+            kernel: Kernel::ExpertSplit,
+            vec4: false,
+            consts,
+            args: args(true),
+            bufs: vec![qb, qb, qb, visible, &scratch.po, &scratch.ml],
+            groups: [1, u(g.heads), 1],
+        },
+        Dispatch {
+            kernel: Kernel::ExpertMerge,
+            vec4: false,
+            consts: [0; 2],
+            args: args(false),
+            bufs: vec![&scratch.po, &scratch.ml, ob],
+            groups: gpu.grid(((nq * g.heads * g.head_dim) as u64).div_ceil(128)),
+        },
+    ])
+}

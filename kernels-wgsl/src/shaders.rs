@@ -1,0 +1,238 @@
+//! The WGSL sources and the kernels (entry points) they define.
+//!
+//! Every file is written against two names the host defines in a prelude:
+//! `S`, the storage type (`f16` where the adapter has `SHADER_F16`, `f32`
+//! otherwise; the math is fp32 either way), and, for the projections, `V`
+//! with `vdot` (the load type: `vec4<S>` when the reduced dimension is a
+//! multiple of 4, `S` otherwise). Binding 0 of every kernel is its argument
+//! block (a window of the argument ring, bound with a dynamic offset).
+
+use crate::gpu::Storage;
+
+/// One `.wgsl` file: a kernel family.
+#[derive(Debug, Clone, Copy)]
+pub struct Source {
+    pub name: &'static str,
+    pub text: &'static str,
+    /// Whether the file uses `V` / `vdot` (the projections).
+    pub vector: bool,
+}
+
+pub const RMSNORM: Source = Source {
+    name: "rmsnorm.wgsl",
+    text: include_str!("rmsnorm.wgsl"),
+    vector: false,
+};
+pub const ADD: Source = Source {
+    name: "add.wgsl",
+    text: include_str!("add.wgsl"),
+    vector: false,
+};
+pub const GATHER: Source = Source {
+    name: "gather.wgsl",
+    text: include_str!("gather.wgsl"),
+    vector: false,
+};
+pub const LINEAR_SKINNY: Source = Source {
+    name: "linear_skinny.wgsl",
+    text: include_str!("linear_skinny.wgsl"),
+    vector: true,
+};
+pub const LINEAR_TILED: Source = Source {
+    name: "linear_tiled.wgsl",
+    text: include_str!("linear_tiled.wgsl"),
+    vector: false,
+};
+pub const ROPE_APPEND: Source = Source {
+    name: "rope_append.wgsl",
+    text: include_str!("rope_append.wgsl"),
+    vector: false,
+};
+pub const CAUSAL_ATTENTION: Source = Source {
+    name: "causal_attention.wgsl",
+    text: include_str!("causal_attention.wgsl"),
+    vector: false,
+};
+pub const EXPERT_ATTENTION: Source = Source {
+    name: "expert_attention.wgsl",
+    text: include_str!("expert_attention.wgsl"),
+    vector: false,
+};
+
+/// Every source file, for validation.
+pub const SOURCES: [Source; 8] = [
+    RMSNORM,
+    ADD,
+    GATHER,
+    LINEAR_SKINNY,
+    LINEAR_TILED,
+    ROPE_APPEND,
+    CAUSAL_ATTENTION,
+    EXPERT_ATTENTION,
+];
+
+/// One entry point and the buffers it binds (binding, read-only), besides
+/// its argument block at binding 0.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Kernel {
+    Rmsnorm,
+    AddRmsnorm,
+    Add,
+    Gather,
+    LinearSkinny,
+    SwigluSkinny,
+    LinearTiled,
+    SwigluTiled,
+    RopeKvAppend,
+    CausalAttention,
+    ExpertSplit,
+    ExpertMerge,
+}
+
+impl Kernel {
+    pub const ALL: [Kernel; 12] = [
+        Kernel::Rmsnorm,
+        Kernel::AddRmsnorm,
+        Kernel::Add,
+        Kernel::Gather,
+        Kernel::LinearSkinny,
+        Kernel::SwigluSkinny,
+        Kernel::LinearTiled,
+        Kernel::SwigluTiled,
+        Kernel::RopeKvAppend,
+        Kernel::CausalAttention,
+        Kernel::ExpertSplit,
+        Kernel::ExpertMerge,
+    ];
+
+    pub fn source(self) -> Source {
+        match self {
+            Kernel::Rmsnorm | Kernel::AddRmsnorm => RMSNORM,
+            Kernel::Add => ADD,
+            Kernel::Gather => GATHER,
+            Kernel::LinearSkinny | Kernel::SwigluSkinny => LINEAR_SKINNY,
+            Kernel::LinearTiled | Kernel::SwigluTiled => LINEAR_TILED,
+            Kernel::RopeKvAppend => ROPE_APPEND,
+            Kernel::CausalAttention => CAUSAL_ATTENTION,
+            Kernel::ExpertSplit | Kernel::ExpertMerge => EXPERT_ATTENTION,
+        }
+    }
+
+    pub fn entry(self) -> &'static str {
+        match self {
+            Kernel::Rmsnorm => "rmsnorm",
+            Kernel::AddRmsnorm => "add_rmsnorm",
+            Kernel::Add => "add",
+            Kernel::Gather => "gather",
+            Kernel::LinearSkinny => "linear_skinny",
+            Kernel::SwigluSkinny => "swiglu_skinny",
+            Kernel::LinearTiled => "linear_tiled",
+            Kernel::SwigluTiled => "swiglu_tiled",
+            Kernel::RopeKvAppend => "rope_kv_append",
+            Kernel::CausalAttention => "causal_attention",
+            Kernel::ExpertSplit => "expert_split",
+            Kernel::ExpertMerge => "expert_merge",
+        }
+    }
+
+    /// Names of the pipeline constants a dispatch sets (`Dispatch::consts`).
+    pub fn overrides(self) -> &'static [&'static str] {
+        match self {
+            Kernel::LinearSkinny | Kernel::SwigluSkinny => &["NTOK"],
+            Kernel::ExpertSplit => &["NQ", "D"],
+            _ => &[],
+        }
+    }
+
+    /// `(binding, read_only)` of the buffers, in the order a dispatch passes them.
+    pub fn bindings(self) -> &'static [(u32, bool)] {
+        match self {
+            // x (rw), w, y (rw) [, delta]
+            Kernel::Rmsnorm => &[(1, false), (2, true), (3, false)],
+            Kernel::AddRmsnorm => &[(1, false), (2, true), (3, false), (4, true)],
+            // x (rw), y
+            Kernel::Add => &[(1, false), (2, true)],
+            // src, dst (rw)
+            Kernel::Gather => &[(1, true), (2, false)],
+            // x, w, bias, out (rw)
+            Kernel::LinearSkinny | Kernel::LinearTiled => {
+                &[(1, true), (2, true), (3, true), (4, false)]
+            }
+            // x, gate rows, out (rw), up rows
+            Kernel::SwigluSkinny | Kernel::SwigluTiled => {
+                &[(1, true), (2, true), (4, false), (5, true)]
+            }
+            // qkv (rw), inv_freq, k cache (rw), v cache (rw)
+            Kernel::RopeKvAppend => &[(1, false), (2, true), (3, false), (4, false)],
+            // qkv, k cache, v cache, out (rw)
+            Kernel::CausalAttention => &[(1, true), (2, true), (3, true), (4, false)],
+            // qkv, key source, value source (the cache, or qkv for the own
+            // keys), n_visible, partial o (rw), partial m/l (rw)
+            Kernel::ExpertSplit => &[
+                (1, true),
+                (2, true),
+                (3, true),
+                (4, true),
+                (5, false),
+                (6, false),
+            ],
+            // partial o (rw), partial m/l (rw), out (rw)
+            Kernel::ExpertMerge => &[(5, false), (6, false), (7, false)],
+        }
+    }
+}
+
+/// The prelude that defines `S` (and `V`, `vdot` for the projections).
+pub fn prelude(storage: Storage, vec4: bool) -> String {
+    let mut s = String::new();
+    match storage {
+        Storage::F16 => s.push_str("enable f16;\nalias S = f16;\n"),
+        Storage::F32 => s.push_str("alias S = f32;\n"),
+    }
+    if vec4 {
+        s.push_str(
+            "alias V = vec4<S>;\n\
+             fn vdot(a: V, b: V) -> f32 { return dot(vec4<f32>(a), vec4<f32>(b)); }\n",
+        );
+    } else {
+        s.push_str("alias V = S;\nfn vdot(a: V, b: V) -> f32 { return f32(a) * f32(b); }\n");
+    }
+    s
+}
+
+/// The full text of `src` for `storage` and the load width (`vec4` applies
+/// only to files that use `V`).
+pub fn compose(src: Source, storage: Storage, vec4: bool) -> String {
+    let mut s = if src.vector {
+        prelude(storage, vec4)
+    } else {
+        prelude(storage, false)
+            .lines()
+            .filter(|l| l.starts_with("enable") || l.starts_with("alias S"))
+            .map(|l| format!("{l}\n"))
+            .collect()
+    };
+    s.push_str(src.text);
+    s
+}
+
+/// Every composed variant of every source: `(label, text)`.
+pub fn all_variants() -> Vec<(String, String)> {
+    let mut out = Vec::new();
+    for src in SOURCES {
+        for storage in [Storage::F16, Storage::F32] {
+            let widths: &[bool] = if src.vector { &[true, false] } else { &[false] };
+            for &vec4 in widths {
+                out.push((
+                    format!(
+                        "{} ({storage:?}{})",
+                        src.name,
+                        if vec4 { ", vec4" } else { "" }
+                    ),
+                    compose(src, storage, vec4),
+                ));
+            }
+        }
+    }
+    out
+}

@@ -1,0 +1,420 @@
+//! The wgpu backend against the CPU reference, on whatever adapter wgpu
+//! finds (Mesa's lavapipe on a machine without a GPU): every op at small
+//! shapes (the tiny preset, the HF fixture's head_dim 16, odd tails) in
+//! the adapter's storage precision and in f32, the split-buffer paths under
+//! a small buffer limit, and end to end on the tiny preset (prefill hidden
+//! states, the expert on that cache, monolithic vs incremental, a 200-tick
+//! replay). Without an adapter it prints `SKIPPED: no wgpu adapter` and
+//! passes, except where `CI` or `FASTSLOW_REQUIRE_WGPU=1` is set: there an
+//! absent adapter fails.
+
+use fastslow::backend::{Act, AttnShape, Backend};
+use fastslow::cache::{plan, FrameRef};
+use fastslow::model::{Piece, Workspace};
+use fastslow::synth::{self, Preset};
+use fastslow::wgpu::WgpuBackend;
+use fastslow::{Agent, AgentConfig, CpuBackend, EgoState, Model};
+use fastslow_kernels_wgsl::{GpuOptions, Storage};
+use fastslow_tests::ops::{Checker, OP_TOL};
+use fastslow_tests::{random_frames, random_state, random_tokens, rel_l2};
+use std::sync::Arc;
+
+const PREFILL_TOL: f64 = 5e-3;
+
+fn required() -> bool {
+    let set = |k: &str| {
+        std::env::var(k)
+            .ok()
+            .is_some_and(|v| !v.is_empty() && v != "0" && v != "false")
+    };
+    set("CI") || set("FASTSLOW_REQUIRE_WGPU")
+}
+
+/// The backend with `opts`, or `None` (after saying so) where there is no
+/// adapter and none is required.
+fn backend_with(opts: &GpuOptions) -> Option<WgpuBackend> {
+    match WgpuBackend::with_options(opts) {
+        Ok(b) => Some(b),
+        Err(e) if required() => {
+            panic!("no usable wgpu adapter, and CI or FASTSLOW_REQUIRE_WGPU=1 requires one: {e}")
+        }
+        Err(e) => {
+            println!("SKIPPED: no wgpu adapter ({e})");
+            None
+        }
+    }
+}
+
+fn backend() -> Option<WgpuBackend> {
+    backend_with(&GpuOptions::default())
+}
+
+const TINY: AttnShape = AttnShape {
+    heads: 4,
+    kv_heads: 2,
+    head_dim: 32,
+};
+const FIXTURE: AttnShape = AttnShape {
+    heads: 4,
+    kv_heads: 2,
+    head_dim: 16,
+};
+
+fn report(c: &Checker<'_, WgpuBackend>, what: &str) {
+    let worst = c
+        .results
+        .iter()
+        .max_by(|a, b| a.rel_l2.total_cmp(&b.rel_l2))
+        .unwrap();
+    println!(
+        "{what}: {} op checks on {} passed; worst {} at {:.2e} (tolerance {OP_TOL:e})",
+        c.results.len(),
+        c.b.name(),
+        worst.op,
+        worst.rel_l2
+    );
+}
+
+/// Every op at small shapes (the suite of `Checker::all` without LLaMA-7B).
+fn small_suite(c: &mut Checker<'_, WgpuBackend>) {
+    for (rows, cols) in [(1, 64), (4, 128), (10, 512), (37, 128), (3, 172)] {
+        c.rmsnorm(rows, cols);
+    }
+    c.gather_add(10, 64);
+    c.gather_add(40, 128);
+    c.gather_add(7, 10);
+    let acts = [Act::None, Act::Relu, Act::Silu];
+    for n in [1, 2, 4, 5, 10, 16, 17, 40] {
+        for (i, (in_f, out_f)) in [(128, 256), (172, 64), (64, 172), (16, 64), (10, 7)]
+            .into_iter()
+            .enumerate()
+        {
+            c.linear(n, in_f, out_f, (i + n) % 2 == 0, acts[(i + n) % 3]);
+        }
+    }
+    // The heads' and the expert's shapes, with their epilogues.
+    for (in_f, out_f, bias, act) in [
+        (128, 128, true, Act::Relu),
+        (128, 10, true, Act::None),
+        (128, 2, true, Act::None),
+        (16, 64, true, Act::Silu),
+        (64, 2, true, Act::None),
+        (64, 192, false, Act::None),
+    ] {
+        for n in [1, 4, 5, 10] {
+            c.linear(n, in_f, out_f, bias, act);
+        }
+    }
+    for (in_f, d_ff) in [(128, 344), (64, 172), (32, 88), (18, 30)] {
+        for n in [1, 4, 10, 16, 17, 40] {
+            c.swiglu(n, in_f, d_ff);
+        }
+    }
+    for shape in [TINY, FIXTURE] {
+        c.causal(shape, 0, 1);
+        c.causal(shape, 0, 40);
+        c.causal(shape, 20, 4);
+        c.causal(shape, 37, 17);
+        c.causal(shape, 130, 3);
+        c.expert(shape, 300, &[0, 1, 5, 64, 137, 300], 10);
+    }
+    c.expert(TINY, 64, &[0, 3, 64], 16);
+    c.expert(FIXTURE, 64, &[0, 17], 1);
+}
+
+#[test]
+fn wgpu_ops_match_the_cpu_reference() {
+    let Some(b) = backend() else { return };
+    let mut c = Checker::new(&b, 0x5eed);
+    small_suite(&mut c);
+    report(&c, "adapter storage");
+    let stats = b.gpu.stats();
+    println!(
+        "{} dispatches in {} submits, {} pipelines, {} cached bind groups",
+        stats.dispatches, stats.submits, stats.pipelines, stats.bind_groups
+    );
+}
+
+/// The f32-storage variant of every kernel (the one adapters without
+/// SHADER_F16 run), wherever the adapter defaulted to f16.
+#[test]
+fn wgpu_ops_match_the_cpu_reference_in_f32_storage() {
+    let Some(b) = backend_with(&GpuOptions {
+        storage: Some(Storage::F32),
+        ..GpuOptions::default()
+    }) else {
+        return;
+    };
+    assert!(b.name().ends_with("f32"), "{}", b.name());
+    let mut c = Checker::new(&b, 0xf32);
+    small_suite(&mut c);
+    report(&c, "f32 storage");
+}
+
+/// Weights and gather sources larger than the buffer limit are split into
+/// whole-row buffers: projections and the fused SwiGLU dispatch per chunk
+/// (gate and up rows in different chunks), the gather per chunk.
+#[test]
+fn wgpu_split_buffers_match_the_cpu_reference() {
+    let Some(b) = backend_with(&GpuOptions {
+        max_buffer_bytes: Some(32 << 10),
+        ..GpuOptions::default()
+    }) else {
+        return;
+    };
+    // Activations (at most 8192 values) stay whole in f16 and f32; the
+    // weights and the gather source do not.
+    let mut c = Checker::new(&b, 0xc4);
+    c.gather_add(200, 128);
+    c.rmsnorm(100, 172);
+    for n in [1, 5, 16, 17] {
+        c.linear(n, 128, 256, true, Act::Silu);
+        c.linear(n, 172, 300, false, Act::None);
+        c.swiglu(n, 128, 344);
+    }
+    let mut w = b.alloc(300, 172).unwrap();
+    b.write_rows(&mut w, 0, &vec![0.5; 300 * 172]).unwrap();
+    assert!(
+        w.t.chunks.len() > 1,
+        "a [300, 172] tensor under a 32 KiB limit is split"
+    );
+    report(&c, "split buffers");
+}
+
+#[test]
+fn wgpu_names_its_adapter_and_precision() {
+    let Some(b) = backend() else { return };
+    let name = b.name();
+    println!("backend: {name}");
+    assert!(name.starts_with("wgpu "), "{name}");
+    assert!(name.ends_with(" f16") || name.ends_with(" f32"), "{name}");
+    assert!(b.capture(&mut || Ok(())).unwrap().is_none());
+}
+
+#[test]
+fn wgpu_without_a_matching_adapter_is_an_error_not_a_panic() {
+    let Some(_) = backend() else { return };
+    // A name no adapter has (as WGPU_ADAPTER_NAME would give it): the
+    // constructor fails with a clear message.
+    let r = WgpuBackend::with_options(&GpuOptions {
+        adapter_name: Some("no-such-adapter-fastslow".into()),
+        ..GpuOptions::default()
+    });
+    let msg = r.err().expect("no adapter is named so").to_string();
+    println!("{msg}");
+    assert!(msg.contains("no wgpu adapter"), "{msg}");
+}
+
+fn models(b: WgpuBackend) -> (Arc<Model<CpuBackend>>, Arc<Model<WgpuBackend>>) {
+    let cfg = Preset::Tiny.config();
+    // fp16 weights on both sides: the CPU converts them to f32 exactly.
+    let w = synth::in_memory(&cfg, 31, fastslow_loader::DType::F16);
+    (
+        Arc::new(Model::load(CpuBackend, &w, &cfg).unwrap()),
+        Arc::new(Model::load(b, &w, &cfg).unwrap()),
+    )
+}
+
+fn prefill<B: Backend>(
+    m: &Model<B>,
+    instr: &[u32],
+    frames: &[Vec<f32>],
+) -> (B::Kv, Vec<f32>, usize) {
+    let refs: Vec<FrameRef<'_>> = frames
+        .iter()
+        .enumerate()
+        .map(|(i, f)| FrameRef {
+            tick: i as u64,
+            tokens: f,
+        })
+        .collect();
+    let (pieces, layout) = plan(instr, &refs, None, 4);
+    let b = &m.backend;
+    let mut kv = b.alloc_kv(m.kv_shape(layout.len() + 8)).unwrap();
+    let mut ws = Workspace::new(b, &m.backbone.stack, layout.len()).unwrap();
+    m.backbone.forward(b, &pieces, &mut kv, 0, &mut ws).unwrap();
+    (kv, b.read(&ws.h).unwrap(), layout.len())
+}
+
+fn expert<B: Backend>(m: &Model<B>, kv: &B::Kv, n: usize) -> Vec<f32> {
+    let state = random_state(16, 3);
+    let mut rng = synth::Rng::new(4);
+    let frame = rng.vec(
+        m.config.expert.n_visual * m.config.backbone.hidden_size,
+        1.0,
+    );
+    let mut ws = m.expert.workspace(&m.backend).unwrap();
+    m.expert
+        .forward(&m.backend, &state, &frame, kv, n, &mut ws)
+        .unwrap()
+        .into_iter()
+        .flatten()
+        .collect()
+}
+
+#[test]
+fn wgpu_prefill_replay_and_golden_match_the_cpu() {
+    let Some(b) = backend() else { return };
+    let (cpu, gpu) = models(b);
+    let instr = random_tokens(40, 512, 1);
+    let frames = random_frames(&cpu, 40, 2);
+
+    // Prefill of 40 instruction tokens and 40 frames.
+    let (kv_c, h_c, n) = prefill(&cpu, &instr, &frames);
+    let (kv_g, h_g, _) = prefill(&gpu, &instr, &frames);
+    let e = rel_l2(&h_g, &h_c);
+    println!(
+        "prefill ({n} tokens) hidden states, {} vs cpu: relative L2 {e:.2e} (tolerance {PREFILL_TOL:e})",
+        gpu.backend.name()
+    );
+    assert!(e < PREFILL_TOL);
+    let (wc, wg) = (expert(&cpu, &kv_c, n), expert(&gpu, &kv_g, n));
+    let e = rel_l2(&wg, &wc);
+    println!("expert on those caches: relative L2 {e:.2e}");
+    assert!(e < PREFILL_TOL);
+
+    // Golden equivalence on the wgpu path: monolithic vs incremental.
+    let g = &gpu.backend;
+    let mut kv_i = g.alloc_kv(gpu.kv_shape(n + 8)).unwrap();
+    let refs = [FrameRef {
+        tick: 0,
+        tokens: &frames[0],
+    }];
+    let (pieces, l0) = plan(&instr, &refs, None, 4);
+    let mut ws = Workspace::new(g, &gpu.backbone.stack, l0.len()).unwrap();
+    gpu.backbone
+        .forward(g, &pieces, &mut kv_i, 0, &mut ws)
+        .unwrap();
+    let mut ws4 = Workspace::new(g, &gpu.backbone.stack, 4).unwrap();
+    let mut len = l0.len();
+    for f in &frames[1..] {
+        gpu.backbone
+            .forward(g, &[Piece::Embeds(f)], &mut kv_i, len, &mut ws4)
+            .unwrap();
+        len += 4;
+    }
+    let (wm, wi) = (expert(&gpu, &kv_g, n), expert(&gpu, &kv_i, n));
+    let mm = wm
+        .iter()
+        .zip(&wi)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max)
+        * 1000.0;
+    println!("golden on wgpu: largest waypoint difference monolithic vs incremental {mm:.3} mm (paper's bound 4 mm)");
+    assert!(mm < 4.0);
+
+    // 200-tick replay, fastslow, teacher-forced state so both agents see the same inputs.
+    let replay_frames = random_frames(&cpu, 200, 9);
+    let run = |agent: &mut dyn FnMut(&[f32], &EgoState) -> Vec<f32>| -> Vec<Vec<f32>> {
+        (0..200)
+            .map(|t| {
+                let ego = EgoState {
+                    prev_waypoints: Some(vec![[0.5 * t as f32 / 200.0, 0.1]; 5]),
+                    control: [0.0, 0.4, 0.0],
+                    speed: 5.0,
+                    target: [20.0, 1.0],
+                };
+                agent(&replay_frames[t], &ego)
+            })
+            .collect()
+    };
+    let cfg = AgentConfig {
+        window_cap: 16,
+        keep_on_cap: 6,
+        end_threshold: 1.0,
+        ..AgentConfig::default()
+    };
+    let mut ac = Agent::new(cpu.clone(), cfg.clone()).unwrap();
+    let mut ag = Agent::new(gpu.clone(), cfg).unwrap();
+    ac.set_instruction(&instr[..12]).unwrap();
+    ag.set_instruction(&instr[..12]).unwrap();
+    let oc = run(&mut |f, e| {
+        ac.tick(f, e)
+            .unwrap()
+            .waypoints
+            .into_iter()
+            .flatten()
+            .collect()
+    });
+    let t0 = std::time::Instant::now();
+    let og = run(&mut |f, e| {
+        ag.tick(f, e)
+            .unwrap()
+            .waypoints
+            .into_iter()
+            .flatten()
+            .collect()
+    });
+    let replay_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let flat = |v: &Vec<Vec<f32>>| v.iter().flatten().copied().collect::<Vec<f32>>();
+    let e = rel_l2(&flat(&og), &flat(&oc));
+    let worst = flat(&og)
+        .iter()
+        .zip(flat(&oc))
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    println!(
+        "200-tick replay, wgpu vs cpu agent: waypoints relative L2 {e:.2e}, largest difference {:.2} mm; wgpu replay took {replay_ms:.0} ms ({:.2} ms a tick)",
+        worst * 1000.0,
+        replay_ms / 200.0
+    );
+    assert!(e < PREFILL_TOL);
+}
+
+/// Latency of the tiny preset's stages on this adapter, printed next to
+/// their floors by the engine's own bench (no assertion on time).
+#[test]
+fn wgpu_tiny_stage_timings() {
+    let Some(b) = backend() else { return };
+    let cfg = Preset::Tiny.config();
+    let w = synth::in_memory(&cfg, 5, fastslow_loader::DType::F16);
+    let m = Model::load(b, &w, &cfg).unwrap();
+    let report = fastslow::bench::run(
+        &m,
+        &fastslow::bench::BenchConfig {
+            histories: vec![16],
+            instruction_tokens: 40,
+            warmup: 3,
+            runs: 20,
+        },
+    )
+    .unwrap();
+    for s in &report.stages {
+        println!(
+            "timing on {}: {} (history {}): median {:.3} ms, p90 {:.3} ms",
+            report.backend, s.stage, s.history_frames, s.timing.median_ms, s.timing.p90_ms
+        );
+    }
+}
+
+/// The speed comparison on a GPU machine: `fastslow bench`'s stages
+/// at LLaMA-7B geometry (random fp16 weights), on wgpu and then on CUDA in
+/// the same process. Heavy (two 13.5 GB uploads): run it by name with
+/// `--ignored` where a GPU is present.
+#[test]
+#[ignore]
+fn wgpu_and_cuda_llama7b_bench() {
+    let Some(b) = backend() else { return };
+    let cfg = Preset::Llama7b.config();
+    let t0 = std::time::Instant::now();
+    let w = synth::in_memory(&cfg, 5, fastslow_loader::DType::F16);
+    println!(
+        "random llama7b weights in {:.0} s",
+        t0.elapsed().as_secs_f64()
+    );
+    let bench = fastslow::bench::BenchConfig {
+        histories: vec![40],
+        instruction_tokens: 40,
+        warmup: 3,
+        runs: 20,
+    };
+    {
+        let m = Model::load(b, &w, &cfg).unwrap();
+        fastslow::bench::run(&m, &bench).unwrap();
+    }
+    if fastslow_kernels_cuda::driver_available() {
+        let c = fastslow::cuda::CudaBackend::new(0).unwrap();
+        let m = Model::load(c, &w, &cfg).unwrap();
+        fastslow::bench::run(&m, &bench).unwrap();
+    }
+}
