@@ -127,6 +127,8 @@ pub trait Backend: Send + Sync + 'static {
 
     /// A short name for logs and reports ("cpu", "cuda:0 NVIDIA H100", ...).
     fn name(&self) -> String;
+    /// Bytes of one stored value (4 for f32 storage, 2 for fp16).
+    fn value_bytes(&self) -> usize;
 
     /// Uploads a checkpoint tensor (F16, BF16 or F32) as `[rows, cols]`; a 1-D
     /// tensor becomes one row.

@@ -180,11 +180,7 @@ pub fn ceilings<B: Backend>(b: &B, copy_values: usize, gemm: usize) -> Result<(f
     let mut dst = b.alloc(rows, cols)?;
     let all: Vec<usize> = (0..rows).collect();
     let t = time(b, 3, 20, || b.gather_rows(&src, &all, &mut dst, 0))?;
-    let value_bytes = if b.name().starts_with("cpu") {
-        4.0
-    } else {
-        2.0
-    };
+    let value_bytes = b.value_bytes() as f64;
     let copy = 2.0 * (rows * cols) as f64 * value_bytes / (t.median_ms * 1e-3) / 1e9;
 
     let mut rng = Rng::new(1);

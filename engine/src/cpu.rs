@@ -132,6 +132,10 @@ impl Backend for CpuBackend {
     type Graph = ();
     type Timer = Instant;
 
+    fn value_bytes(&self) -> usize {
+        4
+    }
+
     fn name(&self) -> String {
         format!(
             "cpu (f32 reference, {} threads)",

@@ -128,6 +128,10 @@ impl Backend for CudaBackend {
     type Graph = GpuGraph;
     type Timer = Timer;
 
+    fn value_bytes(&self) -> usize {
+        2
+    }
+
     fn name(&self) -> String {
         format!(
             "cuda:{} {} ({})",

@@ -155,6 +155,10 @@ impl Backend for WgpuBackend {
     type Graph = ();
     type Timer = Instant;
 
+    fn value_bytes(&self) -> usize {
+        self.gpu.storage.bytes()
+    }
+
     fn name(&self) -> String {
         format!("wgpu {}", self.gpu.name())
     }

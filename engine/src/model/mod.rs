@@ -35,7 +35,7 @@ impl<B: Backend> Model<B> {
             "loading weights ({}) onto {}; {}",
             counts.join(", "),
             backend.name(),
-            storage_note(&backend.name(), &src.dtype_counts())
+            storage_note(backend.value_bytes(), &src.dtype_counts())
         );
         let backbone = Backbone::load(&backend, src, &config.backbone)?;
         let heads = LmdriveHeads::load(&backend, src)?;
@@ -62,20 +62,17 @@ impl<B: Backend> Model<B> {
 }
 
 fn storage_note(
-    backend: &str,
+    value_bytes: usize,
     counts: &std::collections::BTreeMap<fastslow_loader::DType, usize>,
 ) -> String {
     let stored: Vec<&str> = counts.keys().map(|d| d.as_str()).collect();
-    if backend.starts_with("cpu") {
-        if stored == ["F32"] {
-            "computing in f32, no conversion".into()
-        } else {
-            format!(
-                "converting {} to F32: the CPU reference computes in f32",
-                stored.join("/")
-            )
-        }
+    let target = if value_bytes == 4 { "F32" } else { "F16" };
+    if stored == [target] {
+        format!("stored as {target}, no conversion")
     } else {
-        format!("stored as {}", stored.join("/"))
+        format!(
+            "converting {} to {target}: the backend stores {target} and accumulates in f32",
+            stored.join("/")
+        )
     }
 }
