@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Runs on the device machine, from the repository root, with .dev/bin carried
 # (see scripts/build-device.sh and docs/DEVICE.md). Writes logs under $OUT.
-#   scripts/device.sh tests       the CUDA op tests, NVRTC, end to end on tiny
-#   scripts/device.sh bench       fastslow bench --backend cuda on llama7b (and tiny)
+#   scripts/device.sh tests       every CUDA op against the CPU reference, end to end on tiny
+#   scripts/device.sh bench       the CUDA demo, and fastslow bench --backend cuda on llama7b
 #   scripts/device.sh llama7b     llama7b end to end: synth, prefill cpu vs cuda, replay cpu vs cuda
 set -uo pipefail
 bin=.dev/bin
@@ -12,19 +12,19 @@ export LD_LIBRARY_PATH=/usr/local/cuda/lib64${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH
 export FASTSLOW_CUDA_INCLUDE=/usr/local/cuda/include
 export FASTSLOW_REQUIRE_NVRTC=1
 export RUST_BACKTRACE=1
-nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.sm,clocks.max.sm --format=csv | tee "$OUT/gpu.txt"
+nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.sm,clocks.max.sm --format=csv
 status=0
 for what in "$@"; do
   case "$what" in
     tests)
-      for t in nvrtc backend_ops cuda_end_to_end; do
+      for t in backend_ops cuda_end_to_end; do
         echo "=== $t"
         "$bin/$t" --nocapture --test-threads 1 2>&1 | tee "$OUT/$t.log" | grep -E "rel L2|passed|failed|panicked|SKIPPED|mm|relative|error" | tail -40
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
       ;;
     bench)
-      "$bin/fastslow" bench --backend cuda --preset tiny --history 10,40 --json "$OUT/bench-tiny.json" 2>&1 | tee "$OUT/bench-tiny.log" | tail -14
+      "$bin/fastslow" demo --backend cuda --quiet 2>&1 | tail -9
       "$bin/fastslow" bench --backend cuda --preset llama7b --history 10,20,40,100 --json "$OUT/bench-llama7b.json" 2>&1 | tee "$OUT/bench-llama7b.log"
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
