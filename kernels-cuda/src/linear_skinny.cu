@@ -25,9 +25,10 @@
 // Work split: a block owns ROWS = 8 G weight rows (G groups of 8; for swiglu
 // G/2 gate groups and the G/2 up groups of the same j) and all of K; its warps
 // interleave over the k-steps (warp w takes k-steps w, w + W, ...), each
-// keeping U k-steps x G rows of 16-byte weight loads in flight (U*G = 16:
-// 256 bytes a lane, 8 KB a warp), then the warps' fp32 partials are summed
-// in shared memory. No atomics, no second pass, deterministic.
+// issuing U k-steps x G rows of 16-byte weight loads (and 2 U of x) before it
+// consumes them (G = 4: U = 4, 256 weight bytes a lane, 8 KB a warp; G = 1:
+// U = 8), then the warps' fp32 partials are summed in shared memory. No
+// atomics, no second pass, deterministic.
 //
 // x is read through the read-only/L1 path (__ldg), not staged in shared
 // memory: x can be 16 x 11008 halves (352 KB), each warp needs only its own

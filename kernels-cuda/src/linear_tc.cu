@@ -11,21 +11,22 @@
 // mma.sync m16n8k16 .row.col wants (A = x rows, B = weight rows), so both
 // are fed by ldmatrix without transposition.
 //
-// Block tile BM x 128 x 32 (BM = 128, or 64 for few tokens), 256 threads =
-// 8 warps as 2 (M) x 4 (N); warp tile (BM/2) x 32 = BM/32 m16 tiles x 4 n8
-// tiles. K is walked in 32-wide tiles through a 6-stage cp.async ring in
-// dynamic shared memory (BM=128: 96 KB, BM=64: 72 KB; the launcher must allow
-// 96 KB with CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES). Five tiles in
-// flight per block (60-80 KB) are what it takes to cover L2/DRAM latency
-// with one or two blocks per SM. Rows of a tile
-// are 64 bytes = four 16-byte chunks; chunk c of row r is stored at chunk
-// c ^ ((r >> 1) & 3), which makes both the cp.async writes and the ldmatrix
-// reads (8 rows of one chunk column) bank-conflict free.
+// Block tile BM x BN x 32 (BM, BN = 128 x 128, 64 x 128, or 64 x 64 for few
+// tokens and outputs), 256 threads = 8 warps as 2 (M) x 4 (N); warp tile
+// (BM/2) x (BN/4) = BM/32 m16 tiles x BN/32 n8 tiles. K is walked in 32-wide
+// tiles through a 6-stage cp.async ring in dynamic shared memory
+// (6 (BM + BN) 64 bytes: 96 KB for 128 x 128; the launcher must allow 96 KB
+// with CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES). Five tiles in flight
+// per block are what it takes to cover L2/DRAM latency with one or two
+// blocks per SM. Rows of a tile are 64 bytes = four 16-byte chunks; chunk c
+// of row r is stored at chunk c ^ ((r >> 1) & 3), which makes both the
+// cp.async writes and the ldmatrix reads (8 rows of one chunk column)
+// bank-conflict free.
 //
-// swiglu: a block's 128 weight rows are 64 gate rows and the 64 up rows of the
-// same j: warp column wn holds gate j0 + 16 wn .. +16 in its n8 tiles 0, 1 and
-// the up rows of the same j in n8 tiles 2, 3, so gate and up meet in one
-// thread's registers and the epilogue combines them directly.
+// swiglu: a block's BN weight rows are BN/2 gate rows and the up rows of the
+// same j: warp column wn holds gate j0 + (BN/8) wn .. + BN/8 in its first
+// half of n8 tiles and the up rows of the same j in the second half, so gate
+// and up meet in one thread's registers and the epilogue combines them.
 //
 // Tails: rows past n / out_f and k past in_f are zero-filled (cp.async with
 // src-size 0), and the epilogue stores only in-range outputs. When in_f % 8
@@ -33,15 +34,15 @@
 // filled with guarded element loads instead (slower, same pipeline).
 //
 // Configuration comes from the launch, so any launch is correct: BM = 64 iff
-// gridDim.x * 64 >= n; blocks stride over M tiles (gridDim.x) and N tiles
-// (gridDim.y). M tiles are on x so that consecutive blocks share one weight
-// tile: each weight tile is read from DRAM once and then hit in L2.
+// gridDim.x * 64 >= n, BN = 64 iff gridDim.y * 64 >= out_f (32 j for
+// swiglu); blocks stride over M tiles (gridDim.x) and N tiles (gridDim.y).
+// M tiles are on x so that consecutive blocks share one weight tile: each
+// weight tile is read from DRAM once and then hit in L2. 128 x 128 is taken
+// only for the aligned path on a grid sized for it; otherwise 64-row tiles.
 #include <cuda_fp16.h>
 
 #define TC_BK 32
-#ifndef TC_STAGES
 #define TC_STAGES 6
-#endif
 #define TC_THREADS 256
 
 __device__ __forceinline__ unsigned smem_addr(const void* p) {

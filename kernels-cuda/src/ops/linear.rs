@@ -1,41 +1,359 @@
 //! `linear_skinny.cu` and `linear_tc.cu`: projections and the fused SwiGLU.
-//! (Stub signatures: the kernels are being written.)
+//!
+//! Up to [`SKINNY_MAX_TOKENS`] tokens the weight-streaming kernels run (each
+//! weight byte read once for all tokens); past that the tensor-core GEMM.
+//! Both kernels take any shape; both derive their tiling from the launch
+//! (see the `.cu` headers), which is chosen here. `docs/kernels/linear.md`
+//! gives the design and the floors.
 
-use crate::{DevBuf, Gpu, Result};
+use super::need;
+use crate::{launch, CudaError, DevBuf, Gpu, Result, ACT_NONE, ACT_SILU};
+use cudarc::driver::{sys::CUfunction_attribute, LaunchConfig};
 
 /// Tokens up to which the skinny (weight-streaming) kernels are used.
 pub const SKINNY_MAX_TOKENS: usize = 16;
 
-/// `out[n, out_f] = act(x[n, in_f] · w[out_f, in_f]ᵀ + bias)`.
+/// Dynamic shared memory of the tensor-core kernels: a 6-stage ring of
+/// 128x32 + 128x32 fp16 tiles, 96 KB (the 64-row variant uses 72 KB of it);
+/// within sm_86's 99 KB per block.
+const TC_SMEM_BYTES: u32 = 6 * (128 + 128) * 32 * 2;
+const TC_THREADS: u32 = 256;
+
+#[derive(Clone, Copy)]
+enum Kind {
+    Linear,
+    Swiglu,
+}
+
+fn to_i32(v: usize, what: &str) -> Result<i32> {
+    i32::try_from(v)
+        .map_err(|_| CudaError::Shape(format!("{what} = {v} does not fit the kernels' i32")))
+}
+
+fn product(a: usize, b: usize, what: &str) -> Result<usize> {
+    a.checked_mul(b)
+        .ok_or_else(|| CudaError::Shape(format!("{what}: {a} x {b} overflows")))
+}
+
+/// The kernels read `x` and `w` while writing `out`: they must not overlap.
+fn disjoint(
+    out: &DevBuf,
+    out_bytes: usize,
+    other: &DevBuf,
+    other_bytes: usize,
+    what: &str,
+) -> Result<()> {
+    let (a0, a1) = (out.ptr, out.ptr + out_bytes as u64);
+    let (b0, b1) = (other.ptr, other.ptr + other_bytes as u64);
+    if out_bytes > 0 && other_bytes > 0 && a0 < b1 && b0 < a1 {
+        return Err(CudaError::Shape(format!(
+            "{what}: output overlaps an input"
+        )));
+    }
+    Ok(())
+}
+
+/// Checks every buffer against the shape; `rows` is out_f (linear) or d_ff
+/// (swiglu, whose weight holds 2 d_ff rows). Returns the i32 arguments.
+#[allow(clippy::too_many_arguments)]
+fn check(
+    kind: Kind,
+    x: &DevBuf,
+    w: &DevBuf,
+    bias: Option<&DevBuf>,
+    act: i32,
+    out: &DevBuf,
+    n: usize,
+    in_f: usize,
+    rows: usize,
+) -> Result<(i32, i32, i32)> {
+    // Static names: this runs on every launch of a decode step.
+    let (name, nx, nw, nout, nb) = match kind {
+        Kind::Linear => (
+            "linear",
+            "linear x",
+            "linear w",
+            "linear out",
+            "linear bias",
+        ),
+        Kind::Swiglu => (
+            "swiglu",
+            "swiglu x",
+            "swiglu w_gate_up",
+            "swiglu out",
+            "swiglu bias",
+        ),
+    };
+    if !(ACT_NONE..=ACT_SILU).contains(&act) {
+        return Err(CudaError::Shape(format!(
+            "{name}: unknown activation code {act}"
+        )));
+    }
+    let w_rows = match kind {
+        Kind::Linear => rows,
+        Kind::Swiglu => product(2, rows, "swiglu 2 d_ff")?,
+    };
+    let x_len = product(n, in_f, name)?;
+    let w_len = product(w_rows, in_f, name)?;
+    let out_len = product(n, rows, name)?;
+    need(x, 0, x_len, nx)?;
+    need(w, 0, w_len, nw)?;
+    need(out, 0, out_len, nout)?;
+    if let Some(b) = bias {
+        need(b, 0, rows, nb)?;
+        disjoint(out, 2 * out_len, b, 2 * rows, name)?;
+    }
+    disjoint(out, 2 * out_len, x, 2 * x_len, name)?;
+    disjoint(out, 2 * out_len, w, 2 * w_len, name)?;
+    to_i32(w_rows, "weight rows")?;
+    Ok((
+        to_i32(n, "n")?,
+        to_i32(in_f, "in_f")?,
+        to_i32(rows, "out features")?,
+    ))
+}
+
+/// Launch of the skinny kernels. A block owns 32 weight rows (16 j of gate
+/// and up for swiglu) when that still gives about one block per SM, else 8
+/// rows (8 j); the kernel tells the two apart by the grid size. Its warps
+/// split K, each with 4 (8 for 8-row blocks) 32-wide k-steps in flight.
+fn skinny_cfg(gpu: &Gpu, kind: Kind, in_f: usize, rows: usize) -> LaunchConfig {
+    let (big_rows, small_rows) = match kind {
+        Kind::Linear => (32, 8),
+        Kind::Swiglu => (16, 8),
+    };
+    let big_blocks = rows.div_ceil(big_rows);
+    let small_blocks = rows.div_ceil(small_rows);
+    // 90% of the SMs busy is worth the 4x better reuse of x of big blocks.
+    let big = big_blocks * 10 >= gpu.sm_count * 9 && big_blocks < small_blocks;
+    let (blocks, k_steps_per_warp) = if big {
+        (big_blocks, 4)
+    } else {
+        (
+            small_blocks,
+            if matches!(kind, Kind::Linear) { 8 } else { 4 },
+        )
+    };
+    let k_steps = in_f.div_ceil(32);
+    let warps = k_steps.div_ceil(k_steps_per_warp).clamp(1, 16);
+    LaunchConfig {
+        grid_dim: (blocks.clamp(1, i32::MAX as usize) as u32, 1, 1),
+        block_dim: (32 * warps as u32, 1, 1),
+        shared_mem_bytes: 0,
+    }
+}
+
+/// Launch of the tensor-core kernels. Tiles of 128 tokens x 128 weight rows
+/// when that gives 1.5 blocks per SM, else 64 tokens x 128 rows if that
+/// does, else 64 x 64 so that more SMs stream the weights; the
+/// kernel reads the tile shape off the grid (gridDim.x = token tiles,
+/// gridDim.y = weight-row tiles; a swiglu tile of 128 rows is 64 j).
+fn tc_cfg(gpu: &Gpu, kind: Kind, n: usize, rows: usize) -> Result<LaunchConfig> {
+    let (per128, per64) = match kind {
+        Kind::Linear => (128, 64),
+        Kind::Swiglu => (64, 32),
+    };
+    let (n128, n64) = (rows.div_ceil(per128), rows.div_ceil(per64));
+    let (m128, m64) = (n.div_ceil(128), n.div_ceil(64));
+    // Thresholds from H100 measurements (4096 x 4096: n = 200 is fastest in
+    // 64 x 64 tiles, n = 400 in 64 x 128, n = 1024 in 128 x 128).
+    let enough = |blocks: usize| 2 * blocks >= 3 * gpu.sm_count;
+    let (m_tiles, n_tiles) = if enough(m128 * n128) {
+        (m128, n128)
+    } else if enough(m64 * n128) {
+        (m64, n128)
+    } else {
+        (m64, n64)
+    };
+    let name = match kind {
+        Kind::Linear => "linear_tc_f16",
+        Kind::Swiglu => "swiglu_tc_f16",
+    };
+    gpu.ctx.bind_to_thread()?;
+    gpu.func(name)?.set_attribute(
+        CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES,
+        TC_SMEM_BYTES as i32,
+    )?;
+    // The kernel strides over tiles, so clamping the grid stays correct.
+    Ok(LaunchConfig {
+        grid_dim: (
+            m_tiles.clamp(1, i32::MAX as usize) as u32,
+            n_tiles.clamp(1, 65535) as u32,
+            1,
+        ),
+        block_dim: (TC_THREADS, 1, 1),
+        shared_mem_bytes: TC_SMEM_BYTES,
+    })
+}
+
+#[derive(Clone, Copy, PartialEq)]
+enum Path {
+    Auto,
+    Skinny,
+    Tc,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_linear(
+    gpu: &Gpu,
+    path: Path,
+    x: &DevBuf,
+    w: &DevBuf,
+    bias: Option<&DevBuf>,
+    act: i32,
+    out: &DevBuf,
+    n: usize,
+    in_f: usize,
+    out_f: usize,
+) -> Result<()> {
+    let (nn, k, o) = check(Kind::Linear, x, w, bias, act, out, n, in_f, out_f)?;
+    if n == 0 || out_f == 0 {
+        return Ok(());
+    }
+    let (xp, wp, op, a) = (x.ptr, w.ptr, out.ptr, act);
+    let bp: u64 = bias.map_or(0, |b| b.ptr);
+    let skinny = match path {
+        Path::Auto => n <= SKINNY_MAX_TOKENS,
+        Path::Skinny => true,
+        Path::Tc => false,
+    };
+    if skinny {
+        let cfg = skinny_cfg(gpu, Kind::Linear, in_f, out_f);
+        launch!(gpu, "linear_skinny_f16", cfg; xp, wp, bp, op, nn, k, o, a)
+    } else {
+        let cfg = tc_cfg(gpu, Kind::Linear, n, out_f)?;
+        launch!(gpu, "linear_tc_f16", cfg; xp, wp, bp, op, nn, k, o, a)
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_swiglu(
+    gpu: &Gpu,
+    path: Path,
+    x: &DevBuf,
+    w_gate_up: &DevBuf,
+    out: &DevBuf,
+    n: usize,
+    in_f: usize,
+    d_ff: usize,
+) -> Result<()> {
+    let (nn, k, f) = check(
+        Kind::Swiglu,
+        x,
+        w_gate_up,
+        None,
+        ACT_NONE,
+        out,
+        n,
+        in_f,
+        d_ff,
+    )?;
+    if n == 0 || d_ff == 0 {
+        return Ok(());
+    }
+    let (xp, wp, op) = (x.ptr, w_gate_up.ptr, out.ptr);
+    let skinny = match path {
+        Path::Auto => n <= SKINNY_MAX_TOKENS,
+        Path::Skinny => true,
+        Path::Tc => false,
+    };
+    if skinny {
+        let cfg = skinny_cfg(gpu, Kind::Swiglu, in_f, d_ff);
+        launch!(gpu, "swiglu_skinny_f16", cfg; xp, wp, op, nn, k, f)
+    } else {
+        let cfg = tc_cfg(gpu, Kind::Swiglu, n, d_ff)?;
+        launch!(gpu, "swiglu_tc_f16", cfg; xp, wp, op, nn, k, f)
+    }
+}
+
+/// `out[n, out_f] = act(x[n, in_f] · w[out_f, in_f]ᵀ + bias)`; `act` is one
+/// of `ACT_NONE`, `ACT_RELU`, `ACT_SILU`. Skinny kernel up to
+/// [`SKINNY_MAX_TOKENS`] tokens, tensor cores past that; `n == 0` does nothing.
 #[allow(clippy::too_many_arguments)]
 pub fn linear(
-    _gpu: &Gpu,
-    _x: &DevBuf,
-    _w: &DevBuf,
-    _bias: Option<&DevBuf>,
-    _act: i32,
-    _out: &DevBuf,
-    _n: usize,
-    _in_f: usize,
-    _out_f: usize,
+    gpu: &Gpu,
+    x: &DevBuf,
+    w: &DevBuf,
+    bias: Option<&DevBuf>,
+    act: i32,
+    out: &DevBuf,
+    n: usize,
+    in_f: usize,
+    out_f: usize,
 ) -> Result<()> {
-    Err(crate::CudaError::Shape(
-        "linear: not implemented yet".into(),
-    ))
+    run_linear(gpu, Path::Auto, x, w, bias, act, out, n, in_f, out_f)
 }
 
 /// `out[n, d_ff] = silu(x · gateᵀ) * (x · upᵀ)` with `w_gate_up = [gate; up]` `[2 d_ff, in_f]`.
 #[allow(clippy::too_many_arguments)]
 pub fn swiglu(
-    _gpu: &Gpu,
-    _x: &DevBuf,
-    _w_gate_up: &DevBuf,
-    _out: &DevBuf,
-    _n: usize,
-    _in_f: usize,
-    _d_ff: usize,
+    gpu: &Gpu,
+    x: &DevBuf,
+    w_gate_up: &DevBuf,
+    out: &DevBuf,
+    n: usize,
+    in_f: usize,
+    d_ff: usize,
 ) -> Result<()> {
-    Err(crate::CudaError::Shape(
-        "swiglu: not implemented yet".into(),
-    ))
+    run_swiglu(gpu, Path::Auto, x, w_gate_up, out, n, in_f, d_ff)
+}
+
+/// [`linear`] forced onto the skinny kernel (correct for any `n`, fast up to 16).
+#[allow(clippy::too_many_arguments)]
+pub fn linear_skinny(
+    gpu: &Gpu,
+    x: &DevBuf,
+    w: &DevBuf,
+    bias: Option<&DevBuf>,
+    act: i32,
+    out: &DevBuf,
+    n: usize,
+    in_f: usize,
+    out_f: usize,
+) -> Result<()> {
+    run_linear(gpu, Path::Skinny, x, w, bias, act, out, n, in_f, out_f)
+}
+
+/// [`linear`] forced onto the tensor-core kernel (any `n`).
+#[allow(clippy::too_many_arguments)]
+pub fn linear_tc(
+    gpu: &Gpu,
+    x: &DevBuf,
+    w: &DevBuf,
+    bias: Option<&DevBuf>,
+    act: i32,
+    out: &DevBuf,
+    n: usize,
+    in_f: usize,
+    out_f: usize,
+) -> Result<()> {
+    run_linear(gpu, Path::Tc, x, w, bias, act, out, n, in_f, out_f)
+}
+
+/// [`swiglu`] forced onto the skinny kernel (correct for any `n`, fast up to 16).
+#[allow(clippy::too_many_arguments)]
+pub fn swiglu_skinny(
+    gpu: &Gpu,
+    x: &DevBuf,
+    w_gate_up: &DevBuf,
+    out: &DevBuf,
+    n: usize,
+    in_f: usize,
+    d_ff: usize,
+) -> Result<()> {
+    run_swiglu(gpu, Path::Skinny, x, w_gate_up, out, n, in_f, d_ff)
+}
+
+/// [`swiglu`] forced onto the tensor-core kernel (any `n`).
+#[allow(clippy::too_many_arguments)]
+pub fn swiglu_tc(
+    gpu: &Gpu,
+    x: &DevBuf,
+    w_gate_up: &DevBuf,
+    out: &DevBuf,
+    n: usize,
+    in_f: usize,
+    d_ff: usize,
+) -> Result<()> {
+    run_swiglu(gpu, Path::Tc, x, w_gate_up, out, n, in_f, d_ff)
 }
