@@ -1,5 +1,6 @@
 //! Shared helpers of the cross-crate tests.
 
+pub mod end_to_end;
 pub mod ops;
 
 use fastslow::checkpoint::ModelConfig;
