@@ -98,6 +98,22 @@ pub struct KvShape {
 }
 
 impl KvShape {
+    /// Positions `0..len` of one layer stored `[kv_head][position][head_dim]`
+    /// (`layer` holds `kv_heads * capacity * head_dim` values) as rows
+    /// `[len, kv_heads * head_dim]`, the layout `read_kv` returns.
+    pub fn layer_to_rows(&self, layer: &[f32], len: usize) -> Vec<f32> {
+        let width = self.kv_heads * self.head_dim;
+        let mut out = vec![0f32; len * width];
+        for p in 0..len {
+            for h in 0..self.kv_heads {
+                let from = (h * self.capacity + p) * self.head_dim;
+                let to = p * width + h * self.head_dim;
+                out[to..to + self.head_dim].copy_from_slice(&layer[from..from + self.head_dim]);
+            }
+        }
+        out
+    }
+
     /// Bytes of keys and values at `bytes_per_value`.
     pub fn bytes(&self, bytes_per_value: usize) -> usize {
         2 * self.layers * self.kv_heads * self.head_dim * self.capacity * bytes_per_value
@@ -243,4 +259,189 @@ pub trait Backend: Send + Sync + 'static {
         n_visible: &Self::Scalar,
         out: &mut Self::Tensor,
     ) -> Result<()>;
+}
+
+/// Shape checks every backend runs before an op, so that a wrong call is
+/// the same clear error on every backend (and never a fault or a panic).
+pub mod check {
+    use super::{AttnShape, DeviceTensor, KvShape};
+    use crate::error::{EngineError, Result};
+
+    fn fail(op: &str, what: String) -> Result<()> {
+        Err(EngineError::Backend(format!(
+            "{op}: shape mismatch: {what}"
+        )))
+    }
+
+    fn dims<T: DeviceTensor>(t: &T) -> String {
+        format!("[{}, {}]", t.rows(), t.cols())
+    }
+
+    pub fn write_rows<T: DeviceTensor>(dst: &T, row: usize, values: usize) -> Result<()> {
+        let cols = dst.cols().max(1);
+        if !values.is_multiple_of(cols) || row * dst.cols() + values > dst.rows() * dst.cols() {
+            return fail(
+                "write_rows",
+                format!("{values} values at row {row} of {}", dims(dst)),
+            );
+        }
+        Ok(())
+    }
+
+    pub fn gather_rows<T: DeviceTensor>(
+        src: &T,
+        rows: &[usize],
+        dst: &T,
+        dst_row: usize,
+    ) -> Result<()> {
+        if src.cols() != dst.cols() || dst_row + rows.len() > dst.rows() {
+            return fail(
+                "gather_rows",
+                format!(
+                    "{} rows of {} into {} at {dst_row}",
+                    rows.len(),
+                    dims(src),
+                    dims(dst)
+                ),
+            );
+        }
+        if let Some(r) = rows.iter().find(|&&r| r >= src.rows()) {
+            return fail("gather_rows", format!("row {r} of {}", dims(src)));
+        }
+        Ok(())
+    }
+
+    pub fn same<T: DeviceTensor>(op: &str, a: &T, b: &T) -> Result<()> {
+        if (a.rows(), a.cols()) != (b.rows(), b.cols()) {
+            return fail(op, format!("{} and {}", dims(a), dims(b)));
+        }
+        Ok(())
+    }
+
+    pub fn rmsnorm<T: DeviceTensor>(x: &T, w: &T, out: &T) -> Result<()> {
+        if w.rows() * w.cols() != x.cols() {
+            return fail("rmsnorm", format!("x {}, weight {}", dims(x), dims(w)));
+        }
+        same("rmsnorm", x, out)
+    }
+
+    pub fn linear<T: DeviceTensor>(x: &T, w: &T, bias: Option<&T>, out: &T) -> Result<()> {
+        if x.cols() != w.cols()
+            || (out.rows(), out.cols()) != (x.rows(), w.rows())
+            || bias.is_some_and(|b| b.rows() * b.cols() != w.rows())
+        {
+            return fail(
+                "linear",
+                format!("x {} · w {}ᵀ into {}", dims(x), dims(w), dims(out)),
+            );
+        }
+        Ok(())
+    }
+
+    pub fn swiglu<T: DeviceTensor>(x: &T, gate_up: &T, out: &T) -> Result<()> {
+        if x.cols() != gate_up.cols()
+            || !gate_up.rows().is_multiple_of(2)
+            || (out.rows(), out.cols()) != (x.rows(), gate_up.rows() / 2)
+        {
+            return fail(
+                "swiglu",
+                format!(
+                    "x {}, gate_up {}, out {}",
+                    dims(x),
+                    dims(gate_up),
+                    dims(out)
+                ),
+            );
+        }
+        Ok(())
+    }
+
+    fn cache(
+        op: &str,
+        qkv: &impl DeviceTensor,
+        shape: AttnShape,
+        kv: KvShape,
+        layer: usize,
+        end: usize,
+    ) -> Result<()> {
+        if qkv.cols() != shape.qkv_width()
+            || kv.kv_heads != shape.kv_heads
+            || kv.head_dim != shape.head_dim
+            || layer >= kv.layers
+            || end > kv.capacity
+            || shape.kv_heads == 0
+            || !shape.heads.is_multiple_of(shape.kv_heads)
+        {
+            return fail(
+                op,
+                format!(
+                    "qkv {} of {shape:?}, layer {layer}, positions to {end} in {kv:?}",
+                    dims(qkv)
+                ),
+            );
+        }
+        Ok(())
+    }
+
+    pub fn rope_kv_append<T: DeviceTensor>(
+        qkv: &T,
+        shape: AttnShape,
+        kv: KvShape,
+        layer: usize,
+        start: usize,
+    ) -> Result<()> {
+        cache("rope_kv_append", qkv, shape, kv, layer, start + qkv.rows())
+    }
+
+    pub fn causal_attention<T: DeviceTensor>(
+        qkv: &T,
+        shape: AttnShape,
+        kv: KvShape,
+        layer: usize,
+        start: usize,
+        out: &T,
+    ) -> Result<()> {
+        cache(
+            "causal_attention",
+            qkv,
+            shape,
+            kv,
+            layer,
+            start + qkv.rows(),
+        )?;
+        if (out.rows(), out.cols()) != (qkv.rows(), shape.q_width()) {
+            return fail(
+                "causal_attention",
+                format!("out {} for qkv {}", dims(out), dims(qkv)),
+            );
+        }
+        Ok(())
+    }
+
+    pub fn expert_attention<T: DeviceTensor>(
+        qkv: &T,
+        shape: AttnShape,
+        kv: KvShape,
+        layer: usize,
+        out: &T,
+    ) -> Result<()> {
+        cache("expert_attention", qkv, shape, kv, layer, 0)?;
+        if (out.rows(), out.cols()) != (qkv.rows(), shape.q_width()) {
+            return fail(
+                "expert_attention",
+                format!("out {} for qkv {}", dims(out), dims(qkv)),
+            );
+        }
+        Ok(())
+    }
+
+    pub fn read_kv(kv: KvShape, layer: usize, len: usize) -> Result<()> {
+        if layer >= kv.layers || len > kv.capacity {
+            return fail(
+                "read_kv",
+                format!("layer {layer}, {len} positions of {kv:?}"),
+            );
+        }
+        Ok(())
+    }
 }

@@ -4,7 +4,7 @@
 //! order that does not depend on how many rows a call holds, so a prefill and
 //! an incremental append give bit-identical results.
 
-use crate::backend::{Act, AttnShape, Backend, DeviceTensor, KvShape, Rope};
+use crate::backend::{check, Act, AttnShape, Backend, DeviceTensor, KvShape, Rope};
 use crate::error::{EngineError, Result};
 use fastslow_loader::TensorView;
 use rayon::prelude::*;
@@ -181,17 +181,7 @@ impl Backend for CpuBackend {
 
     fn write_rows(&self, dst: &mut CpuTensor, row: usize, data: &[f32]) -> Result<()> {
         let start = row * dst.cols;
-        if !data.len().is_multiple_of(dst.cols.max(1)) || start + data.len() > dst.data.len() {
-            return Err(mismatch(
-                "write_rows",
-                format!(
-                    "{} values at row {row} of [{}, {}]",
-                    data.len(),
-                    dst.rows,
-                    dst.cols
-                ),
-            ));
-        }
+        check::write_rows(dst, row, data.len())?;
         dst.data[start..start + data.len()].copy_from_slice(data);
         Ok(())
     }
@@ -211,23 +201,12 @@ impl Backend for CpuBackend {
 
     fn read_kv(&self, kv: &CpuKv, layer: usize, len: usize) -> Result<(Vec<f32>, Vec<f32>)> {
         let s = kv.shape;
-        if layer >= s.layers || len > s.capacity {
-            return Err(mismatch(
-                "read_kv",
-                format!("layer {layer}, len {len} of {s:?}"),
-            ));
-        }
-        let width = s.kv_heads * s.head_dim;
-        let (mut k, mut v) = (vec![0f32; len * width], vec![0f32; len * width]);
-        for p in 0..len {
-            for h in 0..s.kv_heads {
-                let src = kv.at(layer, h, p);
-                let dst = p * width + h * s.head_dim;
-                k[dst..dst + s.head_dim].copy_from_slice(&kv.k[src..src + s.head_dim]);
-                v[dst..dst + s.head_dim].copy_from_slice(&kv.v[src..src + s.head_dim]);
-            }
-        }
-        Ok((k, v))
+        check::read_kv(kv.shape, layer, len)?;
+        let layer_range = kv.at(layer, 0, 0)..kv.at(layer + 1, 0, 0);
+        Ok((
+            s.layer_to_rows(&kv.k[layer_range.clone()], len),
+            s.layer_to_rows(&kv.v[layer_range], len),
+        ))
     }
 
     fn kv_id(&self, kv: &CpuKv) -> usize {
@@ -266,17 +245,7 @@ impl Backend for CpuBackend {
         dst: &mut CpuTensor,
         dst_row: usize,
     ) -> Result<()> {
-        if src.cols != dst.cols || dst_row + rows.len() > dst.rows {
-            return Err(mismatch(
-                "gather_rows",
-                format!(
-                    "{} rows into [{}, {}] at {dst_row}",
-                    rows.len(),
-                    dst.rows,
-                    dst.cols
-                ),
-            ));
-        }
+        check::gather_rows(src, rows, dst, dst_row)?;
         for (i, &r) in rows.iter().enumerate() {
             if r >= src.rows {
                 return Err(mismatch("gather_rows", format!("row {r} of {}", src.rows)));
@@ -288,23 +257,13 @@ impl Backend for CpuBackend {
     }
 
     fn add(&self, x: &mut CpuTensor, y: &CpuTensor) -> Result<()> {
-        if (x.rows, x.cols) != (y.rows, y.cols) {
-            return Err(mismatch(
-                "add",
-                format!("[{}, {}] + [{}, {}]", x.rows, x.cols, y.rows, y.cols),
-            ));
-        }
+        check::same("add", x, y)?;
         x.data.iter_mut().zip(&y.data).for_each(|(a, b)| *a += b);
         Ok(())
     }
 
     fn rmsnorm(&self, x: &CpuTensor, w: &CpuTensor, eps: f32, out: &mut CpuTensor) -> Result<()> {
-        if w.data.len() != x.cols || (out.rows, out.cols) != (x.rows, x.cols) {
-            return Err(mismatch(
-                "rmsnorm",
-                format!("x [{}, {}], w {}", x.rows, x.cols, w.data.len()),
-            ));
-        }
+        check::rmsnorm(x, w, out)?;
         out.data
             .par_chunks_mut(x.cols)
             .zip(x.data.par_chunks(x.cols))
@@ -332,36 +291,14 @@ impl Backend for CpuBackend {
         act: Act,
         out: &mut CpuTensor,
     ) -> Result<()> {
-        if x.cols != w.cols
-            || (out.rows, out.cols) != (x.rows, w.rows)
-            || bias.is_some_and(|b| b.data.len() != w.rows)
-        {
-            return Err(mismatch(
-                "linear",
-                format!(
-                    "x [{}, {}] · w [{}, {}]ᵀ into [{}, {}]",
-                    x.rows, x.cols, w.rows, w.cols, out.rows, out.cols
-                ),
-            ));
-        }
+        check::linear(x, w, bias, out)?;
         matmul(x, w, bias, act, &mut out.data);
         Ok(())
     }
 
     fn swiglu(&self, x: &CpuTensor, gate_up: &CpuTensor, out: &mut CpuTensor) -> Result<()> {
         let f = gate_up.rows / 2;
-        if x.cols != gate_up.cols
-            || !gate_up.rows.is_multiple_of(2)
-            || (out.rows, out.cols) != (x.rows, f)
-        {
-            return Err(mismatch(
-                "swiglu",
-                format!(
-                    "x [{}, {}], gate_up [{}, {}]",
-                    x.rows, x.cols, gate_up.rows, gate_up.cols
-                ),
-            ));
-        }
+        check::swiglu(x, gate_up, out)?;
         let mut both = vec![0f32; x.rows * 2 * f];
         matmul(x, gate_up, None, Act::None, &mut both);
         for r in 0..x.rows {
@@ -382,18 +319,7 @@ impl Backend for CpuBackend {
         layer: usize,
         start: usize,
     ) -> Result<()> {
-        let s = kv.shape;
-        if qkv.cols != shape.qkv_width()
-            || s.kv_heads != shape.kv_heads
-            || s.head_dim != shape.head_dim
-            || layer >= s.layers
-            || start + qkv.rows > s.capacity
-        {
-            return Err(mismatch(
-                "rope_kv_append",
-                format!("qkv [{}, {}] at {start} into {s:?}", qkv.rows, qkv.cols),
-            ));
-        }
+        check::rope_kv_append(qkv, shape, kv.shape, layer, start)?;
         let (d, half) = (shape.head_dim, shape.head_dim / 2);
         let cols = qkv.cols;
         for r in 0..qkv.rows {
@@ -428,16 +354,7 @@ impl Backend for CpuBackend {
         start: usize,
         out: &mut CpuTensor,
     ) -> Result<()> {
-        let s = kv.shape;
-        if qkv.cols != shape.qkv_width()
-            || (out.rows, out.cols) != (qkv.rows, shape.q_width())
-            || start + qkv.rows > s.capacity
-        {
-            return Err(mismatch(
-                "causal_attention",
-                format!("qkv [{}, {}] at {start}", qkv.rows, qkv.cols),
-            ));
-        }
+        check::causal_attention(qkv, shape, kv.shape, layer, start, out)?;
         let d = shape.head_dim;
         out.data.par_chunks_mut(d).enumerate().for_each(|(i, o)| {
             let (r, h) = (i / shape.heads, i % shape.heads);
@@ -466,15 +383,11 @@ impl Backend for CpuBackend {
         out: &mut CpuTensor,
     ) -> Result<()> {
         let n_visible = n_visible.load(Ordering::Relaxed);
-        let s = kv.shape;
-        if qkv.cols != shape.qkv_width()
-            || (out.rows, out.cols) != (qkv.rows, shape.q_width())
-            || n_visible > s.capacity
-            || layer >= s.layers
-        {
+        check::expert_attention(qkv, shape, kv.shape, layer, out)?;
+        if n_visible > kv.shape.capacity {
             return Err(mismatch(
                 "expert_attention",
-                format!("qkv [{}, {}], n_visible {n_visible}", qkv.rows, qkv.cols),
+                format!("n_visible {n_visible} of {:?}", kv.shape),
             ));
         }
         let d = shape.head_dim;

@@ -3,7 +3,7 @@
 //! enqueued on the device's one stream, so the expert's tick can be
 //! captured into a CUDA graph and replayed.
 
-use crate::backend::{Act, AttnShape, Backend, DeviceTensor, KvShape, Rope};
+use crate::backend::{check, Act, AttnShape, Backend, DeviceTensor, KvShape, Rope};
 use crate::error::{EngineError, Result};
 use fastslow_kernels_cuda::ops::attention::{self, AttnGeom, ExpertScratch, KvLayer};
 use fastslow_kernels_cuda::ops::{elementwise, linear, norm, rope};
@@ -172,19 +172,7 @@ impl Backend for CudaBackend {
     }
 
     fn write_rows(&self, dst: &mut CudaTensor, row: usize, data: &[f32]) -> Result<()> {
-        if !data.len().is_multiple_of(dst.cols.max(1))
-            || (row * dst.cols + data.len()) > dst.rows * dst.cols
-        {
-            return Err(shape_err(
-                "write_rows",
-                format!(
-                    "{} values at row {row} of [{}, {}]",
-                    data.len(),
-                    dst.rows,
-                    dst.cols
-                ),
-            ));
-        }
+        check::write_rows(dst, row, data.len())?;
         let vals: Vec<f16> = data.iter().map(|&v| f16::from_f32(v)).collect();
         self.gpu
             .upload(&dst.buf, 2 * row * dst.cols, f16_bytes(&vals))?;
@@ -215,28 +203,14 @@ impl Backend for CudaBackend {
 
     fn read_kv(&self, kv: &CudaKv, layer: usize, len: usize) -> Result<(Vec<f32>, Vec<f32>)> {
         let s = kv.shape;
-        if layer >= s.layers || len > s.capacity {
-            return Err(shape_err(
-                "read_kv",
-                format!("layer {layer}, len {len} of {s:?}"),
-            ));
-        }
+        check::read_kv(kv.shape, layer, len)?;
         let per_layer = s.kv_heads * s.capacity * s.head_dim;
         let (mut k, mut v) = (vec![0u16; per_layer], vec![0u16; per_layer]);
         self.gpu.download(&kv.k, 2 * layer * per_layer, &mut k)?;
         self.gpu.download(&kv.v, 2 * layer * per_layer, &mut v)?;
-        let width = s.kv_heads * s.head_dim;
         let reorder = |src: &[u16]| {
-            let mut out = vec![0f32; len * width];
-            for p in 0..len {
-                for h in 0..s.kv_heads {
-                    for d in 0..s.head_dim {
-                        out[p * width + h * s.head_dim + d] =
-                            f16::from_bits(src[(h * s.capacity + p) * s.head_dim + d]).to_f32();
-                    }
-                }
-            }
-            out
+            let vals: Vec<f32> = src.iter().map(|&b| f16::from_bits(b).to_f32()).collect();
+            s.layer_to_rows(&vals, len)
         };
         Ok((reorder(&k), reorder(&v)))
     }
@@ -293,29 +267,14 @@ impl Backend for CudaBackend {
         dst: &mut CudaTensor,
         dst_row: usize,
     ) -> Result<()> {
-        if src.cols != dst.cols || dst_row + rows.len() > dst.rows {
-            return Err(shape_err(
-                "gather_rows",
-                format!(
-                    "{} rows into [{}, {}] at {dst_row}",
-                    rows.len(),
-                    dst.rows,
-                    dst.cols
-                ),
-            ));
-        }
+        check::gather_rows(src, rows, dst, dst_row)?;
         Ok(elementwise::gather_rows(
             &self.gpu, &src.buf, src.rows, rows, &dst.buf, dst_row, dst.cols,
         )?)
     }
 
     fn add(&self, x: &mut CudaTensor, y: &CudaTensor) -> Result<()> {
-        if (x.rows, x.cols) != (y.rows, y.cols) {
-            return Err(shape_err(
-                "add",
-                format!("[{}, {}] + [{}, {}]", x.rows, x.cols, y.rows, y.cols),
-            ));
-        }
+        check::same("add", x, y)?;
         Ok(elementwise::add(
             &self.gpu,
             &x.buf,
@@ -331,9 +290,7 @@ impl Backend for CudaBackend {
         eps: f32,
         out: &mut CudaTensor,
     ) -> Result<()> {
-        if w.rows * w.cols != x.cols || (out.rows, out.cols) != (x.rows, x.cols) {
-            return Err(shape_err("rmsnorm", format!("x [{}, {}]", x.rows, x.cols)));
-        }
+        check::rmsnorm(x, w, out)?;
         Ok(norm::rmsnorm(
             &self.gpu, &x.buf, &w.buf, &out.buf, x.rows, x.cols, eps,
         )?)
@@ -347,15 +304,8 @@ impl Backend for CudaBackend {
         eps: f32,
         out: &mut CudaTensor,
     ) -> Result<()> {
-        if (delta.rows, delta.cols) != (x.rows, x.cols)
-            || w.rows * w.cols != x.cols
-            || (out.rows, out.cols) != (x.rows, x.cols)
-        {
-            return Err(shape_err(
-                "add_rmsnorm",
-                format!("x [{}, {}]", x.rows, x.cols),
-            ));
-        }
+        check::same("add_rmsnorm", x, delta)?;
+        check::rmsnorm(x, w, out)?;
         Ok(norm::add_rmsnorm(
             &self.gpu, &x.buf, &delta.buf, &w.buf, &out.buf, x.rows, x.cols, eps,
         )?)
@@ -369,18 +319,7 @@ impl Backend for CudaBackend {
         act: Act,
         out: &mut CudaTensor,
     ) -> Result<()> {
-        if x.cols != w.cols
-            || (out.rows, out.cols) != (x.rows, w.rows)
-            || bias.is_some_and(|b| b.rows * b.cols != w.rows)
-        {
-            return Err(shape_err(
-                "linear",
-                format!(
-                    "x [{}, {}] · w [{}, {}]ᵀ into [{}, {}]",
-                    x.rows, x.cols, w.rows, w.cols, out.rows, out.cols
-                ),
-            ));
-        }
+        check::linear(x, w, bias, out)?;
         Ok(linear::linear(
             &self.gpu,
             &x.buf,
@@ -396,18 +335,7 @@ impl Backend for CudaBackend {
 
     fn swiglu(&self, x: &CudaTensor, gate_up: &CudaTensor, out: &mut CudaTensor) -> Result<()> {
         let f = gate_up.rows / 2;
-        if x.cols != gate_up.cols
-            || !gate_up.rows.is_multiple_of(2)
-            || (out.rows, out.cols) != (x.rows, f)
-        {
-            return Err(shape_err(
-                "swiglu",
-                format!(
-                    "x [{}, {}], gate_up [{}, {}]",
-                    x.rows, x.cols, gate_up.rows, gate_up.cols
-                ),
-            ));
-        }
+        check::swiglu(x, gate_up, out)?;
         Ok(linear::swiglu(
             &self.gpu,
             &x.buf,
@@ -428,18 +356,7 @@ impl Backend for CudaBackend {
         layer: usize,
         start: usize,
     ) -> Result<()> {
-        let s = kv.shape;
-        if qkv.cols != shape.qkv_width()
-            || s.kv_heads != shape.kv_heads
-            || s.head_dim != shape.head_dim
-            || layer >= s.layers
-            || start + qkv.rows > s.capacity
-        {
-            return Err(shape_err(
-                "rope_kv_append",
-                format!("qkv [{}, {}] at {start} into {s:?}", qkv.rows, qkv.cols),
-            ));
-        }
+        check::rope_kv_append(qkv, shape, kv.shape, layer, start)?;
         let table = self.inv_freq(rope)?;
         let tables = self.rope_tables.lock().unwrap();
         let buf = &tables.iter().find(|(_, b)| b.ptr == table).unwrap().1;
@@ -463,17 +380,7 @@ impl Backend for CudaBackend {
         start: usize,
         out: &mut CudaTensor,
     ) -> Result<()> {
-        let s = kv.shape;
-        if qkv.cols != shape.qkv_width()
-            || (out.rows, out.cols) != (qkv.rows, shape.q_width())
-            || start + qkv.rows > s.capacity
-            || layer >= s.layers
-        {
-            return Err(shape_err(
-                "causal_attention",
-                format!("qkv [{}, {}] at {start}", qkv.rows, qkv.cols),
-            ));
-        }
+        check::causal_attention(qkv, shape, kv.shape, layer, start, out)?;
         Ok(attention::causal_attention(
             &self.gpu,
             &qkv.buf,
@@ -495,14 +402,11 @@ impl Backend for CudaBackend {
         out: &mut CudaTensor,
     ) -> Result<()> {
         let s = kv.shape;
-        if qkv.cols != shape.qkv_width()
-            || (out.rows, out.cols) != (qkv.rows, shape.q_width())
-            || layer >= s.layers
-            || qkv.rows > EXPERT_MAX_QUERIES
-        {
+        check::expert_attention(qkv, shape, kv.shape, layer, out)?;
+        if qkv.rows > EXPERT_MAX_QUERIES {
             return Err(shape_err(
                 "expert_attention",
-                format!("qkv [{}, {}]", qkv.rows, qkv.cols),
+                format!("{} query rows, at most {EXPERT_MAX_QUERIES}", qkv.rows),
             ));
         }
         let mut scratch = kv.scratch.lock().unwrap();

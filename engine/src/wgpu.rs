@@ -7,7 +7,7 @@
 //! graphs: `capture` returns `None` and the expert runs its work directly
 //! every tick, reading `n_visible` from a device buffer all the same.
 
-use crate::backend::{Act, AttnShape, Backend, DeviceTensor, KvShape, Rope};
+use crate::backend::{check, Act, AttnShape, Backend, DeviceTensor, KvShape, Rope};
 use crate::error::{EngineError, Result};
 use fastslow_kernels_wgsl::ops::{self, AttnGeom, ExpertScratch, KvLayer};
 use fastslow_kernels_wgsl::{Buf, DevTensor, Gpu, GpuOptions, Storage, WgpuError};
@@ -231,30 +231,13 @@ impl Backend for WgpuBackend {
 
     fn read_kv(&self, kv: &WgpuKv, layer: usize, len: usize) -> Result<(Vec<f32>, Vec<f32>)> {
         let s = kv.shape;
-        if layer >= s.layers || len > s.capacity {
-            return Err(shape_err(
-                "read_kv",
-                format!("layer {layer}, len {len} of {s:?}"),
-            ));
-        }
+        check::read_kv(kv.shape, layer, len)?;
         let n = s.kv_heads * s.capacity * s.head_dim;
         let bytes = (n * self.gpu.storage.bytes()) as u64;
         let raw = self
             .gpu
             .read_buffers(&[(&kv.k[layer], bytes), (&kv.v[layer], bytes)])?;
-        let width = s.kv_heads * s.head_dim;
-        let reorder = |src: &[u8]| {
-            let vals = self.gpu.decode(src, n);
-            let mut out = vec![0f32; len * width];
-            for p in 0..len {
-                for h in 0..s.kv_heads {
-                    let from = (h * s.capacity + p) * s.head_dim;
-                    let to = p * width + h * s.head_dim;
-                    out[to..to + s.head_dim].copy_from_slice(&vals[from..from + s.head_dim]);
-                }
-            }
-            out
-        };
+        let reorder = |src: &[u8]| s.layer_to_rows(&self.gpu.decode(src, n), len);
         Ok((reorder(&raw[0]), reorder(&raw[1])))
     }
 
@@ -304,36 +287,13 @@ impl Backend for WgpuBackend {
         dst: &mut WgpuTensor,
         dst_row: usize,
     ) -> Result<()> {
-        if src.t.cols != dst.t.cols || dst_row + rows.len() > dst.t.rows {
-            return Err(shape_err(
-                "gather_rows",
-                format!(
-                    "{} rows into [{}, {}] at {dst_row}",
-                    rows.len(),
-                    dst.t.rows,
-                    dst.t.cols
-                ),
-            ));
-        }
-        if let Some(&r) = rows.iter().find(|&&r| r >= src.t.rows) {
-            return Err(shape_err(
-                "gather_rows",
-                format!("row {r} of {}", src.t.rows),
-            ));
-        }
+        check::gather_rows(src, rows, dst, dst_row)?;
+
         Ok(ops::gather_rows(&self.gpu, &src.t, rows, &dst.t, dst_row)?)
     }
 
     fn add(&self, x: &mut WgpuTensor, y: &WgpuTensor) -> Result<()> {
-        if (x.t.rows, x.t.cols) != (y.t.rows, y.t.cols) {
-            return Err(shape_err(
-                "add",
-                format!(
-                    "[{}, {}] + [{}, {}]",
-                    x.t.rows, x.t.cols, y.t.rows, y.t.cols
-                ),
-            ));
-        }
+        check::same("add", x, y)?;
         Ok(ops::add(&self.gpu, &x.t, &y.t)?)
     }
 
@@ -344,12 +304,7 @@ impl Backend for WgpuBackend {
         eps: f32,
         out: &mut WgpuTensor,
     ) -> Result<()> {
-        if w.t.rows * w.t.cols != x.t.cols || (out.t.rows, out.t.cols) != (x.t.rows, x.t.cols) {
-            return Err(shape_err(
-                "rmsnorm",
-                format!("x [{}, {}]", x.t.rows, x.t.cols),
-            ));
-        }
+        check::rmsnorm(x, w, out)?;
         Ok(ops::rmsnorm(&self.gpu, &x.t, None, &w.t, eps, &out.t)?)
     }
 
@@ -361,15 +316,8 @@ impl Backend for WgpuBackend {
         eps: f32,
         out: &mut WgpuTensor,
     ) -> Result<()> {
-        if (delta.t.rows, delta.t.cols) != (x.t.rows, x.t.cols)
-            || w.t.rows * w.t.cols != x.t.cols
-            || (out.t.rows, out.t.cols) != (x.t.rows, x.t.cols)
-        {
-            return Err(shape_err(
-                "add_rmsnorm",
-                format!("x [{}, {}]", x.t.rows, x.t.cols),
-            ));
-        }
+        check::same("add_rmsnorm", x, delta)?;
+        check::rmsnorm(x, w, out)?;
         Ok(ops::rmsnorm(
             &self.gpu,
             &x.t,
@@ -388,18 +336,7 @@ impl Backend for WgpuBackend {
         act: Act,
         out: &mut WgpuTensor,
     ) -> Result<()> {
-        if x.t.cols != w.t.cols
-            || (out.t.rows, out.t.cols) != (x.t.rows, w.t.rows)
-            || bias.is_some_and(|b| b.t.rows * b.t.cols != w.t.rows)
-        {
-            return Err(shape_err(
-                "linear",
-                format!(
-                    "x [{}, {}] · w [{}, {}]ᵀ into [{}, {}]",
-                    x.t.rows, x.t.cols, w.t.rows, w.t.cols, out.t.rows, out.t.cols
-                ),
-            ));
-        }
+        check::linear(x, w, bias, out)?;
         Ok(ops::linear(
             &self.gpu,
             &x.t,
@@ -411,19 +348,7 @@ impl Backend for WgpuBackend {
     }
 
     fn swiglu(&self, x: &WgpuTensor, gate_up: &WgpuTensor, out: &mut WgpuTensor) -> Result<()> {
-        let f = gate_up.t.rows / 2;
-        if x.t.cols != gate_up.t.cols
-            || !gate_up.t.rows.is_multiple_of(2)
-            || (out.t.rows, out.t.cols) != (x.t.rows, f)
-        {
-            return Err(shape_err(
-                "swiglu",
-                format!(
-                    "x [{}, {}], gate_up [{}, {}]",
-                    x.t.rows, x.t.cols, gate_up.t.rows, gate_up.t.cols
-                ),
-            ));
-        }
+        check::swiglu(x, gate_up, out)?;
         Ok(ops::swiglu(&self.gpu, &x.t, &gate_up.t, &out.t)?)
     }
 
@@ -436,19 +361,7 @@ impl Backend for WgpuBackend {
         layer: usize,
         start: usize,
     ) -> Result<()> {
-        let s = kv.shape;
-        if qkv.t.cols != shape.qkv_width()
-            || s.kv_heads != shape.kv_heads
-            || s.head_dim != shape.head_dim
-            || layer >= s.layers
-            || start + qkv.t.rows > s.capacity
-            || rope.inv_freq.len() != shape.head_dim / 2
-        {
-            return Err(shape_err(
-                "rope_kv_append",
-                format!("qkv [{}, {}] at {start} into {s:?}", qkv.t.rows, qkv.t.cols),
-            ));
-        }
+        check::rope_kv_append(qkv, shape, kv.shape, layer, start)?;
         self.with_inv_freq(rope, |table| {
             Ok(ops::rope_kv_append(
                 &self.gpu,
@@ -470,19 +383,7 @@ impl Backend for WgpuBackend {
         start: usize,
         out: &mut WgpuTensor,
     ) -> Result<()> {
-        let s = kv.shape;
-        if qkv.t.cols != shape.qkv_width()
-            || (out.t.rows, out.t.cols) != (qkv.t.rows, shape.q_width())
-            || start + qkv.t.rows > s.capacity
-            || layer >= s.layers
-            || s.kv_heads != shape.kv_heads
-            || s.head_dim != shape.head_dim
-        {
-            return Err(shape_err(
-                "causal_attention",
-                format!("qkv [{}, {}] at {start}", qkv.t.rows, qkv.t.cols),
-            ));
-        }
+        check::causal_attention(qkv, shape, kv.shape, layer, start, out)?;
         Ok(ops::causal_attention(
             &self.gpu,
             &qkv.t,
@@ -503,16 +404,15 @@ impl Backend for WgpuBackend {
         out: &mut WgpuTensor,
     ) -> Result<()> {
         let s = kv.shape;
-        if qkv.t.cols != shape.qkv_width()
-            || (out.t.rows, out.t.cols) != (qkv.t.rows, shape.q_width())
-            || layer >= s.layers
-            || qkv.t.rows > ops::EXPERT_MAX_QUERIES
-            || s.kv_heads != shape.kv_heads
-            || s.head_dim != shape.head_dim
-        {
+        check::expert_attention(qkv, shape, kv.shape, layer, out)?;
+        if qkv.t.rows > ops::EXPERT_MAX_QUERIES {
             return Err(shape_err(
                 "expert_attention",
-                format!("qkv [{}, {}]", qkv.t.rows, qkv.t.cols),
+                format!(
+                    "{} query rows, at most {}",
+                    qkv.t.rows,
+                    ops::EXPERT_MAX_QUERIES
+                ),
             ));
         }
         let mut scratch = kv.scratch.lock().unwrap();
