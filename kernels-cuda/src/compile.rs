@@ -9,44 +9,57 @@ use std::path::PathBuf;
 #[derive(Debug, Clone, Copy)]
 pub struct Source {
     pub name: &'static str,
+    /// Text placed in front of `code` (a shared header: NVRTC compiles each
+    /// source alone and the sources are embedded, so there is no include path).
+    pub prelude: &'static str,
     pub code: &'static str,
     pub kernels: &'static [&'static str],
 }
+
+/// The tile machinery shared by the two attention kernels.
+const ATTENTION_TILES: &str = include_str!("attention_tiles.cuh");
 
 /// Every kernel source of the backend.
 pub const SOURCES: &[Source] = &[
     Source {
         name: "rmsnorm.cu",
+        prelude: "",
         code: include_str!("rmsnorm.cu"),
         kernels: &["rmsnorm_f16", "add_rmsnorm_f16"],
     },
     Source {
         name: "elementwise.cu",
+        prelude: "",
         code: include_str!("elementwise.cu"),
         kernels: &["gather_rows_f16", "add_f16"],
     },
     Source {
         name: "linear_skinny.cu",
+        prelude: "",
         code: include_str!("linear_skinny.cu"),
         kernels: &["linear_skinny_f16", "swiglu_skinny_f16"],
     },
     Source {
         name: "linear_tc.cu",
+        prelude: "",
         code: include_str!("linear_tc.cu"),
         kernels: &["linear_tc_f16", "swiglu_tc_f16"],
     },
     Source {
         name: "rope_append.cu",
+        prelude: "",
         code: include_str!("rope_append.cu"),
         kernels: &["rope_kv_append_f16"],
     },
     Source {
         name: "causal_attention.cu",
+        prelude: ATTENTION_TILES,
         code: include_str!("causal_attention.cu"),
         kernels: &["causal_attention_f16"],
     },
     Source {
         name: "expert_attention.cu",
+        prelude: ATTENTION_TILES,
         code: include_str!("expert_attention.cu"),
         kernels: &["expert_attention_split_f16", "expert_attention_merge_f16"],
     },
@@ -106,10 +119,12 @@ pub fn compile_source(src: &Source, arch: &str) -> Result<Ptx> {
         name: Some(src.name.into()),
         ..Default::default()
     };
-    compile_ptx_with_opts(src.code, opts).map_err(|e| CudaError::Compile {
-        source_name: src.name.into(),
-        arch: arch.into(),
-        log: format!("{e:?}"),
+    compile_ptx_with_opts(format!("{}{}", src.prelude, src.code), opts).map_err(|e| {
+        CudaError::Compile {
+            source_name: src.name.into(),
+            arch: arch.into(),
+            log: format!("{e:?}"),
+        }
     })
 }
 
