@@ -4,6 +4,8 @@
 #   scripts/device.sh tests       every CUDA op against the CPU reference, end to end on tiny
 #   scripts/device.sh bench       the CUDA demo, and fastslow bench --backend cuda on llama7b
 #   scripts/device.sh llama7b     llama7b end to end: synth, prefill cpu vs cuda, replay cpu vs cuda
+#   scripts/device.sh wgpu        wgpu through Vulkan on the GPU (carry .gl too, from
+#                                 scripts/fetch-vulkan-loader.sh): llama7b bench, wgpu then cuda
 set -uo pipefail
 bin=.dev/bin
 OUT=${OUT:-/tmp/out}
@@ -60,6 +62,16 @@ c, g = load_file("/tmp/replay_cpu.safetensors"), load_file("/tmp/replay_cuda.saf
 d = np.abs(g["waypoints"] - c["waypoints"])
 print(f"llama7b 200-tick replay: waypoints rel L2 {rel(g['waypoints'], c['waypoints']):.3e}, largest difference {1000 * d.max():.2f} mm, schedule equal: {bool((g['appended'] == c['appended']).all())}")
 PY
+      ;;
+    wgpu)
+      for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
+      icd=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
+      [ -e "$icd" ] && export VK_DRIVER_FILES=$icd
+      export WGPU_BACKEND=vulkan
+      for b in wgpu cuda; do
+        "$bin/fastslow" bench --backend $b --preset llama7b --history 40,100 --json "$OUT/bench-llama7b-$b.json" 2>&1 | tail -13
+        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      done
       ;;
   esac
 done
