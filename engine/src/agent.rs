@@ -429,10 +429,6 @@ impl<B: Backend> Agent<B> {
         self.check_tick_input(frame, ego)?;
         let t = self.tick;
         let mut times = StageTimes::default();
-        let current = Frame {
-            tick: t,
-            tokens: Arc::from(frame),
-        };
 
         // Slow system: history bookkeeping, then append, rebuild or recompute.
         let invalidation = self.pending.take();
@@ -451,7 +447,7 @@ impl<B: Backend> Agent<B> {
             }
             self.history.push_back(Frame {
                 tick: t,
-                tokens: current.tokens.clone(),
+                tokens: Arc::from(frame),
             });
             in_history = true;
         }
@@ -510,8 +506,12 @@ impl<B: Backend> Agent<B> {
                 }
                 if t.is_multiple_of(self.cfg.replay_period as u64) || self.last.is_none() {
                     let t0 = Instant::now();
-                    let extra = (!in_history).then_some(&current);
-                    let ws = self.rebuild_from_history(extra)?;
+                    // Off the grid, the current frame joins the recompute only.
+                    let extra = (!in_history).then(|| Frame {
+                        tick: t,
+                        tokens: Arc::from(frame),
+                    });
+                    let ws = self.rebuild_from_history(extra.as_ref())?;
                     model.backend.synchronize()?;
                     times.recompute_ms = Some(ms(t0));
                     let layout = self.cache.layout(self.cache.snapshot().buffer);
