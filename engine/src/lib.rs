@@ -3,7 +3,8 @@
 //! a small action expert reading that cache at every 50 ms tick).
 //!
 //! - [`backend`]: the op trait every backend implements; [`cpu`]: the reference;
-//!   [`cuda`]: hand-written CUDA kernels.
+//!   [`cuda`]: hand-written CUDA kernels; [`wgpu`]: WGSL kernels on any adapter.
+//! - [`bench`]: per-stage timings next to their bandwidth and FLOP floors.
 //! - [`model`]: the backbone, the LMDrive heads and the expert, written once.
 //! - [`cache`]: the double-buffered KV cache with published lengths.
 //! - [`agent`]: the per-tick schedule of the `fastslow`, `legacy` and `frameskip` modes.
