@@ -13,7 +13,7 @@ use crate::synth::Rng;
 use serde::Serialize;
 
 /// Bytes that must move and FLOPs that must be done by one stage.
-#[derive(Debug, Clone, Copy, Default, Serialize)]
+#[derive(Debug, Clone, Copy, Default, Serialize, serde::Deserialize)]
 pub struct Cost {
     pub bytes: f64,
     pub flops: f64,
@@ -105,7 +105,7 @@ impl Costs {
 }
 
 /// Median, p90, p99 of `samples` (ms).
-#[derive(Debug, Clone, Copy, Serialize)]
+#[derive(Debug, Clone, Copy, Serialize, serde::Deserialize)]
 pub struct Timing {
     pub median_ms: f64,
     pub p90_ms: f64,
@@ -127,7 +127,7 @@ impl Timing {
 }
 
 /// One row of the report.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 pub struct StageReport {
     pub stage: String,
     pub history_frames: usize,
@@ -141,7 +141,7 @@ pub struct StageReport {
     pub ratio: f64,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 pub struct Report {
     pub backend: String,
     /// Device-to-device copy, bytes read plus written, GB/s.
@@ -360,4 +360,31 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
         instruction_tokens: cfg.instruction_tokens,
         stages,
     })
+}
+
+impl Report {
+    /// The report as a Markdown table (what docs/PERFORMANCE.md shows).
+    pub fn markdown(&self) -> String {
+        let mut s = format!(
+            "{}: copy {:.0} GB/s (read + write), matrix {:.1} TFLOP/s, {} instruction tokens\n\n",
+            self.backend, self.copy_gbps, self.matrix_tflops, self.instruction_tokens
+        );
+        s += "| stage | history | median ms | p90 ms | p99 ms | runs | bytes | bytes floor ms | FLOP floor ms | ratio | implied |\n";
+        s += "|---|---|---|---|---|---|---|---|---|---|---|\n";
+        for r in &self.stages {
+            let t = &r.timing;
+            let bw = r.cost.bytes / (t.median_ms * 1e-3) / 1e9;
+            let rate = r.cost.flops / (t.median_ms * 1e-3) / 1e12;
+            let implied = if r.bytes_floor_ms >= r.flops_floor_ms {
+                format!("{bw:.0} GB/s")
+            } else {
+                format!("{rate:.1} TFLOP/s")
+            };
+            s += &format!(
+                "| {} | {} | {:.3} | {:.3} | {:.3} | {} | {:.3} GB | {:.3} | {:.3} | {:.2}x | {} |\n",
+                r.stage, r.history_frames, t.median_ms, t.p90_ms, t.p99_ms, t.runs, r.cost.bytes / 1e9, r.bytes_floor_ms, r.flops_floor_ms, r.ratio, implied
+            );
+        }
+        s
+    }
 }

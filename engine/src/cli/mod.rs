@@ -184,6 +184,11 @@ pub enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// Print a `bench --json` report as a Markdown table.
+    BenchTable {
+        /// The JSON written by `fastslow bench --json`.
+        json: PathBuf,
+    },
     /// Run the agent over a recorded episode, tick by tick.
     Replay {
         /// Checkpoint directory.
@@ -272,6 +277,17 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Inspect { dir } => inspect(&dir),
+        Command::BenchTable { json } => {
+            let text = std::fs::read_to_string(&json).map_err(|source| EngineError::Io {
+                path: json.clone(),
+                source,
+            })?;
+            let report: crate::bench::Report = serde_json::from_str(&text).map_err(|e| {
+                EngineError::input(format!("{}: not a bench report ({e})", json.display()))
+            })?;
+            print!("{}", report.markdown());
+            Ok(())
+        }
         Command::Bench {
             model,
             preset,
