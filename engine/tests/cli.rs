@@ -898,3 +898,58 @@ fn bad_arguments_exit_2() {
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("turbo"), "{}", stderr(&o));
 }
+
+// ---------------------------------------------------------------- bench
+
+#[test]
+fn bench_json_round_trips_into_the_table() {
+    let sc = scratch();
+    let json = sc.out.join("bench.json");
+    let o = fastslow(&[
+        "bench",
+        "--preset",
+        "tiny",
+        "--history",
+        "2,3",
+        "--runs",
+        "3",
+        "--warmup",
+        "1",
+        "--json",
+        s(&json),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    for stage in [
+        "prefill / rebuild",
+        "legacy full recompute",
+        "append (1 frame)",
+        "expert tick",
+        "expert attention (1 layer)",
+        "LMDrive heads",
+    ] {
+        assert!(
+            stdout(&o).contains(stage),
+            "{stage} missing:\n{}",
+            stdout(&o)
+        );
+    }
+    let o = fastslow(&["bench-table", s(&json)]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let table = stdout(&o);
+    // 5 stages at each of 2 histories, and the heads.
+    assert_eq!(
+        table
+            .lines()
+            .filter(|l| l.starts_with("| ") && !l.starts_with("| stage"))
+            .count(),
+        11,
+        "{table}"
+    );
+    assert!(table.contains("| append (1 frame) | 3 |"), "{table}");
+    // The checked-in H100 report parses too.
+    let h100 = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../docs/runs/2026-12-14-h100-bench-llama7b.json");
+    let o = fastslow(&["bench-table", s(&h100)]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(stdout(&o).contains("NVIDIA H100"), "{}", stdout(&o));
+}
