@@ -335,6 +335,49 @@ pub fn run(cli: Cli) -> Result<()> {
     }
 }
 
+/// A weight source that advances a progress bar by the bytes of each tensor
+/// the model fetches (drawn on stderr when it is a terminal).
+struct WithProgress<'a> {
+    inner: &'a Checkpoint,
+    bar: indicatif::ProgressBar,
+}
+
+impl crate::checkpoint::WeightSource for WithProgress<'_> {
+    fn tensor(&self, name: &str) -> Option<fastslow_loader::TensorView<'_>> {
+        let t = self.inner.tensor(name)?;
+        self.bar.inc(t.bytes.len() as u64);
+        Some(t)
+    }
+    fn backbone_names(&self) -> crate::model::names::BackboneNames {
+        self.inner.backbone_names()
+    }
+    fn dtype_counts(&self) -> BTreeMap<DType, usize> {
+        self.inner.dtype_counts()
+    }
+}
+
+/// Uploads a validated checkpoint with a progress bar.
+fn load_model<B: Backend>(backend: B, ck: &Checkpoint) -> Result<Model<B>> {
+    let total: usize = ck.sizes().iter().map(|(_, _, bytes)| bytes).sum();
+    let bar = indicatif::ProgressBar::new(total as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "loading {bar:40} {bytes}/{total_bytes} {bytes_per_sec} {eta}",
+        )
+        .expect("a valid template"),
+    );
+    let model = Model::load(
+        backend,
+        &WithProgress {
+            inner: ck,
+            bar: bar.clone(),
+        },
+        &ck.config,
+    );
+    bar.finish_and_clear();
+    model
+}
+
 fn bench<B: Backend>(
     backend: B,
     dir: Option<&Path>,
@@ -351,7 +394,7 @@ fn bench<B: Backend>(
     let model = match (dir, preset) {
         (Some(dir), _) => {
             let ck = Checkpoint::open(dir)?;
-            Model::load(backend, &ck, &ck.config)?
+            load_model(backend, &ck)?
         }
         (None, p) => {
             let preset = if p == Some(PresetArg::Llama7b) {
@@ -521,7 +564,7 @@ pub fn prefill<B: Backend>(
             c.backbone.max_position_embeddings
         )));
     }
-    let model = Model::load(backend, &ck, &ck.config)?;
+    let model = load_model(backend, &ck)?;
     let b = &model.backend;
     let mut kv = b.alloc_kv(model.kv_shape(n))?;
     let mut ws = Workspace::new(b, &model.backbone.stack, n)?;
@@ -624,7 +667,7 @@ pub fn replay<B: Backend>(
     f.finish()?;
     let ticks = speed.len();
 
-    let model = Arc::new(Model::load(backend, &ck, &ck.config)?);
+    let model = Arc::new(load_model(backend, &ck)?);
     let mut agent = Agent::new(model.clone(), cfg.clone())?;
     agent.set_instruction(&instruction).map_err(|e| {
         EngineError::input(format!("{}: tensor `instruction`: {e}", episode.display()))
