@@ -7,7 +7,7 @@
 use crate::backend::{Act, Backend, DeviceTensor};
 use crate::cache::{plan, FrameRef};
 use crate::checkpoint::ModelConfig;
-use crate::error::Result;
+use crate::error::{EngineError, Result};
 use crate::model::{Model, Piece, Workspace};
 use crate::synth::Rng;
 use serde::Serialize;
@@ -124,6 +124,16 @@ impl Timing {
             runs: samples.len(),
         }
     }
+
+    /// Every figure times `factor` (a per-layer share of a whole-stack run).
+    pub fn scaled(self, factor: f64) -> Timing {
+        Timing {
+            median_ms: self.median_ms * factor,
+            p90_ms: self.p90_ms * factor,
+            p99_ms: self.p99_ms * factor,
+            runs: self.runs,
+        }
+    }
 }
 
 /// One row of the report.
@@ -200,10 +210,38 @@ pub struct BenchConfig {
     pub instruction_tokens: usize,
     pub warmup: usize,
     pub runs: usize,
+    /// Only the stages whose name starts with one of these (all when empty).
+    pub stages: Vec<String>,
+}
+
+/// The stages `run` times, in order.
+pub const STAGES: [&str; 6] = [
+    "prefill / rebuild",
+    "legacy full recompute",
+    "append (1 frame)",
+    "expert tick",
+    "expert attention (1 layer)",
+    "LMDrive heads",
+];
+
+impl BenchConfig {
+    fn wants(&self, stage: &str) -> bool {
+        self.stages.is_empty() || self.stages.iter().any(|s| stage.starts_with(s.as_str()))
+    }
 }
 
 /// Every stage at every history length.
 pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
+    if let Some(bad) = cfg
+        .stages
+        .iter()
+        .find(|p| !STAGES.iter().any(|s| s.starts_with(p.as_str())))
+    {
+        return Err(EngineError::input(format!(
+            "--stages {bad:?} names no stage (stages: {})",
+            STAGES.join(", ")
+        )));
+    }
     let b = &model.backend;
     let c = &model.config;
     let big = c.backbone.hidden_size >= 2048;
@@ -285,58 +323,82 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
         let (pieces, layout) = plan(&instruction, &refs, None, nv);
         let n = layout.len();
         let mut ws = Workspace::new(b, &model.backbone.stack, n)?;
-        let t = time(b, cfg.warmup.min(3), cfg.runs, || {
-            model.backbone.forward(b, &pieces, &mut kv, 0, &mut ws)
-        })?;
-        report("prefill / rebuild", h, t, Costs::backbone(c, 0, n));
+        if cfg.wants("prefill / rebuild") {
+            let t = time(b, cfg.warmup.min(3), cfg.runs, || {
+                model.backbone.forward(b, &pieces, &mut kv, 0, &mut ws)
+            })?;
+            report("prefill / rebuild", h, t, Costs::backbone(c, 0, n));
+        }
 
-        // Legacy: a full recompute over the history plus the current frame, and the heads.
-        let refs1: Vec<FrameRef<'_>> = frames[..=h]
-            .iter()
-            .map(|f| FrameRef { tick: 0, tokens: f })
-            .collect();
-        let (pieces1, layout1) = plan(&instruction, &refs1, None, nv);
-        let mut ws1 = Workspace::new(b, &model.backbone.stack, layout1.len())?;
-        let last = layout1.len() - 1;
-        let t = time(b, cfg.warmup.min(3), cfg.runs, || {
-            model.backbone.forward(b, &pieces1, &mut kv, 0, &mut ws1)?;
-            model
-                .heads
-                .run_in(b, &ws1.h, &[last], &mut heads_ws)
-                .map(|_| ())
-        })?;
-        let mut cost = Costs::backbone(c, 0, layout1.len());
-        let hc = Costs::heads(c);
-        cost.bytes += hc.bytes;
-        cost.flops += hc.flops;
-        report("legacy full recompute", h, t, cost);
+        if cfg.wants("legacy full recompute") {
+            // Legacy: a full recompute over the history plus the current frame, and the heads.
+            let refs1: Vec<FrameRef<'_>> = frames[..=h]
+                .iter()
+                .map(|f| FrameRef { tick: 0, tokens: f })
+                .collect();
+            let (pieces1, layout1) = plan(&instruction, &refs1, None, nv);
+            let mut ws1 = Workspace::new(b, &model.backbone.stack, layout1.len())?;
+            let last = layout1.len() - 1;
+            let t = time(b, cfg.warmup.min(3), cfg.runs, || {
+                model.backbone.forward(b, &pieces1, &mut kv, 0, &mut ws1)?;
+                model
+                    .heads
+                    .run_in(b, &ws1.h, &[last], &mut heads_ws)
+                    .map(|_| ())
+            })?;
+            let mut cost = Costs::backbone(c, 0, layout1.len());
+            let hc = Costs::heads(c);
+            cost.bytes += hc.bytes;
+            cost.flops += hc.flops;
+            report("legacy full recompute", h, t, cost);
+        }
 
         // Restore the history in the cache, then append one frame after it
         // (every run rewrites the same positions).
         model.backbone.forward(b, &pieces, &mut kv, 0, &mut ws)?;
-        let t = time(b, cfg.warmup, cfg.runs, || {
-            model
-                .backbone
-                .forward(b, &[Piece::Embeds(&frames[h])], &mut kv, n, &mut ws_append)
-        })?;
-        report("append (1 frame)", h, t, Costs::backbone(c, n, nv));
+        if cfg.wants("append (1 frame)") {
+            let t = time(b, cfg.warmup, cfg.runs, || {
+                model
+                    .backbone
+                    .forward(b, &[Piece::Embeds(&frames[h])], &mut kv, n, &mut ws_append)
+            })?;
+            report("append (1 frame)", h, t, Costs::backbone(c, n, nv));
+        }
 
-        let t = time(b, cfg.warmup, cfg.runs, || {
-            model
-                .expert
-                .forward(b, &state, &frames[h], &kv, n, &mut ews)
-                .map(|_| ())
-        })?;
-        report("expert tick", h, t, Costs::expert(c, n));
+        if cfg.wants("expert tick") {
+            let t = time(b, cfg.warmup, cfg.runs, || {
+                model
+                    .expert
+                    .forward(b, &state, &frames[h], &kv, n, &mut ews)
+                    .map(|_| ())
+            })?;
+            report("expert tick", h, t, Costs::expert(c, n));
+        }
+        if !cfg.wants("expert attention (1 layer)") {
+            continue;
+        }
 
         let shape = model.expert.stack.shape;
         let qkv = b.alloc(c.expert.tokens(), shape.qkv_width())?;
         let mut out = b.alloc(c.expert.tokens(), shape.q_width())?;
         let visible = b.alloc_scalar()?;
         b.set_scalar(&visible, n)?;
-        let t = time(b, cfg.warmup, cfg.runs, || {
-            b.expert_attention(&qkv, shape, &kv, 0, &visible, &mut out)
-        })?;
+        // One layer's attention as it runs in the tick: every layer's (each
+        // reads its own part of the cache, so nothing stays in L2) in one
+        // graph where the backend has graphs, the time divided by the layers.
+        let layers = c.backbone.num_hidden_layers;
+        let mut all_layers = || -> Result<()> {
+            for layer in 0..layers {
+                b.expert_attention(&qkv, shape, &kv, layer, &visible, &mut out)?;
+            }
+            Ok(())
+        };
+        let graph = b.capture(&mut all_layers)?;
+        let t = time(b, cfg.warmup, cfg.runs, || match &graph {
+            Some(g) => b.replay(g),
+            None => all_layers(),
+        })?
+        .scaled(1.0 / layers as f64);
         report(
             "expert attention (1 layer)",
             h,
@@ -345,13 +407,15 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
         );
         drop(ws);
     }
-    let t = time(b, cfg.warmup, cfg.runs, || {
-        model
-            .heads
-            .run_in(b, &ws_append.h, &[nv - 1], &mut heads_ws)
-            .map(|_| ())
-    })?;
-    report("LMDrive heads", 0, t, Costs::heads(c));
+    if cfg.wants("LMDrive heads") {
+        let t = time(b, cfg.warmup, cfg.runs, || {
+            model
+                .heads
+                .run_in(b, &ws_append.h, &[nv - 1], &mut heads_ws)
+                .map(|_| ())
+        })?;
+        report("LMDrive heads", 0, t, Costs::heads(c));
+    }
     let _ = ws_append.h.rows();
     Ok(Report {
         backend: b.name(),

@@ -220,6 +220,7 @@ fn wgpu_tiny_stage_timings() {
             instruction_tokens: 40,
             warmup: 3,
             runs: 20,
+            stages: vec![],
         },
     )
     .unwrap();
@@ -251,6 +252,7 @@ fn wgpu_and_cuda_llama7b_bench() {
         instruction_tokens: 40,
         warmup: 3,
         runs: 20,
+        stages: vec![],
     };
     {
         let m = Model::load(b, &w, &cfg).unwrap();

@@ -183,6 +183,9 @@ pub enum Command {
         /// Also write the report as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Only these stages (name prefixes, e.g. `expert,append`); all by default.
+        #[arg(long, value_delimiter = ',')]
+        stages: Vec<String>,
     },
     /// Print a `bench --json` report as a Markdown table.
     BenchTable {
@@ -297,12 +300,14 @@ pub fn run(cli: Cli) -> Result<()> {
             warmup,
             backend,
             json,
+            stages,
         } => {
             let cfg = crate::bench::BenchConfig {
                 histories: history,
                 instruction_tokens,
                 warmup,
                 runs,
+                stages,
             };
             with_backend!(backend, |b| bench(
                 b,
