@@ -6,6 +6,8 @@
 #   scripts/device.sh llama7b     llama7b end to end: synth, prefill cpu vs cuda, replay cpu vs cuda
 #   scripts/device.sh wgpu        wgpu through Vulkan on the GPU (carry .gl too, from
 #                                 scripts/fetch-vulkan-loader.sh): llama7b bench, wgpu then cuda
+#   scripts/device.sh profile     per-kernel GPU time (ncu) of one eager expert tick and one
+#                                 append on llama7b, summed by kernel (docs/kernels/*.md)
 set -uo pipefail
 bin=.dev/bin
 OUT=${OUT:-/tmp/out}
@@ -72,6 +74,30 @@ PY
         "$bin/fastslow" bench --backend $b --preset llama7b --history 40,100 --json "$OUT/bench-llama7b-$b.json" 2>&1 | tail -13
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
+      ;;
+    profile)
+      ncu=$(command -v ncu || ls /usr/local/cuda/bin/ncu 2>/dev/null)
+      for stage in "expert tick" "append"; do
+        tag=${stage%% *}
+        "$ncu" --metrics gpu__time_duration.sum --csv --log-file "$OUT/ncu-$tag.csv" \
+          "$bin/fastslow" bench --backend cuda --preset llama7b --history 40 --stages "$stage" --runs 1 --warmup 0 2>&1 | tail -3
+        python3 - "$OUT/ncu-$tag.csv" "$tag" <<'PY'
+import csv, sys, collections, re
+rows = [r for r in csv.reader(open(sys.argv[1])) if len(r) > 10]
+head, rows = rows[0], rows[1:]
+ki, vi, ui = head.index("Kernel Name"), head.index("Metric Value"), head.index("Metric Unit")
+scale = {"nsecond": 1e-3, "usecond": 1.0, "msecond": 1e3}
+ks = [(re.sub(r"\(.*", "", r[ki]), float(r[vi].replace(",", "")) * scale[r[ui]]) for r in rows]
+# the bench's ceilings come first: 23 copies (gather) and 12 GEMMs (linear_tc) at 8192^3
+tot = collections.defaultdict(lambda: [0, 0.0])
+for name, us in ks:
+    tot[name][0] += 1; tot[name][1] += us
+print(f"{sys.argv[2]}: {len(ks)} kernels profiled, {sum(u for _, u in ks):.1f} us in all (each kernel alone, caches flushed)")
+for name, (n, us) in sorted(tot.items(), key=lambda x: -x[1][1]):
+    print(f"  {name:40s} {n:5d} launches {us:9.1f} us  {us / n:7.2f} us each")
+PY
+      done
+      command -v nsys && nsys --version
       ;;
   esac
 done

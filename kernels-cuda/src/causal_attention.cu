@@ -97,6 +97,7 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS)
 causal_attention_f16(const __half* __restrict__ qkv, const __half* __restrict__ k_cache,
                      const __half* __restrict__ v_cache, __half* __restrict__ out, int n, int heads, int kv_heads,
                      int head_dim, int capacity, int start, int wk) {
+    ordered_kernel_entry();
     __shared__ __align__(16) unsigned char smem[SMEM_BYTES];
     __shared__ float mbuf[ATT_WARPS * 16], lbuf[ATT_WARPS * 16];
 #define CAUSAL_CASE(D)                                                                                             \

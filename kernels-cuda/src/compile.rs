@@ -16,6 +16,10 @@ pub struct Source {
     pub kernels: &'static [&'static str],
 }
 
+/// The launch-order helpers every kernel starts with (programmatic
+/// dependent launch on sm_90), placed in front of every source.
+const LAUNCH_ORDER: &str = include_str!("launch_order.cuh");
+
 /// The tile machinery shared by the two attention kernels.
 const ATTENTION_TILES: &str = include_str!("attention_tiles.cuh");
 
@@ -31,7 +35,7 @@ pub const SOURCES: &[Source] = &[
         name: "elementwise.cu",
         prelude: "",
         code: include_str!("elementwise.cu"),
-        kernels: &["gather_rows_f16", "add_f16"],
+        kernels: &["gather_rows_f16", "copy_f16", "add_f16"],
     },
     Source {
         name: "linear_skinny.cu",
@@ -119,7 +123,7 @@ pub fn compile_source(src: &Source, arch: &str) -> Result<Ptx> {
         name: Some(src.name.into()),
         ..Default::default()
     };
-    compile_ptx_with_opts(format!("{}{}", src.prelude, src.code), opts).map_err(|e| {
+    compile_ptx_with_opts(format!("{LAUNCH_ORDER}{}{}", src.prelude, src.code), opts).map_err(|e| {
         CudaError::Compile {
             source_name: src.name.into(),
             arch: arch.into(),

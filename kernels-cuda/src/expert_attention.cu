@@ -120,6 +120,7 @@ expert_attention_split_f16(const __half* __restrict__ qkv, const __half* __restr
                            const __half* __restrict__ v_cache, const int* __restrict__ visible,
                            float* __restrict__ part_o, float* __restrict__ part_ml, int n_q, int heads,
                            int kv_heads, int head_dim, int capacity, int splits) {
+    ordered_kernel_entry();
     __shared__ __align__(16) unsigned char smem[SMEM_BYTES];
     __shared__ float mbuf[ATT_WARPS * 16], lbuf[ATT_WARPS * 16];
     // One 16-row tile: 4 warps split the keys; two tiles: 2 warps each.
@@ -149,6 +150,7 @@ expert_attention_split_f16(const __half* __restrict__ qkv, const __half* __restr
 extern "C" __global__ void __launch_bounds__(ATT_THREADS)
 expert_attention_merge_f16(const float* __restrict__ part_o, const float* __restrict__ part_ml,
                            __half* __restrict__ out, int n_q, int heads, int head_dim, int splits) {
+    ordered_kernel_entry();
     const int c4 = head_dim / 4;
     const int x = blockIdx.x * ATT_THREADS + threadIdx.x;
     if (x >= heads * n_q * c4) return;

@@ -5,7 +5,7 @@ use crate::compile::{compile_all, SOURCES};
 use crate::{CudaError, Result};
 use cudarc::driver::{
     result, sys, CudaContext, CudaEvent, CudaFunction, CudaGraph, CudaModule, CudaSlice,
-    CudaStream, DevicePtr,
+    CudaStream, DevicePtr, LaunchConfig,
 };
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -64,6 +64,8 @@ pub struct Gpu {
     pub sm_count: usize,
     /// Wall-clock time NVRTC took for all sources (in parallel).
     pub compile_ms: f64,
+    /// Kernels are launched with programmatic dependent launch (sm_90+).
+    pub pdl: bool,
 }
 
 impl Gpu {
@@ -113,7 +115,8 @@ impl Gpu {
             .attribute(sys::CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MULTIPROCESSOR_COUNT)?
             as usize;
         let name = ctx.name()?;
-        tracing::info!("cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms", funcs.len());
+        let pdl = major >= 9 && std::env::var("FASTSLOW_PDL").map_or(true, |v| v != "0");
+        tracing::info!("cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}", funcs.len(), if pdl { "on" } else { "off" });
         Ok(Gpu {
             ctx,
             stream,
@@ -123,6 +126,7 @@ impl Gpu {
             arch,
             sm_count,
             compile_ms,
+            pdl,
         })
     }
 
@@ -130,6 +134,52 @@ impl Gpu {
         self.funcs
             .get(name)
             .ok_or_else(|| CudaError::Shape(format!("no kernel named {name}")))
+    }
+
+    /// Launches `name` on the stream; on sm_90 and newer (unless
+    /// `FASTSLOW_PDL=0`) with programmatic stream serialization, so that the
+    /// kernel's blocks can be scheduled before the previous kernel ends (every
+    /// kernel waits for it in `launch_order.cuh` before touching its data).
+    ///
+    /// # Safety
+    /// `params` must point at one value of each kernel parameter's type, in
+    /// order, and every pointer among them at memory the kernel may use.
+    pub unsafe fn launch_raw(
+        &self,
+        name: &str,
+        cfg: LaunchConfig,
+        params: &mut [*mut std::ffi::c_void],
+    ) -> Result<()> {
+        let f = self.func(name)?;
+        self.ctx.bind_to_thread()?;
+        // SAFETY: a zeroed attribute value is a valid union (plain integers).
+        let mut attr: sys::CUlaunchAttribute = unsafe { std::mem::zeroed() };
+        attr.id = sys::CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_PROGRAMMATIC_STREAM_SERIALIZATION;
+        attr.value.programmaticStreamSerializationAllowed = 1;
+        let config = sys::CUlaunchConfig {
+            gridDimX: cfg.grid_dim.0,
+            gridDimY: cfg.grid_dim.1,
+            gridDimZ: cfg.grid_dim.2,
+            blockDimX: cfg.block_dim.0,
+            blockDimY: cfg.block_dim.1,
+            blockDimZ: cfg.block_dim.2,
+            sharedMemBytes: cfg.shared_mem_bytes,
+            hStream: self.stream.cu_stream(),
+            attrs: if self.pdl { &mut attr } else { std::ptr::null_mut() },
+            numAttrs: u32::from(self.pdl),
+        };
+        // SAFETY: the caller vouches for the parameters; `config` and `attr`
+        // live until the call returns.
+        unsafe {
+            sys::cuLaunchKernelEx(
+                &config,
+                f.cu_function(),
+                params.as_mut_ptr(),
+                std::ptr::null_mut(),
+            )
+        }
+        .result()?;
+        Ok(())
     }
 
     /// `(free, total)` device memory in bytes.
@@ -245,17 +295,17 @@ impl Gpu {
 }
 
 /// Launches kernel `$name` with `cfg`; every argument must be a place
-/// (a variable), so that it outlives the launch call.
+/// (a variable) of the kernel parameter's exact type (`u64` for pointers,
+/// `i32`, `f32`), so that it outlives the launch call.
 #[macro_export]
 macro_rules! launch {
     ($gpu:expr, $name:expr, $cfg:expr; $($arg:expr),* $(,)?) => {{
-        use cudarc::driver::PushKernelArg;
         let cfg: cudarc::driver::LaunchConfig = $cfg;
-        let f = $gpu.func($name)?;
-        let mut builder = $gpu.stream.launch_builder(f);
-        $( builder.arg(&$arg); )*
+        let gpu: &$crate::Gpu = $gpu;
+        let name: &str = $name;
+        let mut params = [$( &$arg as *const _ as *mut ::core::ffi::c_void ),*];
         // SAFETY: argument types match the kernel's signature (each wrapper is
         // written beside its .cu source) and every pointer was range-checked.
-        unsafe { builder.launch(cfg) }.map(|_| ()).map_err($crate::CudaError::from)
+        unsafe { gpu.launch_raw(name, cfg, &mut params) }
     }};
 }

@@ -217,14 +217,31 @@ __device__ __noinline__ void skinny_all(const __half* x, const __half* w, const 
             skinny_block<G, VEC, SWIGLU>(x, w, bias, out, n, K, rows, act, t0, rb, red);
 }
 
+// The weights of this block's first row block (`per_block` outputs: rows
+// for linear, j of gate and of up for swiglu) start towards L2 while the
+// previous kernel may still run (programmatic dependent launch): the
+// weights are constant, and the block's own loads then find them closer.
+// At most 64 KB a range, so that early blocks do not flood L2.
+template <bool SWIGLU>
+__device__ __forceinline__ void prefetch_first_rows(const __half* w, int K, int rows, int per_block) {
+    const int r0 = blockIdx.x * per_block;
+    if (r0 >= rows || K <= 0) return;
+    const unsigned long long cap = 64ull << 10;
+    const unsigned long long bytes = (unsigned long long)min(per_block, rows - r0) * K * 2;
+    prefetch_l2(w + (size_t)r0 * K, bytes < cap ? bytes : cap);
+    if (SWIGLU) prefetch_l2(w + ((size_t)rows + r0) * K, bytes < cap ? bytes : cap);
+}
+
 template <bool SWIGLU>
 __device__ __forceinline__ void skinny_dispatch(const __half* x, const __half* w, const __half* bias, __half* out,
                                                 int n, int K, int rows, int act) {
     __shared__ __align__(16) float red[SK_MAX_WARPS * SK_MAX_ROWS * SK_RED_STRIDE];
-    if ((blockDim.x & 31) != 0 || blockDim.x > 32 * SK_MAX_WARPS || n <= 0 || rows <= 0) return;
-    const bool vec = (K & 7) == 0 && ((reinterpret_cast<size_t>(x) | reinterpret_cast<size_t>(w)) & 15) == 0;
     // Small configuration (8 rows a block) iff the grid has a block for each of them.
     const bool small = gridDim.x >= (unsigned)((rows + 7) / 8);
+    prefetch_first_rows<SWIGLU>(w, K, rows, small ? 8 : (SWIGLU ? 16 : 32));
+    ordered_kernel_entry();
+    if ((blockDim.x & 31) != 0 || blockDim.x > 32 * SK_MAX_WARPS || n <= 0 || rows <= 0) return;
+    const bool vec = (K & 7) == 0 && ((reinterpret_cast<size_t>(x) | reinterpret_cast<size_t>(w)) & 15) == 0;
     constexpr int GS = SWIGLU ? 2 : 1;
     if (small) {
         if (vec) skinny_all<GS, true, SWIGLU>(x, w, bias, out, n, K, rows, act, red);

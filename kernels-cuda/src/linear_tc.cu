@@ -292,11 +292,13 @@ __device__ __forceinline__ void tc_dispatch(const __half* x, const __half* w, co
 extern "C" __global__ void __launch_bounds__(TC_THREADS, 2)
 linear_tc_f16(const __half* __restrict__ x, const __half* __restrict__ w, const __half* __restrict__ bias,
               __half* __restrict__ out, int n, int in_f, int out_f, int act) {
+    ordered_kernel_entry();
     tc_dispatch<false>(x, w, bias, out, n, in_f, out_f, act);
 }
 
 extern "C" __global__ void __launch_bounds__(TC_THREADS, 2)
 swiglu_tc_f16(const __half* __restrict__ x, const __half* __restrict__ w_gate_up, __half* __restrict__ out, int n,
               int in_f, int d_ff) {
+    ordered_kernel_entry();
     tc_dispatch<true>(x, w_gate_up, nullptr, out, n, in_f, d_ff, 0);
 }

@@ -30,6 +30,7 @@ __device__ __forceinline__ void normalize_row(const __half2* x, const __half2* w
 
 extern "C" __global__ void __launch_bounds__(RMS_THREADS)
 rmsnorm_f16(const __half* __restrict__ x, const __half* __restrict__ w, __half* __restrict__ out, int cols, float eps) {
+    ordered_kernel_entry();
     const int pairs = cols / 2;
     const __half2* xr = reinterpret_cast<const __half2*>(x + (size_t)blockIdx.x * cols);
     __half2* outr = reinterpret_cast<__half2*>(out + (size_t)blockIdx.x * cols);
@@ -44,6 +45,7 @@ rmsnorm_f16(const __half* __restrict__ x, const __half* __restrict__ w, __half* 
 
 extern "C" __global__ void __launch_bounds__(RMS_THREADS)
 add_rmsnorm_f16(__half* __restrict__ x, const __half* __restrict__ delta, const __half* __restrict__ w, __half* __restrict__ out, int cols, float eps) {
+    ordered_kernel_entry();
     const int pairs = cols / 2;
     __half2* xr = reinterpret_cast<__half2*>(x + (size_t)blockIdx.x * cols);
     const __half2* dr = reinterpret_cast<const __half2*>(delta + (size_t)blockIdx.x * cols);

@@ -22,6 +22,7 @@ extern "C" __global__ void __launch_bounds__(ROPE_THREADS)
 rope_kv_append_f16(__half* __restrict__ qkv, const float* __restrict__ inv_freq,
                    __half* __restrict__ k_cache, __half* __restrict__ v_cache,
                    int n, int heads, int kv_heads, int head_dim, int capacity, int start) {
+    ordered_kernel_entry();
     const int row = blockIdx.x;  // grid.x = n
     const int half_dim = head_dim / 2;
     const int slots = heads + 2 * kv_heads;

@@ -31,6 +31,21 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
                             ));
                         }
                     }
+                    // Every kernel orders itself behind the previous one
+                    // (launch_order.cuh): on sm_90 the wait is in the PTX of
+                    // each kernel, before sm_90 it is compiled out.
+                    let waits = text.matches("griddepcontrol.wait").count();
+                    let expect_waits = arch == "sm_90";
+                    if expect_waits && waits < src.kernels.len() {
+                        failures.push(format!(
+                            "{} for {arch}: {waits} griddepcontrol.wait for {} kernels",
+                            src.name,
+                            src.kernels.len()
+                        ));
+                    }
+                    if !expect_waits && waits > 0 {
+                        failures.push(format!("{} for {arch}: griddepcontrol before sm_90", src.name));
+                    }
                     println!(
                         "{} for {arch}: ok ({} kernels, {} bytes of PTX)",
                         src.name,

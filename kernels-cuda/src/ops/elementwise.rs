@@ -28,12 +28,13 @@ pub fn gather_rows(
         return Ok(());
     }
     if contiguous {
-        return gpu.copy(
-            dst,
-            f16_bytes(dst_row * cols),
+        return copy(
+            gpu,
             src,
-            f16_bytes(rows[0] * cols),
-            f16_bytes(rows.len() * cols),
+            rows[0] * cols,
+            dst,
+            dst_row * cols,
+            rows.len() * cols,
         );
     }
     let idx: Vec<i32> = rows.iter().map(|&r| r as i32).collect();
@@ -53,6 +54,37 @@ pub fn gather_rows(
     launch!(gpu, "gather_rows_f16", cfg; sp, ip, dp, c)?;
     // The index buffer must live until the kernel ran.
     gpu.sync()
+}
+
+/// `dst[dst_at..][..n] = src[src_at..][..n]` (in values), with the copy
+/// kernel: inside a graph it keeps the launch order that a memcpy node would
+/// break (`launch_order.cuh`).
+pub fn copy(
+    gpu: &Gpu,
+    src: &DevBuf,
+    src_at: usize,
+    dst: &DevBuf,
+    dst_at: usize,
+    n: usize,
+) -> Result<()> {
+    need(src, src_at, n, "copy src")?;
+    need(dst, dst_at, n, "copy dst")?;
+    if n == 0 {
+        return Ok(());
+    }
+    let (sp, dp, nn) = (
+        src.ptr + f16_bytes(src_at) as u64,
+        dst.ptr + f16_bytes(dst_at) as u64,
+        n as i64,
+    );
+    // Four 16-byte copies a thread in flight; at most 16 blocks an SM.
+    let blocks = n.div_ceil(8 * 4 * 256).clamp(1, 16 * gpu.sm_count);
+    let cfg = LaunchConfig {
+        grid_dim: (blocks as u32, 1, 1),
+        block_dim: (256, 1, 1),
+        shared_mem_bytes: 0,
+    };
+    launch!(gpu, "copy_f16", cfg; sp, dp, nn)
 }
 
 /// `x += y` over `n` values.
