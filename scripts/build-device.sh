@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 out=.dev/bin
 rm -rf "$out" && mkdir -p "$out"
 cargo build --release --locked -p fastslow
-cp target/release/fastslow "$out/"
+cp "${CARGO_TARGET_DIR:-target}/release/fastslow" "$out/"
 cargo test --release --locked --no-run --message-format=json \
     -p fastslow-tests -p fastslow-kernels-cuda 2>/dev/null \
   | python3 -c '
@@ -21,6 +21,6 @@ for line in sys.stdin:
         shutil.copy(exe, sys.argv[1] + "/" + m["target"]["name"])
 ' "$out"
 strip "$out"/*
-cp tests/fixtures/make_fixture.py "$out/"
+cp tests/fixtures/make_fixture.py tests/fixtures/torch_reference.py "$out/"
 ls -la "$out"
 du -sh "$out"

@@ -6,6 +6,11 @@
 #   scripts/device.sh llama7b     llama7b end to end: synth, prefill cpu vs cuda, replay cpu vs cuda
 #   scripts/device.sh wgpu        wgpu through Vulkan on the GPU (carry .gl too, from
 #                                 scripts/fetch-vulkan-loader.sh): llama7b bench, wgpu then cuda
+#   scripts/device.sh ab          prefill, append and expert on llama7b with programmatic
+#                                 dependent launch on and off (FASTSLOW_PDL) and both
+#                                 tensor-core projection versions (FASTSLOW_TC)
+#   scripts/device.sh peers       benches/peers/run-device.sh: transformers and the PyTorch
+#                                 expert against fastslow on the same llama7b checkpoint
 #   scripts/device.sh profile     per-kernel GPU time (ncu) of one eager expert tick and one
 #                                 append on llama7b, summed by kernel (docs/kernels/*.md)
 set -uo pipefail
@@ -26,6 +31,9 @@ for what in "$@"; do
         "$bin/$t" --nocapture --test-threads 1 2>&1 | tee "$OUT/$t.log" | grep -E "rel L2|passed|failed|panicked|SKIPPED|mm|relative|error" | tail -40
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
+      echo "=== backend_ops with the v2 tensor-core projections (FASTSLOW_TC=2)"
+      FASTSLOW_TC=2 "$bin/backend_ops" --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops-tc2.log" | grep -E "passed|failed|panicked|worst" | tail -8
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     bench)
       "$bin/fastslow" demo --backend cuda --quiet 2>&1 | tail -9
@@ -74,6 +82,19 @@ PY
         "$bin/fastslow" bench --backend $b --preset llama7b --history 40,100 --json "$OUT/bench-llama7b-$b.json" 2>&1 | tail -13
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
+      ;;
+    ab)
+      for v in "1 1" "0 1" "1 2"; do
+        set -- $v
+        echo "=== FASTSLOW_PDL=$1 FASTSLOW_TC=$2"
+        FASTSLOW_PDL=$1 FASTSLOW_TC=$2 "$bin/fastslow" bench --backend cuda --preset llama7b --history 40,100 \
+          --stages "prefill,append,expert" --json "$OUT/bench-pdl$1-tc$2.json" 2>&1 | tee "$OUT/bench-pdl$1-tc$2.log"
+        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      done
+      ;;
+    peers)
+      benches/peers/run-device.sh "$bin/fastslow" "$OUT"
+      [ $? -eq 0 ] || status=1
       ;;
     profile)
       ncu=$(command -v ncu || ls /usr/local/cuda/bin/ncu 2>/dev/null)

@@ -64,8 +64,12 @@ pub struct Gpu {
     pub sm_count: usize,
     /// Wall-clock time NVRTC took for all sources (in parallel).
     pub compile_ms: f64,
-    /// Kernels are launched with programmatic dependent launch (sm_90+).
+    /// Kernels are launched with programmatic dependent launch (sm_90+;
+    /// `FASTSLOW_PDL=0` turns it off).
     pub pdl: bool,
+    /// Which tensor-core projection kernels run (`FASTSLOW_TC`: 1 or 2,
+    /// `linear_tc.cu`).
+    pub tc_version: u8,
 }
 
 impl Gpu {
@@ -116,7 +120,11 @@ impl Gpu {
             as usize;
         let name = ctx.name()?;
         let pdl = major >= 9 && std::env::var("FASTSLOW_PDL").map_or(true, |v| v != "0");
-        tracing::info!("cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}", funcs.len(), if pdl { "on" } else { "off" });
+        let tc_version = match std::env::var("FASTSLOW_TC").as_deref() {
+            Ok("2") => 2,
+            _ => 1,
+        };
+        tracing::info!("cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version}", funcs.len(), if pdl { "on" } else { "off" });
         Ok(Gpu {
             ctx,
             stream,
@@ -127,6 +135,7 @@ impl Gpu {
             sm_count,
             compile_ms,
             pdl,
+            tc_version,
         })
     }
 
@@ -165,7 +174,11 @@ impl Gpu {
             blockDimZ: cfg.block_dim.2,
             sharedMemBytes: cfg.shared_mem_bytes,
             hStream: self.stream.cu_stream(),
-            attrs: if self.pdl { &mut attr } else { std::ptr::null_mut() },
+            attrs: if self.pdl {
+                &mut attr
+            } else {
+                std::ptr::null_mut()
+            },
             numAttrs: u32::from(self.pdl),
         };
         // SAFETY: the caller vouches for the parameters; `config` and `attr`

@@ -11,17 +11,20 @@
 // mma.sync m16n8k16 .row.col wants (A = x rows, B = weight rows), so both
 // are fed by ldmatrix without transposition.
 //
-// Block tile BM x BN x 32 (BM, BN = 128 x 128, 64 x 128, or 64 x 64 for few
+// Block tile BM x BN x BK (BM, BN = 128 x 128, 64 x 128, or 64 x 64 for few
 // tokens and outputs), 256 threads = 8 warps as 2 (M) x 4 (N); warp tile
-// (BM/2) x (BN/4) = BM/32 m16 tiles x BN/32 n8 tiles. K is walked in 32-wide
-// tiles through a 6-stage cp.async ring in dynamic shared memory
-// (6 (BM + BN) 64 bytes: 96 KB for 128 x 128; the launcher must allow 96 KB
-// with CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES). Five tiles in flight
-// per block are what it takes to cover L2/DRAM latency with one or two
-// blocks per SM. Rows of a tile are 64 bytes = four 16-byte chunks; chunk c
-// of row r is stored at chunk c ^ ((r >> 1) & 3), which makes both the
-// cp.async writes and the ldmatrix reads (8 rows of one chunk column)
-// bank-conflict free.
+// (BM/2) x (BN/4) = BM/32 m16 tiles x BN/32 n8 tiles. K is walked in BK-wide
+// tiles through a cp.async ring of up to 6 stages in dynamic shared memory,
+// at most 96 KB (the launcher must allow 96 KB with
+// CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES). Two versions, side by
+// side: v1 (linear_tc_f16, swiglu_tc_f16) has BK = 32 and 6 stages; v2
+// (linear_tc2_f16, swiglu_tc2_f16) has BK = 64 for the 64-row tiles, half
+// the barriers and twice the mma per barrier, with 96 KB / stage bytes
+// stages (4 for 64 x 128, 6 for 64 x 64); its 128 x 128 tiles stay at
+// BK = 32 (BK = 64 would spill at 128 registers). Rows of a tile are BK * 2 bytes = BK / 8
+// 16-byte chunks; chunk c of row r is stored at chunk c ^ ((r >> 1) & 3)
+// (BK = 32) or c ^ (r & 7) (BK = 64), which makes both the cp.async writes
+// and the ldmatrix reads (8 rows of one chunk column) bank-conflict free.
 //
 // swiglu: a block's BN weight rows are BN/2 gate rows and the up rows of the
 // same j: warp column wn holds gate j0 + (BN/8) wn .. + BN/8 in its first
@@ -41,9 +44,15 @@
 // only for the aligned path on a grid sized for it; otherwise 64-row tiles.
 #include <cuda_fp16.h>
 
-#define TC_BK 32
-#define TC_STAGES 6
 #define TC_THREADS 256
+#define TC_SMEM_MAX (96 * 1024)
+
+// Ring depth for a BM x BN x BK tile: as many stages as fit 96 KB, at most 6.
+template <int BM, int BN, int BK>
+struct TcRing {
+    static constexpr int STAGE_BYTES = (BM + BN) * BK * 2;
+    static constexpr int STAGES = TC_SMEM_MAX / STAGE_BYTES < 6 ? TC_SMEM_MAX / STAGE_BYTES : 6;
+};
 
 __device__ __forceinline__ unsigned smem_addr(const void* p) {
     return static_cast<unsigned>(__cvta_generic_to_shared(p));
@@ -73,9 +82,11 @@ __device__ __forceinline__ void mma_16816(float (&c)[4], const unsigned (&a)[4],
         : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
 }
 
-// Byte offset of 16-byte chunk c (0..3) of row r in a [rows][32] fp16 tile.
+// Byte offset of 16-byte chunk c (0 .. BK/8 - 1) of row r in a [rows][BK] fp16 tile.
+template <int BK>
 __device__ __forceinline__ unsigned tile_off(int r, int c) {
-    return (unsigned)(r * 64 + ((c ^ ((r >> 1) & 3)) << 4));
+    const int swz = BK == 32 ? ((r >> 1) & 3) : (r & 7);
+    return (unsigned)(r * BK * 2 + ((c ^ swz) << 4));
 }
 
 __device__ __forceinline__ float act_apply(float v, int act) {
@@ -121,35 +132,37 @@ __device__ __forceinline__ int b_row(int n0, int r, int nout, bool& ok) {
     }
 }
 
-template <int BM, int BN, bool VEC, bool SWIGLU>
+template <int BM, int BN, int BK, bool VEC, bool SWIGLU>
 __device__ __forceinline__ void tc_tile(const __half* __restrict__ x, const __half* __restrict__ w,
                                         const __half* __restrict__ bias, __half* __restrict__ out, int n, int K,
                                         int nout, int act, int m0, int n0, unsigned char* smem) {
     constexpr int MT = BM / 32;          // m16 tiles per warp
     constexpr int WN = BN / 4, NT = WN / 8;  // warp width, n8 tiles per warp
-    constexpr int A_BYTES = BM * TC_BK * 2, B_BYTES = BN * TC_BK * 2;
+    constexpr int STAGES = TcRing<BM, BN, BK>::STAGES;
+    constexpr int CPR = BK / 8;  // 16-byte chunks per tile row
+    constexpr int A_BYTES = BM * BK * 2, B_BYTES = BN * BK * 2;
     const int tid = threadIdx.x, lane = tid & 31, warp = tid >> 5;
     const int wm = warp >> 2, wn = warp & 3;
-    const unsigned sA = smem_addr(smem), sB = sA + TC_STAGES * A_BYTES;
-    const int KT = (K + TC_BK - 1) / TC_BK;
+    const unsigned sA = smem_addr(smem), sB = sA + STAGES * A_BYTES;
+    const int KT = (K + BK - 1) / BK;
 
-    // Fixed per thread: which rows/chunks it copies (A: BM*4 chunks, B: BN*4 chunks, 256 threads).
+    // Fixed per thread: which rows/chunks it copies (A: BM*CPR chunks, B: BN*CPR chunks, 256 threads).
     auto load_stage = [&](int stage, int kt) {
-        const int k0 = kt * TC_BK;
+        const int k0 = kt * BK;
 #pragma unroll
-        for (int i = 0; i < (BM * 4) / TC_THREADS; ++i) {
-            const int idx = tid + i * TC_THREADS, r = idx >> 2, c = idx & 3;
+        for (int i = 0; i < (BM * CPR) / TC_THREADS; ++i) {
+            const int idx = tid + i * TC_THREADS, r = idx / CPR, c = idx % CPR;
             const int m = m0 + r;
             const bool ok = m < n;
-            load_chunk<VEC>(sA + stage * A_BYTES + tile_off(r, c), x, x + (size_t)(ok ? m : 0) * K, ok, k0 + 8 * c,
-                            K);
+            load_chunk<VEC>(sA + stage * A_BYTES + tile_off<BK>(r, c), x, x + (size_t)(ok ? m : 0) * K, ok,
+                            k0 + 8 * c, K);
         }
 #pragma unroll
-        for (int i = 0; i < (BN * 4) / TC_THREADS; ++i) {
-            const int idx = tid + i * TC_THREADS, r = idx >> 2, c = idx & 3;
+        for (int i = 0; i < (BN * CPR) / TC_THREADS; ++i) {
+            const int idx = tid + i * TC_THREADS, r = idx / CPR, c = idx % CPR;
             bool ok;
             const int row = b_row<BN, SWIGLU>(n0, r, nout, ok);
-            load_chunk<VEC>(sB + stage * B_BYTES + tile_off(r, c), w, w + (size_t)(ok ? row : 0) * K, ok,
+            load_chunk<VEC>(sB + stage * B_BYTES + tile_off<BK>(r, c), w, w + (size_t)(ok ? row : 0) * K, ok,
                             k0 + 8 * c, K);
         }
     };
@@ -161,7 +174,7 @@ __device__ __forceinline__ void tc_tile(const __half* __restrict__ x, const __ha
         for (int j = 0; j < NT; ++j) acc[i][j][0] = acc[i][j][1] = acc[i][j][2] = acc[i][j][3] = 0.f;
 
 #pragma unroll
-    for (int s = 0; s < TC_STAGES - 1; ++s) {
+    for (int s = 0; s < STAGES - 1; ++s) {
         if (s < KT) load_stage(s, s);
         cp_async_commit();
     }
@@ -169,28 +182,29 @@ __device__ __forceinline__ void tc_tile(const __half* __restrict__ x, const __ha
         // Tile kt has landed (at most STAGES-2 younger groups pending), and the
         // barrier also means every warp is done with tile kt-1, whose stage
         // the prefetch below overwrites.
-        cp_async_wait<TC_STAGES - 2>();
+        cp_async_wait<STAGES - 2>();
         __syncthreads();
-        const int pf = kt + TC_STAGES - 1;
-        if (pf < KT) load_stage(pf % TC_STAGES, pf);
+        const int pf = kt + STAGES - 1;
+        if (pf < KT) load_stage(pf % STAGES, pf);
         cp_async_commit();
 
-        const int st = kt % TC_STAGES;
+        const int st = kt % STAGES;
         const unsigned a_base = sA + st * A_BYTES, b_base = sB + st * B_BYTES;
 #pragma unroll
-        for (int kk = 0; kk < 2; ++kk) {  // two k16 steps per 32-wide tile
+        for (int kk = 0; kk < BK / 16; ++kk) {  // k16 steps per tile
             unsigned a[MT][4], b[NT][2];
 #pragma unroll
             for (int mi = 0; mi < MT; ++mi) {
                 // x4: rows 0-7 / 8-15 at k 0-7, then rows 0-7 / 8-15 at k 8-15 = a0..a3.
                 const int r = wm * (BM / 2) + mi * 16 + (lane & 15);
-                ldmatrix_x4(a_base + tile_off(r, 2 * kk + (lane >> 4)), a[mi][0], a[mi][1], a[mi][2], a[mi][3]);
+                ldmatrix_x4(a_base + tile_off<BK>(r, 2 * kk + (lane >> 4)), a[mi][0], a[mi][1], a[mi][2],
+                            a[mi][3]);
             }
 #pragma unroll
             for (int nj = 0; nj < NT / 2; ++nj) {
                 // x4: n 0-7 at k 0-7, n 0-7 at k 8-15, n 8-15 at k 0-7, n 8-15 at k 8-15.
                 const int r = wn * WN + nj * 16 + (lane & 7) + ((lane >> 4) << 3);
-                ldmatrix_x4(b_base + tile_off(r, 2 * kk + ((lane >> 3) & 1)), b[2 * nj][0], b[2 * nj][1],
+                ldmatrix_x4(b_base + tile_off<BK>(r, 2 * kk + ((lane >> 3) & 1)), b[2 * nj][0], b[2 * nj][1],
                             b[2 * nj + 1][0], b[2 * nj + 1][1]);
             }
 #pragma unroll
@@ -248,7 +262,7 @@ __device__ __forceinline__ void tc_tile(const __half* __restrict__ x, const __ha
 
 // Every tile of the output for one configuration. Not inlined: each
 // variant then gets its own register allocation.
-template <int BM, int BN, bool VEC, bool SWIGLU>
+template <int BM, int BN, int BK, bool VEC, bool SWIGLU>
 __device__ __noinline__ void tc_run(const __half* x, const __half* w, const __half* bias, __half* out, int n, int K,
                                     int nout, int act) {
     extern __shared__ __align__(16) unsigned char tc_smem[];
@@ -257,10 +271,10 @@ __device__ __noinline__ void tc_run(const __half* x, const __half* w, const __ha
     const int ntiles = (nout + per_n - 1) / per_n;
     for (int nt = blockIdx.y; nt < ntiles; nt += gridDim.y)
         for (int mt = blockIdx.x; mt < mtiles; mt += gridDim.x)
-            tc_tile<BM, BN, VEC, SWIGLU>(x, w, bias, out, n, K, nout, act, mt * BM, nt * per_n, tc_smem);
+            tc_tile<BM, BN, BK, VEC, SWIGLU>(x, w, bias, out, n, K, nout, act, mt * BM, nt * per_n, tc_smem);
 }
 
-template <bool SWIGLU>
+template <int BK, bool SWIGLU>
 __device__ __forceinline__ void tc_dispatch(const __half* x, const __half* w, const __half* bias, __half* out, int n,
                                             int K, int nout, int act) {
     if (blockDim.x != TC_THREADS || n <= 0 || nout <= 0) return;
@@ -273,32 +287,49 @@ __device__ __forceinline__ void tc_dispatch(const __half* x, const __half* w, co
     // launcher passes TC_SMEM_BYTES, 96 KB).
     unsigned dyn_smem;
     asm("mov.u32 %0, %%dynamic_smem_size;\n" : "=r"(dyn_smem));
-    if (dyn_smem < (unsigned)(TC_STAGES * ((bm64 ? 64 : 128) + (bn64 ? 64 : 128)) * TC_BK * 2)) return;
+    if (dyn_smem < (unsigned)TC_SMEM_MAX) return;
     // 128 x 128 only for the vector path with a grid sized for it; any other
     // combination takes 64-row tiles (the block stride covers any grid). The
     // general (unaligned) path needs registers for its element loads.
     if (!vec) {
-        if (bn64) tc_run<64, 64, false, SWIGLU>(x, w, bias, out, n, K, nout, act);
-        else tc_run<64, 128, false, SWIGLU>(x, w, bias, out, n, K, nout, act);
+        if (bn64) tc_run<64, 64, BK, false, SWIGLU>(x, w, bias, out, n, K, nout, act);
+        else tc_run<64, 128, BK, false, SWIGLU>(x, w, bias, out, n, K, nout, act);
     } else if (bn64) {
-        tc_run<64, 64, true, SWIGLU>(x, w, bias, out, n, K, nout, act);
+        tc_run<64, 64, BK, true, SWIGLU>(x, w, bias, out, n, K, nout, act);
     } else if (bm64) {
-        tc_run<64, 128, true, SWIGLU>(x, w, bias, out, n, K, nout, act);
+        tc_run<64, 128, BK, true, SWIGLU>(x, w, bias, out, n, K, nout, act);
     } else {
-        tc_run<128, 128, true, SWIGLU>(x, w, bias, out, n, K, nout, act);
+        // 128 x 128 x 64 would spill (128 registers); v2 keeps BK = 32 here.
+        tc_run<128, 128, 32, true, SWIGLU>(x, w, bias, out, n, K, nout, act);
     }
 }
 
+// v1: BK = 32.
 extern "C" __global__ void __launch_bounds__(TC_THREADS, 2)
 linear_tc_f16(const __half* __restrict__ x, const __half* __restrict__ w, const __half* __restrict__ bias,
               __half* __restrict__ out, int n, int in_f, int out_f, int act) {
     ordered_kernel_entry();
-    tc_dispatch<false>(x, w, bias, out, n, in_f, out_f, act);
+    tc_dispatch<32, false>(x, w, bias, out, n, in_f, out_f, act);
 }
 
 extern "C" __global__ void __launch_bounds__(TC_THREADS, 2)
 swiglu_tc_f16(const __half* __restrict__ x, const __half* __restrict__ w_gate_up, __half* __restrict__ out, int n,
               int in_f, int d_ff) {
     ordered_kernel_entry();
-    tc_dispatch<true>(x, w_gate_up, nullptr, out, n, in_f, d_ff, 0);
+    tc_dispatch<32, true>(x, w_gate_up, nullptr, out, n, in_f, d_ff, 0);
+}
+
+// v2: BK = 64.
+extern "C" __global__ void __launch_bounds__(TC_THREADS, 2)
+linear_tc2_f16(const __half* __restrict__ x, const __half* __restrict__ w, const __half* __restrict__ bias,
+               __half* __restrict__ out, int n, int in_f, int out_f, int act) {
+    ordered_kernel_entry();
+    tc_dispatch<64, false>(x, w, bias, out, n, in_f, out_f, act);
+}
+
+extern "C" __global__ void __launch_bounds__(TC_THREADS, 2)
+swiglu_tc2_f16(const __half* __restrict__ x, const __half* __restrict__ w_gate_up, __half* __restrict__ out, int n,
+               int in_f, int d_ff) {
+    ordered_kernel_entry();
+    tc_dispatch<64, true>(x, w_gate_up, nullptr, out, n, in_f, d_ff, 0);
 }

@@ -148,7 +148,7 @@ fn skinny_cfg(gpu: &Gpu, kind: Kind, in_f: usize, rows: usize) -> LaunchConfig {
 /// does, else 64 x 64 so that more SMs stream the weights; the
 /// kernel reads the tile shape off the grid (gridDim.x = token tiles,
 /// gridDim.y = weight-row tiles; a swiglu tile of 128 rows is 64 j).
-fn tc_cfg(gpu: &Gpu, kind: Kind, n: usize, rows: usize) -> Result<LaunchConfig> {
+fn tc_cfg(gpu: &Gpu, kind: Kind, name: &str, n: usize, rows: usize) -> Result<LaunchConfig> {
     let (per128, per64) = match kind {
         Kind::Linear => (128, 64),
         Kind::Swiglu => (64, 32),
@@ -164,10 +164,6 @@ fn tc_cfg(gpu: &Gpu, kind: Kind, n: usize, rows: usize) -> Result<LaunchConfig> 
         (m64, n128)
     } else {
         (m64, n64)
-    };
-    let name = match kind {
-        Kind::Linear => "linear_tc_f16",
-        Kind::Swiglu => "swiglu_tc_f16",
     };
     gpu.ctx.bind_to_thread()?;
     gpu.func(name)?.set_attribute(
@@ -193,9 +189,25 @@ enum Path {
     Tc,
 }
 
+/// The kernel of each kind, path and tensor-core version
+/// (`FASTSLOW_TC`: 1 = BK 32, 2 = BK 64; `linear_tc.cu`).
+fn kernel_name(kind: Kind, skinny: bool, tc_version: u8) -> &'static str {
+    match (kind, skinny, tc_version) {
+        (Kind::Linear, true, _) => "linear_skinny_f16",
+        (Kind::Swiglu, true, _) => "swiglu_skinny_f16",
+        (Kind::Linear, false, 2) => "linear_tc2_f16",
+        (Kind::Swiglu, false, 2) => "swiglu_tc2_f16",
+        (Kind::Linear, false, _) => "linear_tc_f16",
+        (Kind::Swiglu, false, _) => "swiglu_tc_f16",
+    }
+}
+
+/// One projection of either kind on the chosen path. `rows` is out_f
+/// (linear) or d_ff (swiglu); swiglu has no bias and no activation code.
 #[allow(clippy::too_many_arguments)]
-fn run_linear(
+fn run(
     gpu: &Gpu,
+    kind: Kind,
     path: Path,
     x: &DevBuf,
     w: &DevBuf,
@@ -204,41 +216,68 @@ fn run_linear(
     out: &DevBuf,
     n: usize,
     in_f: usize,
-    out_f: usize,
+    rows: usize,
 ) -> Result<()> {
-    let (nn, k, o) = check(Kind::Linear, x, w, bias, act, out, n, in_f, out_f)?;
-    if n == 0 || out_f == 0 {
+    let (nn, k, o) = check(kind, x, w, bias, act, out, n, in_f, rows)?;
+    if n == 0 || rows == 0 {
         return Ok(());
     }
-    let (xp, wp, op, a) = (x.ptr, w.ptr, out.ptr, act);
-    let bp: u64 = bias.map_or(0, |b| b.ptr);
     let skinny = match path {
         Path::Auto => n <= SKINNY_MAX_TOKENS,
         Path::Skinny => true,
         Path::Tc => false,
     };
-    if skinny {
-        let cfg = skinny_cfg(gpu, Kind::Linear, in_f, out_f);
-        launch!(gpu, "linear_skinny_f16", cfg; xp, wp, bp, op, nn, k, o, a)
+    let name = kernel_name(kind, skinny, gpu.tc_version);
+    let cfg = if skinny {
+        skinny_cfg(gpu, kind, in_f, rows)
     } else {
-        let cfg = tc_cfg(gpu, Kind::Linear, n, out_f)?;
-        launch!(gpu, "linear_tc_f16", cfg; xp, wp, bp, op, nn, k, o, a)
+        tc_cfg(gpu, kind, name, n, rows)?
+    };
+    let (xp, wp, op, a) = (x.ptr, w.ptr, out.ptr, act);
+    let bp: u64 = bias.map_or(0, |b| b.ptr);
+    match kind {
+        Kind::Linear => launch!(gpu, name, cfg; xp, wp, bp, op, nn, k, o, a),
+        Kind::Swiglu => launch!(gpu, name, cfg; xp, wp, op, nn, k, o),
     }
 }
 
-#[allow(clippy::too_many_arguments)]
+fn run_linear(
+    gpu: &Gpu,
+    path: Path,
+    x: &DevBuf,
+    w: &DevBuf,
+    bias: Option<&DevBuf>,
+    act: i32,
+    out: &DevBuf,
+    (n, in_f, out_f): (usize, usize, usize),
+) -> Result<()> {
+    run(
+        gpu,
+        Kind::Linear,
+        path,
+        x,
+        w,
+        bias,
+        act,
+        out,
+        n,
+        in_f,
+        out_f,
+    )
+}
+
 fn run_swiglu(
     gpu: &Gpu,
     path: Path,
     x: &DevBuf,
     w_gate_up: &DevBuf,
     out: &DevBuf,
-    n: usize,
-    in_f: usize,
-    d_ff: usize,
+    (n, in_f, d_ff): (usize, usize, usize),
 ) -> Result<()> {
-    let (nn, k, f) = check(
+    run(
+        gpu,
         Kind::Swiglu,
+        path,
         x,
         w_gate_up,
         None,
@@ -247,23 +286,7 @@ fn run_swiglu(
         n,
         in_f,
         d_ff,
-    )?;
-    if n == 0 || d_ff == 0 {
-        return Ok(());
-    }
-    let (xp, wp, op) = (x.ptr, w_gate_up.ptr, out.ptr);
-    let skinny = match path {
-        Path::Auto => n <= SKINNY_MAX_TOKENS,
-        Path::Skinny => true,
-        Path::Tc => false,
-    };
-    if skinny {
-        let cfg = skinny_cfg(gpu, Kind::Swiglu, in_f, d_ff);
-        launch!(gpu, "swiglu_skinny_f16", cfg; xp, wp, op, nn, k, f)
-    } else {
-        let cfg = tc_cfg(gpu, Kind::Swiglu, n, d_ff)?;
-        launch!(gpu, "swiglu_tc_f16", cfg; xp, wp, op, nn, k, f)
-    }
+    )
 }
 
 /// `out[n, out_f] = act(x[n, in_f] · w[out_f, in_f]ᵀ + bias)`; `act` is one
@@ -281,7 +304,7 @@ pub fn linear(
     in_f: usize,
     out_f: usize,
 ) -> Result<()> {
-    run_linear(gpu, Path::Auto, x, w, bias, act, out, n, in_f, out_f)
+    run_linear(gpu, Path::Auto, x, w, bias, act, out, (n, in_f, out_f))
 }
 
 /// `out[n, d_ff] = silu(x · gateᵀ) * (x · upᵀ)` with `w_gate_up = [gate; up]` `[2 d_ff, in_f]`.
@@ -295,7 +318,7 @@ pub fn swiglu(
     in_f: usize,
     d_ff: usize,
 ) -> Result<()> {
-    run_swiglu(gpu, Path::Auto, x, w_gate_up, out, n, in_f, d_ff)
+    run_swiglu(gpu, Path::Auto, x, w_gate_up, out, (n, in_f, d_ff))
 }
 
 /// [`linear`] forced onto the skinny kernel (correct for any `n`, fast up to 16).
@@ -311,7 +334,7 @@ pub fn linear_skinny(
     in_f: usize,
     out_f: usize,
 ) -> Result<()> {
-    run_linear(gpu, Path::Skinny, x, w, bias, act, out, n, in_f, out_f)
+    run_linear(gpu, Path::Skinny, x, w, bias, act, out, (n, in_f, out_f))
 }
 
 /// [`linear`] forced onto the tensor-core kernel (any `n`).
@@ -327,7 +350,7 @@ pub fn linear_tc(
     in_f: usize,
     out_f: usize,
 ) -> Result<()> {
-    run_linear(gpu, Path::Tc, x, w, bias, act, out, n, in_f, out_f)
+    run_linear(gpu, Path::Tc, x, w, bias, act, out, (n, in_f, out_f))
 }
 
 /// [`swiglu`] forced onto the skinny kernel (correct for any `n`, fast up to 16).
@@ -341,7 +364,7 @@ pub fn swiglu_skinny(
     in_f: usize,
     d_ff: usize,
 ) -> Result<()> {
-    run_swiglu(gpu, Path::Skinny, x, w_gate_up, out, n, in_f, d_ff)
+    run_swiglu(gpu, Path::Skinny, x, w_gate_up, out, (n, in_f, d_ff))
 }
 
 /// [`swiglu`] forced onto the tensor-core kernel (any `n`).
@@ -355,5 +378,5 @@ pub fn swiglu_tc(
     in_f: usize,
     d_ff: usize,
 ) -> Result<()> {
-    run_swiglu(gpu, Path::Tc, x, w_gate_up, out, n, in_f, d_ff)
+    run_swiglu(gpu, Path::Tc, x, w_gate_up, out, (n, in_f, d_ff))
 }
