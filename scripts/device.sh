@@ -84,11 +84,14 @@ PY
       done
       ;;
     ab)
-      for v in "1 1" "0 1" "1 2"; do
+      # The checkpoint of `llama7b` when it is there (loads faster than a preset is made).
+      model="--preset llama7b"
+      [ -e /tmp/llama7b/config.json ] && model="--model /tmp/llama7b"
+      for v in "1 1 prefill,append,expert" "0 1 append,expert" "1 2 prefill"; do
         set -- $v
-        echo "=== FASTSLOW_PDL=$1 FASTSLOW_TC=$2"
-        FASTSLOW_PDL=$1 FASTSLOW_TC=$2 "$bin/fastslow" bench --backend cuda --preset llama7b --history 40,100 \
-          --stages "prefill,append,expert" --json "$OUT/bench-pdl$1-tc$2.json" 2>&1 | tee "$OUT/bench-pdl$1-tc$2.log"
+        echo "=== FASTSLOW_PDL=$1 FASTSLOW_TC=$2 ($3)"
+        FASTSLOW_PDL=$1 FASTSLOW_TC=$2 "$bin/fastslow" bench --backend cuda $model --history 40,100 \
+          --stages "$3" --json "$OUT/bench-pdl$1-tc$2.json" 2>&1 | tee "$OUT/bench-pdl$1-tc$2.log"
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
       ;;
