@@ -57,8 +57,10 @@ save_file({"instruction": np.concatenate([[1], rng.integers(2, 32000, 11)]).asty
            "control": np.tile(np.float32([0, 0.4, 0]), (ticks, 1)),
            "prev_waypoints": np.tile(np.float32([1, 0.1]), (ticks, 5, 1))}, "/tmp/episode.safetensors")
 PY
+      timer=""
+      [ -x /usr/bin/time ] && timer="/usr/bin/time -v"
       for b in cuda cpu; do
-        /usr/bin/time -v "$bin/fastslow" prefill --backend $b --model "$ck" --input /tmp/prefill_in.safetensors --output /tmp/prefill_$b.safetensors 2>&1 | grep -E "prefill on|Maximum resident|Elapsed|error"
+        $timer "$bin/fastslow" prefill --backend $b --model "$ck" --input /tmp/prefill_in.safetensors --output /tmp/prefill_$b.safetensors 2>&1 | grep -E "prefill on|Maximum resident|Elapsed|error"
         "$bin/fastslow" replay --backend $b --model "$ck" --episode /tmp/episode.safetensors --output /tmp/replay_$b.safetensors 2>&1 | tail -9
       done
       python3 - <<'PY' | tee "$OUT/llama7b-compare.txt"

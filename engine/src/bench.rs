@@ -393,6 +393,8 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
             }
             Ok(())
         };
+        // Once directly first: lazy device allocations must not happen inside a capture.
+        all_layers()?;
         let graph = b.capture(&mut all_layers)?;
         let t = time(b, cfg.warmup, cfg.runs, || match &graph {
             Some(g) => b.replay(g),
