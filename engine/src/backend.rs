@@ -120,6 +120,15 @@ impl KvShape {
     }
 }
 
+/// The device a backend runs on, as a report names it.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct DeviceInfo {
+    /// The GPU's name, or the CPU's model.
+    pub card: String,
+    /// The driver's version ("" where there is none to name).
+    pub driver: String,
+}
+
 /// What every tensor of a backend can say about itself.
 pub trait DeviceTensor {
     fn rows(&self) -> usize;
@@ -145,6 +154,13 @@ pub trait Backend: Send + Sync + 'static {
     fn name(&self) -> String;
     /// Bytes of one stored value (4 for f32 storage, 2 for fp16).
     fn value_bytes(&self) -> usize;
+    /// The device and its driver, for reports.
+    fn device_info(&self) -> DeviceInfo {
+        DeviceInfo {
+            card: self.name(),
+            driver: String::new(),
+        }
+    }
 
     /// Uploads a checkpoint tensor (F16, BF16 or F32) as `[rows, cols]`; a 1-D
     /// tensor becomes one row.

@@ -154,12 +154,32 @@ pub struct StageReport {
 #[derive(Debug, Clone, Serialize, serde::Deserialize)]
 pub struct Report {
     pub backend: String,
+    /// The device's name (the GPU, or the CPU model), from the backend.
+    #[serde(default)]
+    pub card: String,
+    /// Its driver, from the backend ("" where it has none).
+    #[serde(default)]
+    pub driver: String,
+    /// When the run ended, UTC, `YYYY-MM-DDTHH:MM:SSZ` ([`Report::stamp`]).
+    #[serde(default)]
+    pub date_utc: String,
+    /// The machine's host name.
+    #[serde(default)]
+    pub host: String,
+    /// The exact command line that produced the report.
+    #[serde(default)]
+    pub command: String,
     /// Device-to-device copy, bytes read plus written, GB/s.
     pub copy_gbps: f64,
     /// The backend's own GEMM on a large square problem, TFLOP/s.
     pub matrix_tflops: f64,
     pub instruction_tokens: usize,
     pub stages: Vec<StageReport>,
+    /// One simulated second of the agent in each mode (what runs at which
+    /// tick), for the timeline figure; empty in reports made before it was
+    /// recorded ([`crate::figures`] then simulates it).
+    #[serde(default)]
+    pub schedules: Vec<crate::figures::ModeSchedule>,
 }
 
 /// Times `f` `runs` times after `warmup` untimed runs.
@@ -419,8 +439,15 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
         report("LMDrive heads", 0, t, Costs::heads(c));
     }
     let _ = ws_append.h.rows();
+    let device = b.device_info();
     Ok(Report {
         backend: b.name(),
+        card: device.card,
+        driver: device.driver,
+        date_utc: String::new(),
+        host: String::new(),
+        command: String::new(),
+        schedules: Vec::new(),
         copy_gbps,
         matrix_tflops,
         instruction_tokens: cfg.instruction_tokens,
@@ -429,12 +456,47 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
 }
 
 impl Report {
+    /// Stamps what a reader needs besides the numbers: the date (UTC, now),
+    /// the host, the command line given, and the agent's schedule in each
+    /// mode for the timeline figure.
+    pub fn stamp(&mut self, command: &str) -> Result<()> {
+        self.date_utc = crate::figures::utc_now();
+        self.host = crate::figures::host_name();
+        self.command = command.to_string();
+        self.schedules = crate::figures::record_schedules()?;
+        Ok(())
+    }
+
+    /// The median of `stage` at `history` frames, if it was timed.
+    pub fn median_ms(&self, stage: &str, history: usize) -> Option<f64> {
+        self.stages
+            .iter()
+            .find(|r| r.stage == stage && r.history_frames == history)
+            .map(|r| r.timing.median_ms)
+    }
+
     /// The report as a Markdown table (what docs/PERFORMANCE.md shows).
     pub fn markdown(&self) -> String {
         let mut s = format!(
             "{}: copy {:.0} GB/s (read + write), matrix {:.1} TFLOP/s, {} instruction tokens\n\n",
             self.backend, self.copy_gbps, self.matrix_tflops, self.instruction_tokens
         );
+        if !self.card.is_empty() {
+            s += &format!(
+                "card {}, driver {}, {} on host {}\n\n",
+                self.card,
+                if self.driver.is_empty() {
+                    "unknown"
+                } else {
+                    &self.driver
+                },
+                self.date_utc,
+                self.host
+            );
+        }
+        if !self.command.is_empty() {
+            s += &format!("    {}\n\n", self.command);
+        }
         s += "| stage | history | median ms | p90 ms | p99 ms | runs | bytes | bytes floor ms | FLOP floor ms | ratio | implied |\n";
         s += "|---|---|---|---|---|---|---|---|---|---|---|\n";
         for r in &self.stages {

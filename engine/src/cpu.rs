@@ -125,6 +125,19 @@ fn attend<'a>(
     }
 }
 
+/// The CPU's model name in `/proc/cpuinfo` text (`model name` on x86,
+/// `Model` or `Hardware` on some ARM kernels).
+pub fn cpu_model(cpuinfo: &str) -> Option<String> {
+    ["model name", "Model", "Hardware", "cpu model"]
+        .iter()
+        .find_map(|key| {
+            cpuinfo.lines().find_map(|l| {
+                let (k, v) = l.split_once(':')?;
+                (k.trim() == *key && !v.trim().is_empty()).then(|| v.trim().to_string())
+            })
+        })
+}
+
 impl Backend for CpuBackend {
     type Tensor = CpuTensor;
     type Kv = CpuKv;
@@ -141,6 +154,28 @@ impl Backend for CpuBackend {
             "cpu (f32 reference, {} threads)",
             rayon::current_num_threads()
         )
+    }
+
+    /// The CPU's model from `/proc/cpuinfo` (Linux); the driver is the
+    /// kernel's release, the nearest thing a CPU has to one.
+    fn device_info(&self) -> crate::backend::DeviceInfo {
+        let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+        let cores = cpuinfo
+            .lines()
+            .filter(|l| l.starts_with("processor"))
+            .count();
+        let model = cpu_model(&cpuinfo).unwrap_or_else(|| std::env::consts::ARCH.to_string());
+        let release = std::fs::read_to_string("/proc/sys/kernel/osrelease")
+            .map(|r| format!("{} {}", std::env::consts::OS, r.trim()))
+            .unwrap_or_default();
+        crate::backend::DeviceInfo {
+            card: if cores > 0 {
+                format!("{model} ({cores} logical cores)")
+            } else {
+                model
+            },
+            driver: release,
+        }
     }
 
     fn upload(&self, t: &TensorView<'_>) -> Result<CpuTensor> {
@@ -421,5 +456,26 @@ impl Backend for CpuBackend {
             );
         });
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod cpu_model_tests {
+    use super::cpu_model;
+
+    #[test]
+    fn the_cpu_model_is_read_from_cpuinfo_text() {
+        let x86 = "processor\t: 0\nvendor_id\t: GenuineIntel\nmodel name\t: Intel(R) Xeon(R) Platinum 8480C\n";
+        assert_eq!(
+            cpu_model(x86).as_deref(),
+            Some("Intel(R) Xeon(R) Platinum 8480C")
+        );
+        let arm =
+            "processor\t: 0\nBogoMIPS\t: 108.00\n\nModel\t\t: Raspberry Pi 4 Model B Rev 1.4\n";
+        assert_eq!(
+            cpu_model(arm).as_deref(),
+            Some("Raspberry Pi 4 Model B Rev 1.4")
+        );
+        assert_eq!(cpu_model(""), None);
     }
 }

@@ -4,7 +4,9 @@
 //!
 //! - [`backend`]: the op trait every backend implements; [`cpu`]: the reference;
 //!   [`cuda`]: hand-written CUDA kernels; [`wgpu`]: WGSL kernels on any adapter.
-//! - [`bench`]: per-stage timings next to their bandwidth and FLOP floors.
+//! - [`bench`]: per-stage timings next to their bandwidth and FLOP floors;
+//!   [`figures`]: its `results.json` and plots, drawn by [`plot`] (a small
+//!   scene rendered to SVG and to PNG, with its own encoder and font).
 //! - [`model`]: the backbone, the LMDrive heads and the expert, written once.
 //! - [`cache`]: the double-buffered KV cache with published lengths.
 //! - [`agent`]: the per-tick schedule of the `fastslow`, `legacy` and `frameskip` modes.
@@ -19,7 +21,9 @@ pub mod cli;
 pub mod cpu;
 pub mod cuda;
 pub mod error;
+pub mod figures;
 pub mod model;
+pub mod plot;
 pub mod synth;
 pub mod wgpu;
 

@@ -2,6 +2,8 @@ use clap::Parser;
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
+    // The load-time report counts from here.
+    fastslow::cli::startup::mark_process_start();
     // Printing into a closed pipe (`fastslow demo | head`) ends the process
     // quietly, as command-line tools do, instead of panicking.
     #[cfg(unix)]

@@ -163,6 +163,22 @@ impl Backend for WgpuBackend {
         format!("wgpu {}", self.gpu.name())
     }
 
+    /// The adapter's name, and its driver's name and version string as the
+    /// graphics API reports them.
+    fn device_info(&self) -> crate::backend::DeviceInfo {
+        let info = &self.gpu.info;
+        let driver = [info.driver.trim(), info.driver_info.trim()]
+            .iter()
+            .filter(|s| !s.is_empty())
+            .copied()
+            .collect::<Vec<_>>()
+            .join(" ");
+        crate::backend::DeviceInfo {
+            card: format!("{} ({:?}, {:?})", info.name, info.backend, info.device_type),
+            driver,
+        }
+    }
+
     fn upload(&self, t: &TensorView<'_>) -> Result<WgpuTensor> {
         let cols = *t.shape.last().unwrap_or(&1);
         let rows = t.numel().checked_div(cols).unwrap_or(0);

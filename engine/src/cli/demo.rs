@@ -1,13 +1,18 @@
 //! `fastslow demo`: the embedded default. A small random model (the `tiny`
-//! preset, built in memory) drives a scripted episode with an instruction
-//! change and a runtime notice; one line per tick, then a latency summary.
+//! preset, built in memory), or a checkpoint given with `--model`, drives a
+//! scripted episode with an instruction change and a runtime notice; one
+//! line per tick, then the time from process start to the first tick and a
+//! latency summary.
 
+use super::startup::{self, Startup};
 use crate::agent::{Agent, AgentConfig, EgoState};
 use crate::backend::Backend;
+use crate::checkpoint::Checkpoint;
 use crate::error::Result;
 use crate::model::Model;
 use crate::synth::{self, Preset, Rng};
 use fastslow_loader::DType;
+use std::path::Path;
 use std::sync::Arc;
 
 /// Tick at which the instruction changes, and at which a notice arrives.
@@ -16,14 +21,36 @@ pub const NOTICE_TICK: usize = 130;
 
 pub fn run<B: Backend>(
     backend: B,
+    model_dir: Option<&Path>,
     cfg: &AgentConfig,
     ticks: usize,
     seed: u64,
     quiet: bool,
 ) -> Result<()> {
-    let model_cfg = Preset::Tiny.config();
-    let weights = synth::in_memory(&model_cfg, seed, DType::F32);
-    let model = Arc::new(Model::load(backend, &weights, &model_cfg)?);
+    let mut started = Startup::begin("start + backend open");
+    let (model, what) = match model_dir {
+        Some(dir) => {
+            let ck = Checkpoint::open(dir)?;
+            started.phase("memory map + validation");
+            let model = super::load_model(backend, &ck)?;
+            model.backend.synchronize()?;
+            started.phase("upload");
+            let bytes: usize = ck.sizes().iter().map(|(_, _, b)| b).sum();
+            started.annotate_last(|secs| startup::rate(bytes, secs));
+            (model, format!("checkpoint {}", dir.display()))
+        }
+        None => {
+            let model_cfg = Preset::Tiny.config();
+            let weights = synth::in_memory(&model_cfg, seed, DType::F32);
+            started.phase("random weights built in memory");
+            let model = Model::load(backend, &weights, &model_cfg)?;
+            model.backend.synchronize()?;
+            started.phase("upload");
+            (model, "tiny preset".to_string())
+        }
+    };
+    let model = Arc::new(model);
+    let model_cfg = model.config.clone();
     let mut agent = Agent::new(model.clone(), cfg.clone())?;
     let hidden = model_cfg.backbone.hidden_size;
     let n_visual = model_cfg.expert.n_visual;
@@ -43,7 +70,7 @@ pub fn run<B: Backend>(
     let mut frame = frame_rng.vec(n_visual * hidden, 1.0);
 
     println!(
-        "fastslow demo on {}: tiny preset (hidden {hidden}, {} layers; expert d_model {}), mode {}, k {}, {ticks} ticks",
+        "fastslow demo on {}: {what} (hidden {hidden}, {} layers; expert d_model {}), mode {}, k {}, {ticks} ticks",
         model.backend.name(),
         model_cfg.backbone.num_hidden_layers,
         model_cfg.expert.d_model,
@@ -58,6 +85,7 @@ pub fn run<B: Backend>(
         );
     }
     agent.set_instruction(&first)?;
+    started.phase("agent setup");
     let mut outs = Vec::with_capacity(ticks);
     for t in 0..ticks {
         if t == INSTRUCTION_CHANGE_TICK {
@@ -76,6 +104,9 @@ pub fn run<B: Backend>(
             target: [20.0, 0.5 * (t as f32 * 0.01).cos()],
         };
         let out = agent.tick(&frame, &ego)?;
+        if t == 0 {
+            started.phase("first tick");
+        }
         if !quiet {
             println!(
                 "{:>5} {:>9} {:>6} {:>5} {:>22} {:>6}  ({:+.4}, {:+.4})",
@@ -90,6 +121,9 @@ pub fn run<B: Backend>(
             );
         }
         outs.push(out);
+    }
+    if ticks > 0 {
+        println!("{}", started.line());
     }
     crate::cli::summary::print(&outs);
     Ok(())

@@ -1,7 +1,9 @@
-//! The `fastslow` command line: `demo`, `synth`, `inspect`, `prefill`, `replay`.
+//! The `fastslow` command line: `demo`, `synth`, `inspect`, `prefill`,
+//! `replay`, `bench`, `bench-table`, `bench-plot`.
 
 pub mod demo;
 pub mod inputs;
+pub mod startup;
 pub mod summary;
 
 use crate::agent::{Agent, AgentConfig, EgoState, Mode};
@@ -115,8 +117,11 @@ impl ScheduleArgs {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
-    /// Drive a scripted 200-tick episode on a small random model built in memory.
+    /// Drive a scripted 200-tick episode on a small random model built in memory (or a checkpoint).
     Demo {
+        /// Checkpoint directory to drive instead of the in-memory tiny model.
+        #[arg(long)]
+        model: Option<PathBuf>,
         #[command(flatten)]
         schedule: ScheduleArgs,
         #[arg(long, default_value_t = 200)]
@@ -183,6 +188,9 @@ pub enum Command {
         /// Also write the report as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Write DIR/results.json and the plots (latency_vs_history, timeline; SVG and PNG).
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
         /// Only these stages (name prefixes, e.g. `expert,append`); all by default.
         #[arg(long, value_delimiter = ',')]
         stages: Vec<String>,
@@ -191,6 +199,14 @@ pub enum Command {
     BenchTable {
         /// The JSON written by `fastslow bench --json`.
         json: PathBuf,
+    },
+    /// Draw a bench report's plots (SVG and PNG) from its JSON.
+    BenchPlot {
+        /// The JSON written by `fastslow bench` (`--out DIR`'s results.json, or `--json`).
+        json: PathBuf,
+        /// Directory to write the plots into (created if absent).
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
     },
     /// Run the agent over a recorded episode, tick by tick.
     Replay {
@@ -237,6 +253,7 @@ macro_rules! with_backend {
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Demo {
+            model,
             schedule,
             ticks,
             seed,
@@ -245,6 +262,7 @@ pub fn run(cli: Cli) -> Result<()> {
         } => {
             with_backend!(backend, |b| demo::run(
                 b,
+                model.as_deref(),
                 &schedule.agent_config(),
                 ticks,
                 seed,
@@ -281,14 +299,14 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Inspect { dir } => inspect(&dir),
         Command::BenchTable { json } => {
-            let text = std::fs::read_to_string(&json).map_err(|source| EngineError::Io {
-                path: json.clone(),
-                source,
-            })?;
-            let report: crate::bench::Report = serde_json::from_str(&text).map_err(|e| {
-                EngineError::input(format!("{}: not a bench report ({e})", json.display()))
-            })?;
-            print!("{}", report.markdown());
+            print!("{}", read_report(&json)?.markdown());
+            Ok(())
+        }
+        Command::BenchPlot { json, out } => {
+            let report = read_report(&json)?;
+            for path in crate::figures::write_plots(&report, &out)? {
+                println!("wrote {}", path.display());
+            }
             Ok(())
         }
         Command::Bench {
@@ -300,6 +318,7 @@ pub fn run(cli: Cli) -> Result<()> {
             warmup,
             backend,
             json,
+            out,
             stages,
         } => {
             let cfg = crate::bench::BenchConfig {
@@ -314,7 +333,8 @@ pub fn run(cli: Cli) -> Result<()> {
                 model.as_deref(),
                 preset,
                 &cfg,
-                json.as_deref()
+                json.as_deref(),
+                out.as_deref()
             ))
         }
         Command::Prefill {
@@ -361,6 +381,16 @@ impl crate::checkpoint::WeightSource for WithProgress<'_> {
     }
 }
 
+/// A report written by `fastslow bench`.
+fn read_report(json: &Path) -> Result<crate::bench::Report> {
+    let text = std::fs::read_to_string(json).map_err(|source| EngineError::Io {
+        path: json.to_path_buf(),
+        source,
+    })?;
+    serde_json::from_str(&text)
+        .map_err(|e| EngineError::input(format!("{}: not a bench report ({e})", json.display())))
+}
+
 /// Uploads a validated checkpoint with a progress bar.
 fn load_model<B: Backend>(backend: B, ck: &Checkpoint) -> Result<Model<B>> {
     let total: usize = ck.sizes().iter().map(|(_, _, bytes)| bytes).sum();
@@ -389,6 +419,7 @@ fn bench<B: Backend>(
     preset: Option<PresetArg>,
     cfg: &crate::bench::BenchConfig,
     json: Option<&Path>,
+    out: Option<&Path>,
 ) -> Result<()> {
     if cfg.runs == 0 || cfg.histories.is_empty() {
         return Err(EngineError::input(
@@ -413,7 +444,13 @@ fn bench<B: Backend>(
         }
     };
     println!("model loaded in {:.1} s", t0.elapsed().as_secs_f64());
-    let report = crate::bench::run(&model, cfg)?;
+    let mut report = crate::bench::run(&model, cfg)?;
+    report.stamp(&crate::figures::command_line(std::env::args()))?;
+    if let Some(dir) = out {
+        for path in crate::figures::write_results(&report, dir)? {
+            println!("wrote {}", path.display());
+        }
+    }
     if let Some(path) = json {
         let text = serde_json::to_string_pretty(&report).expect("report serializes");
         fastslow_loader::write_text_atomic(path, &text).map_err(|source| EngineError::Io {
@@ -627,7 +664,9 @@ pub fn replay<B: Backend>(
     output: &Path,
     cfg: AgentConfig,
 ) -> Result<()> {
+    let mut startup = startup::Startup::begin("start + backend open");
     let ck = Checkpoint::open(model_dir)?;
+    startup.phase("memory map + validation");
     let c = ck.config.clone();
     let (hidden, nv, nw) = (
         c.backbone.hidden_size,
@@ -671,12 +710,18 @@ pub fn replay<B: Backend>(
     }
     f.finish()?;
     let ticks = speed.len();
+    startup.phase("episode read + validation");
 
     let model = Arc::new(load_model(backend, &ck)?);
+    model.backend.synchronize()?;
+    startup.phase("upload");
+    let bytes: usize = ck.sizes().iter().map(|(_, _, b)| b).sum();
+    startup.annotate_last(|secs| startup::rate(bytes, secs));
     let mut agent = Agent::new(model.clone(), cfg.clone())?;
     agent.set_instruction(&instruction).map_err(|e| {
         EngineError::input(format!("{}: tensor `instruction`: {e}", episode.display()))
     })?;
+    startup.phase("agent setup");
     let mut outs = Vec::with_capacity(ticks);
     for t in 0..ticks {
         let ego = EgoState {
@@ -691,6 +736,9 @@ pub fn replay<B: Backend>(
             target: [target[2 * t], target[2 * t + 1]],
         };
         outs.push(agent.tick(&frames[t * nv * hidden..(t + 1) * nv * hidden], &ego)?);
+        if t == 0 {
+            startup.phase("first tick");
+        }
     }
     let wp: Vec<f32> = outs
         .iter()
@@ -728,6 +776,9 @@ pub fn replay<B: Backend>(
         cfg.visible_lag_frames,
         output.display()
     );
+    if ticks > 0 {
+        println!("{}", startup.line());
+    }
     summary::print(&outs);
     Ok(())
 }
