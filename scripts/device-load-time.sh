@@ -63,7 +63,7 @@ time_demo() {
 
 rate() { awk -v b="$bytes" -v s="$1" 'BEGIN { if (s > 0) printf "%.2f GB/s", b / s / 1e9; else print "-" }'; }
 
-echo "checkpoint $ck: ${#files[@]} files, $(awk -v b="$bytes" 'BEGIN { printf "%.2f GB", b / 1e9 }')"
+echo "checkpoint $ck: ${#files[@]} files, $(awk -v b="$bytes" 'BEGIN { printf "%.3f GB", b / 1e9 }')"
 status=0
 
 state=$(drop_caches)

@@ -99,8 +99,13 @@ fn minute_config() -> ModelConfig {
 /// window cap, replay every second tick) and records [`TIMELINE_TICKS`]
 /// ticks in steady state: from tick 2K on, after the episode's first
 /// rebuild. Episode-end detection is off (threshold 1), since random
-/// weights would fire it at random.
+/// weights would fire it at random. Quiet: the minute model's load is not
+/// logged.
 pub fn record_schedules() -> Result<Vec<ModeSchedule>> {
+    tracing::subscriber::with_default(tracing::subscriber::NoSubscriber::new(), schedules)
+}
+
+fn schedules() -> Result<Vec<ModeSchedule>> {
     let cfg = minute_config();
     let weights = crate::synth::in_memory(&cfg, 3, DType::F32);
     let model = Arc::new(Model::load(CpuBackend, &weights, &cfg)?);

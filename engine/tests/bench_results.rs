@@ -406,7 +406,7 @@ fn demo_and_replay_print_the_time_to_the_first_tick() {
         "start + backend open ",
         "memory map + validation ",
         "upload (",
-        " GB/s) ",
+        "B/s) ",
         "agent setup ",
         "first tick ",
     ] {

@@ -75,13 +75,15 @@ impl Startup {
     }
 }
 
-/// `(bytes, seconds)` as "13.48 GB at 1.14 GB/s".
+/// `(bytes, seconds)` as "13.48 GB at 1.14 GB/s" (MB below a gigabyte).
 pub fn rate(bytes: usize, secs: f64) -> String {
-    format!(
-        "{:.2} GB at {:.2} GB/s",
-        bytes as f64 / 1e9,
-        bytes as f64 / 1e9 / secs.max(1e-9)
-    )
+    let (unit, div) = if bytes >= 1_000_000_000 {
+        ("GB", 1e9)
+    } else {
+        ("MB", 1e6)
+    };
+    let b = bytes as f64 / div;
+    format!("{b:.2} {unit} at {:.2} {unit}/s", b / secs.max(1e-9))
 }
 
 #[cfg(test)]
@@ -100,6 +102,7 @@ mod tests {
         assert!(line.contains("start "), "{line}");
         assert!(line.contains("memory map + validation "), "{line}");
         assert!(line.contains("upload (2.00 GB at "), "{line}");
+        assert_eq!(rate(2_500_000, 0.5), "2.50 MB at 5.00 MB/s");
         let sum: f64 = s.phases.iter().map(|p| p.1).sum();
         assert_eq!(sum, s.total());
     }
