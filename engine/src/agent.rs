@@ -13,15 +13,35 @@
 //! grid restarts at every rebuild), plus the current frame in a recompute.
 //! Invalidation events (instruction change, notice, episode end) take effect
 //! at the next tick; the window cap is checked when a frame joins the history.
-//! Execution is synchronous: an append scheduled for a tick completes before
-//! the expert reads, so staleness in `fastslow` runs 0..K-1 ticks.
+//!
+//! Execution ([`Execution`]):
+//! - `Sync`: the slow system's work scheduled for a tick runs inline and
+//!   completes before the expert reads, so staleness in `fastslow` runs
+//!   0..K-1 ticks.
+//! - `Async`: the same schedule, but appends, rebuilds, legacy recomputes and
+//!   the LMDrive heads run on a worker thread with its own backend handle
+//!   ([`crate::slow`]); `tick` never waits for them. The expert reads the last
+//!   published cache state ([`crate::cache`]): an append becomes visible once
+//!   it completed, a rebuild once it swapped; meanwhile ticks run on the old
+//!   state, and every [`TickOutput`] says which state it read and how old its
+//!   newest frame is, in ticks and in wall-clock milliseconds. Legacy uses a
+//!   recompute's command from the first tick after it finished.
+//!
+//! Degradation: a slow-system failure (out of memory, non-finite hidden
+//! states, a failed launch) publishes nothing; ticks keep running on the last
+//! good state, every output names the failure in `degraded`, and the next
+//! scheduled slow work (the next K-grid tick, or an invalidation) is a rebuild
+//! from the history, which clears it on success. Bad tick input (wrong
+//! shapes, NaN or infinity in the frame or the ego state) is refused with an
+//! error and changes nothing.
 
-use crate::backend::{Backend, DeviceTensor};
-use crate::cache::{FrameRef, KvCache};
+use crate::backend::Backend;
+use crate::cache::{ContextFrame, KvCache, Published, ReadLease};
 use crate::error::{EngineError, Result};
-use crate::model::{ExpertWorkspace, HeadsOut, HeadsWorkspace, Model, Workspace};
+use crate::model::{ExpertWorkspace, Model};
+use crate::slow::{Done, Executor, FaultHook, FaultSlot, Job, JobInput, JobMeta, Outcome, Worker};
 use std::collections::VecDeque;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -62,6 +82,8 @@ pub enum Invalidation {
     Notice,
     EpisodeEnd,
     WindowCap,
+    /// A slow-system job failed: the next schedule rebuilds from the history.
+    Retry,
 }
 
 impl std::fmt::Display for Invalidation {
@@ -71,6 +93,7 @@ impl std::fmt::Display for Invalidation {
             Invalidation::Notice => "notice",
             Invalidation::EpisodeEnd => "episode-end",
             Invalidation::WindowCap => "window-cap",
+            Invalidation::Retry => "retry",
         })
     }
 }
@@ -111,9 +134,42 @@ impl std::fmt::Display for SlowWork {
     }
 }
 
+/// Where the slow system's work runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Execution {
+    /// Inline, before the expert of the tick that scheduled it.
+    #[default]
+    Sync,
+    /// On a worker thread with its own backend handle; ticks never wait.
+    Async,
+}
+
+impl std::str::FromStr for Execution {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Execution, String> {
+        match s {
+            "sync" => Ok(Execution::Sync),
+            "async" => Ok(Execution::Async),
+            _ => Err(format!("unknown execution `{s}` (sync or async)")),
+        }
+    }
+}
+
+impl std::fmt::Display for Execution {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Execution::Sync => "sync",
+            Execution::Async => "async",
+        })
+    }
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct AgentConfig {
     pub mode: Mode,
+    pub execution: Execution,
+    /// A tick whose measured latency is above this budget (ms) missed its deadline.
+    pub deadline_ms: f64,
     /// Ticks between appends.
     pub k: usize,
     /// Frames the cache may hold (the training window).
@@ -137,6 +193,8 @@ impl Default for AgentConfig {
     fn default() -> Self {
         AgentConfig {
             mode: Mode::FastSlow,
+            execution: Execution::Sync,
+            deadline_ms: 50.0,
             k: 4,
             window_cap: 40,
             keep_on_cap: 20,
@@ -169,6 +227,12 @@ impl AgentConfig {
         }
         if self.max_instruction_tokens == 0 {
             return bad("max instruction tokens must be at least 1".into());
+        }
+        if !(self.deadline_ms > 0.0 && self.deadline_ms.is_finite()) {
+            return bad(format!(
+                "the deadline budget {} ms must be a positive number",
+                self.deadline_ms
+            ));
         }
         Ok(())
     }
@@ -214,72 +278,146 @@ pub struct StageTimes {
     pub total_ms: f64,
 }
 
+/// What became of one slow-system job (reported by the tick that learned it).
+#[derive(Debug, Clone, PartialEq)]
+pub enum JobOutcome {
+    /// Published as this cache version.
+    Published(u64),
+    /// Failed: nothing published; the agent is degraded until a retry succeeds.
+    Failed(String),
+    /// Not run: an earlier job failed and only a rebuild restores an exact cache.
+    Skipped,
+    /// Ran, but a reset cleared the cache meanwhile: not published.
+    Discarded,
+}
+
+/// A slow-system job that finished.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Completion {
+    pub work: SlowWork,
+    /// The tick that scheduled it.
+    pub scheduled_tick: u64,
+    pub outcome: JobOutcome,
+    /// Its backbone work (to the end of its synchronize) and its heads, ms.
+    pub work_ms: f64,
+    pub heads_ms: Option<f64>,
+    /// From its scheduling to its start (queued behind other work), and to
+    /// its end, wall clock (ms).
+    pub queued_ms: f64,
+    pub turnaround_ms: f64,
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct TickOutput {
     pub tick: u64,
-    /// The command's waypoints, `(x, y)` in metres, ego frame.
+    /// The command's waypoints, `(x, y)` in metres, ego frame. All zeros
+    /// (stand still) while no command exists yet (`command_tick` is `None`:
+    /// a legacy agent before its first recompute finished, in `Async`).
     pub waypoints: Vec<[f32; 2]>,
-    /// Computed at this tick (`false`: replayed from an earlier tick).
+    /// Computed at this tick, or (a legacy recompute in `Async`) finished
+    /// since the last tick; `false`: replayed from an earlier tick.
     pub fresh: bool,
+    /// The slow work this tick scheduled (in `Sync`, also did).
     pub slow: SlowWork,
     /// Frames the computation behind this command saw.
     pub visible_frames: usize,
-    /// Ticks between the newest frame behind this command and now.
+    /// Ticks between the newest frame behind this command and now (with no
+    /// frame visible, the ticks since the episode began).
     pub staleness_ticks: u64,
-    /// `end_predictor` probability, where the backbone ran this tick.
+    /// The same age in wall-clock milliseconds, from that frame's tick to the
+    /// end of this one.
+    pub staleness_ms: f64,
+    /// The tick whose input the command was computed from (`None`: no command yet).
+    pub command_tick: Option<u64>,
+    /// Wall-clock age of the command at the end of this tick (ms): from the
+    /// start of the tick it was computed at.
+    pub command_age_ms: f64,
+    /// `end_predictor` probability, where a backbone result arrived this tick.
     pub end_prob: Option<f32>,
-    /// `waypoints_predictor`'s waypoints, where the backbone ran this tick.
+    /// `waypoints_predictor`'s waypoints, where a backbone result arrived this tick.
     pub backbone_waypoints: Option<[[f32; 2]; 5]>,
+    /// Version of the cache state behind the command (`context.version`).
     pub snapshot_version: u64,
+    /// The cache state behind the command, exactly: its buffer, layout,
+    /// instruction, notice and frames (a recompute against it gives this
+    /// command's waypoints).
+    pub context: Arc<Published>,
+    /// Measured wall-clock latency of this `tick` call (ms; `times.total_ms`).
+    pub latency_ms: f64,
+    /// `latency_ms` above the configured budget ([`AgentConfig::deadline_ms`]).
+    pub deadline_missed: bool,
+    /// Slow-system work was queued or running while the expert ran (`Async`).
+    pub slow_busy: bool,
+    /// Jobs that finished since the last tick (in `Sync`: this tick's).
+    pub completed: Vec<Completion>,
+    /// Why the agent is degraded (the last slow-system failure), until a
+    /// rebuild succeeds.
+    pub degraded: Option<String>,
     pub times: StageTimes,
 }
 
-struct Frame {
-    tick: u64,
-    tokens: Arc<[f32]>,
-}
-
+/// The command the vehicle drives on, and what it was computed from.
 struct Command {
     waypoints: Vec<[f32; 2]>,
+    /// The tick whose input it was computed from, and that tick's start.
     tick: u64,
-    staleness: u64,
+    at: Instant,
     visible_frames: usize,
+    /// The newest frame behind it: its tick and wall clock.
+    newest: Option<(u64, Instant)>,
+    context: Arc<Published>,
+}
+
+enum Slow<B: Backend> {
+    Inline(Box<Executor<B>>),
+    Worker(Worker),
 }
 
 pub struct Agent<B: Backend> {
     model: Arc<Model<B>>,
     cfg: AgentConfig,
-    cache: KvCache<B>,
+    cache: Arc<KvCache<B>>,
+    slow: Slow<B>,
+    faults: FaultSlot,
     expert_ws: ExpertWorkspace<B>,
-    heads_ws: HeadsWorkspace<B>,
-    instruction: Option<Vec<u32>>,
+    instruction: Option<Arc<[u32]>>,
     /// Notice tokens and the index of the history frame they precede.
-    notice: Option<(Vec<u32>, usize)>,
-    history: VecDeque<Frame>,
+    notice: Option<(Arc<[u32]>, usize)>,
+    history: VecDeque<ContextFrame>,
     pending: Option<Invalidation>,
+    /// A slow-system job failed: the next schedule rebuilds.
+    retry: bool,
+    degraded: Option<String>,
     tick: u64,
     /// Tick of the last rebuild: the append grid is `(tick - grid_origin) % k == 0`.
     grid_origin: u64,
+    /// Counts instruction changes, resets and episode ends: an end signal
+    /// from an older episode's job is moot.
+    episode: u64,
+    /// Wall clock of the episode's first tick.
+    episode_start: Option<Instant>,
     last: Option<Command>,
     own_waypoints: Vec<[f32; 2]>,
+    /// The empty state (no command yet).
+    empty: Arc<Published>,
 }
 
 fn ms(since: Instant) -> f64 {
     since.elapsed().as_secs_f64() * 1e3
 }
 
-/// The LMDrive heads at row `row` of the final hidden states.
-fn run_heads<B: Backend>(
-    model: &Model<B>,
-    hidden: &B::Tensor,
-    row: usize,
-    ws: &mut HeadsWorkspace<B>,
-    times: &mut StageTimes,
-) -> Result<HeadsOut> {
-    let t0 = Instant::now();
-    let heads = model.heads.run_in(&model.backend, hidden, &[row], ws)?;
-    times.heads_ms = Some(ms(t0));
-    Ok(heads)
+fn ms_between(from: Instant, to: Instant) -> f64 {
+    to.saturating_duration_since(from).as_secs_f64() * 1e3
+}
+
+/// What the slow system reported into the current tick.
+#[derive(Default)]
+struct SlowReport {
+    end_prob: Option<f32>,
+    backbone_waypoints: Option<[[f32; 2]; 5]>,
+    completed: Vec<Completion>,
+    /// A legacy recompute's command was adopted.
+    fresh_command: bool,
 }
 
 impl<B: Backend> Agent<B> {
@@ -293,24 +431,44 @@ impl<B: Backend> Agent<B> {
                 cfg.max_instruction_tokens, cfg.max_notice_tokens, cfg.window_cap, model.config.backbone.max_position_embeddings
             )));
         }
-        let cache = KvCache::new(&model, capacity)?;
+        let cache = Arc::new(KvCache::new(&model, capacity)?);
         let expert_ws = model.expert.workspace(&model.backend)?;
-        let heads_ws = model.heads.workspace(&model.backend, 1)?;
+        // Everything the other handle will touch exists on the device.
+        model.backend.synchronize()?;
+        let faults: FaultSlot = Arc::new(Mutex::new(None));
+        let slow = match cfg.execution {
+            Execution::Sync => Slow::Inline(Box::new(Executor::new(
+                model.clone(),
+                cache.clone(),
+                None,
+                faults.clone(),
+            )?)),
+            Execution::Async => {
+                Slow::Worker(Worker::start(model.clone(), cache.clone(), faults.clone())?)
+            }
+        };
         let n_wp = model.config.expert.n_waypoints;
+        let empty = cache.published();
         Ok(Agent {
             model,
             cfg,
             cache,
+            slow,
+            faults,
             expert_ws,
-            heads_ws,
             instruction: None,
             notice: None,
             history: VecDeque::new(),
             pending: None,
+            retry: false,
+            degraded: None,
             tick: 0,
             grid_origin: 0,
+            episode: 0,
+            episode_start: None,
             last: None,
             own_waypoints: vec![[0.0; 2]; n_wp],
+            empty,
         })
     }
 
@@ -324,6 +482,46 @@ impl<B: Backend> Agent<B> {
 
     pub fn cache(&self) -> &KvCache<B> {
         &self.cache
+    }
+
+    /// Why the agent is degraded (the last slow-system failure, until a
+    /// rebuild succeeds).
+    pub fn degraded(&self) -> Option<&str> {
+        self.degraded.as_deref()
+    }
+
+    /// Installs (or removes) the hook asked before every slow-system job;
+    /// tests inject failures with it.
+    pub fn set_fault_hook(&mut self, hook: Option<FaultHook>) {
+        *self.faults.lock().unwrap_or_else(|p| p.into_inner()) = hook;
+    }
+
+    /// Slow-system work queued or running now (always `false` in `Sync`).
+    pub fn slow_busy(&self) -> bool {
+        match &self.slow {
+            Slow::Inline(_) => false,
+            Slow::Worker(w) => {
+                let (running, queued) = w.busy();
+                running.is_some() || queued > 0
+            }
+        }
+    }
+
+    /// Queued jobs dropped before they ran because a newer rebuild or
+    /// recompute covered them (or a reset).
+    pub fn superseded_jobs(&self) -> u64 {
+        match &self.slow {
+            Slow::Inline(_) => 0,
+            Slow::Worker(w) => w.superseded(),
+        }
+    }
+
+    /// Blocks until the slow system has nothing queued or running (its
+    /// results are taken by the next tick).
+    pub fn wait_slow_idle(&self) {
+        if let Slow::Worker(w) = &self.slow {
+            w.wait_idle();
+        }
     }
 
     fn check_tokens(&self, tokens: &[u32], what: &str, max: usize) -> Result<()> {
@@ -348,10 +546,11 @@ impl<B: Backend> Agent<B> {
     /// A new instruction: the history is dropped and the cache rebuilt at the next tick.
     pub fn set_instruction(&mut self, tokens: &[u32]) -> Result<()> {
         self.check_tokens(tokens, "instruction", self.cfg.max_instruction_tokens)?;
-        self.instruction = Some(tokens.to_vec());
+        self.instruction = Some(Arc::from(tokens));
         self.history.clear();
         self.notice = None;
         self.pending = Some(Invalidation::Instruction);
+        self.episode += 1;
         Ok(())
     }
 
@@ -362,7 +561,7 @@ impl<B: Backend> Agent<B> {
             return Err(EngineError::input("notice before set_instruction"));
         }
         self.check_tokens(tokens, "notice", self.cfg.max_notice_tokens)?;
-        self.notice = Some((tokens.to_vec(), self.history.len()));
+        self.notice = Some((Arc::from(tokens), self.history.len()));
         if !matches!(
             self.pending,
             Some(Invalidation::Instruction | Invalidation::EpisodeEnd)
@@ -373,14 +572,22 @@ impl<B: Backend> Agent<B> {
     }
 
     /// A new episode: instruction, history, cache and tick count are cleared;
-    /// `set_instruction` must come before the next tick.
+    /// `set_instruction` must come before the next tick. In `Async`, queued
+    /// slow work is dropped and the running job's result is not published.
     pub fn reset(&mut self) {
+        if let Slow::Worker(w) = &self.slow {
+            w.cancel_queued();
+        }
         self.instruction = None;
         self.notice = None;
         self.history.clear();
         self.pending = None;
+        self.retry = false;
+        self.degraded = None;
         self.tick = 0;
         self.grid_origin = 0;
+        self.episode += 1;
+        self.episode_start = None;
         self.last = None;
         self.own_waypoints.iter_mut().for_each(|w| *w = [0.0; 2]);
         self.cache.clear();
@@ -421,6 +628,12 @@ impl<B: Backend> Agent<B> {
     }
 
     /// One simulation tick.
+    ///
+    /// Bad input (no instruction yet, a frame or ego state of the wrong shape
+    /// or holding NaN or infinity) is refused before anything changes. A
+    /// slow-system failure is not an error: the tick runs on the last good
+    /// cache state and reports `degraded`. An error of the expert itself is
+    /// returned, after this tick's slow work was scheduled.
     pub fn tick(&mut self, frame: &[f32], ego: &EgoState) -> Result<TickOutput> {
         let start = Instant::now();
         if self.instruction.is_none() {
@@ -428,14 +641,109 @@ impl<B: Backend> Agent<B> {
         }
         self.check_tick_input(frame, ego)?;
         let t = self.tick;
+        let _span = tracing::debug_span!("tick", tick = t).entered();
+        let episode_start = *self.episode_start.get_or_insert(start);
         let mut times = StageTimes::default();
+        let mut report = SlowReport::default();
+
+        // What the slow system finished since the last tick.
+        if let Slow::Worker(w) = &self.slow {
+            for done in w.drain() {
+                self.apply(done, &mut report, &mut times);
+            }
+        }
 
         // Slow system: history bookkeeping, then append, rebuild or recompute.
+        let slow = {
+            let _span = tracing::debug_span!("schedule").entered();
+            self.schedule(t, start, frame, &mut report, &mut times)
+        };
+        self.tick += 1;
+
+        // Fast system.
+        let mut expert_ran = false;
+        let mut slow_busy = false;
+        let due = match self.cfg.mode {
+            Mode::Legacy => false,
+            Mode::FastSlow => true,
+            Mode::FrameSkip => {
+                t.is_multiple_of(self.cfg.replay_period as u64) || self.last.is_none()
+            }
+        };
+        if due {
+            let _span = tracing::debug_span!("expert").entered();
+            slow_busy = self.slow_busy();
+            let t0 = Instant::now();
+            let cache = self.cache.clone();
+            let lease = cache.read();
+            let c = self.run_expert(t, start, frame, ego, &lease)?;
+            drop(lease);
+            times.expert_ms = Some(ms(t0));
+            self.last = Some(c);
+            expert_ran = true;
+        }
+        let fresh = expert_ran || report.fresh_command;
+        let end = Instant::now();
+        let latency_ms = ms_between(start, end);
+        let zeros = vec![[0.0f32; 2]; self.model.config.expert.n_waypoints];
+        let (waypoints, command_tick, command_age_ms, visible_frames, newest, context) =
+            match &self.last {
+                Some(c) => (
+                    c.waypoints.clone(),
+                    Some(c.tick),
+                    ms_between(c.at, end),
+                    c.visible_frames,
+                    c.newest,
+                    c.context.clone(),
+                ),
+                None => (zeros, None, 0.0, 0, None, self.empty.clone()),
+            };
+        let (staleness_ticks, staleness_ms) = match newest {
+            Some((tick, at)) => (t - tick, ms_between(at, end)),
+            // With no frame behind the command, the context is as old as the episode.
+            None => (t, ms_between(episode_start, end)),
+        };
+        Ok(TickOutput {
+            tick: t,
+            waypoints,
+            fresh,
+            slow,
+            visible_frames,
+            staleness_ticks,
+            staleness_ms,
+            command_tick,
+            command_age_ms,
+            end_prob: report.end_prob,
+            backbone_waypoints: report.backbone_waypoints,
+            snapshot_version: context.version,
+            context,
+            latency_ms,
+            deadline_missed: latency_ms > self.cfg.deadline_ms,
+            slow_busy,
+            completed: report.completed,
+            degraded: self.degraded.clone(),
+            times: StageTimes {
+                total_ms: latency_ms,
+                ..times
+            },
+        })
+    }
+
+    /// This tick's slow work: which (the same schedule in both executions),
+    /// then run inline (`Sync`) or queued on the worker (`Async`).
+    fn schedule(
+        &mut self,
+        t: u64,
+        start: Instant,
+        frame: &[f32],
+        report: &mut SlowReport,
+        times: &mut StageTimes,
+    ) -> SlowWork {
         let invalidation = self.pending.take();
         let on_grid =
             invalidation.is_some() || (t - self.grid_origin).is_multiple_of(self.cfg.k as u64);
         let mut cap_hit = false;
-        let mut in_history = false;
+        let mut current = None;
         if on_grid {
             if invalidation.is_none() && self.history.len() >= self.cfg.window_cap {
                 let drop = self.history.len() + 1 - self.cfg.keep_on_cap;
@@ -445,176 +753,160 @@ impl<B: Backend> Agent<B> {
                 }
                 cap_hit = true;
             }
-            self.history.push_back(Frame {
+            let f = ContextFrame {
                 tick: t,
+                observed: start,
                 tokens: Arc::from(frame),
-            });
-            in_history = true;
+            };
+            self.history.push_back(f.clone());
+            current = Some(f);
         }
-
-        let mut slow = SlowWork::None;
-        let mut legacy_command = None;
-        let mut heads = None;
-        let model = self.model.clone();
-        match self.cfg.mode {
+        let reason = invalidation.or(cap_hit.then_some(Invalidation::WindowCap));
+        let (work, input) = match self.cfg.mode {
             Mode::FastSlow | Mode::FrameSkip => {
-                if let Some(reason) = invalidation.or(cap_hit.then_some(Invalidation::WindowCap)) {
-                    let t0 = Instant::now();
-                    let ws = self.rebuild_from_history(None)?;
-                    model.backend.synchronize()?;
-                    times.rebuild_ms = Some(ms(t0));
-                    let row = self
-                        .cache
-                        .layout(self.cache.snapshot().buffer)
-                        .frame_ends
-                        .last()
-                        .expect("the current frame")
-                        - 1;
-                    heads = Some(run_heads(
-                        &model,
-                        &ws.h,
-                        row,
-                        &mut self.heads_ws,
-                        &mut times,
-                    )?);
+                let reason = reason.or((on_grid && self.retry).then_some(Invalidation::Retry));
+                if let Some(reason) = reason {
                     self.grid_origin = t;
-                    slow = SlowWork::Rebuild(reason);
-                } else if on_grid {
-                    let t0 = Instant::now();
-                    let ws = self.cache.append(
-                        &model,
-                        FrameRef {
-                            tick: t,
-                            tokens: frame,
-                        },
-                    )?;
-                    model.backend.synchronize()?;
-                    times.append_ms = Some(ms(t0));
-                    heads = Some(run_heads(
-                        &model,
-                        &ws.h,
-                        ws.h.rows() - 1,
-                        &mut self.heads_ws,
-                        &mut times,
-                    )?);
-                    slow = SlowWork::Append;
+                    self.retry = false;
+                    (SlowWork::Rebuild(reason), Some(self.prefill_input(None)))
+                } else if let Some(f) = current {
+                    (SlowWork::Append, Some(JobInput::Append(f)))
+                } else {
+                    (SlowWork::None, None)
                 }
             }
             Mode::Legacy => {
-                if invalidation.is_some() || cap_hit {
+                if reason.is_some() {
                     self.grid_origin = t;
                 }
+                self.retry = false;
                 if t.is_multiple_of(self.cfg.replay_period as u64) || self.last.is_none() {
-                    let t0 = Instant::now();
                     // Off the grid, the current frame joins the recompute only.
-                    let extra = (!in_history).then(|| Frame {
+                    let extra = current.is_none().then(|| ContextFrame {
                         tick: t,
+                        observed: start,
                         tokens: Arc::from(frame),
                     });
-                    let ws = self.rebuild_from_history(extra.as_ref())?;
-                    model.backend.synchronize()?;
-                    times.recompute_ms = Some(ms(t0));
-                    let layout = self.cache.layout(self.cache.snapshot().buffer);
-                    let (row, visible_frames) = (
-                        layout.frame_ends.last().expect("the current frame") - 1,
-                        layout.frames(),
-                    );
-                    let h = run_heads(&model, &ws.h, row, &mut self.heads_ws, &mut times)?;
-                    legacy_command = Some(Command {
-                        waypoints: h.waypoints[0].to_vec(),
-                        tick: t,
-                        staleness: 0,
-                        visible_frames,
-                    });
-                    heads = Some(h);
-                    slow = SlowWork::Recompute(
-                        invalidation.or(cap_hit.then_some(Invalidation::WindowCap)),
-                    );
-                }
-            }
-        }
-        let end_prob = heads.as_ref().map(|h| h.end_prob(0));
-        let backbone_waypoints = heads.as_ref().map(|h| h.waypoints[0]);
-        if end_prob.is_some_and(|p| p > self.cfg.end_threshold) {
-            // LMDrive resets its history on an episode boundary.
-            self.history.clear();
-            self.notice = None;
-            self.pending = Some(Invalidation::EpisodeEnd);
-        }
-
-        // Fast system.
-        let snapshot = self.cache.snapshot();
-        let command = match self.cfg.mode {
-            Mode::Legacy => legacy_command,
-            Mode::FastSlow | Mode::FrameSkip => {
-                let due = self.cfg.mode == Mode::FastSlow
-                    || t.is_multiple_of(self.cfg.replay_period as u64)
-                    || self.last.is_none();
-                if due {
-                    let t0 = Instant::now();
-                    let c = self.run_expert(t, frame, ego)?;
-                    times.expert_ms = Some(ms(t0));
-                    Some(c)
+                    (SlowWork::Recompute(reason), Some(self.prefill_input(extra)))
                 } else {
-                    None
+                    (SlowWork::None, None)
                 }
             }
         };
-        let fresh = command.is_some();
-        if let Some(c) = command {
-            self.last = Some(c);
+        if let Some(input) = input {
+            let job = Job {
+                meta: JobMeta {
+                    work,
+                    tick: t,
+                    episode: self.episode,
+                    submitted: start,
+                },
+                input,
+            };
+            match &mut self.slow {
+                Slow::Inline(exec) => {
+                    let done = exec.run(job);
+                    self.apply(done, report, times);
+                }
+                Slow::Worker(w) => {
+                    w.submit(job);
+                }
+            }
         }
-        let last = self
-            .last
-            .as_ref()
-            .expect("a command exists after the first tick");
-        let out = TickOutput {
-            tick: t,
-            waypoints: last.waypoints.clone(),
-            fresh,
-            slow,
-            visible_frames: last.visible_frames,
-            staleness_ticks: (t - last.tick) + last.staleness,
-            end_prob,
-            backbone_waypoints,
-            snapshot_version: snapshot.version,
-            times: StageTimes {
-                total_ms: ms(start),
-                ..times
-            },
-        };
-        self.tick += 1;
-        Ok(out)
+        work
     }
 
-    /// Rebuilds the cache from the instruction, the notice and the history
-    /// (plus `extra`, the current frame of a legacy recompute when off-grid).
-    fn rebuild_from_history(&mut self, extra: Option<&Frame>) -> Result<Workspace<B>> {
-        let frames: Vec<FrameRef<'_>> = self
-            .history
-            .iter()
-            .chain(extra)
-            .map(|f| FrameRef {
-                tick: f.tick,
-                tokens: &f.tokens,
-            })
-            .collect();
-        let instruction = self.instruction.as_deref().expect("checked by tick");
-        let notice = self.notice.as_ref().map(|(t, at)| (t.as_slice(), *at));
-        let model = self.model.clone();
-        self.cache.rebuild(&model, instruction, &frames, notice)
+    /// A prefill of the instruction, the notice and the history (plus
+    /// `extra`, the current frame of a legacy recompute when off-grid).
+    fn prefill_input(&self, extra: Option<ContextFrame>) -> JobInput {
+        JobInput::Prefill {
+            instruction: self.instruction.clone().expect("checked by tick"),
+            notice: self.notice.clone(),
+            frames: self.history.iter().cloned().chain(extra).collect(),
+        }
     }
 
-    fn run_expert(&mut self, t: u64, frame: &[f32], ego: &EgoState) -> Result<Command> {
-        let snap = self.cache.snapshot();
-        let layout = self.cache.layout(snap.buffer);
-        let frames = snap.frames.saturating_sub(self.cfg.visible_lag_frames);
-        let n_visible = layout.prefix_len(frames);
-        let newest = if frames == 0 {
-            None
-        } else {
-            Some(layout.frame_ticks[frames - 1])
+    /// Takes in a finished job: its heads (and an episode end), a legacy
+    /// command, or its failure.
+    fn apply(&mut self, done: Done, report: &mut SlowReport, times: &mut StageTimes) {
+        let meta = &done.meta;
+        let outcome = match done.outcome {
+            Outcome::Published { context, heads } => {
+                self.degraded = None;
+                let version = context.version;
+                let end_prob = heads.end_prob(0);
+                report.end_prob = Some(end_prob);
+                report.backbone_waypoints = Some(heads.waypoints[0]);
+                match meta.work {
+                    SlowWork::Append => times.append_ms = Some(done.work_ms),
+                    SlowWork::Rebuild(_) => times.rebuild_ms = Some(done.work_ms),
+                    SlowWork::Recompute(_) => times.recompute_ms = Some(done.work_ms),
+                    SlowWork::None => {}
+                }
+                times.heads_ms = done.heads_ms;
+                if let SlowWork::Recompute(_) = meta.work {
+                    // The legacy command, used from now on (unless a newer one is in use).
+                    if self.last.as_ref().is_none_or(|l| l.tick <= meta.tick) {
+                        let newest = context.frames.last().map(|f| (f.tick, f.observed));
+                        self.last = Some(Command {
+                            waypoints: heads.waypoints[0].to_vec(),
+                            tick: meta.tick,
+                            at: meta.submitted,
+                            visible_frames: context.frames.len(),
+                            newest,
+                            context,
+                        });
+                        report.fresh_command = true;
+                    }
+                }
+                if end_prob > self.cfg.end_threshold && meta.episode == self.episode {
+                    // LMDrive resets its history on an episode boundary.
+                    self.history.clear();
+                    self.notice = None;
+                    self.pending = Some(Invalidation::EpisodeEnd);
+                    self.episode += 1;
+                }
+                JobOutcome::Published(version)
+            }
+            Outcome::Failed(msg) => {
+                let reason = format!(
+                    "{} scheduled at tick {} failed: {msg}",
+                    meta.work, meta.tick
+                );
+                self.degraded = Some(reason);
+                if meta.episode == self.episode {
+                    self.retry = true;
+                }
+                JobOutcome::Failed(msg)
+            }
+            Outcome::Skipped => JobOutcome::Skipped,
+            Outcome::Discarded | Outcome::Ran(_) => JobOutcome::Discarded,
         };
+        report.completed.push(Completion {
+            work: meta.work,
+            scheduled_tick: meta.tick,
+            outcome,
+            work_ms: done.work_ms,
+            heads_ms: done.heads_ms,
+            queued_ms: ms_between(meta.submitted, done.started),
+            turnaround_ms: ms_between(meta.submitted, done.finished),
+        });
+    }
+
+    fn run_expert(
+        &mut self,
+        t: u64,
+        start: Instant,
+        frame: &[f32],
+        ego: &EgoState,
+        lease: &ReadLease<'_, B>,
+    ) -> Result<Command> {
+        let p = &lease.published;
+        let frames = p.frames.len().saturating_sub(self.cfg.visible_lag_frames);
+        let n_visible = p.layout.prefix_len(frames);
+        let newest = frames
+            .checked_sub(1)
+            .map(|i| (p.frames[i].tick, p.frames[i].observed));
         let prev = ego.prev_waypoints.as_deref().unwrap_or(&self.own_waypoints);
         let mut state: Vec<f32> = prev.iter().flatten().copied().collect();
         state.extend_from_slice(&ego.control);
@@ -625,7 +917,7 @@ impl<B: Backend> Agent<B> {
             &model.backend,
             &state,
             frame,
-            self.cache.buffer(snap.buffer),
+            lease.kv(),
             n_visible,
             &mut self.expert_ws,
         )?;
@@ -633,9 +925,10 @@ impl<B: Backend> Agent<B> {
         Ok(Command {
             waypoints,
             tick: t,
-            // With nothing visible but the instruction, the context is as old as the episode.
-            staleness: newest.map_or(t, |n| t - n),
+            at: start,
             visible_frames: frames,
+            newest,
+            context: p.clone(),
         })
     }
 }

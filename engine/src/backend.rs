@@ -179,7 +179,24 @@ pub trait Backend: Send + Sync + 'static {
     /// `[len, kv_heads * head_dim]`.
     fn read_kv(&self, kv: &Self::Kv, layer: usize, len: usize) -> Result<(Vec<f32>, Vec<f32>)>;
     /// Waits until all queued work is done (timings; a no-op on the CPU).
+    /// Only this handle's work: a [`Backend::fork`]ed handle has its own queue.
     fn synchronize(&self) -> Result<()> {
+        Ok(())
+    }
+    /// A second handle on the same device and the same weights with its own
+    /// queue of work (the CPU: a clone; wgpu: the same device and queue with
+    /// its own command recorder; CUDA: a second stream on the same context,
+    /// sharing its modules and kernels), for the slow system's worker
+    /// thread. Tensors, caches and scalars made by either handle are valid
+    /// on both. Work issued through one handle is ordered only against that
+    /// handle's own work: a reader on the other handle must not touch what
+    /// it writes until this handle's `synchronize` has returned.
+    fn fork(&self) -> Result<Self>
+    where
+        Self: Sized;
+    /// Makes the device usable from the calling thread (CUDA binds its
+    /// context); called once by a thread before it issues work.
+    fn enter_thread(&self) -> Result<()> {
         Ok(())
     }
     /// A stable identity of a cache buffer (its device address), for keying
@@ -243,12 +260,18 @@ pub trait Backend: Send + Sync + 'static {
     /// Rotates the query and key heads of `qkv` (rows at absolute positions
     /// `start..`) in place and writes the rotated keys and the values into
     /// `kv[layer]` at positions `start..start + rows`.
+    ///
+    /// The cache is written through a shared reference: while one thread
+    /// appends past the published length of a buffer, others read the
+    /// positions before it ([`crate::cache`] publishes a position only after
+    /// its writer synchronized). Writes and reads of disjoint positions never
+    /// race; the CPU backend locks per layer for the copy itself.
     fn rope_kv_append(
         &self,
         qkv: &mut Self::Tensor,
         shape: AttnShape,
         rope: &Rope,
-        kv: &mut Self::Kv,
+        kv: &Self::Kv,
         layer: usize,
         start: usize,
     ) -> Result<()>;

@@ -9,6 +9,7 @@ use crate::error::{EngineError, Result};
 use fastslow_loader::TensorView;
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{RwLock, RwLockReadGuard, RwLockWriteGuard};
 use std::time::Instant;
 
 /// A row-major f32 matrix.
@@ -34,18 +35,53 @@ impl DeviceTensor for CpuTensor {
     }
 }
 
-/// One KV cache buffer, laid out `[layer][kv_head][position][head_dim]`.
-#[derive(Debug, Clone)]
+/// One KV cache buffer: per layer, keys and values laid out
+/// `[kv_head][position][head_dim]`. Each layer sits behind its own lock, so
+/// that an append writing new positions of a layer (through a shared
+/// reference, see [`Backend::rope_kv_append`]) and the expert reading the
+/// published positions of that layer on another thread never race; the lock
+/// is held for the copy of the new rows only, never for a whole forward.
+#[derive(Debug)]
 pub struct CpuKv {
     pub shape: KvShape,
+    layers: Vec<RwLock<CpuKvLayer>>,
+}
+
+#[derive(Debug, Clone)]
+struct CpuKvLayer {
     k: Vec<f32>,
     v: Vec<f32>,
 }
 
+impl Clone for CpuKv {
+    fn clone(&self) -> CpuKv {
+        CpuKv {
+            shape: self.shape,
+            layers: (0..self.layers.len())
+                .map(|l| RwLock::new(self.read(l).clone()))
+                .collect(),
+        }
+    }
+}
+
 impl CpuKv {
-    fn at(&self, layer: usize, head: usize, pos: usize) -> usize {
+    /// Offset of `(head, pos)` within one layer.
+    fn at(&self, head: usize, pos: usize) -> usize {
         let s = &self.shape;
-        ((layer * s.kv_heads + head) * s.capacity + pos) * s.head_dim
+        (head * s.capacity + pos) * s.head_dim
+    }
+
+    fn read(&self, layer: usize) -> RwLockReadGuard<'_, CpuKvLayer> {
+        // A panic while holding the lock leaves plain numbers behind: use them.
+        self.layers[layer]
+            .read()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
+    fn write(&self, layer: usize) -> RwLockWriteGuard<'_, CpuKvLayer> {
+        self.layers[layer]
+            .write()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 }
 
@@ -226,26 +262,35 @@ impl Backend for CpuBackend {
     }
 
     fn alloc_kv(&self, shape: KvShape) -> Result<CpuKv> {
-        let n = shape.layers * shape.kv_heads * shape.capacity * shape.head_dim;
+        let n = shape.kv_heads * shape.capacity * shape.head_dim;
         Ok(CpuKv {
             shape,
-            k: vec![f32::NAN; n],
-            v: vec![f32::NAN; n],
+            layers: (0..shape.layers)
+                .map(|_| {
+                    RwLock::new(CpuKvLayer {
+                        k: vec![f32::NAN; n],
+                        v: vec![f32::NAN; n],
+                    })
+                })
+                .collect(),
         })
     }
 
     fn read_kv(&self, kv: &CpuKv, layer: usize, len: usize) -> Result<(Vec<f32>, Vec<f32>)> {
         let s = kv.shape;
         check::read_kv(kv.shape, layer, len)?;
-        let layer_range = kv.at(layer, 0, 0)..kv.at(layer + 1, 0, 0);
-        Ok((
-            s.layer_to_rows(&kv.k[layer_range.clone()], len),
-            s.layer_to_rows(&kv.v[layer_range], len),
-        ))
+        let l = kv.read(layer);
+        Ok((s.layer_to_rows(&l.k, len), s.layer_to_rows(&l.v, len)))
+    }
+
+    /// The same reference backend (it holds no state): the worker thread's
+    /// ops run on the same rayon pool unless it installs its own.
+    fn fork(&self) -> Result<CpuBackend> {
+        Ok(CpuBackend)
     }
 
     fn kv_id(&self, kv: &CpuKv) -> usize {
-        kv.k.as_ptr() as usize
+        kv.layers.as_ptr() as usize
     }
 
     fn alloc_scalar(&self) -> Result<AtomicUsize> {
@@ -350,13 +395,14 @@ impl Backend for CpuBackend {
         qkv: &mut CpuTensor,
         shape: AttnShape,
         rope: &Rope,
-        kv: &mut CpuKv,
+        kv: &CpuKv,
         layer: usize,
         start: usize,
     ) -> Result<()> {
         check::rope_kv_append(qkv, shape, kv.shape, layer, start)?;
         let (d, half) = (shape.head_dim, shape.head_dim / 2);
         let cols = qkv.cols;
+        let mut l = kv.write(layer);
         for r in 0..qkv.rows {
             let pos = start + r;
             let row = &mut qkv.data[r * cols..(r + 1) * cols];
@@ -370,11 +416,11 @@ impl Backend for CpuBackend {
                 }
             }
             for h in 0..shape.kv_heads {
-                let at = kv.at(layer, h, pos);
+                let at = kv.at(h, pos);
                 let k0 = shape.q_width() + h * d;
                 let v0 = shape.q_width() + shape.kv_width() + h * d;
-                kv.k[at..at + d].copy_from_slice(&row[k0..k0 + d]);
-                kv.v[at..at + d].copy_from_slice(&row[v0..v0 + d]);
+                l.k[at..at + d].copy_from_slice(&row[k0..k0 + d]);
+                l.v[at..at + d].copy_from_slice(&row[v0..v0 + d]);
             }
         }
         Ok(())
@@ -391,17 +437,19 @@ impl Backend for CpuBackend {
     ) -> Result<()> {
         check::causal_attention(qkv, shape, kv.shape, layer, start, out)?;
         let d = shape.head_dim;
+        let guard = kv.read(layer);
+        let l: &CpuKvLayer = &guard;
         out.data.par_chunks_mut(d).enumerate().for_each(|(i, o)| {
             let (r, h) = (i / shape.heads, i % shape.heads);
             let g = h / shape.group();
             let q = &qkv.row(r)[h * d..(h + 1) * d];
-            let base = kv.at(layer, g, 0);
+            let base = kv.at(g, 0);
             attend(
                 q,
                 shape.scale(),
                 start + r + 1,
-                |p| &kv.k[base + p * d..base + (p + 1) * d],
-                |p| &kv.v[base + p * d..base + (p + 1) * d],
+                |p| &l.k[base + p * d..base + (p + 1) * d],
+                |p| &l.v[base + p * d..base + (p + 1) * d],
                 o,
             );
         });
@@ -427,11 +475,13 @@ impl Backend for CpuBackend {
         }
         let d = shape.head_dim;
         let n_own = qkv.rows;
+        let guard = kv.read(layer);
+        let l: &CpuKvLayer = &guard;
         out.data.par_chunks_mut(d).enumerate().for_each(|(i, o)| {
             let (r, h) = (i / shape.heads, i % shape.heads);
             let g = h / shape.group();
             let q = &qkv.row(r)[h * d..(h + 1) * d];
-            let base = kv.at(layer, g, 0);
+            let base = kv.at(g, 0);
             let k0 = shape.q_width() + g * d;
             let v0 = shape.q_width() + shape.kv_width() + g * d;
             attend(
@@ -440,14 +490,14 @@ impl Backend for CpuBackend {
                 n_visible + n_own,
                 |p| {
                     if p < n_visible {
-                        &kv.k[base + p * d..base + (p + 1) * d]
+                        &l.k[base + p * d..base + (p + 1) * d]
                     } else {
                         &qkv.row(p - n_visible)[k0..k0 + d]
                     }
                 },
                 |p| {
                     if p < n_visible {
-                        &kv.v[base + p * d..base + (p + 1) * d]
+                        &l.v[base + p * d..base + (p + 1) * d]
                     } else {
                         &qkv.row(p - n_visible)[v0..v0 + d]
                     }

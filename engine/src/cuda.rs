@@ -91,6 +91,11 @@ impl CudaBackend {
     /// driver or no device; compiles every kernel with NVRTC.
     pub fn new(ordinal: usize) -> Result<CudaBackend> {
         let gpu = Gpu::new(ordinal)?;
+        // The tick's stream gets the device's greatest priority, so that the
+        // expert's blocks are scheduled ahead of a backbone append or rebuild
+        // running on a forked (lowest-priority) stream at the same time.
+        let (_, greatest) = gpu.stream_priorities()?;
+        let gpu = gpu.fork_stream(greatest)?;
         Ok(CudaBackend {
             gpu,
             rope_tables: Mutex::new(Vec::new()),
@@ -263,6 +268,21 @@ impl Backend for CudaBackend {
         Ok(self.gpu.sync()?)
     }
 
+    /// A second stream on the same context (the device's lowest priority),
+    /// sharing the modules and kernels; its own rotary tables.
+    fn fork(&self) -> Result<CudaBackend> {
+        let (least, _) = self.gpu.stream_priorities()?;
+        Ok(CudaBackend {
+            gpu: self.gpu.fork_stream(least)?,
+            rope_tables: Mutex::new(Vec::new()),
+        })
+    }
+
+    /// Binds the context to the calling thread (copies do not bind it themselves).
+    fn enter_thread(&self) -> Result<()> {
+        Ok(self.gpu.ctx.bind_to_thread().map_err(CudaError::from)?)
+    }
+
     fn kv_id(&self, kv: &CudaKv) -> usize {
         kv.k.ptr as usize
     }
@@ -396,7 +416,7 @@ impl Backend for CudaBackend {
         qkv: &mut CudaTensor,
         shape: AttnShape,
         rope: &Rope,
-        kv: &mut CudaKv,
+        kv: &CudaKv,
         layer: usize,
         start: usize,
     ) -> Result<()> {

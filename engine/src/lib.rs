@@ -24,10 +24,13 @@ pub mod error;
 pub mod figures;
 pub mod model;
 pub mod plot;
+pub mod slow;
 pub mod synth;
 pub mod wgpu;
 
-pub use agent::{Agent, AgentConfig, EgoState, Invalidation, Mode, SlowWork, TickOutput};
+pub use agent::{
+    Agent, AgentConfig, EgoState, Execution, Invalidation, Mode, SlowWork, TickOutput,
+};
 pub use backend::Backend;
 pub use checkpoint::{Checkpoint, ModelConfig};
 pub use cpu::CpuBackend;

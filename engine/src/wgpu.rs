@@ -60,7 +60,8 @@ pub struct WgpuBackend {
     pub gpu: Gpu,
     /// Rotary frequencies uploaded once per distinct table.
     rope_tables: Mutex<Vec<(Vec<f32>, Buf)>>,
-    kv_ids: std::sync::atomic::AtomicUsize,
+    /// Shared with every fork, so that cache identities stay unique.
+    kv_ids: std::sync::Arc<std::sync::atomic::AtomicUsize>,
 }
 
 fn geom(s: AttnShape) -> AttnGeom {
@@ -112,7 +113,7 @@ impl WgpuBackend {
         Ok(WgpuBackend {
             gpu: Gpu::new(opts)?,
             rope_tables: Mutex::new(Vec::new()),
-            kv_ids: std::sync::atomic::AtomicUsize::new(1),
+            kv_ids: std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(1)),
         })
     }
 
@@ -261,6 +262,16 @@ impl Backend for WgpuBackend {
         Ok(self.gpu.synchronize()?)
     }
 
+    /// The same device and queue with its own recorder ([`Gpu::fork`]),
+    /// sharing the pipelines; its own rotary tables.
+    fn fork(&self) -> Result<WgpuBackend> {
+        Ok(WgpuBackend {
+            gpu: self.gpu.fork()?,
+            rope_tables: Mutex::new(Vec::new()),
+            kv_ids: self.kv_ids.clone(),
+        })
+    }
+
     fn kv_id(&self, kv: &WgpuKv) -> usize {
         kv.id
     }
@@ -373,7 +384,7 @@ impl Backend for WgpuBackend {
         qkv: &mut WgpuTensor,
         shape: AttnShape,
         rope: &Rope,
-        kv: &mut WgpuKv,
+        kv: &WgpuKv,
         layer: usize,
         start: usize,
     ) -> Result<()> {

@@ -52,6 +52,9 @@ pub struct Timer {
     start: CudaEvent,
 }
 
+/// A clone shares the context, the stream and the kernels;
+/// [`Gpu::fork_stream`] gives a handle with a stream of its own.
+#[derive(Clone)]
 pub struct Gpu {
     pub ctx: Arc<CudaContext>,
     pub stream: Arc<CudaStream>,
@@ -137,6 +140,28 @@ impl Gpu {
             pdl,
             tc_version,
         })
+    }
+
+    /// A second handle on the same context, modules and kernels with its own
+    /// non-blocking stream of `priority` (lower numbers are served first;
+    /// [`Gpu::stream_priorities`] gives the range): the slow system's worker
+    /// launches on it while the tick launches on the first. Buffers of either
+    /// handle are valid on both; work on the two streams is not ordered
+    /// against each other (event tracking is off), so a reader on one must
+    /// wait until the writer's stream was synchronized.
+    pub fn fork_stream(&self, priority: i32) -> Result<Gpu> {
+        let stream = self.ctx.new_stream_with_priority(priority)?;
+        Ok(Gpu {
+            stream,
+            ..self.clone()
+        })
+    }
+
+    /// `(least, greatest)` stream priority of the device: numerically the
+    /// greatest priority is the smaller (e.g. `(0, -5)`).
+    pub fn stream_priorities(&self) -> Result<(i32, i32)> {
+        self.ctx.bind_to_thread()?;
+        Ok(result::stream::get_priority_range()?)
     }
 
     pub fn func(&self, name: &str) -> Result<&CudaFunction> {

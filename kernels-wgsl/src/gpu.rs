@@ -134,6 +134,7 @@ struct Pipe {
     pipeline: wgpu::ComputePipeline,
 }
 
+#[derive(Default)]
 struct Recorder {
     encoder: Option<wgpu::CommandEncoder>,
     /// Host copy of the argument ring's used part, written before each submit.
@@ -165,12 +166,14 @@ pub struct Gpu {
     args_align: u64,
     /// Bound where a kernel's optional input is absent (no bias).
     dummy: Option<Buf>,
-    ids: AtomicU64,
+    /// Buffer identities, shared with every [`Gpu::fork`] (bind groups are
+    /// keyed by them).
+    ids: Arc<AtomicU64>,
     dead: DeadList,
     error: Arc<Mutex<Option<String>>>,
-    layouts: Mutex<HashMap<Kernel, (wgpu::BindGroupLayout, wgpu::PipelineLayout)>>,
-    modules: Mutex<HashMap<(&'static str, bool), wgpu::ShaderModule>>,
-    pipes: Mutex<HashMap<PipeKey, Arc<Pipe>>>,
+    layouts: Arc<Mutex<HashMap<Kernel, (wgpu::BindGroupLayout, wgpu::PipelineLayout)>>>,
+    modules: Arc<Mutex<HashMap<(&'static str, bool), wgpu::ShaderModule>>>,
+    pipes: Arc<Mutex<HashMap<PipeKey, Arc<Pipe>>>>,
     rec: Mutex<Recorder>,
 }
 
@@ -343,20 +346,51 @@ impl Gpu {
             args_buf,
             args_align,
             dummy: None,
-            ids: AtomicU64::new(1),
+            ids: Arc::new(AtomicU64::new(1)),
             dead: Arc::new(Mutex::new(Vec::new())),
             error,
-            layouts: Mutex::new(HashMap::new()),
-            modules: Mutex::new(HashMap::new()),
-            pipes: Mutex::new(HashMap::new()),
-            rec: Mutex::new(Recorder {
-                encoder: None,
-                args: Vec::new(),
-                bind_groups: HashMap::new(),
-                readback: None,
-                dispatches: 0,
-                submits: 0,
-            }),
+            layouts: Arc::new(Mutex::new(HashMap::new())),
+            modules: Arc::new(Mutex::new(HashMap::new())),
+            pipes: Arc::new(Mutex::new(HashMap::new())),
+            rec: Mutex::new(Recorder::default()),
+        };
+        gpu.dummy = Some(gpu.buffer(16, "dummy")?);
+        Ok(gpu)
+    }
+
+    /// A second handle on the same device and queue, sharing the compiled
+    /// pipelines and the buffer identities, with its own recorder (pending
+    /// encoder, argument ring, bind groups, readback buffer): the slow
+    /// system's worker records and submits its passes there while the tick
+    /// records on the first. Buffers of either handle are valid on both.
+    /// Both submit to the device's one queue, which runs submissions in
+    /// order: the host threads never wait on each other's recording, but a
+    /// tick submitted behind a long rebuild waits for it on the device.
+    /// Uncaptured device errors are reported to whichever handle looks first.
+    pub fn fork(&self) -> Result<Gpu> {
+        let args_buf = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("fastslow args ring (fork)"),
+            size: ARGS_RING + ARGS_WINDOW,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut gpu = Gpu {
+            device: self.device.clone(),
+            queue: self.queue.clone(),
+            info: self.info.clone(),
+            storage: self.storage,
+            max_buffer: self.max_buffer,
+            limits: self.limits.clone(),
+            args_buf,
+            args_align: self.args_align,
+            dummy: None,
+            ids: self.ids.clone(),
+            dead: Arc::new(Mutex::new(Vec::new())),
+            error: self.error.clone(),
+            layouts: self.layouts.clone(),
+            modules: self.modules.clone(),
+            pipes: self.pipes.clone(),
+            rec: Mutex::new(Recorder::default()),
         };
         gpu.dummy = Some(gpu.buffer(16, "dummy")?);
         Ok(gpu)

@@ -198,9 +198,9 @@ impl<'a, B: Backend> Checker<'a, B> {
             let n = chunk.min(len - start);
             for layer in 0..layers {
                 let mut qkv = pair(b, n, shape.qkv_width(), &mut self.rng, 1.0);
-                b.rope_kv_append(&mut qkv.dev, shape, rope, &mut kv.0, layer, start)
+                b.rope_kv_append(&mut qkv.dev, shape, rope, &kv.0, layer, start)
                     .unwrap();
-                c.rope_kv_append(&mut qkv.cpu, shape, rope, &mut kv.1, layer, start)
+                c.rope_kv_append(&mut qkv.cpu, shape, rope, &kv.1, layer, start)
                     .unwrap();
                 let op = format!("rope_kv_append {n} rows at {start} {shape:?}");
                 self.compare(op, &qkv.dev, &qkv.cpu);
@@ -233,9 +233,9 @@ impl<'a, B: Backend> Checker<'a, B> {
         self.fill_cache(shape, &rope, &mut kv, 2, start, 37);
         let (b, c) = (self.b, CpuBackend);
         let mut qkv = pair(b, n, shape.qkv_width(), &mut self.rng, 1.0);
-        b.rope_kv_append(&mut qkv.dev, shape, &rope, &mut kv.0, 1, start)
+        b.rope_kv_append(&mut qkv.dev, shape, &rope, &kv.0, 1, start)
             .unwrap();
-        c.rope_kv_append(&mut qkv.cpu, shape, &rope, &mut kv.1, 1, start)
+        c.rope_kv_append(&mut qkv.cpu, shape, &rope, &kv.1, 1, start)
             .unwrap();
         let mut o = out(b, n, shape.q_width());
         b.causal_attention(&qkv.dev, shape, &kv.0, 1, start, &mut o.dev)

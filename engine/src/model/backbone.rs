@@ -113,6 +113,20 @@ impl<B: Backend> Backbone<B> {
         start: usize,
         ws: &mut Workspace<B>,
     ) -> Result<()> {
+        self.forward_shared(b, pieces, kv, start, ws)
+    }
+
+    /// As [`Self::forward`] on a cache buffer that others may be reading
+    /// (positions before `start` only) while it runs: how the slow system
+    /// appends past the published length ([`crate::cache`]).
+    pub fn forward_shared(
+        &self,
+        b: &B,
+        pieces: &[Piece<'_>],
+        kv: &B::Kv,
+        start: usize,
+        ws: &mut Workspace<B>,
+    ) -> Result<()> {
         let n = self.check_pieces(pieces)?;
         if n != ws.x.rows() {
             return Err(EngineError::Backend(format!(

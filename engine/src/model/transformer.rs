@@ -100,7 +100,7 @@ pub enum Attention<'a, B: Backend> {
     /// The backbone: rows sit at absolute positions `start..`; their rotated
     /// keys and values are written into `kv` first, then they attend causally.
     Causal {
-        kv: &'a mut B::Kv,
+        kv: &'a B::Kv,
         start: usize,
         rope: &'a Rope,
     },
