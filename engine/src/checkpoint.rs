@@ -84,6 +84,19 @@ pub struct Checkpoint {
     pub names: BackboneNames,
 }
 
+/// What [`Checkpoint::open`] reads from a directory, each part opened or
+/// failed; [`Checkpoint::from_parts`] validates them together (tests and
+/// fuzzing build the parts in memory).
+#[derive(Debug)]
+pub struct CheckpointParts {
+    /// `config.json`.
+    pub config: Result<BackboneConfig, LoadError>,
+    /// The backbone's safetensors (one file or the shards of an index).
+    pub backbone: Result<TensorStore, LoadError>,
+    /// `expert.safetensors`; `None` when the file is absent.
+    pub expert: Option<Result<TensorStore, LoadError>>,
+}
+
 impl Checkpoint {
     pub fn open(dir: &Path) -> Result<Checkpoint, LoadError> {
         if !dir.is_dir() {
@@ -92,24 +105,33 @@ impl Checkpoint {
                 "not a checkpoint directory",
             )));
         }
-        let mut problems = Vec::new();
-        let backbone_cfg = BackboneConfig::from_file(&dir.join(CONFIG_FILE))
-            .map_err(|e| problems.extend(e.problems))
-            .ok();
-        let backbone = TensorStore::open_dir(dir, BACKBONE_STEM)
-            .map_err(|e| problems.extend(e.problems))
-            .ok();
         let expert_path = dir.join(EXPERT_FILE);
-        let expert = if expert_path.exists() {
-            TensorStore::open_file(&expert_path)
-                .map_err(|e| problems.extend(e.problems))
-                .ok()
-        } else {
-            problems.push(Problem::file(
-                &expert_path,
-                "absent: the action expert's weights are needed",
-            ));
-            None
+        let parts = CheckpointParts {
+            config: BackboneConfig::from_file(&dir.join(CONFIG_FILE)),
+            backbone: TensorStore::open_dir(dir, BACKBONE_STEM),
+            expert: expert_path
+                .exists()
+                .then(|| TensorStore::open_file(&expert_path)),
+        };
+        Self::from_parts(dir, parts)
+    }
+
+    /// Validates the parts of the checkpoint directory `dir` against each
+    /// other: every problem of every part at once.
+    pub fn from_parts(dir: &Path, parts: CheckpointParts) -> Result<Checkpoint, LoadError> {
+        let mut problems = Vec::new();
+        let backbone_cfg = parts.config.map_err(|e| problems.extend(e.problems)).ok();
+        let backbone = parts.backbone.map_err(|e| problems.extend(e.problems)).ok();
+        let expert_path = dir.join(EXPERT_FILE);
+        let expert = match parts.expert {
+            Some(e) => e.map_err(|e| problems.extend(e.problems)).ok(),
+            None => {
+                problems.push(Problem::file(
+                    &expert_path,
+                    "absent: the action expert's weights are needed",
+                ));
+                None
+            }
         };
         let expert_cfg = expert.as_ref().and_then(|s| {
             ExpertConfig::from_metadata(&expert_path, s.metadata(EXPERT_METADATA_KEY))

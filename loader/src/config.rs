@@ -5,6 +5,10 @@ use crate::error::{LoadError, Problem};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
+/// The largest `config.json` read (real ones are a few hundred bytes); a
+/// larger file is refused before it is read.
+pub const MAX_CONFIG_BYTES: u64 = crate::safetensors::MAX_HEADER_BYTES;
+
 /// The metadata key holding the expert's config.
 pub const EXPERT_METADATA_KEY: &str = "fastslow.expert";
 
@@ -28,24 +32,32 @@ pub struct BackboneConfig {
 impl BackboneConfig {
     /// Reads and checks `config.json`; every problem is reported at once.
     pub fn from_file(path: &Path) -> Result<BackboneConfig, LoadError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| LoadError::one(Problem::file(path, format!("cannot read: {e}"))))?;
+        let text = crate::json::read_text_limited(path, MAX_CONFIG_BYTES)
+            .map_err(|m| LoadError::one(Problem::file(path, m)))?;
         Self::from_json(path, &text)
     }
 
+    /// Parses and checks the text of `config.json` (read from `path`).
     pub fn from_json(path: &Path, text: &str) -> Result<BackboneConfig, LoadError> {
-        let json: serde_json::Value = serde_json::from_str(text).map_err(|e| {
+        let json = crate::json::Json::parse(text.as_bytes()).map_err(|e| {
             LoadError::one(Problem::file(
                 path,
                 format!("bad config: not valid JSON ({e})"),
             ))
         })?;
-        if !json.is_object() {
+        if !matches!(json, crate::json::Json::Object(_)) {
             return Err(LoadError::one(Problem::file(
                 path,
                 "bad config: not a JSON object",
             )));
         }
+        if let Some(key) = json.duplicate_key() {
+            return Err(LoadError::one(Problem::file(
+                path,
+                format!("bad config: `{key}` is given twice"),
+            )));
+        }
+        let json = json.into_value();
         let mut problems = Vec::new();
         let mut get = |key: &str, default: Option<f64>| -> f64 {
             match json.get(key) {
@@ -170,6 +182,14 @@ impl BackboneConfig {
                 bad(format!("`{k}` must be positive"));
             }
         }
+        // Every layer has its tensors checked by name: a count no checkpoint
+        // could hold is refused before that list is made.
+        if self.num_hidden_layers > MAX_LAYERS {
+            bad(format!(
+                "`num_hidden_layers` is {}, more than the {MAX_LAYERS} layers accepted",
+                self.num_hidden_layers
+            ));
+        }
         if self.num_key_value_heads > 0
             && !self
                 .num_attention_heads
@@ -258,6 +278,10 @@ impl BackboneConfig {
     }
 }
 
+/// The most layers a backbone or an expert may declare (LLaMA-3.1-405B has
+/// 126): the expected tensors are listed per layer before any is checked.
+pub const MAX_LAYERS: usize = 4096;
+
 /// Whether `a * b` stays under 2^40 elements (expected shapes multiply counts).
 fn plausible(a: usize, b: usize) -> bool {
     a.checked_mul(b).is_some_and(|p| p <= 1 << 40)
@@ -320,6 +344,15 @@ impl ExpertConfig {
                     format!("bad `{EXPERT_METADATA_KEY}` metadata: `{k}` must be positive"),
                 ));
             }
+        }
+        if cfg.layers > MAX_LAYERS {
+            problems.push(Problem::file(
+                file,
+                format!(
+                    "bad `{EXPERT_METADATA_KEY}` metadata: `layers` is {}, more than the {MAX_LAYERS} layers accepted",
+                    cfg.layers
+                ),
+            ));
         }
         for (what, a, b) in [
             ("heads * head_dim", cfg.heads, cfg.head_dim),

@@ -5,10 +5,12 @@
 
 use crate::dtype::DType;
 use crate::error::{LoadError, Problem};
+use crate::json::Json;
 use memmap2::Mmap;
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// The largest JSON header accepted (the format's own reference reader uses
 /// the same bound); a larger claim is refused before anything is allocated.
@@ -79,11 +81,28 @@ pub struct Header {
     pub metadata: BTreeMap<String, String>,
 }
 
+/// The bytes of a file: memory-mapped, or held in memory (tests, fuzzing).
+#[derive(Debug)]
+enum Bytes {
+    Mapped(Mmap),
+    Owned(Arc<[u8]>),
+}
+
+impl std::ops::Deref for Bytes {
+    type Target = [u8];
+    fn deref(&self) -> &[u8] {
+        match self {
+            Bytes::Mapped(m) => m,
+            Bytes::Owned(v) => v,
+        }
+    }
+}
+
 /// An open, validated safetensors file.
 #[derive(Debug)]
 pub struct SafeTensorsFile {
     path: PathBuf,
-    mmap: Mmap,
+    mmap: Bytes,
     data_start: usize,
     tensors: BTreeMap<String, TensorInfo>,
     metadata: BTreeMap<String, String>,
@@ -109,6 +128,19 @@ impl SafeTensorsFile {
         // reader can guard against.
         let mmap = unsafe { Mmap::map(&file) }
             .map_err(|e| LoadError::one(Problem::file(path, format!("cannot memory-map: {e}"))))?;
+        Self::validated(path, Bytes::Mapped(mmap))
+    }
+
+    /// A file held in memory, validated exactly as [`SafeTensorsFile::open`]
+    /// validates a file on disk; `path` names it in problems (tests, fuzzing).
+    pub fn from_bytes(
+        path: &Path,
+        bytes: impl Into<Arc<[u8]>>,
+    ) -> Result<SafeTensorsFile, LoadError> {
+        Self::validated(path, Bytes::Owned(bytes.into()))
+    }
+
+    fn validated(path: &Path, mmap: Bytes) -> Result<SafeTensorsFile, LoadError> {
         let (data_start, tensors, metadata) = parse(path, &mmap)?;
         Ok(SafeTensorsFile {
             path: path.to_path_buf(),
@@ -188,23 +220,42 @@ fn parse(path: &Path, bytes: &[u8]) -> Result<Parsed, LoadError> {
     }
     let data_start = 8 + header_len as usize;
     let data_len = bytes.len() - data_start;
-    let header: serde_json::Value = serde_json::from_slice(&bytes[8..data_start])
+    let header = Json::parse(&bytes[8..data_start])
         .map_err(|e| fail(format!("bad header: not valid JSON ({e})")))?;
-    let serde_json::Value::Object(entries) = header else {
+    let Json::Object(entries) = header else {
         return Err(fail("bad header: the JSON header is not an object".into()));
     };
 
     let mut problems = Vec::new();
     let mut tensors = BTreeMap::new();
     let mut metadata = BTreeMap::new();
+    let mut seen_metadata = false;
+    // A name given twice is ambiguous (a JSON reader keeps one of the two):
+    // refused, once per name.
+    let mut seen = std::collections::HashSet::new();
+    let mut twice = std::collections::HashSet::new();
     for (name, entry) in entries {
         if name == "__metadata__" {
+            if std::mem::replace(&mut seen_metadata, true) {
+                problems.push(Problem::file(
+                    path,
+                    "bad header: __metadata__ is given twice",
+                ));
+                continue;
+            }
             match entry {
-                serde_json::Value::Object(m) => {
+                Json::Object(m) => {
                     for (k, v) in m {
                         match v {
-                            serde_json::Value::String(s) => {
-                                metadata.insert(k, s);
+                            Json::Scalar(serde_json::Value::String(s)) => {
+                                if metadata.insert(k.clone(), s).is_some() {
+                                    problems.push(Problem::file(
+                                        path,
+                                        format!(
+                                            "bad header: __metadata__ key `{k}` is given twice"
+                                        ),
+                                    ));
+                                }
                             }
                             _ => problems.push(Problem::file(
                                 path,
@@ -220,7 +271,18 @@ fn parse(path: &Path, bytes: &[u8]) -> Result<Parsed, LoadError> {
             }
             continue;
         }
-        match parse_entry(&entry, data_len) {
+        if !seen.insert(name.clone()) {
+            if twice.insert(name.clone()) {
+                tensors.remove(&name);
+                problems.push(Problem::tensor(
+                    Some(path),
+                    &name,
+                    "bad header: this tensor name is given twice",
+                ));
+            }
+            continue;
+        }
+        match parse_entry(&entry.into_value(), data_len) {
             Ok(info) => {
                 tensors.insert(name, info);
             }

@@ -7,6 +7,10 @@ use crate::DType;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+/// The largest shard index read (real ones are tens of kilobytes); a larger
+/// file is refused before it is read.
+pub const MAX_INDEX_BYTES: u64 = crate::safetensors::MAX_HEADER_BYTES;
+
 /// The expected name and shape of one tensor.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct TensorSpec {
@@ -33,12 +37,16 @@ pub struct TensorStore {
 impl TensorStore {
     /// Opens one safetensors file.
     pub fn open_file(path: &Path) -> Result<TensorStore, LoadError> {
-        let file = SafeTensorsFile::open(path)?;
+        Ok(Self::from_file(SafeTensorsFile::open(path)?))
+    }
+
+    /// One file already opened (or held in memory).
+    pub fn from_file(file: SafeTensorsFile) -> TensorStore {
         let by_name = file.tensors().keys().map(|k| (k.clone(), 0)).collect();
-        Ok(TensorStore {
+        TensorStore {
             files: vec![file],
             by_name,
-        })
+        }
     }
 
     /// Opens `dir/{stem}.safetensors.index.json` and its shards when the index
@@ -65,21 +73,59 @@ impl TensorStore {
     /// Opens a shard index and every shard it names, reporting every problem
     /// of every shard at once.
     pub fn open_index(index: &Path) -> Result<TensorStore, LoadError> {
+        let text = crate::json::read_text_limited(index, MAX_INDEX_BYTES)
+            .map_err(|m| LoadError::one(Problem::file(index, m)))?;
+        Self::from_index(index, &text, &mut |path| {
+            path.exists().then(|| SafeTensorsFile::open(path))
+        })
+    }
+
+    /// The store of the shard index `text` (read from `index`): `open_shard`
+    /// opens the shard at a path in the index's directory, or says it is
+    /// absent (`None`). [`TensorStore::open_index`] opens them from disk;
+    /// tests and fuzzing hold them in memory.
+    pub fn from_index(
+        index: &Path,
+        text: &str,
+        open_shard: &mut dyn FnMut(&Path) -> Option<Result<SafeTensorsFile, LoadError>>,
+    ) -> Result<TensorStore, LoadError> {
         let fail = |m: String| LoadError::one(Problem::file(index, m));
-        let text = std::fs::read_to_string(index).map_err(|e| fail(format!("cannot read: {e}")))?;
-        let json: serde_json::Value = serde_json::from_str(&text)
+        let json = crate::json::Json::parse(text.as_bytes())
             .map_err(|e| fail(format!("bad index: not valid JSON ({e})")))?;
-        let map = json
-            .get("weight_map")
-            .and_then(|m| m.as_object())
-            .ok_or_else(|| fail("bad index: no `weight_map` object".into()))?;
+        let maps: Vec<&crate::json::Json> = match &json {
+            crate::json::Json::Object(top) => top
+                .iter()
+                .filter(|(k, _)| k == "weight_map")
+                .map(|(_, v)| v)
+                .collect(),
+            _ => Vec::new(),
+        };
+        let map = match maps.as_slice() {
+            [crate::json::Json::Object(map)] => map,
+            [_, _, ..] => return Err(fail("bad index: `weight_map` is given twice".into())),
+            _ => return Err(fail("bad index: no `weight_map` object".into())),
+        };
         let dir = index.parent().unwrap_or(Path::new("."));
 
         let mut problems = Vec::new();
         let mut shard_names: Vec<String> = Vec::new();
         let mut wanted: BTreeMap<String, String> = BTreeMap::new();
+        let mut named_twice: BTreeMap<&str, usize> = BTreeMap::new();
+        for (tensor, _) in map {
+            *named_twice.entry(tensor.as_str()).or_insert(0) += 1;
+        }
+        for (tensor, n) in named_twice.iter().filter(|(_, n)| **n > 1) {
+            problems.push(Problem::tensor(
+                Some(index),
+                tensor,
+                format!("bad index: `weight_map` names this tensor {n} times"),
+            ));
+        }
         for (tensor, shard) in map {
-            let Some(shard) = shard.as_str() else {
+            if named_twice[tensor.as_str()] > 1 {
+                continue;
+            }
+            let crate::json::Json::Scalar(serde_json::Value::String(shard)) = shard else {
                 problems.push(Problem::tensor(
                     Some(index),
                     tensor,
@@ -112,19 +158,16 @@ impl TensorStore {
         let mut file_of_shard: BTreeMap<String, usize> = BTreeMap::new();
         for shard in &shard_names {
             let path: PathBuf = dir.join(shard);
-            if !path.exists() {
-                problems.push(Problem::file(
+            match open_shard(&path) {
+                None => problems.push(Problem::file(
                     &path,
                     format!("shard named by {} is absent", index.display()),
-                ));
-                continue;
-            }
-            match SafeTensorsFile::open(&path) {
-                Ok(f) => {
+                )),
+                Some(Ok(f)) => {
                     file_of_shard.insert(shard.clone(), files.len());
                     files.push(f);
                 }
-                Err(e) => problems.extend(e.problems),
+                Some(Err(e)) => problems.extend(e.problems),
             }
         }
 
@@ -145,6 +188,9 @@ impl TensorStore {
         }
         for (fi, f) in files.iter().enumerate() {
             for name in f.tensors().keys() {
+                if named_twice.get(name.as_str()).is_some_and(|n| *n > 1) {
+                    continue;
+                }
                 match wanted.get(name) {
                     None => problems.push(Problem::tensor(
                         Some(f.path()),

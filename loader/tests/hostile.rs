@@ -1543,3 +1543,257 @@ fn write_safetensors_round_trips() {
     assert!(f.metadata().is_empty());
     assert_eq!(f.require("x").unwrap().bytes, [42]);
 }
+
+// ------------------------------------- names given twice, sizes and counts
+
+#[test]
+fn a_tensor_named_twice_in_a_header() {
+    let d = tempfile::tempdir().unwrap();
+    // serde_json keeps the last of two equal keys: the reader must not.
+    let header = br#"{"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},"b":{"dtype":"F32","shape":[1],"data_offsets":[4,8]},"a":{"dtype":"F16","shape":[2],"data_offsets":[0,4]},"a":{"dtype":"U8","shape":[4],"data_offsets":[0,4]}}"#;
+    let p = write(d.path(), "twice.safetensors", &raw(header, 8));
+    assert_only(
+        &open_err(&p),
+        &p,
+        Some("a"),
+        "bad header: this tensor name is given twice",
+    );
+    // The same through parse_bytes and from_bytes.
+    let bytes = raw(header, 8);
+    let e = SafeTensorsFile::parse_bytes(&p, &bytes).unwrap_err();
+    assert_eq!(e, open_err(&p));
+    let e = SafeTensorsFile::from_bytes(&p, bytes).unwrap_err();
+    assert_eq!(e, open_err(&p));
+}
+
+#[test]
+fn metadata_given_twice_or_with_a_key_twice() {
+    let d = tempfile::tempdir().unwrap();
+    let header = br#"{"__metadata__":{"format":"pt","k":"1","k":"2"},"w":{"dtype":"U8","shape":[1],"data_offsets":[0,1]}}"#;
+    let p = write(d.path(), "mkey.safetensors", &raw(header, 1));
+    assert_only(
+        &open_err(&p),
+        &p,
+        None,
+        "bad header: __metadata__ key `k` is given twice",
+    );
+    let header = br#"{"__metadata__":{"format":"pt"},"w":{"dtype":"U8","shape":[1],"data_offsets":[0,1]},"__metadata__":{"x":"y"}}"#;
+    let p = write(d.path(), "meta2.safetensors", &raw(header, 1));
+    assert_only(
+        &open_err(&p),
+        &p,
+        None,
+        "bad header: __metadata__ is given twice",
+    );
+}
+
+#[test]
+fn an_in_memory_file_is_validated_like_one_on_disk() {
+    let d = tempfile::tempdir().unwrap();
+    let bytes = st(
+        &[e("w", "F32", &[2], [0, 8]), e("bad", "F32", &[3], [8, 16])],
+        None,
+        16,
+    );
+    let p = write(d.path(), "mem.safetensors", &bytes);
+    let from_disk = open_err(&p);
+    let in_memory = SafeTensorsFile::from_bytes(&p, bytes).unwrap_err();
+    assert_eq!(from_disk, in_memory);
+    assert_only(
+        &in_memory,
+        &p,
+        Some("bad"),
+        "8 bytes disagree with dtype F32 and shape [3] (12 bytes expected)",
+    );
+    let ok = SafeTensorsFile::from_bytes(&p, st(&[e("w", "F32", &[2], [0, 8])], None, 8)).unwrap();
+    assert_eq!(ok.require("w").unwrap().bytes, [0, 1, 2, 3, 4, 5, 6, 7]);
+}
+
+#[test]
+fn index_names_a_tensor_twice() {
+    let d = tempfile::tempdir().unwrap();
+    let (index, _, _) = sharded(d.path());
+    // `a` twice, once per shard: which shard holds it is ambiguous.
+    std::fs::write(
+        &index,
+        r#"{"weight_map": {
+            "a": "model-00001-of-00002.safetensors",
+            "b": "model-00001-of-00002.safetensors",
+            "c": "model-00002-of-00002.safetensors",
+            "a": "model-00002-of-00002.safetensors"
+        }}"#,
+    )
+    .unwrap();
+    assert_only(
+        &index_err(&index),
+        &index,
+        Some("a"),
+        "bad index: `weight_map` names this tensor 2 times",
+    );
+    // Twice to the same shard is refused as well.
+    std::fs::write(
+        &index,
+        r#"{"weight_map": {
+            "a": "model-00001-of-00002.safetensors",
+            "a": "model-00001-of-00002.safetensors",
+            "b": "model-00001-of-00002.safetensors",
+            "c": "model-00002-of-00002.safetensors",
+            "a": "model-00001-of-00002.safetensors"
+        }}"#,
+    )
+    .unwrap();
+    assert_only(
+        &index_err(&index),
+        &index,
+        Some("a"),
+        "bad index: `weight_map` names this tensor 3 times",
+    );
+}
+
+#[test]
+fn index_with_two_weight_maps() {
+    let d = tempfile::tempdir().unwrap();
+    let (index, _, _) = sharded(d.path());
+    std::fs::write(
+        &index,
+        r#"{"weight_map": {"a": "model-00001-of-00002.safetensors"}, "weight_map": {}}"#,
+    )
+    .unwrap();
+    assert_only(
+        &index_err(&index),
+        &index,
+        None,
+        "bad index: `weight_map` is given twice",
+    );
+}
+
+#[test]
+fn an_index_with_shards_in_memory() {
+    // `from_index` is what `open_index` runs, with the shards given by the caller.
+    let d = tempfile::tempdir().unwrap();
+    let (index, s1, s2) = sharded(d.path());
+    let text = std::fs::read_to_string(&index).unwrap();
+    let (b1, b2) = (std::fs::read(&s1).unwrap(), std::fs::read(&s2).unwrap());
+    let mut asked = Vec::new();
+    let s = TensorStore::from_index(&index, &text, &mut |p| {
+        asked.push(p.to_path_buf());
+        let bytes = if p == s1 { b1.clone() } else { b2.clone() };
+        Some(SafeTensorsFile::from_bytes(p, bytes))
+    })
+    .unwrap();
+    assert_eq!(asked, [s1.clone(), s2.clone()]);
+    assert_eq!(s.names().collect::<Vec<_>>(), ["a", "b", "c"]);
+    let err = TensorStore::from_index(&index, &text, &mut |_| None).unwrap_err();
+    let absent = format!("shard named by {} is absent", index.display());
+    assert_eq!(err.problems.len(), 2, "{err}");
+    for (p, s) in err.problems.iter().zip([&s1, &s2]) {
+        assert_eq!(
+            (p.file.as_deref(), p.message.as_str()),
+            (Some(s.as_path()), absent.as_str())
+        );
+    }
+}
+
+/// A sparse file of `len` bytes (no disk used).
+fn sparse(path: &Path, len: u64) {
+    std::fs::File::create(path).unwrap().set_len(len).unwrap();
+}
+
+#[test]
+fn config_and_index_over_the_size_limit_are_not_read() {
+    let d = tempfile::tempdir().unwrap();
+    let cp = d.path().join("config.json");
+    sparse(&cp, fastslow_loader::MAX_CONFIG_BYTES + 1);
+    let err = BackboneConfig::from_file(&cp).unwrap_err();
+    assert_only(
+        &err,
+        &cp,
+        None,
+        &format!(
+            "cannot read: the file is {} bytes, over the {}-byte limit",
+            fastslow_loader::MAX_CONFIG_BYTES + 1,
+            fastslow_loader::MAX_CONFIG_BYTES
+        ),
+    );
+    let ip = d.path().join("model.safetensors.index.json");
+    sparse(&ip, 1 << 40);
+    assert_only(
+        &index_err(&ip),
+        &ip,
+        None,
+        &format!(
+            "cannot read: the file is {} bytes, over the {}-byte limit",
+            1u64 << 40,
+            fastslow_loader::MAX_INDEX_BYTES
+        ),
+    );
+    // Not UTF-8.
+    std::fs::write(&cp, b"{\"hidden_size\": \xff}").unwrap();
+    assert_only(
+        &BackboneConfig::from_file(&cp).unwrap_err(),
+        &cp,
+        None,
+        "cannot read: not UTF-8 text (invalid byte at offset 16)",
+    );
+}
+
+#[cfg(unix)]
+#[test]
+fn a_config_that_never_ends_is_not_read_to_the_end() {
+    // /dev/zero reports 0 bytes and never ends: reading stops past the limit.
+    let err = BackboneConfig::from_file(Path::new("/dev/zero")).unwrap_err();
+    assert_only(
+        &err,
+        Path::new("/dev/zero"),
+        None,
+        &format!(
+            "cannot read: the file holds more than the {}-byte limit",
+            fastslow_loader::MAX_CONFIG_BYTES
+        ),
+    );
+}
+
+#[test]
+fn config_key_given_twice() {
+    let p = Path::new("/ck/config.json");
+    let text = r#"{"hidden_size": 128, "intermediate_size": 344, "num_hidden_layers": 4,
+        "num_attention_heads": 4, "vocab_size": 512, "hidden_size": 4096}"#;
+    assert_only(
+        &BackboneConfig::from_json(p, text).unwrap_err(),
+        p,
+        None,
+        "bad config: `hidden_size` is given twice",
+    );
+}
+
+#[test]
+fn layer_counts_no_checkpoint_could_hold_are_refused() {
+    // 10^12 layers of width 1 pass every product bound, but listing their
+    // tensors would take terabytes: refused from the count.
+    let mut v = tiny_config();
+    v["hidden_size"] = json!(1);
+    v["head_dim"] = json!(2);
+    v["num_attention_heads"] = json!(1);
+    v["num_key_value_heads"] = json!(1);
+    v["num_hidden_layers"] = json!(1_000_000_000_000u64);
+    let (p, err) = config_err(&v);
+    assert_only(
+        &err,
+        &p,
+        None,
+        "bad config: `num_hidden_layers` is 1000000000000, more than the 4096 layers accepted",
+    );
+    v["num_hidden_layers"] = json!(fastslow_loader::MAX_LAYERS);
+    assert_eq!(config_ok(&v).num_hidden_layers, 4096);
+
+    let mut m = expert_json();
+    m["layers"] = json!(100_000_000_000_000u64);
+    let text = m.to_string();
+    let (p, err) = expert_err(Some(&text));
+    assert_only(
+        &err,
+        &p,
+        None,
+        "bad `fastslow.expert` metadata: `layers` is 100000000000000, more than the 4096 layers accepted",
+    );
+}

@@ -1,6 +1,7 @@
 //! Shared helpers of the cross-crate tests.
 
 pub mod end_to_end;
+pub mod fuzz;
 pub mod ops;
 
 use fastslow::checkpoint::ModelConfig;

@@ -1,8 +1,11 @@
 //! Reading the `prefill` input and `replay` episode files: every tensor is
 //! checked for presence, dtype and shape, and every problem is reported at
-//! once, naming the file and the tensor.
+//! once, naming the file and the tensor. [`read_prefill_input`] and
+//! [`read_episode`] are the whole of that reading (the commands call them;
+//! the fuzz targets and their corpus replay call them on bytes).
 
-use fastslow_loader::{DType, LoadError, Problem, TensorStore, TensorView};
+use crate::checkpoint::ModelConfig;
+use fastslow_loader::{DType, LoadError, Problem, SafeTensorsFile, TensorStore, TensorView};
 use std::path::Path;
 
 /// One input file and the problems found so far.
@@ -30,6 +33,23 @@ impl InputFile {
             problems: Vec::new(),
             path: path.to_path_buf(),
         })
+    }
+
+    /// A file held in memory, validated as [`InputFile::open`] validates one
+    /// on disk; `path` names it in problems.
+    pub fn from_bytes(
+        path: &Path,
+        bytes: impl Into<std::sync::Arc<[u8]>>,
+    ) -> Result<InputFile, LoadError> {
+        Ok(InputFile {
+            store: TensorStore::from_file(SafeTensorsFile::from_bytes(path, bytes)?),
+            problems: Vec::new(),
+            path: path.to_path_buf(),
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
     }
 
     fn problem(&mut self, tensor: &str, msg: String) {
@@ -157,4 +177,139 @@ impl InputFile {
             self.problem(name, format!("value {i} is {}", vals[i]));
         }
     }
+}
+
+/// A `prefill` input: `instruction` I32 [T], `frames` [F, n_visual, hidden],
+/// optional `notice` I32 [M] with `notice_frame` I32 [1].
+#[derive(Debug, Clone, PartialEq)]
+pub struct PrefillInput {
+    pub instruction: Vec<u32>,
+    /// `F * n_visual * hidden` values, frame after frame.
+    pub frames: Vec<f32>,
+    /// The notice tokens and the index of the frame they precede (0..=F).
+    pub notice: Option<(Vec<u32>, usize)>,
+}
+
+/// Checks and reads a `prefill` input against the model's config: every
+/// problem of the file at once.
+pub fn read_prefill_input(mut f: InputFile, c: &ModelConfig) -> Result<PrefillInput, LoadError> {
+    let input = f.path.clone();
+    let (hidden, nv) = (c.backbone.hidden_size, c.expert.n_visual);
+    let mut sizes = Vec::new();
+    f.ints("instruction", &[Dim::Any("T")], &mut sizes);
+    f.floats(
+        "frames",
+        &[Dim::Any("F"), Dim::Is(nv), Dim::Is(hidden)],
+        &mut sizes,
+    );
+    let has_notice = f.optional("notice", false, &[Dim::Any("M")], &mut sizes);
+    let has_notice_frame = f.optional("notice_frame", false, &[Dim::Is(1)], &mut sizes);
+    if f.store.contains("notice") != f.store.contains("notice_frame") {
+        f.problems.push(Problem::file(
+            &input,
+            "`notice` and `notice_frame` go together",
+        ));
+    }
+    f.finish()?;
+    let vocab = c.backbone.vocab_size;
+    let instruction = f.token_ids("instruction", vocab);
+    if instruction.is_empty() {
+        f.problems
+            .push(Problem::tensor(Some(&input), "instruction", "is empty"));
+    }
+    let frames = f.f32s("frames");
+    f.finite("frames", &frames);
+    let notice = if has_notice && has_notice_frame {
+        let tokens = f.token_ids("notice", vocab);
+        let at = f.view("notice_frame").to_i64().expect("checked int")[0];
+        let n_frames = frames.len() / (nv * hidden);
+        if at < 0 || at as usize > n_frames {
+            f.problems.push(Problem::tensor(
+                Some(&input),
+                "notice_frame",
+                format!("{at} is not a frame index in 0..={n_frames}"),
+            ));
+        }
+        Some((tokens, at.max(0) as usize))
+    } else {
+        None
+    };
+    f.finish()?;
+    Ok(PrefillInput {
+        instruction,
+        frames,
+        notice,
+    })
+}
+
+/// A `replay` episode: `instruction` I32 [T], `frames` [ticks, n_visual,
+/// hidden], `speed` [ticks], `target` [ticks, 2], `control` [ticks, 3],
+/// optional `prev_waypoints` [ticks, n_waypoints, 2].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Episode {
+    pub instruction: Vec<u32>,
+    pub frames: Vec<f32>,
+    pub speed: Vec<f32>,
+    pub target: Vec<f32>,
+    pub control: Vec<f32>,
+    pub prev_waypoints: Option<Vec<f32>>,
+}
+
+impl Episode {
+    pub fn ticks(&self) -> usize {
+        self.speed.len()
+    }
+}
+
+/// Checks and reads a `replay` episode against the model's config: every
+/// problem of the file at once.
+pub fn read_episode(mut f: InputFile, c: &ModelConfig) -> Result<Episode, LoadError> {
+    let (hidden, nv, nw) = (
+        c.backbone.hidden_size,
+        c.expert.n_visual,
+        c.expert.n_waypoints,
+    );
+    let mut sizes = Vec::new();
+    f.ints("instruction", &[Dim::Any("T")], &mut sizes);
+    f.floats(
+        "frames",
+        &[Dim::Any("ticks"), Dim::Is(nv), Dim::Is(hidden)],
+        &mut sizes,
+    );
+    f.floats("speed", &[Dim::Any("ticks")], &mut sizes);
+    f.floats("target", &[Dim::Any("ticks"), Dim::Is(2)], &mut sizes);
+    f.floats("control", &[Dim::Any("ticks"), Dim::Is(3)], &mut sizes);
+    let teacher = f.optional(
+        "prev_waypoints",
+        true,
+        &[Dim::Any("ticks"), Dim::Is(nw), Dim::Is(2)],
+        &mut sizes,
+    );
+    f.finish()?;
+    let instruction = f.token_ids("instruction", c.backbone.vocab_size);
+    let frames = f.f32s("frames");
+    let speed = f.f32s("speed");
+    let target = f.f32s("target");
+    let control = f.f32s("control");
+    let prev = teacher.then(|| f.f32s("prev_waypoints"));
+    for (name, v) in [
+        ("frames", &frames),
+        ("speed", &speed),
+        ("target", &target),
+        ("control", &control),
+    ] {
+        f.finite(name, v);
+    }
+    if let Some(p) = &prev {
+        f.finite("prev_waypoints", p);
+    }
+    f.finish()?;
+    Ok(Episode {
+        instruction,
+        frames,
+        speed,
+        target,
+        control,
+        prev_waypoints: prev,
+    })
 }

@@ -16,7 +16,7 @@ use crate::model::{Model, Workspace};
 use crate::synth::{self, Preset};
 use clap::{Parser, Subcommand, ValueEnum};
 use fastslow_loader::{write_safetensors, DType, TensorHeader};
-use inputs::{Dim, InputFile};
+use inputs::InputFile;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -538,51 +538,11 @@ pub fn prefill<B: Backend>(
     let ck = Checkpoint::open(model_dir)?;
     let c = ck.config.clone();
     let (hidden, nv) = (c.backbone.hidden_size, c.expert.n_visual);
-    let mut f = InputFile::open(input)?;
-    let mut sizes = Vec::new();
-    let has_instr = f.ints("instruction", &[Dim::Any("T")], &mut sizes);
-    let has_frames = f.floats(
-        "frames",
-        &[Dim::Any("F"), Dim::Is(nv), Dim::Is(hidden)],
-        &mut sizes,
-    );
-    let has_notice = f.optional("notice", false, &[Dim::Any("M")], &mut sizes);
-    let has_notice_frame = f.optional("notice_frame", false, &[Dim::Is(1)], &mut sizes);
-    if f.store.contains("notice") != f.store.contains("notice_frame") {
-        f.problems.push(fastslow_loader::Problem::file(
-            input,
-            "`notice` and `notice_frame` go together",
-        ));
-    }
-    f.finish()?;
-    let _ = (has_instr, has_frames);
-    let vocab = c.backbone.vocab_size;
-    let instruction = f.token_ids("instruction", vocab);
-    if instruction.is_empty() {
-        f.problems.push(fastslow_loader::Problem::tensor(
-            Some(input),
-            "instruction",
-            "is empty",
-        ));
-    }
-    let frames = f.f32s("frames");
-    f.finite("frames", &frames);
-    let notice = if has_notice && has_notice_frame {
-        let tokens = f.token_ids("notice", vocab);
-        let at = f.view("notice_frame").to_i64().unwrap()[0];
-        let n_frames = frames.len() / (nv * hidden);
-        if at < 0 || at as usize > n_frames {
-            f.problems.push(fastslow_loader::Problem::tensor(
-                Some(input),
-                "notice_frame",
-                format!("{at} is not a frame index in 0..={n_frames}"),
-            ));
-        }
-        Some((tokens, at.max(0) as usize))
-    } else {
-        None
-    };
-    f.finish()?;
+    let inputs::PrefillInput {
+        instruction,
+        frames,
+        notice,
+    } = inputs::read_prefill_input(InputFile::open(input)?, &c)?;
 
     let frame_refs: Vec<FrameRef<'_>> = frames
         .chunks_exact(nv * hidden)
@@ -673,42 +633,14 @@ pub fn replay<B: Backend>(
         c.expert.n_visual,
         c.expert.n_waypoints,
     );
-    let mut f = InputFile::open(episode)?;
-    let mut sizes = Vec::new();
-    f.ints("instruction", &[Dim::Any("T")], &mut sizes);
-    f.floats(
-        "frames",
-        &[Dim::Any("ticks"), Dim::Is(nv), Dim::Is(hidden)],
-        &mut sizes,
-    );
-    f.floats("speed", &[Dim::Any("ticks")], &mut sizes);
-    f.floats("target", &[Dim::Any("ticks"), Dim::Is(2)], &mut sizes);
-    f.floats("control", &[Dim::Any("ticks"), Dim::Is(3)], &mut sizes);
-    let teacher = f.optional(
-        "prev_waypoints",
-        true,
-        &[Dim::Any("ticks"), Dim::Is(nw), Dim::Is(2)],
-        &mut sizes,
-    );
-    f.finish()?;
-    let instruction = f.token_ids("instruction", c.backbone.vocab_size);
-    let frames = f.f32s("frames");
-    let speed = f.f32s("speed");
-    let target = f.f32s("target");
-    let control = f.f32s("control");
-    let prev = teacher.then(|| f.f32s("prev_waypoints"));
-    for (name, v) in [
-        ("frames", &frames),
-        ("speed", &speed),
-        ("target", &target),
-        ("control", &control),
-    ] {
-        f.finite(name, v);
-    }
-    if let Some(p) = &prev {
-        f.finite("prev_waypoints", p);
-    }
-    f.finish()?;
+    let inputs::Episode {
+        instruction,
+        frames,
+        speed,
+        target,
+        control,
+        prev_waypoints: prev,
+    } = inputs::read_episode(InputFile::open(episode)?, &c)?;
     let ticks = speed.len();
     startup.phase("episode read + validation");
 
