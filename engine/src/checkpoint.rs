@@ -167,6 +167,39 @@ impl Checkpoint {
         })
     }
 
+    /// Every NaN or infinity among the weights: one problem per tensor that
+    /// holds any, naming its file, the tensor, the first such value and how
+    /// many there are (`fastslow inspect --check-values`). Reads every byte
+    /// of every tensor in place, tensors in parallel.
+    pub fn check_values(&self) -> Vec<Problem> {
+        use rayon::prelude::*;
+        let tensors: Vec<TensorView<'_>> = [&self.backbone, &self.expert]
+            .iter()
+            .flat_map(|s| s.names().map(move |n| s.get(n).expect("listed")))
+            .collect();
+        tensors
+            .par_iter()
+            .filter_map(|t| {
+                let nf = fastslow_loader::dtype::non_finite(t.dtype, t.bytes)?;
+                let (i, v) = nf.first;
+                let what = if v.is_nan() {
+                    "NaN".to_string()
+                } else {
+                    format!("{}", v as f32)
+                };
+                Some(Problem::tensor(
+                    Some(t.file),
+                    t.name,
+                    format!(
+                        "non-finite values: {} of {}, the first at index {i} ({what})",
+                        nf.count,
+                        t.numel()
+                    ),
+                ))
+            })
+            .collect()
+    }
+
     /// Parameters and bytes of the backbone (with heads) and of the expert.
     pub fn sizes(&self) -> [(usize, usize, usize); 2] {
         [&self.backbone, &self.expert].map(|s| {

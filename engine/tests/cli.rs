@@ -953,3 +953,55 @@ fn bench_json_round_trips_into_the_table() {
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     assert!(stdout(&o).contains("NVIDIA H100"), "{}", stdout(&o));
 }
+
+// ------------------------------------------------- inspect --check-values
+
+/// Overwrites value `i` of the F32 tensor `name` of the safetensors file `path`.
+fn poison(path: &Path, name: &str, i: usize, v: f32) {
+    let begin = SafeTensorsFile::open(path).unwrap().tensors()[name].begin;
+    let mut bytes = std::fs::read(path).unwrap();
+    let data = 8 + u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let at = data + begin + 4 * i;
+    bytes[at..at + 4].copy_from_slice(&v.to_le_bytes());
+    std::fs::write(path, bytes).unwrap();
+}
+
+#[test]
+fn inspect_check_values_names_every_tensor_with_nan_or_infinity() {
+    let m = model();
+    // A clean checkpoint passes, and says it looked.
+    let o = fastslow(&["inspect", "--check-values", s(m.path())]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("values: all 1075982 parameters finite (no NaN or infinity)"),
+        "{}",
+        stdout(&o)
+    );
+
+    let idx: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(m.path().join("model.safetensors.index.json")).unwrap(),
+    )
+    .unwrap();
+    let up = "model.layers.2.mlp.up_proj.weight";
+    let shard = m.path().join(idx["weight_map"][up].as_str().unwrap());
+    poison(&shard, up, 17, f32::NAN);
+    poison(&shard, up, 40_000, f32::INFINITY);
+    let expert = m.path().join("expert.safetensors");
+    poison(&expert, "expert.head.2.bias", 1, f32::NEG_INFINITY);
+
+    // Without the flag the values are not read: the checkpoint is valid.
+    let o = fastslow(&["inspect", s(m.path())]);
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    let o = fastslow(&["inspect", "--check-values", s(m.path())]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert_eq!(stdout(&o), "", "nothing is printed as valid");
+    assert_eq!(
+        stderr(&o),
+        format!(
+            "error: 2 problems found:\n  - {}: tensor `{up}`: non-finite values: 2 of 44032, the first at index 17 (NaN)\n  - {}: tensor `expert.head.2.bias`: non-finite values: 1 of 2, the first at index 1 (-inf)\n",
+            shard.display(),
+            expert.display()
+        )
+    );
+}

@@ -107,6 +107,61 @@ pub fn floats_to_f32(dtype: DType, bytes: &[u8]) -> Option<Vec<f32>> {
     })
 }
 
+/// Non-finite values (NaN, infinity) among little-endian float bytes of `dtype`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NonFinite {
+    /// How many values are NaN or infinite.
+    pub count: usize,
+    /// The first of them: its index and value.
+    pub first: (usize, f64),
+}
+
+/// Scans float bytes of `dtype` for NaN and infinity without converting or
+/// allocating (a 500 MB embedding is read in place). `None` when every value
+/// is finite or `dtype` is not a float type.
+pub fn non_finite(dtype: DType, bytes: &[u8]) -> Option<NonFinite> {
+    fn scan(values: impl Iterator<Item = f64>) -> Option<NonFinite> {
+        let mut found: Option<NonFinite> = None;
+        for (i, v) in values.enumerate() {
+            if !v.is_finite() {
+                match &mut found {
+                    Some(f) => f.count += 1,
+                    None => {
+                        found = Some(NonFinite {
+                            count: 1,
+                            first: (i, v),
+                        })
+                    }
+                }
+            }
+        }
+        found
+    }
+    match dtype {
+        DType::F32 => scan(
+            bytes
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f64),
+        ),
+        DType::F16 => scan(
+            bytes
+                .chunks_exact(2)
+                .map(|c| f16::from_le_bytes([c[0], c[1]]).to_f64()),
+        ),
+        DType::BF16 => scan(
+            bytes
+                .chunks_exact(2)
+                .map(|c| bf16::from_le_bytes([c[0], c[1]]).to_f64()),
+        ),
+        DType::F64 => scan(
+            bytes
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap())),
+        ),
+        _ => None,
+    }
+}
+
 /// Converts little-endian float bytes of `dtype` to f16 (round to nearest).
 pub fn floats_to_f16(dtype: DType, bytes: &[u8]) -> Option<Vec<f16>> {
     Some(match dtype {
@@ -172,5 +227,36 @@ mod tests {
         assert!(floats_to_f32(DType::I32, &f32_bytes).is_none());
         let ints: Vec<u8> = [7i32, -3].iter().flat_map(|v| v.to_le_bytes()).collect();
         assert_eq!(ints_to_i64(DType::I32, &ints).unwrap(), [7, -3]);
+    }
+
+    #[test]
+    fn non_finite_values_are_found_in_every_float_type() {
+        let vals = [1.0f32, f32::INFINITY, 0.0, f32::NAN, -f32::INFINITY];
+        let f32_bytes: Vec<u8> = vals.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let f16_bytes: Vec<u8> = vals
+            .iter()
+            .flat_map(|v| f16::from_f32(*v).to_le_bytes())
+            .collect();
+        let bf_bytes: Vec<u8> = vals
+            .iter()
+            .flat_map(|v| bf16::from_f32(*v).to_le_bytes())
+            .collect();
+        let f64_bytes: Vec<u8> = vals
+            .iter()
+            .flat_map(|v| (*v as f64).to_le_bytes())
+            .collect();
+        for (dtype, bytes) in [
+            (DType::F32, f32_bytes),
+            (DType::F16, f16_bytes),
+            (DType::BF16, bf_bytes),
+            (DType::F64, f64_bytes),
+        ] {
+            let nf = non_finite(dtype, &bytes).unwrap();
+            assert_eq!((nf.count, nf.first), (3, (1, f64::INFINITY)), "{dtype}");
+            assert_eq!(non_finite(dtype, &bytes[..dtype.size()]), None, "{dtype}");
+        }
+        // 65504 is the largest finite f16; integers are never non-finite.
+        assert_eq!(non_finite(DType::F16, &f16::MAX.to_le_bytes()), None);
+        assert_eq!(non_finite(DType::I32, &[0xff; 8]), None);
     }
 }

@@ -151,6 +151,9 @@ pub enum Command {
     Inspect {
         /// Checkpoint directory.
         dir: PathBuf,
+        /// Also read every weight and refuse NaN or infinity, naming each tensor.
+        #[arg(long)]
+        check_values: bool,
     },
     /// Run the backbone over a whole input sequence.
     Prefill {
@@ -297,7 +300,7 @@ pub fn run(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
-        Command::Inspect { dir } => inspect(&dir),
+        Command::Inspect { dir, check_values } => inspect(&dir, check_values),
         Command::BenchTable { json } => {
             print!("{}", read_report(&json)?.markdown());
             Ok(())
@@ -461,8 +464,11 @@ fn bench<B: Backend>(
     Ok(())
 }
 
-fn inspect(dir: &Path) -> Result<()> {
+fn inspect(dir: &Path, check_values: bool) -> Result<()> {
     let ck = Checkpoint::open(dir)?;
+    if check_values {
+        fastslow_loader::LoadError::check(ck.check_values())?;
+    }
     let b = &ck.config.backbone;
     let e = &ck.config.expert;
     println!("checkpoint {}: valid", dir.display());
@@ -504,6 +510,12 @@ fn inspect(dir: &Path) -> Result<()> {
             "LlamaForCausalLM (`model.` prefix)"
         }
     );
+    if check_values {
+        println!(
+            "values: all {} parameters finite (no NaN or infinity)",
+            bp + ep
+        );
+    }
     Ok(())
 }
 
