@@ -239,7 +239,10 @@ impl AgentConfig {
 
     /// Cache positions: instruction + notice + cap frames.
     pub fn capacity(&self, tokens_per_frame: usize) -> usize {
-        self.max_instruction_tokens + self.max_notice_tokens + self.window_cap * tokens_per_frame
+        // Saturating: an absurd window cap is refused by `Agent::new`, not overflowed.
+        self.max_instruction_tokens
+            .saturating_add(self.max_notice_tokens)
+            .saturating_add(self.window_cap.saturating_mul(tokens_per_frame))
     }
 }
 

@@ -154,6 +154,12 @@ pub trait Backend: Send + Sync + 'static {
     fn name(&self) -> String;
     /// Bytes of one stored value (4 for f32 storage, 2 for fp16).
     fn value_bytes(&self) -> usize;
+    /// Bytes the device can still allocate (the CPU: available host memory;
+    /// CUDA: the driver's free device memory); `None` where the backend
+    /// cannot tell. Large allocations ask first ([`crate::memory`]).
+    fn free_memory(&self) -> Result<Option<u64>> {
+        Ok(None)
+    }
     /// The device and its driver, for reports.
     fn device_info(&self) -> DeviceInfo {
         DeviceInfo {

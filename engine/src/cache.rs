@@ -249,6 +249,7 @@ impl<B: Backend> KvCache<B> {
     pub fn new(model: &Model<B>, capacity: usize) -> Result<Self> {
         let b = &model.backend;
         let shape = model.kv_shape(capacity);
+        crate::memory::check_kv_fits(b, shape, 2)?;
         let empty = |buffer| {
             Arc::new(Published {
                 buffer,

@@ -181,6 +181,11 @@ impl Backend for CpuBackend {
     type Graph = ();
     type Timer = Instant;
 
+    /// Available host memory (`MemAvailable`, within the cgroup's limit).
+    fn free_memory(&self) -> Result<Option<u64>> {
+        Ok(crate::memory::host_available())
+    }
+
     fn value_bytes(&self) -> usize {
         4
     }

@@ -158,6 +158,11 @@ impl Backend for CudaBackend {
     type Graph = GpuGraph;
     type Timer = Timer;
 
+    /// The driver's free memory on this device.
+    fn free_memory(&self) -> Result<Option<u64>> {
+        Ok(Some(self.gpu.mem_info()?.0 as u64))
+    }
+
     fn value_bytes(&self) -> usize {
         2
     }

@@ -15,6 +15,18 @@ pub enum EngineError {
     /// A backend failed (device error, out of memory, launch failure).
     #[error("backend: {0}")]
     Backend(String),
+    /// An allocation the device cannot hold, refused before it was made.
+    #[error(
+        "{what} needs {needed} bytes ({}) but {device} has {free} bytes ({}) free",
+        crate::memory::human(*needed),
+        crate::memory::human(*free)
+    )]
+    OutOfMemory {
+        what: String,
+        needed: u64,
+        free: u64,
+        device: String,
+    },
     #[error("{path}: {source}")]
     Io {
         path: std::path::PathBuf,
@@ -29,7 +41,10 @@ impl EngineError {
 
     /// Errors the user can fix by changing a file or an argument (exit status 2).
     pub fn is_user_error(&self) -> bool {
-        matches!(self, EngineError::Load(_) | EngineError::Input(_))
+        matches!(
+            self,
+            EngineError::Load(_) | EngineError::Input(_) | EngineError::OutOfMemory { .. }
+        )
     }
 }
 

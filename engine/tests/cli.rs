@@ -1005,3 +1005,36 @@ fn inspect_check_values_names_every_tensor_with_nan_or_infinity() {
         )
     );
 }
+
+#[test]
+fn replay_refuses_a_cache_that_does_not_fit_with_the_numbers() {
+    // A config whose position limit lets `--window-cap` ask for 64 TiB of cache.
+    let m = model();
+    let cp = m.path().join("config.json");
+    let mut config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&cp).unwrap()).unwrap();
+    config["max_position_embeddings"] = (1u64 << 50).into();
+    std::fs::write(&cp, config.to_string()).unwrap();
+    let sc = scratch();
+    let ep = sc.input.join("episode.safetensors");
+    write_input(&ep, &episode(4));
+    let output = sc.out.join("out.safetensors");
+    let o = run_replay(m.path(), &ep, &output, &["--window-cap", "4294967296"]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    let positions = 64 + 32 + (1u64 << 34);
+    let want = format!(
+        "error: the KV cache (2 buffers x 4 layers x 2 kv heads x {positions} positions x 32 head dim x keys and values x 4 bytes) needs {} bytes (64.0 TiB) but cpu",
+        positions * 4096
+    );
+    assert!(err.starts_with(&want), "{want:?} does not start\n{err}");
+    assert!(
+        err.contains(" bytes free\n") || err.contains(") free\n"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(entries(&sc.out).is_empty(), "{:?}", entries(&sc.out));
+    // The cap the config allows runs.
+    let o = run_replay(m.path(), &ep, &output, &["--window-cap", "100"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}

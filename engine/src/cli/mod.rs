@@ -580,6 +580,7 @@ pub fn prefill<B: Backend>(
     }
     let model = load_model(backend, &ck)?;
     let b = &model.backend;
+    crate::memory::check_kv_fits(b, model.kv_shape(n), 1)?;
     let mut kv = b.alloc_kv(model.kv_shape(n))?;
     let mut ws = Workspace::new(b, &model.backbone.stack, n)?;
     let t0 = std::time::Instant::now();
