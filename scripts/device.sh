@@ -125,6 +125,52 @@ PY
       done
       command -v nsys && nsys --version
       ;;
+    sanitize)
+      # compute-sanitizer over the CUDA test binaries of .dev/bin, one tool at a
+      # time, then a per-tool summary of error counts (also $OUT/sanitize-summary.txt;
+      # one log per tool, $OUT/sanitize-<tool>.log). Exit status 1 on any error.
+      #   SANITIZE_TOOLS    tools to run (default: memcheck racecheck initcheck synccheck)
+      #   SANITIZE_TESTS    binaries (default: nvrtc backend_ops cuda_end_to_end)
+      #   SANITIZE_FILTER   a libtest name filter passed to every binary (default: none)
+      #   SANITIZE_LEAKS=1  memcheck also reports device memory leaked at exit
+      #   SANITIZE_TIMEOUT  seconds per binary and tool (default 540)
+      cs=$(command -v compute-sanitizer || ls /usr/local/cuda/bin/compute-sanitizer 2>/dev/null)
+      if [ -z "$cs" ]; then echo "sanitize: compute-sanitizer not found"; status=1; continue; fi
+      "$cs" --version | tail -1
+      summary="$OUT/sanitize-summary.txt"
+      : > "$summary"
+      for tool in ${SANITIZE_TOOLS:-memcheck racecheck initcheck synccheck}; do
+        log="$OUT/sanitize-$tool.log"
+        : > "$log"
+        opts=(--tool "$tool" --error-exitcode 86 --print-limit 200 --target-processes all)
+        case "$tool" in
+          memcheck) [ "${SANITIZE_LEAKS:-0}" = 1 ] && opts+=(--leak-check full) ;;
+          racecheck) opts+=(--racecheck-report all) ;;
+        esac
+        tool_errors=0
+        for t in ${SANITIZE_TESTS:-nvrtc backend_ops cuda_end_to_end}; do
+          [ -x "$bin/$t" ] || { echo "sanitize: $bin/$t is missing (scripts/build-device.sh)"; status=1; continue; }
+          echo "=== compute-sanitizer ${opts[*]} $bin/$t --test-threads 1 ${SANITIZE_FILTER:-}" | tee -a "$log"
+          start=$SECONDS
+          timeout "${SANITIZE_TIMEOUT:-540}" "$cs" "${opts[@]}" "$bin/$t" --test-threads 1 ${SANITIZE_FILTER:-} >> "$log" 2>&1
+          rc=$?
+          # One "ERROR SUMMARY: N errors" per process the tool watched.
+          n=$(sed -n '/=== compute-sanitizer.*\/'"$t"' /,$p' "$log" | grep -Eo 'ERROR SUMMARY: [0-9]+' | awk '{s += $3} END {print s + 0}')
+          hazards=$(sed -n '/=== compute-sanitizer.*\/'"$t"' /,$p' "$log" | grep -Eo 'RACECHECK SUMMARY: [0-9]+ hazard' | awk '{s += $3} END {print s + 0}')
+          tests=$(sed -n '/=== compute-sanitizer.*\/'"$t"' /,$p' "$log" | grep -E '^test result:' | tail -1)
+          note=""
+          [ "$rc" -eq 124 ] && note=" TIMED OUT after ${SANITIZE_TIMEOUT:-540} s"
+          [ "$rc" -ne 0 ] && [ "$rc" -ne 86 ] && [ "$rc" -ne 124 ] && note=" (exit $rc: tests failed or crashed)"
+          [ "$tool" = racecheck ] && note=" racecheck hazards $hazards$note"
+          line=$(printf "%-10s %-16s errors %-4s %4d s  %s%s" "$tool" "$t" "$n" $((SECONDS - start)) "${tests:-no test result}" "$note")
+          echo "$line" | tee -a "$summary"
+          tool_errors=$((tool_errors + n))
+          [ "$rc" -eq 0 ] && [ "$n" -eq 0 ] || status=1
+        done
+        echo "$tool: $tool_errors errors in all" | tee -a "$summary"
+      done
+      echo "=== sanitize summary"; cat "$summary"
+      ;;
   esac
 done
 exit $status
