@@ -9,6 +9,8 @@
 #   scripts/device.sh ab          prefill, append and expert on llama7b with programmatic
 #                                 dependent launch on and off (FASTSLOW_PDL) and both
 #                                 tensor-core projection versions (FASTSLOW_TC)
+#   scripts/device.sh quick       the op checks, then expert tick and append with programmatic
+#                                 dependent launch on and off (about 4 minutes)
 #   scripts/device.sh peers       benches/peers/run-device.sh: transformers and the PyTorch
 #                                 expert against fastslow on the same llama7b checkpoint
 #   scripts/device.sh profile     per-kernel GPU time (ncu) of one eager expert tick and one
@@ -26,6 +28,8 @@ status=0
 for what in "$@"; do
   case "$what" in
     tests)
+      "$bin/nvrtc" --nocapture 2>&1 | grep -E "test result|sm_90|FAILED|panicked" | tail -3
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       for t in backend_ops cuda_end_to_end; do
         echo "=== $t"
         "$bin/$t" --nocapture --test-threads 1 2>&1 | tee "$OUT/$t.log" | grep -E "rel L2|passed|failed|panicked|SKIPPED|mm|relative|error" | tail -40
@@ -95,6 +99,15 @@ PY
         FASTSLOW_PDL=$1 FASTSLOW_TC=$2 "$bin/fastslow" bench --backend cuda $model --history 40,100 \
           --stages "$3" --json "$OUT/bench-pdl$1-tc$2.json" 2>&1 | tee "$OUT/bench-pdl$1-tc$2.log"
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      done
+      ;;
+    quick)
+      "$bin/backend_ops" --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops.log" | grep -E "passed|failed|panicked" | tail -4
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      for pdl in 1 0; do
+        echo "=== FASTSLOW_PDL=$pdl"
+        FASTSLOW_PDL=$pdl "$bin/fastslow" bench --backend cuda --preset llama7b --history 40 \
+          --stages "append,expert tick" --json "$OUT/bench-quick-pdl$pdl.json" 2>&1 | tail -4
       done
       ;;
     peers)
