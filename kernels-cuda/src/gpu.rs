@@ -67,8 +67,8 @@ pub struct Gpu {
     pub sm_count: usize,
     /// Wall-clock time NVRTC took for all sources (in parallel).
     pub compile_ms: f64,
-    /// Kernels are launched with programmatic dependent launch (sm_90+;
-    /// `FASTSLOW_PDL=0` turns it off).
+    /// Kernels are launched with programmatic dependent launch (sm_90+,
+    /// with `FASTSLOW_PDL=1`).
     pub pdl: bool,
     /// Which tensor-core projection kernels run (`FASTSLOW_TC`: 1 or 2,
     /// `linear_tc.cu`).
@@ -122,7 +122,8 @@ impl Gpu {
             .attribute(sys::CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MULTIPROCESSOR_COUNT)?
             as usize;
         let name = ctx.name()?;
-        let pdl = major >= 9 && std::env::var("FASTSLOW_PDL").map_or(true, |v| v != "0");
+        // Off by default until it has been measured on a card (docs/kernels/linear.md).
+        let pdl = major >= 9 && std::env::var("FASTSLOW_PDL").is_ok_and(|v| v == "1");
         let tc_version = match std::env::var("FASTSLOW_TC").as_deref() {
             Ok("2") => 2,
             _ => 1,
@@ -170,8 +171,8 @@ impl Gpu {
             .ok_or_else(|| CudaError::Shape(format!("no kernel named {name}")))
     }
 
-    /// Launches `name` on the stream; on sm_90 and newer (unless
-    /// `FASTSLOW_PDL=0`) with programmatic stream serialization, so that the
+    /// Launches `name` on the stream; on sm_90 and newer with
+    /// `FASTSLOW_PDL=1`, with programmatic stream serialization, so that the
     /// kernel's blocks can be scheduled before the previous kernel ends (every
     /// kernel waits for it in `launch_order.cuh` before touching its data).
     ///
