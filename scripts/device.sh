@@ -22,6 +22,8 @@ mkdir -p "$OUT"
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}
 export FASTSLOW_CUDA_INCLUDE=/usr/local/cuda/include
 export FASTSLOW_REQUIRE_NVRTC=1
+# The device runs check the programmatic-dependent-launch path (off by default elsewhere).
+export FASTSLOW_PDL=${FASTSLOW_PDL:-1}
 export RUST_BACKTRACE=1
 nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.sm,clocks.max.sm --format=csv
 status=0
