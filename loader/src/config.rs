@@ -238,12 +238,17 @@ impl BackboneConfig {
                 self.head_dim
             ));
         }
-        if self.rms_norm_eps.is_nan()
-            || self.rms_norm_eps <= 0.0
-            || self.rope_theta.is_nan()
-            || self.rope_theta <= 1.0
+        // Checked as stored (f32): 1e-50 becomes 0 and 1e39 infinity.
+        if !(self.rms_norm_eps > 0.0 && self.rms_norm_eps.is_finite())
+            || !(self.rope_theta > 1.0 && self.rope_theta.is_finite())
         {
             bad("rms_norm_eps must be positive and rope_theta above 1".into());
+        }
+        if !(self.rope_linear_factor > 0.0 && self.rope_linear_factor.is_finite()) {
+            bad(format!(
+                "the linear rope scaling factor is {} in f32: it must be positive and finite",
+                self.rope_linear_factor
+            ));
         }
         p
     }
@@ -365,7 +370,7 @@ impl ExpertConfig {
                 problems.push(Problem::file(file, format!("bad `{EXPERT_METADATA_KEY}` metadata: {what} = {a} * {b} is implausibly large")));
             }
         }
-        if cfg.rms_norm_eps.is_nan() || cfg.rms_norm_eps <= 0.0 {
+        if !(cfg.rms_norm_eps > 0.0 && cfg.rms_norm_eps.is_finite()) {
             problems.push(Problem::file(
                 file,
                 format!("bad `{EXPERT_METADATA_KEY}` metadata: `rms_norm_eps` must be positive"),

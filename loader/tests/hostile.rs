@@ -1797,3 +1797,45 @@ fn layer_counts_no_checkpoint_could_hold_are_refused() {
         "bad `fastslow.expert` metadata: `layers` is 100000000000000, more than the 4096 layers accepted",
     );
 }
+
+#[test]
+fn float_fields_that_do_not_survive_f32_are_refused() {
+    // Parsed as f64, stored as f32: 1e-50 would become 0 (a rotary scale
+    // that divides by zero) and 1e39 infinity.
+    for (key, v) in [
+        ("rms_norm_eps", 1e-50),
+        ("rms_norm_eps", 1e39),
+        ("rope_theta", 1e39),
+    ] {
+        let mut c = tiny_config();
+        c[key] = json!(v);
+        let (p, err) = config_err(&c);
+        assert_only(
+            &err,
+            &p,
+            None,
+            "bad config: rms_norm_eps must be positive and rope_theta above 1",
+        );
+    }
+    for (factor, shown) in [(1e-50, "0"), (1e39, "inf")] {
+        let mut c = tiny_config();
+        c["rope_scaling"] = json!({"type": "linear", "factor": factor});
+        let (p, err) = config_err(&c);
+        assert_only(
+            &err,
+            &p,
+            None,
+            &format!("bad config: the linear rope scaling factor is {shown} in f32: it must be positive and finite"),
+        );
+    }
+    let mut m = expert_json();
+    m["rms_norm_eps"] = json!(1e39);
+    let text = m.to_string();
+    let (p, err) = expert_err(Some(&text));
+    assert_only(
+        &err,
+        &p,
+        None,
+        "bad `fastslow.expert` metadata: `rms_norm_eps` must be positive",
+    );
+}
