@@ -335,6 +335,12 @@ typedef struct FastslowTickInfo {
  */
 #define FASTSLOW_ERR_PANIC 4
 
+/**
+ * An allocation the device cannot hold (a KV cache too large for it),
+ * refused before it was made: the message gives the bytes needed and free.
+ */
+#define FASTSLOW_ERR_OUT_OF_MEMORY 5
+
 #ifdef __cplusplus
 extern "C" {
 #endif // __cplusplus

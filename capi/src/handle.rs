@@ -62,8 +62,11 @@ pub enum ErrorKind {
     Input,
     /// An unusable checkpoint or file (the message names the file, the tensor and the problem).
     Load,
-    /// A device failure: no driver, out of memory, a failed launch.
+    /// A device failure: no driver, a failed launch.
     Backend,
+    /// An allocation the device cannot hold, refused before it was made
+    /// (the message gives the bytes needed and free).
+    OutOfMemory,
 }
 
 impl ErrorKind {
@@ -72,6 +75,8 @@ impl ErrorKind {
             ErrorKind::Input
         } else if matches!(e, EngineError::Load(_) | EngineError::Io { .. }) {
             ErrorKind::Load
+        } else if matches!(e, EngineError::OutOfMemory { .. }) {
+            ErrorKind::OutOfMemory
         } else {
             ErrorKind::Backend
         }

@@ -42,6 +42,9 @@ pub const FASTSLOW_ERR_LOAD: FastslowStatus = 2;
 pub const FASTSLOW_ERR_BACKEND: FastslowStatus = 3;
 /// A bug inside the engine, caught at the boundary.
 pub const FASTSLOW_ERR_PANIC: FastslowStatus = 4;
+/// An allocation the device cannot hold (a KV cache too large for it),
+/// refused before it was made: the message gives the bytes needed and free.
+pub const FASTSLOW_ERR_OUT_OF_MEMORY: FastslowStatus = 5;
 
 /// `FastslowAgentConfig.mode`: the paper's schedule (append every K ticks, expert every tick).
 pub const FASTSLOW_MODE_FASTSLOW: u32 = 0;
@@ -224,6 +227,7 @@ impl From<fastslow::EngineError> for Failure {
             ErrorKind::Input => FASTSLOW_ERR_INPUT,
             ErrorKind::Load => FASTSLOW_ERR_LOAD,
             ErrorKind::Backend => FASTSLOW_ERR_BACKEND,
+            ErrorKind::OutOfMemory => FASTSLOW_ERR_OUT_OF_MEMORY,
         };
         Failure(status, e.to_string())
     }

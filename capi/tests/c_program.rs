@@ -62,19 +62,28 @@ fn c_program_drives_the_tiny_preset() {
     synth::write_checkpoint(&ckpt, &Preset::Tiny.config(), 0, DType::F16).unwrap();
 
     // The header alone, as C++ (extern "C" guards, no C-only constructs).
-    let hpp = tmp.path().join("header_check.cpp");
-    std::fs::write(&hpp, "#include \"fastslow.h\"\nint main() { return fastslow_abi_version() == FASTSLOW_ABI_VERSION ? 0 : 1; }\n").unwrap();
-    run(Command::new(compiler("CXX", "c++"))
-        .args([
-            "-std=c++17",
-            "-Wall",
-            "-Wextra",
-            "-Werror",
-            "-fsyntax-only",
-            "-I",
-        ])
-        .arg(&include)
-        .arg(&hpp));
+    let cxx = compiler("CXX", "c++");
+    if Command::new(&cxx)
+        .arg("--version")
+        .output()
+        .is_ok_and(|o| o.status.success())
+    {
+        let hpp = tmp.path().join("header_check.cpp");
+        std::fs::write(&hpp, "#include \"fastslow.h\"\nint main() { return fastslow_abi_version() == FASTSLOW_ABI_VERSION ? 0 : 1; }\n").unwrap();
+        run(Command::new(&cxx)
+            .args([
+                "-std=c++17",
+                "-Wall",
+                "-Wextra",
+                "-Werror",
+                "-fsyntax-only",
+                "-I",
+            ])
+            .arg(&include)
+            .arg(&hpp));
+    } else {
+        println!("SKIPPED: the header as C++ (no `{cxx}`)");
+    }
 
     let exe = tmp.path().join("agent_test");
     run(Command::new(compiler("CC", "cc"))
