@@ -1,6 +1,7 @@
 """fastslow.Model and fastslow.Agent: numpy in and out, the engine's schedule,
 its errors as exceptions, the GIL released during ticks."""
 
+import sys
 import threading
 import time
 
@@ -192,26 +193,41 @@ def test_async_execution_never_waits(tiny_model):
 
 
 def test_the_gil_is_released_during_ticks(tiny_model):
+    """While one thread is inside tick, Python keeps running in another: the
+    main thread covers most of the tick time with its own iterations (with
+    the GIL held it could run at most one switch interval per tick)."""
     agent = sync_agent(tiny_model)
-    in_tick = threading.Event()
-    done = threading.Event()
+    agent.tick(frame(0))
+    in_tick, done = threading.Event(), threading.Event()
+    tick_time = [0.0]
 
     def ticker():
-        for t in range(20):
+        for t in range(1, 21):
             in_tick.set()
+            t0 = time.perf_counter()
             agent.tick(frame(t))
+            tick_time[0] += time.perf_counter() - t0
             in_tick.clear()
         done.set()
 
-    counted = 0
-    th = threading.Thread(target=ticker)
-    th.start()
-    deadline = time.monotonic() + 120
-    while not done.is_set() and time.monotonic() < deadline:
-        if in_tick.is_set():
-            counted += 1  # Python ran while the other thread was inside tick
-    th.join()
-    assert counted > 1000, counted
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(0.0005)
+    covered, last = 0.0, None
+    try:
+        th = threading.Thread(target=ticker)
+        th.start()
+        while not done.is_set():
+            now = time.perf_counter()
+            if in_tick.is_set():
+                if last is not None and now - last < 0.001:
+                    covered += now - last
+                last = now
+            else:
+                last = None
+        th.join()
+    finally:
+        sys.setswitchinterval(old)
+    assert covered > 0.3 * tick_time[0], (covered, tick_time[0])
 
 
 def test_one_agent_shared_by_threads(tiny_model):
