@@ -26,6 +26,7 @@ pub mod memory;
 pub mod model;
 pub mod plot;
 pub mod slow;
+pub mod soak;
 pub mod synth;
 pub mod wgpu;
 

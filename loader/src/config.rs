@@ -239,12 +239,10 @@ impl BackboneConfig {
             ));
         }
         // Checked as stored (f32): 1e-50 becomes 0 and 1e39 infinity.
-        if !(self.rms_norm_eps > 0.0 && self.rms_norm_eps.is_finite())
-            || !(self.rope_theta > 1.0 && self.rope_theta.is_finite())
-        {
+        if !(positive_finite(self.rms_norm_eps) && positive_finite(self.rope_theta - 1.0)) {
             bad("rms_norm_eps must be positive and rope_theta above 1".into());
         }
-        if !(self.rope_linear_factor > 0.0 && self.rope_linear_factor.is_finite()) {
+        if !positive_finite(self.rope_linear_factor) {
             bad(format!(
                 "the linear rope scaling factor is {} in f32: it must be positive and finite",
                 self.rope_linear_factor
@@ -281,6 +279,11 @@ impl BackboneConfig {
         }
         v
     }
+}
+
+/// `v > 0` and finite (NaN is neither).
+fn positive_finite(v: f32) -> bool {
+    v > 0.0 && v.is_finite()
 }
 
 /// The most layers a backbone or an expert may declare (LLaMA-3.1-405B has
@@ -370,7 +373,7 @@ impl ExpertConfig {
                 problems.push(Problem::file(file, format!("bad `{EXPERT_METADATA_KEY}` metadata: {what} = {a} * {b} is implausibly large")));
             }
         }
-        if !(cfg.rms_norm_eps > 0.0 && cfg.rms_norm_eps.is_finite()) {
+        if !positive_finite(cfg.rms_norm_eps) {
             problems.push(Problem::file(
                 file,
                 format!("bad `{EXPERT_METADATA_KEY}` metadata: `rms_norm_eps` must be positive"),

@@ -3,6 +3,7 @@
 
 pub mod demo;
 pub mod inputs;
+pub mod soak;
 pub mod startup;
 pub mod summary;
 
@@ -56,6 +57,23 @@ impl From<ModeArg> for Mode {
             ModeArg::Fastslow => Mode::FastSlow,
             ModeArg::Legacy => Mode::Legacy,
             ModeArg::Frameskip => Mode::FrameSkip,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ExecutionArg {
+    /// The slow system's work inline, before the tick's expert.
+    Sync,
+    /// The slow system on a worker thread; ticks never wait.
+    Async,
+}
+
+impl From<ExecutionArg> for crate::agent::Execution {
+    fn from(e: ExecutionArg) -> crate::agent::Execution {
+        match e {
+            ExecutionArg::Sync => crate::agent::Execution::Sync,
+            ExecutionArg::Async => crate::agent::Execution::Async,
         }
     }
 }
@@ -211,6 +229,38 @@ pub enum Command {
         #[arg(long, value_name = "DIR")]
         out: PathBuf,
     },
+    /// A long run (100,000 ticks by default) with every kind of rebuild: host
+    /// and device memory sampled as it goes, the cache checked against the window cap.
+    Soak {
+        /// Checkpoint directory to drive instead of the in-memory tiny model.
+        #[arg(long)]
+        model: Option<PathBuf>,
+        #[command(flatten)]
+        schedule: ScheduleArgs,
+        #[arg(long, value_enum, default_value = "sync")]
+        execution: ExecutionArg,
+        #[arg(long, default_value_t = 100_000)]
+        ticks: u64,
+        /// A new instruction every this many ticks (0: never).
+        #[arg(long, default_value_t = 5_000)]
+        instruction_every: u64,
+        /// A notice every this many ticks (0: never).
+        #[arg(long, default_value_t = 1_000)]
+        notice_every: u64,
+        /// A reset (new episode) every this many ticks (0: never).
+        #[arg(long, default_value_t = 25_000)]
+        reset_every: u64,
+        /// Memory is sampled every this many ticks.
+        #[arg(long, default_value_t = 1_000)]
+        sample_every: u64,
+        /// Samples before this tick are the warm-up.
+        #[arg(long, default_value_t = 10_000)]
+        warmup: u64,
+        #[arg(long, default_value_t = 11)]
+        seed: u64,
+        #[arg(long, value_enum, default_value = "cpu")]
+        backend: BackendArg,
+    },
     /// Run the agent over a recorded episode, tick by tick.
     Replay {
         /// Checkpoint directory.
@@ -346,6 +396,34 @@ pub fn run(cli: Cli) -> Result<()> {
             output,
             backend,
         } => with_backend!(backend, |b| prefill(b, &model, &input, &output)),
+        Command::Soak {
+            model,
+            schedule,
+            execution,
+            ticks,
+            instruction_every,
+            notice_every,
+            reset_every,
+            sample_every,
+            warmup,
+            seed,
+            backend,
+        } => {
+            let cfg = AgentConfig {
+                execution: execution.into(),
+                ..schedule.agent_config()
+            };
+            let script = crate::soak::SoakConfig {
+                ticks,
+                instruction_every,
+                notice_every,
+                reset_every,
+                sample_every,
+                warmup_ticks: warmup,
+                seed,
+            };
+            with_backend!(backend, |b| soak::run(b, model.as_deref(), &cfg, &script))
+        }
         Command::Replay {
             model,
             episode,
