@@ -47,7 +47,12 @@ pub const SOURCES: &[Source] = &[
         name: "linear_tc.cu",
         prelude: "",
         code: include_str!("linear_tc.cu"),
-        kernels: &["linear_tc_f16", "swiglu_tc_f16", "linear_tc2_f16", "swiglu_tc2_f16"],
+        kernels: &[
+            "linear_tc_f16",
+            "swiglu_tc_f16",
+            "linear_tc2_f16",
+            "swiglu_tc2_f16",
+        ],
     },
     Source {
         name: "rope_append.cu",

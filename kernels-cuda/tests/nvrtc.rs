@@ -44,7 +44,10 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
                         ));
                     }
                     if !expect_waits && waits > 0 {
-                        failures.push(format!("{} for {arch}: griddepcontrol before sm_90", src.name));
+                        failures.push(format!(
+                            "{} for {arch}: griddepcontrol before sm_90",
+                            src.name
+                        ));
                     }
                     println!(
                         "{} for {arch}: ok ({} kernels, {} bytes of PTX)",
