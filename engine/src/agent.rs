@@ -748,7 +748,8 @@ impl<B: Backend> Agent<B> {
         let mut cap_hit = false;
         let mut current = None;
         if on_grid {
-            if invalidation.is_none() && self.history.len() >= self.cfg.window_cap {
+            // The cap holds for every frame that joins, a notice's rebuild included.
+            if self.history.len() >= self.cfg.window_cap {
                 let drop = self.history.len() + 1 - self.cfg.keep_on_cap;
                 self.history.drain(..drop);
                 if let Some((_, at)) = &mut self.notice {
@@ -802,6 +803,7 @@ impl<B: Backend> Agent<B> {
                     work,
                     tick: t,
                     episode: self.episode,
+                    generation: self.cache.generation(),
                     submitted: start,
                 },
                 input,
@@ -872,12 +874,13 @@ impl<B: Backend> Agent<B> {
                 JobOutcome::Published(version)
             }
             Outcome::Failed(msg) => {
-                let reason = format!(
-                    "{} scheduled at tick {} failed: {msg}",
-                    meta.work, meta.tick
-                );
-                self.degraded = Some(reason);
+                // A job of an earlier episode failing is moot: the new one
+                // starts with a rebuild.
                 if meta.episode == self.episode {
+                    self.degraded = Some(format!(
+                        "{} scheduled at tick {} failed: {msg}",
+                        meta.work, meta.tick
+                    ));
                     self.retry = true;
                 }
                 JobOutcome::Failed(msg)

@@ -180,6 +180,10 @@ pub struct Report {
     /// recorded ([`crate::figures`] then simulates it).
     #[serde(default)]
     pub schedules: Vec<crate::figures::ModeSchedule>,
+    /// The tick with and without slow work in flight ([`non_blocking`]);
+    /// empty where it was not measured.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub non_blocking: Vec<StageReport>,
 }
 
 /// Times `f` `runs` times after `warmup` untimed runs.
@@ -448,6 +452,7 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
         host: String::new(),
         command: String::new(),
         schedules: Vec::new(),
+        non_blocking: Vec::new(),
         copy_gbps,
         matrix_tflops,
         instruction_tokens: cfg.instruction_tokens,
@@ -515,4 +520,159 @@ impl Report {
         }
         s
     }
+}
+
+/// The stages [`non_blocking`] reports, in order.
+pub const NON_BLOCKING_STAGES: [&str; 5] = [
+    "tick, async, idle",
+    "tick, async, append in flight",
+    "tick, async, rebuild in flight",
+    "tick, sync, with its append",
+    "tick, sync, with its rebuild",
+];
+
+/// The non-blocking figure: the agent's whole tick (wall clock, the expert
+/// and its read-back included) with and without an append or a rebuild in
+/// flight on the slow system's own handle (`Async`: its own CUDA stream,
+/// wgpu recorder, CPU pool), next to `Sync` ticks that do their append or
+/// rebuild themselves. The history is the largest of `cfg.histories` up to
+/// 40 frames (the training window). Every second tick (K = 2) schedules the
+/// slow work and the one after is idle, so both samples see the same cache
+/// length; before each tick the slow system is left to finish, so that the
+/// work in flight is the tick's own. A rebuild comes from the window cap
+/// (cap = kept = the history: one frame dropped per rebuild). In-flight samples
+/// count only where the work was still running when the expert started.
+pub fn non_blocking<B: Backend>(
+    model: &std::sync::Arc<Model<B>>,
+    cfg: &BenchConfig,
+    copy_gbps: f64,
+    matrix_tflops: f64,
+) -> Result<Vec<StageReport>> {
+    use crate::agent::{Agent, AgentConfig, EgoState, Execution, SlowWork};
+    let c = &model.config;
+    let h = cfg
+        .histories
+        .iter()
+        .copied()
+        .filter(|&h| h <= 40)
+        .max()
+        .unwrap_or(40)
+        .max(2);
+    let runs = cfg.runs.max(2);
+    let mut rng = Rng::new(11);
+    let nv = c.expert.n_visual;
+    let frames: Vec<Vec<f32>> = (0..8)
+        .map(|_| rng.vec(nv * c.backbone.hidden_size, 1.0))
+        .collect();
+    let instruction: Vec<u32> = (0..cfg.instruction_tokens.clamp(1, 64))
+        .map(|i| 1 + (i as u32 * 7919) % (c.backbone.vocab_size as u32 - 1))
+        .collect();
+    let ego = EgoState::default();
+    // (execution, rebuilds) -> (samples with the slow work, idle samples).
+    let measure = |execution: Execution, rebuild: bool| -> Result<(Vec<f64>, Vec<f64>)> {
+        let agent_cfg = AgentConfig {
+            execution,
+            k: 2,
+            window_cap: if rebuild {
+                h
+            } else {
+                h + cfg.warmup + runs + 2
+            },
+            keep_on_cap: if rebuild { h } else { 1 },
+            end_threshold: 1.0,
+            max_instruction_tokens: instruction.len(),
+            max_notice_tokens: 1,
+            ..AgentConfig::default()
+        };
+        let mut agent = Agent::new(model.clone(), agent_cfg)?;
+        agent.set_instruction(&instruction)?;
+        let (mut busy, mut idle) = (Vec::new(), Vec::new());
+        let mut t = 0usize;
+        // Fill the history, then warm up, then measure.
+        while agent.cache().snapshot().frames < h || t < 2 * h {
+            agent.wait_slow_idle();
+            agent.tick(&frames[t % frames.len()], &ego)?;
+            t += 1;
+        }
+        for i in 0..2 * (cfg.warmup + runs) {
+            agent.wait_slow_idle();
+            let out = agent.tick(&frames[t % frames.len()], &ego)?;
+            t += 1;
+            if i < 2 * cfg.warmup {
+                continue;
+            }
+            let ms = out.latency_ms;
+            let wanted = if rebuild {
+                matches!(out.slow, SlowWork::Rebuild(_))
+            } else {
+                out.slow == SlowWork::Append
+            };
+            match (out.slow, execution) {
+                (SlowWork::None, _) => idle.push(ms),
+                (_, Execution::Sync) if wanted => busy.push(ms),
+                (_, Execution::Async) if wanted && out.slow_busy => busy.push(ms),
+                _ => {}
+            }
+        }
+        agent.wait_slow_idle();
+        Ok((busy, idle))
+    };
+    let (append_async, idle_a) = measure(Execution::Async, false)?;
+    let (rebuild_async, idle_r) = measure(Execution::Async, true)?;
+    let (append_sync, _) = measure(Execution::Sync, false)?;
+    let (rebuild_sync, _) = measure(Execution::Sync, true)?;
+    let idle: Vec<f64> = idle_a.into_iter().chain(idle_r).collect();
+    let n_visible = cfg.instruction_tokens.clamp(1, 64) + h * nv;
+    let cost = Costs::expert(c, n_visible);
+    let row = |stage: &str, samples: Vec<f64>| -> Option<StageReport> {
+        if samples.is_empty() {
+            return None;
+        }
+        let timing = Timing::of(samples);
+        let bytes_floor_ms = cost.bytes / (copy_gbps * 1e9) * 1e3;
+        let flops_floor_ms = cost.flops / (matrix_tflops * 1e12) * 1e3;
+        Some(StageReport {
+            stage: stage.into(),
+            history_frames: h,
+            timing,
+            cost,
+            bytes_floor_ms,
+            flops_floor_ms,
+            ratio: timing.median_ms / bytes_floor_ms.max(flops_floor_ms),
+        })
+    };
+    let rows: Vec<StageReport> = NON_BLOCKING_STAGES
+        .iter()
+        .zip([idle, append_async, rebuild_async, append_sync, rebuild_sync])
+        .filter_map(|(stage, samples)| row(stage, samples))
+        .collect();
+    println!(
+        "non-blocking: the whole tick (wall clock) at {h} frames of history, K = 2, every second tick with its slow work:"
+    );
+    println!(
+        "{:<32} {:>9} {:>9} {:>9} {:>6}",
+        "stage", "median", "p90", "p99", "runs"
+    );
+    for r in &rows {
+        println!(
+            "{:<32} {:>9.3} {:>9.3} {:>9.3} {:>6}",
+            r.stage, r.timing.median_ms, r.timing.p90_ms, r.timing.p99_ms, r.timing.runs
+        );
+    }
+    let p99 = |stage: &str| {
+        rows.iter()
+            .find(|r| r.stage == stage)
+            .map(|r| r.timing.p99_ms)
+    };
+    if let Some(idle) = p99(NON_BLOCKING_STAGES[0]) {
+        for stage in &NON_BLOCKING_STAGES[1..3] {
+            if let Some(busy) = p99(stage) {
+                println!(
+                    "  {stage}: p99 {:+.1}% against idle (the target: within 10%)",
+                    100.0 * (busy / idle - 1.0)
+                );
+            }
+        }
+    }
+    Ok(rows)
 }

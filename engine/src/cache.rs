@@ -321,10 +321,19 @@ impl<B: Backend> KvCache<B> {
         }
     }
 
+    /// Counts [`Self::clear`]s: work scheduled before the latest is moot.
+    pub fn generation(&self) -> u64 {
+        self.lock().generation
+    }
+
     /// Where an append of `rows` positions writes (the writer's side; one
-    /// writer at a time).
-    pub fn append_slot(&self, rows: usize) -> Result<AppendSlot> {
+    /// writer at a time). `None` when the cache was cleared after
+    /// `generation`, the one the append was scheduled in.
+    pub fn append_slot(&self, rows: usize, generation: u64) -> Result<Option<AppendSlot>> {
         let s = self.lock();
+        if s.generation != generation {
+            return Ok(None);
+        }
         let base = s.published[s.active].clone();
         let start = base.layout.len();
         if base.instruction.is_none() {
@@ -338,12 +347,12 @@ impl<B: Backend> KvCache<B> {
                 self.capacity
             )));
         }
-        Ok(AppendSlot {
+        Ok(Some(AppendSlot {
             buffer: s.active,
             start,
             generation: s.generation,
             base,
-        })
+        }))
     }
 
     /// Publishes `frame`, whose keys and values the writer wrote at
@@ -379,6 +388,14 @@ impl<B: Backend> KvCache<B> {
     /// left (a tick that took it before the last swap). Waits for that tick
     /// only, never for more: new leases go to the active buffer.
     pub fn rebuild_slot(&self) -> RebuildSlot {
+        let generation = self.generation();
+        self.rebuild_slot_in(generation)
+            .expect("the current generation")
+    }
+
+    /// As [`Self::rebuild_slot`] for a rebuild scheduled in `generation`:
+    /// `None` when the cache was cleared since.
+    pub fn rebuild_slot_in(&self, generation: u64) -> Option<RebuildSlot> {
         let mut s = self.lock();
         let target = 1 - s.active;
         while s.readers[target] > 0 {
@@ -387,10 +404,10 @@ impl<B: Backend> KvCache<B> {
                 .wait(s)
                 .unwrap_or_else(|poisoned| poisoned.into_inner());
         }
-        RebuildSlot {
+        (s.generation == generation).then(|| RebuildSlot {
             buffer: 1 - s.active,
             generation: s.generation,
-        }
+        })
     }
 
     /// Swaps in the rebuilt buffer: `state` (its version is assigned here)

@@ -76,6 +76,9 @@ pub(crate) struct JobMeta {
     pub tick: u64,
     /// The episode it belongs to (an end signal from an older one is moot).
     pub episode: u64,
+    /// The cache's generation when it was scheduled: a job of an older one
+    /// (a reset came between) is not run, or not published.
+    pub generation: u64,
     pub submitted: Instant,
 }
 
@@ -109,6 +112,13 @@ pub(crate) struct Done {
     /// The backbone's work, to the end of its synchronize (ms).
     pub work_ms: f64,
     pub heads_ms: Option<f64>,
+}
+
+/// A job's backbone time (to the end of its synchronize) and heads time (ms).
+#[derive(Default)]
+struct JobTimes {
+    work_ms: f64,
+    heads_ms: Option<f64>,
 }
 
 fn ms(since: Instant) -> f64 {
@@ -166,13 +176,12 @@ impl<B: Backend> Executor<B> {
             let hook = self.faults.lock().unwrap_or_else(|p| p.into_inner());
             hook.as_ref().and_then(|h| h(site, job.meta.tick))
         };
-        let mut heads_ms = None;
-        let mut work_ms = 0.0;
+        let mut times = JobTimes::default();
         let outcome = match job.input {
             JobInput::Append(_) if self.broken => Outcome::Skipped,
             JobInput::Append(frame) => {
                 let _span = tracing::debug_span!("append", tick = job.meta.tick).entered();
-                Outcome::Ran(self.append(frame, fault, &mut work_ms, &mut heads_ms))
+                Outcome::Ran(self.append(frame, job.meta.generation, fault, &mut times))
             }
             JobInput::Prefill {
                 instruction,
@@ -187,12 +196,12 @@ impl<B: Backend> Executor<B> {
                 }
                 .entered();
                 Outcome::Ran(self.prefill(
+                    job.meta.generation,
                     instruction,
                     notice,
                     frames,
                     fault,
-                    &mut work_ms,
-                    &mut heads_ms,
+                    &mut times,
                 ))
             }
         };
@@ -219,8 +228,8 @@ impl<B: Backend> Executor<B> {
             outcome,
             started,
             finished: Instant::now(),
-            work_ms,
-            heads_ms,
+            work_ms: times.work_ms,
+            heads_ms: times.heads_ms,
         }
     }
 
@@ -253,13 +262,15 @@ impl<B: Backend> Executor<B> {
     fn append(
         &mut self,
         frame: ContextFrame,
+        generation: u64,
         fault: Option<Fault>,
-        work_ms: &mut f64,
-        heads_ms: &mut Option<f64>,
+        times: &mut JobTimes,
     ) -> Result<Option<(Arc<Published>, HeadsOut)>> {
         let t0 = Instant::now();
         let rows = self.model.config.expert.n_visual;
-        let slot = self.cache.append_slot(rows)?;
+        let Some(slot) = self.cache.append_slot(rows, generation)? else {
+            return Ok(None);
+        };
         if fault == Some(Fault::OutOfMemory) {
             return Err(EngineError::Backend(
                 "out of memory (injected fault) before the append".into(),
@@ -284,7 +295,7 @@ impl<B: Backend> Executor<B> {
             &mut self.append_ws,
         )?;
         b.synchronize()?;
-        *work_ms = ms(t0);
+        times.work_ms = ms(t0);
         let heads = Self::check_and_heads(
             &self.model,
             b,
@@ -292,7 +303,7 @@ impl<B: Backend> Executor<B> {
             &self.append_ws.h,
             rows - 1,
             "append",
-            heads_ms,
+            &mut times.heads_ms,
         )?;
         if fault == Some(Fault::LaunchFailure) {
             return Err(EngineError::Backend(
@@ -308,12 +319,12 @@ impl<B: Backend> Executor<B> {
 
     fn prefill(
         &mut self,
+        generation: u64,
         instruction: Arc<[u32]>,
         notice: Option<(Arc<[u32]>, usize)>,
         frames: Vec<ContextFrame>,
         fault: Option<Fault>,
-        work_ms: &mut f64,
-        heads_ms: &mut Option<f64>,
+        times: &mut JobTimes,
     ) -> Result<Option<(Arc<Published>, HeadsOut)>> {
         let t0 = Instant::now();
         let nv = self.model.config.expert.n_visual;
@@ -336,7 +347,9 @@ impl<B: Backend> Executor<B> {
         }
         self.cache.check_fits(&layout)?;
         let n = layout.len();
-        let slot = self.cache.rebuild_slot();
+        let Some(slot) = self.cache.rebuild_slot_in(generation) else {
+            return Ok(None);
+        };
         if fault == Some(Fault::OutOfMemory) {
             return Err(EngineError::Backend(format!(
                 "out of memory (injected fault) allocating the {n}-row rebuild workspace"
@@ -352,7 +365,7 @@ impl<B: Backend> Executor<B> {
             &mut ws,
         )?;
         b.synchronize()?;
-        *work_ms = ms(t0);
+        times.work_ms = ms(t0);
         drop(pieces);
         let row = layout.frame_ends.last().map_or(n, |e| *e) - 1;
         let heads = Self::check_and_heads(
@@ -362,7 +375,7 @@ impl<B: Backend> Executor<B> {
             &ws.h,
             row,
             "rebuild",
-            heads_ms,
+            &mut times.heads_ms,
         )?;
         if fault == Some(Fault::LaunchFailure) {
             return Err(EngineError::Backend(

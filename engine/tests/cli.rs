@@ -1038,3 +1038,85 @@ fn replay_refuses_a_cache_that_does_not_fit_with_the_numbers() {
     let o = run_replay(m.path(), &ep, &output, &["--window-cap", "100"]);
     assert!(o.status.success(), "{}", stderr(&o));
 }
+
+// ---------------------------------------------------------------- real time
+
+#[test]
+fn replay_realtime_paces_the_ticks_and_reports_every_mode() {
+    let m = model();
+    let sc = scratch();
+    let ep = sc.input.join("episode.safetensors");
+    write_input(&ep, &episode(24));
+    let output = sc.out.join("realtime.safetensors");
+    let t0 = std::time::Instant::now();
+    let o = run_replay(m.path(), &ep, &output, &["--realtime", "--tick-ms", "20"]);
+    let took = t0.elapsed();
+    assert!(o.status.success(), "{}", stderr(&o));
+    // Three modes of 24 ticks at 20 ms each.
+    assert!(took.as_millis() >= 3 * 23 * 20, "{took:?}");
+    let text = stdout(&o);
+    println!("{text}");
+    assert!(text.contains("(async execution, real time)"), "{text}");
+    assert!(
+        text.contains(
+            "real time: ticks paced at 20 ms of wall clock, async execution, deadline budget 50 ms"
+        ),
+        "{text}"
+    );
+    for mode in ["fastslow", "legacy", "frameskip"] {
+        let row = text
+            .lines()
+            .find(|l| l.starts_with(&format!("{mode:<10} ")))
+            .unwrap_or_else(|| panic!("no {mode} row:\n{text}"));
+        // The staleness histogram sums to the ticks.
+        let counts: usize = row
+            .split_whitespace()
+            .filter_map(|w| w.split_once(':'))
+            .map(|(_, n)| n.parse::<usize>().unwrap())
+            .sum();
+        assert_eq!(counts, 24, "{row}");
+    }
+    assert!(text.contains("telemetry: tick latency median"), "{text}");
+    let out = read_output(&output);
+    for key in [
+        "latency_ms",
+        "deadline_missed",
+        "fresh",
+        "command_age_ms",
+        "staleness_ticks",
+        "staleness_ms",
+        "snapshot_version",
+    ] {
+        assert_eq!(out[key].shape, [24], "{key}");
+    }
+    // fastslow: the expert every tick; the cache catches up within a tick
+    // of each append at this pace.
+    assert!(out["fresh"].ints.iter().all(|&f| f == 1));
+    assert!(
+        out["staleness_ticks"].ints.iter().all(|&s| s < 8),
+        "{:?}",
+        out["staleness_ticks"].ints
+    );
+    assert!(out["waypoints"].f32s.iter().all(|v| v.is_finite()));
+
+    // A bad period is refused.
+    let o = run_replay(m.path(), &ep, &output, &["--realtime", "--tick-ms", "0"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--tick-ms 0"), "{}", stderr(&o));
+}
+
+#[test]
+fn demo_runs_async_with_telemetry() {
+    let o = fastslow(&["demo", "--ticks", "30", "--quiet", "--execution", "async"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(
+        out.contains("mode fastslow, k 4, 30 ticks, async execution"),
+        "{out}"
+    );
+    assert!(
+        out.contains("schedule: 30 ticks, 30 fresh (100%), 7 appends, 1 rebuilds"),
+        "{out}"
+    );
+    assert!(out.contains("0 ticks degraded"), "{out}");
+}

@@ -70,17 +70,18 @@ pub fn run<B: Backend>(
     let mut frame = frame_rng.vec(n_visual * hidden, 1.0);
 
     println!(
-        "fastslow demo on {}: {what} (hidden {hidden}, {} layers; expert d_model {}), mode {}, k {}, {ticks} ticks",
+        "fastslow demo on {}: {what} (hidden {hidden}, {} layers; expert d_model {}), mode {}, k {}, {ticks} ticks, {} execution",
         model.backend.name(),
         model_cfg.backbone.num_hidden_layers,
         model_cfg.expert.d_model,
         cfg.mode,
-        cfg.k
+        cfg.k,
+        cfg.execution
     );
     println!("instruction change at tick {INSTRUCTION_CHANGE_TICK}, notice at tick {NOTICE_TICK}");
     if !quiet {
         println!(
-            "{:>5} {:>9} {:>6} {:>5} {:>22} {:>6}  first waypoint (x, y)",
+            "{:>5} {:>9} {:>6} {:>5} {:>22} {:>6}  first waypoint (x, y)  latency  cache",
             "tick", "mode", "frames", "stale", "slow system", "fresh"
         );
     }
@@ -109,7 +110,7 @@ pub fn run<B: Backend>(
         }
         if !quiet {
             println!(
-                "{:>5} {:>9} {:>6} {:>5} {:>22} {:>6}  ({:+.4}, {:+.4})",
+                "{:>5} {:>9} {:>6} {:>5} {:>22} {:>6}  ({:+.4}, {:+.4})  {:>6.2} ms  v{}{}{}",
                 t,
                 cfg.mode.to_string(),
                 out.visible_frames,
@@ -117,7 +118,17 @@ pub fn run<B: Backend>(
                 out.slow.to_string(),
                 if out.fresh { "yes" } else { "replay" },
                 out.waypoints[0][0],
-                out.waypoints[0][1]
+                out.waypoints[0][1],
+                out.latency_ms,
+                out.snapshot_version,
+                if out.deadline_missed {
+                    "  deadline missed"
+                } else {
+                    ""
+                },
+                out.degraded
+                    .as_deref()
+                    .map_or(String::new(), |d| format!("  degraded: {d}"))
             );
         }
         outs.push(out);

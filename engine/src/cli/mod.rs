@@ -3,11 +3,12 @@
 
 pub mod demo;
 pub mod inputs;
+pub mod realtime;
 pub mod soak;
 pub mod startup;
 pub mod summary;
 
-use crate::agent::{Agent, AgentConfig, EgoState, Mode};
+use crate::agent::{Agent, AgentConfig, EgoState, Mode, TickOutput};
 use crate::backend::{Backend, DeviceTensor};
 use crate::cache::{plan, FrameRef};
 use crate::checkpoint::Checkpoint;
@@ -118,6 +119,9 @@ pub struct ScheduleArgs {
     /// end_predictor probability above which the history resets.
     #[arg(long, default_value_t = 0.75)]
     pub end_threshold: f32,
+    /// A tick whose measured latency is above this budget (ms) missed its deadline.
+    #[arg(long, default_value_t = 50.0)]
+    pub deadline_ms: f64,
 }
 
 impl ScheduleArgs {
@@ -128,6 +132,7 @@ impl ScheduleArgs {
             window_cap: self.window_cap,
             keep_on_cap: self.keep_on_cap,
             end_threshold: self.end_threshold,
+            deadline_ms: self.deadline_ms,
             ..AgentConfig::default()
         }
     }
@@ -149,6 +154,9 @@ pub enum Command {
         seed: u64,
         #[arg(long, value_enum, default_value = "cpu")]
         backend: BackendArg,
+        /// Where the slow system runs: inline (sync) or on its own thread (async).
+        #[arg(long, value_enum, default_value = "sync")]
+        execution: ExecutionArg,
         /// Print only the summary.
         #[arg(long)]
         quiet: bool,
@@ -215,6 +223,10 @@ pub enum Command {
         /// Only these stages (name prefixes, e.g. `expert,append`); all by default.
         #[arg(long, value_delimiter = ',')]
         stages: Vec<String>,
+        /// Also time the whole tick with and without an append or rebuild in
+        /// flight, async and sync (`--non-blocking false` skips it).
+        #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+        non_blocking: bool,
     },
     /// Print a `bench --json` report as a Markdown table.
     BenchTable {
@@ -279,6 +291,26 @@ pub enum Command {
         staleness: usize,
         #[arg(long, value_enum, default_value = "cpu")]
         backend: BackendArg,
+        /// Where the slow system runs (default: sync; with --realtime, async).
+        #[arg(long, value_enum)]
+        execution: Option<ExecutionArg>,
+        /// Pace the ticks at --tick-ms of wall clock, as in a vehicle: slow
+        /// results are used only once done. Runs every mode of --modes and
+        /// reports per mode the fresh-control fraction, the command's age,
+        /// deadline misses and the staleness histogram; OUT holds --mode's run.
+        #[arg(long)]
+        realtime: bool,
+        /// The tick period of --realtime (ms).
+        #[arg(long, default_value_t = 50.0)]
+        tick_ms: f64,
+        /// The modes --realtime compares (--mode's run is among them).
+        #[arg(
+            long,
+            value_enum,
+            value_delimiter = ',',
+            default_value = "fastslow,legacy,frameskip"
+        )]
+        modes: Vec<ModeArg>,
     },
 }
 
@@ -311,12 +343,17 @@ pub fn run(cli: Cli) -> Result<()> {
             ticks,
             seed,
             backend,
+            execution,
             quiet,
         } => {
+            let cfg = AgentConfig {
+                execution: execution.into(),
+                ..schedule.agent_config()
+            };
             with_backend!(backend, |b| demo::run(
                 b,
                 model.as_deref(),
-                &schedule.agent_config(),
+                &cfg,
                 ticks,
                 seed,
                 quiet
@@ -373,6 +410,7 @@ pub fn run(cli: Cli) -> Result<()> {
             json,
             out,
             stages,
+            non_blocking,
         } => {
             let cfg = crate::bench::BenchConfig {
                 histories: history,
@@ -387,7 +425,8 @@ pub fn run(cli: Cli) -> Result<()> {
                 preset,
                 &cfg,
                 json.as_deref(),
-                out.as_deref()
+                out.as_deref(),
+                non_blocking
             ))
         }
         Command::Prefill {
@@ -431,12 +470,38 @@ pub fn run(cli: Cli) -> Result<()> {
             schedule,
             staleness,
             backend,
+            execution,
+            realtime,
+            tick_ms,
+            modes,
         } => {
+            let default = if realtime {
+                ExecutionArg::Async
+            } else {
+                ExecutionArg::Sync
+            };
             let cfg = AgentConfig {
                 visible_lag_frames: staleness,
+                execution: execution.unwrap_or(default).into(),
                 ..schedule.agent_config()
             };
-            with_backend!(backend, |b| replay(b, &model, &episode, &output, cfg))
+            if !(tick_ms > 0.0 && tick_ms.is_finite()) {
+                return Err(EngineError::input(format!(
+                    "--tick-ms {tick_ms}: the tick period must be a positive number of milliseconds"
+                )));
+            }
+            let pacing = realtime.then(|| Pacing {
+                tick_ms,
+                modes: modes.into_iter().map(Mode::from).collect(),
+            });
+            with_backend!(backend, |b| replay(
+                b,
+                &model,
+                &episode,
+                &output,
+                cfg,
+                pacing.as_ref()
+            ))
         }
     }
 }
@@ -501,6 +566,7 @@ fn bench<B: Backend>(
     cfg: &crate::bench::BenchConfig,
     json: Option<&Path>,
     out: Option<&Path>,
+    non_blocking: bool,
 ) -> Result<()> {
     if cfg.runs == 0 || cfg.histories.is_empty() {
         return Err(EngineError::input(
@@ -526,6 +592,11 @@ fn bench<B: Backend>(
     };
     println!("model loaded in {:.1} s", t0.elapsed().as_secs_f64());
     let mut report = crate::bench::run(&model, cfg)?;
+    if non_blocking {
+        let model = Arc::new(model);
+        report.non_blocking =
+            crate::bench::non_blocking(&model, cfg, report.copy_gbps, report.matrix_tflops)?;
+    }
     report.stamp(&crate::figures::command_line(std::env::args()))?;
     if let Some(dir) = out {
         for path in crate::figures::write_results(&report, dir)? {
@@ -603,6 +674,47 @@ fn f32_bytes(v: &[f32]) -> Vec<u8> {
 
 fn i32_bytes(v: &[i32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// `replay --realtime`: the tick period and the modes compared.
+pub struct Pacing {
+    pub tick_ms: f64,
+    pub modes: Vec<Mode>,
+}
+
+/// A real-time replay's per-tick telemetry, as output tensors.
+fn telemetry_tensors(outs: &[TickOutput]) -> Vec<(TensorHeader, Vec<u8>)> {
+    let n = outs.len();
+    let f = |name: &str, v: Vec<f32>| (TensorHeader::new(name, DType::F32, &[n]), f32_bytes(&v));
+    let i = |name: &str, v: Vec<i32>| (TensorHeader::new(name, DType::I32, &[n]), i32_bytes(&v));
+    let u = |name: &str, v: Vec<u8>| (TensorHeader::new(name, DType::U8, &[n]), v);
+    vec![
+        f(
+            "latency_ms",
+            outs.iter().map(|o| o.latency_ms as f32).collect(),
+        ),
+        u(
+            "deadline_missed",
+            outs.iter().map(|o| u8::from(o.deadline_missed)).collect(),
+        ),
+        u("fresh", outs.iter().map(|o| u8::from(o.fresh)).collect()),
+        f(
+            "command_age_ms",
+            outs.iter().map(|o| o.command_age_ms as f32).collect(),
+        ),
+        i(
+            "staleness_ticks",
+            outs.iter().map(|o| o.staleness_ticks as i32).collect(),
+        ),
+        f(
+            "staleness_ms",
+            outs.iter().map(|o| o.staleness_ms as f32).collect(),
+        ),
+        i(
+            "snapshot_version",
+            outs.iter().map(|o| o.snapshot_version as i32).collect(),
+        ),
+    ]
 }
 
 /// Writes output tensors atomically (a temporary file renamed into place).
@@ -714,6 +826,7 @@ pub fn replay<B: Backend>(
     episode: &Path,
     output: &Path,
     cfg: AgentConfig,
+    pacing: Option<&Pacing>,
 ) -> Result<()> {
     let mut startup = startup::Startup::begin("start + backend open");
     let ck = Checkpoint::open(model_dir)?;
@@ -740,29 +853,41 @@ pub fn replay<B: Backend>(
     startup.phase("upload");
     let bytes: usize = ck.sizes().iter().map(|(_, _, b)| b).sum();
     startup.annotate_last(|secs| startup::rate(bytes, secs));
-    let mut agent = Agent::new(model.clone(), cfg.clone())?;
-    agent.set_instruction(&instruction).map_err(|e| {
-        EngineError::input(format!("{}: tensor `instruction`: {e}", episode.display()))
-    })?;
+    let ego_at = |t: usize| EgoState {
+        prev_waypoints: prev.as_ref().map(|p| {
+            p[t * nw * 2..(t + 1) * nw * 2]
+                .chunks_exact(2)
+                .map(|c| [c[0], c[1]])
+                .collect()
+        }),
+        control: [control[3 * t], control[3 * t + 1], control[3 * t + 2]],
+        speed: speed[t],
+        target: [target[2 * t], target[2 * t + 1]],
+    };
+    let frame_at = |t: usize| &frames[t * nv * hidden..(t + 1) * nv * hidden];
+    let new_agent = |cfg: &AgentConfig| -> Result<Agent<B>> {
+        let mut agent = Agent::new(model.clone(), cfg.clone())?;
+        agent.set_instruction(&instruction).map_err(|e| {
+            EngineError::input(format!("{}: tensor `instruction`: {e}", episode.display()))
+        })?;
+        Ok(agent)
+    };
+    let mut agent = new_agent(&cfg)?;
     startup.phase("agent setup");
-    let mut outs = Vec::with_capacity(ticks);
-    for t in 0..ticks {
-        let ego = EgoState {
-            prev_waypoints: prev.as_ref().map(|p| {
-                p[t * nw * 2..(t + 1) * nw * 2]
-                    .chunks_exact(2)
-                    .map(|c| [c[0], c[1]])
-                    .collect()
-            }),
-            control: [control[3 * t], control[3 * t + 1], control[3 * t + 2]],
-            speed: speed[t],
-            target: [target[2 * t], target[2 * t + 1]],
+    let (outs, late) = {
+        let mut tick = |t: usize| -> Result<TickOutput> {
+            let out = agent.tick(frame_at(t), &ego_at(t))?;
+            if t == 0 {
+                startup.phase("first tick");
+            }
+            Ok(out)
         };
-        outs.push(agent.tick(&frames[t * nv * hidden..(t + 1) * nv * hidden], &ego)?);
-        if t == 0 {
-            startup.phase("first tick");
+        match pacing {
+            Some(p) => realtime::paced(ticks, p.tick_ms, &mut tick)?,
+            None => ((0..ticks).map(&mut tick).collect::<Result<Vec<_>>>()?, 0),
         }
-    }
+    };
+    drop(agent);
     let wp: Vec<f32> = outs
         .iter()
         .flat_map(|o| o.waypoints.iter().flatten().copied())
@@ -789,19 +914,65 @@ pub fn replay<B: Backend>(
                 TensorHeader::new("end_prob", DType::F32, &[ticks]),
                 f32_bytes(&end),
             ),
-        ],
+        ]
+        .into_iter()
+        .chain(
+            pacing
+                .map(|_| telemetry_tensors(&outs))
+                .into_iter()
+                .flatten(),
+        )
+        .collect(),
     )?;
     println!(
-        "replay on {} ({} mode, k {}, staleness {}): {ticks} ticks -> {}",
+        "replay on {} ({} mode, k {}, staleness {}): {ticks} ticks -> {} ({} execution{})",
         model.backend.name(),
         cfg.mode,
         cfg.k,
         cfg.visible_lag_frames,
-        output.display()
+        output.display(),
+        cfg.execution,
+        if pacing.is_some() { ", real time" } else { "" }
     );
     if ticks > 0 {
         println!("{}", startup.line());
     }
     summary::print(&outs);
+    if let Some(p) = pacing {
+        let mut reports = Vec::new();
+        for &mode in &p.modes {
+            if mode == cfg.mode {
+                reports.push(realtime::ModeReport::of(
+                    mode,
+                    cfg.execution,
+                    cfg.deadline_ms,
+                    &outs,
+                    late,
+                ));
+                continue;
+            }
+            let mode_cfg = AgentConfig {
+                mode,
+                ..cfg.clone()
+            };
+            let mut agent = new_agent(&mode_cfg)?;
+            let (o, late) =
+                realtime::paced(ticks, p.tick_ms, |t| agent.tick(frame_at(t), &ego_at(t)))?;
+            reports.push(realtime::ModeReport::of(
+                mode,
+                cfg.execution,
+                cfg.deadline_ms,
+                &o,
+                late,
+            ));
+        }
+        if !p.modes.contains(&cfg.mode) {
+            reports.insert(
+                0,
+                realtime::ModeReport::of(cfg.mode, cfg.execution, cfg.deadline_ms, &outs, late),
+            );
+        }
+        realtime::print(p.tick_ms, &reports);
+    }
     Ok(())
 }

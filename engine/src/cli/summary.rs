@@ -13,6 +13,38 @@ pub fn stats(samples: &mut [f64]) -> Option<(f64, f64, f64, usize)> {
     Some((at(0.5), at(0.99), mean, samples.len()))
 }
 
+/// The `q` quantile (0 to 1) of `samples`, sorting them; `None` when empty.
+pub fn quantile(samples: &mut [f64], q: f64) -> Option<f64> {
+    if samples.is_empty() {
+        return None;
+    }
+    samples.sort_by(|a, b| a.total_cmp(b));
+    Some(samples[((samples.len() - 1) as f64 * q).round() as usize])
+}
+
+/// Every tick's telemetry in one line: measured latency, deadline misses,
+/// staleness in ticks and milliseconds, cache versions read, degraded ticks.
+pub fn telemetry(outs: &[TickOutput]) -> String {
+    let mut lat: Vec<f64> = outs.iter().map(|o| o.latency_ms).collect();
+    let mut st: Vec<f64> = outs.iter().map(|o| o.staleness_ticks as f64).collect();
+    let mut st_ms: Vec<f64> = outs.iter().map(|o| o.staleness_ms).collect();
+    let mut versions: Vec<u64> = outs.iter().map(|o| o.snapshot_version).collect();
+    versions.dedup();
+    let q = |v: &mut Vec<f64>, p| quantile(v, p).unwrap_or(0.0);
+    format!(
+        "telemetry: tick latency median {:.3} ms, p99 {:.3} ms; {} deadline misses; staleness median {} / max {} ticks ({:.1} / {:.1} ms); {} cache versions read; {} ticks degraded",
+        q(&mut lat, 0.5),
+        q(&mut lat, 0.99),
+        outs.iter().filter(|o| o.deadline_missed).count(),
+        q(&mut st, 0.5),
+        q(&mut st, 1.0),
+        q(&mut st_ms, 0.5),
+        q(&mut st_ms, 1.0),
+        versions.len(),
+        outs.iter().filter(|o| o.degraded.is_some()).count()
+    )
+}
+
 pub fn print(outs: &[TickOutput]) {
     println!("stage latency (ms, wall clock):   median      p99     mean    count");
     type Stage = (&'static str, fn(&TickOutput) -> Option<f64>);
@@ -41,4 +73,5 @@ pub fn print(outs: &[TickOutput]) {
         count(|s| matches!(s, SlowWork::Rebuild(_))),
         count(|s| matches!(s, SlowWork::Recompute(_))),
     );
+    println!("{}", telemetry(outs));
 }
