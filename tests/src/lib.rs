@@ -1,5 +1,6 @@
 //! Shared helpers of the cross-crate tests.
 
+pub mod async_check;
 pub mod end_to_end;
 pub mod fuzz;
 pub mod ops;

@@ -18,15 +18,11 @@ use fastslow::agent::{Completion, JobOutcome};
 use fastslow::backend::Backend;
 use fastslow::cache::{plan, KvCache, Published};
 use fastslow::checkpoint::ModelConfig;
-use fastslow::cpu::CpuKv;
-use fastslow::model::{ExpertWorkspace, Piece, Workspace};
 use fastslow::slow::{Fault, FaultHook, FaultSite};
 use fastslow::synth::{Preset, Rng};
-use fastslow::{
-    Agent, AgentConfig, CpuBackend, EgoState, Execution, Invalidation, Mode, Model, SlowWork,
-    TickOutput,
-};
+use fastslow::{Agent, AgentConfig, EgoState, Execution, Invalidation, Mode, SlowWork, TickOutput};
 use fastslow_loader::{BackboneConfig, ExpertConfig};
+use fastslow_tests::async_check::{bits, random_ego, Reference};
 use fastslow_tests::{random_frames, random_tokens, tiny_model, tiny_model_with};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
@@ -63,139 +59,6 @@ fn micro_config() -> ModelConfig {
             state_dim: 16,
             rms_norm_eps: 1e-6,
         },
-    }
-}
-
-fn bits(w: &[[f32; 2]]) -> Vec<u32> {
-    w.iter().flatten().map(|v| v.to_bits()).collect()
-}
-
-/// The expert's state vector, as the agent builds it from `ego`.
-fn state_of(ego: &EgoState) -> Vec<f32> {
-    let mut s: Vec<f32> = ego
-        .prev_waypoints
-        .as_ref()
-        .expect("the tests pass explicit previous waypoints")
-        .iter()
-        .flatten()
-        .copied()
-        .collect();
-    s.extend(ego.control);
-    s.push(ego.speed);
-    s.extend(ego.target);
-    s
-}
-
-fn random_ego(rng: &mut Rng) -> EgoState {
-    EgoState {
-        prev_waypoints: Some((0..5).map(|_| [rng.symmetric(), rng.symmetric()]).collect()),
-        control: [0.1 * rng.symmetric(), 0.5, 0.0],
-        speed: 4.0 + rng.symmetric(),
-        target: [20.0, rng.symmetric()],
-    }
-}
-
-/// An independent, synchronous cache that follows the states the ticks
-/// report: extended by appends where the new state extends the one it
-/// holds, rebuilt from scratch otherwise.
-struct Reference {
-    model: Arc<Model<CpuBackend>>,
-    kv: CpuKv,
-    /// The state it holds (`None`: nothing yet).
-    holds: Option<Published>,
-    append_ws: Workspace<CpuBackend>,
-    ews: ExpertWorkspace<CpuBackend>,
-    rebuilds: usize,
-    appends: usize,
-}
-
-impl Reference {
-    fn new(model: &Arc<Model<CpuBackend>>, capacity: usize) -> Reference {
-        let b = &model.backend;
-        Reference {
-            model: model.clone(),
-            kv: b.alloc_kv(model.kv_shape(capacity)).unwrap(),
-            holds: None,
-            append_ws: Workspace::new(b, &model.backbone.stack, model.config.expert.n_visual)
-                .unwrap(),
-            ews: model.expert.workspace(b).unwrap(),
-            rebuilds: 0,
-            appends: 0,
-        }
-    }
-
-    /// Makes the reference cache hold exactly `p`'s content (checking that
-    /// `p`'s layout is the one its content plans to).
-    fn follow(&mut self, p: &Published) {
-        let nv = self.model.config.expert.n_visual;
-        let Some(instruction) = &p.instruction else {
-            assert!(p.frames.is_empty() && p.layout.is_empty(), "an empty state");
-            return;
-        };
-        let refs = p.frame_refs();
-        let (pieces, layout) = plan(instruction, &refs, p.notice_ref(), nv);
-        assert_eq!(layout, p.layout, "version {}: layout vs content", p.version);
-        let extends = self.holds.as_ref().filter(|h| {
-            let k = h.frames.len();
-            h.instruction == p.instruction
-                && h.notice == p.notice
-                && h.layout.notice == p.layout.notice
-                && k <= p.frames.len()
-                && h.frames[..] == p.frames[..k]
-                && h.layout.frame_ends[..] == p.layout.frame_ends[..k]
-        });
-        let b = &self.model.backend;
-        match extends {
-            Some(h) => {
-                let k = h.frames.len();
-                let mut start = h.layout.len();
-                for f in &p.frames[k..] {
-                    self.model
-                        .backbone
-                        .forward(
-                            b,
-                            &[Piece::Embeds(&f.tokens)],
-                            &mut self.kv,
-                            start,
-                            &mut self.append_ws,
-                        )
-                        .unwrap();
-                    start += nv;
-                    self.appends += 1;
-                }
-            }
-            None => {
-                let mut ws = Workspace::new(b, &self.model.backbone.stack, layout.len()).unwrap();
-                self.model
-                    .backbone
-                    .forward(b, &pieces, &mut self.kv, 0, &mut ws)
-                    .unwrap();
-                self.rebuilds += 1;
-            }
-        }
-        self.holds = Some(p.clone());
-    }
-
-    /// The expert, synchronously, against the state `out` reports.
-    fn expert(&mut self, out: &TickOutput, ego: &EgoState, frame: &[f32], lag: usize) -> Vec<u32> {
-        let p = &out.context;
-        self.follow(p);
-        let frames = p.frames.len().saturating_sub(lag);
-        assert_eq!(out.visible_frames, frames, "tick {}", out.tick);
-        let n_visible = p.layout.prefix_len(frames);
-        let w = self
-            .model
-            .expert
-            .forward(
-                &self.model.backend,
-                &state_of(ego),
-                frame,
-                &self.kv,
-                n_visible,
-                &mut self.ews,
-            )
-            .unwrap();
-        bits(&w)
     }
 }
 

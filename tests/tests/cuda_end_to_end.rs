@@ -12,3 +12,18 @@ fn cuda_prefill_replay_and_golden_match_the_cpu() {
     }
     fastslow_tests::end_to_end::against_cpu(CudaBackend::new(0).expect("a CUDA device"));
 }
+
+/// `Execution::Async` on the card: the slow system on a second stream of
+/// the same context racing the ticks; every tick against the CPU expert on
+/// the state it reports (within the kernels' tolerance).
+#[test]
+fn cuda_async_ticks_match_the_cpu_on_their_snapshots() {
+    if !fastslow_kernels_cuda::driver_available() {
+        println!("SKIPPED: no CUDA driver on this machine");
+        return;
+    }
+    fastslow_tests::async_check::async_against_cpu(
+        CudaBackend::new(0).expect("a CUDA device"),
+        2000,
+    );
+}

@@ -264,3 +264,12 @@ fn wgpu_and_cuda_llama7b_bench() {
         fastslow::bench::run(&m, &bench).unwrap();
     }
 }
+
+/// `Execution::Async` on this adapter: the slow system on a forked handle
+/// (its own recorder on the same device and queue) racing the ticks; every
+/// tick against the CPU expert on the state it reports.
+#[test]
+fn wgpu_async_ticks_match_the_cpu_on_their_snapshots() {
+    let Some(b) = backend() else { return };
+    fastslow_tests::async_check::async_against_cpu(b, 300);
+}
