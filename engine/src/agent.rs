@@ -688,7 +688,6 @@ impl<B: Backend> Agent<B> {
         let fresh = expert_ran || report.fresh_command;
         let end = Instant::now();
         let latency_ms = ms_between(start, end);
-        let zeros = vec![[0.0f32; 2]; self.model.config.expert.n_waypoints];
         let (waypoints, command_tick, command_age_ms, visible_frames, newest, context) =
             match &self.last {
                 Some(c) => (
@@ -699,7 +698,14 @@ impl<B: Backend> Agent<B> {
                     c.newest,
                     c.context.clone(),
                 ),
-                None => (zeros, None, 0.0, 0, None, self.empty.clone()),
+                None => (
+                    vec![[0.0f32; 2]; self.model.config.expert.n_waypoints],
+                    None,
+                    0.0,
+                    0,
+                    None,
+                    self.empty.clone(),
+                ),
             };
         let (staleness_ticks, staleness_ms) = match newest {
             Some((tick, at)) => (t - tick, ms_between(at, end)),
