@@ -195,14 +195,14 @@ impl SoakReport {
             match flat {
                 Some((min, max, from, to, slope)) => {
                     s += &format!(
-                        "{what} (MiB, {} samples): {:.1} at tick 0; after tick {}: {:.1} then min {:.1} / max {:.1} (spread {:.2}), {:.1} at the end, slope {:+.3} MiB per 100k ticks\n",
+                        "{what} (MiB, {} samples): {:.1} at tick 0; after tick {}: {:.1} then min {:.1} / max {:.1} (spread {}), {:.1} at the end, slope {:+.3} MiB per 100k ticks\n",
                         self.samples.len(),
                         at_start.map_or(f64::NAN, mb),
                         self.warmup_ticks,
                         mb(from),
                         mb(min),
                         mb(max),
-                        mb(max - min),
+                        crate::memory::human(max - min),
                         mb(to),
                         slope / (1 << 20) as f64
                     )

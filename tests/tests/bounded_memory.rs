@@ -6,8 +6,9 @@
 //!
 //!     cargo test --release -p fastslow-tests --test bounded_memory -- --ignored --nocapture
 //!
-//! (`FASTSLOW_SOAK_TICKS` changes its length; `fastslow soak` is the same run
-//! from the command line, on any backend.)
+//! (`FASTSLOW_SOAK_TICKS` changes its length, `FASTSLOW_SOAK_EXECUTION=async`
+//! its execution; `fastslow soak` is the same run from the command line, on
+//! any backend.)
 
 use fastslow::soak::{self, SoakConfig};
 use fastslow::{AgentConfig, Execution};
@@ -56,14 +57,21 @@ fn soak_100k_ticks_flat_host_memory() {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(100_000);
-    let cfg = AgentConfig::default();
+    let execution = match std::env::var("FASTSLOW_SOAK_EXECUTION").as_deref() {
+        Ok("async") => Execution::Async,
+        _ => Execution::Sync,
+    };
+    let cfg = AgentConfig {
+        execution,
+        ..AgentConfig::default()
+    };
     let script = SoakConfig {
         ticks,
         warmup_ticks: ticks / 10,
         ..SoakConfig::default()
     };
     let r = soak::run(tiny_model(41), &cfg, &script).unwrap();
-    println!("{}", r.summary());
+    println!("{execution}: {}", r.summary());
     assert!(r.violations.is_empty(), "{:?}", r.violations);
     assert_eq!(r.max_frames, cfg.window_cap);
     let (min, max, _, _, slope) = r.rss_flatness().unwrap();
