@@ -1120,3 +1120,59 @@ fn demo_runs_async_with_telemetry() {
     );
     assert!(out.contains("0 ticks degraded"), "{out}");
 }
+
+#[test]
+fn bench_reports_the_tick_with_and_without_slow_work_in_flight() {
+    let sc = scratch();
+    let json = sc.out.join("bench.json");
+    let o = fastslow(&[
+        "bench",
+        "--preset",
+        "tiny",
+        "--history",
+        "3",
+        "--runs",
+        "4",
+        "--warmup",
+        "1",
+        "--stages",
+        "expert tick",
+        "--json",
+        s(&json),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let text = stdout(&o);
+    for stage in fastslow::bench::NON_BLOCKING_STAGES {
+        assert!(text.contains(stage), "{stage} missing:\n{text}");
+    }
+    assert!(
+        text.contains("p99") && text.contains("against idle"),
+        "{text}"
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let rows = report["non_blocking"].as_array().unwrap();
+    assert_eq!(rows.len(), 5, "{rows:?}");
+    assert!(rows.iter().all(|r| r["history_frames"] == 3));
+    // The table of bench-table is the stages alone.
+    let o = fastslow(&["bench-table", s(&json)]);
+    assert!(!stdout(&o).contains("async"), "{}", stdout(&o));
+    // And it can be skipped.
+    let o = fastslow(&[
+        "bench",
+        "--preset",
+        "tiny",
+        "--history",
+        "3",
+        "--runs",
+        "2",
+        "--warmup",
+        "0",
+        "--stages",
+        "expert tick",
+        "--non-blocking",
+        "false",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(!stdout(&o).contains("non-blocking"), "{}", stdout(&o));
+}
