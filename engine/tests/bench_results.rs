@@ -5,6 +5,8 @@
 //! redraws the same files; `demo --model` and `replay` print their start-up
 //! time by phase. No timing is asserted.
 
+mod common;
+use common::{fastslow, s, stderr, stdout};
 use fastslow::bench::{self, BenchConfig};
 use fastslow::figures;
 use fastslow::synth::{self, Preset, Rng};
@@ -13,27 +15,6 @@ use fastslow_loader::{write_safetensors, DType, TensorHeader};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::process::{Command, Output};
-
-fn fastslow(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_fastslow"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("the fastslow binary runs")
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
 
 // ------------------------------------------------------------ PNG check
 

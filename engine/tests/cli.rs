@@ -3,36 +3,18 @@
 //! the tensor and the problem, exit status 2, and no output file (nor a
 //! temporary one) left behind.
 
+mod common;
+use common::{fastslow, s, stderr, stdout};
 use fastslow::synth::{self, Preset, Rng};
 use fastslow_loader::{write_safetensors, DType, SafeTensorsFile, TensorHeader};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
 const HIDDEN: usize = 128;
 const VOCAB: i32 = 512;
 
 // ---------------------------------------------------------------- helpers
-
-fn fastslow(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_fastslow"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("the fastslow binary runs")
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
 
 /// A tiny f32 checkpoint, written through the library.
 fn model() -> tempfile::TempDir {
