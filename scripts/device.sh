@@ -7,8 +7,9 @@
 #   scripts/device.sh wgpu        wgpu through Vulkan on the GPU (carry .gl too, from
 #                                 scripts/fetch-vulkan-loader.sh): llama7b bench, wgpu then cuda
 #   scripts/device.sh ab          prefill, append and expert on llama7b with programmatic
-#                                 dependent launch on and off (FASTSLOW_PDL) and both
-#                                 tensor-core projection versions (FASTSLOW_TC)
+#                                 dependent launch on and off (FASTSLOW_PDL), both
+#                                 tensor-core projection versions (FASTSLOW_TC), and the
+#                                 norms fused into the projections (FASTSLOW_FUSE_NORM)
 #   scripts/device.sh quick       the op checks, then expert tick and append with programmatic
 #                                 dependent launch on and off (about 4 minutes)
 #   scripts/device.sh peers       benches/peers/run-device.sh: transformers and the PyTorch
@@ -39,6 +40,11 @@ for what in "$@"; do
       done
       echo "=== backend_ops with the v2 tensor-core projections (FASTSLOW_TC=2)"
       FASTSLOW_TC=2 "$bin/backend_ops" --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops-tc2.log" | grep -E "passed|failed|panicked|worst" | tail -8
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      echo "=== backend_ops and the tiny end to end with the norms fused into the projections (FASTSLOW_FUSE_NORM=1)"
+      FASTSLOW_FUSE_NORM=1 "$bin/backend_ops" --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops-fuse.log" | grep -E "passed|failed|panicked|worst" | tail -8
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      FASTSLOW_FUSE_NORM=1 "$bin/cuda_end_to_end" --nocapture --test-threads 1 2>&1 | tee "$OUT/cuda_end_to_end-fuse.log" | grep -E "passed|failed|panicked|mm" | tail -8
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     bench)
@@ -95,11 +101,11 @@ PY
       # The checkpoint of `llama7b` when it is there (loads faster than a preset is made).
       model="--preset llama7b"
       [ -e /tmp/llama7b/config.json ] && model="--model /tmp/llama7b"
-      for v in "1 1 prefill,append,expert" "0 1 append,expert" "1 2 prefill"; do
+      for v in "1 1 0 prefill,append,expert" "0 1 0 append,expert" "1 2 0 prefill" "1 1 1 append,expert"; do
         set -- $v
-        echo "=== FASTSLOW_PDL=$1 FASTSLOW_TC=$2 ($3)"
-        FASTSLOW_PDL=$1 FASTSLOW_TC=$2 "$bin/fastslow" bench --backend cuda $model --history 40,100 \
-          --stages "$3" --json "$OUT/bench-pdl$1-tc$2.json" 2>&1 | tee "$OUT/bench-pdl$1-tc$2.log"
+        echo "=== FASTSLOW_PDL=$1 FASTSLOW_TC=$2 FASTSLOW_FUSE_NORM=$3 ($4)"
+        FASTSLOW_PDL=$1 FASTSLOW_TC=$2 FASTSLOW_FUSE_NORM=$3 "$bin/fastslow" bench --backend cuda $model --history 40,100 \
+          --stages "$4" --json "$OUT/bench-pdl$1-tc$2-fuse$3.json" 2>&1 | tee "$OUT/bench-pdl$1-tc$2-fuse$3.log"
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
       ;;

@@ -238,15 +238,6 @@ pub trait Backend: Send + Sync + 'static {
         eps: f32,
         out: &mut Self::Tensor,
     ) -> Result<()>;
-    /// `x += delta; out = rmsnorm(x) * w`: the residual add fused with the next norm.
-    fn add_rmsnorm(
-        &self,
-        x: &mut Self::Tensor,
-        delta: &Self::Tensor,
-        w: &Self::Tensor,
-        eps: f32,
-        out: &mut Self::Tensor,
-    ) -> Result<()>;
     /// `out = act(x · wᵀ + bias)` with `w` `[out, in]`.
     fn linear(
         &self,
@@ -263,6 +254,46 @@ pub trait Backend: Send + Sync + 'static {
         gate_up: &Self::Tensor,
         out: &mut Self::Tensor,
     ) -> Result<()>;
+    /// `residual += x · wᵀ`: an output projection (attention, FFN down)
+    /// adding into the residual stream, the sum rounded once.
+    fn linear_residual(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Tensor,
+        residual: &mut Self::Tensor,
+    ) -> Result<()>;
+    /// `out = (rmsnorm(x) * norm) · wᵀ`: a pre-norm projection. `normed`
+    /// (`x`'s shape) holds the normed rows where a backend computes them
+    /// apart; its contents are unspecified afterwards. A backend may
+    /// normalize inside the projection instead (CUDA, for few tokens).
+    #[allow(clippy::too_many_arguments)]
+    fn rmsnorm_linear(
+        &self,
+        x: &Self::Tensor,
+        norm: &Self::Tensor,
+        eps: f32,
+        w: &Self::Tensor,
+        normed: &mut Self::Tensor,
+        out: &mut Self::Tensor,
+    ) -> Result<()> {
+        self.rmsnorm(x, norm, eps, normed)?;
+        self.linear(normed, w, None, Act::None, out)
+    }
+    /// `out = swiglu(rmsnorm(x) * norm)`, with `normed` as in
+    /// [`Backend::rmsnorm_linear`].
+    #[allow(clippy::too_many_arguments)]
+    fn rmsnorm_swiglu(
+        &self,
+        x: &Self::Tensor,
+        norm: &Self::Tensor,
+        eps: f32,
+        gate_up: &Self::Tensor,
+        normed: &mut Self::Tensor,
+        out: &mut Self::Tensor,
+    ) -> Result<()> {
+        self.rmsnorm(x, norm, eps, normed)?;
+        self.swiglu(normed, gate_up, out)
+    }
     /// Rotates the query and key heads of `qkv` (rows at absolute positions
     /// `start..`) in place and writes the rotated keys and the values into
     /// `kv[layer]` at positions `start..start + rows`.

@@ -356,18 +356,6 @@ impl Backend for CpuBackend {
         Ok(())
     }
 
-    fn add_rmsnorm(
-        &self,
-        x: &mut CpuTensor,
-        delta: &CpuTensor,
-        w: &CpuTensor,
-        eps: f32,
-        out: &mut CpuTensor,
-    ) -> Result<()> {
-        self.add(x, delta)?;
-        self.rmsnorm(x, w, eps, out)
-    }
-
     fn linear(
         &self,
         x: &CpuTensor,
@@ -378,6 +366,23 @@ impl Backend for CpuBackend {
     ) -> Result<()> {
         check::linear(x, w, bias, out)?;
         matmul(x, w, bias, act, &mut out.data);
+        Ok(())
+    }
+
+    fn linear_residual(
+        &self,
+        x: &CpuTensor,
+        w: &CpuTensor,
+        residual: &mut CpuTensor,
+    ) -> Result<()> {
+        check::linear(x, w, None, residual)?;
+        let mut delta = vec![0f32; x.rows * w.rows];
+        matmul(x, w, None, Act::None, &mut delta);
+        residual
+            .data
+            .iter_mut()
+            .zip(&delta)
+            .for_each(|(r, d)| *r += d);
         Ok(())
     }
 

@@ -365,21 +365,6 @@ impl Backend for CudaBackend {
         )?)
     }
 
-    fn add_rmsnorm(
-        &self,
-        x: &mut CudaTensor,
-        delta: &CudaTensor,
-        w: &CudaTensor,
-        eps: f32,
-        out: &mut CudaTensor,
-    ) -> Result<()> {
-        check::same("add_rmsnorm", x, delta)?;
-        check::rmsnorm(x, w, out)?;
-        Ok(norm::add_rmsnorm(
-            &self.gpu, &x.buf, &delta.buf, &w.buf, &out.buf, x.rows, x.cols, eps,
-        )?)
-    }
-
     fn linear(
         &self,
         x: &CudaTensor,
@@ -413,6 +398,70 @@ impl Backend for CudaBackend {
             x.rows,
             x.cols,
             f,
+        )?)
+    }
+
+    fn linear_residual(
+        &self,
+        x: &CudaTensor,
+        w: &CudaTensor,
+        residual: &mut CudaTensor,
+    ) -> Result<()> {
+        check::linear(x, w, None, residual)?;
+        Ok(linear::linear_residual(
+            &self.gpu,
+            &x.buf,
+            &w.buf,
+            &residual.buf,
+            x.rows,
+            x.cols,
+            w.rows,
+        )?)
+    }
+
+    fn rmsnorm_linear(
+        &self,
+        x: &CudaTensor,
+        norm: &CudaTensor,
+        eps: f32,
+        w: &CudaTensor,
+        normed: &mut CudaTensor,
+        out: &mut CudaTensor,
+    ) -> Result<()> {
+        check::rmsnorm(x, norm, normed)?;
+        check::linear(x, w, None, out)?;
+        Ok(linear::rmsnorm_linear(
+            &self.gpu,
+            &x.buf,
+            &norm.buf,
+            eps,
+            &w.buf,
+            &normed.buf,
+            &out.buf,
+            (x.rows, x.cols, w.rows),
+        )?)
+    }
+
+    fn rmsnorm_swiglu(
+        &self,
+        x: &CudaTensor,
+        norm: &CudaTensor,
+        eps: f32,
+        gate_up: &CudaTensor,
+        normed: &mut CudaTensor,
+        out: &mut CudaTensor,
+    ) -> Result<()> {
+        check::rmsnorm(x, norm, normed)?;
+        check::swiglu(x, gate_up, out)?;
+        Ok(linear::rmsnorm_swiglu(
+            &self.gpu,
+            &x.buf,
+            &norm.buf,
+            eps,
+            &gate_up.buf,
+            &normed.buf,
+            &out.buf,
+            (x.rows, x.cols, gate_up.rows / 2),
         )?)
     }
 

@@ -332,27 +332,7 @@ impl Backend for WgpuBackend {
         out: &mut WgpuTensor,
     ) -> Result<()> {
         check::rmsnorm(x, w, out)?;
-        Ok(ops::rmsnorm(&self.gpu, &x.t, None, &w.t, eps, &out.t)?)
-    }
-
-    fn add_rmsnorm(
-        &self,
-        x: &mut WgpuTensor,
-        delta: &WgpuTensor,
-        w: &WgpuTensor,
-        eps: f32,
-        out: &mut WgpuTensor,
-    ) -> Result<()> {
-        check::same("add_rmsnorm", x, delta)?;
-        check::rmsnorm(x, w, out)?;
-        Ok(ops::rmsnorm(
-            &self.gpu,
-            &x.t,
-            Some(&delta.t),
-            &w.t,
-            eps,
-            &out.t,
-        )?)
+        Ok(ops::rmsnorm(&self.gpu, &x.t, &w.t, eps, &out.t)?)
     }
 
     fn linear(
@@ -377,6 +357,16 @@ impl Backend for WgpuBackend {
     fn swiglu(&self, x: &WgpuTensor, gate_up: &WgpuTensor, out: &mut WgpuTensor) -> Result<()> {
         check::swiglu(x, gate_up, out)?;
         Ok(ops::swiglu(&self.gpu, &x.t, &gate_up.t, &out.t)?)
+    }
+
+    fn linear_residual(
+        &self,
+        x: &WgpuTensor,
+        w: &WgpuTensor,
+        residual: &mut WgpuTensor,
+    ) -> Result<()> {
+        check::linear(x, w, None, residual)?;
+        Ok(ops::linear_residual(&self.gpu, &x.t, &w.t, &residual.t)?)
     }
 
     fn rope_kv_append(

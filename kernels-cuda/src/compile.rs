@@ -23,13 +23,16 @@ const LAUNCH_ORDER: &str = include_str!("launch_order.cuh");
 /// The tile machinery shared by the two attention kernels.
 const ATTENTION_TILES: &str = include_str!("attention_tiles.cuh");
 
+/// The projections' epilogue (activation codes, accumulate into the output).
+const EPILOGUE: &str = include_str!("epilogue.cuh");
+
 /// Every kernel source of the backend.
 pub const SOURCES: &[Source] = &[
     Source {
         name: "rmsnorm.cu",
         prelude: "",
         code: include_str!("rmsnorm.cu"),
-        kernels: &["rmsnorm_f16", "add_rmsnorm_f16"],
+        kernels: &["rmsnorm_f16"],
     },
     Source {
         name: "elementwise.cu",
@@ -39,13 +42,18 @@ pub const SOURCES: &[Source] = &[
     },
     Source {
         name: "linear_skinny.cu",
-        prelude: "",
+        prelude: EPILOGUE,
         code: include_str!("linear_skinny.cu"),
-        kernels: &["linear_skinny_f16", "swiglu_skinny_f16"],
+        kernels: &[
+            "linear_skinny_f16",
+            "swiglu_skinny_f16",
+            "linear_skinny_normed_f16",
+            "swiglu_skinny_normed_f16",
+        ],
     },
     Source {
         name: "linear_tc.cu",
-        prelude: "",
+        prelude: EPILOGUE,
         code: include_str!("linear_tc.cu"),
         kernels: &[
             "linear_tc_f16",

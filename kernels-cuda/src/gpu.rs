@@ -73,6 +73,9 @@ pub struct Gpu {
     /// Which tensor-core projection kernels run (`FASTSLOW_TC`: 1 or 2,
     /// `linear_tc.cu`).
     pub tc_version: u8,
+    /// The skinny projections normalize their input themselves where the
+    /// rows fit (`FASTSLOW_FUSE_NORM=1`; `ops::linear::rmsnorm_linear`).
+    pub fuse_norm: bool,
 }
 
 impl Gpu {
@@ -128,7 +131,15 @@ impl Gpu {
             Ok("2") => 2,
             _ => 1,
         };
-        tracing::info!("cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version}", funcs.len(), if pdl { "on" } else { "off" });
+        // Off by default until it has been measured on a card, as PDL.
+        let fuse_norm = std::env::var("FASTSLOW_FUSE_NORM").is_ok_and(|v| v == "1");
+        let on_off = |b: bool| if b { "on" } else { "off" };
+        tracing::info!(
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version}, norms fused into projections {}",
+            funcs.len(),
+            on_off(pdl),
+            on_off(fuse_norm)
+        );
         Ok(Gpu {
             ctx,
             stream,
@@ -140,6 +151,7 @@ impl Gpu {
             compile_ms,
             pdl,
             tc_version,
+            fuse_norm,
         })
     }
 

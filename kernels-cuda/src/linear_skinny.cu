@@ -1,12 +1,20 @@
 // Skinny projections for 1..16 tokens: weight-streaming GEMVs on the tensor
 // cores.
 //
-//   linear_skinny_f16: out[t][o] = act(sum_k x[t][k] * w[o][k] + bias[o])
+//   linear_skinny_f16: out[t][o] = act(sum_k x[t][k] * w[o][k] + bias[o]) (+ out[t][o])
 //   swiglu_skinny_f16: out[t][j] = silu(x_t . w[j]) * (x_t . w[d_ff + j])
 //
 // x [n, in_f], w [out_f, in_f] (Hugging Face [out, in]), out [n, out_f], all
-// row-major fp16; accumulation in fp32; bias may be null; act 0 none, 1 ReLU,
-// 2 SiLU, applied after the bias; each output is rounded to fp16 once.
+// row-major fp16; accumulation in fp32; bias may be null; `epi` is the
+// epilogue of epilogue.cuh (activation, and EPI_ACCUMULATE: out += result);
+// each output is rounded to fp16 once.
+//
+// The *_normed_f16 variants RMS-normalize x first, as rmsnorm_f16 does
+// (h = norm_w * half(x * rsqrt(mean(x^2) + eps))): every block normalizes its
+// 16-token chunk of x into shared memory (the launcher gives the dynamic
+// shared memory, NORM_ROWS(n) rows of norm_stride(in_f) halves) and reads x
+// from there, so the norm costs no launch of its own. Only on the vector
+// path (in_f % 8 == 0, 16-byte aligned); the launcher checks that.
 //
 // These are memory-bound: every weight byte is read from DRAM exactly once
 // per launch, for all n tokens at once. The arithmetic (n <= 16 dot products
@@ -50,6 +58,11 @@
 #define SK_MAX_WARPS 16
 #define SK_MAX_ROWS 32  // 8 * G, G <= 4
 #define SK_RED_STRIDE 20  // floats per reduced row: 16 tokens + pad (fewer bank conflicts)
+
+// Row stride (halves) of the normalized x in shared memory: a multiple of
+// 64 halves plus 32, so that the 8 token rows of a fragment load fall on
+// alternating halves of the banks (4 wavefronts for 512 bytes, the minimum).
+__host__ __device__ __forceinline__ int norm_stride(int K) { return ((K + 63) / 64) * 64 + 32; }
 
 __device__ __forceinline__ void mma_16816(float (&c)[4], unsigned a0, unsigned a1, unsigned a2, unsigned a3,
                                           unsigned b0, unsigned b1) {
@@ -96,19 +109,60 @@ __device__ __forceinline__ uint4 ld8_guarded(const __half* p, int k, int K) {
     return v;
 }
 
-__device__ __forceinline__ float act_apply(float v, int act) {
-    if (act == 1) return fmaxf(v, 0.f);
-    if (act == 2) return v / (1.f + __expf(-v));  // exp overflow gives -0, never NaN
+// h = w * half(x * inv) on 8 halves, in rmsnorm_f16's order.
+__device__ __forceinline__ uint4 norm8(uint4 v, uint4 w, float inv) {
+    __half2* h = reinterpret_cast<__half2*>(&v);
+    const __half2* g = reinterpret_cast<const __half2*>(&w);
+#pragma unroll
+    for (int i = 0; i < 4; ++i) {
+        const float2 f = __half22float2(h[i]);
+        h[i] = __hmul2(g[i], __floats2half2_rn(f.x * inv, f.y * inv));
+    }
     return v;
+}
+
+__device__ __forceinline__ float sumsq8(uint4 v) {
+    const __half2* h = reinterpret_cast<const __half2*>(&v);
+    float s = 0.f;
+#pragma unroll
+    for (int i = 0; i < 4; ++i) {
+        const float2 f = __half22float2(h[i]);
+        s += f.x * f.x + f.y * f.y;
+    }
+    return s;
+}
+
+// hs[t][k] = rmsnorm(x[t0 + t])[k] for the chunk's tokens t < min(16, n - t0),
+// row stride norm_stride(K): one warp a token. Vector path only. Ends with a
+// barrier, so the block's warps may read every row after it.
+__device__ __forceinline__ void normalize_chunk(const __half* __restrict__ x, const __half* __restrict__ norm_w,
+                                                float eps, int n, int K, int t0, __half* hs) {
+    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, nw = blockDim.x >> 5;
+    const int ntok = min(16, n - t0), stride = norm_stride(K);
+    for (int t = warp; t < ntok; t += nw) {
+        const __half* xr = x + (size_t)(t0 + t) * K;
+        float s = 0.f;
+        for (int k = lane * 8; k < K; k += 256) s += sumsq8(ld_x(xr + k, true));
+#pragma unroll
+        for (int o = 16; o > 0; o >>= 1) s += __shfl_xor_sync(0xffffffffu, s, o);
+        const float inv = rsqrtf(s / (float)K + eps);
+        for (int k = lane * 8; k < K; k += 256)
+            *reinterpret_cast<uint4*>(hs + (size_t)t * stride + k) = norm8(ld_x(xr + k, true), ld_x(norm_w + k, true), inv);
+    }
+    __syncthreads();
 }
 
 // One row block (ROWS = 8 G rows) for 16 tokens starting at t0.
 // SWIGLU: groups [0, G/2) are gate rows j0 + 8i + c, groups [G/2, G) the up
 // rows d_ff + j0 + 8(i - G/2) + c; `rows` is d_ff then, else out_f.
-template <int G, bool VEC, bool SWIGLU>
+// NORM: the chunk's tokens come normalized from shared memory `hs` (row t at
+// t * norm_stride(K)) instead of from x.
+template <int G, bool VEC, bool SWIGLU, bool NORM>
 __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const __half* __restrict__ w,
                                              const __half* __restrict__ bias, __half* __restrict__ out, int n,
-                                             int K, int rows, int act, int t0, int rb, float* red) {
+                                             int K, int rows, int epi, int t0, int rb, float* red,
+                                             const __half* hs) {
+    static_assert(!NORM || VEC, "the normalized path is vector-only");
     // k-steps in flight per warp (the general path holds 8 scalars per load: fewer).
     constexpr int U = VEC ? (G == 1 ? 8 : 4) : (G == 1 ? 2 : 1);
     constexpr int OUT_PER_BLOCK = SWIGLU ? 4 * G : 8 * G;
@@ -119,8 +173,8 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
     // This lane's two token rows (g and g + 8) and its weight row in each group.
     const int ta = t0 + g, tb = t0 + g + 8;
     const bool ta_ok = ta < n, tb_ok = tb < n;
-    const __half* xa = x + (size_t)(ta_ok ? ta : 0) * K;
-    const __half* xb = x + (size_t)(tb_ok ? tb : 0) * K;
+    const __half* xa = NORM ? hs + (size_t)g * norm_stride(K) : x + (size_t)(ta_ok ? ta : 0) * K;
+    const __half* xb = NORM ? hs + (size_t)(g + 8) * norm_stride(K) : x + (size_t)(tb_ok ? tb : 0) * K;
     const __half* wr[G];
     bool wok[G];
 #pragma unroll
@@ -148,7 +202,13 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
         for (int u = 0; u < U; ++u) {
             const int k = (ks0 + u * nw) * 32 + q * 8;
             const bool kin = k < K;  // VEC: K % 8 == 0, so the 8 halves are all in or all out
-            if constexpr (VEC) {
+            if constexpr (NORM) {
+                const uint4 z = make_uint4(0, 0, 0, 0);
+                av[u] = (kin && ta_ok) ? *reinterpret_cast<const uint4*>(xa + k) : z;
+                bv[u] = (kin && tb_ok) ? *reinterpret_cast<const uint4*>(xb + k) : z;
+#pragma unroll
+                for (int i = 0; i < G; ++i) wv[u][i] = ld_weights(wr[i] + k, kin && wok[i]);
+            } else if constexpr (VEC) {
                 av[u] = ld_x(xa + k, kin && ta_ok);
                 bv[u] = ld_x(xb + k, kin && tb_ok);
 #pragma unroll
@@ -199,7 +259,10 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
             float s = 0.f;
             for (int wi = 0; wi < nw; ++wi) s += red[(wi * SK_MAX_ROWS + c) * SK_RED_STRIDE + t];
             if (bias != nullptr) s += __half2float(bias[o]);
-            out[(size_t)(t0 + t) * rows + o] = __float2half_rn(act_apply(s, act));
+            s = act_apply(s, epi & EPI_ACT_MASK);
+            __half* dst = out + (size_t)(t0 + t) * rows + o;
+            if (epi & EPI_ACCUMULATE) s += __half2float(*dst);
+            *dst = __float2half_rn(s);
         }
     }
     __syncthreads();  // `red` is reused by the next row block
@@ -209,12 +272,28 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
 // variant then gets its own register allocation.
 template <int G, bool VEC, bool SWIGLU>
 __device__ __noinline__ void skinny_all(const __half* x, const __half* w, const __half* bias, __half* out, int n,
-                                        int K, int rows, int act, float* red) {
+                                        int K, int rows, int epi, float* red) {
     const int per_block = SWIGLU ? 4 * G : 8 * G;
     const int nrb = (rows + per_block - 1) / per_block;
     for (int t0 = 0; t0 < n; t0 += 16)
         for (int rb = blockIdx.x; rb < nrb; rb += gridDim.x)
-            skinny_block<G, VEC, SWIGLU>(x, w, bias, out, n, K, rows, act, t0, rb, red);
+            skinny_block<G, VEC, SWIGLU, false>(x, w, bias, out, n, K, rows, epi, t0, rb, red, nullptr);
+}
+
+// The same with x normalized first, each 16-token chunk into `hs` (a
+// separate function, so that the plain variants keep their registers).
+template <int G, bool SWIGLU>
+__device__ __noinline__ void skinny_all_normed(const __half* x, const __half* w, const __half* bias, __half* out,
+                                               int n, int K, int rows, int epi, float* red, const __half* norm_w,
+                                               float eps, __half* hs) {
+    const int per_block = SWIGLU ? 4 * G : 8 * G;
+    const int nrb = (rows + per_block - 1) / per_block;
+    for (int t0 = 0; t0 < n; t0 += 16) {
+        // (skinny_block ends with a barrier, so hs is free to be rewritten.)
+        normalize_chunk(x, norm_w, eps, n, K, t0, hs);
+        for (int rb = blockIdx.x; rb < nrb; rb += gridDim.x)
+            skinny_block<G, true, SWIGLU, true>(x, w, bias, out, n, K, rows, epi, t0, rb, red, hs);
+    }
 }
 
 // The weights of this block's first row block (`per_block` outputs: rows
@@ -234,7 +313,7 @@ __device__ __forceinline__ void prefetch_first_rows(const __half* w, int K, int 
 
 template <bool SWIGLU>
 __device__ __forceinline__ void skinny_dispatch(const __half* x, const __half* w, const __half* bias, __half* out,
-                                                int n, int K, int rows, int act) {
+                                                int n, int K, int rows, int epi) {
     __shared__ __align__(16) float red[SK_MAX_WARPS * SK_MAX_ROWS * SK_RED_STRIDE];
     // Small configuration (8 rows a block) iff the grid has a block for each of them.
     const bool small = gridDim.x >= (unsigned)((rows + 7) / 8);
@@ -244,22 +323,62 @@ __device__ __forceinline__ void skinny_dispatch(const __half* x, const __half* w
     const bool vec = (K & 7) == 0 && ((reinterpret_cast<size_t>(x) | reinterpret_cast<size_t>(w)) & 15) == 0;
     constexpr int GS = SWIGLU ? 2 : 1;
     if (small) {
-        if (vec) skinny_all<GS, true, SWIGLU>(x, w, bias, out, n, K, rows, act, red);
-        else skinny_all<GS, false, SWIGLU>(x, w, bias, out, n, K, rows, act, red);
+        if (vec) skinny_all<GS, true, SWIGLU>(x, w, bias, out, n, K, rows, epi, red);
+        else skinny_all<GS, false, SWIGLU>(x, w, bias, out, n, K, rows, epi, red);
     } else {
-        if (vec) skinny_all<4, true, SWIGLU>(x, w, bias, out, n, K, rows, act, red);
-        else skinny_all<4, false, SWIGLU>(x, w, bias, out, n, K, rows, act, red);
+        if (vec) skinny_all<4, true, SWIGLU>(x, w, bias, out, n, K, rows, epi, red);
+        else skinny_all<4, false, SWIGLU>(x, w, bias, out, n, K, rows, epi, red);
     }
+}
+
+// The normalized variants: x, w and norm_w 16-byte aligned, K % 8 == 0, and
+// min(n, 16) * norm_stride(K) halves of dynamic shared memory; otherwise the
+// output is left untouched (the launcher never asks).
+template <bool SWIGLU>
+__device__ __forceinline__ void skinny_normed_dispatch(const __half* x, const __half* w, const __half* bias,
+                                                       __half* out, int n, int K, int rows, int epi,
+                                                       const __half* norm_w, float eps) {
+    __shared__ __align__(16) float red[SK_MAX_WARPS * SK_MAX_ROWS * SK_RED_STRIDE];
+    extern __shared__ __align__(16) __half sk_norm_rows[];
+    const bool small = gridDim.x >= (unsigned)((rows + 7) / 8);
+    prefetch_first_rows<SWIGLU>(w, K, rows, small ? 8 : (SWIGLU ? 16 : 32));
+    ordered_kernel_entry();
+    if ((blockDim.x & 31) != 0 || blockDim.x > 32 * SK_MAX_WARPS || n <= 0 || rows <= 0) return;
+    unsigned dyn_smem;
+    asm("mov.u32 %0, %%dynamic_smem_size;\n" : "=r"(dyn_smem));
+    const bool aligned =
+        (K & 7) == 0 &&
+        ((reinterpret_cast<size_t>(x) | reinterpret_cast<size_t>(w) | reinterpret_cast<size_t>(norm_w)) & 15) == 0;
+    if (!aligned || dyn_smem < (unsigned)(min(n, 16) * norm_stride(K) * 2)) return;
+    constexpr int GS = SWIGLU ? 2 : 1;
+    if (small) skinny_all_normed<GS, SWIGLU>(x, w, bias, out, n, K, rows, epi, red, norm_w, eps, sk_norm_rows);
+    else skinny_all_normed<4, SWIGLU>(x, w, bias, out, n, K, rows, epi, red, norm_w, eps, sk_norm_rows);
 }
 
 extern "C" __global__ void __launch_bounds__(512)
 linear_skinny_f16(const __half* __restrict__ x, const __half* __restrict__ w, const __half* __restrict__ bias,
-                  __half* __restrict__ out, int n, int in_f, int out_f, int act) {
-    skinny_dispatch<false>(x, w, bias, out, n, in_f, out_f, act);
+                  __half* __restrict__ out, int n, int in_f, int out_f, int epi) {
+    skinny_dispatch<false>(x, w, bias, out, n, in_f, out_f, epi);
 }
 
 extern "C" __global__ void __launch_bounds__(512)
 swiglu_skinny_f16(const __half* __restrict__ x, const __half* __restrict__ w_gate_up, __half* __restrict__ out,
                   int n, int in_f, int d_ff) {
     skinny_dispatch<true>(x, w_gate_up, nullptr, out, n, in_f, d_ff, 0);
+}
+
+// out = rmsnorm(x) * norm_w . w^T (+ the epilogue).
+extern "C" __global__ void __launch_bounds__(512)
+linear_skinny_normed_f16(const __half* __restrict__ x, const __half* __restrict__ w, const __half* __restrict__ bias,
+                         __half* __restrict__ out, int n, int in_f, int out_f, int epi,
+                         const __half* __restrict__ norm_w, float eps) {
+    skinny_normed_dispatch<false>(x, w, bias, out, n, in_f, out_f, epi, norm_w, eps);
+}
+
+// out = swiglu(rmsnorm(x) * norm_w).
+extern "C" __global__ void __launch_bounds__(512)
+swiglu_skinny_normed_f16(const __half* __restrict__ x, const __half* __restrict__ w_gate_up,
+                         __half* __restrict__ out, int n, int in_f, int d_ff, const __half* __restrict__ norm_w,
+                         float eps) {
+    skinny_normed_dispatch<true>(x, w_gate_up, nullptr, out, n, in_f, d_ff, 0, norm_w, eps);
 }

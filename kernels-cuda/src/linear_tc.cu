@@ -1,11 +1,12 @@
 // Tensor-core projections for many tokens (prefill): out = x . w^T.
 //
-//   linear_tc_f16: out[t][o] = act(sum_k x[t][k] * w[o][k] + bias[o])
+//   linear_tc_f16: out[t][o] = act(sum_k x[t][k] * w[o][k] + bias[o]) (+ out[t][o])
 //   swiglu_tc_f16: out[t][j] = silu(x_t . w[j]) * (x_t . w[d_ff + j])
 //
 // Same storage and arguments as the skinny kernels (linear_skinny.cu): x
 // [n, in_f], w [out_f, in_f], out [n, out_f], row-major fp16, fp32
-// accumulation, bias may be null, act 0 none / 1 ReLU / 2 SiLU after the bias.
+// accumulation, bias may be null, `epi` the epilogue of epilogue.cuh (the
+// activation after the bias; EPI_ACCUMULATE adds the result to `out`).
 //
 // A "TN" GEMM: both operands are K-contiguous, which is exactly what
 // mma.sync m16n8k16 .row.col wants (A = x rows, B = weight rows), so both
@@ -89,11 +90,6 @@ __device__ __forceinline__ unsigned tile_off(int r, int c) {
     return (unsigned)(r * BK * 2 + ((c ^ swz) << 4));
 }
 
-__device__ __forceinline__ float act_apply(float v, int act) {
-    if (act == 1) return fmaxf(v, 0.f);
-    if (act == 2) return v / (1.f + __expf(-v));  // exp overflow gives -0, never NaN
-    return v;
-}
 
 // One 16-byte chunk (8 halves at k .. k+7) of `row` into shared memory.
 // ok: the row exists. VEC: K % 8 == 0 and rows are 16-byte aligned, so the
@@ -135,7 +131,7 @@ __device__ __forceinline__ int b_row(int n0, int r, int nout, bool& ok) {
 template <int BM, int BN, int BK, bool VEC, bool SWIGLU>
 __device__ __forceinline__ void tc_tile(const __half* __restrict__ x, const __half* __restrict__ w,
                                         const __half* __restrict__ bias, __half* __restrict__ out, int n, int K,
-                                        int nout, int act, int m0, int n0, unsigned char* smem) {
+                                        int nout, int epi, int m0, int n0, unsigned char* smem) {
     constexpr int MT = BM / 32;          // m16 tiles per warp
     constexpr int WN = BN / 4, NT = WN / 8;  // warp width, n8 tiles per warp
     constexpr int STAGES = TcRing<BM, BN, BK>::STAGES;
@@ -246,8 +242,12 @@ __device__ __forceinline__ void tc_tile(const __half* __restrict__ x, const __ha
                         if (o < nout) v0 += __half2float(bias[o]);
                         if (o + 1 < nout) v1 += __half2float(bias[o + 1]);
                     }
-                    v0 = act_apply(v0, act);
-                    v1 = act_apply(v1, act);
+                    v0 = act_apply(v0, epi & EPI_ACT_MASK);
+                    v1 = act_apply(v1, epi & EPI_ACT_MASK);
+                    if (epi & EPI_ACCUMULATE) {
+                        if (o < nout) v0 += __half2float(orow[o]);
+                        if (o + 1 < nout) v1 += __half2float(orow[o + 1]);
+                    }
                 }
                 if (pair_ok && o + 1 < nout) {
                     *reinterpret_cast<__half2*>(orow + o) = __floats2half2_rn(v0, v1);
@@ -264,19 +264,19 @@ __device__ __forceinline__ void tc_tile(const __half* __restrict__ x, const __ha
 // variant then gets its own register allocation.
 template <int BM, int BN, int BK, bool VEC, bool SWIGLU>
 __device__ __noinline__ void tc_run(const __half* x, const __half* w, const __half* bias, __half* out, int n, int K,
-                                    int nout, int act) {
+                                    int nout, int epi) {
     extern __shared__ __align__(16) unsigned char tc_smem[];
     const int mtiles = (n + BM - 1) / BM;
     const int per_n = SWIGLU ? BN / 2 : BN;  // outputs per N tile
     const int ntiles = (nout + per_n - 1) / per_n;
     for (int nt = blockIdx.y; nt < ntiles; nt += gridDim.y)
         for (int mt = blockIdx.x; mt < mtiles; mt += gridDim.x)
-            tc_tile<BM, BN, BK, VEC, SWIGLU>(x, w, bias, out, n, K, nout, act, mt * BM, nt * per_n, tc_smem);
+            tc_tile<BM, BN, BK, VEC, SWIGLU>(x, w, bias, out, n, K, nout, epi, mt * BM, nt * per_n, tc_smem);
 }
 
 template <int BK, bool SWIGLU>
 __device__ __forceinline__ void tc_dispatch(const __half* x, const __half* w, const __half* bias, __half* out, int n,
-                                            int K, int nout, int act) {
+                                            int K, int nout, int epi) {
     if (blockDim.x != TC_THREADS || n <= 0 || nout <= 0) return;
     const bool vec = (K & 7) == 0 && ((reinterpret_cast<size_t>(x) | reinterpret_cast<size_t>(w)) & 15) == 0;
     // Tile shape from the grid: BM = 64 iff there is a block column per 64
@@ -292,24 +292,24 @@ __device__ __forceinline__ void tc_dispatch(const __half* x, const __half* w, co
     // combination takes 64-row tiles (the block stride covers any grid). The
     // general (unaligned) path needs registers for its element loads.
     if (!vec) {
-        if (bn64) tc_run<64, 64, BK, false, SWIGLU>(x, w, bias, out, n, K, nout, act);
-        else tc_run<64, 128, BK, false, SWIGLU>(x, w, bias, out, n, K, nout, act);
+        if (bn64) tc_run<64, 64, BK, false, SWIGLU>(x, w, bias, out, n, K, nout, epi);
+        else tc_run<64, 128, BK, false, SWIGLU>(x, w, bias, out, n, K, nout, epi);
     } else if (bn64) {
-        tc_run<64, 64, BK, true, SWIGLU>(x, w, bias, out, n, K, nout, act);
+        tc_run<64, 64, BK, true, SWIGLU>(x, w, bias, out, n, K, nout, epi);
     } else if (bm64) {
-        tc_run<64, 128, BK, true, SWIGLU>(x, w, bias, out, n, K, nout, act);
+        tc_run<64, 128, BK, true, SWIGLU>(x, w, bias, out, n, K, nout, epi);
     } else {
         // 128 x 128 x 64 would spill (128 registers); v2 keeps BK = 32 here.
-        tc_run<128, 128, 32, true, SWIGLU>(x, w, bias, out, n, K, nout, act);
+        tc_run<128, 128, 32, true, SWIGLU>(x, w, bias, out, n, K, nout, epi);
     }
 }
 
 // v1: BK = 32.
 extern "C" __global__ void __launch_bounds__(TC_THREADS, 2)
 linear_tc_f16(const __half* __restrict__ x, const __half* __restrict__ w, const __half* __restrict__ bias,
-              __half* __restrict__ out, int n, int in_f, int out_f, int act) {
+              __half* __restrict__ out, int n, int in_f, int out_f, int epi) {
     ordered_kernel_entry();
-    tc_dispatch<32, false>(x, w, bias, out, n, in_f, out_f, act);
+    tc_dispatch<32, false>(x, w, bias, out, n, in_f, out_f, epi);
 }
 
 extern "C" __global__ void __launch_bounds__(TC_THREADS, 2)
@@ -322,9 +322,9 @@ swiglu_tc_f16(const __half* __restrict__ x, const __half* __restrict__ w_gate_up
 // v2: BK = 64.
 extern "C" __global__ void __launch_bounds__(TC_THREADS, 2)
 linear_tc2_f16(const __half* __restrict__ x, const __half* __restrict__ w, const __half* __restrict__ bias,
-               __half* __restrict__ out, int n, int in_f, int out_f, int act) {
+               __half* __restrict__ out, int n, int in_f, int out_f, int epi) {
     ordered_kernel_entry();
-    tc_dispatch<64, false>(x, w, bias, out, n, in_f, out_f, act);
+    tc_dispatch<64, false>(x, w, bias, out, n, in_f, out_f, epi);
 }
 
 extern "C" __global__ void __launch_bounds__(TC_THREADS, 2)

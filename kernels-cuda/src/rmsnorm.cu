@@ -1,7 +1,7 @@
 // RMSNorm over rows, fp32 statistics, in Hugging Face LLaMA's order:
 // out = weight * half(x * rsqrt(mean(x^2) + eps)).
-// add_rmsnorm_f16 first adds the residual branch: x += delta (fp16, as the
-// model's residual stream), then normalizes the sum.
+// (The residual add happens in the projection before the norm, and the
+// expert's norms inside the projection after it: linear_skinny.cu.)
 // One block of 256 threads per row; half2 loads (cols is even).
 #include <cuda_fp16.h>
 
@@ -40,24 +40,5 @@ rmsnorm_f16(const __half* __restrict__ x, const __half* __restrict__ w, __half* 
         s += v.x * v.x + v.y * v.y;
     }
     s = block_sum(s);
-    normalize_row(xr, reinterpret_cast<const __half2*>(w), outr, pairs, eps, s);
-}
-
-extern "C" __global__ void __launch_bounds__(RMS_THREADS)
-add_rmsnorm_f16(__half* __restrict__ x, const __half* __restrict__ delta, const __half* __restrict__ w, __half* __restrict__ out, int cols, float eps) {
-    ordered_kernel_entry();
-    const int pairs = cols / 2;
-    __half2* xr = reinterpret_cast<__half2*>(x + (size_t)blockIdx.x * cols);
-    const __half2* dr = reinterpret_cast<const __half2*>(delta + (size_t)blockIdx.x * cols);
-    __half2* outr = reinterpret_cast<__half2*>(out + (size_t)blockIdx.x * cols);
-    float s = 0.f;
-    for (int i = threadIdx.x; i < pairs; i += RMS_THREADS) {
-        __half2 sum = __hadd2(xr[i], dr[i]);
-        xr[i] = sum;
-        float2 v = __half22float2(sum);
-        s += v.x * v.x + v.y * v.y;
-    }
-    s = block_sum(s);
-    // Each thread re-reads only the pairs it wrote itself: no barrier needed.
     normalize_row(xr, reinterpret_cast<const __half2*>(w), outr, pairs, eps, s);
 }

@@ -40,7 +40,7 @@ fn main() {
         gpu.synchronize().unwrap()
     });
     time(&gpu, "rmsnorm [10, 64]", reps, || {
-        ops::rmsnorm(&gpu, &x, None, &w, 1e-6, &o).unwrap()
+        ops::rmsnorm(&gpu, &x, &w, 1e-6, &o).unwrap()
     });
     time(&gpu, "add [10, 64]", reps, || {
         ops::add(&gpu, &o, &x).unwrap()

@@ -10,6 +10,7 @@
 // workgroup memory by one thread. Epilogues:
 //
 //   linear: out[t][col0 + r] = act(x[t] . w[w_row0 + r] + bias[col0 + r])
+//           (+ out[t][col0 + r] when `accumulate`: the residual stream)
 //   swiglu: out[t][col0 + r] = silu(x[t] . w[w_row0 + r]) * (x[t] . u[up_row0 + r])
 //
 // `w` (and `u`) are one row chunk of a possibly split weight: the host
@@ -25,7 +26,7 @@ struct Params {
     up_row0: u32,
     has_bias: u32,
     act: u32,
-    _a: u32,
+    accumulate: u32,
     _b: u32,
     _c: u32,
 }
@@ -101,7 +102,12 @@ fn linear_skinny(
             if (p.has_bias != 0u) {
                 v += f32(bias[p.col0 + rr]);
             }
-            out[t * p.out_cols + p.col0 + rr] = S(act(v, p.act));
+            let o = t * p.out_cols + p.col0 + rr;
+            v = act(v, p.act);
+            if (p.accumulate != 0u) {
+                v += f32(out[o]);
+            }
+            out[o] = S(v);
         }
     }
 }

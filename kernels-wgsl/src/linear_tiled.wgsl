@@ -5,7 +5,7 @@
 // edges), 16 x 16 threads each owning a 4 x 4 block of outputs (strided by
 // 16 so neighbouring threads read neighbouring rows). Grid:
 // (ceil(rows / 64), ceil(n / 64)). Epilogues as in linear_skinny.wgsl:
-// bias + activation, or the fused SwiGLU (gate rows from `w`, up rows from
+// bias + activation (+ out when `accumulate`), or the fused SwiGLU (gate rows from `w`, up rows from
 // `u`, both tiles accumulated by the same threads).
 
 struct Params {
@@ -18,7 +18,7 @@ struct Params {
     up_row0: u32,
     has_bias: u32,
     act: u32,
-    _a: u32,
+    accumulate: u32,
     _b: u32,
     _c: u32,
 }
@@ -130,7 +130,12 @@ fn linear_tiled(
                 if (p.has_bias != 0u) {
                     v += f32(bias[p.col0 + r]);
                 }
-                out[t * p.out_cols + p.col0 + r] = S(act(v, p.act));
+                let o = t * p.out_cols + p.col0 + r;
+                v = act(v, p.act);
+                if (p.accumulate != 0u) {
+                    v += f32(out[o]);
+                }
+                out[o] = S(v);
             }
         }
     }

@@ -41,40 +41,25 @@ fn same_chunks<'a>(
     Ok(a.chunks.iter().zip(&b.chunks).collect())
 }
 
-/// `out = rmsnorm(x) * w` per row, or with `delta`: `x += delta` first.
-/// Row-split activations run one dispatch per chunk.
-pub fn rmsnorm(
-    gpu: &Gpu,
-    x: &DevTensor,
-    delta: Option<&DevTensor>,
-    w: &DevTensor,
-    eps: f32,
-    out: &DevTensor,
-) -> Result<()> {
+/// `out = rmsnorm(x) * w` per row. Row-split activations run one dispatch
+/// per chunk.
+pub fn rmsnorm(gpu: &Gpu, x: &DevTensor, w: &DevTensor, eps: f32, out: &DevTensor) -> Result<()> {
     let wb = w.single("rmsnorm w")?;
     let pairs = same_chunks("rmsnorm", x, out)?;
-    let deltas = match delta {
-        Some(d) => Some(same_chunks("add_rmsnorm", x, d)?),
-        None => None,
-    };
     let mut ds = Vec::new();
-    for (i, (xc, oc)) in pairs.iter().enumerate() {
+    for (xc, oc) in pairs.iter() {
         if xc.rows == 0 {
             continue;
         }
         if xc.rows as u64 > gpu.limits.max_compute_workgroups_per_dimension as u64 {
             return Err(shape(format!("rmsnorm: {} rows in one dispatch", xc.rows)));
         }
-        let (kernel, bufs) = match &deltas {
-            None => (Kernel::Rmsnorm, vec![&xc.buf, wb, &oc.buf]),
-            Some(d) => (Kernel::AddRmsnorm, vec![&xc.buf, wb, &oc.buf, &d[i].1.buf]),
-        };
         ds.push(Dispatch {
-            kernel,
+            kernel: Kernel::Rmsnorm,
             vec4: false,
             consts: [0; 2],
             args: vec![u(xc.rows), u(x.cols), eps.to_bits(), 0],
-            bufs,
+            bufs: vec![&xc.buf, wb, &oc.buf],
             groups: [u(xc.rows), 1, 1],
         });
     }
@@ -161,6 +146,7 @@ fn proj_args(
     up_row0: usize,
     bias: bool,
     act: u32,
+    accumulate: bool,
 ) -> Vec<u32> {
     vec![
         u(n),
@@ -172,7 +158,7 @@ fn proj_args(
         u(up_row0),
         bias as u32,
         act,
-        0,
+        accumulate as u32,
         0,
         0,
     ]
@@ -195,6 +181,28 @@ pub fn linear(
     w: &DevTensor,
     bias: Option<&DevTensor>,
     act: u32,
+    out: &DevTensor,
+) -> Result<()> {
+    project(gpu, x, w, bias, act, false, out)
+}
+
+/// `residual += x · wᵀ` (the sum rounded once), as [`linear`].
+pub fn linear_residual(
+    gpu: &Gpu,
+    x: &DevTensor,
+    w: &DevTensor,
+    residual: &DevTensor,
+) -> Result<()> {
+    project(gpu, x, w, None, ACT_NONE, true, residual)
+}
+
+fn project(
+    gpu: &Gpu,
+    x: &DevTensor,
+    w: &DevTensor,
+    bias: Option<&DevTensor>,
+    act: u32,
+    accumulate: bool,
     out: &DevTensor,
 ) -> Result<()> {
     let (n, in_f) = (x.rows, x.cols);
@@ -235,6 +243,7 @@ pub fn linear(
                 0,
                 bias.is_some(),
                 act,
+                accumulate,
             ),
             bufs: vec![xb, &c.buf, bb, ob],
             groups: proj_grid(gpu, n, c.rows),
@@ -286,6 +295,7 @@ pub fn swiglu(gpu: &Gpu, x: &DevTensor, gate_up: &DevTensor, out: &DevTensor) ->
                 f + j - cu.row0,
                 false,
                 ACT_NONE,
+                false,
             ),
             bufs: vec![xb, &cg.buf, ob, &cu.buf],
             groups: proj_grid(gpu, n, len),

@@ -1,8 +1,6 @@
-// RMSNorm and the residual add fused with it. One workgroup per row, a
-// workgroup tree reduction of the fp32 sum of squares.
-//
-//   rmsnorm:      y = x * rsqrt(mean(x^2) + eps) * w
-//   add_rmsnorm:  x += delta (stored, rounded to S); y = rmsnorm(x) * w
+// RMSNorm over rows: y = x * rsqrt(mean(x^2) + eps) * w. One workgroup per
+// row, a workgroup tree reduction of the fp32 sum of squares. (The residual
+// add happens in the projection before it: linear_skinny.wgsl's accumulate.)
 //
 // `S` (the storage type, f16 or f32) is defined by the prelude the host
 // prepends. Statistics and products are fp32.
@@ -15,10 +13,9 @@ struct Params {
 }
 
 @group(0) @binding(0) var<storage, read> p: Params;
-@group(0) @binding(1) var<storage, read_write> x: array<S>;
+@group(0) @binding(1) var<storage, read> x: array<S>;
 @group(0) @binding(2) var<storage, read> w: array<S>;
 @group(0) @binding(3) var<storage, read_write> y: array<S>;
-@group(0) @binding(4) var<storage, read> delta: array<S>;
 
 const WG: u32 = 256u;
 var<workgroup> red: array<f32, WG>;
@@ -54,22 +51,6 @@ fn rmsnorm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
     for (var c = lid; c < p.cols; c += WG) {
         let v = f32(x[base + c]);
         ss += v * v;
-    }
-    let total = reduce_sum(lid, ss);
-    write_normed(row, lid, total);
-}
-
-@compute @workgroup_size(256)
-fn add_rmsnorm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let row = wid.x;
-    let base = row * p.cols;
-    var ss = 0.0;
-    for (var c = lid; c < p.cols; c += WG) {
-        // The stored sum is what later layers see: norm the rounded value.
-        let v = S(f32(x[base + c]) + f32(delta[base + c]));
-        x[base + c] = v;
-        let f = f32(v);
-        ss += f * f;
     }
     let total = reduce_sum(lid, ss);
     write_normed(row, lid, total);

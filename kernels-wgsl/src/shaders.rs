@@ -76,7 +76,6 @@ pub const SOURCES: [Source; 8] = [
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Kernel {
     Rmsnorm,
-    AddRmsnorm,
     Add,
     Gather,
     LinearSkinny,
@@ -90,9 +89,8 @@ pub enum Kernel {
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 12] = [
+    pub const ALL: [Kernel; 11] = [
         Kernel::Rmsnorm,
-        Kernel::AddRmsnorm,
         Kernel::Add,
         Kernel::Gather,
         Kernel::LinearSkinny,
@@ -107,7 +105,7 @@ impl Kernel {
 
     pub fn source(self) -> Source {
         match self {
-            Kernel::Rmsnorm | Kernel::AddRmsnorm => RMSNORM,
+            Kernel::Rmsnorm => RMSNORM,
             Kernel::Add => ADD,
             Kernel::Gather => GATHER,
             Kernel::LinearSkinny | Kernel::SwigluSkinny => LINEAR_SKINNY,
@@ -121,7 +119,6 @@ impl Kernel {
     pub fn entry(self) -> &'static str {
         match self {
             Kernel::Rmsnorm => "rmsnorm",
-            Kernel::AddRmsnorm => "add_rmsnorm",
             Kernel::Add => "add",
             Kernel::Gather => "gather",
             Kernel::LinearSkinny => "linear_skinny",
@@ -147,9 +144,8 @@ impl Kernel {
     /// `(binding, read_only)` of the buffers, in the order a dispatch passes them.
     pub fn bindings(self) -> &'static [(u32, bool)] {
         match self {
-            // x (rw), w, y (rw) [, delta]
-            Kernel::Rmsnorm => &[(1, false), (2, true), (3, false)],
-            Kernel::AddRmsnorm => &[(1, false), (2, true), (3, false), (4, true)],
+            // x, w, y (rw)
+            Kernel::Rmsnorm => &[(1, true), (2, true), (3, false)],
             // x (rw), y
             Kernel::Add => &[(1, false), (2, true)],
             // src, dst (rw)

@@ -102,24 +102,6 @@ impl<'a, B: Backend> Checker<'a, B> {
         b.rmsnorm(&x.dev, &w.dev, 1e-6, &mut o.dev).unwrap();
         c.rmsnorm(&x.cpu, &w.cpu, 1e-6, &mut o.cpu).unwrap();
         self.compare(format!("rmsnorm [{rows}, {cols}]"), &o.dev, &o.cpu);
-
-        let mut x = pair(b, rows, cols, &mut self.rng, 1.5);
-        let d = pair(b, rows, cols, &mut self.rng, 0.5);
-        let mut o = out(b, rows, cols);
-        b.add_rmsnorm(&mut x.dev, &d.dev, &w.dev, 1e-5, &mut o.dev)
-            .unwrap();
-        c.add_rmsnorm(&mut x.cpu, &d.cpu, &w.cpu, 1e-5, &mut o.cpu)
-            .unwrap();
-        self.compare(
-            format!("add_rmsnorm [{rows}, {cols}] (sum)"),
-            &x.dev,
-            &x.cpu,
-        );
-        self.compare(
-            format!("add_rmsnorm [{rows}, {cols}] (norm)"),
-            &o.dev,
-            &o.cpu,
-        );
     }
 
     pub fn linear(&mut self, n: usize, in_f: usize, out_f: usize, bias: bool, act: Act) {
@@ -137,6 +119,52 @@ impl<'a, B: Backend> Checker<'a, B> {
             &o.dev,
             &o.cpu,
         );
+    }
+
+    /// `residual += x · wᵀ` (the residual stream's values as a real one's).
+    pub fn linear_residual(&mut self, n: usize, in_f: usize, out_f: usize) {
+        let (b, c) = (self.b, CpuBackend);
+        let x = pair(b, n, in_f, &mut self.rng, 1.0);
+        let w = pair(b, out_f, in_f, &mut self.rng, 1.0 / (in_f as f32).sqrt());
+        let mut r = pair(b, n, out_f, &mut self.rng, 2.0);
+        b.linear_residual(&x.dev, &w.dev, &mut r.dev).unwrap();
+        c.linear_residual(&x.cpu, &w.cpu, &mut r.cpu).unwrap();
+        self.compare(
+            format!("linear_residual n {n} [{in_f} -> {out_f}]"),
+            &r.dev,
+            &r.cpu,
+        );
+    }
+
+    /// The pre-norm projections (`rmsnorm_linear`, and `rmsnorm_swiglu`
+    /// with `out_f` = d_ff): the norm fused into the projection where the
+    /// backend does that, the scratch rows poisoned too.
+    pub fn rmsnorm_projection(&mut self, n: usize, in_f: usize, out_f: usize, swiglu: bool) {
+        let (b, c) = (self.b, CpuBackend);
+        let x = pair(b, n, in_f, &mut self.rng, 1.5);
+        let norm = pair(b, 1, in_f, &mut self.rng, 1.0);
+        let w_rows = if swiglu { 2 * out_f } else { out_f };
+        let w = pair(b, w_rows, in_f, &mut self.rng, 1.0 / (in_f as f32).sqrt());
+        let mut normed = out(b, n, in_f);
+        let mut o = out(b, n, out_f);
+        let eps = 1e-5;
+        if swiglu {
+            b.rmsnorm_swiglu(&x.dev, &norm.dev, eps, &w.dev, &mut normed.dev, &mut o.dev)
+                .unwrap();
+            c.rmsnorm_swiglu(&x.cpu, &norm.cpu, eps, &w.cpu, &mut normed.cpu, &mut o.cpu)
+                .unwrap();
+        } else {
+            b.rmsnorm_linear(&x.dev, &norm.dev, eps, &w.dev, &mut normed.dev, &mut o.dev)
+                .unwrap();
+            c.rmsnorm_linear(&x.cpu, &norm.cpu, eps, &w.cpu, &mut normed.cpu, &mut o.cpu)
+                .unwrap();
+        }
+        let op = if swiglu {
+            "rmsnorm_swiglu"
+        } else {
+            "rmsnorm_linear"
+        };
+        self.compare(format!("{op} n {n} [{in_f} -> {out_f}]"), &o.dev, &o.cpu);
     }
 
     pub fn swiglu(&mut self, n: usize, in_f: usize, d_ff: usize) {
@@ -316,6 +344,43 @@ impl<'a, B: Backend> Checker<'a, B> {
             for n in [1, 4, 10, 16, 17, 200] {
                 self.swiglu(n, in_f, d_ff);
             }
+        }
+        // The layers' residual projections and pre-norm projections at the
+        // engine's shapes, on either side of the fused norm's limits (CUDA:
+        // up to 5 rows of 4096, 16 of 512; none past 16 tokens) and unaligned.
+        for (n, in_f, out_f) in [
+            (10, 4096, 512),
+            (10, 1376, 512),
+            (4, 4096, 4096),
+            (4, 11008, 4096),
+            (1, 172, 64),
+            (33, 172, 64),
+            (200, 4096, 4096),
+        ] {
+            self.linear_residual(n, in_f, out_f);
+        }
+        for (n, in_f, out_f) in [
+            (10, 512, 12288),
+            (16, 512, 1000),
+            (1, 128, 384),
+            (4, 4096, 4096),
+            (5, 4096, 4096),
+            (6, 4096, 4096),
+            (17, 512, 256),
+            (3, 172, 64),
+            (200, 4096, 4096),
+        ] {
+            self.rmsnorm_projection(n, in_f, out_f, false);
+        }
+        for (n, in_f, d_ff) in [
+            (10, 512, 1376),
+            (1, 64, 172),
+            (4, 4096, 11008),
+            (16, 512, 1376),
+            (17, 128, 344),
+            (200, 4096, 11008),
+        ] {
+            self.rmsnorm_projection(n, in_f, d_ff, true);
         }
         let tiny = AttnShape {
             heads: 4,

@@ -41,6 +41,9 @@ fn the_harness_runs_on_the_cpu_backend() {
     c.gather_add(10, 64);
     c.linear(5, 172, 64, true, Act::Silu);
     c.swiglu(3, 64, 172);
+    c.linear_residual(3, 172, 64);
+    c.rmsnorm_projection(4, 128, 96, false);
+    c.rmsnorm_projection(2, 64, 172, true);
     let tiny = AttnShape {
         heads: 4,
         kv_heads: 2,

@@ -104,6 +104,14 @@ fn small_suite(c: &mut Checker<'_, WgpuBackend>) {
             c.swiglu(n, in_f, d_ff);
         }
     }
+    // The layers' residual and pre-norm projections (accumulate epilogue).
+    for (n, in_f, out_f) in [(1, 128, 128), (10, 64, 128), (17, 172, 64), (40, 344, 128)] {
+        c.linear_residual(n, in_f, out_f);
+        c.rmsnorm_projection(n, out_f, in_f, false);
+    }
+    for (n, in_f, d_ff) in [(4, 128, 344), (17, 64, 172)] {
+        c.rmsnorm_projection(n, in_f, d_ff, true);
+    }
     for shape in [TINY, FIXTURE] {
         c.causal(shape, 0, 1);
         c.causal(shape, 0, 40);

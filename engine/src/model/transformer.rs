@@ -4,7 +4,7 @@
 //! backbone's is causal over its own cache with rotary, the expert's reads
 //! the backbone's cache plus its own keys with no rotary.
 
-use crate::backend::{Act, AttnShape, Backend, Rope};
+use crate::backend::{AttnShape, Backend, Rope};
 use crate::checkpoint::WeightSource;
 use crate::error::{EngineError, Result};
 
@@ -74,11 +74,11 @@ pub struct Transformer<B: Backend> {
 pub struct Workspace<B: Backend> {
     /// The residual stream; the caller fills it with the input tokens.
     pub x: B::Tensor,
-    /// Normed activations; after `forward`, the final normed hidden states.
+    /// Normed activations (where the backend norms apart from the
+    /// projections); after `forward`, the final normed hidden states.
     pub h: B::Tensor,
     pub qkv: B::Tensor,
     pub attn: B::Tensor,
-    pub delta: B::Tensor,
     pub ffn: B::Tensor,
 }
 
@@ -89,7 +89,6 @@ impl<B: Backend> Workspace<B> {
             h: b.alloc(rows, stack.width)?,
             qkv: b.alloc(rows, stack.shape.qkv_width())?,
             attn: b.alloc(rows, stack.shape.q_width())?,
-            delta: b.alloc(rows, stack.width)?,
             ffn: b.alloc(rows, stack.d_ff)?,
         })
     }
@@ -120,9 +119,15 @@ impl<B: Backend> Transformer<B> {
         ws: &mut Workspace<B>,
         mut attention: Attention<'_, B>,
     ) -> Result<()> {
-        b.rmsnorm(&ws.x, &self.layers[0].attn_norm, self.eps, &mut ws.h)?;
         for (i, layer) in self.layers.iter().enumerate() {
-            b.linear(&ws.h, &layer.wqkv, None, Act::None, &mut ws.qkv)?;
+            b.rmsnorm_linear(
+                &ws.x,
+                &layer.attn_norm,
+                self.eps,
+                &layer.wqkv,
+                &mut ws.h,
+                &mut ws.qkv,
+            )?;
             match &mut attention {
                 Attention::Causal { kv, start, rope } => {
                     b.rope_kv_append(&mut ws.qkv, self.shape, rope, kv, i, *start)?;
@@ -132,16 +137,18 @@ impl<B: Backend> Transformer<B> {
                     b.expert_attention(&ws.qkv, self.shape, kv, i, n_visible, &mut ws.attn)?;
                 }
             }
-            b.linear(&ws.attn, &layer.wo, None, Act::None, &mut ws.delta)?;
-            b.add_rmsnorm(&mut ws.x, &ws.delta, &layer.ffn_norm, self.eps, &mut ws.h)?;
-            b.swiglu(&ws.h, &layer.w_gate_up, &mut ws.ffn)?;
-            b.linear(&ws.ffn, &layer.w_down, None, Act::None, &mut ws.delta)?;
-            let next_norm = self
-                .layers
-                .get(i + 1)
-                .map_or(&self.final_norm, |l| &l.attn_norm);
-            b.add_rmsnorm(&mut ws.x, &ws.delta, next_norm, self.eps, &mut ws.h)?;
+            b.linear_residual(&ws.attn, &layer.wo, &mut ws.x)?;
+            b.rmsnorm_swiglu(
+                &ws.x,
+                &layer.ffn_norm,
+                self.eps,
+                &layer.w_gate_up,
+                &mut ws.h,
+                &mut ws.ffn,
+            )?;
+            b.linear_residual(&ws.ffn, &layer.w_down, &mut ws.x)?;
         }
+        b.rmsnorm(&ws.x, &self.final_norm, self.eps, &mut ws.h)?;
         Ok(())
     }
 }

@@ -1,4 +1,6 @@
-//! `linear_skinny.cu` and `linear_tc.cu`: projections and the fused SwiGLU.
+//! `linear_skinny.cu` and `linear_tc.cu`: projections and the fused SwiGLU,
+//! plain, accumulating into the residual stream, or with the RMSNorm before
+//! them fused in.
 //!
 //! Up to [`SKINNY_MAX_TOKENS`] tokens the weight-streaming kernels run (each
 //! weight byte read once for all tokens); past that the tensor-core GEMM.
@@ -6,7 +8,7 @@
 //! (see the `.cu` headers), which is chosen here. `docs/kernels/linear.md`
 //! gives the design and the floors.
 
-use super::need;
+use super::{need, norm};
 use crate::{launch, CudaError, DevBuf, Gpu, Result, ACT_NONE, ACT_SILU};
 use cudarc::driver::{sys::CUfunction_attribute, LaunchConfig};
 
@@ -18,6 +20,21 @@ pub const SKINNY_MAX_TOKENS: usize = 16;
 /// within sm_86's 99 KB per block.
 const TC_SMEM_BYTES: u32 = 6 * (128 + 128) * 32 * 2;
 const TC_THREADS: u32 = 256;
+
+/// `epilogue.cuh`: add the result to what the output holds.
+const EPI_ACCUMULATE: i32 = 4;
+
+/// Most dynamic shared memory the skinny kernels take for the normalized
+/// tokens (on top of their 40 KB of static shared memory: 88 KB in all,
+/// within sm_86's 99 KB per block). LLaMA-7B's 4096-wide rows fit up to 5
+/// tokens (the appends' 4), the expert's 512-wide rows all 16.
+const NORM_SMEM_MAX: usize = 48 << 10;
+
+/// Row stride, in halves, of the normalized tokens in shared memory
+/// (`norm_stride` in linear_skinny.cu).
+fn norm_stride(in_f: usize) -> usize {
+    in_f.div_ceil(64) * 64 + 32
+}
 
 #[derive(Clone, Copy)]
 enum Kind {
@@ -84,7 +101,7 @@ fn check(
             "swiglu bias",
         ),
     };
-    if !(ACT_NONE..=ACT_SILU).contains(&act) {
+    if !(ACT_NONE..=ACT_SILU).contains(&(act & !EPI_ACCUMULATE)) {
         return Err(CudaError::Shape(format!(
             "{name}: unknown activation code {act}"
         )));
@@ -117,7 +134,13 @@ fn check(
 /// and up for swiglu) when that still gives about one block per SM, else 8
 /// rows (8 j); the kernel tells the two apart by the grid size. Its warps
 /// split K, each with 4 (8 for 8-row blocks) 32-wide k-steps in flight.
-fn skinny_cfg(gpu: &Gpu, kind: Kind, in_f: usize, rows: usize) -> LaunchConfig {
+fn skinny_cfg(
+    gpu: &Gpu,
+    kind: Kind,
+    in_f: usize,
+    rows: usize,
+    shared_mem_bytes: u32,
+) -> LaunchConfig {
     let (big_rows, small_rows) = match kind {
         Kind::Linear => (32, 8),
         Kind::Swiglu => (16, 8),
@@ -139,7 +162,7 @@ fn skinny_cfg(gpu: &Gpu, kind: Kind, in_f: usize, rows: usize) -> LaunchConfig {
     LaunchConfig {
         grid_dim: (blocks.clamp(1, i32::MAX as usize) as u32, 1, 1),
         block_dim: (32 * warps as u32, 1, 1),
-        shared_mem_bytes: 0,
+        shared_mem_bytes,
     }
 }
 
@@ -204,6 +227,9 @@ fn kernel_name(kind: Kind, skinny: bool, tc_version: u8) -> &'static str {
 
 /// One projection of either kind on the chosen path. `rows` is out_f
 /// (linear) or d_ff (swiglu); swiglu has no bias and no activation code.
+/// `epi` is the activation code, with [`EPI_ACCUMULATE`] for `out += ..`
+/// (linear only). `norm`: the norm weight and eps for the skinny kernel to
+/// normalize x with first (the caller checked [`can_fuse_norm`]).
 #[allow(clippy::too_many_arguments)]
 fn run(
     gpu: &Gpu,
@@ -212,13 +238,14 @@ fn run(
     x: &DevBuf,
     w: &DevBuf,
     bias: Option<&DevBuf>,
-    act: i32,
+    epi: i32,
+    norm: Option<(&DevBuf, f32)>,
     out: &DevBuf,
     n: usize,
     in_f: usize,
     rows: usize,
 ) -> Result<()> {
-    let (nn, k, o) = check(kind, x, w, bias, act, out, n, in_f, rows)?;
+    let (nn, k, o) = check(kind, x, w, bias, epi, out, n, in_f, rows)?;
     if n == 0 || rows == 0 {
         return Ok(());
     }
@@ -227,18 +254,65 @@ fn run(
         Path::Skinny => true,
         Path::Tc => false,
     };
-    let name = kernel_name(kind, skinny, gpu.tc_version);
+    let name = match (kind, norm.is_some()) {
+        (Kind::Linear, true) => "linear_skinny_normed_f16",
+        (Kind::Swiglu, true) => "swiglu_skinny_normed_f16",
+        _ => kernel_name(kind, skinny, gpu.tc_version),
+    };
+    let (np, eps) = match norm {
+        Some((nw, eps)) => {
+            need(nw, 0, in_f, "norm weight")?;
+            (nw.ptr, eps)
+        }
+        None => (0, 0.0),
+    };
     let cfg = if skinny {
-        skinny_cfg(gpu, kind, in_f, rows)
+        let smem = if norm.is_some() {
+            let bytes = n.min(16) * norm_stride(in_f) * 2;
+            gpu.ctx.bind_to_thread()?;
+            gpu.func(name)?.set_attribute(
+                CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES,
+                NORM_SMEM_MAX as i32,
+            )?;
+            bytes as u32
+        } else {
+            0
+        };
+        skinny_cfg(gpu, kind, in_f, rows, smem)
     } else {
+        if norm.is_some() {
+            return Err(CudaError::Shape(
+                "the tensor-core projections take no fused norm".into(),
+            ));
+        }
         tc_cfg(gpu, kind, name, n, rows)?
     };
-    let (xp, wp, op, a) = (x.ptr, w.ptr, out.ptr, act);
+    let (xp, wp, op, e) = (x.ptr, w.ptr, out.ptr, epi);
     let bp: u64 = bias.map_or(0, |b| b.ptr);
-    match kind {
-        Kind::Linear => launch!(gpu, name, cfg; xp, wp, bp, op, nn, k, o, a),
-        Kind::Swiglu => launch!(gpu, name, cfg; xp, wp, op, nn, k, o),
+    match (kind, norm.is_some()) {
+        (Kind::Linear, true) => launch!(gpu, name, cfg; xp, wp, bp, op, nn, k, o, e, np, eps),
+        (Kind::Swiglu, true) => launch!(gpu, name, cfg; xp, wp, op, nn, k, o, np, eps),
+        (Kind::Linear, false) => launch!(gpu, name, cfg; xp, wp, bp, op, nn, k, o, e),
+        (Kind::Swiglu, false) => launch!(gpu, name, cfg; xp, wp, op, nn, k, o),
     }
+}
+
+/// Whether the skinny kernel can normalize `x` itself: few tokens, the
+/// vector layout (`in_f % 8 == 0`, 16-byte aligned) and the normalized rows
+/// within [`NORM_SMEM_MAX`]; and `FASTSLOW_FUSE_NORM=1` ([`Gpu::fuse_norm`]).
+fn can_fuse_norm(
+    gpu: &Gpu,
+    x: &DevBuf,
+    w: &DevBuf,
+    norm_w: &DevBuf,
+    n: usize,
+    in_f: usize,
+) -> bool {
+    gpu.fuse_norm
+        && n <= SKINNY_MAX_TOKENS
+        && in_f.is_multiple_of(8)
+        && (x.ptr | w.ptr | norm_w.ptr).is_multiple_of(16)
+        && n.min(16) * norm_stride(in_f) * 2 <= NORM_SMEM_MAX
 }
 
 fn run_linear(
@@ -259,6 +333,7 @@ fn run_linear(
         w,
         bias,
         act,
+        None,
         out,
         n,
         in_f,
@@ -282,6 +357,7 @@ fn run_swiglu(
         w_gate_up,
         None,
         ACT_NONE,
+        None,
         out,
         n,
         in_f,
@@ -319,6 +395,90 @@ pub fn swiglu(
     d_ff: usize,
 ) -> Result<()> {
     run_swiglu(gpu, Path::Auto, x, w_gate_up, out, (n, in_f, d_ff))
+}
+
+/// `residual[n, out_f] += x[n, in_f] · w[out_f, in_f]ᵀ`, rounded once: the
+/// output projections (attention, FFN down) adding into the residual stream.
+#[allow(clippy::too_many_arguments)]
+pub fn linear_residual(
+    gpu: &Gpu,
+    x: &DevBuf,
+    w: &DevBuf,
+    residual: &DevBuf,
+    n: usize,
+    in_f: usize,
+    out_f: usize,
+) -> Result<()> {
+    let epi = ACT_NONE | EPI_ACCUMULATE;
+    run_linear(gpu, Path::Auto, x, w, None, epi, residual, (n, in_f, out_f))
+}
+
+/// `out = rmsnorm(x) * norm_w · wᵀ`: the norm inside the skinny kernel where
+/// it can be ([`can_fuse_norm`]), else `normed = rmsnorm(x) * norm_w` first
+/// (`normed` is scratch; unspecified afterwards).
+#[allow(clippy::too_many_arguments)]
+pub fn rmsnorm_linear(
+    gpu: &Gpu,
+    x: &DevBuf,
+    norm_w: &DevBuf,
+    eps: f32,
+    w: &DevBuf,
+    normed: &DevBuf,
+    out: &DevBuf,
+    (n, in_f, out_f): (usize, usize, usize),
+) -> Result<()> {
+    if can_fuse_norm(gpu, x, w, norm_w, n, in_f) {
+        let norm = Some((norm_w, eps));
+        return run(
+            gpu,
+            Kind::Linear,
+            Path::Skinny,
+            x,
+            w,
+            None,
+            ACT_NONE,
+            norm,
+            out,
+            n,
+            in_f,
+            out_f,
+        );
+    }
+    norm::rmsnorm(gpu, x, norm_w, normed, n, in_f, eps)?;
+    linear(gpu, normed, w, None, ACT_NONE, out, n, in_f, out_f)
+}
+
+/// `out = swiglu(rmsnorm(x) * norm_w)`, the norm fused as in [`rmsnorm_linear`].
+#[allow(clippy::too_many_arguments)]
+pub fn rmsnorm_swiglu(
+    gpu: &Gpu,
+    x: &DevBuf,
+    norm_w: &DevBuf,
+    eps: f32,
+    w_gate_up: &DevBuf,
+    normed: &DevBuf,
+    out: &DevBuf,
+    (n, in_f, d_ff): (usize, usize, usize),
+) -> Result<()> {
+    if can_fuse_norm(gpu, x, w_gate_up, norm_w, n, in_f) {
+        let norm = Some((norm_w, eps));
+        return run(
+            gpu,
+            Kind::Swiglu,
+            Path::Skinny,
+            x,
+            w_gate_up,
+            None,
+            ACT_NONE,
+            norm,
+            out,
+            n,
+            in_f,
+            d_ff,
+        );
+    }
+    norm::rmsnorm(gpu, x, norm_w, normed, n, in_f, eps)?;
+    swiglu(gpu, normed, w_gate_up, out, n, in_f, d_ff)
 }
 
 /// [`linear`] forced onto the skinny kernel (correct for any `n`, fast up to 16).

@@ -1,4 +1,4 @@
-//! `rmsnorm.cu`: RMSNorm, alone and fused with the residual add.
+//! `rmsnorm.cu`: RMSNorm over rows.
 
 use super::need;
 use crate::{launch, DevBuf, Gpu, Result};
@@ -30,26 +30,4 @@ pub fn rmsnorm(
     }
     let (xp, wp, op, c) = (x.ptr, w.ptr, out.ptr, cols as i32);
     launch!(gpu, "rmsnorm_f16", cfg(rows); xp, wp, op, c, eps)
-}
-
-/// `x += delta; out = rmsnorm(x) * w`.
-pub fn add_rmsnorm(
-    gpu: &Gpu,
-    x: &DevBuf,
-    delta: &DevBuf,
-    w: &DevBuf,
-    out: &DevBuf,
-    rows: usize,
-    cols: usize,
-    eps: f32,
-) -> Result<()> {
-    need(x, 0, rows * cols, "add_rmsnorm x")?;
-    need(delta, 0, rows * cols, "add_rmsnorm delta")?;
-    need(w, 0, cols, "add_rmsnorm w")?;
-    need(out, 0, rows * cols, "add_rmsnorm out")?;
-    if rows == 0 {
-        return Ok(());
-    }
-    let (xp, dp, wp, op, c) = (x.ptr, delta.ptr, w.ptr, out.ptr, cols as i32);
-    launch!(gpu, "add_rmsnorm_f16", cfg(rows); xp, dp, wp, op, c, eps)
 }

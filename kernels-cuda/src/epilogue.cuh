@@ -1,0 +1,13 @@
+// The projections' epilogue code, shared by linear_skinny.cu and linear_tc.cu
+// (placed in front of both): `epi` holds the activation in bits 0-1 (0 none,
+// 1 ReLU, 2 SiLU; after the bias) and EPI_ACCUMULATE, which adds the result
+// to what the output already holds (the residual stream, x += a . W^T),
+// before the one rounding to fp16.
+#define EPI_ACT_MASK 3
+#define EPI_ACCUMULATE 4
+
+__device__ __forceinline__ float act_apply(float v, int act) {
+    if (act == 1) return fmaxf(v, 0.f);
+    if (act == 2) return v / (1.f + __expf(-v));  // exp overflow gives -0, never NaN
+    return v;
+}
