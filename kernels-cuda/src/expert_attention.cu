@@ -5,7 +5,7 @@
 // from *visible, so one captured graph serves every cache length: the grid
 // is fixed and each block derives its key range from n_visible.
 //
-// expert_attention_split_f16: grid (splits + 1, kv_heads), block 128.
+// expert_attention_f16: grid (splits + 1, kv_heads), block 128.
 //   Block (s, g), s < splits, takes cache positions
 //   [s * nv / splits, (s + 1) * nv / splits) of kv head g (nv = n_visible
 //   clamped to [0, capacity]): an even share at every length, possibly
@@ -22,10 +22,12 @@
 //     part_ml[p * 2 + 1] = l  sum of exp2(score * log2(e) - m), 0 if empty
 //     part_o[p * D + d]      sum of exp2(score * log2(e) - m) * v[d], unnormalized
 //   with p = (s * heads + h) * n_q + i, s in 0..=splits.
-// expert_attention_merge_f16: one thread per 4 output values; combines the
-//   splits + 1 partials of its row by the log-sum-exp rule (empty splits
-//   weigh 0; the own-keys split is never empty) and writes
-//   out[i][h * D + d] in fp16.
+// The last of the splits + 1 blocks of kv head g to finish (a per-head
+//   counter in `done`, reset by that block for the next launch) then merges:
+//   it combines the splits + 1 partials of each of the head group's rows by
+//   the log-sum-exp rule (empty splits weigh 0; the own-keys split is never
+//   empty) and writes out[i][h * D + d] in fp16. So the whole op is one
+//   launch, and no merge kernel waits on the slowest split.
 // The shared tile machinery (attention_tiles.cuh) is placed before this text by compile.rs.
 
 // ---- the kernels ----
@@ -113,21 +115,61 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
     }
 }
 
+// The merge of kv head kvh's rows (row = h * n_q + i for the group's heads
+// h), by the block that finished last. The partials were written by other
+// blocks of this launch: read through L2 (__ldcg), never a stale L1 line.
+__device__ __forceinline__ void merge_group(const float* __restrict__ part_o, const float* __restrict__ part_ml,
+                                            __half* __restrict__ out, int n_q, int heads, int kv_heads,
+                                            int head_dim, int splits, int kvh) {
+    const int group = heads / kv_heads, c4 = head_dim / 4;
+    const size_t per_split = (size_t)heads * n_q;
+    for (int x = threadIdx.x; x < group * n_q * c4; x += ATT_THREADS) {
+        const int row = kvh * group * n_q + x / c4, c = (x % c4) * 4;
+        const int h = row / n_q, i = row % n_q;
+        float m = NEG_INF;
+        for (int s = 0; s <= splits; ++s) m = fmaxf(m, __ldcg(part_ml + (s * per_split + row) * 2));
+        float l = 0.f;
+        float4 o = make_float4(0.f, 0.f, 0.f, 0.f);
+        for (int s = 0; s <= splits; ++s) {
+            const size_t p = s * per_split + row;
+            const float2 ml = __ldcg(reinterpret_cast<const float2*>(part_ml + p * 2));
+            const float f = ml.x == NEG_INF ? 0.f : exp2f(ml.x - m);  // empty splits weigh 0
+            const float4 v = __ldcg(reinterpret_cast<const float4*>(part_o + p * head_dim + c));
+            l += f * ml.y;
+            o.x += f * v.x;
+            o.y += f * v.y;
+            o.z += f * v.z;
+            o.w += f * v.w;
+        }
+        const float inv = 1.f / l;  // l >= 1: the split holding the row's max adds exp2(0)
+        const __half2 lo = __floats2half2_rn(o.x * inv, o.y * inv), hi = __floats2half2_rn(o.z * inv, o.w * inv);
+        uint2 packed;
+        packed.x = *reinterpret_cast<const unsigned*>(&lo);
+        packed.y = *reinterpret_cast<const unsigned*>(&hi);
+        *reinterpret_cast<uint2*>(out + (size_t)i * heads * head_dim + (size_t)h * head_dim + c) = packed;
+    }
+}
+
 // grid (splits + 1, kv_heads), block 128; n_q <= 16, head_dim in {16, 32, 64, 128}.
 // k_cache / v_cache: the layer's base, [kv_head][capacity][head_dim].
+// done: kv_heads counters, zero before the launch, zero again after it.
 extern "C" __global__ void __launch_bounds__(ATT_THREADS)
-expert_attention_split_f16(const __half* __restrict__ qkv, const __half* __restrict__ k_cache,
-                           const __half* __restrict__ v_cache, const int* __restrict__ visible,
-                           float* __restrict__ part_o, float* __restrict__ part_ml, int n_q, int heads,
-                           int kv_heads, int head_dim, int capacity, int splits) {
+expert_attention_f16(const __half* __restrict__ qkv, const __half* __restrict__ k_cache,
+                     const __half* __restrict__ v_cache, const int* __restrict__ visible,
+                     float* __restrict__ part_o, float* __restrict__ part_ml, int* __restrict__ done,
+                     __half* __restrict__ out, int n_q, int heads, int kv_heads, int head_dim, int capacity,
+                     int splits) {
     ordered_kernel_entry();
     __shared__ __align__(16) unsigned char smem[SMEM_BYTES];
     __shared__ float mbuf[ATT_WARPS * 16], lbuf[ATT_WARPS * 16];
+    __shared__ int is_last;
     // One 16-row tile: 4 warps split the keys; two tiles: 2 warps each.
     const int tiles = (n_q * (heads / kv_heads) + 15) / 16;
     const int wk = tiles == 1 ? 4 : tiles == 2 ? 2 : 1;
+    bool known = false;
 #define SPLIT_CASE(D)                                                                                     \
     if (head_dim == D) {                                                                                  \
+        known = true;                                                                                     \
         if (wk == 4)                                                                                      \
             split_body<D, 4>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads, \
                              kv_heads, capacity, splits);                                                 \
@@ -137,46 +179,21 @@ expert_attention_split_f16(const __half* __restrict__ qkv, const __half* __restr
         else                                                                                              \
             split_body<D, 1>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads, \
                              kv_heads, capacity, splits);                                                 \
-        return;                                                                                           \
     }
     SPLIT_CASE(16)
     SPLIT_CASE(32)
     SPLIT_CASE(64)
     SPLIT_CASE(128)
 #undef SPLIT_CASE
-}
-
-// grid ceil(n_q * heads * head_dim / 4 / 128), block 128: thread -> 4 values of one (head, query) row.
-extern "C" __global__ void __launch_bounds__(ATT_THREADS)
-expert_attention_merge_f16(const float* __restrict__ part_o, const float* __restrict__ part_ml,
-                           __half* __restrict__ out, int n_q, int heads, int head_dim, int splits) {
-    ordered_kernel_entry();
-    const int c4 = head_dim / 4;
-    const int x = blockIdx.x * ATT_THREADS + threadIdx.x;
-    if (x >= heads * n_q * c4) return;
-    const int row = x / c4, c = (x % c4) * 4;  // row = h * n_q + i, as in the partials
-    const int h = row / n_q, i = row % n_q;
-    const size_t per_split = (size_t)heads * n_q;
-
-    float m = NEG_INF;
-    for (int s = 0; s <= splits; ++s) m = fmaxf(m, part_ml[(s * per_split + row) * 2]);
-    float l = 0.f;
-    float4 o = make_float4(0.f, 0.f, 0.f, 0.f);
-    for (int s = 0; s <= splits; ++s) {
-        const size_t p = s * per_split + row;
-        const float2 ml = *reinterpret_cast<const float2*>(part_ml + p * 2);
-        const float f = ml.x == NEG_INF ? 0.f : exp2f(ml.x - m);  // empty splits weigh 0
-        const float4 v = *reinterpret_cast<const float4*>(part_o + p * head_dim + c);
-        l += f * ml.y;
-        o.x += f * v.x;
-        o.y += f * v.y;
-        o.z += f * v.z;
-        o.w += f * v.w;
-    }
-    const float inv = 1.f / l;  // l >= 1: the split holding the row's max adds exp2(0)
-    const __half2 lo = __floats2half2_rn(o.x * inv, o.y * inv), hi = __floats2half2_rn(o.z * inv, o.w * inv);
-    uint2 packed;
-    packed.x = *reinterpret_cast<const unsigned*>(&lo);
-    packed.y = *reinterpret_cast<const unsigned*>(&hi);
-    *reinterpret_cast<uint2*>(out + (size_t)i * heads * head_dim + (size_t)h * head_dim + c) = packed;
+    if (!known) return;
+    // This block's partials are written; the last block of the head merges.
+    __threadfence();
+    __syncthreads();
+    const int kvh = blockIdx.y;
+    if (threadIdx.x == 0) is_last = atomicAdd(done + kvh, 1) == splits;
+    __syncthreads();
+    if (!is_last) return;
+    __threadfence();
+    merge_group(part_o, part_ml, out, n_q, heads, kv_heads, head_dim, splits, kvh);
+    if (threadIdx.x == 0) done[kvh] = 0;
 }

@@ -85,9 +85,12 @@ pub(crate) fn as_i32(x: usize, what: &str) -> Result<i32> {
 /// is empty), `partial_ml[2p + 1] = l` (sum of exp2(score * log2(e) - m)),
 /// `partial_o[p * head_dim + d]` = sum of exp2(score * log2(e) - m) * v[d]
 /// (unnormalized; 0 if empty).
+/// `done` holds one i32 counter per kv head (zero between launches): the
+/// last block of a head to finish merges its rows.
 pub struct ExpertScratch {
     pub partial_o: DevBuf,
     pub partial_ml: DevBuf,
+    pub done: DevBuf,
     pub max_splits: usize,
     /// The most query rows a launch may have.
     pub n_q: usize,
@@ -181,9 +184,12 @@ pub fn expert_scratch(
     }
     let splits = expert_splits(gpu.sm_count, geom.kv_heads, capacity);
     let rows = (splits + 1) * geom.heads * n_q;
+    let done = gpu.alloc(4 * geom.kv_heads)?;
+    gpu.memset(&done, 0)?;
     Ok(ExpertScratch {
         partial_o: gpu.alloc(4 * rows * geom.head_dim)?,
         partial_ml: gpu.alloc(4 * rows * 2)?,
+        done,
         max_splits: splits,
         n_q,
         geom,
@@ -238,11 +244,12 @@ pub fn expert_attention(
         block_dim: (128, 1, 1),
         shared_mem_bytes: 0,
     };
-    let (qp, visp, pop, pmp, op) = (
+    let (qp, visp, pop, pmp, dp, op) = (
         qkv.ptr,
         visible.ptr,
         scratch.partial_o.ptr,
         scratch.partial_ml.ptr,
+        scratch.done.ptr,
         out.ptr,
     );
     let n_q_ = n_q as i32;
@@ -251,9 +258,6 @@ pub fn expert_attention(
     let head_dim = geom.head_dim as i32;
     let capacity = as_i32(kv.capacity, "expert_attention capacity")?;
     let splits_ = as_i32(splits, "expert_attention splits")?;
-    launch!(gpu, "expert_attention_split_f16", split_cfg;
-        qp, kp, vp, visp, pop, pmp, n_q_, heads, kv_heads, head_dim, capacity, splits_)?;
-    let merge_cfg = super::grid_1d(n_q * geom.heads * geom.head_dim / 4, 128);
-    launch!(gpu, "expert_attention_merge_f16", merge_cfg;
-        pop, pmp, op, n_q_, heads, head_dim, splits_)
+    launch!(gpu, "expert_attention_f16", split_cfg;
+        qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, head_dim, capacity, splits_)
 }
