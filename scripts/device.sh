@@ -101,12 +101,14 @@ PY
       # The checkpoint of `llama7b` when it is there (loads faster than a preset is made).
       model="--preset llama7b"
       [ -e /tmp/llama7b/config.json ] && model="--model /tmp/llama7b"
+      nb=true
       for v in "1 1 0 prefill,append,expert" "0 1 0 append,expert" "1 2 0 prefill" "1 1 1 append,expert"; do
         set -- $v
         echo "=== FASTSLOW_PDL=$1 FASTSLOW_TC=$2 FASTSLOW_FUSE_NORM=$3 ($4)"
         FASTSLOW_PDL=$1 FASTSLOW_TC=$2 FASTSLOW_FUSE_NORM=$3 "$bin/fastslow" bench --backend cuda $model --history 40,100 \
-          --stages "$4" --json "$OUT/bench-pdl$1-tc$2-fuse$3.json" 2>&1 | tee "$OUT/bench-pdl$1-tc$2-fuse$3.log"
+          --stages "$4" --non-blocking $nb --json "$OUT/bench-pdl$1-tc$2-fuse$3.json" 2>&1 | tee "$OUT/bench-pdl$1-tc$2-fuse$3.log"
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+        nb=false  # the non-blocking figure (issue 6) from the first variant only
       done
       ;;
     quick)
