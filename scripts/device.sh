@@ -12,6 +12,8 @@
 #                                 norms fused into the projections (FASTSLOW_FUSE_NORM)
 #   scripts/device.sh quick       the op checks, then expert tick and append with programmatic
 #                                 dependent launch on and off (about 4 minutes)
+#   scripts/device.sh soak        fastslow soak on cuda, 100,000 ticks sync and async (host and
+#                                 device memory over the run)
 #   scripts/device.sh peers       benches/peers/run-device.sh: transformers and the PyTorch
 #                                 expert against fastslow on the same llama7b checkpoint
 #   scripts/device.sh profile     per-kernel GPU time (ncu) of one eager expert tick and one
@@ -86,6 +88,10 @@ c, g = load_file("/tmp/replay_cpu.safetensors"), load_file("/tmp/replay_cuda.saf
 d = np.abs(g["waypoints"] - c["waypoints"])
 print(f"llama7b 200-tick replay: waypoints rel L2 {rel(g['waypoints'], c['waypoints']):.3e}, largest difference {1000 * d.max():.2f} mm, schedule equal: {bool((g['appended'] == c['appended']).all())}")
 PY
+      echo "=== realtime replay on cuda (50 ms ticks, async slow system; every mode)"
+      "$bin/fastslow" replay --backend cuda --model "$ck" --episode /tmp/episode.safetensors \
+        --output /tmp/replay_rt.safetensors --realtime 2>&1 | tail -40 | tee "$OUT/realtime-llama7b.txt"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     wgpu)
       for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
@@ -118,6 +124,15 @@ PY
         echo "=== FASTSLOW_PDL=$pdl"
         FASTSLOW_PDL=$pdl "$bin/fastslow" bench --backend cuda --preset llama7b --history 40 \
           --stages "append,expert tick" --json "$OUT/bench-quick-pdl$pdl.json" 2>&1 | tail -4
+      done
+      ;;
+    soak)
+      # Issue 7's bounded memory on the card: host RSS and the driver's free
+      # device memory over 100,000 ticks with rebuilds, sync then async.
+      for e in sync async; do
+        echo "=== fastslow soak --backend cuda --execution $e"
+        "$bin/fastslow" soak --backend cuda --ticks 100000 --execution $e 2>&1 | tail -16 | tee "$OUT/soak-cuda-$e.txt"
+        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
       ;;
     peers)
