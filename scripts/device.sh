@@ -116,6 +116,10 @@ PY
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
         nb=false  # the non-blocking figure (issue 6) from the first variant only
       done
+      echo "=== the non-blocking figure with the slow stream yielding to ticks (FASTSLOW_SLOW_QUEUE=2)"
+      FASTSLOW_SLOW_QUEUE=2 "$bin/fastslow" bench --backend cuda $model --history 40 --stages heads \
+        --json "$OUT/bench-slowqueue2.json" 2>&1 | tee "$OUT/bench-slowqueue2.log" | tail -8
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     quick)
       "$bin/backend_ops" --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops.log" | grep -E "passed|failed|panicked" | tail -4

@@ -925,6 +925,16 @@ impl<B: Backend> Agent<B> {
         state.push(ego.speed);
         state.extend_from_slice(&ego.target);
         let model = &self.model;
+        // The tick is latency-critical: slow work on forked handles holds
+        // back while it runs (where the backend can), closed on every path.
+        struct Critical<'a, B: Backend>(&'a B);
+        impl<B: Backend> Drop for Critical<'_, B> {
+            fn drop(&mut self) {
+                self.0.end_latency_critical();
+            }
+        }
+        model.backend.begin_latency_critical();
+        let critical = Critical(&model.backend);
         let waypoints = model.expert.forward(
             &model.backend,
             &state,
@@ -932,7 +942,9 @@ impl<B: Backend> Agent<B> {
             lease.kv(),
             n_visible,
             &mut self.expert_ws,
-        )?;
+        );
+        drop(critical);
+        let waypoints = waypoints?;
         self.own_waypoints.copy_from_slice(&waypoints);
         Ok(Command {
             waypoints,

@@ -8,7 +8,7 @@ use cudarc::driver::{
     CudaStream, DevicePtr, LaunchConfig,
 };
 use std::collections::HashMap;
-use std::sync::Arc;
+use std::sync::{Arc, Condvar, Mutex};
 
 /// Whether the CUDA driver library can be loaded. cudarc panics when it
 /// cannot, so this is asked before any context is made.
@@ -52,6 +52,44 @@ pub struct Timer {
     start: CudaEvent,
 }
 
+/// Latency-critical sections of a handle (the tick), shared with the
+/// handles forked from it: while one is open, a yielding fork
+/// ([`Gpu::fork_yielding`]) launches nothing new.
+#[derive(Default)]
+pub struct CriticalGate {
+    open: Mutex<usize>,
+    closed: Condvar,
+}
+
+impl CriticalGate {
+    fn enter(&self) {
+        *self.open.lock().unwrap() += 1;
+    }
+
+    fn leave(&self) {
+        let mut open = self.open.lock().unwrap();
+        *open = open.saturating_sub(1);
+        if *open == 0 {
+            self.closed.notify_all();
+        }
+    }
+
+    fn wait_until_clear(&self) {
+        let mut open = self.open.lock().unwrap();
+        while *open > 0 {
+            open = self.closed.wait(open).unwrap();
+        }
+    }
+}
+
+/// The launches of a yielding fork still queued on its stream: one event
+/// each, in a ring of `depth`; the launch `depth` back is waited for before
+/// the next, so that a tick finds at most `depth` of them ahead of it.
+struct InFlight {
+    events: Vec<CudaEvent>,
+    launched: usize,
+}
+
 /// A clone shares the context, the stream and the kernels;
 /// [`Gpu::fork_stream`] gives a handle with a stream of its own.
 #[derive(Clone)]
@@ -73,6 +111,11 @@ pub struct Gpu {
     /// Which tensor-core projection kernels run (`FASTSLOW_TC`: 1 or 2,
     /// `linear_tc.cu`).
     pub tc_version: u8,
+    /// The latency-critical sections of this handle and its forks.
+    gate: Arc<CriticalGate>,
+    /// Set on a yielding fork: its launches wait for the gate and for their
+    /// queue to drain below the depth.
+    yielding: Option<Arc<Mutex<InFlight>>>,
     /// The skinny projections normalize their input themselves where the
     /// rows fit (`FASTSLOW_FUSE_NORM=1`; `ops::linear::rmsnorm_linear`).
     pub fuse_norm: bool,
@@ -152,6 +195,8 @@ impl Gpu {
             pdl,
             tc_version,
             fuse_norm,
+            gate: Arc::new(CriticalGate::default()),
+            yielding: None,
         })
     }
 
@@ -166,8 +211,39 @@ impl Gpu {
         let stream = self.ctx.new_stream_with_priority(priority)?;
         Ok(Gpu {
             stream,
+            yielding: None,
             ..self.clone()
         })
+    }
+
+    /// [`Gpu::fork_stream`], and the fork yields to this handle's
+    /// latency-critical sections ([`Gpu::begin_critical`]): while one is
+    /// open it launches nothing new, and it never has more than `depth`
+    /// kernels queued, so a critical section waits at most for those.
+    /// Graph captures on the fork are not held back.
+    pub fn fork_yielding(&self, priority: i32, depth: usize) -> Result<Gpu> {
+        let mut fork = self.fork_stream(priority)?;
+        let events = (0..depth.max(1))
+            .map(|_| {
+                self.ctx
+                    .new_event(Some(sys::CUevent_flags::CU_EVENT_DISABLE_TIMING))
+            })
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        fork.yielding = Some(Arc::new(Mutex::new(InFlight {
+            events,
+            launched: 0,
+        })));
+        Ok(fork)
+    }
+
+    /// Opens a latency-critical section on this handle (sections nest);
+    /// yielding forks hold their launches until every section is closed.
+    pub fn begin_critical(&self) {
+        self.gate.enter();
+    }
+
+    pub fn end_critical(&self) {
+        self.gate.leave();
     }
 
     /// `(least, greatest)` stream priority of the device: numerically the
@@ -199,6 +275,18 @@ impl Gpu {
     ) -> Result<()> {
         let f = self.func(name)?;
         self.ctx.bind_to_thread()?;
+        let in_flight = match &self.yielding {
+            Some(q) if !self.capturing()? => Some(q),
+            _ => None,
+        };
+        let mut queue = in_flight.map(|q| q.lock().unwrap());
+        if let Some(q) = queue.as_deref_mut() {
+            self.gate.wait_until_clear();
+            let slot = q.launched % q.events.len();
+            if q.launched >= q.events.len() {
+                q.events[slot].synchronize()?;
+            }
+        }
         // SAFETY: a zeroed attribute value is a valid union (plain integers).
         let mut attr: sys::CUlaunchAttribute = unsafe { std::mem::zeroed() };
         attr.id = sys::CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_PROGRAMMATIC_STREAM_SERIALIZATION;
@@ -230,7 +318,18 @@ impl Gpu {
             )
         }
         .result()?;
+        if let Some(q) = queue.as_deref_mut() {
+            let slot = q.launched % q.events.len();
+            q.events[slot].record(&self.stream)?;
+            q.launched += 1;
+        }
         Ok(())
+    }
+
+    /// Whether the stream is being captured into a graph.
+    fn capturing(&self) -> Result<bool> {
+        Ok(self.stream.capture_status()?
+            != sys::CUstreamCaptureStatus::CU_STREAM_CAPTURE_STATUS_NONE)
     }
 
     /// `(free, total)` device memory in bytes.
