@@ -12,6 +12,8 @@
 #                                 norms fused into the projections (FASTSLOW_FUSE_NORM)
 #   scripts/device.sh quick       the op checks, then expert tick and append with programmatic
 #                                 dependent launch on and off (about 4 minutes)
+#   scripts/device.sh realtime    replay --realtime on llama7b (after llama7b), plain and with
+#                                 FASTSLOW_SLOW_QUEUE=2
 #   scripts/device.sh soak        fastslow soak on cuda, 100,000 ticks sync and async (host and
 #                                 device memory over the run)
 #   scripts/device.sh peers       benches/peers/run-device.sh: transformers and the PyTorch
@@ -88,10 +90,6 @@ c, g = load_file("/tmp/replay_cpu.safetensors"), load_file("/tmp/replay_cuda.saf
 d = np.abs(g["waypoints"] - c["waypoints"])
 print(f"llama7b 200-tick replay: waypoints rel L2 {rel(g['waypoints'], c['waypoints']):.3e}, largest difference {1000 * d.max():.2f} mm, schedule equal: {bool((g['appended'] == c['appended']).all())}")
 PY
-      echo "=== realtime replay on cuda (50 ms ticks, async slow system; every mode)"
-      "$bin/fastslow" replay --backend cuda --model "$ck" --episode /tmp/episode.safetensors \
-        --output /tmp/replay_rt.safetensors --realtime 2>&1 | tail -40 | tee "$OUT/realtime-llama7b.txt"
-      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     wgpu)
       for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
@@ -129,6 +127,17 @@ PY
         FASTSLOW_PDL=$pdl "$bin/fastslow" bench --backend cuda --preset llama7b --history 40 \
           --stages "append,expert tick" --json "$OUT/bench-quick-pdl$pdl.json" 2>&1 | tail -4
       done
+      ;;
+    realtime)
+      # Issue 6: the realtime replay on llama7b (after `llama7b`, which writes
+      # the checkpoint and the episode), every mode, 50 ms ticks, async.
+      echo "=== realtime replay on cuda (50 ms ticks, async slow system; every mode)"
+      "$bin/fastslow" replay --backend cuda --model /tmp/llama7b --episode /tmp/episode.safetensors \
+        --output /tmp/replay_rt.safetensors --realtime 2>&1 | tail -40 | tee "$OUT/realtime-llama7b.txt"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      FASTSLOW_SLOW_QUEUE=2 "$bin/fastslow" replay --backend cuda --model /tmp/llama7b --episode /tmp/episode.safetensors \
+        --output /tmp/replay_rt2.safetensors --realtime 2>&1 | tail -40 | tee "$OUT/realtime-llama7b-slowqueue2.txt"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     soak)
       # Issue 7's bounded memory on the card: host RSS and the driver's free

@@ -1,7 +1,14 @@
 //! The Python package end to end: builds the abi3 wheel of `python/` with
-//! maturin (the `pytest` profile: quick to compile), installs it into a
-//! temporary directory and runs `python/tests` with pytest against it: the
-//! bindings, the reference CARLA agent and the LMDrive converter.
+//! maturin, installs it into a temporary directory and runs `python/tests`
+//! with pytest against it: the bindings, the reference CARLA agent and the
+//! LMDrive converter.
+//!
+//! The wheel is built with the settings of the `test` profile into the test
+//! run's target directory, with the features that `cargo test --workspace`
+//! unifies (python/Cargo.toml lists the ones the package alone would not
+//! get): after that command has compiled, cargo reuses its engine and
+//! dependencies and compiles only PyO3, numpy and the module itself. (Cargo
+//! does not hold the build directory's lock while test binaries run.)
 //!
 //! Needs python3 with maturin, pytest and numpy (`.ci/run` installs them);
 //! the converter's tests also use torch (and transformers, where present).
@@ -71,15 +78,15 @@ fn python_package_builds_and_passes_its_tests() {
     let wheels = tmp.path().join("wheels");
     let build = output(
         Command::new(python())
-            .args([
-                "-m",
-                "maturin",
-                "build",
-                "--locked",
-                "--profile",
-                "pytest",
-                "-m",
-            ])
+            .args(["-m", "maturin", "build", "--locked"])
+            // The settings of the `test` profile (Cargo.toml) under the `dev`
+            // profile's name and output directory: the crates that this
+            // build shares with `cargo test --workspace` are the test run's,
+            // already compiled, in target/debug. (`--profile test` would not
+            // do: maturin runs `cargo rustc`, which builds a test harness
+            // under that name.)
+            .args(["--profile", "dev", "--config", "profile.dev.opt-level=2"])
+            .arg("-m")
             .arg(repo.join("python/Cargo.toml"))
             .arg("-i")
             .arg(python())
