@@ -20,6 +20,16 @@ for line in sys.stdin:
     if exe and m.get("target", {}).get("name") in wanted:
         shutil.copy(exe, sys.argv[1] + "/" + m["target"]["name"])
 ' "$out"
+# The criterion benches (issue 5: every stage on every backend present).
+cargo bench --locked --no-run --message-format=json -p fastslow-benches 2>/dev/null \
+  | python3 -c '
+import json, sys, shutil
+for line in sys.stdin:
+    m = json.loads(line)
+    exe = m.get("executable")
+    if exe and m.get("target", {}).get("name") == "stages":
+        shutil.copy(exe, sys.argv[1] + "/stages")
+' "$out"
 strip "$out"/*
 cp tests/fixtures/make_fixture.py tests/fixtures/torch_reference.py "$out/"
 ls -la "$out"

@@ -14,6 +14,7 @@
 #                                 dependent launch on and off (about 4 minutes)
 #   scripts/device.sh realtime    replay --realtime on llama7b (after llama7b), plain and with
 #                                 FASTSLOW_SLOW_QUEUE=2
+#   scripts/device.sh criterion   the criterion benches of every stage on every backend present
 #   scripts/device.sh soak        fastslow soak on cuda, 100,000 ticks sync and async (host and
 #                                 device memory over the run)
 #   scripts/device.sh peers       benches/peers/run-device.sh: transformers and the PyTorch
@@ -137,6 +138,12 @@ PY
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       FASTSLOW_SLOW_QUEUE=2 "$bin/fastslow" replay --backend cuda --model /tmp/llama7b --episode /tmp/episode.safetensors \
         --output /tmp/replay_rt2.safetensors --realtime 2>&1 | tail -40 | tee "$OUT/realtime-llama7b-slowqueue2.txt"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      ;;
+    criterion)
+      # The criterion benches (benches/benches/stages.rs): CPU on tiny, CUDA on
+      # llama7b, wgpu where an adapter is (shortened sampling: 1 s warm-up, 3 s).
+      "$bin/stages" --bench --warm-up-time 1 --measurement-time 3 2>&1 | tee "$OUT/criterion.txt" | grep -E "time:|skipped|SKIPPED|on " | head -60
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     soak)

@@ -2,7 +2,8 @@
 //! prefill / rebuild, legacy full recompute, the LMDrive heads, and a whole
 //! tick of each mode) on every backend present: the CPU reference on the
 //! tiny preset always; CUDA on the llama7b preset where a driver is present;
-//! wgpu on the tiny preset where an adapter is present (lavapipe counts).
+//! wgpu where an adapter is present: llama7b on a GPU, the tiny preset on a
+//! CPU adapter (lavapipe).
 //! Absent backends are named as skipped. `fastslow bench` gives the same
 //! stages next to their floors; these are for tracking changes over time.
 
@@ -136,8 +137,10 @@ fn all_backends(c: &mut Criterion) {
     } else {
         println!("skipped: cuda (no CUDA driver on this machine)");
     }
+    // llama7b on a GPU adapter; the tiny preset on a CPU one (lavapipe).
     match fastslow::wgpu::WgpuBackend::new() {
-        Ok(b) => stages(c, b, Preset::Tiny),
+        Ok(b) if b.is_cpu_adapter() => stages(c, b, Preset::Tiny),
+        Ok(b) => stages(c, b, Preset::Llama7b),
         Err(e) => println!("skipped: wgpu ({e})"),
     }
 }

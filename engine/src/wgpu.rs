@@ -85,6 +85,12 @@ fn shape_err(op: &str, what: String) -> EngineError {
 }
 
 impl WgpuBackend {
+    /// Whether the adapter is a CPU implementation (lavapipe, SwiftShader):
+    /// the benches then take the tiny preset, not LLaMA-7B.
+    pub fn is_cpu_adapter(&self) -> bool {
+        self.gpu.is_cpu_adapter()
+    }
+
     /// Opens the best adapter: `WGPU_BACKEND` (vulkan, metal, dx12, gl; a
     /// comma list) and `WGPU_ADAPTER_NAME` (a case-insensitive substring of
     /// the adapter's name) narrow the choice, and `FASTSLOW_WGPU_STORAGE`

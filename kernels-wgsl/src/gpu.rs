@@ -177,6 +177,13 @@ pub struct Gpu {
     rec: Mutex<Recorder>,
 }
 
+impl Gpu {
+    /// Whether the adapter is a CPU implementation (lavapipe, SwiftShader).
+    pub fn is_cpu_adapter(&self) -> bool {
+        self.info.device_type == wgpu::DeviceType::Cpu
+    }
+}
+
 fn adapter_rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
     let ty = match info.device_type {
         wgpu::DeviceType::DiscreteGpu => 0,
