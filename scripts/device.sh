@@ -2,6 +2,8 @@
 # Runs on the device machine, from the repository root, with .dev/bin carried
 # (see scripts/build-device.sh and docs/DEVICE.md). Writes logs under $OUT.
 #   scripts/device.sh tests       every CUDA op against the CPU reference, end to end on tiny
+#   scripts/device.sh quicktests  the op checks (default, fused norms) and the tiny end to end
+#   scripts/device.sh loadtime    scripts/device-load-time.sh on /tmp/llama7b
 #   scripts/device.sh bench       the CUDA demo, and fastslow bench --backend cuda on llama7b
 #   scripts/device.sh llama7b     llama7b end to end: synth, prefill cpu vs cuda, replay cpu vs cuda
 #   scripts/device.sh wgpu        wgpu through Vulkan on the GPU (carry .gl too, from
@@ -52,6 +54,20 @@ for what in "$@"; do
       FASTSLOW_FUSE_NORM=1 "$bin/cuda_end_to_end" --nocapture --test-threads 1 2>&1 | tee "$OUT/cuda_end_to_end-fuse.log" | grep -E "passed|failed|panicked|mm" | tail -8
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
+    quicktests)
+      # The op checks (default kernels, then the fused norms) and the tiny end to end.
+      for v in "backend_ops 0" "backend_ops 1" "cuda_end_to_end 0"; do
+        set -- $v
+        echo "=== $1 (FASTSLOW_FUSE_NORM=$2)"
+        FASTSLOW_FUSE_NORM=$2 "$bin/$1" --nocapture --test-threads 1 2>&1 | tee "$OUT/$1-fuse$2.log" | grep -E "passed|failed|panicked|mm|worst" | tail -8
+        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      done
+      ;;
+    loadtime)
+      # Issue 5: process start to first tick on llama7b (after peers or llama7b wrote it).
+      scripts/device-load-time.sh "$bin/fastslow" /tmp/llama7b 2>&1 | tee "$OUT/load-time.txt"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      ;;
     bench)
       "$bin/fastslow" demo --backend cuda --quiet 2>&1 | tail -9
       "$bin/fastslow" bench --backend cuda --preset llama7b --history 10,20,40,100 --json "$OUT/bench-llama7b.json" 2>&1 | tee "$OUT/bench-llama7b.log"
@@ -97,8 +113,12 @@ PY
       icd=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
       [ -e "$icd" ] && export VK_DRIVER_FILES=$icd
       export WGPU_BACKEND=vulkan
+      model="--preset llama7b"
+      [ -e /tmp/llama7b/config.json ] && model="--model /tmp/llama7b"
+      # Issue 4's figures: the expert tick and the append, wgpu then cuda, same call.
       for b in wgpu cuda; do
-        "$bin/fastslow" bench --backend $b --preset llama7b --history 40,100 --json "$OUT/bench-llama7b-$b.json" 2>&1 | tail -13
+        "$bin/fastslow" bench --backend $b $model --history 40,100 --stages "expert,append" --non-blocking false \
+          --json "$OUT/bench-llama7b-$b.json" 2>&1 | tee "$OUT/bench-llama7b-$b.log" | tail -13
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
       ;;
