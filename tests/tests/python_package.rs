@@ -8,7 +8,10 @@
 //! unifies (python/Cargo.toml lists the ones the package alone would not
 //! get): after that command has compiled, cargo reuses its engine and
 //! dependencies and compiles only PyO3, numpy and the module itself. (Cargo
-//! does not hold the build directory's lock while test binaries run.)
+//! does not hold the build directory's lock while test binaries run.) Run
+//! alone (`cargo test -p fastslow-tests --test python_package`), cargo
+//! resolves the test's own build differently, and the wheel build reuses
+//! only what an earlier `cargo test --workspace` left in target/debug.
 //!
 //! Needs python3 with maturin, pytest and numpy (`.ci/run` installs them);
 //! the converter's tests also use torch (and transformers, where present).
@@ -19,6 +22,22 @@ use fastslow::synth::{self, Preset};
 use fastslow_loader::DType;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+
+/// The wheel's profile: the `dev` profile (its output directory is the test
+/// run's, target/debug) with the settings of the `test` profile (Cargo.toml),
+/// so that the crates this build shares with `cargo test --workspace` are
+/// that run's, already compiled. (`--profile test` would not do: maturin runs
+/// `cargo rustc`, which builds a test harness under that name.) Then, for
+/// crates that nothing else in the workspace uses: PyO3's proc macros
+/// unoptimized (optimized, they take half a minute longer to build on 2
+/// cores) and the module without debug info.
+const WHEEL_CONFIG: [&str; 5] = [
+    "profile.dev.opt-level=2",
+    "profile.dev.package.pyo3-build-config.opt-level=0",
+    "profile.dev.package.pyo3-macros-backend.opt-level=0",
+    "profile.dev.package.pyo3-macros.opt-level=0",
+    r#"profile.dev.package.fastslow-python.strip="debuginfo""#,
+];
 
 fn python() -> String {
     std::env::var("PYTHON").unwrap_or_else(|_| "python3".into())
@@ -78,14 +97,8 @@ fn python_package_builds_and_passes_its_tests() {
     let wheels = tmp.path().join("wheels");
     let build = output(
         Command::new(python())
-            .args(["-m", "maturin", "build", "--locked"])
-            // The settings of the `test` profile (Cargo.toml) under the `dev`
-            // profile's name and output directory: the crates that this
-            // build shares with `cargo test --workspace` are the test run's,
-            // already compiled, in target/debug. (`--profile test` would not
-            // do: maturin runs `cargo rustc`, which builds a test harness
-            // under that name.)
-            .args(["--profile", "dev", "--config", "profile.dev.opt-level=2"])
+            .args(["-m", "maturin", "build", "--locked", "--profile", "dev"])
+            .args(WHEEL_CONFIG.iter().flat_map(|c| ["--config", c]))
             .arg("-m")
             .arg(repo.join("python/Cargo.toml"))
             .arg("-i")
@@ -94,10 +107,18 @@ fn python_package_builds_and_passes_its_tests() {
             .arg(&wheels)
             .current_dir(repo),
     );
-    assert!(
-        build.status.success(),
-        "maturin build failed:\n{}",
-        text(&build)
+    let build_log = text(&build);
+    assert!(build.status.success(), "maturin build failed:\n{build_log}");
+    // What the build compiled: with `cargo test --workspace`, PyO3, numpy,
+    // their dependencies and the module (python/Cargo.toml says why).
+    let compiled: Vec<&str> = build_log
+        .lines()
+        .filter_map(|l| l.trim_start().strip_prefix("Compiling "))
+        .collect();
+    println!(
+        "the wheel build compiled {} crates: {}",
+        compiled.len(),
+        compiled.join(", ")
     );
     let wheel = std::fs::read_dir(&wheels)
         .unwrap()
