@@ -375,6 +375,47 @@ impl Backend for WgpuBackend {
         Ok(ops::linear_residual(&self.gpu, &x.t, &w.t, &residual.t)?)
     }
 
+    /// Up to 16 rows the norm goes inside the skinny projection.
+    fn rmsnorm_linear(
+        &self,
+        x: &WgpuTensor,
+        norm: &WgpuTensor,
+        eps: f32,
+        w: &WgpuTensor,
+        normed: &mut WgpuTensor,
+        out: &mut WgpuTensor,
+    ) -> Result<()> {
+        check::rmsnorm(x, norm, normed)?;
+        check::linear(x, w, None, out)?;
+        if x.rows() > ops::SKINNY_MAX_TOKENS {
+            self.rmsnorm(x, norm, eps, normed)?;
+            return self.linear(normed, w, None, Act::None, out);
+        }
+        Ok(ops::rmsnorm_linear(
+            &self.gpu, &x.t, &norm.t, eps, &w.t, &out.t,
+        )?)
+    }
+
+    fn rmsnorm_swiglu(
+        &self,
+        x: &WgpuTensor,
+        norm: &WgpuTensor,
+        eps: f32,
+        gate_up: &WgpuTensor,
+        normed: &mut WgpuTensor,
+        out: &mut WgpuTensor,
+    ) -> Result<()> {
+        check::rmsnorm(x, norm, normed)?;
+        check::swiglu(x, gate_up, out)?;
+        if x.rows() > ops::SKINNY_MAX_TOKENS {
+            self.rmsnorm(x, norm, eps, normed)?;
+            return self.swiglu(normed, gate_up, out);
+        }
+        Ok(ops::rmsnorm_swiglu(
+            &self.gpu, &x.t, &norm.t, eps, &gate_up.t, &out.t,
+        )?)
+    }
+
     fn rope_kv_append(
         &self,
         qkv: &mut WgpuTensor,

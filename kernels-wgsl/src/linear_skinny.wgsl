@@ -15,6 +15,12 @@
 //
 // `w` (and `u`) are one row chunk of a possibly split weight: the host
 // dispatches once per chunk with the chunk-local first rows.
+//
+// NORM = 1 (a pipeline constant): x is RMS-normalized first, for free: each
+// lane also sums x^2 over its k (the same x it already reads), the dot
+// products take the norm weight `gamma` (x . w becomes (x * gamma) . w), and
+// the epilogue scales by 1 / sqrt(mean(x^2) + eps): rmsnorm(x) * gamma . w
+// without a dispatch of its own (`in_f` and `eps` in the arguments).
 
 struct Params {
     n: u32,
@@ -27,8 +33,8 @@ struct Params {
     has_bias: u32,
     act: u32,
     accumulate: u32,
-    _b: u32,
-    _c: u32,
+    in_f: u32,
+    eps: f32,
 }
 
 @group(0) @binding(0) var<storage, read> p: Params;
@@ -37,8 +43,10 @@ struct Params {
 @group(0) @binding(3) var<storage, read> bias: array<S>;
 @group(0) @binding(4) var<storage, read_write> out: array<S>;
 @group(0) @binding(5) var<storage, read> u: array<V>;
+@group(0) @binding(6) var<storage, read> gamma: array<V>;
 
 override NTOK: u32 = 16u;
+override NORM: u32 = 0u;
 const NT_MAX: u32 = 16u;
 const LANES: u32 = 32u;
 const RPW: u32 = 4u;
@@ -54,6 +62,18 @@ fn act(v: f32, code: u32) -> f32 {
         return v / (1.0 + exp(-v));
     }
     return v;
+}
+
+// 1 / rms of token t from its lanes' sums of squares (NORM only): the sums
+// go through `red` like the dot products (every row group holds the same).
+fn stash(lid: u32, vals: array<f32, NT_MAX>) {
+    for (var t = 0u; t < NTOK; t++) {
+        red[t * WG + lid] = vals[t];
+    }
+}
+
+fn inv_rms(ss: f32) -> f32 {
+    return 1.0 / sqrt(ss / f32(p.in_f) + p.eps);
 }
 
 fn group_index(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
@@ -81,24 +101,43 @@ fn linear_skinny(
     let lane = lid % LANES;
     let r = group_index(wid, nwg) * RPW + g;
     var acc: array<f32, NT_MAX>;
+    var ss: array<f32, NT_MAX>;
     if (r < p.rows) {
         let wbase = (p.w_row0 + r) * p.in_v;
         for (var k = lane; k < p.in_v; k += LANES) {
             let wv = w[wbase + k];
-            for (var t = 0u; t < NTOK; t++) {
-                acc[t] += vdot(wv, x[t * p.in_v + k]);
+            if (NORM != 0u) {
+                let gv = gamma[k];
+                for (var t = 0u; t < NTOK; t++) {
+                    let xv = x[t * p.in_v + k];
+                    acc[t] += vdot3(wv, xv, gv);
+                    ss[t] += vsq(xv);
+                }
+            } else {
+                for (var t = 0u; t < NTOK; t++) {
+                    acc[t] += vdot(wv, x[t * p.in_v + k]);
+                }
             }
         }
     }
-    for (var t = 0u; t < NTOK; t++) {
-        red[t * WG + lid] = acc[t];
-    }
+    stash(lid, acc);
     workgroupBarrier();
+    var v = 0.0;
+    if (lid < RPW * NTOK) {
+        v = lane_sum(lid);
+    }
+    if (NORM != 0u) {
+        workgroupBarrier();
+        stash(lid, ss);
+        workgroupBarrier();
+        if (lid < RPW * NTOK) {
+            v *= inv_rms(lane_sum(lid));
+        }
+    }
     if (lid < RPW * NTOK) {
         let rr = group_index(wid, nwg) * RPW + lid % RPW;
         let t = lid / RPW;
         if (rr < p.rows) {
-            var v = lane_sum(lid);
             if (p.has_bias != 0u) {
                 v += f32(bias[p.col0 + rr]);
             }
@@ -123,37 +162,57 @@ fn swiglu_skinny(
     let r = group_index(wid, nwg) * RPW + g;
     var ag: array<f32, NT_MAX>;
     var au: array<f32, NT_MAX>;
+    var ss: array<f32, NT_MAX>;
     if (r < p.rows) {
         let gbase = (p.w_row0 + r) * p.in_v;
         let ubase = (p.up_row0 + r) * p.in_v;
         for (var k = lane; k < p.in_v; k += LANES) {
             let gv = w[gbase + k];
             let uv = u[ubase + k];
-            for (var t = 0u; t < NTOK; t++) {
-                let xv = x[t * p.in_v + k];
-                ag[t] += vdot(gv, xv);
-                au[t] += vdot(uv, xv);
+            if (NORM != 0u) {
+                let nv = gamma[k];
+                for (var t = 0u; t < NTOK; t++) {
+                    let xv = x[t * p.in_v + k];
+                    ag[t] += vdot3(gv, xv, nv);
+                    au[t] += vdot3(uv, xv, nv);
+                    ss[t] += vsq(xv);
+                }
+            } else {
+                for (var t = 0u; t < NTOK; t++) {
+                    let xv = x[t * p.in_v + k];
+                    ag[t] += vdot(gv, xv);
+                    au[t] += vdot(uv, xv);
+                }
             }
         }
     }
-    for (var t = 0u; t < NTOK; t++) {
-        red[t * WG + lid] = ag[t];
-    }
+    stash(lid, ag);
     workgroupBarrier();
     var gate = 0.0;
     if (lid < RPW * NTOK) {
         gate = lane_sum(lid);
     }
     workgroupBarrier();
-    for (var t = 0u; t < NTOK; t++) {
-        red[t * WG + lid] = au[t];
-    }
+    stash(lid, au);
     workgroupBarrier();
+    var up = 0.0;
+    if (lid < RPW * NTOK) {
+        up = lane_sum(lid);
+    }
+    if (NORM != 0u) {
+        workgroupBarrier();
+        stash(lid, ss);
+        workgroupBarrier();
+        if (lid < RPW * NTOK) {
+            let inv = inv_rms(lane_sum(lid));
+            gate *= inv;
+            up *= inv;
+        }
+    }
     if (lid < RPW * NTOK) {
         let rr = group_index(wid, nwg) * RPW + lid % RPW;
         let t = lid / RPW;
         if (rr < p.rows) {
-            let up = lane_sum(lid);
             out[t * p.out_cols + p.col0 + rr] = S(act(gate, 2u) * up);
         }
     }

@@ -147,6 +147,7 @@ fn proj_args(
     bias: bool,
     act: u32,
     accumulate: bool,
+    norm: Norm,
 ) -> Vec<u32> {
     vec![
         u(n),
@@ -159,9 +160,21 @@ fn proj_args(
         bias as u32,
         act,
         accumulate as u32,
-        0,
-        0,
+        u(norm.in_f),
+        norm.eps.to_bits(),
     ]
+}
+
+/// The fused input norm of the skinny projections (`NORM`): x's width and
+/// eps; `NONE` for a plain projection.
+#[derive(Clone, Copy)]
+struct Norm {
+    in_f: usize,
+    eps: f32,
+}
+
+impl Norm {
+    const NONE: Norm = Norm { in_f: 0, eps: 0.0 };
 }
 
 /// The grid of a projection over `rows` weight rows and `n` tokens.
@@ -183,7 +196,7 @@ pub fn linear(
     act: u32,
     out: &DevTensor,
 ) -> Result<()> {
-    project(gpu, x, w, bias, act, false, out)
+    project(gpu, x, w, bias, act, false, None, out)
 }
 
 /// `residual += x · wᵀ` (the sum rounded once), as [`linear`].
@@ -193,9 +206,61 @@ pub fn linear_residual(
     w: &DevTensor,
     residual: &DevTensor,
 ) -> Result<()> {
-    project(gpu, x, w, None, ACT_NONE, true, residual)
+    project(gpu, x, w, None, ACT_NONE, true, None, residual)
 }
 
+/// `out = (rmsnorm(x) * norm_w) · wᵀ` for up to [`SKINNY_MAX_TOKENS`] rows,
+/// the norm inside the skinny projection (no dispatch of its own).
+pub fn rmsnorm_linear(
+    gpu: &Gpu,
+    x: &DevTensor,
+    norm_w: &DevTensor,
+    eps: f32,
+    w: &DevTensor,
+    out: &DevTensor,
+) -> Result<()> {
+    fused_norm_rows("rmsnorm_linear", x)?;
+    project(gpu, x, w, None, ACT_NONE, false, Some((norm_w, eps)), out)
+}
+
+/// `out = swiglu(rmsnorm(x) * norm_w)` for up to [`SKINNY_MAX_TOKENS`]
+/// rows, as [`rmsnorm_linear`].
+pub fn rmsnorm_swiglu(
+    gpu: &Gpu,
+    x: &DevTensor,
+    norm_w: &DevTensor,
+    eps: f32,
+    gate_up: &DevTensor,
+    out: &DevTensor,
+) -> Result<()> {
+    fused_norm_rows("rmsnorm_swiglu", x)?;
+    swiglu_with(gpu, x, gate_up, Some((norm_w, eps)), out)
+}
+
+fn fused_norm_rows(what: &str, x: &DevTensor) -> Result<()> {
+    if x.rows > SKINNY_MAX_TOKENS {
+        return Err(shape(format!(
+            "{what}: {} rows; the fused norm takes at most {SKINNY_MAX_TOKENS}",
+            x.rows
+        )));
+    }
+    Ok(())
+}
+
+/// The norm weight's buffer and the kernel's norm arguments (a dummy
+/// binding and `Norm::NONE` without one).
+fn norm_binding<'a>(
+    gpu: &'a Gpu,
+    norm: Option<(&'a DevTensor, f32)>,
+    in_f: usize,
+) -> Result<(&'a Buf, Norm, u32)> {
+    Ok(match norm {
+        Some((w, eps)) => (w.single("norm weight")?, Norm { in_f, eps }, 1),
+        None => (gpu.dummy(), Norm::NONE, 0),
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
 fn project(
     gpu: &Gpu,
     x: &DevTensor,
@@ -203,6 +268,7 @@ fn project(
     bias: Option<&DevTensor>,
     act: u32,
     accumulate: bool,
+    norm: Option<(&DevTensor, f32)>,
     out: &DevTensor,
 ) -> Result<()> {
     let (n, in_f) = (x.rows, x.cols);
@@ -215,6 +281,7 @@ fn project(
         Some(b) => b.single("linear bias")?,
         None => gpu.dummy(),
     };
+    let (nb, nargs, norm_on) = norm_binding(gpu, norm, in_f)?;
     let skinny = n <= SKINNY_MAX_TOKENS;
     let vec4 = skinny && in_f.is_multiple_of(4);
     let (kernel, ntok, in_words) = if skinny {
@@ -232,7 +299,7 @@ fn project(
         .map(|c| Dispatch {
             kernel,
             vec4,
-            consts: [ntok, 0],
+            consts: [ntok, norm_on],
             args: proj_args(
                 n,
                 in_words,
@@ -244,8 +311,13 @@ fn project(
                 bias.is_some(),
                 act,
                 accumulate,
+                nargs,
             ),
-            bufs: vec![xb, &c.buf, bb, ob],
+            bufs: if skinny {
+                vec![xb, &c.buf, bb, ob, nb]
+            } else {
+                vec![xb, &c.buf, bb, ob]
+            },
             groups: proj_grid(gpu, n, c.rows),
         })
         .collect();
@@ -256,12 +328,23 @@ fn project(
 /// (`2 f` rows). Where the weight is split, one dispatch per run of rows
 /// whose gate and up rows each lie in one chunk.
 pub fn swiglu(gpu: &Gpu, x: &DevTensor, gate_up: &DevTensor, out: &DevTensor) -> Result<()> {
+    swiglu_with(gpu, x, gate_up, None, out)
+}
+
+fn swiglu_with(
+    gpu: &Gpu,
+    x: &DevTensor,
+    gate_up: &DevTensor,
+    norm: Option<(&DevTensor, f32)>,
+    out: &DevTensor,
+) -> Result<()> {
     let (n, in_f, f) = (x.rows, x.cols, gate_up.rows / 2);
     if n == 0 || f == 0 {
         return Ok(());
     }
     let xb = x.single("swiglu x")?;
     let ob = out.single("swiglu out")?;
+    let (nb, nargs, norm_on) = norm_binding(gpu, norm, in_f)?;
     let skinny = n <= SKINNY_MAX_TOKENS;
     let vec4 = skinny && in_f.is_multiple_of(4);
     let (kernel, ntok, in_words) = if skinny {
@@ -284,7 +367,7 @@ pub fn swiglu(gpu: &Gpu, x: &DevTensor, gate_up: &DevTensor, out: &DevTensor) ->
         ds.push(Dispatch {
             kernel,
             vec4,
-            consts: [ntok, 0],
+            consts: [ntok, norm_on],
             args: proj_args(
                 n,
                 in_words,
@@ -296,8 +379,13 @@ pub fn swiglu(gpu: &Gpu, x: &DevTensor, gate_up: &DevTensor, out: &DevTensor) ->
                 false,
                 ACT_NONE,
                 false,
+                nargs,
             ),
-            bufs: vec![xb, &cg.buf, ob, &cu.buf],
+            bufs: if skinny {
+                vec![xb, &cg.buf, ob, &cu.buf, nb]
+            } else {
+                vec![xb, &cg.buf, ob, &cu.buf]
+            },
             groups: proj_grid(gpu, n, len),
         });
         j += len;

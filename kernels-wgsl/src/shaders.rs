@@ -135,7 +135,7 @@ impl Kernel {
     /// Names of the pipeline constants a dispatch sets (`Dispatch::consts`).
     pub fn overrides(self) -> &'static [&'static str] {
         match self {
-            Kernel::LinearSkinny | Kernel::SwigluSkinny => &["NTOK"],
+            Kernel::LinearSkinny | Kernel::SwigluSkinny => &["NTOK", "NORM"],
             Kernel::ExpertSplit => &["NQ", "D"],
             _ => &[],
         }
@@ -150,14 +150,12 @@ impl Kernel {
             Kernel::Add => &[(1, false), (2, true)],
             // src, dst (rw)
             Kernel::Gather => &[(1, true), (2, false)],
-            // x, w, bias, out (rw)
-            Kernel::LinearSkinny | Kernel::LinearTiled => {
-                &[(1, true), (2, true), (3, true), (4, false)]
-            }
-            // x, gate rows, out (rw), up rows
-            Kernel::SwigluSkinny | Kernel::SwigluTiled => {
-                &[(1, true), (2, true), (4, false), (5, true)]
-            }
+            // x, w, bias, out (rw) [, the norm weight (skinny)]
+            Kernel::LinearTiled => &[(1, true), (2, true), (3, true), (4, false)],
+            Kernel::LinearSkinny => &[(1, true), (2, true), (3, true), (4, false), (6, true)],
+            // x, gate rows, out (rw), up rows [, the norm weight (skinny)]
+            Kernel::SwigluTiled => &[(1, true), (2, true), (4, false), (5, true)],
+            Kernel::SwigluSkinny => &[(1, true), (2, true), (4, false), (5, true), (6, true)],
             // qkv (rw), inv_freq, k cache (rw), v cache (rw)
             Kernel::RopeKvAppend => &[(1, false), (2, true), (3, false), (4, false)],
             // qkv, k cache, v cache, out (rw)
@@ -185,13 +183,21 @@ pub fn prelude(storage: Storage, vec4: bool) -> String {
         Storage::F16 => s.push_str("enable f16;\nalias S = f16;\n"),
         Storage::F32 => s.push_str("alias S = f32;\n"),
     }
+    // vdot3(w, x, g): the dot of w and x scaled by g; vsq(x): x . x.
     if vec4 {
         s.push_str(
             "alias V = vec4<S>;\n\
-             fn vdot(a: V, b: V) -> f32 { return dot(vec4<f32>(a), vec4<f32>(b)); }\n",
+             fn vdot(a: V, b: V) -> f32 { return dot(vec4<f32>(a), vec4<f32>(b)); }\n\
+             fn vdot3(a: V, b: V, c: V) -> f32 { return dot(vec4<f32>(a) * vec4<f32>(c), vec4<f32>(b)); }\n\
+             fn vsq(a: V) -> f32 { let f = vec4<f32>(a); return dot(f, f); }\n",
         );
     } else {
-        s.push_str("alias V = S;\nfn vdot(a: V, b: V) -> f32 { return f32(a) * f32(b); }\n");
+        s.push_str(
+            "alias V = S;\n\
+             fn vdot(a: V, b: V) -> f32 { return f32(a) * f32(b); }\n\
+             fn vdot3(a: V, b: V, c: V) -> f32 { return f32(a) * f32(c) * f32(b); }\n\
+             fn vsq(a: V) -> f32 { return f32(a) * f32(a); }\n",
+        );
     }
     s
 }
