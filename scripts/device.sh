@@ -56,10 +56,12 @@ for what in "$@"; do
       ;;
     quicktests)
       # The op checks (default kernels, then the fused norms) and the tiny end to end.
-      for v in "backend_ops 0" "backend_ops 1" "cuda_end_to_end 0"; do
+      # binary, FASTSLOW_FUSE_NORM, FASTSLOW_SLOW_QUEUE, test filter
+      for v in "backend_ops 0 0" "backend_ops 1 0" "cuda_end_to_end 0 0" "cuda_end_to_end 1 2 async"; do
         set -- $v
-        echo "=== $1 (FASTSLOW_FUSE_NORM=$2)"
-        FASTSLOW_FUSE_NORM=$2 "$bin/$1" --nocapture --test-threads 1 2>&1 | tee "$OUT/$1-fuse$2.log" | grep -E "passed|failed|panicked|mm|worst" | tail -8
+        echo "=== $1 (FASTSLOW_FUSE_NORM=$2 FASTSLOW_SLOW_QUEUE=$3) ${4:-}"
+        FASTSLOW_FUSE_NORM=$2 FASTSLOW_SLOW_QUEUE=$3 "$bin/$1" ${4:-} --nocapture --test-threads 1 2>&1 \
+          | tee "$OUT/$1-fuse$2-queue$3.log" | grep -E "passed|failed|panicked|mm|worst" | tail -8
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
       ;;
