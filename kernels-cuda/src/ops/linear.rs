@@ -427,25 +427,16 @@ pub fn rmsnorm_linear(
     out: &DevBuf,
     (n, in_f, out_f): (usize, usize, usize),
 ) -> Result<()> {
-    if can_fuse_norm(gpu, x, w, norm_w, n, in_f) {
-        let norm = Some((norm_w, eps));
-        return run(
-            gpu,
-            Kind::Linear,
-            Path::Skinny,
-            x,
-            w,
-            None,
-            ACT_NONE,
-            norm,
-            out,
-            n,
-            in_f,
-            out_f,
-        );
-    }
-    norm::rmsnorm(gpu, x, norm_w, normed, n, in_f, eps)?;
-    linear(gpu, normed, w, None, ACT_NONE, out, n, in_f, out_f)
+    pre_normed(
+        gpu,
+        Kind::Linear,
+        x,
+        (norm_w, eps),
+        w,
+        normed,
+        out,
+        (n, in_f, out_f),
+    )
 }
 
 /// `out = swiglu(rmsnorm(x) * norm_w)`, the norm fused as in [`rmsnorm_linear`].
@@ -460,25 +451,63 @@ pub fn rmsnorm_swiglu(
     out: &DevBuf,
     (n, in_f, d_ff): (usize, usize, usize),
 ) -> Result<()> {
-    if can_fuse_norm(gpu, x, w_gate_up, norm_w, n, in_f) {
+    pre_normed(
+        gpu,
+        Kind::Swiglu,
+        x,
+        (norm_w, eps),
+        w_gate_up,
+        normed,
+        out,
+        (n, in_f, d_ff),
+    )
+}
+
+/// A projection of either kind after the norm: fused, or the norm kernel
+/// into `normed` and the plain projection.
+#[allow(clippy::too_many_arguments)]
+fn pre_normed(
+    gpu: &Gpu,
+    kind: Kind,
+    x: &DevBuf,
+    (norm_w, eps): (&DevBuf, f32),
+    w: &DevBuf,
+    normed: &DevBuf,
+    out: &DevBuf,
+    (n, in_f, rows): (usize, usize, usize),
+) -> Result<()> {
+    if can_fuse_norm(gpu, x, w, norm_w, n, in_f) {
         let norm = Some((norm_w, eps));
         return run(
             gpu,
-            Kind::Swiglu,
+            kind,
             Path::Skinny,
             x,
-            w_gate_up,
+            w,
             None,
             ACT_NONE,
             norm,
             out,
             n,
             in_f,
-            d_ff,
+            rows,
         );
     }
     norm::rmsnorm(gpu, x, norm_w, normed, n, in_f, eps)?;
-    swiglu(gpu, normed, w_gate_up, out, n, in_f, d_ff)
+    run(
+        gpu,
+        kind,
+        Path::Auto,
+        normed,
+        w,
+        None,
+        ACT_NONE,
+        None,
+        out,
+        n,
+        in_f,
+        rows,
+    )
 }
 
 /// [`linear`] forced onto the skinny kernel (correct for any `n`, fast up to 16).
