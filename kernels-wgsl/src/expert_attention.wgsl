@@ -3,12 +3,11 @@
 // the values likewise, no mask, n_visible read from a device buffer when the
 // work runs (clamped to the capacity). Flash-decoding in two entry points:
 //
-// expert_split, 128 threads a workgroup, dispatched twice: over the cache,
-//   grid (splits, heads), block (s, h) taking cache positions
-//   [s nv / splits, (s + 1) nv / splits) of kv head h / group; and over the
-//   own keys, grid (1, heads), with `qkv` bound as the key and value source
-//   (the arguments give each source's offsets and strides, so neither
-//   dispatch branches on where its keys live). All NQ queries of head h are
+// expert_split, 128 threads a workgroup, grid (splits + 1, heads): block
+//   (s, h), s < splits, takes cache positions [s nv / splits, (s + 1) nv /
+//   splits) of kv head h / group; block (splits, h) takes the nq own keys
+//   and values from `qkv` (a branch uniform over the workgroup picks the
+//   source; one dispatch for both). All NQ queries of head h are
 //   staged (pre-scaled, fp32) in workgroup memory; keys go in blocks of 32:
 //   scores of every (query, key) pair, a per-query online softmax in fp32,
 //   then P.V with each thread owning NC = ceil(NQ D / 128) (query, dim)
@@ -32,22 +31,13 @@ struct Params {
     qkv_cols: u32,
     splits: u32,
     scale: f32,
-    // Key and value sources: element of key p, dim j of kv head g at
-    // k_off + g * g_stride + p * key_stride + j (v_off for values).
-    own: u32,
-    k_off: u32,
-    v_off: u32,
-    g_stride: u32,
-    key_stride: u32,
-    _a: u32,
-    _b: u32,
-    _c: u32,
+    _pad: array<u32, 8>,
 }
 
 @group(0) @binding(0) var<storage, read> p: Params;
 @group(0) @binding(1) var<storage, read> qkv: array<S>;
-@group(0) @binding(2) var<storage, read> ksrc: array<S>;
-@group(0) @binding(3) var<storage, read> vsrc: array<S>;
+@group(0) @binding(2) var<storage, read> kcache: array<S>;
+@group(0) @binding(3) var<storage, read> vcache: array<S>;
 @group(0) @binding(4) var<storage, read> visible: array<u32>;
 @group(0) @binding(5) var<storage, read_write> po: array<f32>;
 @group(0) @binding(6) var<storage, read_write> ml: array<f32>;
@@ -68,21 +58,42 @@ var<workgroup> ms: array<f32, NQ_MAX>;
 var<workgroup> ls: array<f32, NQ_MAX>;
 var<workgroup> als: array<f32, NQ_MAX>;
 
+// Element `idx` of the keys (values) of this block's source: the cache, or
+// the own keys of `qkv` (`own` is the same for the whole workgroup).
+fn key_at(own: bool, idx: u32) -> f32 {
+    if (own) {
+        return f32(qkv[idx]);
+    }
+    return f32(kcache[idx]);
+}
+
+fn value_at(own: bool, idx: u32) -> f32 {
+    if (own) {
+        return f32(qkv[idx]);
+    }
+    return f32(vcache[idx]);
+}
+
 @compute @workgroup_size(128)
 fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let h = wid.y;
     let g = h / (p.heads / p.kv_heads);
-    var s = p.splits;
+    let s = wid.x;
+    let own = s == p.splits;
+    // Key p, dim j of kv head g at kb0 + p * key_stride + j (vb0: values).
     var k0 = 0u;
     var k1 = NQ;
-    if (p.own == 0u) {
+    var kb0 = (p.heads + g) * D;
+    var vb0 = (p.heads + p.kv_heads + g) * D;
+    var key_stride = p.qkv_cols;
+    if (!own) {
         let nv = min(visible[0], p.cap);
-        s = wid.x;
         k0 = s * nv / p.splits;
         k1 = (s + 1u) * nv / p.splits;
+        kb0 = g * p.cap * D;
+        vb0 = kb0;
+        key_stride = D;
     }
-    let kb0 = p.k_off + g * p.g_stride;
-    let vb0 = p.v_off + g * p.g_stride;
 
     for (var e = lid; e < NQ * D; e += WG) {
         let i = e / D;
@@ -104,10 +115,10 @@ fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
             let kk = e % BK;
             var sc = NEG;
             if (kk < nb) {
-                let kb = kb0 + (b0 + kk) * p.key_stride;
+                let kb = kb0 + (b0 + kk) * key_stride;
                 var a = 0.0;
                 for (var j = 0u; j < D; j++) {
-                    a = fma(qs[i * D + j], f32(ksrc[kb + j]), a);
+                    a = fma(qs[i * D + j], key_at(own, kb + j), a);
                 }
                 sc = a;
             }
@@ -145,7 +156,7 @@ fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
                 let j = e % D;
                 var a = acc[c] * als[i];
                 for (var kk = 0u; kk < nb; kk++) {
-                    a = fma(ss[i * BK + kk], f32(vsrc[vb0 + (b0 + kk) * p.key_stride + j]), a);
+                    a = fma(ss[i * BK + kk], value_at(own, vb0 + (b0 + kk) * key_stride + j), a);
                 }
                 acc[c] = a;
             }

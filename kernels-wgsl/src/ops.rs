@@ -549,56 +549,35 @@ pub fn expert_attention(
     }
     let scale = 1.0 / (g.head_dim as f32).sqrt();
     let d = g.head_dim;
-    let args = |own: bool| {
-        let (k_off, v_off, g_stride, key_stride) = if own {
-            (g.heads * d, (g.heads + g.kv_heads) * d, d, g.qkv_cols())
-        } else {
-            (0, 0, kv.capacity * d, d)
-        };
-        vec![
-            u(nq),
-            u(g.heads),
-            u(g.kv_heads),
-            u(d),
-            u(kv.capacity),
-            u(g.qkv_cols()),
-            u(scratch.splits),
-            scale.to_bits(),
-            own as u32,
-            u(k_off),
-            u(v_off),
-            u(g_stride),
-            u(key_stride),
-            0,
-            0,
-            0,
-        ]
-    };
+    let mut args = vec![
+        u(nq),
+        u(g.heads),
+        u(g.kv_heads),
+        u(d),
+        u(kv.capacity),
+        u(g.qkv_cols()),
+        u(scratch.splits),
+        scale.to_bits(),
+    ];
+    args.resize(16, 0);
     let qb = qkv.single("expert qkv")?;
     let ob = out.single("expert out")?;
     let consts = [u(nq), u(d)];
     gpu.run(&[
+        // The cache splits and, as split `splits`, the own keys.
         Dispatch {
             kernel: Kernel::ExpertSplit,
             vec4: false,
             consts,
-            args: args(false),
+            args: args.clone(),
             bufs: vec![qb, kv.k, kv.v, visible, &scratch.po, &scratch.ml],
-            groups: [u(scratch.splits), u(g.heads), 1],
-        },
-        Dispatch {
-            kernel: Kernel::ExpertSplit,
-            vec4: false,
-            consts,
-            args: args(true),
-            bufs: vec![qb, qb, qb, visible, &scratch.po, &scratch.ml],
-            groups: [1, u(g.heads), 1],
+            groups: [u(scratch.splits + 1), u(g.heads), 1],
         },
         Dispatch {
             kernel: Kernel::ExpertMerge,
             vec4: false,
             consts: [0; 2],
-            args: args(false),
+            args,
             bufs: vec![&scratch.po, &scratch.ml, ob],
             groups: gpu.grid(((nq * g.heads * g.head_dim) as u64).div_ceil(128)),
         },

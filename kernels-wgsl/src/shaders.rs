@@ -160,8 +160,8 @@ impl Kernel {
             Kernel::RopeKvAppend => &[(1, false), (2, true), (3, false), (4, false)],
             // qkv, k cache, v cache, out (rw)
             Kernel::CausalAttention => &[(1, true), (2, true), (3, true), (4, false)],
-            // qkv, key source, value source (the cache, or qkv for the own
-            // keys), n_visible, partial o (rw), partial m/l (rw)
+            // qkv (queries, and the own keys and values), k cache, v cache,
+            // n_visible, partial o (rw), partial m/l (rw)
             Kernel::ExpertSplit => &[
                 (1, true),
                 (2, true),
