@@ -138,7 +138,7 @@ PY
         nb=false  # the non-blocking figure (issue 6) from the first variant only
       done
       echo "=== the non-blocking figure with the slow stream yielding to ticks (FASTSLOW_SLOW_QUEUE=2)"
-      FASTSLOW_SLOW_QUEUE=2 "$bin/fastslow" bench --backend cuda $model --history 40 --stages heads \
+      FASTSLOW_SLOW_QUEUE=2 "$bin/fastslow" bench --backend cuda $model --history 40 --stages LMDrive \
         --json "$OUT/bench-slowqueue2.json" 2>&1 | tee "$OUT/bench-slowqueue2.log" | tail -8
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
