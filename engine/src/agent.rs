@@ -38,6 +38,7 @@
 use crate::backend::Backend;
 use crate::cache::{ContextFrame, KvCache, Published, ReadLease};
 use crate::error::{EngineError, Result};
+use crate::gate::CriticalGate;
 use crate::model::{ExpertWorkspace, Model};
 use crate::slow::{Done, Executor, FaultHook, FaultSlot, Job, JobInput, JobMeta, Outcome, Worker};
 use std::collections::VecDeque;
@@ -403,6 +404,8 @@ pub struct Agent<B: Backend> {
     own_waypoints: Vec<[f32; 2]>,
     /// The empty state (no command yet).
     empty: Arc<Published>,
+    /// Open while a tick's expert runs; the slow-system threads yield to it.
+    gate: Arc<CriticalGate>,
 }
 
 fn ms(since: Instant) -> f64 {
@@ -439,6 +442,7 @@ impl<B: Backend> Agent<B> {
         // Everything the other handle will touch exists on the device.
         model.backend.synchronize()?;
         let faults: FaultSlot = Arc::new(Mutex::new(None));
+        let gate = Arc::new(CriticalGate::default());
         let slow = match cfg.execution {
             Execution::Sync => Slow::Inline(Box::new(Executor::new(
                 model.clone(),
@@ -446,9 +450,12 @@ impl<B: Backend> Agent<B> {
                 None,
                 faults.clone(),
             )?)),
-            Execution::Async => {
-                Slow::Worker(Worker::start(model.clone(), cache.clone(), faults.clone())?)
-            }
+            Execution::Async => Slow::Worker(Worker::start(
+                model.clone(),
+                cache.clone(),
+                faults.clone(),
+                gate.clone(),
+            )?),
         };
         let n_wp = model.config.expert.n_waypoints;
         let empty = cache.published();
@@ -472,6 +479,7 @@ impl<B: Backend> Agent<B> {
             last: None,
             own_waypoints: vec![[0.0; 2]; n_wp],
             empty,
+            gate,
         })
     }
 
@@ -925,16 +933,9 @@ impl<B: Backend> Agent<B> {
         state.push(ego.speed);
         state.extend_from_slice(&ego.target);
         let model = &self.model;
-        // The tick is latency-critical: slow work on forked handles holds
-        // back while it runs (where the backend can), closed on every path.
-        struct Critical<'a, B: Backend>(&'a B);
-        impl<B: Backend> Drop for Critical<'_, B> {
-            fn drop(&mut self) {
-                self.0.end_latency_critical();
-            }
-        }
-        model.backend.begin_latency_critical();
-        let critical = Critical(&model.backend);
+        // The tick is latency-critical: the slow system's threads hold back
+        // their next op or launch while it runs (`gate`).
+        let section = self.gate.enter();
         let waypoints = model.expert.forward(
             &model.backend,
             &state,
@@ -943,7 +944,7 @@ impl<B: Backend> Agent<B> {
             n_visible,
             &mut self.expert_ws,
         );
-        drop(critical);
+        drop(section);
         let waypoints = waypoints?;
         self.own_waypoints.copy_from_slice(&waypoints);
         Ok(Command {

@@ -200,14 +200,6 @@ pub trait Backend: Send + Sync + 'static {
     fn fork(&self) -> Result<Self>
     where
         Self: Sized;
-    /// Opens a latency-critical section on this handle (the agent's tick):
-    /// until [`Backend::end_latency_critical`], the handles forked from it
-    /// hold back new slow-system work where the backend can (CUDA with
-    /// `FASTSLOW_SLOW_QUEUE`: a forked stream launches nothing new and keeps
-    /// at most that many kernels queued). Sections nest. A no-op elsewhere.
-    fn begin_latency_critical(&self) {}
-    /// Closes the section [`Backend::begin_latency_critical`] opened.
-    fn end_latency_critical(&self) {}
     /// Makes the device usable from the calling thread (CUDA binds its
     /// context); called once by a thread before it issues work.
     fn enter_thread(&self) -> Result<()> {

@@ -539,7 +539,8 @@ pub const NON_BLOCKING_STAGES: [&str; 5] = [
 /// 40 frames (the training window). Every second tick (K = 2) schedules the
 /// slow work and the one after is idle, so both samples see the same cache
 /// length; before each tick the slow system is left to finish, so that the
-/// work in flight is the tick's own. A rebuild comes from the window cap
+/// work in flight is the tick's own, and the ticks are paced (an idle gap as
+/// long as the last tick before each). A rebuild comes from the window cap
 /// (cap = kept = the history: one frame dropped per rebuild). In-flight samples
 /// count only where the work was still running when the expert started.
 pub fn non_blocking<B: Backend>(
@@ -594,9 +595,15 @@ pub fn non_blocking<B: Backend>(
             agent.tick(&frames[t % frames.len()], &ego)?;
             t += 1;
         }
+        // Paced ticks: after each, an idle gap as long as the tick (a
+        // vehicle's 50 ms ticks leave far more), the regime the slow system
+        // yields to ticks in (`crate::gate`).
+        let mut last_ms = 0.0;
         for i in 0..2 * (cfg.warmup + runs) {
             agent.wait_slow_idle();
+            std::thread::sleep(std::time::Duration::from_secs_f64(last_ms / 1e3));
             let out = agent.tick(&frames[t % frames.len()], &ego)?;
+            last_ms = out.latency_ms;
             t += 1;
             if i < 2 * cfg.warmup {
                 continue;

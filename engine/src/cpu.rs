@@ -174,6 +174,8 @@ pub fn cpu_model(cpuinfo: &str) -> Option<String> {
         })
 }
 
+// Every op starts at `gate::yield_point`: on a slow-system thread it waits
+// while the agent's tick runs (the tick gets the cores), elsewhere a no-op.
 impl Backend for CpuBackend {
     type Tensor = CpuTensor;
     type Kv = CpuKv;
@@ -330,6 +332,7 @@ impl Backend for CpuBackend {
         dst: &mut CpuTensor,
         dst_row: usize,
     ) -> Result<()> {
+        crate::gate::yield_point();
         check::gather_rows(src, rows, dst, dst_row)?;
         for (i, &r) in rows.iter().enumerate() {
             if r >= src.rows {
@@ -342,12 +345,14 @@ impl Backend for CpuBackend {
     }
 
     fn add(&self, x: &mut CpuTensor, y: &CpuTensor) -> Result<()> {
+        crate::gate::yield_point();
         check::same("add", x, y)?;
         x.data.iter_mut().zip(&y.data).for_each(|(a, b)| *a += b);
         Ok(())
     }
 
     fn rmsnorm(&self, x: &CpuTensor, w: &CpuTensor, eps: f32, out: &mut CpuTensor) -> Result<()> {
+        crate::gate::yield_point();
         check::rmsnorm(x, w, out)?;
         out.data
             .par_chunks_mut(x.cols)
@@ -364,6 +369,7 @@ impl Backend for CpuBackend {
         act: Act,
         out: &mut CpuTensor,
     ) -> Result<()> {
+        crate::gate::yield_point();
         check::linear(x, w, bias, out)?;
         matmul(x, w, bias, act, &mut out.data);
         Ok(())
@@ -375,6 +381,7 @@ impl Backend for CpuBackend {
         w: &CpuTensor,
         residual: &mut CpuTensor,
     ) -> Result<()> {
+        crate::gate::yield_point();
         check::linear(x, w, None, residual)?;
         let mut delta = vec![0f32; x.rows * w.rows];
         matmul(x, w, None, Act::None, &mut delta);
@@ -387,6 +394,7 @@ impl Backend for CpuBackend {
     }
 
     fn swiglu(&self, x: &CpuTensor, gate_up: &CpuTensor, out: &mut CpuTensor) -> Result<()> {
+        crate::gate::yield_point();
         let f = gate_up.rows / 2;
         check::swiglu(x, gate_up, out)?;
         let mut both = vec![0f32; x.rows * 2 * f];
@@ -409,6 +417,7 @@ impl Backend for CpuBackend {
         layer: usize,
         start: usize,
     ) -> Result<()> {
+        crate::gate::yield_point();
         check::rope_kv_append(qkv, shape, kv.shape, layer, start)?;
         let (d, half) = (shape.head_dim, shape.head_dim / 2);
         let cols = qkv.cols;
@@ -445,6 +454,7 @@ impl Backend for CpuBackend {
         start: usize,
         out: &mut CpuTensor,
     ) -> Result<()> {
+        crate::gate::yield_point();
         check::causal_attention(qkv, shape, kv.shape, layer, start, out)?;
         let d = shape.head_dim;
         let guard = kv.read(layer);
@@ -475,6 +485,7 @@ impl Backend for CpuBackend {
         n_visible: &AtomicUsize,
         out: &mut CpuTensor,
     ) -> Result<()> {
+        crate::gate::yield_point();
         let n_visible = n_visible.load(Ordering::Relaxed);
         check::expert_attention(qkv, shape, kv.shape, layer, out)?;
         if n_visible > kv.shape.capacity {

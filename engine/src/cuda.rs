@@ -275,9 +275,9 @@ impl Backend for CudaBackend {
 
     /// A second stream on the same context (the device's lowest priority),
     /// sharing the modules and kernels; its own rotary tables.
-    /// With `FASTSLOW_SLOW_QUEUE=N` (N > 0) the fork yields to this handle's
-    /// latency-critical sections: it launches nothing while a tick runs and
-    /// keeps at most N kernels queued (`Gpu::fork_yielding`).
+    /// With `FASTSLOW_SLOW_QUEUE=N` (N > 0) the fork's launches wait while
+    /// the calling thread's agent is in a tick ([`crate::gate`]) and keep at
+    /// most N kernels queued (`Gpu::fork_yielding`).
     fn fork(&self) -> Result<CudaBackend> {
         let (least, _) = self.gpu.stream_priorities()?;
         let queue = std::env::var("FASTSLOW_SLOW_QUEUE")
@@ -285,7 +285,8 @@ impl Backend for CudaBackend {
             .and_then(|v| v.parse::<usize>().ok())
             .unwrap_or(0);
         let gpu = if queue > 0 {
-            self.gpu.fork_yielding(least, queue)?
+            self.gpu
+                .fork_yielding(least, queue, crate::gate::yield_point)?
         } else {
             self.gpu.fork_stream(least)?
         };
@@ -293,14 +294,6 @@ impl Backend for CudaBackend {
             gpu,
             rope_tables: Mutex::new(Vec::new()),
         })
-    }
-
-    fn begin_latency_critical(&self) {
-        self.gpu.begin_critical();
-    }
-
-    fn end_latency_critical(&self) {
-        self.gpu.end_critical();
     }
 
     /// Binds the context to the calling thread (copies do not bind it themselves).

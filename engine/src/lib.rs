@@ -22,6 +22,7 @@ pub mod cpu;
 pub mod cuda;
 pub mod error;
 pub mod figures;
+pub mod gate;
 pub mod memory;
 pub mod model;
 pub mod plot;

@@ -428,10 +428,12 @@ pub(crate) struct Worker {
 impl Worker {
     /// Forks the model's backend, starts the thread, and waits until its
     /// executor is ready (its buffers allocated on its own handle).
+    /// Its threads yield to `gate`'s sections (the agent's ticks).
     pub fn start<B: Backend>(
         model: Arc<Model<B>>,
         cache: Arc<KvCache<B>>,
         faults: FaultSlot,
+        gate: Arc<crate::gate::CriticalGate>,
     ) -> Result<Worker> {
         let own = model.backend.fork()?;
         let shared = Arc::new(Shared {
@@ -448,9 +450,15 @@ impl Worker {
                 let threads = std::thread::available_parallelism()
                     .map_or(1, |n| n.get() / 2)
                     .max(1);
+                // Every thread of it yields to the agent's ticks (`gate`;
+                // `FASTSLOW_TICK_GATE=0` turns that off, for comparisons).
+                let gate =
+                    (std::env::var("FASTSLOW_TICK_GATE").as_deref() != Ok("0")).then_some(gate);
+                crate::gate::yield_to(gate.clone());
                 let pool = rayon::ThreadPoolBuilder::new()
                     .num_threads(threads)
                     .thread_name(|i| format!("fastslow-slow-{i}"))
+                    .start_handler(move |_| crate::gate::yield_to(gate.clone()))
                     .build();
                 let setup = pool
                     .map_err(|e| EngineError::Backend(format!("slow system thread pool: {e}")))

@@ -8,7 +8,7 @@ use cudarc::driver::{
     CudaStream, DevicePtr, LaunchConfig,
 };
 use std::collections::HashMap;
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::{Arc, Mutex};
 
 /// Whether the CUDA driver library can be loaded. cudarc panics when it
 /// cannot, so this is asked before any context is made.
@@ -52,42 +52,15 @@ pub struct Timer {
     start: CudaEvent,
 }
 
-/// Latency-critical sections of a handle (the tick), shared with the
-/// handles forked from it: while one is open, a yielding fork
-/// ([`Gpu::fork_yielding`]) launches nothing new.
-#[derive(Default)]
-pub struct CriticalGate {
-    open: Mutex<usize>,
-    closed: Condvar,
-}
-
-impl CriticalGate {
-    fn enter(&self) {
-        *self.open.lock().unwrap() += 1;
-    }
-
-    fn leave(&self) {
-        let mut open = self.open.lock().unwrap();
-        *open = open.saturating_sub(1);
-        if *open == 0 {
-            self.closed.notify_all();
-        }
-    }
-
-    fn wait_until_clear(&self) {
-        let mut open = self.open.lock().unwrap();
-        while *open > 0 {
-            open = self.closed.wait(open).unwrap();
-        }
-    }
-}
-
 /// The launches of a yielding fork still queued on its stream: one event
 /// each, in a ring of `depth`; the launch `depth` back is waited for before
 /// the next, so that a tick finds at most `depth` of them ahead of it.
 struct InFlight {
     events: Vec<CudaEvent>,
     launched: usize,
+    /// Called before each launch (the engine's `gate::yield_point`: waits
+    /// while a tick runs).
+    before_launch: fn(),
 }
 
 /// A clone shares the context, the stream and the kernels;
@@ -111,10 +84,8 @@ pub struct Gpu {
     /// Which tensor-core projection kernels run (`FASTSLOW_TC`: 1 or 2,
     /// `linear_tc.cu`).
     pub tc_version: u8,
-    /// The latency-critical sections of this handle and its forks.
-    gate: Arc<CriticalGate>,
-    /// Set on a yielding fork: its launches wait for the gate and for their
-    /// queue to drain below the depth.
+    /// Set on a yielding fork: its launches call its hook and wait for
+    /// their queue to drain below the depth.
     yielding: Option<Arc<Mutex<InFlight>>>,
     /// The skinny projections normalize their input themselves where the
     /// rows fit (`FASTSLOW_FUSE_NORM=1`; `ops::linear::rmsnorm_linear`).
@@ -195,7 +166,6 @@ impl Gpu {
             pdl,
             tc_version,
             fuse_norm,
-            gate: Arc::new(CriticalGate::default()),
             yielding: None,
         })
     }
@@ -216,12 +186,12 @@ impl Gpu {
         })
     }
 
-    /// [`Gpu::fork_stream`], and the fork yields to this handle's
-    /// latency-critical sections ([`Gpu::begin_critical`]): while one is
-    /// open it launches nothing new, and it never has more than `depth`
-    /// kernels queued, so a critical section waits at most for those.
+    /// [`Gpu::fork_stream`] for work that yields to another stream's: each
+    /// launch first calls `before_launch` (which may block, e.g. while a
+    /// tick runs elsewhere), and the fork never has more than `depth`
+    /// kernels queued, so the other stream waits at most for those.
     /// Graph captures on the fork are not held back.
-    pub fn fork_yielding(&self, priority: i32, depth: usize) -> Result<Gpu> {
+    pub fn fork_yielding(&self, priority: i32, depth: usize, before_launch: fn()) -> Result<Gpu> {
         let mut fork = self.fork_stream(priority)?;
         let events = (0..depth.max(1))
             .map(|_| {
@@ -232,18 +202,9 @@ impl Gpu {
         fork.yielding = Some(Arc::new(Mutex::new(InFlight {
             events,
             launched: 0,
+            before_launch,
         })));
         Ok(fork)
-    }
-
-    /// Opens a latency-critical section on this handle (sections nest);
-    /// yielding forks hold their launches until every section is closed.
-    pub fn begin_critical(&self) {
-        self.gate.enter();
-    }
-
-    pub fn end_critical(&self) {
-        self.gate.leave();
     }
 
     /// `(least, greatest)` stream priority of the device: numerically the
@@ -281,7 +242,7 @@ impl Gpu {
         };
         let mut queue = in_flight.map(|q| q.lock().unwrap());
         if let Some(q) = queue.as_deref_mut() {
-            self.gate.wait_until_clear();
+            (q.before_launch)();
             let slot = q.launched % q.events.len();
             if q.launched >= q.events.len() {
                 q.events[slot].synchronize()?;
