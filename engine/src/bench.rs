@@ -151,6 +151,30 @@ pub struct StageReport {
     pub ratio: f64,
 }
 
+impl StageReport {
+    /// A stage's timing next to its floors at the measured ceilings.
+    pub fn new(
+        stage: &str,
+        history_frames: usize,
+        timing: Timing,
+        cost: Cost,
+        copy_gbps: f64,
+        matrix_tflops: f64,
+    ) -> Self {
+        let bytes_floor_ms = cost.bytes / (copy_gbps * 1e9) * 1e3;
+        let flops_floor_ms = cost.flops / (matrix_tflops * 1e12) * 1e3;
+        StageReport {
+            stage: stage.into(),
+            history_frames,
+            timing,
+            cost,
+            bytes_floor_ms,
+            flops_floor_ms,
+            ratio: timing.median_ms / bytes_floor_ms.max(flops_floor_ms),
+        }
+    }
+}
+
 #[derive(Debug, Clone, Serialize, serde::Deserialize)]
 pub struct Report {
     pub backend: String,
@@ -280,25 +304,15 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
     );
     let mut stages = Vec::new();
     let mut report = |stage: &str, h: usize, timing: Timing, cost: Cost| {
-        let bytes_floor_ms = cost.bytes / (copy_gbps * 1e9) * 1e3;
-        let flops_floor_ms = cost.flops / (matrix_tflops * 1e12) * 1e3;
-        let row = StageReport {
-            stage: stage.into(),
-            history_frames: h,
-            timing,
-            cost,
-            bytes_floor_ms,
-            flops_floor_ms,
-            ratio: timing.median_ms / bytes_floor_ms.max(flops_floor_ms),
-        };
+        let row = StageReport::new(stage, h, timing, cost, copy_gbps, matrix_tflops);
         println!(
             "{:<28} {:>4} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>6.2}x {:>8.0} GB/s {:>7.1} TFLOP/s",
             row.stage,
             h,
             timing.median_ms,
             timing.p99_ms,
-            bytes_floor_ms,
-            flops_floor_ms,
+            row.bytes_floor_ms,
+            row.flops_floor_ms,
             row.ratio,
             cost.bytes / (timing.median_ms * 1e-3) / 1e9,
             cost.flops / (timing.median_ms * 1e-3) / 1e12
@@ -636,17 +650,14 @@ pub fn non_blocking<B: Backend>(
             return None;
         }
         let timing = Timing::of(samples);
-        let bytes_floor_ms = cost.bytes / (copy_gbps * 1e9) * 1e3;
-        let flops_floor_ms = cost.flops / (matrix_tflops * 1e12) * 1e3;
-        Some(StageReport {
-            stage: stage.into(),
-            history_frames: h,
+        Some(StageReport::new(
+            stage,
+            h,
             timing,
             cost,
-            bytes_floor_ms,
-            flops_floor_ms,
-            ratio: timing.median_ms / bytes_floor_ms.max(flops_floor_ms),
-        })
+            copy_gbps,
+            matrix_tflops,
+        ))
     };
     let rows: Vec<StageReport> = NON_BLOCKING_STAGES
         .iter()
