@@ -154,7 +154,7 @@ impl Gpu {
             on_off(pdl),
             on_off(fuse_norm)
         );
-        Ok(Gpu {
+        let gpu = Gpu {
             ctx,
             stream,
             funcs,
@@ -167,7 +167,10 @@ impl Gpu {
             tc_version,
             fuse_norm,
             yielding: None,
-        })
+        };
+        // Once, not per launch: the kernels' dynamic shared memory limits.
+        crate::ops::linear::allow_dynamic_shared_memory(&gpu)?;
+        Ok(gpu)
     }
 
     /// A second handle on the same context, modules and kernels with its own

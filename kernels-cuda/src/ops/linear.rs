@@ -171,7 +171,7 @@ fn skinny_cfg(
 /// does, else 64 x 64 so that more SMs stream the weights; the
 /// kernel reads the tile shape off the grid (gridDim.x = token tiles,
 /// gridDim.y = weight-row tiles; a swiglu tile of 128 rows is 64 j).
-fn tc_cfg(gpu: &Gpu, kind: Kind, name: &str, n: usize, rows: usize) -> Result<LaunchConfig> {
+fn tc_cfg(gpu: &Gpu, kind: Kind, n: usize, rows: usize) -> LaunchConfig {
     let (per128, per64) = match kind {
         Kind::Linear => (128, 64),
         Kind::Swiglu => (64, 32),
@@ -188,13 +188,8 @@ fn tc_cfg(gpu: &Gpu, kind: Kind, name: &str, n: usize, rows: usize) -> Result<La
     } else {
         (m64, n64)
     };
-    gpu.ctx.bind_to_thread()?;
-    gpu.func(name)?.set_attribute(
-        CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES,
-        TC_SMEM_BYTES as i32,
-    )?;
     // The kernel strides over tiles, so clamping the grid stays correct.
-    Ok(LaunchConfig {
+    LaunchConfig {
         grid_dim: (
             m_tiles.clamp(1, i32::MAX as usize) as u32,
             n_tiles.clamp(1, 65535) as u32,
@@ -202,7 +197,30 @@ fn tc_cfg(gpu: &Gpu, kind: Kind, name: &str, n: usize, rows: usize) -> Result<La
         ),
         block_dim: (TC_THREADS, 1, 1),
         shared_mem_bytes: TC_SMEM_BYTES,
-    })
+    }
+}
+
+/// Raises the dynamic shared memory limit of the kernels that need more
+/// than the default 48 KB (with their static shared memory): the
+/// tensor-core ring ([`TC_SMEM_BYTES`]) and the normalized tokens of the
+/// skinny kernels ([`NORM_SMEM_MAX`]). Called once by `Gpu::new`.
+pub(crate) fn allow_dynamic_shared_memory(gpu: &Gpu) -> Result<()> {
+    gpu.ctx.bind_to_thread()?;
+    let limits = [
+        ("linear_tc_f16", TC_SMEM_BYTES as usize),
+        ("swiglu_tc_f16", TC_SMEM_BYTES as usize),
+        ("linear_tc2_f16", TC_SMEM_BYTES as usize),
+        ("swiglu_tc2_f16", TC_SMEM_BYTES as usize),
+        ("linear_skinny_normed_f16", NORM_SMEM_MAX),
+        ("swiglu_skinny_normed_f16", NORM_SMEM_MAX),
+    ];
+    for (name, bytes) in limits {
+        gpu.func(name)?.set_attribute(
+            CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES,
+            bytes as i32,
+        )?;
+    }
+    Ok(())
 }
 
 #[derive(Clone, Copy, PartialEq)]
@@ -268,13 +286,7 @@ fn run(
     };
     let cfg = if skinny {
         let smem = if norm.is_some() {
-            let bytes = n.min(16) * norm_stride(in_f) * 2;
-            gpu.ctx.bind_to_thread()?;
-            gpu.func(name)?.set_attribute(
-                CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES,
-                NORM_SMEM_MAX as i32,
-            )?;
-            bytes as u32
+            (n.min(16) * norm_stride(in_f) * 2) as u32
         } else {
             0
         };
@@ -285,7 +297,7 @@ fn run(
                 "the tensor-core projections take no fused norm".into(),
             ));
         }
-        tc_cfg(gpu, kind, name, n, rows)?
+        tc_cfg(gpu, kind, n, rows)
     };
     let (xp, wp, op, e) = (x.ptr, w.ptr, out.ptr, epi);
     let bp: u64 = bias.map_or(0, |b| b.ptr);
