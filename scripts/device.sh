@@ -16,6 +16,9 @@
 #                                 dependent launch on and off (about 4 minutes)
 #   scripts/device.sh realtime    replay --realtime on llama7b (after llama7b), plain and with
 #                                 FASTSLOW_SLOW_QUEUE=2
+#   scripts/device.sh stress      issue 6's consistency proof on the card: 100,000 async ticks
+#                                 racing appends, rebuilds, notices and resets, every tick
+#                                 against the CPU expert on the snapshot it reports
 #   scripts/device.sh criterion   the criterion benches of every stage on every backend present
 #   scripts/device.sh soak        fastslow soak on cuda, 100,000 ticks sync and async (host and
 #                                 device memory over the run)
@@ -160,6 +163,12 @@ PY
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       FASTSLOW_SLOW_QUEUE=2 "$bin/fastslow" replay --backend cuda --model /tmp/llama7b --episode /tmp/episode.safetensors \
         --output /tmp/replay_rt2.safetensors --realtime 2>&1 | tail -40 | tee "$OUT/realtime-llama7b-slowqueue2.txt"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      ;;
+    stress)
+      echo "=== 100,000 async ticks on cuda against the CPU on their snapshots"
+      FASTSLOW_STRESS_TICKS=${FASTSLOW_STRESS_TICKS:-100000} "$bin/cuda_end_to_end" async --nocapture --test-threads 1 2>&1 \
+        | tee "$OUT/cuda-async-stress.log" | grep -E "passed|failed|panicked|async ticks" | tail -4
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     criterion)

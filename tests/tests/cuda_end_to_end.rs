@@ -15,7 +15,9 @@ fn cuda_prefill_replay_and_golden_match_the_cpu() {
 
 /// `Execution::Async` on the card: the slow system on a second stream of
 /// the same context racing the ticks; every tick against the CPU expert on
-/// the state it reports (within the kernels' tolerance).
+/// the state it reports (within the kernels' tolerance). 2000 ticks by
+/// default; `FASTSLOW_STRESS_TICKS=100000` is issue 6's full stress run
+/// (`scripts/device.sh stress`).
 #[test]
 fn cuda_async_ticks_match_the_cpu_on_their_snapshots() {
     if !fastslow_kernels_cuda::driver_available() {
@@ -24,6 +26,9 @@ fn cuda_async_ticks_match_the_cpu_on_their_snapshots() {
     }
     fastslow_tests::async_check::async_against_cpu(
         CudaBackend::new(0).expect("a CUDA device"),
-        2000,
+        std::env::var("FASTSLOW_STRESS_TICKS")
+            .ok()
+            .map(|v| v.parse().expect("FASTSLOW_STRESS_TICKS: a tick count"))
+            .unwrap_or(2000),
     );
 }
