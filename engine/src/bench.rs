@@ -230,6 +230,17 @@ pub fn time<B: Backend>(
     Ok(Timing::of(samples))
 }
 
+/// `v` with three significant digits and no exponent (2321, 92.3, 0.314):
+/// the rates span a CPU adapter's fractions of a GB/s to an H100's TB/s.
+fn sig3(v: f64) -> String {
+    let decimals = if !v.is_finite() || v == 0.0 || v.abs() >= 100.0 {
+        0
+    } else {
+        (2.0 - v.abs().log10().floor()).clamp(0.0, 6.0) as usize
+    };
+    format!("{v:.decimals$}")
+}
+
 /// Measured copy bandwidth (GB/s, read + write) and matrix rate (TFLOP/s).
 pub fn ceilings<B: Backend>(b: &B, copy_values: usize, gemm: usize) -> Result<(f64, f64)> {
     let cols = 4096;
@@ -299,14 +310,16 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
         ceilings(b, 1 << 22, 512)?
     };
     tracing::info!(
-        "ceilings on {}: copy {copy_gbps:.0} GB/s, matrix {matrix_tflops:.1} TFLOP/s",
-        b.name()
+        "ceilings on {}: copy {} GB/s, matrix {} TFLOP/s",
+        b.name(),
+        sig3(copy_gbps),
+        sig3(matrix_tflops)
     );
     let mut stages = Vec::new();
     let mut report = |stage: &str, h: usize, timing: Timing, cost: Cost| {
         let row = StageReport::new(stage, h, timing, cost, copy_gbps, matrix_tflops);
         println!(
-            "{:<28} {:>4} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>6.2}x {:>8.0} GB/s {:>7.1} TFLOP/s",
+            "{:<28} {:>4} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>6.2}x {:>8} GB/s {:>7} TFLOP/s",
             row.stage,
             h,
             timing.median_ms,
@@ -314,14 +327,16 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
             row.bytes_floor_ms,
             row.flops_floor_ms,
             row.ratio,
-            cost.bytes / (timing.median_ms * 1e-3) / 1e9,
-            cost.flops / (timing.median_ms * 1e-3) / 1e12
+            sig3(cost.bytes / (timing.median_ms * 1e-3) / 1e9),
+            sig3(cost.flops / (timing.median_ms * 1e-3) / 1e12)
         );
         stages.push(row);
     };
     println!(
-        "fastslow bench on {}: copy {copy_gbps:.0} GB/s (read + write), matrix {matrix_tflops:.1} TFLOP/s (fastslow's GEMM), {} runs after {} warm-up",
+        "fastslow bench on {}: copy {} GB/s (read + write), matrix {} TFLOP/s (fastslow's GEMM), {} runs after {} warm-up",
         b.name(),
+        sig3(copy_gbps),
+        sig3(matrix_tflops),
         cfg.runs,
         cfg.warmup
     );
@@ -497,8 +512,11 @@ impl Report {
     /// The report as a Markdown table (what docs/PERFORMANCE.md shows).
     pub fn markdown(&self) -> String {
         let mut s = format!(
-            "{}: copy {:.0} GB/s (read + write), matrix {:.1} TFLOP/s, {} instruction tokens\n\n",
-            self.backend, self.copy_gbps, self.matrix_tflops, self.instruction_tokens
+            "{}: copy {} GB/s (read + write), matrix {} TFLOP/s, {} instruction tokens\n\n",
+            self.backend,
+            sig3(self.copy_gbps),
+            sig3(self.matrix_tflops),
+            self.instruction_tokens
         );
         if !self.card.is_empty() {
             s += &format!(
@@ -523,9 +541,9 @@ impl Report {
             let bw = r.cost.bytes / (t.median_ms * 1e-3) / 1e9;
             let rate = r.cost.flops / (t.median_ms * 1e-3) / 1e12;
             let implied = if r.bytes_floor_ms >= r.flops_floor_ms {
-                format!("{bw:.0} GB/s")
+                format!("{} GB/s", sig3(bw))
             } else {
-                format!("{rate:.1} TFLOP/s")
+                format!("{} TFLOP/s", sig3(rate))
             };
             s += &format!(
                 "| {} | {} | {:.3} | {:.3} | {:.3} | {} | {:.3} GB | {:.3} | {:.3} | {:.2}x | {} |\n",
@@ -693,4 +711,22 @@ pub fn non_blocking<B: Backend>(
         }
     }
     Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn rates_keep_three_significant_digits() {
+        let cases = [
+            (2321.4, "2321"),
+            (308.2, "308"),
+            (92.34, "92.3"),
+            (1.054, "1.05"),
+            (0.3141, "0.314"),
+            (0.0, "0"),
+        ];
+        for (v, want) in cases {
+            assert_eq!(super::sig3(v), want, "{v}");
+        }
+    }
 }
