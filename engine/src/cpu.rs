@@ -117,20 +117,50 @@ fn rmsnorm_row(x: &[f32], w: &[f32], eps: f32, out: &mut [f32]) {
     }
 }
 
+/// Multiply-adds under which an op stays on the calling thread: handing it
+/// to the rayon pool (a wake-up and a wait) costs more than the work. On 2
+/// cores, 2^14 took the 100,000-tick async stress test (a micro model) from
+/// 125 to 104 s and left the tiny preset's append and expert tick as they
+/// were; 2^16 and 2^17 (73 and 56 s) made those 15-25 % slower.
+const PARALLEL_MIN_WORK: usize = 1 << 14;
+
+/// `f(i, chunk)` for every `chunk`-long chunk of `data`, each about `work`
+/// multiply-adds: on the rayon pool in pieces of at least
+/// [`PARALLEL_MIN_WORK`], or here when the whole is smaller. Chunks are
+/// independent, so the result does not depend on which (bit for bit).
+fn for_each_chunk(
+    data: &mut [f32],
+    chunk: usize,
+    work: usize,
+    f: impl Fn(usize, &mut [f32]) + Sync + Send,
+) {
+    if chunk == 0 {
+        return;
+    }
+    let per_piece = PARALLEL_MIN_WORK.div_ceil(work.max(1));
+    if data.len() / chunk <= per_piece {
+        data.chunks_mut(chunk)
+            .enumerate()
+            .for_each(|(i, c)| f(i, c));
+    } else {
+        data.par_chunks_mut(chunk)
+            .with_min_len(per_piece)
+            .enumerate()
+            .for_each(|(i, c)| f(i, c));
+    }
+}
+
 /// `out[r][o] = act(x[r] · w[o] + b[o])`, parallel over output features.
 fn matmul(x: &CpuTensor, w: &CpuTensor, bias: Option<&CpuTensor>, act: Act, out: &mut [f32]) {
     let (n, o) = (x.rows, w.rows);
     let mut by_feature = vec![0f32; n * o];
-    by_feature
-        .par_chunks_mut(n)
-        .enumerate()
-        .for_each(|(j, col)| {
-            let wj = w.row(j);
-            let b = bias.map_or(0.0, |b| b.data[j]);
-            for (r, c) in col.iter_mut().enumerate() {
-                *c = act.apply(dot(x.row(r), wj) + b);
-            }
-        });
+    for_each_chunk(&mut by_feature, n, n * x.cols, |j, col| {
+        let wj = w.row(j);
+        let b = bias.map_or(0.0, |b| b.data[j]);
+        for (r, c) in col.iter_mut().enumerate() {
+            *c = act.apply(dot(x.row(r), wj) + b);
+        }
+    });
     for r in 0..n {
         for j in 0..o {
             out[r * o + j] = by_feature[j * n + r];
@@ -354,10 +384,9 @@ impl Backend for CpuBackend {
     fn rmsnorm(&self, x: &CpuTensor, w: &CpuTensor, eps: f32, out: &mut CpuTensor) -> Result<()> {
         crate::gate::yield_point();
         check::rmsnorm(x, w, out)?;
-        out.data
-            .par_chunks_mut(x.cols)
-            .zip(x.data.par_chunks(x.cols))
-            .for_each(|(o, r)| rmsnorm_row(r, &w.data, eps, o));
+        for_each_chunk(&mut out.data, x.cols, x.cols, |r, o| {
+            rmsnorm_row(x.row(r), &w.data, eps, o)
+        });
         Ok(())
     }
 
@@ -459,7 +488,9 @@ impl Backend for CpuBackend {
         let d = shape.head_dim;
         let guard = kv.read(layer);
         let l: &CpuKvLayer = &guard;
-        out.data.par_chunks_mut(d).enumerate().for_each(|(i, o)| {
+        // Keys and values: 2 d multiply-adds a position, up to start + rows positions.
+        let work = 2 * d * (start + qkv.rows);
+        for_each_chunk(&mut out.data, d, work, |i, o| {
             let (r, h) = (i / shape.heads, i % shape.heads);
             let g = h / shape.group();
             let q = &qkv.row(r)[h * d..(h + 1) * d];
@@ -498,7 +529,7 @@ impl Backend for CpuBackend {
         let n_own = qkv.rows;
         let guard = kv.read(layer);
         let l: &CpuKvLayer = &guard;
-        out.data.par_chunks_mut(d).enumerate().for_each(|(i, o)| {
+        for_each_chunk(&mut out.data, d, 2 * d * (n_visible + n_own), |i, o| {
             let (r, h) = (i / shape.heads, i % shape.heads);
             let g = h / shape.group();
             let q = &qkv.row(r)[h * d..(h + 1) * d];
