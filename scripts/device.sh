@@ -219,7 +219,8 @@ PY
       # time, then a per-tool summary of error counts (also $OUT/sanitize-summary.txt;
       # one log per tool, $OUT/sanitize-<tool>.log). Exit status 1 on any error.
       #   SANITIZE_TOOLS    tools to run (default: memcheck racecheck initcheck synccheck)
-      #   SANITIZE_TESTS    binaries (default: nvrtc backend_ops cuda_end_to_end)
+      #   SANITIZE_TESTS    binaries (default: backend_ops cuda_end_to_end; the nvrtc
+      #                     test only compiles, it launches nothing for a tool to watch)
       #   SANITIZE_FILTER   a libtest name filter passed to every binary (default: none)
       #   SANITIZE_LEAKS=1  memcheck also reports device memory leaked at exit
       #   SANITIZE_TIMEOUT  seconds per binary and tool (default 540)
@@ -237,7 +238,7 @@ PY
           racecheck) opts+=(--racecheck-report all) ;;
         esac
         tool_errors=0
-        for t in ${SANITIZE_TESTS:-nvrtc backend_ops cuda_end_to_end}; do
+        for t in ${SANITIZE_TESTS:-backend_ops cuda_end_to_end}; do
           [ -x "$bin/$t" ] || { echo "sanitize: $bin/$t is missing (scripts/build-device.sh)"; status=1; continue; }
           echo "=== compute-sanitizer ${opts[*]} $bin/$t --test-threads 1 ${SANITIZE_FILTER:-}" | tee -a "$log"
           start=$SECONDS
