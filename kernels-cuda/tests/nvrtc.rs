@@ -5,6 +5,7 @@
 //! which installs NVRTC), in which case absence fails.
 
 use fastslow_kernels_cuda::{compile_source, cuda_include_dirs, nvrtc_available, SOURCES};
+use rayon::prelude::*;
 
 #[test]
 fn every_source_compiles_for_sm80_sm86_sm90() {
@@ -17,47 +18,55 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
         return;
     }
     println!("CUDA include dirs: {:?}", cuda_include_dirs());
+    // Every (architecture, source) pair at once (NVRTC is thread-safe), then
+    // the checks in order.
+    let jobs: Vec<_> = ["sm_80", "sm_86", "sm_90"]
+        .into_iter()
+        .flat_map(|arch| SOURCES.iter().map(move |src| (arch, src)))
+        .collect();
+    let compiled: Vec<_> = jobs
+        .par_iter()
+        .map(|&(arch, src)| (arch, src, compile_source(src, arch)))
+        .collect();
     let mut failures = Vec::new();
-    for arch in ["sm_80", "sm_86", "sm_90"] {
-        for src in SOURCES {
-            match compile_source(src, arch) {
-                Ok(ptx) => {
-                    let text = ptx.to_src();
-                    for k in src.kernels {
-                        if !text.contains(&format!(".entry {k}")) {
-                            failures.push(format!(
-                                "{} for {arch}: kernel {k} missing from the PTX",
-                                src.name
-                            ));
-                        }
-                    }
-                    // Every kernel orders itself behind the previous one
-                    // (launch_order.cuh): on sm_90 the wait is in the PTX of
-                    // each kernel, before sm_90 it is compiled out.
-                    let waits = text.matches("griddepcontrol.wait").count();
-                    let expect_waits = arch == "sm_90";
-                    if expect_waits && waits < src.kernels.len() {
+    for (arch, src, result) in compiled {
+        match result {
+            Ok(ptx) => {
+                let text = ptx.to_src();
+                for k in src.kernels {
+                    if !text.contains(&format!(".entry {k}")) {
                         failures.push(format!(
-                            "{} for {arch}: {waits} griddepcontrol.wait for {} kernels",
-                            src.name,
-                            src.kernels.len()
-                        ));
-                    }
-                    if !expect_waits && waits > 0 {
-                        failures.push(format!(
-                            "{} for {arch}: griddepcontrol before sm_90",
+                            "{} for {arch}: kernel {k} missing from the PTX",
                             src.name
                         ));
                     }
-                    println!(
-                        "{} for {arch}: ok ({} kernels, {} bytes of PTX)",
-                        src.name,
-                        src.kernels.len(),
-                        text.len()
-                    );
                 }
-                Err(e) => failures.push(e.to_string()),
+                // Every kernel orders itself behind the previous one
+                // (launch_order.cuh): on sm_90 the wait is in the PTX of
+                // each kernel, before sm_90 it is compiled out.
+                let waits = text.matches("griddepcontrol.wait").count();
+                let expect_waits = arch == "sm_90";
+                if expect_waits && waits < src.kernels.len() {
+                    failures.push(format!(
+                        "{} for {arch}: {waits} griddepcontrol.wait for {} kernels",
+                        src.name,
+                        src.kernels.len()
+                    ));
+                }
+                if !expect_waits && waits > 0 {
+                    failures.push(format!(
+                        "{} for {arch}: griddepcontrol before sm_90",
+                        src.name
+                    ));
+                }
+                println!(
+                    "{} for {arch}: ok ({} kernels, {} bytes of PTX)",
+                    src.name,
+                    src.kernels.len(),
+                    text.len()
+                );
             }
+            Err(e) => failures.push(e.to_string()),
         }
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));
