@@ -3,7 +3,8 @@
 // attends to cache positions 0 ..= its own (grouped heads: query head h
 // reads kv head h / (heads / kv_heads)). Keys stream in blocks of 128, one
 // key per thread for the scores (q staged in workgroup memory, pre-scaled),
-// an online softmax in fp32 (running max and sum, workgroup reductions),
+// an online softmax in fp32 (running max and sum by `wg_max` / `wg_sum`,
+// the host's reduction prelude: subgroups where the adapter has them),
 // and P.V with thread t owning dimension t % d of key subset t / d; the
 // 128 / d subsets are summed at the end. head_dim must divide 128.
 // Positions past the row's own are never read, so a poisoned cache cannot
@@ -33,36 +34,12 @@ var<workgroup> qs: array<f32, WG>;
 var<workgroup> ps: array<f32, WG>;
 var<workgroup> red: array<f32, WG>;
 
-fn reduce_sum(lid: u32, v: f32) -> f32 {
-    red[lid] = v;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s = s >> 1u) {
-        if (lid < s) {
-            red[lid] += red[lid + s];
-        }
-        workgroupBarrier();
-    }
-    let total = red[0];
-    workgroupBarrier();
-    return total;
-}
-
-fn reduce_max(lid: u32, v: f32) -> f32 {
-    red[lid] = v;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s = s >> 1u) {
-        if (lid < s) {
-            red[lid] = max(red[lid], red[lid + s]);
-        }
-        workgroupBarrier();
-    }
-    let total = red[0];
-    workgroupBarrier();
-    return total;
-}
-
 @compute @workgroup_size(128)
-fn causal_attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+fn causal_attention(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+    ln: Lanes,
+) {
     let row = wid.x;
     let h = wid.y;
     let d = p.d;
@@ -91,14 +68,14 @@ fn causal_attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
             }
             s = acc;
         }
-        let m_new = max(m, reduce_max(lid, s));
+        let m_new = max(m, wg_max(lid, ln, s));
         let alpha = exp(m - m_new);
         var pv = 0.0;
         if (key < nk) {
             pv = exp(s - m_new);
         }
         ps[lid] = pv;
-        let lb = reduce_sum(lid, pv);
+        let lb = wg_sum(lid, ln, pv);
         l = l * alpha + lb;
         o = o * alpha;
         let kend = min(WG, nk - b0);

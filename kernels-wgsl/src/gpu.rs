@@ -2,7 +2,7 @@
 //! the recorder that turns kernel launches into compute passes of one
 //! pending command encoder, submitted only when the host needs a result.
 
-use crate::shaders::{compose, Kernel};
+use crate::shaders::{compose, Kernel, Reduce};
 use crate::{Result, WgpuError};
 use half::f16;
 use std::collections::HashMap;
@@ -46,6 +46,10 @@ pub struct GpuOptions {
     /// A case-insensitive substring of the adapter's name; `None`: the
     /// `WGPU_ADAPTER_NAME` environment variable, if set.
     pub adapter_name: Option<String>,
+    /// How workgroups reduce; `None`: subgroup operations where the adapter
+    /// has `SUBGROUP`, unless `FASTSLOW_WGPU_SUBGROUPS=0`, else workgroup
+    /// trees. Asking for subgroups on an adapter without them is an error.
+    pub reduce: Option<Reduce>,
 }
 
 /// Bytes of one argument block (the binding window of the argument ring).
@@ -159,6 +163,10 @@ pub struct Gpu {
     pub queue: wgpu::Queue,
     pub info: wgpu::AdapterInfo,
     pub storage: Storage,
+    /// How the kernels that reduce across a workgroup do it.
+    pub reduce: Reduce,
+    /// Whether the adapter has subgroup operations (`SUBGROUP`).
+    pub has_subgroups: bool,
     /// Largest buffer in bytes (chunks are at most this).
     pub max_buffer: u64,
     pub limits: wgpu::Limits,
@@ -281,11 +289,29 @@ impl Gpu {
             None if has_f16 => Storage::F16,
             None => Storage::F32,
         };
-        let features = if storage == Storage::F16 {
-            wgpu::Features::SHADER_F16
-        } else {
-            wgpu::Features::empty()
+        let has_subgroups = adapter.features().contains(wgpu::Features::SUBGROUP);
+        let reduce = match opts.reduce {
+            Some(Reduce::Subgroup) if !has_subgroups => {
+                return Err(WgpuError::Device(format!(
+                    "subgroup reductions asked for, but {} lacks SUBGROUP",
+                    info.name
+                )))
+            }
+            Some(r) => r,
+            None if has_subgroups
+                && std::env::var("FASTSLOW_WGPU_SUBGROUPS").as_deref() != Ok("0") =>
+            {
+                Reduce::Subgroup
+            }
+            None => Reduce::Workgroup,
         };
+        let mut features = wgpu::Features::empty();
+        if storage == Storage::F16 {
+            features |= wgpu::Features::SHADER_F16;
+        }
+        if reduce == Reduce::Subgroup {
+            features |= wgpu::Features::SUBGROUP;
+        }
         let limits = adapter.limits();
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("fastslow"),
@@ -335,11 +361,13 @@ impl Gpu {
             }
         );
         tracing::info!(
-            "wgpu reductions: workgroup-memory trees in every kernel (subgroup builtins not used{}); buffers split above {} bytes",
-            if adapter.features().contains(wgpu::Features::SUBGROUP) {
-                ", though the adapter has them"
-            } else {
-                ""
+            "wgpu reductions: {}; buffers split above {} bytes",
+            match (reduce, has_subgroups) {
+                (Reduce::Subgroup, _) =>
+                    "subgroup operations (the adapter has SUBGROUP), one workgroup slot a subgroup",
+                (Reduce::Workgroup, true) =>
+                    "workgroup-memory trees by request (the adapter has SUBGROUP)",
+                (Reduce::Workgroup, false) => "workgroup-memory trees: the adapter lacks SUBGROUP",
             },
             max_buffer
         );
@@ -348,6 +376,8 @@ impl Gpu {
             queue,
             info,
             storage,
+            reduce,
+            has_subgroups,
             max_buffer,
             limits,
             args_buf,
@@ -386,6 +416,8 @@ impl Gpu {
             queue: self.queue.clone(),
             info: self.info.clone(),
             storage: self.storage,
+            reduce: self.reduce,
+            has_subgroups: self.has_subgroups,
             max_buffer: self.max_buffer,
             limits: self.limits.clone(),
             args_buf,
@@ -777,7 +809,7 @@ impl Gpu {
             modules
                 .entry((src.name, vec4 && src.vector))
                 .or_insert_with(|| {
-                    let text = compose(src, self.storage, vec4);
+                    let text = compose(src, self.storage, vec4, self.reduce);
                     self.device
                         .create_shader_module(wgpu::ShaderModuleDescriptor {
                             label: Some(src.name),

@@ -15,6 +15,7 @@ pub mod ops;
 pub mod shaders;
 
 pub use gpu::{Buf, DevTensor, Gpu, GpuOptions, Storage};
+pub use shaders::Reduce;
 
 /// Errors of the wgpu kernels.
 #[derive(Debug, thiserror::Error)]

@@ -1,5 +1,6 @@
 // RMSNorm over rows: y = x * rsqrt(mean(x^2) + eps) * w. One workgroup per
-// row, a workgroup tree reduction of the fp32 sum of squares. (The residual
+// row; the fp32 sum of squares by `wg_sum` (the host's reduction prelude:
+// subgroup operations where the adapter has them, else a workgroup tree). (The residual
 // add happens in the projection before it: linear_skinny.wgsl's accumulate.)
 //
 // `S` (the storage type, f16 or f32) is defined by the prelude the host
@@ -18,21 +19,6 @@ struct Params {
 @group(0) @binding(3) var<storage, read_write> y: array<S>;
 
 const WG: u32 = 256u;
-var<workgroup> red: array<f32, WG>;
-
-fn reduce_sum(lid: u32, v: f32) -> f32 {
-    red[lid] = v;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s = s >> 1u) {
-        if (lid < s) {
-            red[lid] += red[lid + s];
-        }
-        workgroupBarrier();
-    }
-    let total = red[0];
-    workgroupBarrier();
-    return total;
-}
 
 fn write_normed(row: u32, lid: u32, sumsq: f32) {
     let cols = p.cols;
@@ -44,7 +30,11 @@ fn write_normed(row: u32, lid: u32, sumsq: f32) {
 }
 
 @compute @workgroup_size(256)
-fn rmsnorm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+fn rmsnorm(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+    ln: Lanes,
+) {
     let row = wid.x;
     let base = row * p.cols;
     var ss = 0.0;
@@ -52,6 +42,6 @@ fn rmsnorm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
         let v = f32(x[base + c]);
         ss += v * v;
     }
-    let total = reduce_sum(lid, ss);
+    let total = wg_sum(lid, ln, ss);
     write_normed(row, lid, total);
 }

@@ -16,47 +16,85 @@ pub struct Source {
     pub text: &'static str,
     /// Whether the file uses `V` / `vdot` (the projections).
     pub vector: bool,
+    /// Whether the file uses `Lanes`, `wg_sum` and `wg_max` (the reduction
+    /// prelude, [`Reduce`]).
+    pub reduces: bool,
+}
+
+/// How the files that reduce across a workgroup do it: the prelude
+/// [`compose`] puts before them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Reduce {
+    /// A tree in workgroup memory (`reduce_workgroup.wgsl`): any adapter.
+    Workgroup,
+    /// Subgroup operations, then one slot a subgroup
+    /// (`reduce_subgroup.wgsl`): adapters with `SUBGROUP`.
+    Subgroup,
+}
+
+impl Reduce {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Reduce::Workgroup => "workgroup",
+            Reduce::Subgroup => "subgroup",
+        }
+    }
+
+    fn prelude(self) -> &'static str {
+        match self {
+            Reduce::Workgroup => include_str!("reduce_workgroup.wgsl"),
+            Reduce::Subgroup => include_str!("reduce_subgroup.wgsl"),
+        }
+    }
 }
 
 pub const RMSNORM: Source = Source {
     name: "rmsnorm.wgsl",
     text: include_str!("rmsnorm.wgsl"),
     vector: false,
+    reduces: true,
 };
 pub const ADD: Source = Source {
     name: "add.wgsl",
     text: include_str!("add.wgsl"),
     vector: false,
+    reduces: false,
 };
 pub const GATHER: Source = Source {
     name: "gather.wgsl",
     text: include_str!("gather.wgsl"),
     vector: false,
+    reduces: false,
 };
 pub const LINEAR_SKINNY: Source = Source {
     name: "linear_skinny.wgsl",
     text: include_str!("linear_skinny.wgsl"),
     vector: true,
+    reduces: false,
 };
 pub const LINEAR_TILED: Source = Source {
     name: "linear_tiled.wgsl",
     text: include_str!("linear_tiled.wgsl"),
     vector: false,
+    reduces: false,
 };
 pub const ROPE_APPEND: Source = Source {
     name: "rope_append.wgsl",
     text: include_str!("rope_append.wgsl"),
     vector: false,
+    reduces: false,
 };
 pub const CAUSAL_ATTENTION: Source = Source {
     name: "causal_attention.wgsl",
     text: include_str!("causal_attention.wgsl"),
     vector: false,
+    reduces: true,
 };
 pub const EXPERT_ATTENTION: Source = Source {
     name: "expert_attention.wgsl",
     text: include_str!("expert_attention.wgsl"),
     vector: false,
+    reduces: false,
 };
 
 /// Every source file, for validation.
@@ -202,9 +240,9 @@ pub fn prelude(storage: Storage, vec4: bool) -> String {
     s
 }
 
-/// The full text of `src` for `storage` and the load width (`vec4` applies
-/// only to files that use `V`).
-pub fn compose(src: Source, storage: Storage, vec4: bool) -> String {
+/// The full text of `src` for `storage`, the load width (`vec4` applies
+/// only to files that use `V`) and the reductions (only files that reduce).
+pub fn compose(src: Source, storage: Storage, vec4: bool, reduce: Reduce) -> String {
     let mut s = if src.vector {
         prelude(storage, vec4)
     } else {
@@ -214,25 +252,41 @@ pub fn compose(src: Source, storage: Storage, vec4: bool) -> String {
             .map(|l| format!("{l}\n"))
             .collect()
     };
+    if src.reduces {
+        s.push_str(reduce.prelude());
+    }
     s.push_str(src.text);
     s
 }
 
-/// Every composed variant of every source: `(label, text)`.
+/// Every composed variant of every source: `(label, text)`; labels name
+/// the storage, `vec4` and `subgroup` where they apply.
 pub fn all_variants() -> Vec<(String, String)> {
     let mut out = Vec::new();
     for src in SOURCES {
         for storage in [Storage::F16, Storage::F32] {
             let widths: &[bool] = if src.vector { &[true, false] } else { &[false] };
+            let reductions: &[Reduce] = if src.reduces {
+                &[Reduce::Workgroup, Reduce::Subgroup]
+            } else {
+                &[Reduce::Workgroup]
+            };
             for &vec4 in widths {
-                out.push((
-                    format!(
-                        "{} ({storage:?}{})",
-                        src.name,
-                        if vec4 { ", vec4" } else { "" }
-                    ),
-                    compose(src, storage, vec4),
-                ));
+                for &reduce in reductions {
+                    out.push((
+                        format!(
+                            "{} ({storage:?}{}{})",
+                            src.name,
+                            if vec4 { ", vec4" } else { "" },
+                            if reduce == Reduce::Subgroup {
+                                ", subgroup"
+                            } else {
+                                ""
+                            }
+                        ),
+                        compose(src, storage, vec4, reduce),
+                    ));
+                }
             }
         }
     }

@@ -12,7 +12,7 @@ use fastslow::backend::{Act, AttnShape, Backend};
 use fastslow::synth::{self, Preset};
 use fastslow::wgpu::WgpuBackend;
 use fastslow::Model;
-use fastslow_kernels_wgsl::{GpuOptions, Storage};
+use fastslow_kernels_wgsl::{GpuOptions, Reduce, Storage};
 use fastslow_tests::ops::{Checker, OP_TOL};
 
 fn required() -> bool {
@@ -138,19 +138,42 @@ fn wgpu_ops_match_the_cpu_reference() {
 }
 
 /// The f32-storage variant of every kernel (the one adapters without
-/// SHADER_F16 run), wherever the adapter defaulted to f16.
+/// SHADER_F16 run), wherever the adapter defaulted to f16, with the
+/// workgroup-tree reductions (the ones adapters without SUBGROUP run),
+/// wherever the adapter defaulted to subgroups.
 #[test]
-fn wgpu_ops_match_the_cpu_reference_in_f32_storage() {
+fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
     let Some(b) = backend_with(&GpuOptions {
         storage: Some(Storage::F32),
+        reduce: Some(Reduce::Workgroup),
         ..GpuOptions::default()
     }) else {
         return;
     };
     assert!(b.name().ends_with("f32"), "{}", b.name());
+    assert_eq!(b.gpu.reduce, Reduce::Workgroup);
     let mut c = Checker::new(&b, 0xf32);
     small_suite(&mut c);
-    report(&c, "f32 storage");
+    report(&c, "f32 storage, workgroup reductions");
+}
+
+/// Subgroup reductions are the default where the adapter has them (lavapipe
+/// does), and asking for them where it has not is an error, not a panic.
+#[test]
+fn wgpu_reduces_with_subgroups_where_the_adapter_has_them() {
+    let Some(b) = backend() else { return };
+    let has = b.gpu.has_subgroups;
+    println!("{}: reductions {}", b.name(), b.gpu.reduce.as_str());
+    if std::env::var("FASTSLOW_WGPU_SUBGROUPS").as_deref() != Ok("0") {
+        assert_eq!(b.gpu.reduce == Reduce::Subgroup, has);
+    }
+    if b.gpu.reduce == Reduce::Subgroup {
+        // The op checks of the default suite ran these; one more at a row
+        // length that is no multiple of any subgroup size.
+        let mut c = Checker::new(&b, 0x5b);
+        c.rmsnorm(3, 1000);
+        report(&c, "subgroup reductions");
+    }
 }
 
 /// Weights and gather sources larger than the buffer limit are split into
