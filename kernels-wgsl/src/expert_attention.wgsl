@@ -31,7 +31,6 @@ struct Params {
     qkv_cols: u32,
     splits: u32,
     scale: f32,
-    _pad: array<u32, 8>,
 }
 
 @group(0) @binding(0) var<storage, read> p: Params;

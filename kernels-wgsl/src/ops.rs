@@ -549,7 +549,7 @@ pub fn expert_attention(
     }
     let scale = 1.0 / (g.head_dim as f32).sqrt();
     let d = g.head_dim;
-    let mut args = vec![
+    let args = vec![
         u(nq),
         u(g.heads),
         u(g.kv_heads),
@@ -559,7 +559,6 @@ pub fn expert_attention(
         u(scratch.splits),
         scale.to_bits(),
     ];
-    args.resize(16, 0);
     let qb = qkv.single("expert qkv")?;
     let ob = out.single("expert out")?;
     let consts = [u(nq), u(d)];
