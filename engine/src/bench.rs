@@ -173,6 +173,12 @@ impl StageReport {
             ratio: timing.median_ms / bytes_floor_ms.max(flops_floor_ms),
         }
     }
+
+    /// The bandwidth (GB/s) and matrix rate (TFLOP/s) the median implies.
+    pub fn achieved(&self) -> (f64, f64) {
+        let secs = self.timing.median_ms * 1e-3;
+        (self.cost.bytes / secs / 1e9, self.cost.flops / secs / 1e12)
+    }
 }
 
 #[derive(Debug, Clone, Serialize, serde::Deserialize)]
@@ -318,6 +324,7 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
     let mut stages = Vec::new();
     let mut report = |stage: &str, h: usize, timing: Timing, cost: Cost| {
         let row = StageReport::new(stage, h, timing, cost, copy_gbps, matrix_tflops);
+        let (gbps, tflops) = row.achieved();
         println!(
             "{:<28} {:>4} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>6.2}x {:>8} GB/s {:>7} TFLOP/s",
             row.stage,
@@ -327,8 +334,8 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
             row.bytes_floor_ms,
             row.flops_floor_ms,
             row.ratio,
-            sig3(cost.bytes / (timing.median_ms * 1e-3) / 1e9),
-            sig3(cost.flops / (timing.median_ms * 1e-3) / 1e12)
+            sig3(gbps),
+            sig3(tflops)
         );
         stages.push(row);
     };
@@ -538,8 +545,7 @@ impl Report {
         s += "|---|---|---|---|---|---|---|---|---|---|---|\n";
         for r in &self.stages {
             let t = &r.timing;
-            let bw = r.cost.bytes / (t.median_ms * 1e-3) / 1e9;
-            let rate = r.cost.flops / (t.median_ms * 1e-3) / 1e12;
+            let (bw, rate) = r.achieved();
             let implied = if r.bytes_floor_ms >= r.flops_floor_ms {
                 format!("{} GB/s", sig3(bw))
             } else {

@@ -40,6 +40,14 @@ struct Sections {
 /// Weight of the newest tick in the moving averages.
 const RECENT: f64 = 1.0 / 8.0;
 
+/// Moves `mean` toward the seconds from `since` to `now` (nothing before
+/// the first `since`).
+fn blend(mean: &mut f64, since: Option<Instant>, now: Instant) {
+    if let Some(t) = since {
+        *mean += RECENT * (now.saturating_duration_since(t).as_secs_f64() - *mean);
+    }
+}
+
 impl Sections {
     /// Ticks leave, on average, at least as much time between them as they
     /// take: the slow system can catch up in the gaps, so it yields.
@@ -58,10 +66,8 @@ impl CriticalGate {
         let mut s = self.state.lock().unwrap();
         if s.open == 0 {
             let now = Instant::now();
-            if let Some(t) = s.last_closed_at {
-                let gap = now.saturating_duration_since(t).as_secs_f64();
-                s.mean_gap += RECENT * (gap - s.mean_gap);
-            }
+            let since = s.last_closed_at;
+            blend(&mut s.mean_gap, since, now);
             s.opened_at = Some(now);
         }
         s.open += 1;
@@ -92,10 +98,8 @@ impl Drop for Section<'_> {
         s.closed += 1;
         if s.open == 0 {
             let now = Instant::now();
-            if let Some(t) = s.opened_at {
-                let len = now.saturating_duration_since(t).as_secs_f64();
-                s.mean_len += RECENT * (len - s.mean_len);
-            }
+            let since = s.opened_at;
+            blend(&mut s.mean_len, since, now);
             s.last_closed_at = Some(now);
         }
         self.0.closed.notify_all();
