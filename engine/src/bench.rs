@@ -556,6 +556,32 @@ impl Report {
                 r.stage, r.history_frames, t.median_ms, t.p90_ms, t.p99_ms, t.runs, r.cost.bytes / 1e9, r.bytes_floor_ms, r.flops_floor_ms, r.ratio, implied
             );
         }
+        if let Some(first) = self.non_blocking.first() {
+            s += &format!(
+                "\nThe whole tick (wall clock) at {} frames of history, with and without slow work in flight (the target: async p99 within 10 % of idle):\n\n",
+                first.history_frames
+            );
+            s += "| tick | median ms | p90 ms | p99 ms | runs | p99 against idle |\n";
+            s += "|---|---|---|---|---|---|\n";
+            let idle = self
+                .non_blocking
+                .iter()
+                .find(|r| r.stage == NON_BLOCKING_STAGES[0])
+                .map(|r| r.timing.p99_ms);
+            for r in &self.non_blocking {
+                let t = &r.timing;
+                let against = match idle {
+                    Some(idle) if r.stage != NON_BLOCKING_STAGES[0] => {
+                        format!("{:+.1} %", 100.0 * (t.p99_ms / idle - 1.0))
+                    }
+                    _ => String::new(),
+                };
+                s += &format!(
+                    "| {} | {:.3} | {:.3} | {:.3} | {} | {} |\n",
+                    r.stage, t.median_ms, t.p90_ms, t.p99_ms, t.runs, against
+                );
+            }
+        }
         s
     }
 }
@@ -734,5 +760,33 @@ mod tests {
         for (v, want) in cases {
             assert_eq!(super::sig3(v), want, "{v}");
         }
+    }
+
+    /// `bench-table` on a committed H100 report: the non-blocking rows come
+    /// with their p99 against idle, as the bench printed them in that run.
+    #[test]
+    fn markdown_has_the_non_blocking_rows() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../docs/runs/2026-12-15-h100-bench-pdl1-tc1-fuse0.json"
+        );
+        let report: super::Report =
+            serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        let md = report.markdown();
+        assert!(
+            md.contains("| expert tick | 40 | 1.110 | 1.117 | 1.122 | 100 |"),
+            "{md}"
+        );
+        assert!(md.contains("at 40 frames of history"), "{md}");
+        assert!(
+            md.contains("| tick, async, idle | 1.347 | 1.461 | 1.537 | 200 |  |"),
+            "{md}"
+        );
+        assert!(
+            md.contains(
+                "| tick, async, append in flight | 1.968 | 2.061 | 2.121 | 100 | +38.0 % |"
+            ),
+            "{md}"
+        );
     }
 }
