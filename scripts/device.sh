@@ -14,8 +14,8 @@
 #                                 norms fused into the projections (FASTSLOW_FUSE_NORM)
 #   scripts/device.sh quick       the op checks, then expert tick and append with programmatic
 #                                 dependent launch on and off (about 4 minutes)
-#   scripts/device.sh realtime    replay --realtime on llama7b (after llama7b), plain and with
-#                                 FASTSLOW_SLOW_QUEUE=2
+#   scripts/device.sh realtime    replay --realtime on llama7b, with a plain slow stream
+#                                 (FASTSLOW_SLOW_QUEUE=0) and the default yielding one
 #   scripts/device.sh stress      issue 6's consistency proof on the card: 100,000 async ticks
 #                                 racing appends, rebuilds, notices and resets, every tick
 #                                 against the CPU expert on the snapshot it reports
@@ -33,10 +33,29 @@ mkdir -p "$OUT"
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}
 export FASTSLOW_CUDA_INCLUDE=/usr/local/cuda/include
 export FASTSLOW_REQUIRE_NVRTC=1
-# The device runs check the programmatic-dependent-launch path (off by default elsewhere).
-export FASTSLOW_PDL=${FASTSLOW_PDL:-1}
 export RUST_BACKTRACE=1
 nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.sm,clocks.max.sm --format=csv
+# The llama7b checkpoint (/tmp/llama7b) and the inputs of its prefill and
+# replay runs (/tmp/prefill_in.safetensors, /tmp/episode.safetensors), made
+# once per warm machine.
+llama7b_inputs() {
+  [ -e /tmp/llama7b/config.json ] || "$bin/fastslow" synth --preset llama7b --out /tmp/llama7b --dtype f16 --seed 1
+  [ -e /tmp/episode.safetensors ] && [ -e /tmp/prefill_in.safetensors ] && return
+  python3 - <<'PY'
+import sys, numpy as np
+from safetensors.numpy import save_file
+rng = np.random.default_rng(3)
+T, F = 40, 40
+save_file({"instruction": np.concatenate([[1], rng.integers(2, 32000, T - 1)]).astype(np.int32),
+           "frames": rng.standard_normal((F, 4, 4096)).astype(np.float16)}, "/tmp/prefill_in.safetensors")
+ticks = 200
+save_file({"instruction": np.concatenate([[1], rng.integers(2, 32000, 11)]).astype(np.int32),
+           "frames": rng.standard_normal((ticks, 4, 4096)).astype(np.float16),
+           "speed": np.full(ticks, 5.0, np.float32), "target": np.tile(np.float32([20, 1]), (ticks, 1)),
+           "control": np.tile(np.float32([0, 0.4, 0]), (ticks, 1)),
+           "prev_waypoints": np.tile(np.float32([1, 0.1]), (ticks, 5, 1))}, "/tmp/episode.safetensors")
+PY
+}
 status=0
 for what in "$@"; do
   case "$what" in
@@ -69,7 +88,8 @@ for what in "$@"; do
       done
       ;;
     loadtime)
-      # Issue 5: process start to first tick on llama7b (after peers or llama7b wrote it).
+      # Issue 5: process start to first tick on llama7b.
+      llama7b_inputs
       scripts/device-load-time.sh "$bin/fastslow" /tmp/llama7b 2>&1 | tee "$OUT/load-time.txt"
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
@@ -80,21 +100,7 @@ for what in "$@"; do
       ;;
     llama7b)
       ck=/tmp/llama7b
-      [ -e "$ck/config.json" ] || "$bin/fastslow" synth --preset llama7b --out "$ck" --dtype f16 --seed 1
-      python3 - "$OUT" <<'PY'
-import sys, numpy as np
-from safetensors.numpy import save_file
-rng = np.random.default_rng(3)
-T, F = 40, 40
-save_file({"instruction": np.concatenate([[1], rng.integers(2, 32000, T - 1)]).astype(np.int32),
-           "frames": rng.standard_normal((F, 4, 4096)).astype(np.float16)}, "/tmp/prefill_in.safetensors")
-ticks = 200
-save_file({"instruction": np.concatenate([[1], rng.integers(2, 32000, 11)]).astype(np.int32),
-           "frames": rng.standard_normal((ticks, 4, 4096)).astype(np.float16),
-           "speed": np.full(ticks, 5.0, np.float32), "target": np.tile(np.float32([20, 1]), (ticks, 1)),
-           "control": np.tile(np.float32([0, 0.4, 0]), (ticks, 1)),
-           "prev_waypoints": np.tile(np.float32([1, 0.1]), (ticks, 5, 1))}, "/tmp/episode.safetensors")
-PY
+      llama7b_inputs
       timer=""
       [ -x /usr/bin/time ] && timer="/usr/bin/time -v"
       for b in cuda cpu; do
@@ -135,12 +141,12 @@ PY
       for v in "1 1 0 prefill,append,expert" "0 1 0 append,expert" "1 2 0 prefill" "1 1 1 append,expert"; do
         set -- $v
         echo "=== FASTSLOW_PDL=$1 FASTSLOW_TC=$2 FASTSLOW_FUSE_NORM=$3 ($4)"
-        FASTSLOW_PDL=$1 FASTSLOW_TC=$2 FASTSLOW_FUSE_NORM=$3 "$bin/fastslow" bench --backend cuda $model --history 40,100 \
+        FASTSLOW_SLOW_QUEUE=0 FASTSLOW_PDL=$1 FASTSLOW_TC=$2 FASTSLOW_FUSE_NORM=$3 "$bin/fastslow" bench --backend cuda $model --history 40,100 \
           --stages "$4" --non-blocking $nb --json "$OUT/bench-pdl$1-tc$2-fuse$3.json" 2>&1 | tee "$OUT/bench-pdl$1-tc$2-fuse$3.log"
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
-        nb=false  # the non-blocking figure (issue 6) from the first variant only
+        nb=false  # the non-blocking figure (issue 6) from the first variant only (a plain slow stream)
       done
-      echo "=== the non-blocking figure with the slow stream yielding to ticks (FASTSLOW_SLOW_QUEUE=2)"
+      echo "=== the non-blocking figure with the slow stream yielding to ticks (FASTSLOW_SLOW_QUEUE=2, the default)"
       FASTSLOW_SLOW_QUEUE=2 "$bin/fastslow" bench --backend cuda $model --history 40 --stages LMDrive \
         --json "$OUT/bench-slowqueue2.json" 2>&1 | tee "$OUT/bench-slowqueue2.log" | tail -8
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
@@ -155,13 +161,14 @@ PY
       done
       ;;
     realtime)
-      # Issue 6: the realtime replay on llama7b (after `llama7b`, which writes
-      # the checkpoint and the episode), every mode, 50 ms ticks, async.
-      echo "=== realtime replay on cuda (50 ms ticks, async slow system; every mode)"
-      "$bin/fastslow" replay --backend cuda --model /tmp/llama7b --episode /tmp/episode.safetensors \
+      # Issue 6: the realtime replay on llama7b, every mode, 50 ms ticks, async.
+      llama7b_inputs
+      echo "=== realtime replay on cuda (50 ms ticks, async slow system; every mode), a plain slow stream"
+      FASTSLOW_SLOW_QUEUE=0 "$bin/fastslow" replay --backend cuda --model /tmp/llama7b --episode /tmp/episode.safetensors \
         --output /tmp/replay_rt.safetensors --realtime 2>&1 | tail -40 | tee "$OUT/realtime-llama7b.txt"
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
-      FASTSLOW_SLOW_QUEUE=2 "$bin/fastslow" replay --backend cuda --model /tmp/llama7b --episode /tmp/episode.safetensors \
+      echo "=== the same with the slow stream yielding to ticks (FASTSLOW_SLOW_QUEUE=2, the default)"
+      "$bin/fastslow" replay --backend cuda --model /tmp/llama7b --episode /tmp/episode.safetensors \
         --output /tmp/replay_rt2.safetensors --realtime 2>&1 | tail -40 | tee "$OUT/realtime-llama7b-slowqueue2.txt"
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
@@ -224,6 +231,8 @@ PY
       #   SANITIZE_FILTER   a libtest name filter passed to every binary (default: none)
       #   SANITIZE_LEAKS=1  memcheck also reports device memory leaked at exit
       #   SANITIZE_TIMEOUT  seconds per binary and tool (default 540)
+      #   SANITIZE_STRESS_TICKS  ticks of the async check (default 2000; 100 under racecheck,
+      #                     which did not finish 2000 in 255 s on the H100)
       cs=$(command -v compute-sanitizer || ls /usr/local/cuda/bin/compute-sanitizer 2>/dev/null)
       if [ -z "$cs" ]; then echo "sanitize: compute-sanitizer not found"; status=1; continue; fi
       "$cs" --version | tail -1
@@ -242,7 +251,13 @@ PY
           [ -x "$bin/$t" ] || { echo "sanitize: $bin/$t is missing (scripts/build-device.sh)"; status=1; continue; }
           echo "=== compute-sanitizer ${opts[*]} $bin/$t --test-threads 1 ${SANITIZE_FILTER:-}" | tee -a "$log"
           start=$SECONDS
-          timeout "${SANITIZE_TIMEOUT:-540}" "$cs" "${opts[@]}" "$bin/$t" --test-threads 1 ${SANITIZE_FILTER:-} >> "$log" 2>&1
+          # --nocapture: the async check prints its progress (FASTSLOW_STRESS_PROGRESS), so a
+          # run cut by the timeout shows how far it got. Racecheck is the slowest tool: the
+          # async check runs SANITIZE_STRESS_TICKS ticks (default 2000, 100 under racecheck).
+          ticks=${SANITIZE_STRESS_TICKS:-2000}
+          [ "$tool" = racecheck ] && ticks=${SANITIZE_STRESS_TICKS:-100}
+          FASTSLOW_STRESS_TICKS=$ticks FASTSLOW_STRESS_PROGRESS=1 timeout "${SANITIZE_TIMEOUT:-540}" \
+            "$cs" "${opts[@]}" "$bin/$t" --test-threads 1 --nocapture ${SANITIZE_FILTER:-} >> "$log" 2>&1
           rc=$?
           # One "ERROR SUMMARY: N errors" per process the tool watched.
           n=$(sed -n '/=== compute-sanitizer.*\/'"$t"' /,$p' "$log" | grep -Eo 'ERROR SUMMARY: [0-9]+' | awk '{s += $3} END {print s + 0}')

@@ -65,6 +65,12 @@ pub struct CudaBackend {
 /// Most query rows the expert attention takes at once.
 const EXPERT_MAX_QUERIES: usize = 16;
 
+/// Kernels the slow system's stream keeps queued at most (the default of
+/// `FASTSLOW_SLOW_QUEUE`): on the H100, llama7b, a tick's p99 with an append
+/// in flight went from +38 % of idle with the whole append queued to -0.6 %
+/// with 2 (docs/PERFORMANCE.md, 2026-12-15).
+pub const SLOW_QUEUE_DEPTH: usize = 2;
+
 fn geom(s: AttnShape) -> AttnGeom {
     AttnGeom {
         heads: s.heads,
@@ -275,15 +281,16 @@ impl Backend for CudaBackend {
 
     /// A second stream on the same context (the device's lowest priority),
     /// sharing the modules and kernels; its own rotary tables.
-    /// With `FASTSLOW_SLOW_QUEUE=N` (N > 0) the fork's launches wait while
-    /// the calling thread's agent is in a tick ([`crate::gate`]) and keep at
-    /// most N kernels queued (`Gpu::fork_yielding`).
+    /// The fork's launches wait while the calling thread's agent is in a tick
+    /// ([`crate::gate`]) and keep at most [`SLOW_QUEUE_DEPTH`] kernels queued
+    /// (`Gpu::fork_yielding`); `FASTSLOW_SLOW_QUEUE=N` sets the depth, 0 a
+    /// plain stream that queues a whole append at once.
     fn fork(&self) -> Result<CudaBackend> {
         let (least, _) = self.gpu.stream_priorities()?;
         let queue = std::env::var("FASTSLOW_SLOW_QUEUE")
             .ok()
             .and_then(|v| v.parse::<usize>().ok())
-            .unwrap_or(0);
+            .unwrap_or(SLOW_QUEUE_DEPTH);
         let gpu = if queue > 0 {
             self.gpu
                 .fork_yielding(least, queue, crate::gate::yield_point)?

@@ -139,13 +139,14 @@ impl Gpu {
             .attribute(sys::CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MULTIPROCESSOR_COUNT)?
             as usize;
         let name = ctx.name()?;
-        // Off by default until it has been measured on a card (docs/kernels/linear.md).
-        let pdl = major >= 9 && std::env::var("FASTSLOW_PDL").is_ok_and(|v| v == "1");
+        // On by default since the H100 A/B of 2026-12-15 (expert tick 1.20 -> 1.11 ms,
+        // append 6.08 -> 5.75 ms; docs/kernels/linear.md); `FASTSLOW_PDL=0` turns it off.
+        let pdl = major >= 9 && std::env::var("FASTSLOW_PDL").map_or(true, |v| v != "0");
         let tc_version = match std::env::var("FASTSLOW_TC").as_deref() {
             Ok("2") => 2,
             _ => 1,
         };
-        // Off by default until it has been measured on a card, as PDL.
+        // Off: slower on the H100 (expert tick 1.11 -> 1.36 ms, docs/kernels/linear.md).
         let fuse_norm = std::env::var("FASTSLOW_FUSE_NORM").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(

@@ -194,7 +194,17 @@ pub fn async_against_cpu<B: Backend>(device: B, ticks: usize) {
     let (mut worst_rel, mut worst_mm, mut busy) = (0f64, 0f32, 0usize);
     let mut versions = std::collections::BTreeSet::new();
     let mut latency = Vec::new();
+    // FASTSLOW_STRESS_PROGRESS=1: a line at ticks 1, 2, 4, ... and every tenth
+    // of the run, so that a run cut short (under a sanitizer) shows how far it got.
+    let progress = std::env::var_os("FASTSLOW_STRESS_PROGRESS").is_some();
+    let started = std::time::Instant::now();
     for i in 0..ticks {
+        if progress && (i.is_power_of_two() || i % (ticks / 10).max(1) == 0) {
+            eprintln!(
+                "{name}: async tick {i} of {ticks} at {:.1} s",
+                started.elapsed().as_secs_f64()
+            );
+        }
         if i == ticks / 2 {
             agent.reset();
             agent.set_instruction(&random_tokens(6, vocab, 2)).unwrap();
