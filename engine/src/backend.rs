@@ -173,6 +173,12 @@ pub trait Backend: Send + Sync + 'static {
     fn upload(&self, t: &TensorView<'_>) -> Result<Self::Tensor>;
     /// Uploads several checkpoint tensors stacked by rows (fused projections).
     fn upload_stacked(&self, parts: &[TensorView<'_>]) -> Result<Self::Tensor>;
+    /// Called once after the last upload of a model load: waits for the
+    /// copies and frees what the uploads kept for reuse (CUDA: its
+    /// page-locked staging buffers). Uploads may follow; they start over.
+    fn finish_uploads(&self) -> Result<()> {
+        Ok(())
+    }
     /// A new tensor (contents unspecified).
     fn alloc(&self, rows: usize, cols: usize) -> Result<Self::Tensor>;
     /// Writes host values into rows `row..row + data.len() / cols`.

@@ -8,7 +8,7 @@ use crate::error::{EngineError, Result};
 use fastslow_kernels_cuda::ops::attention::{self, AttnGeom, ExpertScratch, KvLayer};
 use fastslow_kernels_cuda::ops::{elementwise, linear, norm, rope};
 use fastslow_kernels_cuda::{
-    CudaError, DevBuf, Gpu, GpuGraph, Timer, ACT_NONE, ACT_RELU, ACT_SILU,
+    CudaError, DevBuf, Gpu, GpuGraph, Staging, Timer, ACT_NONE, ACT_RELU, ACT_SILU,
 };
 use fastslow_loader::TensorView;
 use half::f16;
@@ -60,7 +60,18 @@ pub struct CudaBackend {
     pub gpu: Gpu,
     /// Rotary frequencies uploaded once per distinct table.
     rope_tables: Mutex<Vec<(Vec<f32>, DevBuf)>>,
+    /// Page-locked staging of the weight uploads, made by the first large
+    /// upload and freed by `finish_uploads`.
+    staging: Mutex<Option<Staging>>,
 }
+
+/// Tensors of at least this many fp16 bytes go through the staging slots;
+/// smaller ones (norms, biases) are copied from a host vector.
+const STAGED_MIN_BYTES: usize = 1 << 20;
+/// Staging slots and their size: three, so that one is filled while up to
+/// two are copied (72 MiB of page-locked memory during a load).
+const STAGING_SLOTS: usize = 3;
+const STAGING_SLOT_BYTES: usize = 24 << 20;
 
 /// Most query rows the expert attention takes at once.
 const EXPERT_MAX_QUERIES: usize = 16;
@@ -105,7 +116,33 @@ impl CudaBackend {
         Ok(CudaBackend {
             gpu,
             rope_tables: Mutex::new(Vec::new()),
+            staging: Mutex::new(None),
         })
+    }
+
+    /// `parts` stacked by rows (all with the first's last dimension) as one
+    /// fp16 tensor. Large ones are converted straight into the page-locked
+    /// staging slots, a slot at a time, while the previous slot's copy runs.
+    fn upload_rows(&self, parts: &[TensorView<'_>]) -> Result<CudaTensor> {
+        let cols = parts.first().map_or(0, |p| *p.shape.last().unwrap_or(&1));
+        let len = crate::upload::stacked_len(parts);
+        let out = self.tensor(len.checked_div(cols).unwrap_or(0), cols)?;
+        let bytes = 2 * len;
+        let mut fill = |at: usize, piece: &mut [u8]| crate::upload::fill_f16(parts, at, piece);
+        if bytes < STAGED_MIN_BYTES {
+            let mut host = vec![0u8; bytes];
+            fill(0, &mut host).map_err(EngineError::Backend)?;
+            self.gpu.upload(&out.buf, 0, &host)?;
+            return Ok(out);
+        }
+        let mut staging = self.staging.lock().unwrap();
+        if staging.is_none() {
+            *staging = Some(self.gpu.staging(STAGING_SLOTS, STAGING_SLOT_BYTES)?);
+        }
+        let slots = staging.as_mut().expect("made above");
+        self.gpu
+            .upload_staged(slots, &out.buf, 0, bytes, &mut fill)?;
+        Ok(out)
     }
 
     fn tensor(&self, rows: usize, cols: usize) -> Result<CudaTensor> {
@@ -202,29 +239,24 @@ impl Backend for CudaBackend {
     }
 
     fn upload(&self, t: &TensorView<'_>) -> Result<CudaTensor> {
-        let cols = *t.shape.last().unwrap_or(&1);
-        let rows = t.numel().checked_div(cols).unwrap_or(0);
-        let vals = t.to_f16()?;
-        let out = self.tensor(rows, cols)?;
-        self.gpu.upload(&out.buf, 0, f16_bytes(&vals))?;
-        Ok(out)
+        self.upload_rows(std::slice::from_ref(t))
     }
 
     fn upload_stacked(&self, parts: &[TensorView<'_>]) -> Result<CudaTensor> {
         let cols = parts.first().map_or(0, |p| *p.shape.last().unwrap_or(&1));
-        let mut vals = Vec::new();
-        for p in parts {
-            if *p.shape.last().unwrap_or(&1) != cols {
-                return Err(shape_err(
-                    "upload_stacked",
-                    format!("{} columns among {cols}", p.shape.last().unwrap_or(&1)),
-                ));
-            }
-            vals.extend(p.to_f16()?);
+        if let Some(p) = parts.iter().find(|p| *p.shape.last().unwrap_or(&1) != cols) {
+            return Err(shape_err(
+                "upload_stacked",
+                format!("{} columns among {cols}", p.shape.last().unwrap_or(&1)),
+            ));
         }
-        let out = self.tensor(vals.len().checked_div(cols).unwrap_or(0), cols)?;
-        self.gpu.upload(&out.buf, 0, f16_bytes(&vals))?;
-        Ok(out)
+        self.upload_rows(parts)
+    }
+
+    fn finish_uploads(&self) -> Result<()> {
+        // Dropping the slots waits for the copies still reading them.
+        drop(self.staging.lock().unwrap().take());
+        Ok(self.gpu.sync()?)
     }
 
     fn alloc(&self, rows: usize, cols: usize) -> Result<CudaTensor> {
@@ -300,6 +332,7 @@ impl Backend for CudaBackend {
         Ok(CudaBackend {
             gpu,
             rope_tables: Mutex::new(Vec::new()),
+            staging: Mutex::new(None),
         })
     }
 

@@ -29,6 +29,7 @@ pub mod plot;
 pub mod slow;
 pub mod soak;
 pub mod synth;
+pub mod upload;
 pub mod wgpu;
 
 pub use agent::{

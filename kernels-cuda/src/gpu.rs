@@ -79,7 +79,7 @@ pub struct Gpu {
     /// Wall-clock time NVRTC took for all sources (in parallel).
     pub compile_ms: f64,
     /// Kernels are launched with programmatic dependent launch (sm_90+,
-    /// with `FASTSLOW_PDL=1`).
+    /// unless `FASTSLOW_PDL=0`).
     pub pdl: bool,
     /// Which tensor-core projection kernels run (`FASTSLOW_TC`: 1 or 2,
     /// `linear_tc.cu`).
@@ -224,8 +224,8 @@ impl Gpu {
             .ok_or_else(|| CudaError::Shape(format!("no kernel named {name}")))
     }
 
-    /// Launches `name` on the stream; on sm_90 and newer with
-    /// `FASTSLOW_PDL=1`, with programmatic stream serialization, so that the
+    /// Launches `name` on the stream; on sm_90 and newer (unless
+    /// `FASTSLOW_PDL=0`), with programmatic stream serialization, so that the
     /// kernel's blocks can be scheduled before the previous kernel ends (every
     /// kernel waits for it in `launch_order.cuh` before touching its data).
     ///

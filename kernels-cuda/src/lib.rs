@@ -19,11 +19,13 @@
 mod compile;
 mod gpu;
 pub mod ops;
+mod staging;
 
 pub use compile::{
     compile_all, compile_source, cuda_include_dirs, nvrtc_available, Source, SOURCES,
 };
 pub use gpu::{driver_available, DevBuf, Gpu, GpuGraph, Timer};
+pub use staging::Staging;
 
 /// Errors of the CUDA backend. None of them panics.
 #[derive(Debug, thiserror::Error)]

@@ -40,6 +40,7 @@ impl<B: Backend> Model<B> {
         let backbone = Backbone::load(&backend, src, &config.backbone)?;
         let heads = LmdriveHeads::load(&backend, src)?;
         let expert = Expert::load(&backend, src, &config.expert, config.backbone.hidden_size)?;
+        backend.finish_uploads()?;
         Ok(Model {
             backend,
             config: config.clone(),

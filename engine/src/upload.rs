@@ -1,0 +1,143 @@
+//! Checkpoint tensors as fp16 bytes, a piece at a time: what a device
+//! backend copies into its staging buffers while the previous piece is in
+//! flight. The pieces are converted on the rayon pool, so reading the memory
+//! map (page faults, or the disk when the page cache is cold) and rounding
+//! F32 / BF16 to F16 use every core.
+
+use fastslow_loader::{DType, TensorView};
+use rayon::prelude::*;
+
+/// Elements one rayon task converts.
+const TASK_ELEMENTS: usize = 1 << 19;
+
+/// Values of `parts` stacked by rows.
+pub fn stacked_len(parts: &[TensorView<'_>]) -> usize {
+    parts.iter().map(|p| p.numel()).sum()
+}
+
+/// Writes bytes `at..at + out.len()` of `parts` stacked by rows as
+/// little-endian fp16 (F16 copied, F32 and BF16 rounded to nearest). `at`
+/// and `out.len()` are even (whole values).
+pub fn fill_f16(parts: &[TensorView<'_>], at: usize, out: &mut [u8]) -> Result<(), String> {
+    if !at.is_multiple_of(2) || !out.len().is_multiple_of(2) {
+        return Err(format!(
+            "fp16 upload: piece of {} bytes at {at} is not whole values",
+            out.len()
+        ));
+    }
+    let mut elem = at / 2;
+    let mut written = 0;
+    let mut base = 0;
+    for p in parts {
+        let n = p.numel();
+        if written == out.len() {
+            break;
+        }
+        if elem >= base + n {
+            base += n;
+            continue;
+        }
+        let from = elem - base;
+        let take = (n - from).min((out.len() - written) / 2);
+        let size = p.dtype.size();
+        let src = p
+            .bytes
+            .get(from * size..(from + take) * size)
+            .ok_or_else(|| format!("{}: {} bytes for {n} values", p.name, p.bytes.len()))?;
+        convert(p, src, &mut out[written..written + 2 * take])?;
+        written += 2 * take;
+        elem += take;
+        base += n;
+    }
+    if written != out.len() {
+        return Err(format!(
+            "fp16 upload: the tensors end {} bytes before the piece at {at} does",
+            out.len() - written
+        ));
+    }
+    Ok(())
+}
+
+/// `src` (values of `p`'s dtype) into `dst` as fp16 bytes, in parallel.
+fn convert(p: &TensorView<'_>, src: &[u8], dst: &mut [u8]) -> Result<(), String> {
+    let size = p.dtype.size();
+    dst.par_chunks_mut(2 * TASK_ELEMENTS)
+        .zip(src.par_chunks(size * TASK_ELEMENTS))
+        .try_for_each(|(d, s)| {
+            if p.dtype == DType::F16 {
+                d.copy_from_slice(s);
+                return Ok(());
+            }
+            let piece = TensorView { bytes: s, ..*p };
+            let vals = piece.to_f16().map_err(|e| e.to_string())?;
+            for (d, v) in d.chunks_exact_mut(2).zip(vals) {
+                d.copy_from_slice(&v.to_le_bytes());
+            }
+            Ok(())
+        })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use half::f16;
+    use std::path::Path;
+
+    fn view<'a>(
+        name: &'a str,
+        dtype: DType,
+        shape: &'a [usize],
+        bytes: &'a [u8],
+    ) -> TensorView<'a> {
+        TensorView {
+            name,
+            file: Path::new("test.safetensors"),
+            dtype,
+            shape,
+            bytes,
+        }
+    }
+
+    /// Every split of two stacked tensors (one F32, one F16; sizes that
+    /// straddle the rayon task size) gives the same bytes as converting the
+    /// whole at once.
+    #[test]
+    fn pieces_match_the_whole_conversion() {
+        let mut rng = crate::synth::Rng::new(3);
+        let a_vals = rng.vec(TASK_ELEMENTS + 37, 2.0);
+        let b_vals: Vec<f16> = rng.vec(1001, 2.0).into_iter().map(f16::from_f32).collect();
+        let a_bytes: Vec<u8> = a_vals.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let b_bytes: Vec<u8> = b_vals.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let (a_shape, b_shape) = ([a_vals.len()], [b_vals.len()]);
+        let parts = [
+            view("a", DType::F32, &a_shape, &a_bytes),
+            view("b", DType::F16, &b_shape, &b_bytes),
+        ];
+        let want: Vec<u8> = a_vals
+            .iter()
+            .map(|&v| f16::from_f32(v))
+            .chain(b_vals.iter().copied())
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        assert_eq!(stacked_len(&parts) * 2, want.len());
+        for piece in [want.len(), 2 * TASK_ELEMENTS, 2 * 1000, 2 * 7] {
+            let mut got = vec![0xAAu8; want.len()];
+            for (i, chunk) in got.chunks_mut(piece).enumerate() {
+                fill_f16(&parts, i * piece, chunk).unwrap();
+            }
+            assert!(got == want, "pieces of {piece} bytes");
+        }
+    }
+
+    #[test]
+    fn a_piece_past_the_end_or_between_values_is_an_error() {
+        let vals: Vec<u8> = [1.0f32, 2.0].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let shape = [2];
+        let parts = [view("x", DType::F32, &shape, &vals)];
+        let mut out = [0u8; 6];
+        let e = fill_f16(&parts, 0, &mut out).unwrap_err();
+        assert!(e.contains("end 2 bytes before"), "{e}");
+        let e = fill_f16(&parts, 1, &mut out[..2]).unwrap_err();
+        assert!(e.contains("not whole values"), "{e}");
+    }
+}

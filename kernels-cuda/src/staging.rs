@@ -1,0 +1,105 @@
+//! Host-to-device copies of large tensors through page-locked staging
+//! buffers. A copy from pageable memory is staged by the driver through its
+//! own small pinned buffer, synchronously; here the caller fills one of a few
+//! page-locked slots (in parallel, converting if it must) while the copy
+//! engine drains the previous one, so reading the checkpoint and the PCIe
+//! transfer overlap. Each slot's event says when its last copy has left it.
+
+use crate::gpu::{DevBuf, Gpu};
+use crate::{CudaError, Result};
+use cudarc::driver::{result, sys, CudaEvent, PinnedHostSlice};
+
+/// Writes bytes `at..at + piece.len()` of an upload's source into `piece`;
+/// an error says what was wrong with the source.
+pub type Fill<'a> = dyn FnMut(usize, &mut [u8]) -> std::result::Result<(), String> + 'a;
+
+/// Page-locked staging slots, reused by every [`Gpu::upload_staged`] until
+/// dropped (which waits for the copies still reading them).
+pub struct Staging {
+    slots: Vec<Slot>,
+    next: usize,
+}
+
+struct Slot {
+    host: PinnedHostSlice<u8>,
+    /// Recorded on the stream after the slot's last copy.
+    drained: CudaEvent,
+}
+
+impl Staging {
+    /// Bytes one slot holds (the largest piece one copy moves).
+    pub fn slot_bytes(&self) -> usize {
+        self.slots.first().map_or(0, |s| s.host.len())
+    }
+}
+
+impl Drop for Staging {
+    fn drop(&mut self) {
+        // The copy engine may still read a slot: wait before it is freed.
+        for s in &self.slots {
+            let _ = s.drained.synchronize();
+        }
+    }
+}
+
+impl Gpu {
+    /// `slots` page-locked buffers of `slot_bytes` each.
+    pub fn staging(&self, slots: usize, slot_bytes: usize) -> Result<Staging> {
+        let ctx = &self.ctx;
+        let slots = (0..slots.max(1))
+            .map(|_| {
+                // SAFETY: the contents are written by `fill` before a copy reads them.
+                let host = unsafe { ctx.alloc_pinned::<u8>(slot_bytes.max(1)) }?;
+                // Blocking: the loading thread sleeps while a slot drains.
+                let drained = ctx.new_event(Some(sys::CUevent_flags::CU_EVENT_BLOCKING_SYNC))?;
+                Ok(Slot { host, drained })
+            })
+            .collect::<std::result::Result<Vec<_>, cudarc::driver::DriverError>>()?;
+        Ok(Staging { slots, next: 0 })
+    }
+
+    /// Copies `len` bytes to `dst` at `offset`, piece by piece: `fill(at,
+    /// piece)` writes bytes `at..at + piece.len()` of the source into a
+    /// staging slot, which is then copied on the stream while the next slot
+    /// is filled. Returns when the last piece is queued; the stream orders
+    /// later work behind the copies. An error from `fill` stops the upload
+    /// (the pieces already queued still land).
+    pub fn upload_staged(
+        &self,
+        staging: &mut Staging,
+        dst: &DevBuf,
+        offset: usize,
+        len: usize,
+        fill: &mut Fill<'_>,
+    ) -> Result<()> {
+        if offset.checked_add(len).is_none_or(|end| end > dst.bytes) {
+            return Err(CudaError::Shape(format!(
+                "upload: {len} bytes at {offset} of a {}-byte buffer",
+                dst.bytes
+            )));
+        }
+        self.ctx.bind_to_thread()?;
+        let mut at = 0;
+        while at < len {
+            let n = staging.slots.len();
+            let slot = &mut staging.slots[staging.next];
+            staging.next = (staging.next + 1) % n;
+            slot.drained.synchronize()?;
+            let piece = (len - at).min(slot.host.len());
+            let host = &mut slot.host.as_mut_slice()?[..piece];
+            fill(at, host).map_err(CudaError::Shape)?;
+            // SAFETY: the destination range was checked above; the slot is
+            // page-locked and not written again before `drained` is reached.
+            unsafe {
+                result::memcpy_htod_async(
+                    dst.ptr + (offset + at) as u64,
+                    &*host,
+                    self.stream.cu_stream(),
+                )
+            }?;
+            slot.drained.record(&self.stream)?;
+            at += piece;
+        }
+        Ok(())
+    }
+}
