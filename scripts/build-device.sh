@@ -30,7 +30,19 @@ for line in sys.stdin:
     if exe and m.get("target", {}).get("name") == "stages":
         shutil.copy(exe, sys.argv[1] + "/stages")
 ' "$out"
-strip "$out"/*
+# FASTSLOW_BASELINE_REV=REV: also `fastslow` built at REV (its own worktree and
+# target directory under /tmp), as .dev/bin/fastslow-baseline, for
+# `scripts/device.sh baseline` (the same bench by both binaries in one call).
+if [ -n "${FASTSLOW_BASELINE_REV:-}" ]; then
+  tree=/tmp/fastslow-baseline
+  git worktree remove --force "$tree" 2>/dev/null || rm -rf "$tree"
+  git worktree add --detach "$tree" "$FASTSLOW_BASELINE_REV"
+  (cd "$tree" && CARGO_TARGET_DIR=/tmp/fastslow-baseline-target cargo build --release --locked -p fastslow)
+  cp /tmp/fastslow-baseline-target/release/fastslow "$out/fastslow-baseline"
+  git -C "$tree" rev-parse HEAD > "$out/baseline-rev.txt"
+  git worktree remove --force "$tree"
+fi
+strip "$out"/fastslow* "$out"/backend_ops "$out"/cuda_end_to_end "$out"/nvrtc "$out"/stages
 cp tests/fixtures/make_fixture.py tests/fixtures/torch_reference.py "$out/"
 ls -la "$out"
 du -sh "$out"

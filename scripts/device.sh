@@ -12,6 +12,8 @@
 #                                 dependent launch on and off (FASTSLOW_PDL), both
 #                                 tensor-core projection versions (FASTSLOW_TC), and the
 #                                 norms fused into the projections (FASTSLOW_FUSE_NORM)
+#   scripts/device.sh baseline    expert tick and append by .dev/bin/fastslow-baseline (built at
+#                                 FASTSLOW_BASELINE_REV) against .dev/bin/fastslow, alternating
 #   scripts/device.sh quick       the op checks, then expert tick and append with programmatic
 #                                 dependent launch on and off (about 4 minutes)
 #   scripts/device.sh realtime    replay --realtime on llama7b, with a plain slow stream
@@ -150,6 +152,22 @@ PY
       FASTSLOW_SLOW_QUEUE=2 "$bin/fastslow" bench --backend cuda $model --history 40 --stages LMDrive \
         --json "$OUT/bench-slowqueue2.json" 2>&1 | tee "$OUT/bench-slowqueue2.log" | tail -8
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      ;;
+    baseline)
+      # The expert tick and the append on llama7b by .dev/bin/fastslow-baseline (built at
+      # FASTSLOW_BASELINE_REV by scripts/build-device.sh) and by .dev/bin/fastslow, twice
+      # each, alternating, in one call: what changed between the two builds, on one card.
+      [ -x "$bin/fastslow-baseline" ] || { echo "baseline: no $bin/fastslow-baseline (FASTSLOW_BASELINE_REV)"; status=1; continue; }
+      llama7b_inputs
+      echo "baseline: $(cat "$bin/baseline-rev.txt" 2>/dev/null)"
+      for round in 1 2; do
+        for exe in fastslow-baseline fastslow; do
+          echo "=== $exe (round $round)"
+          "$bin/$exe" bench --backend cuda --model /tmp/llama7b --history 40,100 --stages "append,expert" \
+            --non-blocking false --json "$OUT/bench-$exe-$round.json" 2>&1 | grep -E "^(append|expert)|ceilings" | tee -a "$OUT/baseline.log"
+          [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+        done
+      done
       ;;
     quick)
       "$bin/backend_ops" --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops.log" | grep -E "passed|failed|panicked" | tail -4

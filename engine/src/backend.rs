@@ -224,6 +224,13 @@ pub trait Backend: Send + Sync + 'static {
     fn start_timer(&self) -> Result<Self::Timer>;
     /// Milliseconds the work issued since `start_timer` took; waits for it.
     fn elapsed_ms(&self, timer: &Self::Timer) -> Result<f64>;
+    /// Where `elapsed_ms` is wall clock but the device has timestamps
+    /// (wgpu): the device's own time of the last timed work, so that host
+    /// overhead and kernel time can be told apart. `None` elsewhere (CUDA's
+    /// timer is device time already).
+    fn last_device_ms(&self) -> Option<f64> {
+        None
+    }
 
     /// `dst[dst_row + i] = src[rows[i]]`: the embedding gather, and picking the
     /// rows the heads read.

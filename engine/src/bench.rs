@@ -111,6 +111,11 @@ pub struct Timing {
     pub p90_ms: f64,
     pub p99_ms: f64,
     pub runs: usize,
+    /// The median of the device's own time where the timing is wall clock
+    /// and the backend has device timestamps (wgpu): the difference to
+    /// `median_ms` is host recording, submitting and waiting.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub device_median_ms: Option<f64>,
 }
 
 impl Timing {
@@ -122,6 +127,7 @@ impl Timing {
             p90_ms: at(0.9),
             p99_ms: at(0.99),
             runs: samples.len(),
+            device_median_ms: None,
         }
     }
 
@@ -132,6 +138,7 @@ impl Timing {
             p90_ms: self.p90_ms * factor,
             p99_ms: self.p99_ms * factor,
             runs: self.runs,
+            device_median_ms: self.device_median_ms.map(|d| d * factor),
         }
     }
 }
@@ -228,12 +235,18 @@ pub fn time<B: Backend>(
     }
     b.synchronize()?;
     let mut samples = Vec::with_capacity(runs);
+    let mut device = Vec::with_capacity(runs);
     for _ in 0..runs {
         let t = b.start_timer()?;
         f()?;
         samples.push(b.elapsed_ms(&t)?);
+        device.extend(b.last_device_ms());
     }
-    Ok(Timing::of(samples))
+    let mut timing = Timing::of(samples);
+    if device.len() == runs && runs > 0 {
+        timing.device_median_ms = Some(Timing::of(device).median_ms);
+    }
+    Ok(timing)
 }
 
 /// `v` with three significant digits and no exponent (2321, 92.3, 0.314):
@@ -337,6 +350,15 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
             sig3(gbps),
             sig3(tflops)
         );
+        if let Some(d) = timing.device_median_ms {
+            println!(
+                "{:<28} {:>4} {:>9.3} on the device (timestamps); {:.3} ms of the median outside it",
+                "",
+                "",
+                d,
+                timing.median_ms - d
+            );
+        }
         stages.push(row);
     };
     println!(
@@ -555,6 +577,27 @@ impl Report {
                 "| {} | {} | {:.3} | {:.3} | {:.3} | {} | {:.3} GB | {:.3} | {:.3} | {:.2}x | {} |\n",
                 r.stage, r.history_frames, t.median_ms, t.p90_ms, t.p99_ms, t.runs, r.cost.bytes / 1e9, r.bytes_floor_ms, r.flops_floor_ms, r.ratio, implied
             );
+        }
+        let device: Vec<String> = self
+            .stages
+            .iter()
+            .filter_map(|r| {
+                let d = r.timing.device_median_ms?;
+                Some(format!(
+                    "| {} | {} | {:.3} | {:.3} | {:.3} |\n",
+                    r.stage,
+                    r.history_frames,
+                    r.timing.median_ms,
+                    d,
+                    r.timing.median_ms - d
+                ))
+            })
+            .collect();
+        if !device.is_empty() {
+            s += "\nThe medians above are wall clock; the device's own time (timestamps) beside them:\n\n";
+            s += "| stage | history | median ms | on the device ms | outside it ms |\n";
+            s += "|---|---|---|---|---|\n";
+            s += &device.concat();
         }
         if let Some(first) = self.non_blocking.first() {
             s += &format!(

@@ -62,6 +62,8 @@ pub struct WgpuBackend {
     rope_tables: Mutex<Vec<(Vec<f32>, Buf)>>,
     /// Shared with every fork, so that cache identities stay unique.
     kv_ids: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    /// Device time of the last timed run (`Backend::last_device_ms`).
+    last_device_ms: Mutex<Option<f64>>,
 }
 
 fn geom(s: AttnShape) -> AttnGeom {
@@ -120,6 +122,7 @@ impl WgpuBackend {
             gpu: Gpu::new(opts)?,
             rope_tables: Mutex::new(Vec::new()),
             kv_ids: std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(1)),
+            last_device_ms: Mutex::new(None),
         })
     }
 
@@ -275,6 +278,7 @@ impl Backend for WgpuBackend {
             gpu: self.gpu.fork()?,
             rope_tables: Mutex::new(Vec::new()),
             kv_ids: self.kv_ids.clone(),
+            last_device_ms: Mutex::new(None),
         })
     }
 
@@ -305,12 +309,22 @@ impl Backend for WgpuBackend {
 
     fn start_timer(&self) -> Result<Instant> {
         self.gpu.synchronize()?;
+        self.gpu.timestamp_start();
         Ok(Instant::now())
     }
 
+    /// Wall clock: the host's recording and submitting count, as they do
+    /// in a tick. The device's own time goes to `last_device_ms`.
     fn elapsed_ms(&self, timer: &Instant) -> Result<f64> {
+        let device = self.gpu.timestamp_ms()?;
         self.gpu.synchronize()?;
-        Ok(timer.elapsed().as_secs_f64() * 1e3)
+        let wall = timer.elapsed().as_secs_f64() * 1e3;
+        *self.last_device_ms.lock().unwrap() = device;
+        Ok(wall)
+    }
+
+    fn last_device_ms(&self) -> Option<f64> {
+        *self.last_device_ms.lock().unwrap()
     }
 
     fn gather_rows(

@@ -147,6 +147,9 @@ struct Recorder {
     readback: Option<wgpu::Buffer>,
     dispatches: u64,
     submits: u64,
+    /// Host time spent recording dispatches and submitting, nanoseconds.
+    record_ns: u64,
+    submit_ns: u64,
 }
 
 /// Counters of the work recorded so far.
@@ -154,6 +157,12 @@ struct Recorder {
 pub struct GpuStats {
     pub dispatches: u64,
     pub submits: u64,
+    /// Host time spent in [`Gpu::run`] (validating, looking up pipelines and
+    /// bind groups, encoding), milliseconds.
+    pub record_ms: f64,
+    /// Host time spent submitting (the argument ring's write, `finish`,
+    /// `submit`), milliseconds.
+    pub submit_ms: f64,
     pub pipelines: usize,
     pub bind_groups: usize,
 }
@@ -183,6 +192,17 @@ pub struct Gpu {
     modules: Arc<Mutex<HashMap<(&'static str, bool), wgpu::ShaderModule>>>,
     pipes: Arc<Mutex<HashMap<PipeKey, Arc<Pipe>>>>,
     rec: Mutex<Recorder>,
+    /// Device timestamps around timed work, where the adapter has
+    /// `TIMESTAMP_QUERY_INSIDE_ENCODERS` (each handle its own pair).
+    timestamps: Option<Timestamps>,
+}
+
+/// A pair of timestamp queries and the buffer they resolve into.
+struct Timestamps {
+    set: wgpu::QuerySet,
+    resolved: Buf,
+    /// Nanoseconds a timestamp tick.
+    period_ns: f64,
 }
 
 impl Gpu {
@@ -312,6 +332,12 @@ impl Gpu {
         if reduce == Reduce::Subgroup {
             features |= wgpu::Features::SUBGROUP;
         }
+        let timestamp_features =
+            wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS;
+        let has_timestamps = adapter.features().contains(timestamp_features);
+        if has_timestamps {
+            features |= timestamp_features;
+        }
         let limits = adapter.limits();
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("fastslow"),
@@ -389,9 +415,21 @@ impl Gpu {
             layouts: Arc::new(Mutex::new(HashMap::new())),
             modules: Arc::new(Mutex::new(HashMap::new())),
             pipes: Arc::new(Mutex::new(HashMap::new())),
+            timestamps: None,
             rec: Mutex::new(Recorder::default()),
         };
         gpu.dummy = Some(gpu.buffer(16, "dummy")?);
+        if has_timestamps {
+            gpu.timestamps = Some(gpu.timestamp_pair()?);
+        }
+        tracing::info!(
+            "wgpu timing: {}",
+            if has_timestamps {
+                "wall clock, and device timestamps around each timed run"
+            } else {
+                "wall clock only (the adapter lacks TIMESTAMP_QUERY_INSIDE_ENCODERS)"
+            }
+        );
         Ok(gpu)
     }
 
@@ -430,9 +468,84 @@ impl Gpu {
             modules: self.modules.clone(),
             pipes: self.pipes.clone(),
             rec: Mutex::new(Recorder::default()),
+            timestamps: None,
         };
         gpu.dummy = Some(gpu.buffer(16, "dummy")?);
+        if self.timestamps.is_some() {
+            gpu.timestamps = Some(gpu.timestamp_pair()?);
+        }
         Ok(gpu)
+    }
+
+    fn timestamp_pair(&self) -> Result<Timestamps> {
+        let set = self.device.create_query_set(&wgpu::QuerySetDescriptor {
+            label: Some("fastslow timestamps"),
+            ty: wgpu::QueryType::Timestamp,
+            count: 2,
+        });
+        let size = 2 * 8;
+        let buf = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("fastslow timestamps resolved"),
+            size,
+            usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        let resolved = Buf {
+            id: self.ids.fetch_add(1, Ordering::Relaxed),
+            buf,
+            size,
+            dead: self.dead.clone(),
+        };
+        Ok(Timestamps {
+            set,
+            resolved,
+            period_ns: self.queue.get_timestamp_period() as f64,
+        })
+    }
+
+    /// Whether [`Gpu::timestamp_start`] and [`Gpu::timestamp_ms`] measure
+    /// device time on this adapter.
+    pub fn has_timestamps(&self) -> bool {
+        self.timestamps.is_some()
+    }
+
+    fn write_timestamp(&self, index: u32) {
+        let Some(ts) = &self.timestamps else { return };
+        let mut rec = self.rec.lock().unwrap();
+        let mut enc = rec.encoder.take().unwrap_or_else(|| {
+            self.device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor::default())
+        });
+        enc.write_timestamp(&ts.set, index);
+        rec.encoder = Some(enc);
+    }
+
+    /// Marks the start of timed work in the pending encoder (nothing where
+    /// the adapter has no timestamps).
+    pub fn timestamp_start(&self) {
+        self.write_timestamp(0);
+    }
+
+    /// Marks the end of the timed work, submits and waits; the device time
+    /// between the two marks in milliseconds (`None` without timestamps, or
+    /// when the pair is not ordered, as after a device reset).
+    pub fn timestamp_ms(&self) -> Result<Option<f64>> {
+        let Some(ts) = &self.timestamps else {
+            return Ok(None);
+        };
+        self.write_timestamp(1);
+        {
+            let mut rec = self.rec.lock().unwrap();
+            let mut enc = rec.encoder.take().expect("written above");
+            enc.resolve_query_set(&ts.set, 0..2, &ts.resolved.buf, 0);
+            rec.encoder = Some(enc);
+        }
+        let raw = self
+            .read_buffers(&[(&ts.resolved, ts.resolved.size)])?
+            .remove(0);
+        let t0 = u64::from_le_bytes(raw[0..8].try_into().unwrap());
+        let t1 = u64::from_le_bytes(raw[8..16].try_into().unwrap());
+        Ok((t1 > t0).then(|| (t1 - t0) as f64 * ts.period_ns * 1e-6))
     }
 
     /// A small buffer bound in place of an absent optional input.
@@ -463,6 +576,8 @@ impl Gpu {
         GpuStats {
             dispatches: rec.dispatches,
             submits: rec.submits,
+            record_ms: rec.record_ns as f64 * 1e-6,
+            submit_ms: rec.submit_ns as f64 * 1e-6,
             pipelines: self.pipes.lock().unwrap().len(),
             bind_groups: rec.bind_groups.len(),
         }
@@ -733,6 +848,7 @@ impl Gpu {
 
     /// Submits what `rec` holds: the argument blocks first, then the encoder.
     fn submit(&self, rec: &mut Recorder) {
+        let started = std::time::Instant::now();
         if !rec.args.is_empty() {
             self.queue.write_buffer(&self.args_buf, 0, &rec.args);
             rec.args.clear();
@@ -746,6 +862,7 @@ impl Gpu {
             rec.bind_groups
                 .retain(|k, _| !k[1..].iter().any(|id| dead.contains(id)));
         }
+        rec.submit_ns += started.elapsed().as_nanos() as u64;
     }
 
     // ----- pipelines and dispatch -----
@@ -862,6 +979,7 @@ impl Gpu {
 
     /// Records `ds` as one compute pass of the pending encoder.
     pub fn run(&self, ds: &[Dispatch<'_>]) -> Result<()> {
+        let started = std::time::Instant::now();
         let pipes: Vec<Arc<Pipe>> = ds
             .iter()
             .map(|d| self.pipe(d.kernel, d.vec4, d.consts))
@@ -943,6 +1061,7 @@ impl Gpu {
         }
         rec.encoder = Some(enc);
         rec.dispatches += ds.len() as u64;
+        rec.record_ns += started.elapsed().as_nanos() as u64;
         Ok(())
     }
 }

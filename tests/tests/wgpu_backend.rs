@@ -304,3 +304,32 @@ fn wgpu_async_ticks_match_the_cpu_on_their_snapshots() {
     let Some(b) = backend() else { return };
     fastslow_tests::async_check::async_against_cpu(b, 300);
 }
+
+/// Where the adapter has device timestamps (lavapipe does), the bench's
+/// timings carry the device's own time beside the wall clock: positive and
+/// never more than the wall-clock time around the same work.
+#[test]
+fn wgpu_timings_carry_device_time_where_the_adapter_has_timestamps() {
+    let Some(b) = backend() else { return };
+    if !b.gpu.has_timestamps() {
+        println!(
+            "SKIPPED: {} has no TIMESTAMP_QUERY_INSIDE_ENCODERS",
+            b.name()
+        );
+        return;
+    }
+    let (rows, cols) = (64, 1024);
+    let src = b.alloc(rows, cols).unwrap();
+    let mut dst = b.alloc(rows, cols).unwrap();
+    let all: Vec<usize> = (0..rows).collect();
+    let t = fastslow::bench::time(&b, 2, 5, || b.gather_rows(&src, &all, &mut dst, 0)).unwrap();
+    let device = t.device_median_ms.expect("device time with timestamps");
+    println!(
+        "gather of {rows} x {cols} on {}: {:.3} ms wall, {device:.3} ms on the device",
+        b.name(),
+        t.median_ms
+    );
+    assert!(device > 0.0 && device <= t.median_ms, "{t:?}");
+    let stats = b.gpu.stats();
+    assert!(stats.record_ms > 0.0 && stats.submit_ms > 0.0, "{stats:?}");
+}
