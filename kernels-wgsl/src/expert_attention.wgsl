@@ -8,8 +8,12 @@
 //   splits) of kv head h / group; block (splits, h) takes the nq own keys
 //   and values from `qkv` (a branch uniform over the workgroup picks the
 //   source; one dispatch for both). All NQ queries of head h are
-//   staged (pre-scaled, fp32) in workgroup memory; keys go in blocks of 32:
-//   scores of every (query, key) pair, a per-query online softmax in fp32,
+//   staged (pre-scaled, fp32) in workgroup memory, rows padded to D + 1 so
+//   that threads reading the same dim of different queries hit different
+//   banks; keys go in blocks of 32: scores of every (query, key) pair, with
+//   consecutive threads on consecutive queries of one key (a warp reads a
+//   few key rows per load, not 32 rows 2 D bytes apart: v1 did, uncoalesced),
+//   a per-query online softmax in fp32,
 //   then P.V with each thread owning NC = ceil(NQ D / 128) (query, dim)
 //   outputs. NQ and D are pipeline constants, so every loop bound is known
 //   when the pipeline is built. It writes unnormalised partials: m (running
@@ -51,7 +55,8 @@ override NQ: u32 = 10u;
 override D: u32 = 128u;
 override NC: u32 = (NQ * D + WG - 1u) / WG;
 
-var<workgroup> qs: array<f32, 2048>; // NQ_MAX * 128
+override QS_STRIDE: u32 = D + 1u;
+var<workgroup> qs: array<f32, 2064>; // NQ_MAX * (128 + 1)
 var<workgroup> ss: array<f32, 512>; // NQ_MAX * BK
 var<workgroup> ms: array<f32, NQ_MAX>;
 var<workgroup> ls: array<f32, NQ_MAX>;
@@ -97,7 +102,7 @@ fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     for (var e = lid; e < NQ * D; e += WG) {
         let i = e / D;
         let j = e % D;
-        qs[e] = f32(qkv[i * p.qkv_cols + h * D + j]) * p.scale;
+        qs[i * QS_STRIDE + j] = f32(qkv[i * p.qkv_cols + h * D + j]) * p.scale;
     }
     if (lid < NQ_MAX) {
         ms[lid] = NEG;
@@ -110,18 +115,18 @@ fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
         let nb = min(BK, k1 - b0);
         // Scores of every (query, key) pair of the block.
         for (var e = lid; e < NQ * BK; e += WG) {
-            let i = e / BK;
-            let kk = e % BK;
+            let i = e % NQ;
+            let kk = e / NQ;
             var sc = NEG;
             if (kk < nb) {
                 let kb = kb0 + (b0 + kk) * key_stride;
                 var a = 0.0;
                 for (var j = 0u; j < D; j++) {
-                    a = fma(qs[i * D + j], key_at(own, kb + j), a);
+                    a = fma(qs[i * QS_STRIDE + j], key_at(own, kb + j), a);
                 }
                 sc = a;
             }
-            ss[e] = sc;
+            ss[i * BK + kk] = sc;
         }
         workgroupBarrier();
         // Online softmax, one thread per query.
