@@ -94,6 +94,9 @@ for what in "$@"; do
       llama7b_inputs
       scripts/device-load-time.sh "$bin/fastslow" /tmp/llama7b 2>&1 | tee "$OUT/load-time.txt"
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      echo "=== the same with the staged upload (FASTSLOW_STAGED_UPLOAD=1)"
+      FASTSLOW_STAGED_UPLOAD=1 scripts/device-load-time.sh "$bin/fastslow" /tmp/llama7b 2>&1 | tee "$OUT/load-time-staged.txt"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     bench)
       "$bin/fastslow" demo --backend cuda --quiet 2>&1 | tail -9

@@ -63,6 +63,9 @@ pub struct CudaBackend {
     /// Page-locked staging of the weight uploads, made by the first large
     /// upload and freed by `finish_uploads`.
     staging: Mutex<Option<Staging>>,
+    /// Large uploads go through `staging` (`FASTSLOW_STAGED_UPLOAD=1`; off
+    /// by default until it has run on a card, docs/PERFORMANCE.md "Load time").
+    pub staged_upload: bool,
 }
 
 /// Tensors of at least this many fp16 bytes go through the staging slots;
@@ -117,19 +120,22 @@ impl CudaBackend {
             gpu,
             rope_tables: Mutex::new(Vec::new()),
             staging: Mutex::new(None),
+            staged_upload: std::env::var("FASTSLOW_STAGED_UPLOAD").is_ok_and(|v| v == "1"),
         })
     }
 
     /// `parts` stacked by rows (all with the first's last dimension) as one
-    /// fp16 tensor. Large ones are converted straight into the page-locked
-    /// staging slots, a slot at a time, while the previous slot's copy runs.
+    /// fp16 tensor. With `staged_upload`, large ones are converted straight
+    /// into the page-locked staging slots, a slot at a time, while the
+    /// previous slot's copy runs; otherwise through a host vector and a
+    /// pageable copy.
     fn upload_rows(&self, parts: &[TensorView<'_>]) -> Result<CudaTensor> {
         let cols = parts.first().map_or(0, |p| *p.shape.last().unwrap_or(&1));
         let len = crate::upload::stacked_len(parts);
         let out = self.tensor(len.checked_div(cols).unwrap_or(0), cols)?;
         let bytes = 2 * len;
         let mut fill = |at: usize, piece: &mut [u8]| crate::upload::fill_f16(parts, at, piece);
-        if bytes < STAGED_MIN_BYTES {
+        if bytes < STAGED_MIN_BYTES || !self.staged_upload {
             let mut host = vec![0u8; bytes];
             fill(0, &mut host).map_err(EngineError::Backend)?;
             self.gpu.upload(&out.buf, 0, &host)?;
@@ -333,6 +339,7 @@ impl Backend for CudaBackend {
             gpu,
             rope_tables: Mutex::new(Vec::new()),
             staging: Mutex::new(None),
+            staged_upload: self.staged_upload,
         })
     }
 

@@ -918,15 +918,16 @@ fn bench_json_round_trips_into_the_table() {
     let o = fastslow(&["bench-table", s(&json)]);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let table = stdout(&o);
-    // 5 stages at each of 2 histories, and the heads.
-    assert_eq!(
+    // 5 stages at each of 2 histories, and the heads; then the 5 rows of
+    // the non-blocking table.
+    let rows = |prefix: &str| {
         table
             .lines()
-            .filter(|l| l.starts_with("| ") && !l.starts_with("| stage"))
-            .count(),
-        11,
-        "{table}"
-    );
+            .filter(|l| l.starts_with(prefix) && !l.starts_with("| stage"))
+            .count()
+    };
+    assert_eq!(rows("| ") - rows("| tick"), 11, "{table}");
+    assert_eq!(rows("| tick, "), 5, "{table}");
     assert!(table.contains("| append (1 frame) | 3 |"), "{table}");
     // The checked-in H100 report parses too.
     let h100 = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -1138,9 +1139,17 @@ fn bench_reports_the_tick_with_and_without_slow_work_in_flight() {
     let rows = report["non_blocking"].as_array().unwrap();
     assert!(rows.len() >= 3, "{rows:?}");
     assert!(rows.iter().all(|r| r["history_frames"] == 3));
-    // The table of bench-table is the stages alone.
+    // bench-table has them too, each async row with its p99 against idle.
     let o = fastslow(&["bench-table", s(&json)]);
-    assert!(!stdout(&o).contains("async"), "{}", stdout(&o));
+    let table = stdout(&o);
+    assert!(table.contains("| tick | median ms |"), "{table}");
+    assert!(
+        table
+            .lines()
+            .filter(|l| l.starts_with("| tick, async, ") && !l.contains("idle"))
+            .all(|l| l.trim_end().ends_with("% |")),
+        "{table}"
+    );
     // And it can be skipped.
     let o = fastslow(&[
         "bench",

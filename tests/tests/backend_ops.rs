@@ -58,3 +58,87 @@ fn the_harness_runs_on_the_cpu_backend() {
         c.results.iter().find(|r| r.rel_l2 != 0.0)
     );
 }
+
+/// Weight uploads through the page-locked staging slots (`staged_upload`):
+/// an F16 tensor of 80 MB (four pieces through three 24 MiB slots, so the
+/// slots are reused) and an F32 + BF16 stack, read back equal to the values
+/// rounded to fp16, bit for bit; after `finish_uploads` freed the slots, the
+/// next upload makes them again.
+#[test]
+fn cuda_staged_upload_round_trips() {
+    use fastslow::Backend;
+    use fastslow_loader::{DType, TensorView};
+    use half::{bf16, f16};
+    if !fastslow_kernels_cuda::driver_available() {
+        println!("SKIPPED: no CUDA driver on this machine; the staged upload was not run");
+        return;
+    }
+    let mut b = CudaBackend::new(0).expect("a CUDA device");
+    b.staged_upload = true;
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = move || {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 8.0
+    };
+    fn view<'a>(
+        name: &'a str,
+        dtype: DType,
+        shape: &'a [usize],
+        bytes: &'a [u8],
+    ) -> TensorView<'a> {
+        TensorView {
+            name,
+            file: std::path::Path::new("staged.safetensors"),
+            dtype,
+            shape,
+            bytes,
+        }
+    }
+    let cols = 4096;
+    let big: Vec<f16> = (0..10_240 * cols).map(|_| f16::from_f32(next())).collect();
+    let big_bytes: Vec<u8> = big.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let big_shape = [10_240, cols];
+    for round in 0..2 {
+        let t = b
+            .upload(&view("big", DType::F16, &big_shape, &big_bytes))
+            .unwrap();
+        let back = b.read(&t).unwrap();
+        assert!(
+            back.iter()
+                .zip(&big)
+                .all(|(g, w)| g.to_bits() == w.to_f32().to_bits()),
+            "round {round}: the F16 tensor came back changed"
+        );
+        let a: Vec<f32> = (0..700 * cols).map(|_| next()).collect();
+        let c: Vec<bf16> = (0..300 * cols).map(|_| bf16::from_f32(next())).collect();
+        let a_bytes: Vec<u8> = a.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let c_bytes: Vec<u8> = c.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let (a_shape, c_shape) = ([700, cols], [300, cols]);
+        let t = b
+            .upload_stacked(&[
+                view("a", DType::F32, &a_shape, &a_bytes),
+                view("c", DType::BF16, &c_shape, &c_bytes),
+            ])
+            .unwrap();
+        let want: Vec<f32> = a
+            .iter()
+            .map(|&v| f16::from_f32(v).to_f32())
+            .chain(c.iter().map(|v| f16::from_f32(v.to_f32()).to_f32()))
+            .collect();
+        let back = b.read(&t).unwrap();
+        assert_eq!(back.len(), want.len());
+        assert!(
+            back.iter()
+                .zip(&want)
+                .all(|(g, w)| g.to_bits() == w.to_bits()),
+            "round {round}: the F32 + BF16 stack came back changed"
+        );
+        b.finish_uploads().unwrap();
+    }
+    println!(
+        "staged uploads on {}: 80 MB F16 and a 16 MB F32 + BF16 stack, twice, equal bit for bit",
+        b.name()
+    );
+}
