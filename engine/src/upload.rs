@@ -1,6 +1,6 @@
-//! Checkpoint tensors as fp16 bytes, a piece at a time: what a device
-//! backend copies into its staging buffers while the previous piece is in
-//! flight. The pieces are converted on the rayon pool, so reading the memory
+//! Checkpoint tensors as fp16 (or f32) bytes, a piece at a time: what a
+//! device backend copies into its staging buffers while the previous piece
+//! is in flight. The pieces are converted on the rayon pool, so reading the memory
 //! map (page faults, or the disk when the page cache is cold) and rounding
 //! F32 / BF16 to F16 use every core.
 
@@ -19,13 +19,23 @@ pub fn stacked_len(parts: &[TensorView<'_>]) -> usize {
 /// little-endian fp16 (F16 copied, F32 and BF16 rounded to nearest). `at`
 /// and `out.len()` are even (whole values).
 pub fn fill_f16(parts: &[TensorView<'_>], at: usize, out: &mut [u8]) -> Result<(), String> {
-    if !at.is_multiple_of(2) || !out.len().is_multiple_of(2) {
+    fill(parts, DType::F16, at, out)
+}
+
+/// As [`fill_f16`], as little-endian f32 (`at` and `out.len()` multiples of 4).
+pub fn fill_f32(parts: &[TensorView<'_>], at: usize, out: &mut [u8]) -> Result<(), String> {
+    fill(parts, DType::F32, at, out)
+}
+
+fn fill(parts: &[TensorView<'_>], to: DType, at: usize, out: &mut [u8]) -> Result<(), String> {
+    let w = to.size();
+    if !at.is_multiple_of(w) || !out.len().is_multiple_of(w) {
         return Err(format!(
-            "fp16 upload: piece of {} bytes at {at} is not whole values",
+            "{to} upload: piece of {} bytes at {at} is not whole values",
             out.len()
         ));
     }
-    let mut elem = at / 2;
+    let mut elem = at / w;
     let mut written = 0;
     let mut base = 0;
     for p in parts {
@@ -38,40 +48,48 @@ pub fn fill_f16(parts: &[TensorView<'_>], at: usize, out: &mut [u8]) -> Result<(
             continue;
         }
         let from = elem - base;
-        let take = (n - from).min((out.len() - written) / 2);
+        let take = (n - from).min((out.len() - written) / w);
         let size = p.dtype.size();
         let src = p
             .bytes
             .get(from * size..(from + take) * size)
             .ok_or_else(|| format!("{}: {} bytes for {n} values", p.name, p.bytes.len()))?;
-        convert(p, src, &mut out[written..written + 2 * take])?;
-        written += 2 * take;
+        convert(p, src, to, &mut out[written..written + w * take])?;
+        written += w * take;
         elem += take;
         base += n;
     }
     if written != out.len() {
         return Err(format!(
-            "fp16 upload: the tensors end {} bytes before the piece at {at} does",
+            "{to} upload: the tensors end {} bytes before the piece at {at} does",
             out.len() - written
         ));
     }
     Ok(())
 }
 
-/// `src` (values of `p`'s dtype) into `dst` as fp16 bytes, in parallel.
-fn convert(p: &TensorView<'_>, src: &[u8], dst: &mut [u8]) -> Result<(), String> {
+/// `src` (values of `p`'s dtype) into `dst` as `to` (F16 or F32) bytes, in
+/// parallel.
+fn convert(p: &TensorView<'_>, src: &[u8], to: DType, dst: &mut [u8]) -> Result<(), String> {
     let size = p.dtype.size();
-    dst.par_chunks_mut(2 * TASK_ELEMENTS)
+    dst.par_chunks_mut(to.size() * TASK_ELEMENTS)
         .zip(src.par_chunks(size * TASK_ELEMENTS))
         .try_for_each(|(d, s)| {
-            if p.dtype == DType::F16 {
+            if p.dtype == to {
                 d.copy_from_slice(s);
                 return Ok(());
             }
             let piece = TensorView { bytes: s, ..*p };
-            let vals = piece.to_f16().map_err(|e| e.to_string())?;
-            for (d, v) in d.chunks_exact_mut(2).zip(vals) {
-                d.copy_from_slice(&v.to_le_bytes());
+            if to == DType::F16 {
+                let vals = piece.to_f16().map_err(|e| e.to_string())?;
+                for (d, v) in d.chunks_exact_mut(2).zip(vals) {
+                    d.copy_from_slice(&v.to_le_bytes());
+                }
+            } else {
+                let vals = piece.to_f32().map_err(|e| e.to_string())?;
+                for (d, v) in d.chunks_exact_mut(4).zip(vals) {
+                    d.copy_from_slice(&v.to_le_bytes());
+                }
             }
             Ok(())
         })
@@ -126,6 +144,20 @@ mod tests {
                 fill_f16(&parts, i * piece, chunk).unwrap();
             }
             assert!(got == want, "pieces of {piece} bytes");
+        }
+        // As f32: F32 values unchanged, F16 ones widened exactly.
+        let want32: Vec<u8> = a_vals
+            .iter()
+            .copied()
+            .chain(b_vals.iter().map(|v| v.to_f32()))
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        for piece in [want32.len(), 4 * TASK_ELEMENTS, 4 * 999] {
+            let mut got = vec![0xAAu8; want32.len()];
+            for (i, chunk) in got.chunks_mut(piece).enumerate() {
+                fill_f32(&parts, i * piece, chunk).unwrap();
+            }
+            assert!(got == want32, "f32 pieces of {piece} bytes");
         }
     }
 

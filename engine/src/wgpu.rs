@@ -132,11 +132,21 @@ impl WgpuBackend {
         })
     }
 
-    fn encode(&self, t: &TensorView<'_>) -> Result<Vec<u8>> {
-        Ok(match self.gpu.storage {
-            Storage::F16 => self.gpu.encode_f16(&t.to_f16()?),
-            Storage::F32 => self.gpu.encode_f32(&t.to_f32()?),
-        })
+    /// `parts` stacked by rows (all with the first's last dimension) as one
+    /// tensor in the device's storage, converted on the rayon pool a piece
+    /// at a time (`Gpu::tensor_filled`).
+    fn upload_rows(&self, parts: &[TensorView<'_>]) -> Result<WgpuTensor> {
+        let cols = parts.first().map_or(0, |p| *p.shape.last().unwrap_or(&1));
+        let rows = crate::upload::stacked_len(parts)
+            .checked_div(cols)
+            .unwrap_or(0);
+        let t = self
+            .gpu
+            .tensor_filled(rows, cols, &mut |at, piece| match self.gpu.storage {
+                Storage::F16 => crate::upload::fill_f16(parts, at, piece),
+                Storage::F32 => crate::upload::fill_f32(parts, at, piece),
+            })?;
+        Ok(WgpuTensor { t })
     }
 
     /// Runs `f` with the inv_freq buffer of `rope` (uploaded on first use).
@@ -190,34 +200,21 @@ impl Backend for WgpuBackend {
     }
 
     fn upload(&self, t: &TensorView<'_>) -> Result<WgpuTensor> {
-        let cols = *t.shape.last().unwrap_or(&1);
-        let rows = t.numel().checked_div(cols).unwrap_or(0);
-        let bytes = self.encode(t)?;
-        Ok(WgpuTensor {
-            t: self.gpu.tensor_from_bytes(rows, cols, &bytes)?,
-        })
+        self.upload_rows(std::slice::from_ref(t))
     }
 
     fn upload_stacked(&self, parts: &[TensorView<'_>]) -> Result<WgpuTensor> {
-        let cols = parts.first().map_or(0, |p| *p.shape.last().unwrap_or(&1));
-        let mut bytes = Vec::new();
-        let mut rows = 0;
-        for p in parts {
-            if *p.shape.last().unwrap_or(&1) != cols {
-                return Err(shape_err(
-                    "upload_stacked",
-                    format!("{} columns among {cols}", p.shape.last().unwrap_or(&1)),
-                ));
-            }
-            rows += p.numel().checked_div(cols).unwrap_or(0);
-            bytes.extend(self.encode(p)?);
-        }
         if parts.is_empty() {
             return Err(EngineError::Backend("upload_stacked of nothing".into()));
         }
-        Ok(WgpuTensor {
-            t: self.gpu.tensor_from_bytes(rows, cols, &bytes)?,
-        })
+        let cols = *parts[0].shape.last().unwrap_or(&1);
+        if let Some(p) = parts.iter().find(|p| *p.shape.last().unwrap_or(&1) != cols) {
+            return Err(shape_err(
+                "upload_stacked",
+                format!("{} columns among {cols}", p.shape.last().unwrap_or(&1)),
+            ));
+        }
+        self.upload_rows(parts)
     }
 
     fn alloc(&self, rows: usize, cols: usize) -> Result<WgpuTensor> {

@@ -56,6 +56,14 @@ pub struct GpuOptions {
 pub const ARGS_WINDOW: u64 = 4096;
 /// Bytes of the argument ring; when full, the pending work is submitted.
 const ARGS_RING: u64 = 1 << 20;
+/// Writes bytes `at..at + piece.len()` of a tensor's storage encoding into
+/// `piece`; an error says what was wrong with the source.
+pub type Fill<'a> = dyn FnMut(usize, &mut [u8]) -> std::result::Result<(), String> + 'a;
+
+/// Largest piece [`Gpu::tensor_filled`] fills and queues at once.
+pub const UPLOAD_PIECE: usize = 32 << 20;
+/// Queued upload bytes after which [`Gpu::tensor_filled`] flushes.
+pub const UPLOAD_FLUSH: usize = 256 << 20;
 
 type DeadList = Arc<Mutex<Vec<u64>>>;
 
@@ -655,19 +663,6 @@ impl Gpu {
         }
     }
 
-    pub fn encode_f16(&self, v: &[f16]) -> Vec<u8> {
-        match self.storage {
-            Storage::F16 => {
-                let h: Vec<u16> = v.iter().map(|x| x.to_bits()).collect();
-                bytemuck::cast_slice(&h).to_vec()
-            }
-            Storage::F32 => {
-                let f: Vec<f32> = v.iter().map(|x| x.to_f32()).collect();
-                bytemuck::cast_slice(&f).to_vec()
-            }
-        }
-    }
-
     pub fn decode(&self, bytes: &[u8], n: usize) -> Vec<f32> {
         match self.storage {
             Storage::F32 => bytes[..4 * n]
@@ -714,17 +709,59 @@ impl Gpu {
         Ok(DevTensor { rows, cols, chunks })
     }
 
-    /// A tensor holding `bytes` (storage-encoded, `rows * cols` values).
-    pub fn tensor_from_bytes(&self, rows: usize, cols: usize, bytes: &[u8]) -> Result<DevTensor> {
+    /// A tensor whose storage-encoded bytes `fill(at, piece)` writes, a
+    /// piece of at most [`UPLOAD_PIECE`] bytes at a time into one reused host
+    /// buffer, each piece queued as it is filled. The queued writes are
+    /// flushed to the device (an empty submit, then a wait) every
+    /// [`UPLOAD_FLUSH`] bytes, so that wgpu's staging memory stays bounded
+    /// instead of holding a whole checkpoint until the first submit.
+    pub fn tensor_filled(
+        &self,
+        rows: usize,
+        cols: usize,
+        fill: &mut Fill<'_>,
+    ) -> Result<DevTensor> {
         let t = self.tensor(rows, cols, false)?;
-        let e = self.storage.bytes();
-        for c in &t.chunks {
-            let part = &bytes[c.row0 * cols * e..(c.row0 + c.rows) * cols * e];
-            let mut v = part.to_vec();
-            v.resize(align_up(v.len() as u64, 4) as usize, 0);
-            self.write_raw(&c.buf, 0, &v)?;
+        {
+            // Work recorded before sees the buffers' old contents.
+            let mut rec = self.rec.lock().unwrap();
+            if rec.encoder.is_some() {
+                self.submit(&mut rec);
+            }
         }
+        let e = self.storage.bytes();
+        let mut piece = Vec::new();
+        let mut queued = 0;
+        for c in &t.chunks {
+            let (begin, len) = (c.row0 * cols * e, c.rows * cols * e);
+            let mut done = 0;
+            while done < len {
+                let n = (len - done).min(UPLOAD_PIECE);
+                piece.resize(n, 0);
+                fill(begin + done, &mut piece).map_err(WgpuError::Shape)?;
+                // Only a chunk's last piece can end off a 4-byte boundary.
+                piece.resize(align_up(n as u64, 4) as usize, 0);
+                self.queue.write_buffer(&c.buf.buf, done as u64, &piece);
+                done += n;
+                queued += piece.len();
+                if queued >= UPLOAD_FLUSH {
+                    self.flush_writes()?;
+                    queued = 0;
+                }
+            }
+        }
+        self.flush_writes()?;
         Ok(t)
+    }
+
+    /// Starts the queued buffer writes and waits for them (their staging
+    /// memory is released then).
+    fn flush_writes(&self) -> Result<()> {
+        self.queue.submit([]);
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| WgpuError::Device(format!("poll: {e}")))?;
+        self.take_error()
     }
 
     /// Writes host rows `row..row + data.len() / cols` of `t`.
