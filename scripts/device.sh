@@ -10,8 +10,9 @@
 #                                 scripts/fetch-vulkan-loader.sh): llama7b bench, wgpu then cuda
 #   scripts/device.sh ab          prefill, append and expert on llama7b with programmatic
 #                                 dependent launch on and off (FASTSLOW_PDL), both
-#                                 tensor-core projection versions (FASTSLOW_TC), and the
-#                                 norms fused into the projections (FASTSLOW_FUSE_NORM)
+#                                 tensor-core projection versions (FASTSLOW_TC), the
+#                                 norms fused into the projections (FASTSLOW_FUSE_NORM), and
+#                                 the expert attention's fewer splits (FASTSLOW_ATTN_MIN_SPLIT=64)
 #   scripts/device.sh baseline    expert tick and append by .dev/bin/fastslow-baseline (built at
 #                                 FASTSLOW_BASELINE_REV) against .dev/bin/fastslow, alternating
 #   scripts/device.sh quick       the op checks, then expert tick and append with programmatic
@@ -88,6 +89,10 @@ for what in "$@"; do
           | tee "$OUT/$1-fuse$2-queue$3.log" | grep -E "passed|failed|panicked|mm|worst" | tail -8
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
+      echo "=== backend_ops with the expert attention's splits of at least 64 keys (FASTSLOW_ATTN_MIN_SPLIT=64)"
+      FASTSLOW_ATTN_MIN_SPLIT=64 "$bin/backend_ops" cuda_ops --nocapture --test-threads 1 2>&1 \
+        | tee "$OUT/backend_ops-minsplit64.log" | grep -E "passed|failed|panicked|worst" | tail -4
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     loadtime)
       # Issue 5: process start to first tick on llama7b.
@@ -151,6 +156,10 @@ PY
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
         nb=false  # the non-blocking figure (issue 6) from the first variant only (a plain slow stream)
       done
+      echo "=== the expert with its attention's splits of at least 64 keys (FASTSLOW_ATTN_MIN_SPLIT=64)"
+      FASTSLOW_ATTN_MIN_SPLIT=64 "$bin/fastslow" bench --backend cuda $model --history 40,100 --stages expert \
+        --non-blocking false --json "$OUT/bench-minsplit64.json" 2>&1 | tee "$OUT/bench-minsplit64.log"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       echo "=== the non-blocking figure with the slow stream yielding to ticks (FASTSLOW_SLOW_QUEUE=2, the default)"
       FASTSLOW_SLOW_QUEUE=2 "$bin/fastslow" bench --backend cuda $model --history 40 --stages LMDrive \
         --json "$OUT/bench-slowqueue2.json" 2>&1 | tee "$OUT/bench-slowqueue2.log" | tail -8

@@ -28,18 +28,33 @@
 //   the log-sum-exp rule (empty splits weigh 0; the own-keys split is never
 //   empty) and writes out[i][h * D + d] in fp16. So the whole op is one
 //   launch, and no merge kernel waits on the slowest split.
+// min_split > 0 (FASTSLOW_ATTN_MIN_SPLIT): only used = clamp(ceil(nv /
+//   min_split), 1, splits) of the cache splits take keys, [s nv / used,
+//   (s + 1) nv / used) each; blocks s in [used, splits) write nothing and
+//   only count themselves in `done`, and the merge reads the used splits and
+//   the own keys. At short histories that halves the partials written and
+//   merged (LLaMA-7B, 40 frames: 4 of 9 splits of about 50 keys, not 9 of
+//   22). min_split = 0: every split takes keys, as before.
 // The shared tile machinery (attention_tiles.cuh) is placed before this text by compile.rs.
 
 // ---- the kernels ----
 
 #define SMEM_BYTES (2 * KT * (MAX_D + PAD) * 2)  // K and V tiles; the epilogue reuses them
 
+// Cache splits that take keys at this launch's length (see min_split above).
+__device__ __forceinline__ int splits_used(const int* __restrict__ visible, int capacity, int splits,
+                                           int min_split) {
+    if (min_split <= 0) return splits;
+    const int nv = min(max(*visible, 0), capacity);
+    return max(1, min(splits, (nv + min_split - 1) / min_split));
+}
+
 template <int D, int WK>
 __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, float* lbuf,
                                            const __half* __restrict__ qkv, const __half* __restrict__ k_cache,
                                            const __half* __restrict__ v_cache, const int* __restrict__ visible,
                                            float* __restrict__ part_o, float* __restrict__ part_ml, int n_q,
-                                           int heads, int kv_heads, int capacity, int splits) {
+                                           int heads, int kv_heads, int capacity, int splits, int used) {
     constexpr int MPG = ATT_WARPS / WK;  // 16-row tiles processed at once
     constexpr int SK = KT / WK;          // keys of each tile per warp
     __half* ks = reinterpret_cast<__half*>(smem);
@@ -59,8 +74,8 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
     size_t stride;
     if (s < splits) {
         const int nv = min(max(*visible, 0), capacity);
-        b = (int)((long long)s * nv / splits);
-        e = (int)((long long)(s + 1) * nv / splits);
+        b = (int)((long long)s * nv / used);
+        e = (int)((long long)(s + 1) * nv / used);
         kg = k_cache + (size_t)kvh * capacity * D;
         vg = v_cache + (size_t)kvh * capacity * D;
         stride = D;
@@ -120,17 +135,22 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
 // blocks of this launch: read through L2 (__ldcg), never a stale L1 line.
 __device__ __forceinline__ void merge_group(const float* __restrict__ part_o, const float* __restrict__ part_ml,
                                             __half* __restrict__ out, int n_q, int heads, int kv_heads,
-                                            int head_dim, int splits, int kvh) {
+                                            int head_dim, int splits, int used, int kvh) {
     const int group = heads / kv_heads, c4 = head_dim / 4;
     const size_t per_split = (size_t)heads * n_q;
     for (int x = threadIdx.x; x < group * n_q * c4; x += ATT_THREADS) {
         const int row = kvh * group * n_q + x / c4, c = (x % c4) * 4;
         const int h = row / n_q, i = row % n_q;
+        // The used cache splits, then the own keys (split `splits`).
         float m = NEG_INF;
-        for (int s = 0; s <= splits; ++s) m = fmaxf(m, __ldcg(part_ml + (s * per_split + row) * 2));
+        for (int u = 0; u <= used; ++u) {
+            const int s = u == used ? splits : u;
+            m = fmaxf(m, __ldcg(part_ml + (s * per_split + row) * 2));
+        }
         float l = 0.f;
         float4 o = make_float4(0.f, 0.f, 0.f, 0.f);
-        for (int s = 0; s <= splits; ++s) {
+        for (int u = 0; u <= used; ++u) {
+            const int s = u == used ? splits : u;
             const size_t p = s * per_split + row;
             const float2 ml = __ldcg(reinterpret_cast<const float2*>(part_ml + p * 2));
             const float f = ml.x == NEG_INF ? 0.f : exp2f(ml.x - m);  // empty splits weigh 0
@@ -150,7 +170,8 @@ __device__ __forceinline__ void merge_group(const float* __restrict__ part_o, co
     }
 }
 
-// grid (splits + 1, kv_heads), block 128; n_q <= 16, head_dim in {16, 32, 64, 128}.
+// grid (splits + 1, kv_heads), block 128; n_q <= 16, head_dim in {16, 32, 64, 128};
+// min_split: keys a cache split takes at least (0: every split takes keys).
 // k_cache / v_cache: the layer's base, [kv_head][capacity][head_dim].
 // done: kv_heads counters, zero before the launch, zero again after it.
 extern "C" __global__ void __launch_bounds__(ATT_THREADS)
@@ -158,8 +179,10 @@ expert_attention_f16(const __half* __restrict__ qkv, const __half* __restrict__ 
                      const __half* __restrict__ v_cache, const int* __restrict__ visible,
                      float* __restrict__ part_o, float* __restrict__ part_ml, int* __restrict__ done,
                      __half* __restrict__ out, int n_q, int heads, int kv_heads, int head_dim, int capacity,
-                     int splits) {
+                     int splits, int min_split) {
     ordered_kernel_entry();
+    const int used = splits_used(visible, capacity, splits, min_split);
+    const bool takes_keys = blockIdx.x == splits || (int)blockIdx.x < used;
     __shared__ __align__(16) unsigned char smem[SMEM_BYTES];
     __shared__ float mbuf[ATT_WARPS * 16], lbuf[ATT_WARPS * 16];
     __shared__ int is_last;
@@ -167,18 +190,18 @@ expert_attention_f16(const __half* __restrict__ qkv, const __half* __restrict__ 
     const int tiles = (n_q * (heads / kv_heads) + 15) / 16;
     const int wk = tiles == 1 ? 4 : tiles == 2 ? 2 : 1;
     bool known = false;
-#define SPLIT_CASE(D)                                                                                     \
-    if (head_dim == D) {                                                                                  \
-        known = true;                                                                                     \
-        if (wk == 4)                                                                                      \
-            split_body<D, 4>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads, \
-                             kv_heads, capacity, splits);                                                 \
-        else if (wk == 2)                                                                                 \
-            split_body<D, 2>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads, \
-                             kv_heads, capacity, splits);                                                 \
-        else                                                                                              \
-            split_body<D, 1>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads, \
-                             kv_heads, capacity, splits);                                                 \
+#define SPLIT_CASE(D)                                                                                        \
+    if (head_dim == D) {                                                                                     \
+        known = true;                                                                                        \
+        if (takes_keys && wk == 4)                                                                           \
+            split_body<D, 4>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads,  \
+                             kv_heads, capacity, splits, used);                                              \
+        else if (takes_keys && wk == 2)                                                                      \
+            split_body<D, 2>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads,  \
+                             kv_heads, capacity, splits, used);                                              \
+        else if (takes_keys)                                                                                 \
+            split_body<D, 1>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads,  \
+                             kv_heads, capacity, splits, used);                                              \
     }
     SPLIT_CASE(16)
     SPLIT_CASE(32)
@@ -194,6 +217,6 @@ expert_attention_f16(const __half* __restrict__ qkv, const __half* __restrict__ 
     __syncthreads();
     if (!is_last) return;
     __threadfence();
-    merge_group(part_o, part_ml, out, n_q, heads, kv_heads, head_dim, splits, kvh);
+    merge_group(part_o, part_ml, out, n_q, heads, kv_heads, head_dim, splits, used, kvh);
     if (threadIdx.x == 0) done[kvh] = 0;
 }

@@ -90,6 +90,10 @@ pub struct Gpu {
     /// The skinny projections normalize their input themselves where the
     /// rows fit (`FASTSLOW_FUSE_NORM=1`; `ops::linear::rmsnorm_linear`).
     pub fuse_norm: bool,
+    /// The expert attention's cache splits take at least this many keys
+    /// each, fewer splits at short lengths (`FASTSLOW_ATTN_MIN_SPLIT`; 0:
+    /// every split, the default).
+    pub attn_min_split: usize,
 }
 
 impl Gpu {
@@ -148,9 +152,14 @@ impl Gpu {
         };
         // Off: slower on the H100 (expert tick 1.11 -> 1.36 ms, docs/kernels/linear.md).
         let fuse_norm = std::env::var("FASTSLOW_FUSE_NORM").is_ok_and(|v| v == "1");
+        // Off (0) until measured on a card (docs/kernels/attention.md).
+        let attn_min_split = std::env::var("FASTSLOW_ATTN_MIN_SPLIT")
+            .ok()
+            .and_then(|v| v.parse::<usize>().ok())
+            .unwrap_or(0);
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version}, norms fused into projections {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version}, norms fused into projections {}, expert attention splits of at least {attn_min_split} keys",
             funcs.len(),
             on_off(pdl),
             on_off(fuse_norm)
@@ -167,6 +176,7 @@ impl Gpu {
             pdl,
             tc_version,
             fuse_norm,
+            attn_min_split,
             yielding: None,
         };
         // Once, not per launch: the kernels' dynamic shared memory limits.

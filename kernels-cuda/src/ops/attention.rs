@@ -258,6 +258,7 @@ pub fn expert_attention(
     let head_dim = geom.head_dim as i32;
     let capacity = as_i32(kv.capacity, "expert_attention capacity")?;
     let splits_ = as_i32(splits, "expert_attention splits")?;
+    let min_split = as_i32(gpu.attn_min_split, "expert_attention min_split")?;
     launch!(gpu, "expert_attention_f16", split_cfg;
-        qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, head_dim, capacity, splits_)
+        qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, head_dim, capacity, splits_, min_split)
 }
