@@ -30,6 +30,9 @@ for line in sys.stdin:
     if exe and m.get("target", {}).get("name") == "stages":
         shutil.copy(exe, sys.argv[1] + "/stages")
 ' "$out"
+# The WGSL kernels alone (scripts/device.sh wgpu runs it at llama7b's shapes).
+cargo build --release --locked -p fastslow-kernels-wgsl --example opbench
+cp "${CARGO_TARGET_DIR:-target}/release/examples/opbench" "$out/"
 # FASTSLOW_BASELINE_REV=REV: also `fastslow` built at REV (its own worktree and
 # target directory under /tmp), as .dev/bin/fastslow-baseline, for
 # `scripts/device.sh baseline` (the same bench by both binaries in one call).
@@ -42,7 +45,7 @@ if [ -n "${FASTSLOW_BASELINE_REV:-}" ]; then
   git -C "$tree" rev-parse HEAD > "$out/baseline-rev.txt"
   git worktree remove --force "$tree"
 fi
-strip "$out"/fastslow* "$out"/backend_ops "$out"/cuda_end_to_end "$out"/nvrtc "$out"/stages
+strip "$out"/fastslow* "$out"/backend_ops "$out"/cuda_end_to_end "$out"/nvrtc "$out"/stages "$out"/opbench
 cp tests/fixtures/make_fixture.py tests/fixtures/torch_reference.py "$out/"
 ls -la "$out"
 du -sh "$out"

@@ -7,7 +7,8 @@
 #   scripts/device.sh bench       the CUDA demo, and fastslow bench --backend cuda on llama7b
 #   scripts/device.sh llama7b     llama7b end to end: synth, prefill cpu vs cuda, replay cpu vs cuda
 #   scripts/device.sh wgpu        wgpu through Vulkan on the GPU (carry .gl too, from
-#                                 scripts/fetch-vulkan-loader.sh): llama7b bench, wgpu then cuda
+#                                 scripts/fetch-vulkan-loader.sh): each WGSL kernel alone at
+#                                 llama7b's shapes (opbench), then the llama7b bench, wgpu then cuda
 #   scripts/device.sh ab          prefill, append and expert on llama7b with programmatic
 #                                 dependent launch on and off (FASTSLOW_PDL), both
 #                                 tensor-core projection versions (FASTSLOW_TC), the
@@ -136,6 +137,9 @@ PY
       export WGPU_BACKEND=vulkan
       model="--preset llama7b"
       [ -e /tmp/llama7b/config.json ] && model="--model /tmp/llama7b"
+      # Each WGSL kernel alone at llama7b's shapes (device timestamps): which are slow.
+      SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME | tee "$OUT/opbench-llama7b-wgpu.txt"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       # Issue 4's figures: the expert tick and the append, wgpu then cuda, same call.
       for b in wgpu cuda; do
         "$bin/fastslow" bench --backend $b $model --history 40,100 --stages "expert,append" --non-blocking false \

@@ -1,19 +1,152 @@
-//! Times each kernel alone at the tiny preset's shapes on the default
-//! adapter: `cargo run -p fastslow-kernels-wgsl --example opbench --profile test`.
+//! Times each kernel alone on the default adapter, at the tiny preset's
+//! shapes or (`SHAPES=llama7b`) at LLaMA-7B's and its expert's, and prints
+//! the time per launch next to the bytes it must move and the rate that
+//! implies:
+//!
+//!     cargo run --release -p fastslow-kernels-wgsl --example opbench
+//!     SHAPES=llama7b STORAGE=f32 cargo run --release -p fastslow-kernels-wgsl --example opbench
+//!
+//! Each op is recorded `reps` times into one submit. Where the adapter has
+//! device timestamps the time is the device's own (the host's recording
+//! excluded), else the wall clock; the column says which.
 use fastslow_kernels_wgsl::ops::{self, AttnGeom, KvLayer};
-use fastslow_kernels_wgsl::{Gpu, GpuOptions};
+use fastslow_kernels_wgsl::{DevTensor, Gpu, GpuOptions};
 use std::time::Instant;
 
-fn time(gpu: &Gpu, name: &str, reps: usize, mut f: impl FnMut()) {
-    f();
-    gpu.synchronize().unwrap();
-    let t = Instant::now();
-    for _ in 0..reps {
+struct Bench<'a> {
+    gpu: &'a Gpu,
+    /// Bytes of one stored value.
+    value_bytes: f64,
+}
+
+impl Bench<'_> {
+    /// `f` once (pipelines are built there), then `reps` times, timed.
+    /// `values` is what one launch must read and write, in stored values;
+    /// `flops` its multiply-adds times two (0 where it is a copy).
+    fn time(&self, name: &str, values: f64, flops: f64, reps: usize, mut f: impl FnMut()) {
         f();
+        self.gpu.synchronize().unwrap();
+        self.gpu.timestamp_start();
+        let t = Instant::now();
+        for _ in 0..reps {
+            f();
+        }
+        let device = self.gpu.timestamp_ms().unwrap();
+        self.gpu.synchronize().unwrap();
+        let wall_us = t.elapsed().as_secs_f64() * 1e6 / reps as f64;
+        let (us, clock) = match device {
+            Some(ms) => (ms * 1e3 / reps as f64, "device"),
+            None => (wall_us, "wall"),
+        };
+        let gbps = values * self.value_bytes / (us * 1e-6) / 1e9;
+        let tflops = flops / (us * 1e-6) / 1e12;
+        println!(
+            "{name:<52} {us:>10.1} us ({clock}; wall {wall_us:.1})  {gbps:>8.1} GB/s  {tflops:>7.3} TFLOP/s"
+        );
     }
-    gpu.synchronize().unwrap();
-    let us = t.elapsed().as_secs_f64() * 1e6 / reps as f64;
-    println!("{name:<48} {us:>9.1} us");
+
+    fn tensor(&self, rows: usize, cols: usize) -> DevTensor {
+        let x = self.gpu.tensor(rows, cols, false).unwrap();
+        let vals: Vec<f32> = (0..rows * cols)
+            .map(|i| ((i * 7919 % 1000) as f32 - 500.0) * 1e-4)
+            .collect();
+        self.gpu.write_rows(&x, 0, &vals).unwrap();
+        x
+    }
+
+    /// A skinny or tiled projection `[n, in_f] -> [n, out_f]` (tiled above 16 rows).
+    fn linear(&self, n: usize, in_f: usize, out_f: usize, reps: usize) {
+        let (x, w, o) = (
+            self.tensor(n, in_f),
+            self.tensor(out_f, in_f),
+            self.tensor(n, out_f),
+        );
+        let kind = if n <= 16 { "skinny" } else { "tiled" };
+        let values = (out_f * in_f + n * (in_f + out_f)) as f64;
+        self.time(
+            &format!("linear {kind} n {n} [{in_f} -> {out_f}]"),
+            values,
+            (2 * n * in_f * out_f) as f64,
+            reps,
+            || ops::linear(self.gpu, &x, &w, None, 0, &o).unwrap(),
+        );
+    }
+
+    /// SwiGLU over the stacked gate and up projections `[n, in_f] -> [n, d_ff]`.
+    fn swiglu(&self, n: usize, in_f: usize, d_ff: usize, reps: usize) {
+        let (x, w, o) = (
+            self.tensor(n, in_f),
+            self.tensor(2 * d_ff, in_f),
+            self.tensor(n, d_ff),
+        );
+        let values = (2 * d_ff * in_f + n * (in_f + d_ff)) as f64;
+        self.time(
+            &format!("swiglu n {n} [{in_f} -> 2 x {d_ff}]"),
+            values,
+            (4 * n * in_f * d_ff) as f64,
+            reps,
+            || ops::swiglu(self.gpu, &x, &w, &o).unwrap(),
+        );
+    }
+
+    fn rmsnorm(&self, n: usize, d: usize, reps: usize) {
+        let (x, w, o) = (self.tensor(n, d), self.tensor(1, d), self.tensor(n, d));
+        self.time(
+            &format!("rmsnorm [{n}, {d}]"),
+            (2 * n * d + d) as f64,
+            0.0,
+            reps,
+            || ops::rmsnorm(self.gpu, &x, &w, 1e-6, &o).unwrap(),
+        );
+    }
+
+    fn gather(&self, rows: usize, cols: usize, reps: usize) {
+        let (src, dst) = (self.tensor(rows, cols), self.tensor(rows, cols));
+        let all: Vec<usize> = (0..rows).collect();
+        self.time(
+            &format!("gather_rows [{rows}, {cols}] (the copy ceiling)"),
+            (2 * rows * cols) as f64,
+            0.0,
+            reps,
+            || ops::gather_rows(self.gpu, &src, &all, &dst, 0).unwrap(),
+        );
+    }
+
+    /// The expert's attention: `n_q` queries over `visible` cache positions.
+    fn expert_attention(
+        &self,
+        g: AttnGeom,
+        n_q: usize,
+        capacity: usize,
+        visible: &[u32],
+        reps: usize,
+    ) {
+        let kv_values = g.kv_heads * capacity * g.head_dim;
+        let (k, v) = (self.tensor(1, kv_values), self.tensor(1, kv_values));
+        let qkv = self.tensor(n_q, (g.heads + 2 * g.kv_heads) * g.head_dim);
+        let out = self.tensor(n_q, g.heads * g.head_dim);
+        let vis = self.gpu.buffer(4, "visible").unwrap();
+        let scratch = ops::expert_scratch(self.gpu, g, capacity).unwrap();
+        let kv = || KvLayer {
+            k: k.single("k").unwrap(),
+            v: v.single("v").unwrap(),
+            capacity,
+        };
+        for &nv in visible {
+            self.gpu.write_raw(&vis, 0, &nv.to_le_bytes()).unwrap();
+            let values = (2 * g.kv_heads * nv as usize * g.head_dim) as f64;
+            self.time(
+                &format!(
+                    "expert_attention {n_q} q over {nv} ({} heads, d {})",
+                    g.heads, g.head_dim
+                ),
+                values,
+                (4 * n_q * g.heads * (nv as usize + n_q) * g.head_dim) as f64,
+                reps,
+                || ops::expert_attention(self.gpu, &qkv, g, kv(), &vis, &scratch, &out).unwrap(),
+            );
+        }
+    }
 }
 
 fn main() {
@@ -26,107 +159,60 @@ fn main() {
         ..GpuOptions::default()
     })
     .unwrap();
-    println!("{}", gpu.name());
-    let t = |r, c| {
-        let x = gpu.tensor(r, c, false).unwrap();
-        gpu.write_rows(&x, 0, &vec![0.01; r * c]).unwrap();
-        x
+    let b = Bench {
+        gpu: &gpu,
+        value_bytes: gpu.storage.bytes() as f64,
     };
-    let reps = 50;
-    let x = t(10, 64);
-    let w = t(64, 64);
-    let o = t(10, 64);
-    time(&gpu, "empty submit+wait", reps, || {
+    let llama7b = std::env::var("SHAPES").as_deref() == Ok("llama7b");
+    println!(
+        "{} at the {} shapes",
+        gpu.name(),
+        if llama7b { "llama7b" } else { "tiny" }
+    );
+    let t = Instant::now();
+    b.time("empty submit + wait", 0.0, 0.0, 20, || {
         gpu.synchronize().unwrap()
     });
-    time(&gpu, "rmsnorm [10, 64]", reps, || {
-        ops::rmsnorm(&gpu, &x, &w, 1e-6, &o).unwrap()
-    });
-    time(&gpu, "add [10, 64]", reps, || {
-        ops::add(&gpu, &o, &x).unwrap()
-    });
-    let (xa, ya) = (t(1000, 64), t(1000, 64));
-    time(&gpu, "add [1000, 64]", reps, || {
-        ops::add(&gpu, &xa, &ya).unwrap()
-    });
-    let (xb, yb) = (t(10000, 64), t(10000, 64));
-    time(&gpu, "add [10000, 64]", reps, || {
-        ops::add(&gpu, &xb, &yb).unwrap()
-    });
-    let wqkv = t(256, 64);
-    let qkv = t(10, 256);
-    time(&gpu, "linear n 10 [64 -> 256]", reps, || {
-        ops::linear(&gpu, &x, &wqkv, None, 0, &qkv).unwrap()
-    });
-    let wgu = t(344, 64);
-    let f = t(10, 172);
-    time(&gpu, "swiglu n 10 [64 -> 172]", reps, || {
-        ops::swiglu(&gpu, &x, &wgu, &f).unwrap()
-    });
-    let wd = t(64, 172);
-    time(&gpu, "linear n 10 [172 -> 64]", reps, || {
-        ops::linear(&gpu, &f, &wd, None, 0, &o).unwrap()
-    });
-    let g = AttnGeom {
-        heads: 4,
-        kv_heads: 2,
-        head_dim: 32,
-    };
-    let cap = 200;
-    let k = gpu.buffer((2 * 32 * cap * 4) as u64, "k").unwrap();
-    let v = gpu.buffer((2 * 32 * cap * 4) as u64, "v").unwrap();
-    gpu.write_raw(&k, 0, &vec![0u8; k.size as usize]).unwrap();
-    gpu.write_raw(&v, 0, &vec![0u8; v.size as usize]).unwrap();
-    let vis = gpu.buffer(4, "vis").unwrap();
-    gpu.write_raw(&vis, 0, &104u32.to_le_bytes()).unwrap();
-    let sc = ops::expert_scratch(&gpu, g, cap).unwrap();
-    let att = t(10, 128);
-    let kvl = || KvLayer {
-        k: &k,
-        v: &v,
-        capacity: cap,
-    };
-    time(&gpu, "expert_attention 10 q over 104", reps, || {
-        ops::expert_attention(&gpu, &qkv, g, kvl(), &vis, &sc, &att).unwrap()
-    });
-    gpu.write_raw(&vis, 0, &0u32.to_le_bytes()).unwrap();
-    time(&gpu, "expert_attention 10 q over 0", reps, || {
-        ops::expert_attention(&gpu, &qkv, g, kvl(), &vis, &sc, &att).unwrap()
-    });
-    gpu.write_raw(&vis, 0, &200u32.to_le_bytes()).unwrap();
-    time(&gpu, "expert_attention 10 q over 200", reps, || {
-        ops::expert_attention(&gpu, &qkv, g, kvl(), &vis, &sc, &att).unwrap()
-    });
-    let inv = gpu.buffer(64, "inv").unwrap();
-    gpu.write_raw(&inv, 0, &[0u8; 64]).unwrap();
-    let x4 = t(4, 128);
-    let w4 = t(256, 128);
-    let q4 = t(4, 256);
-    let a4 = t(4, 128);
-    time(&gpu, "linear n 4 [128 -> 256]", reps, || {
-        ops::linear(&gpu, &x4, &w4, None, 0, &q4).unwrap()
-    });
-    time(&gpu, "rope_kv_append 4 rows", reps, || {
-        ops::rope_kv_append(&gpu, &q4, g, &inv, kvl(), 100).unwrap()
-    });
-    time(&gpu, "causal_attention 4 rows at 100", reps, || {
-        ops::causal_attention(&gpu, &q4, g, kvl(), 100, &a4).unwrap()
-    });
-    let xp = t(104, 128);
-    let wp = t(256, 128);
-    let qp = t(104, 256);
-    let ap = t(104, 128);
-    time(&gpu, "linear n 104 [128 -> 256] (tiled)", 10, || {
-        ops::linear(&gpu, &xp, &wp, None, 0, &qp).unwrap()
-    });
-    time(&gpu, "causal_attention 104 rows at 0", 10, || {
-        ops::causal_attention(&gpu, &qp, g, kvl(), 0, &ap).unwrap()
-    });
-    let wgu2 = t(688, 128);
-    let fp = t(104, 344);
-    time(&gpu, "swiglu n 104 [128 -> 344] (tiled)", 10, || {
-        ops::swiglu(&gpu, &xp, &wgu2, &fp).unwrap()
-    });
-    let s = gpu.stats();
-    println!("{s:?}");
+    if llama7b {
+        // The expert (hidden 512, 10 query rows, LLaMA-7B's 32 heads of 128).
+        b.rmsnorm(10, 512, 50);
+        b.linear(10, 512, 3 * 4096, 50);
+        b.linear(10, 4096, 512, 50);
+        b.swiglu(10, 512, 1376, 50);
+        b.linear(10, 1376, 512, 50);
+        let g = AttnGeom {
+            heads: 32,
+            kv_heads: 32,
+            head_dim: 128,
+        };
+        b.expert_attention(g, 10, 512, &[200, 440], 50);
+        // The backbone's append (4 rows) and a prefill's projection.
+        b.rmsnorm(4, 4096, 50);
+        b.linear(4, 4096, 3 * 4096, 10);
+        b.linear(4, 4096, 4096, 10);
+        b.swiglu(4, 4096, 11008, 10);
+        b.linear(4, 11008, 4096, 10);
+        b.linear(200, 4096, 4096, 3);
+        b.gather(16384, 4096, 10);
+    } else {
+        b.rmsnorm(10, 64, 50);
+        b.linear(10, 64, 256, 50);
+        b.swiglu(10, 64, 172, 50);
+        b.linear(10, 172, 64, 50);
+        b.linear(4, 128, 256, 50);
+        let g = AttnGeom {
+            heads: 4,
+            kv_heads: 2,
+            head_dim: 32,
+        };
+        b.expert_attention(g, 10, 200, &[0, 104, 200], 50);
+        b.linear(104, 128, 256, 10);
+        b.swiglu(104, 128, 344, 10);
+        b.gather(10000, 64, 50);
+    }
+    println!(
+        "{:?}; {:.1} s in all",
+        gpu.stats(),
+        t.elapsed().as_secs_f64()
+    );
 }
