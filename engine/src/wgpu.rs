@@ -313,10 +313,11 @@ impl Backend for WgpuBackend {
     /// Wall clock: the host's recording and submitting count, as they do
     /// in a tick. The device's own time goes to `last_device_ms`.
     fn elapsed_ms(&self, timer: &Instant) -> Result<f64> {
-        let device = self.gpu.timestamp_ms()?;
+        self.gpu.timestamp_end();
         self.gpu.synchronize()?;
         let wall = timer.elapsed().as_secs_f64() * 1e3;
-        *self.last_device_ms.lock().unwrap() = device;
+        // Read after the wall clock stopped: the readback is not the work's.
+        *self.last_device_ms.lock().unwrap() = self.gpu.timestamp_ms()?;
         Ok(wall)
     }
 

@@ -31,9 +31,10 @@ impl Bench<'_> {
         for _ in 0..reps {
             f();
         }
-        let device = self.gpu.timestamp_ms().unwrap();
+        self.gpu.timestamp_end();
         self.gpu.synchronize().unwrap();
         let wall_us = t.elapsed().as_secs_f64() * 1e6 / reps as f64;
+        let device = self.gpu.timestamp_ms().unwrap();
         let (us, clock) = match device {
             Some(ms) => (ms * 1e3 / reps as f64, "device"),
             None => (wall_us, "wall"),

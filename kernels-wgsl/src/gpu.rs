@@ -511,8 +511,8 @@ impl Gpu {
         })
     }
 
-    /// Whether [`Gpu::timestamp_start`] and [`Gpu::timestamp_ms`] measure
-    /// device time on this adapter.
+    /// Whether [`Gpu::timestamp_start`], [`Gpu::timestamp_end`] and
+    /// [`Gpu::timestamp_ms`] measure device time on this adapter.
     pub fn has_timestamps(&self) -> bool {
         self.timestamps.is_some()
     }
@@ -534,20 +534,25 @@ impl Gpu {
         self.write_timestamp(0);
     }
 
-    /// Marks the end of the timed work, submits and waits; the device time
-    /// between the two marks in milliseconds (`None` without timestamps, or
-    /// when the pair is not ordered, as after a device reset).
+    /// Marks the end of the timed work (recorded, not submitted: the work
+    /// and the mark go with the next submit).
+    pub fn timestamp_end(&self) {
+        let Some(ts) = &self.timestamps else { return };
+        self.write_timestamp(1);
+        let mut rec = self.rec.lock().unwrap();
+        let mut enc = rec.encoder.take().expect("written above");
+        enc.resolve_query_set(&ts.set, 0..2, &ts.resolved.buf, 0);
+        rec.encoder = Some(enc);
+    }
+
+    /// The device time between [`Gpu::timestamp_start`] and
+    /// [`Gpu::timestamp_end`] in milliseconds, submitting and waiting for
+    /// what is pending (`None` without timestamps, or when the pair is not
+    /// ordered, as after a device reset).
     pub fn timestamp_ms(&self) -> Result<Option<f64>> {
         let Some(ts) = &self.timestamps else {
             return Ok(None);
         };
-        self.write_timestamp(1);
-        {
-            let mut rec = self.rec.lock().unwrap();
-            let mut enc = rec.encoder.take().expect("written above");
-            enc.resolve_query_set(&ts.set, 0..2, &ts.resolved.buf, 0);
-            rec.encoder = Some(enc);
-        }
         let raw = self
             .read_buffers(&[(&ts.resolved, ts.resolved.size)])?
             .remove(0);
