@@ -98,21 +98,17 @@ fn convert(p: &TensorView<'_>, src: &[u8], to: DType, dst: &mut [u8]) -> Result<
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::checkpoint::{MemoryWeights, WeightSource};
     use half::f16;
-    use std::path::Path;
 
-    fn view<'a>(
-        name: &'a str,
-        dtype: DType,
-        shape: &'a [usize],
-        bytes: &'a [u8],
-    ) -> TensorView<'a> {
-        TensorView {
-            name,
-            file: Path::new("test.safetensors"),
-            dtype,
-            shape,
-            bytes,
+    fn weights(tensors: &[(&str, DType, usize, Vec<u8>)]) -> MemoryWeights {
+        MemoryWeights {
+            tensors: tensors
+                .iter()
+                .map(|(name, dtype, n, bytes)| {
+                    (name.to_string(), (*dtype, vec![*n], bytes.clone()))
+                })
+                .collect(),
         }
     }
 
@@ -126,11 +122,11 @@ mod tests {
         let b_vals: Vec<f16> = rng.vec(1001, 2.0).into_iter().map(f16::from_f32).collect();
         let a_bytes: Vec<u8> = a_vals.iter().flat_map(|v| v.to_le_bytes()).collect();
         let b_bytes: Vec<u8> = b_vals.iter().flat_map(|v| v.to_le_bytes()).collect();
-        let (a_shape, b_shape) = ([a_vals.len()], [b_vals.len()]);
-        let parts = [
-            view("a", DType::F32, &a_shape, &a_bytes),
-            view("b", DType::F16, &b_shape, &b_bytes),
-        ];
+        let w = weights(&[
+            ("a", DType::F32, a_vals.len(), a_bytes),
+            ("b", DType::F16, b_vals.len(), b_bytes),
+        ]);
+        let parts = [w.tensor("a").unwrap(), w.tensor("b").unwrap()];
         let want: Vec<u8> = a_vals
             .iter()
             .map(|&v| f16::from_f32(v))
@@ -164,8 +160,8 @@ mod tests {
     #[test]
     fn a_piece_past_the_end_or_between_values_is_an_error() {
         let vals: Vec<u8> = [1.0f32, 2.0].iter().flat_map(|v| v.to_le_bytes()).collect();
-        let shape = [2];
-        let parts = [view("x", DType::F32, &shape, &vals)];
+        let w = weights(&[("x", DType::F32, 2, vals)]);
+        let parts = [w.tensor("x").unwrap()];
         let mut out = [0u8; 6];
         let e = fill_f16(&parts, 0, &mut out).unwrap_err();
         assert!(e.contains("end 2 bytes before"), "{e}");

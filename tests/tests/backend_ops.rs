@@ -66,8 +66,9 @@ fn the_harness_runs_on_the_cpu_backend() {
 /// next upload makes them again.
 #[test]
 fn cuda_staged_upload_round_trips() {
+    use fastslow::checkpoint::{MemoryWeights, WeightSource};
     use fastslow::Backend;
-    use fastslow_loader::{DType, TensorView};
+    use fastslow_loader::DType;
     use half::{bf16, f16};
     if !fastslow_kernels_cuda::driver_available() {
         println!("SKIPPED: no CUDA driver on this machine; the staged upload was not run");
@@ -82,28 +83,16 @@ fn cuda_staged_upload_round_trips() {
             .wrapping_add(1442695040888963407);
         ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 8.0
     };
-    fn view<'a>(
-        name: &'a str,
-        dtype: DType,
-        shape: &'a [usize],
-        bytes: &'a [u8],
-    ) -> TensorView<'a> {
-        TensorView {
-            name,
-            file: std::path::Path::new("staged.safetensors"),
-            dtype,
-            shape,
-            bytes,
-        }
-    }
     let cols = 4096;
     let big: Vec<f16> = (0..10_240 * cols).map(|_| f16::from_f32(next())).collect();
     let big_bytes: Vec<u8> = big.iter().flat_map(|v| v.to_le_bytes()).collect();
-    let big_shape = [10_240, cols];
+    let mut w = MemoryWeights {
+        tensors: Default::default(),
+    };
+    w.tensors
+        .insert("big".into(), (DType::F16, vec![10_240, cols], big_bytes));
     for round in 0..2 {
-        let t = b
-            .upload(&view("big", DType::F16, &big_shape, &big_bytes))
-            .unwrap();
+        let t = b.upload(&w.tensor("big").unwrap()).unwrap();
         let back = b.read(&t).unwrap();
         assert!(
             back.iter()
@@ -115,12 +104,12 @@ fn cuda_staged_upload_round_trips() {
         let c: Vec<bf16> = (0..300 * cols).map(|_| bf16::from_f32(next())).collect();
         let a_bytes: Vec<u8> = a.iter().flat_map(|v| v.to_le_bytes()).collect();
         let c_bytes: Vec<u8> = c.iter().flat_map(|v| v.to_le_bytes()).collect();
-        let (a_shape, c_shape) = ([700, cols], [300, cols]);
+        w.tensors
+            .insert("a".into(), (DType::F32, vec![700, cols], a_bytes));
+        w.tensors
+            .insert("c".into(), (DType::BF16, vec![300, cols], c_bytes));
         let t = b
-            .upload_stacked(&[
-                view("a", DType::F32, &a_shape, &a_bytes),
-                view("c", DType::BF16, &c_shape, &c_bytes),
-            ])
+            .upload_stacked(&[w.tensor("a").unwrap(), w.tensor("c").unwrap()])
             .unwrap();
         let want: Vec<f32> = a
             .iter()
