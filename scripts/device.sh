@@ -28,8 +28,8 @@
 #                                 device memory over the run)
 #   scripts/device.sh peers       benches/peers/run-device.sh: transformers and the PyTorch
 #                                 expert against fastslow on the same llama7b checkpoint
-#   scripts/device.sh profile     per-kernel GPU time (ncu) of one eager expert tick and one
-#                                 append on llama7b, summed by kernel (docs/kernels/*.md)
+#   scripts/device.sh profile     per-kernel GPU time (ncu) of one expert tick and one append
+#                                 on llama7b, summed by kernel (about 3 minutes)
 set -uo pipefail
 bin=.dev/bin
 OUT=${OUT:-/tmp/out}
@@ -232,25 +232,40 @@ PY
       [ $? -eq 0 ] || status=1
       ;;
     profile)
+      # Per-kernel GPU time (ncu, each kernel alone, caches flushed) of the expert tick and
+      # the append on llama7b. The bench's ceilings and the history's prefill get profiled
+      # too, so each stage is profiled twice, with 1 and with 3 timed runs: the difference,
+      # halved, is exactly one run's kernels.
       ncu=$(command -v ncu || ls /usr/local/cuda/bin/ncu 2>/dev/null)
+      [ -n "$ncu" ] || { echo "profile: ncu not found"; status=1; continue; }
+      llama7b_inputs
       for stage in "expert tick" "append"; do
         tag=${stage%% *}
-        "$ncu" --metrics gpu__time_duration.sum --csv --log-file "$OUT/ncu-$tag.csv" \
-          "$bin/fastslow" bench --backend cuda --preset llama7b --history 40 --stages "$stage" --runs 1 --warmup 0 2>&1 | tail -3
-        python3 - "$OUT/ncu-$tag.csv" "$tag" <<'PY'
+        for runs in 1 3; do
+          "$ncu" --metrics gpu__time_duration.sum --csv --log-file "$OUT/ncu-$tag-$runs.csv" \
+            "$bin/fastslow" bench --backend cuda --model /tmp/llama7b --history 40 --stages "$stage" \
+            --runs $runs --warmup 0 --non-blocking false 2>&1 | tail -2
+        done
+        python3 - "$OUT/ncu-$tag-1.csv" "$OUT/ncu-$tag-3.csv" "$tag" <<'PY' | tee "$OUT/profile-$tag.txt"
 import csv, sys, collections, re
-rows = [r for r in csv.reader(open(sys.argv[1])) if len(r) > 10]
-head, rows = rows[0], rows[1:]
-ki, vi, ui = head.index("Kernel Name"), head.index("Metric Value"), head.index("Metric Unit")
-scale = {"nsecond": 1e-3, "usecond": 1.0, "msecond": 1e3}
-ks = [(re.sub(r"\(.*", "", r[ki]), float(r[vi].replace(",", "")) * scale[r[ui]]) for r in rows]
-# the bench's ceilings come first: 23 copies (gather) and 12 GEMMs (linear_tc) at 8192^3
-tot = collections.defaultdict(lambda: [0, 0.0])
-for name, us in ks:
-    tot[name][0] += 1; tot[name][1] += us
-print(f"{sys.argv[2]}: {len(ks)} kernels profiled, {sum(u for _, u in ks):.1f} us in all (each kernel alone, caches flushed)")
-for name, (n, us) in sorted(tot.items(), key=lambda x: -x[1][1]):
-    print(f"  {name:40s} {n:5d} launches {us:9.1f} us  {us / n:7.2f} us each")
+def totals(path):
+    rows = [r for r in csv.reader(open(path)) if len(r) > 10]
+    head, rows = rows[0], rows[1:]
+    ki, vi, ui = head.index("Kernel Name"), head.index("Metric Value"), head.index("Metric Unit")
+    scale = {"nsecond": 1e-3, "usecond": 1.0, "msecond": 1e3}
+    tot = collections.defaultdict(lambda: [0, 0.0])
+    for r in rows:
+        name = re.sub(r"\(.*", "", r[ki])
+        tot[name][0] += 1
+        tot[name][1] += float(r[vi].replace(",", "")) * scale[r[ui]]
+    return tot
+one, three = totals(sys.argv[1]), totals(sys.argv[2])
+run = {n: ((three[n][0] - one.get(n, [0, 0.0])[0]) / 2, (three[n][1] - one.get(n, [0, 0.0])[1]) / 2) for n in three}
+run = {n: v for n, v in run.items() if v[0] > 0}
+print(f"{sys.argv[3]} on llama7b at 40 frames, one run's kernels (each alone under ncu, caches flushed):")
+for name, (n, us) in sorted(run.items(), key=lambda x: -x[1][1]):
+    print(f"  {name:32s} {n:6.0f} launches {us:9.1f} us  {us / n:7.2f} us each")
+print(f"  {'sum':32s} {sum(v[0] for v in run.values()):6.0f} launches {sum(v[1] for v in run.values()):9.1f} us (the graph adds the gaps)")
 PY
       done
       command -v nsys && nsys --version
