@@ -60,6 +60,15 @@ save_file({"instruction": np.concatenate([[1], rng.integers(2, 32000, 11)]).asty
            "prev_waypoints": np.tile(np.float32([1, 0.1]), (ticks, 5, 1))}, "/tmp/episode.safetensors")
 PY
 }
+# The Vulkan loader carried in .gl (scripts/fetch-vulkan-loader.sh) and the
+# NVIDIA driver's ICD, for wgpu on the GPU.
+vulkan_setup() {
+  for f in .gl/*.deb; do dpkg -x "$f" /; done
+  ldconfig
+  local icd=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
+  [ -e "$icd" ] && export VK_DRIVER_FILES=$icd
+  export WGPU_BACKEND=vulkan
+}
 status=0
 for what in "$@"; do
   case "$what" in
@@ -131,10 +140,7 @@ print(f"llama7b 200-tick replay: waypoints rel L2 {rel(g['waypoints'], c['waypoi
 PY
       ;;
     wgpu)
-      for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
-      icd=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
-      [ -e "$icd" ] && export VK_DRIVER_FILES=$icd
-      export WGPU_BACKEND=vulkan
+      vulkan_setup
       model="--preset llama7b"
       [ -e /tmp/llama7b/config.json ] && model="--model /tmp/llama7b"
       # Each WGSL kernel alone at llama7b's shapes (device timestamps): which are slow.
@@ -214,7 +220,8 @@ PY
       ;;
     criterion)
       # The criterion benches (benches/benches/stages.rs): CPU on tiny, CUDA on
-      # llama7b, wgpu where an adapter is (shortened sampling: 1 s warm-up, 3 s).
+      # llama7b, wgpu through Vulkan on the GPU (shortened sampling: 1 s warm-up, 3 s).
+      vulkan_setup
       "$bin/stages" --bench --warm-up-time 1 --measurement-time 3 2>&1 | tee "$OUT/criterion.txt" | grep -E "time:|skipped|SKIPPED|on " | head -60
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
