@@ -185,7 +185,8 @@ PY
       for round in 1 2; do
         for exe in fastslow-baseline fastslow; do
           echo "=== $exe (round $round)"
-          "$bin/$exe" bench --backend cuda --model /tmp/llama7b --history 40,100 --stages "append,expert" \
+          # PDL on for both (the baseline predates it being the default).
+          FASTSLOW_PDL=1 "$bin/$exe" bench --backend cuda --model /tmp/llama7b --history 40,100 --stages "append,expert" \
             --non-blocking false --json "$OUT/bench-$exe-$round.json" 2>&1 | grep -E "^(append|expert)|ceilings" | tee -a "$OUT/baseline.log"
           [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
         done
