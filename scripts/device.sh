@@ -177,17 +177,17 @@ PY
       ;;
     baseline)
       # The expert tick and the append on llama7b by .dev/bin/fastslow-baseline (built at
-      # FASTSLOW_BASELINE_REV by scripts/build-device.sh) and by .dev/bin/fastslow, twice
-      # each, alternating, in one call: what changed between the two builds, on one card.
+      # FASTSLOW_BASELINE_REV by scripts/build-device.sh) and by .dev/bin/fastslow,
+      # alternating, in one call: what changed between the two builds, on one card.
       [ -x "$bin/fastslow-baseline" ] || { echo "baseline: no $bin/fastslow-baseline (FASTSLOW_BASELINE_REV)"; status=1; continue; }
       llama7b_inputs
       echo "baseline: $(cat "$bin/baseline-rev.txt" 2>/dev/null)"
-      for round in 1 2; do
+      # PDL on, then off, for both (the baseline predates it being the default).
+      for pdl in 1 0; do
         for exe in fastslow-baseline fastslow; do
-          echo "=== $exe (round $round)"
-          # PDL on for both (the baseline predates it being the default).
-          FASTSLOW_PDL=1 "$bin/$exe" bench --backend cuda --model /tmp/llama7b --history 40,100 --stages "append,expert" \
-            --non-blocking false --json "$OUT/bench-$exe-$round.json" 2>&1 | grep -E "^(append|expert)|ceilings" | tee -a "$OUT/baseline.log"
+          echo "=== $exe (FASTSLOW_PDL=$pdl)"
+          FASTSLOW_PDL=$pdl "$bin/$exe" bench --backend cuda --model /tmp/llama7b --history 40,100 --stages "append,expert" \
+            --non-blocking false --json "$OUT/bench-$exe-pdl$pdl.json" 2>&1 | grep -E "^(append|expert)|ceilings" | tee -a "$OUT/baseline.log"
           [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
         done
       done
