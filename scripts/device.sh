@@ -204,14 +204,13 @@ PY
     realtime)
       # Issue 6: the realtime replay on llama7b, every mode, 50 ms ticks, async.
       llama7b_inputs
-      echo "=== realtime replay on cuda (50 ms ticks, async slow system; every mode), a plain slow stream"
-      FASTSLOW_SLOW_QUEUE=0 "$bin/fastslow" replay --backend cuda --model /tmp/llama7b --episode /tmp/episode.safetensors \
-        --output /tmp/replay_rt.safetensors --realtime 2>&1 | tail -40 | tee "$OUT/realtime-llama7b.txt"
-      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
-      echo "=== the same with the slow stream yielding to ticks (FASTSLOW_SLOW_QUEUE=2, the default)"
-      "$bin/fastslow" replay --backend cuda --model /tmp/llama7b --episode /tmp/episode.safetensors \
-        --output /tmp/replay_rt2.safetensors --realtime 2>&1 | tail -40 | tee "$OUT/realtime-llama7b-slowqueue2.txt"
-      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      # A plain slow-system stream (FASTSLOW_SLOW_QUEUE=0), then the default yielding one.
+      for q in 0 2; do
+        echo "=== realtime replay on cuda (50 ms ticks, async slow system; every mode), FASTSLOW_SLOW_QUEUE=$q"
+        FASTSLOW_SLOW_QUEUE=$q "$bin/fastslow" replay --backend cuda --model /tmp/llama7b --episode /tmp/episode.safetensors \
+          --output /tmp/replay_rt$q.safetensors --realtime 2>&1 | tail -40 | tee "$OUT/realtime-llama7b-slowqueue$q.txt"
+        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      done
       ;;
     stress)
       echo "=== 100,000 async ticks on cuda against the CPU on their snapshots"

@@ -606,19 +606,11 @@ impl Report {
             );
             s += "| tick | median ms | p90 ms | p99 ms | runs | p99 against idle |\n";
             s += "|---|---|---|---|---|---|\n";
-            let idle = self
-                .non_blocking
-                .iter()
-                .find(|r| r.stage == NON_BLOCKING_STAGES[0])
-                .map(|r| r.timing.p99_ms);
             for r in &self.non_blocking {
                 let t = &r.timing;
-                let against = match idle {
-                    Some(idle) if r.stage != NON_BLOCKING_STAGES[0] => {
-                        format!("{:+.1} %", 100.0 * (t.p99_ms / idle - 1.0))
-                    }
-                    _ => String::new(),
-                };
+                let against = p99_against_idle(&self.non_blocking, r)
+                    .map(|pct| format!("{pct:+.1} %"))
+                    .unwrap_or_default();
                 s += &format!(
                     "| {} | {:.3} | {:.3} | {:.3} | {} | {} |\n",
                     r.stage, t.median_ms, t.p90_ms, t.p99_ms, t.runs, against
@@ -770,22 +762,26 @@ pub fn non_blocking<B: Backend>(
             r.stage, r.timing.median_ms, r.timing.p90_ms, r.timing.p99_ms, r.timing.runs
         );
     }
-    let p99 = |stage: &str| {
-        rows.iter()
-            .find(|r| r.stage == stage)
-            .map(|r| r.timing.p99_ms)
-    };
-    if let Some(idle) = p99(NON_BLOCKING_STAGES[0]) {
-        for stage in &NON_BLOCKING_STAGES[1..3] {
-            if let Some(busy) = p99(stage) {
-                println!(
-                    "  {stage}: p99 {:+.1}% against idle (the target: within 10%)",
-                    100.0 * (busy / idle - 1.0)
-                );
-            }
+    // The async rows with slow work in flight.
+    for r in rows
+        .iter()
+        .filter(|r| NON_BLOCKING_STAGES[1..3].contains(&r.stage.as_str()))
+    {
+        if let Some(pct) = p99_against_idle(&rows, r) {
+            println!(
+                "  {}: p99 {pct:+.1}% against idle (the target: within 10%)",
+                r.stage
+            );
         }
     }
     Ok(rows)
+}
+
+/// How much `row`'s p99 exceeds the idle async tick's among `rows`, in
+/// percent (`None` for the idle row itself, or with no idle row).
+fn p99_against_idle(rows: &[StageReport], row: &StageReport) -> Option<f64> {
+    let idle = rows.iter().find(|r| r.stage == NON_BLOCKING_STAGES[0])?;
+    (row.stage != idle.stage).then(|| 100.0 * (row.timing.p99_ms / idle.timing.p99_ms - 1.0))
 }
 
 #[cfg(test)]

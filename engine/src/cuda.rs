@@ -130,10 +130,10 @@ impl CudaBackend {
     /// previous slot's copy runs; otherwise through a host vector and a
     /// pageable copy.
     fn upload_rows(&self, parts: &[TensorView<'_>]) -> Result<CudaTensor> {
-        let cols = parts.first().map_or(0, |p| *p.shape.last().unwrap_or(&1));
-        let len = crate::upload::stacked_len(parts);
-        let out = self.tensor(len.checked_div(cols).unwrap_or(0), cols)?;
-        let bytes = 2 * len;
+        let (rows, cols) =
+            crate::upload::stacked_shape(parts).map_err(|w| shape_err("upload_stacked", w))?;
+        let out = self.tensor(rows, cols)?;
+        let bytes = 2 * crate::upload::stacked_len(parts);
         let mut fill = |at: usize, piece: &mut [u8]| crate::upload::fill_f16(parts, at, piece);
         if bytes < STAGED_MIN_BYTES || !self.staged_upload {
             let mut host = vec![0u8; bytes];
@@ -249,13 +249,6 @@ impl Backend for CudaBackend {
     }
 
     fn upload_stacked(&self, parts: &[TensorView<'_>]) -> Result<CudaTensor> {
-        let cols = parts.first().map_or(0, |p| *p.shape.last().unwrap_or(&1));
-        if let Some(p) = parts.iter().find(|p| *p.shape.last().unwrap_or(&1) != cols) {
-            return Err(shape_err(
-                "upload_stacked",
-                format!("{} columns among {cols}", p.shape.last().unwrap_or(&1)),
-            ));
-        }
         self.upload_rows(parts)
     }
 

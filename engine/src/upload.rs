@@ -15,6 +15,17 @@ pub fn stacked_len(parts: &[TensorView<'_>]) -> usize {
     parts.iter().map(|p| p.numel()).sum()
 }
 
+/// `(rows, cols)` of `parts` stacked by rows: every part's last dimension
+/// is the first's (a 1-D tensor is one row); the error says which is not.
+pub fn stacked_shape(parts: &[TensorView<'_>]) -> Result<(usize, usize), String> {
+    let last = |p: &TensorView<'_>| *p.shape.last().unwrap_or(&1);
+    let cols = parts.first().map_or(0, last);
+    if let Some(p) = parts.iter().find(|p| last(p) != cols) {
+        return Err(format!("{} columns among {cols}", last(p)));
+    }
+    Ok((stacked_len(parts).checked_div(cols).unwrap_or(0), cols))
+}
+
 /// Writes bytes `at..at + out.len()` of `parts` stacked by rows as
 /// little-endian fp16 (F16 copied, F32 and BF16 rounded to nearest). `at`
 /// and `out.len()` are even (whole values).

@@ -136,10 +136,8 @@ impl WgpuBackend {
     /// tensor in the device's storage, converted on the rayon pool a piece
     /// at a time (`Gpu::tensor_filled`).
     fn upload_rows(&self, parts: &[TensorView<'_>]) -> Result<WgpuTensor> {
-        let cols = parts.first().map_or(0, |p| *p.shape.last().unwrap_or(&1));
-        let rows = crate::upload::stacked_len(parts)
-            .checked_div(cols)
-            .unwrap_or(0);
+        let (rows, cols) =
+            crate::upload::stacked_shape(parts).map_err(|w| shape_err("upload_stacked", w))?;
         let t = self
             .gpu
             .tensor_filled(rows, cols, &mut |at, piece| match self.gpu.storage {
@@ -206,13 +204,6 @@ impl Backend for WgpuBackend {
     fn upload_stacked(&self, parts: &[TensorView<'_>]) -> Result<WgpuTensor> {
         if parts.is_empty() {
             return Err(EngineError::Backend("upload_stacked of nothing".into()));
-        }
-        let cols = *parts[0].shape.last().unwrap_or(&1);
-        if let Some(p) = parts.iter().find(|p| *p.shape.last().unwrap_or(&1) != cols) {
-            return Err(shape_err(
-                "upload_stacked",
-                format!("{} columns among {cols}", p.shape.last().unwrap_or(&1)),
-            ));
         }
         self.upload_rows(parts)
     }

@@ -324,7 +324,7 @@ impl Gpu {
         })
     }
 
-    fn check(&self, buf: &DevBuf, offset: usize, len: usize, what: &str) -> Result<()> {
+    pub(crate) fn check(&self, buf: &DevBuf, offset: usize, len: usize, what: &str) -> Result<()> {
         if offset.checked_add(len).is_none_or(|end| end > buf.bytes) {
             return Err(CudaError::Shape(format!(
                 "{what}: {len} bytes at {offset} of a {}-byte buffer",

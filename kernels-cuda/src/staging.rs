@@ -26,13 +26,6 @@ struct Slot {
     drained: CudaEvent,
 }
 
-impl Staging {
-    /// Bytes one slot holds (the largest piece one copy moves).
-    pub fn slot_bytes(&self) -> usize {
-        self.slots.first().map_or(0, |s| s.host.len())
-    }
-}
-
 impl Drop for Staging {
     fn drop(&mut self) {
         // The copy engine may still read a slot: wait before it is freed.
@@ -72,12 +65,7 @@ impl Gpu {
         len: usize,
         fill: &mut Fill<'_>,
     ) -> Result<()> {
-        if offset.checked_add(len).is_none_or(|end| end > dst.bytes) {
-            return Err(CudaError::Shape(format!(
-                "upload: {len} bytes at {offset} of a {}-byte buffer",
-                dst.bytes
-            )));
-        }
+        self.check(dst, offset, len, "upload")?;
         self.ctx.bind_to_thread()?;
         let mut at = 0;
         while at < len {

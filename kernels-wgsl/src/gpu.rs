@@ -491,19 +491,11 @@ impl Gpu {
             ty: wgpu::QueryType::Timestamp,
             count: 2,
         });
-        let size = 2 * 8;
-        let buf = self.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("fastslow timestamps resolved"),
-            size,
-            usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
-            mapped_at_creation: false,
-        });
-        let resolved = Buf {
-            id: self.ids.fetch_add(1, Ordering::Relaxed),
-            buf,
-            size,
-            dead: self.dead.clone(),
-        };
+        let resolved = self.buffer_for(
+            2 * 8,
+            "fastslow timestamps resolved",
+            wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+        )?;
         Ok(Timestamps {
             set,
             resolved,
@@ -517,32 +509,30 @@ impl Gpu {
         self.timestamps.is_some()
     }
 
-    fn write_timestamp(&self, index: u32) {
-        let Some(ts) = &self.timestamps else { return };
-        let mut rec = self.rec.lock().unwrap();
-        let mut enc = rec.encoder.take().unwrap_or_else(|| {
+    /// The pending encoder, made when there is none.
+    fn pending<'r>(&self, rec: &'r mut Recorder) -> &'r mut wgpu::CommandEncoder {
+        rec.encoder.get_or_insert_with(|| {
             self.device
                 .create_command_encoder(&wgpu::CommandEncoderDescriptor::default())
-        });
-        enc.write_timestamp(&ts.set, index);
-        rec.encoder = Some(enc);
+        })
     }
 
     /// Marks the start of timed work in the pending encoder (nothing where
     /// the adapter has no timestamps).
     pub fn timestamp_start(&self) {
-        self.write_timestamp(0);
+        let Some(ts) = &self.timestamps else { return };
+        let mut rec = self.rec.lock().unwrap();
+        self.pending(&mut rec).write_timestamp(&ts.set, 0);
     }
 
     /// Marks the end of the timed work (recorded, not submitted: the work
     /// and the mark go with the next submit).
     pub fn timestamp_end(&self) {
         let Some(ts) = &self.timestamps else { return };
-        self.write_timestamp(1);
         let mut rec = self.rec.lock().unwrap();
-        let mut enc = rec.encoder.take().expect("written above");
+        let enc = self.pending(&mut rec);
+        enc.write_timestamp(&ts.set, 1);
         enc.resolve_query_set(&ts.set, 0..2, &ts.resolved.buf, 0);
-        rec.encoder = Some(enc);
     }
 
     /// The device time between [`Gpu::timestamp_start`] and
@@ -600,6 +590,17 @@ impl Gpu {
 
     /// A new buffer of at least `bytes` (rounded up to 4, at least 4).
     pub fn buffer(&self, bytes: u64, label: &str) -> Result<Buf> {
+        self.buffer_for(
+            bytes,
+            label,
+            wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_DST
+                | wgpu::BufferUsages::COPY_SRC,
+        )
+    }
+
+    /// [`Gpu::buffer`] with other usages.
+    fn buffer_for(&self, bytes: u64, label: &str, usage: wgpu::BufferUsages) -> Result<Buf> {
         let size = align_up(bytes.max(4), 4);
         if size > self.max_buffer {
             return Err(WgpuError::Shape(format!(
@@ -610,9 +611,7 @@ impl Gpu {
         let buf = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(label),
             size,
-            usage: wgpu::BufferUsages::STORAGE
-                | wgpu::BufferUsages::COPY_DST
-                | wgpu::BufferUsages::COPY_SRC,
+            usage,
             mapped_at_creation: false,
         });
         Ok(Buf {
@@ -836,10 +835,7 @@ impl Gpu {
             }));
         }
         let staging = rec.readback.clone().unwrap();
-        let mut enc = rec.encoder.take().unwrap_or_else(|| {
-            self.device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor::default())
-        });
+        let enc = self.pending(&mut rec);
         let mut off = 0;
         for ((b, _), n) in parts.iter().zip(&sizes) {
             if *n > 0 {
@@ -847,7 +843,6 @@ impl Gpu {
             }
             off += n;
         }
-        rec.encoder = Some(enc);
         self.submit(&mut rec);
         let (tx, rx) = std::sync::mpsc::channel();
         staging.map_async(wgpu::MapMode::Read, 0..total, move |r| {
@@ -1089,19 +1084,16 @@ impl Gpu {
             };
             recorded.push((offset, bg));
         }
-        let mut enc = rec.encoder.take().unwrap_or_else(|| {
-            self.device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor::default())
-        });
         {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor::default());
+            let mut pass = self
+                .pending(&mut rec)
+                .begin_compute_pass(&wgpu::ComputePassDescriptor::default());
             for ((d, p), (offset, bg)) in ds.iter().zip(&pipes).zip(&recorded) {
                 pass.set_pipeline(&p.pipeline);
                 pass.set_bind_group(0, bg, &[*offset]);
                 pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
             }
         }
-        rec.encoder = Some(enc);
         rec.dispatches += ds.len() as u64;
         rec.record_ns += started.elapsed().as_nanos() as u64;
         Ok(())
