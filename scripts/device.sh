@@ -30,6 +30,10 @@
 #                                 expert against fastslow on the same llama7b checkpoint
 #   scripts/device.sh profile     per-kernel GPU time (ncu) of one expert tick and one append
 #                                 on llama7b, summed by kernel (about 3 minutes)
+#   scripts/device.sh stack       the expert's layers as one persistent kernel
+#                                 (FASTSLOW_EXPERT_STACK=1): its op checks, then the expert
+#                                 tick fused and op by op on llama7b, and the whole tick with
+#                                 an append in flight (about 4 minutes)
 set -uo pipefail
 bin=.dev/bin
 OUT=${OUT:-/tmp/out}
@@ -173,6 +177,24 @@ PY
       echo "=== the non-blocking figure with the slow stream yielding to ticks (FASTSLOW_SLOW_QUEUE=2, the default)"
       FASTSLOW_SLOW_QUEUE=2 "$bin/fastslow" bench --backend cuda $model --history 40 --stages LMDrive \
         --json "$OUT/bench-slowqueue2.json" 2>&1 | tee "$OUT/bench-slowqueue2.log" | tail -8
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      ;;
+    stack)
+      echo "=== backend_ops: the fused expert stack against the CPU and the CUDA ops"
+      timeout 240 "$bin/backend_ops" cuda_expert_stack --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops-stack.log" \
+        | grep -E "rel L2|passed|failed|panicked|error" | tail -24
+      [ "${PIPESTATUS[0]}" -eq 0 ] || { status=1; continue; }
+      model="--preset llama7b"
+      [ -e /tmp/llama7b/config.json ] && model="--model /tmp/llama7b"
+      for fused in 1 0 1; do
+        echo "=== expert tick, FASTSLOW_EXPERT_STACK=$fused"
+        FASTSLOW_EXPERT_STACK=$fused timeout 200 "$bin/fastslow" bench --backend cuda $model --history 40,100 --stages expert \
+          --non-blocking false --json "$OUT/bench-stack$fused.json" 2>&1 | tee "$OUT/bench-stack$fused.log" | grep -E "^expert|ceiling|persistent|rror"
+        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      done
+      echo "=== the whole tick with an append in flight, fused (FASTSLOW_EXPERT_STACK=1)"
+      FASTSLOW_EXPERT_STACK=1 timeout 200 "$bin/fastslow" bench --backend cuda $model --history 40 --stages LMDrive \
+        --json "$OUT/bench-stack-lmdrive.json" 2>&1 | tee "$OUT/bench-stack-lmdrive.log" | tail -8
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     baseline)

@@ -9,6 +9,7 @@
 //! device backends fp16 with fp32 accumulation).
 
 use crate::error::Result;
+use crate::model::transformer::{Transformer, Workspace};
 use fastslow_loader::TensorView;
 
 /// Elementwise activation applied in a projection's epilogue.
@@ -348,6 +349,26 @@ pub trait Backend: Send + Sync + 'static {
         n_visible: &Self::Scalar,
         out: &mut Self::Tensor,
     ) -> Result<()>;
+    /// Every layer of `stack` with the expert attention, i.e. what
+    /// [`Transformer::forward`] otherwise runs op by op, as one fused op
+    /// where the backend has one for these shapes and has it switched on:
+    /// `Ok(true)` when it ran, the layers' output in `ws.x` (`ws.qkv`,
+    /// `ws.attn`, `ws.ffn` unspecified; the final norm is the caller's).
+    /// `Ok(false)`: it did nothing, the caller runs the ops. CUDA: one
+    /// persistent kernel (`expert_stack.cu`); the CPU reference has none.
+    fn expert_stack(
+        &self,
+        stack: &Transformer<Self>,
+        ws: &mut Workspace<Self>,
+        kv: &Self::Kv,
+        n_visible: &Self::Scalar,
+    ) -> Result<bool>
+    where
+        Self: Sized,
+    {
+        let _ = (stack, ws, kv, n_visible);
+        Ok(false)
+    }
 }
 
 /// Shape checks every backend runs before an op, so that a wrong call is

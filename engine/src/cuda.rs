@@ -5,7 +5,9 @@
 
 use crate::backend::{check, Act, AttnShape, Backend, DeviceTensor, KvShape, Rope};
 use crate::error::{EngineError, Result};
+use crate::model::transformer::{Transformer, Workspace};
 use fastslow_kernels_cuda::ops::attention::{self, AttnGeom, ExpertScratch, KvLayer};
+use fastslow_kernels_cuda::ops::expert_stack::{ExpertStack, LayerPtrs, StackGeom};
 use fastslow_kernels_cuda::ops::{elementwise, linear, norm, rope};
 use fastslow_kernels_cuda::{
     CudaError, DevBuf, Gpu, GpuGraph, Staging, Timer, ACT_NONE, ACT_RELU, ACT_SILU,
@@ -66,6 +68,13 @@ pub struct CudaBackend {
     /// Large uploads go through `staging` (`FASTSLOW_STAGED_UPLOAD=1`; off
     /// by default until it has run on a card, docs/PERFORMANCE.md "Load time").
     pub staged_upload: bool,
+    /// The expert's layers run as one persistent kernel where its shapes
+    /// allow (`FASTSLOW_EXPERT_STACK=1`; off by default until it has run on
+    /// a card, docs/kernels/expert_stack.md).
+    pub fused_expert: bool,
+    /// The persistent kernel's prepared launches, one per layer stack and
+    /// cache capacity.
+    stacks: Mutex<Vec<(Vec<LayerPtrs>, ExpertStack)>>,
 }
 
 /// Tensors of at least this many fp16 bytes go through the staging slots;
@@ -121,6 +130,8 @@ impl CudaBackend {
             rope_tables: Mutex::new(Vec::new()),
             staging: Mutex::new(None),
             staged_upload: std::env::var("FASTSLOW_STAGED_UPLOAD").is_ok_and(|v| v == "1"),
+            fused_expert: std::env::var("FASTSLOW_EXPERT_STACK").is_ok_and(|v| v == "1"),
+            stacks: Mutex::new(Vec::new()),
         })
     }
 
@@ -333,6 +344,8 @@ impl Backend for CudaBackend {
             rope_tables: Mutex::new(Vec::new()),
             staging: Mutex::new(None),
             staged_upload: self.staged_upload,
+            fused_expert: self.fused_expert,
+            stacks: Mutex::new(Vec::new()),
         })
     }
 
@@ -600,6 +613,78 @@ impl Backend for CudaBackend {
             scratch,
             &out.buf,
         )?)
+    }
+
+    /// The persistent kernel where `fused_expert` is on and the shapes fit
+    /// it (otherwise `Ok(false)`, and the layers run op by op); its launch
+    /// is prepared once per stack and cache capacity.
+    fn expert_stack(
+        &self,
+        stack: &Transformer<Self>,
+        ws: &mut Workspace<Self>,
+        kv: &CudaKv,
+        n_visible: &DevBuf,
+    ) -> Result<bool> {
+        if !self.fused_expert {
+            return Ok(false);
+        }
+        let geom = StackGeom {
+            layers: stack.layers.len(),
+            tokens: ws.x.rows,
+            width: stack.width,
+            d_ff: stack.d_ff,
+            attn: geom(stack.shape),
+            eps_bits: stack.eps.to_bits(),
+        };
+        if geom.unsupported().is_some() || kv.shape.layers < geom.layers {
+            return Ok(false);
+        }
+        check::expert_attention(&ws.qkv, stack.shape, kv.shape, geom.layers - 1, &ws.attn)?;
+        let ptrs: Vec<LayerPtrs> = stack
+            .layers
+            .iter()
+            .map(|l| {
+                [
+                    l.attn_norm.buf.ptr,
+                    l.wqkv.buf.ptr,
+                    l.wo.buf.ptr,
+                    l.ffn_norm.buf.ptr,
+                    l.w_gate_up.buf.ptr,
+                    l.w_down.buf.ptr,
+                ]
+            })
+            .collect();
+        let mut stacks = self.stacks.lock().unwrap();
+        let found = stacks
+            .iter()
+            .position(|(p, s)| *p == ptrs && s.geom == geom && s.capacity == kv.shape.capacity);
+        let at = match found {
+            Some(i) => i,
+            None => {
+                let prepared = ExpertStack::new(&self.gpu, geom, &ptrs, kv.shape.capacity)?;
+                tracing::info!(
+                    "cuda: the expert's {} layers run as one persistent kernel ({} blocks, {} ring slots, {} KB of shared memory, {} cache splits a head)",
+                    geom.layers,
+                    prepared.blocks,
+                    prepared.slots,
+                    prepared.smem_bytes / 1024,
+                    prepared.splits
+                );
+                stacks.push((ptrs, prepared));
+                stacks.len() - 1
+            }
+        };
+        stacks[at].1.run(
+            &self.gpu,
+            &ws.x.buf,
+            &ws.qkv.buf,
+            &ws.attn.buf,
+            &ws.ffn.buf,
+            &kv.k,
+            &kv.v,
+            n_visible,
+        )?;
+        Ok(true)
     }
 }
 

@@ -20,7 +20,7 @@ pub struct Source {
 /// dependent launch on sm_90), placed in front of every source.
 const LAUNCH_ORDER: &str = include_str!("launch_order.cuh");
 
-/// The tile machinery shared by the two attention kernels.
+/// The tile machinery shared by the attention kernels and the expert stack.
 const ATTENTION_TILES: &str = include_str!("attention_tiles.cuh");
 
 /// The projections' epilogue (activation codes, accumulate into the output).
@@ -79,6 +79,12 @@ pub const SOURCES: &[Source] = &[
         prelude: ATTENTION_TILES,
         code: include_str!("expert_attention.cu"),
         kernels: &["expert_attention_f16"],
+    },
+    Source {
+        name: "expert_stack.cu",
+        prelude: ATTENTION_TILES,
+        code: include_str!("expert_stack.cu"),
+        kernels: &["expert_stack_f16"],
     },
 ];
 

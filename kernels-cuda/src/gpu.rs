@@ -248,6 +248,37 @@ impl Gpu {
         cfg: LaunchConfig,
         params: &mut [*mut std::ffi::c_void],
     ) -> Result<()> {
+        // SAFETY: the caller's guarantee, passed on.
+        unsafe { self.launch_with(name, cfg, params, false) }
+    }
+
+    /// Launches `name` cooperatively: every block of the grid is resident at
+    /// once, so that they may wait for each other (a persistent kernel's grid
+    /// barrier). The driver refuses a grid larger than the device holds.
+    /// Without programmatic dependent launch: the kernel starts after the
+    /// previous one has ended.
+    ///
+    /// # Safety
+    /// As [`Gpu::launch_raw`].
+    pub unsafe fn launch_cooperative(
+        &self,
+        name: &str,
+        cfg: LaunchConfig,
+        params: &mut [*mut std::ffi::c_void],
+    ) -> Result<()> {
+        // SAFETY: the caller's guarantee, passed on.
+        unsafe { self.launch_with(name, cfg, params, true) }
+    }
+
+    /// # Safety
+    /// As [`Gpu::launch_raw`].
+    unsafe fn launch_with(
+        &self,
+        name: &str,
+        cfg: LaunchConfig,
+        params: &mut [*mut std::ffi::c_void],
+        cooperative: bool,
+    ) -> Result<()> {
         let f = self.func(name)?;
         self.ctx.bind_to_thread()?;
         let in_flight = match &self.yielding {
@@ -264,8 +295,15 @@ impl Gpu {
         }
         // SAFETY: a zeroed attribute value is a valid union (plain integers).
         let mut attr: sys::CUlaunchAttribute = unsafe { std::mem::zeroed() };
-        attr.id = sys::CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_PROGRAMMATIC_STREAM_SERIALIZATION;
-        attr.value.programmaticStreamSerializationAllowed = 1;
+        if cooperative {
+            attr.id = sys::CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_COOPERATIVE;
+            attr.value.cooperative = 1;
+        } else {
+            attr.id =
+                sys::CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_PROGRAMMATIC_STREAM_SERIALIZATION;
+            attr.value.programmaticStreamSerializationAllowed = 1;
+        }
+        let with_attr = cooperative || self.pdl;
         let config = sys::CUlaunchConfig {
             gridDimX: cfg.grid_dim.0,
             gridDimY: cfg.grid_dim.1,
@@ -275,12 +313,12 @@ impl Gpu {
             blockDimZ: cfg.block_dim.2,
             sharedMemBytes: cfg.shared_mem_bytes,
             hStream: self.stream.cu_stream(),
-            attrs: if self.pdl {
+            attrs: if with_attr {
                 &mut attr
             } else {
                 std::ptr::null_mut()
             },
-            numAttrs: u32::from(self.pdl),
+            numAttrs: u32::from(with_attr),
         };
         // SAFETY: the caller vouches for the parameters; `config` and `attr`
         // live until the call returns.

@@ -6,11 +6,17 @@
 use crate::rel_l2;
 use fastslow::backend::{Act, AttnShape, Backend, KvShape, Rope};
 use fastslow::cpu::{CpuKv, CpuTensor};
+use fastslow::model::transformer::{Attention, LayerWeights, Transformer, Workspace};
 use fastslow::synth::Rng;
 use fastslow::CpuBackend;
 
 /// fp16 storage, fp32 accumulation.
 pub const OP_TOL: f64 = 2e-3;
+
+/// A whole layer stack against the CPU's: every op of every layer rounds to
+/// fp16 on the device and not on the CPU (the end-to-end hidden-state
+/// tolerance).
+pub const STACK_TOL: f64 = 5e-3;
 
 fn round16(v: f32) -> f32 {
     half::f16::from_f32(v).to_f32()
@@ -66,17 +72,21 @@ impl<'a, B: Backend> Checker<'a, B> {
     }
 
     fn compare(&mut self, op: String, dev: &B::Tensor, cpu: &CpuTensor) {
+        self.compare_within(op, dev, &cpu.data, OP_TOL);
+    }
+
+    fn compare_within(&mut self, op: String, dev: &B::Tensor, want: &[f32], tol: f64) {
         let got = self.b.read(dev).unwrap();
         assert!(
             got.iter().all(|v| v.is_finite()),
             "{op}: NaN or infinity in the output (unwritten or overflowed)"
         );
-        let e = rel_l2(&got, &cpu.data);
+        let e = rel_l2(&got, want);
         self.results.push(OpResult {
             op: op.clone(),
             rel_l2: e,
         });
-        assert!(e < OP_TOL, "{op}: relative L2 {e:.3e} over {OP_TOL:e}");
+        assert!(e < tol, "{op}: relative L2 {e:.3e} over {tol:e}");
     }
 
     fn compare_kv(&mut self, op: String, dev: &B::Kv, cpu: &CpuKv, layers: usize, len: usize) {
@@ -303,6 +313,152 @@ impl<'a, B: Backend> Checker<'a, B> {
         }
     }
 
+    /// The expert's whole layer stack: `layers` random layers of `width`,
+    /// `d_ff` and `shape` on `n_q` tokens over a cache of `capacity` filled
+    /// to the largest of `visible`, at each visible length. The device runs
+    /// [`Backend::expert_stack`] where it fuses these shapes (then also its
+    /// own op-by-op layers, which the fused op must match within
+    /// [`OP_TOL`]), else its op-by-op layers; either against the CPU's
+    /// op-by-op layers within [`STACK_TOL`]. Returns whether the fused op ran.
+    #[allow(clippy::too_many_arguments)]
+    pub fn expert_stack(
+        &mut self,
+        shape: AttnShape,
+        width: usize,
+        d_ff: usize,
+        layers: usize,
+        n_q: usize,
+        capacity: usize,
+        visible: &[usize],
+    ) -> bool {
+        let rope = Rope::new(shape.head_dim, 10000.0, 1.0);
+        let max = *visible.iter().max().unwrap();
+        let mut kv = self.caches(shape, layers, capacity);
+        self.fill_cache(shape, &rope, &mut kv, layers, max, 256);
+        let (b, c) = (self.b, CpuBackend);
+        let (mut dev, mut cpu) = (Vec::new(), Vec::new());
+        for _ in 0..layers {
+            let mut w =
+                |rows: usize, cols: usize, std: f32| pair(b, rows, cols, &mut self.rng, std);
+            let inv = |n: usize| 1.0 / (n as f32).sqrt();
+            let t = [
+                w(1, width, 1.0),
+                w(shape.qkv_width(), width, inv(width)),
+                w(width, shape.q_width(), inv(shape.q_width())),
+                w(1, width, 1.0),
+                w(2 * d_ff, width, inv(width)),
+                w(width, d_ff, inv(d_ff)),
+            ];
+            let [an, qkv, o, fnorm, gu, down] = t;
+            dev.push(LayerWeights {
+                attn_norm: an.dev,
+                wqkv: qkv.dev,
+                wo: o.dev,
+                ffn_norm: fnorm.dev,
+                w_gate_up: gu.dev,
+                w_down: down.dev,
+            });
+            cpu.push(LayerWeights {
+                attn_norm: an.cpu,
+                wqkv: qkv.cpu,
+                wo: o.cpu,
+                ffn_norm: fnorm.cpu,
+                w_gate_up: gu.cpu,
+                w_down: down.cpu,
+            });
+        }
+        let final_norm = pair(b, 1, width, &mut self.rng, 1.0);
+        let sd = Transformer {
+            layers: dev,
+            final_norm: final_norm.dev,
+            eps: 1e-6,
+            shape,
+            d_ff,
+            width,
+        };
+        let sc = Transformer {
+            layers: cpu,
+            final_norm: final_norm.cpu,
+            eps: 1e-6,
+            shape,
+            d_ff,
+            width,
+        };
+        let (vd, vc) = (b.alloc_scalar().unwrap(), c.alloc_scalar().unwrap());
+        let mut fused_ran = false;
+        for &n_visible in visible {
+            let x = pair(b, n_q, width, &mut self.rng, 1.0);
+            b.set_scalar(&vd, n_visible).unwrap();
+            c.set_scalar(&vc, n_visible).unwrap();
+            let mut wd = Workspace::new(b, &sd, n_q).unwrap();
+            let mut wc = Workspace::new(&c, &sc, n_q).unwrap();
+            b.write_rows(&mut wd.x, 0, &x.cpu.data).unwrap();
+            wc.x.data.clone_from(&x.cpu.data);
+            let fused = b.expert_stack(&sd, &mut wd, &kv.0, &vd).unwrap();
+            if !fused {
+                let on_device = Attention::Expert {
+                    kv: &kv.0,
+                    n_visible: &vd,
+                };
+                sd.layers(b, &mut wd, on_device).unwrap();
+            }
+            let on_cpu = Attention::Expert {
+                kv: &kv.1,
+                n_visible: &vc,
+            };
+            sc.layers(&c, &mut wc, on_cpu).unwrap();
+            let what = format!(
+                "expert_stack {} {layers} layers, {n_q} tokens [{width}, d_ff {d_ff}] over {n_visible} of {capacity} {shape:?}",
+                if fused { "fused" } else { "op by op" }
+            );
+            if fused {
+                let mut wo = Workspace::new(b, &sd, n_q).unwrap();
+                b.write_rows(&mut wo.x, 0, &x.cpu.data).unwrap();
+                let on_device = Attention::Expert {
+                    kv: &kv.0,
+                    n_visible: &vd,
+                };
+                sd.layers(b, &mut wo, on_device).unwrap();
+                let own = b.read(&wo.x).unwrap();
+                self.compare_within(
+                    format!("{what}, against the device's ops"),
+                    &wd.x,
+                    &own,
+                    OP_TOL,
+                );
+            }
+            self.compare_within(what, &wd.x, &wc.x.data, STACK_TOL);
+            fused_ran |= fused;
+        }
+        fused_ran
+    }
+
+    /// [`Checker::expert_stack`] at LLaMA-7B's expert (32 heads of 128,
+    /// width 512), a grouped-query one of head_dim 64, one of head_dim 32 with
+    /// a single token, and the tiny preset's (which no fused kernel takes:
+    /// d_ff 172). Returns whether each ran fused.
+    pub fn expert_stacks(&mut self) -> Vec<bool> {
+        let shape = |heads, kv_heads, head_dim| AttnShape {
+            heads,
+            kv_heads,
+            head_dim,
+        };
+        vec![
+            self.expert_stack(
+                shape(32, 32, 128),
+                512,
+                1376,
+                3,
+                10,
+                1088,
+                &[0, 1, 200, 437, 1088],
+            ),
+            self.expert_stack(shape(8, 4, 64), 256, 512, 2, 16, 300, &[0, 65, 300]),
+            self.expert_stack(shape(4, 2, 32), 128, 96, 2, 1, 128, &[5, 128]),
+            self.expert_stack(shape(4, 2, 32), 64, 172, 2, 10, 64, &[40]),
+        ]
+    }
+
     /// The whole suite at the shapes the engine uses (tiny preset, the HF
     /// fixture, LLaMA-7B and its expert).
     pub fn all(&mut self) {
@@ -404,5 +560,6 @@ impl<'a, B: Backend> Checker<'a, B> {
             self.causal(shape, 163, 200);
             self.expert(shape, 1088, &[0, 1, 5, 64, 137, 416, 1088], 10);
         }
+        self.expert_stacks();
     }
 }

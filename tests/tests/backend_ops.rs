@@ -30,6 +30,28 @@ fn cuda_ops_match_the_cpu_reference() {
     );
 }
 
+/// The expert's layers as one persistent kernel (`expert_stack.cu`, switched
+/// on here whatever `FASTSLOW_EXPERT_STACK` says) against the CPU's layers
+/// op by op and against the CUDA ops themselves; it must run fused at every
+/// shape it takes, and the tiny preset's (d_ff 172) must fall back.
+#[test]
+fn cuda_expert_stack_matches_the_cpu_reference() {
+    if !fastslow_kernels_cuda::driver_available() {
+        println!("SKIPPED: no CUDA driver on this machine; the fused expert stack was not run (the NVRTC compile test still checks its source)");
+        return;
+    }
+    let mut b = CudaBackend::new(0).expect("a CUDA device");
+    b.fused_expert = true;
+    let mut c = Checker::new(&b, 0x57ac);
+    let fused = c.expert_stacks();
+    for r in &c.results {
+        if r.op.starts_with("expert_stack") {
+            println!("{:<140} rel L2 {:.2e}", r.op, r.rel_l2);
+        }
+    }
+    assert_eq!(fused, [true, true, true, false], "which shapes ran fused");
+}
+
 /// The harness itself, CPU against CPU on the small shapes: every check runs
 /// and reports exact agreement (guards against a harness that compares nothing).
 #[test]
@@ -51,6 +73,10 @@ fn the_harness_runs_on_the_cpu_backend() {
     };
     c.causal(tiny, 40, 4);
     c.expert(tiny, 128, &[0, 3, 100], 10);
+    assert!(
+        !c.expert_stack(tiny, 64, 96, 2, 10, 64, &[0, 40]),
+        "the CPU has no fused stack"
+    );
     assert!(c.results.len() > 20, "{} checks", c.results.len());
     assert!(
         c.results.iter().all(|r| r.rel_l2 == 0.0),

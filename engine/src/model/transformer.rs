@@ -113,7 +113,22 @@ pub enum Attention<'a, B: Backend> {
 
 impl<B: Backend> Transformer<B> {
     /// Runs every layer on `ws.x`; leaves the final normed states in `ws.h`.
-    pub fn forward(
+    /// The expert's layers run as one fused op where the backend has it
+    /// ([`Backend::expert_stack`]), which computes what [`Transformer::layers`]
+    /// does.
+    pub fn forward(&self, b: &B, ws: &mut Workspace<B>, attention: Attention<'_, B>) -> Result<()> {
+        let fused = match &attention {
+            Attention::Expert { kv, n_visible } => b.expert_stack(self, ws, kv, n_visible)?,
+            Attention::Causal { .. } => false,
+        };
+        if !fused {
+            self.layers(b, ws, attention)?;
+        }
+        b.rmsnorm(&ws.x, &self.final_norm, self.eps, &mut ws.h)
+    }
+
+    /// Every layer on `ws.x`, op by op: the definition of the layer.
+    pub fn layers(
         &self,
         b: &B,
         ws: &mut Workspace<B>,
@@ -148,7 +163,6 @@ impl<B: Backend> Transformer<B> {
             )?;
             b.linear_residual(&ws.ffn, &layer.w_down, &mut ws.x)?;
         }
-        b.rmsnorm(&ws.x, &self.final_norm, self.eps, &mut ws.h)?;
         Ok(())
     }
 }

@@ -4,6 +4,7 @@
 
 pub mod attention;
 pub mod elementwise;
+pub mod expert_stack;
 pub mod linear;
 pub mod norm;
 pub mod rope;

@@ -1,0 +1,634 @@
+// The action expert's whole layer stack in one persistent launch: for every
+// layer of engine/src/model/transformer.rs with the expert attention,
+//
+//   qkv  = rmsnorm(x) * attn_norm . Wqkv^T                      (phase 1)
+//   attn = softmax(q [K_cache[0..nv]; k]^T / sqrt(d)) [V; v]     (phase 2)
+//   x   += attn . Wo^T                                           (phase 3)
+//   ffn  = swiglu(rmsnorm(x) * ffn_norm . [Wgate; Wup]^T)        (phase 4)
+//   x   += ffn . Wdown^T                                         (phase 5)
+//
+// with the numerics of the op-by-op kernels (fp16 storage, fp32
+// accumulation, each output rounded to fp16 once, x += rounded once).
+//
+// Why one launch: the expert's tick reads ~672 MB of weights in 32 layers of
+// 7 small dependent kernels each (1-5 us apiece, ~0.4 us boundary even with
+// programmatic launch): ~1.1 ms against a ~0.26 ms byte floor on an H100.
+// Here one block per SM stays resident for the whole stack and streams its
+// share of every weight matrix (and of the cache) through a ring of shared
+// memory slots with cp.async, NS - 2 slots ahead of what it computes. The
+// weights do not depend on the activations, so the stream runs ahead across
+// phase and layer boundaries while the block waits at a grid barrier; a
+// phase then finds its weights in shared memory and costs one read of its
+// (L2-resident) activations, a few mma.sync and a store.
+//
+// Work split (same formulas in the producer and the consumer; block b of B,
+// "range(b, U)" = units [b U / B, (b + 1) U / B)):
+//   phase 1: units of 16 rows of Wqkv (all of K = width): range(b, qkv/16)
+//   phase 2: items (head h, split s), S = max(1, B / heads) cache splits a
+//            head, range(b, heads S); split s takes cache positions
+//            [s nv / S, (s + 1) nv / S) in tiles of 64 keys (a K chunk and a
+//            V chunk each); split S - 1 also the n_q own keys (from qkv, not
+//            through the ring: they are this launch's data). Partials as in
+//            expert_attention.cu; the last split of a head to finish (a
+//            counter) merges the head's rows and writes attn.
+//   phase 3: units of 8 output columns of x (8 rows of Wo, K = heads d in
+//            chunks of 1024): range(b, width/8)
+//   phase 4: units of 8 j (8 gate rows + the 8 up rows): range(b, d_ff/8)
+//   phase 5: units of 8 output columns (8 rows of Wdown, K = d_ff in chunks of
+//            1024): range((b + 1) % B, width/8), so that they land on the
+//            blocks that phase 3 left without a unit.
+// Between phases a grid barrier (all B blocks are resident: the launch is
+// cooperative, one block per SM). Inter-block data (x, qkv, attn, ffn,
+// partials) is read through L2 (ld.global.cg / cp.async.cg), never from a
+// possibly stale L1 line.
+//
+// Shared memory (dynamic): the ring (NS slots of ES_SLOT_BYTES), a work area
+// (normalized x and the projection reductions, or the own-key tile and the
+// attention's stash) and the block's chunk list. NS comes from the launch's
+// dynamic shared memory size (the host gives as much as the device allows:
+// 11 slots on an H100, 3 on sm_86).
+//
+// Limits (the host checks them and runs the op-by-op path otherwise):
+// n_q <= 16, width % 32 == 0 and <= 512, d_ff % 32 == 0, heads * head_dim
+// % 32 == 0, head_dim in {32, 64, 128}, heads % kv_heads == 0, all base
+// pointers 16-byte aligned. The shared tile machinery (attention_tiles.cuh)
+// is placed before this text by compile.rs.
+
+#define ES_THREADS 256
+#define ES_WARPS 8
+#define ES_MAX_TOKENS 16
+#define ES_MAX_WIDTH 512
+#define ES_HS_STRIDE (ES_MAX_WIDTH + 8)  // halves: 8 token rows of a fragment load hit distinct banks
+#define ES_RED_STRIDE 20                  // floats per reduced row: 16 tokens + pad
+#define ES_SLOT_BYTES (KT * (MAX_D + PAD) * 2)  // 17408: a K or V tile, or 8192 halves of weights
+#define ES_SLOT_HALVES (ES_SLOT_BYTES / 2)
+#define ES_KCHUNK 1024                    // K columns of one o / down chunk (8 rows x 1024 = 16 KB)
+#define ES_HS_BYTES (ES_MAX_TOKENS * ES_HS_STRIDE * 2)
+#define ES_RED_BYTES (ES_WARPS * 8 * ES_RED_STRIDE * 4)
+#define ES_STASH_BYTES (ATT_WARPS * 16 * (MAX_D + 4) * 4 + 2 * ATT_WARPS * 16 * 4)
+#define ES_WORK_BYTES (ES_STASH_BYTES > ES_HS_BYTES + ES_RED_BYTES ? ES_STASH_BYTES : ES_HS_BYTES + ES_RED_BYTES)
+#define ES_MAX_LIST 256
+#define ES_FIXED_BYTES (ES_WORK_BYTES + ES_MAX_LIST * 4 + 64)
+
+// One layer's weights, as the host's table lays them out (6 device addresses).
+struct StackLayer {
+    const __half* attn_norm;
+    const __half* wqkv;
+    const __half* wo;
+    const __half* ffn_norm;
+    const __half* w_gate_up;
+    const __half* w_down;
+};
+
+// Every argument of the launch (one struct: the host mirrors it, #[repr(C)]).
+struct StackArgs {
+    const StackLayer* layers;
+    __half* x;     // [n_q, width]: the residual stream, updated in place
+    __half* qkv;   // [n_q, (heads + 2 kv_heads) d]
+    __half* attn;  // [n_q, heads d]
+    __half* ffn;   // [n_q, d_ff]
+    const __half* k_cache;  // [layer][kv_head][capacity][d]
+    const __half* v_cache;
+    const int* visible;     // n_visible, read on the device
+    float* part_o;          // [heads S][16][d]
+    float* part_ml;         // [heads S][16][2]
+    int* done;              // [heads]: zero between launches
+    unsigned* barrier;      // [2]: arrivals, generation
+    int n_layers, n_q, width, d_ff, heads, kv_heads, head_dim, capacity, splits;
+    float eps;
+};
+
+// ---- the grid barrier ----
+
+__device__ __forceinline__ unsigned ld_acquire(const unsigned* p) {
+    unsigned v;
+    asm volatile("ld.acquire.gpu.global.u32 %0, [%1];\n" : "=r"(v) : "l"(p) : "memory");
+    return v;
+}
+
+// Every block arrives; the last one resets the count and bumps the
+// generation the others wait on. The count is zero again afterwards, so the
+// next barrier (and the next launch) starts from a clean state.
+__device__ __forceinline__ void grid_barrier(unsigned* bar) {
+    __syncthreads();
+    if (threadIdx.x == 0) {
+        const unsigned gen = ld_acquire(bar + 1);  // cannot move before this block arrives
+        __threadfence();
+        if (atomicAdd(bar, 1u) == gridDim.x - 1) {
+            atomicExch(bar, 0u);
+            __threadfence();
+            atomicAdd(bar + 1, 1u);
+        } else {
+            while (ld_acquire(bar + 1) == gen) {
+            }
+        }
+        __threadfence();
+    }
+    __syncthreads();
+}
+
+// ---- the work split ----
+
+__device__ __forceinline__ int range_begin(int b, int units) { return (int)((long long)b * units / gridDim.x); }
+__device__ __forceinline__ int range_end(int b, int units) { return (int)((long long)(b + 1) * units / gridDim.x); }
+
+// Chunk list entries: kind (3 bits) | a (16 bits) | sub (13 bits).
+#define E_QKV 0
+#define E_KV 1
+#define E_O 2
+#define E_GU 3
+#define E_DOWN 4
+__device__ __forceinline__ unsigned entry(int kind, int a, int sub) {
+    return ((unsigned)kind << 29) | ((unsigned)a << 13) | (unsigned)sub;
+}
+
+struct Plan {
+    int nv, group, qkv_w, q_w, items;
+    int start[6];  // phase boundaries in the list
+    int n;         // entries per layer
+    const unsigned* list;
+};
+
+__device__ __forceinline__ void split_keys(const StackArgs& a, const Plan& p, int item, int& kb, int& ke) {
+    const int s = item % a.splits;
+    kb = (int)((long long)s * p.nv / a.splits);
+    ke = (int)((long long)(s + 1) * p.nv / a.splits);
+}
+
+// The block's chunks of one layer, in the order the consumer takes them.
+__device__ void build_list(const StackArgs& a, Plan& p, unsigned* list) {
+    const int b = blockIdx.x, B = gridDim.x;
+    int n = 0;
+    auto push = [&](unsigned e) {
+        if (n >= ES_MAX_LIST) __trap();  // the host bounds the list; never silently wrong
+        list[n++] = e;
+    };
+    p.start[0] = 0;
+    for (int u = range_begin(b, p.qkv_w / 16); u < range_end(b, p.qkv_w / 16); ++u) push(entry(E_QKV, u, 0));
+    p.start[1] = n;
+    for (int i = range_begin(b, p.items); i < range_end(b, p.items); ++i) {
+        int kb, ke;
+        split_keys(a, p, i, kb, ke);
+        for (int t = 0; t * KT < ke - kb; ++t) {
+            push(entry(E_KV, i, 2 * t));
+            push(entry(E_KV, i, 2 * t + 1));
+        }
+    }
+    p.start[2] = n;
+    const int kc_o = (p.q_w + ES_KCHUNK - 1) / ES_KCHUNK, kc_d = (a.d_ff + ES_KCHUNK - 1) / ES_KCHUNK;
+    for (int u = range_begin(b, a.width / 8); u < range_end(b, a.width / 8); ++u)
+        for (int c = 0; c < kc_o; ++c) push(entry(E_O, u, c));
+    p.start[3] = n;
+    for (int u = range_begin(b, a.d_ff / 8); u < range_end(b, a.d_ff / 8); ++u) push(entry(E_GU, u, 0));
+    p.start[4] = n;
+    const int bd = (b + 1) % B;
+    for (int u = range_begin(bd, a.width / 8); u < range_end(bd, a.width / 8); ++u)
+        for (int c = 0; c < kc_d; ++c) push(entry(E_DOWN, u, c));
+    p.start[5] = n;
+    p.n = n;
+}
+
+// ---- the ring ----
+
+// 16-byte unit u of weight row r (of a chunk whose rows hold `units` units)
+// sits at unit swz(u, r): XOR-swizzled within each full group of 8, so that
+// the 8 rows of an mma B fragment load hit distinct banks.
+__device__ __forceinline__ int swz(int u, int r, int units) { return (u | 7) < units ? (u ^ (r & 7)) : u; }
+
+__device__ __forceinline__ void cp_async_commit() { asm volatile("cp.async.commit_group;\n" ::: "memory"); }
+
+// Waits until at most n groups are pending (n is a runtime value; the
+// instruction takes an immediate).
+__device__ __forceinline__ void cp_async_wait_pending(int n) {
+    switch (n) {
+        case 0: asm volatile("cp.async.wait_group 0;\n" ::: "memory"); break;
+        case 1: asm volatile("cp.async.wait_group 1;\n" ::: "memory"); break;
+        case 2: asm volatile("cp.async.wait_group 2;\n" ::: "memory"); break;
+        case 3: asm volatile("cp.async.wait_group 3;\n" ::: "memory"); break;
+        case 4: asm volatile("cp.async.wait_group 4;\n" ::: "memory"); break;
+        case 5: asm volatile("cp.async.wait_group 5;\n" ::: "memory"); break;
+        case 6: asm volatile("cp.async.wait_group 6;\n" ::: "memory"); break;
+        case 7: asm volatile("cp.async.wait_group 7;\n" ::: "memory"); break;
+        case 8: asm volatile("cp.async.wait_group 8;\n" ::: "memory"); break;
+        case 9: asm volatile("cp.async.wait_group 9;\n" ::: "memory"); break;
+        case 10: asm volatile("cp.async.wait_group 10;\n" ::: "memory"); break;
+        case 11: asm volatile("cp.async.wait_group 11;\n" ::: "memory"); break;
+        case 12: asm volatile("cp.async.wait_group 12;\n" ::: "memory"); break;
+        default: asm volatile("cp.async.wait_group 0;\n" ::: "memory"); break;
+    }
+}
+
+// rows x cols halves (rows [0, 8) from src0, [8, 16) from src1, row stride
+// `stride`) into a slot as swizzled weight rows of `cols` halves.
+__device__ __forceinline__ void copy_weights(__half* slot, const __half* src0, const __half* src1, int rows,
+                                             size_t stride, int cols) {
+    const int units = cols / 8;
+    for (int i = threadIdx.x; i < rows * units; i += ES_THREADS) {
+        const int r = i / units, u = i % units;
+        const __half* src = (r < 8 ? src0 + (size_t)r * stride : src1 + (size_t)(r - 8) * stride) + u * 8;
+        cp_async16(slot + r * cols + swz(u, r, units) * 8, src, true);
+    }
+}
+
+struct Ring {
+    unsigned char* base;
+    int slots;
+    long long total;  // chunks of the whole launch: layers x entries a layer
+    long long issued;
+
+    __device__ __half* slot(long long j) const {
+        return reinterpret_cast<__half*>(base + (size_t)(j % slots) * ES_SLOT_BYTES);
+    }
+
+    // Copies chunk `issued` (or nothing past the end) and commits one group,
+    // so that the group count always matches the chunk count.
+    __device__ void issue(const StackArgs& a, const Plan& p) {
+        const long long j = issued++;
+        if (j < total) {
+            const int layer = (int)(j / p.n);
+            const unsigned e = p.list[j % p.n];
+            const int kind = e >> 29, x = (e >> 13) & 0xffff, sub = e & 0x1fff;
+            const StackLayer& L = a.layers[layer];
+            __half* dst = slot(j);
+            if (kind == E_QKV) {
+                const __half* w = L.wqkv + (size_t)16 * x * a.width;
+                copy_weights(dst, w, w + (size_t)8 * a.width, 16, a.width, a.width);
+            } else if (kind == E_KV) {
+                int kb, ke;
+                split_keys(a, p, x, kb, ke);
+                const int d = a.head_dim, kvh = (x / a.splits) / p.group, t = sub >> 1;
+                const int row0 = kb + t * KT, valid = min(KT, ke - row0);
+                const __half* src = ((sub & 1) ? a.v_cache : a.k_cache) +
+                                    (((size_t)layer * a.kv_heads + kvh) * a.capacity + row0) * d;
+                const int units = d / 8;
+                for (int i = threadIdx.x; i < KT * units; i += ES_THREADS) {
+                    const int r = i / units, u = i % units;
+                    const bool ok = r < valid;  // rows past the split are zero-filled, never read stale
+                    cp_async16(dst + r * (d + PAD) + u * 8, ok ? src + (size_t)r * d + u * 8 : src, ok);
+                }
+            } else if (kind == E_O || kind == E_DOWN) {
+                const bool o = kind == E_O;
+                const int K = o ? p.q_w : a.d_ff, c0 = sub * ES_KCHUNK, cols = min(ES_KCHUNK, K - c0);
+                const __half* w = (o ? L.wo : L.w_down) + (size_t)8 * x * K + c0;
+                copy_weights(dst, w, w, 8, K, cols);
+            } else {  // E_GU: gate rows 8x.. and the up rows d_ff + 8x..
+                const __half* g = L.w_gate_up + (size_t)8 * x * a.width;
+                copy_weights(dst, g, g + (size_t)a.d_ff * a.width, 16, a.width, a.width);
+            }
+        }
+        cp_async_commit();
+    }
+
+    // The next chunk (index j), with chunk j - 1 still valid: frees slot j - 2
+    // for chunk j + slots - 2, then waits for chunk j.
+    __device__ __half* acquire(const StackArgs& a, const Plan& p, long long j) {
+        __syncthreads();  // every thread is done with slot j - 2
+        issue(a, p);
+        cp_async_wait_pending(slots - 2);
+        __syncthreads();
+        return slot(j);
+    }
+};
+
+// ---- the projections ----
+
+__device__ __forceinline__ uint4 ldcg16(const __half* p) {
+    return __ldcg(reinterpret_cast<const uint4*>(p));
+}
+
+// out rows of tokens t < n_q: h = w * half(x * rsqrt(mean(x^2) + eps)), in
+// rmsnorm_f16's order; rows n_q..15 zero. One warp a token. Ends with a barrier.
+__device__ void normalize_tokens(const StackArgs& a, const __half* __restrict__ w, __half* hs) {
+    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
+    constexpr int PER_LANE = ES_MAX_WIDTH / 256;
+    for (int t = warp; t < ES_MAX_TOKENS; t += ES_WARPS) {
+        __half* row = hs + t * ES_HS_STRIDE;
+        if (t >= a.n_q) {
+            for (int k = lane * 8; k < a.width; k += 256) *reinterpret_cast<uint4*>(row + k) = make_uint4(0, 0, 0, 0);
+            continue;
+        }
+        uint4 v[PER_LANE];
+        float s = 0.f;
+#pragma unroll
+        for (int i = 0; i < PER_LANE; ++i) {
+            const int k = lane * 8 + i * 256;
+            v[i] = k < a.width ? ldcg16(a.x + (size_t)t * a.width + k) : make_uint4(0, 0, 0, 0);
+            const __half2* h = reinterpret_cast<const __half2*>(&v[i]);
+#pragma unroll
+            for (int j = 0; j < 4; ++j) {
+                const float2 f = __half22float2(h[j]);
+                s += f.x * f.x + f.y * f.y;
+            }
+        }
+#pragma unroll
+        for (int o = 16; o > 0; o >>= 1) s += __shfl_xor_sync(0xffffffffu, s, o);
+        const float inv = rsqrtf(s / (float)a.width + a.eps);
+#pragma unroll
+        for (int i = 0; i < PER_LANE; ++i) {
+            const int k = lane * 8 + i * 256;
+            if (k >= a.width) continue;
+            const uint4 g = __ldg(reinterpret_cast<const uint4*>(w + k));
+            __half2* h = reinterpret_cast<__half2*>(&v[i]);
+            const __half2* gw = reinterpret_cast<const __half2*>(&g);
+#pragma unroll
+            for (int j = 0; j < 4; ++j) {
+                const float2 f = __half22float2(h[j]);
+                h[j] = __hmul2(gw[j], __floats2half2_rn(f.x * inv, f.y * inv));
+            }
+            *reinterpret_cast<uint4*>(row + k) = v[i];
+        }
+    }
+    __syncthreads();
+}
+
+// acc (this warp's C fragment) += A[16 tokens x cols] . slot_rows^T over
+// this warp's k-steps of the chunk: n-tile warp % NT, k-steps warp / NT +
+// i ES_WARPS / NT. A from shared memory (the normalized x, row stride
+// ES_HS_STRIDE) or, A_GLOBAL, from global (row stride a_stride, rows >= n_q
+// zero), both at column offset 0 of `a`.
+template <int NT, bool A_GLOBAL>
+__device__ __forceinline__ void chunk_mma(float (&acc)[4], const __half* slot, int cols, const __half* a,
+                                          size_t a_stride, int n_q) {
+    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
+    const int g = lane >> 2, q = lane & 3;
+    constexpr int STEP = ES_WARPS / NT;
+    const int r = (warp % NT) * 8 + g, units = cols / 8, nks = cols / 32;
+    const __half* wrow = slot + r * cols;
+    const __half* ra = A_GLOBAL ? a + (size_t)g * a_stride : a + g * ES_HS_STRIDE;
+    const __half* rb = A_GLOBAL ? a + (size_t)(g + 8) * a_stride : a + (g + 8) * ES_HS_STRIDE;
+    const bool oka = !A_GLOBAL || g < n_q, okb = !A_GLOBAL || g + 8 < n_q;
+    const uint4 z = make_uint4(0, 0, 0, 0);
+    for (int ks0 = warp / NT; ks0 < nks; ks0 += 4 * STEP) {
+        uint4 av[4], bv[4], wv[4];
+#pragma unroll
+        for (int i = 0; i < 4; ++i) {  // the batch's loads first
+            const int ks = ks0 + i * STEP, k = ks * 32 + q * 8;
+            const bool in = ks < nks;
+            if (A_GLOBAL) {
+                av[i] = in && oka ? ldcg16(ra + k) : z;
+                bv[i] = in && okb ? ldcg16(rb + k) : z;
+            } else {
+                av[i] = in ? *reinterpret_cast<const uint4*>(ra + k) : z;
+                bv[i] = in ? *reinterpret_cast<const uint4*>(rb + k) : z;
+            }
+            wv[i] = in ? *reinterpret_cast<const uint4*>(wrow + swz(ks * 4 + q, r, units) * 8) : z;
+        }
+#pragma unroll
+        for (int i = 0; i < 4; ++i) {
+            const unsigned lo[4] = {av[i].x, bv[i].x, av[i].y, bv[i].y};
+            const unsigned hi[4] = {av[i].z, bv[i].z, av[i].w, bv[i].w};
+            mma16816(acc, lo, wv[i].x, wv[i].y);
+            mma16816(acc, hi, wv[i].z, wv[i].w);
+        }
+    }
+}
+
+// This warp's C fragment (token g: rows 2q, 2q + 1; token g + 8 the same)
+// into red[warp][row 0..7][token].
+__device__ __forceinline__ void stash_acc(const float (&acc)[4], float* red) {
+    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, g = lane >> 2, q = lane & 3;
+    float* r0 = red + (warp * 8 + 2 * q) * ES_RED_STRIDE;
+    float* r1 = r0 + ES_RED_STRIDE;
+    r0[g] = acc[0];
+    r1[g] = acc[1];
+    r0[g + 8] = acc[2];
+    r1[g + 8] = acc[3];
+}
+
+// Row r of n-tile nt, token t: the sum over that tile's warps, in warp order
+// (deterministic).
+template <int NT>
+__device__ __forceinline__ float reduced(const float* red, int nt, int r, int t) {
+    float s = 0.f;
+    for (int w = nt; w < ES_WARPS; w += NT) s += red[(w * 8 + r) * ES_RED_STRIDE + t];
+    return s;
+}
+
+// Phase 1: qkv[t][16u + r] for the unit's 16 rows.
+__device__ void qkv_unit(const StackArgs& a, const Plan& p, const __half* slot, int u, const __half* hs,
+                         float* red) {
+    float acc[4] = {0.f, 0.f, 0.f, 0.f};
+    chunk_mma<2, false>(acc, slot, a.width, hs, 0, a.n_q);
+    stash_acc(acc, red);
+    __syncthreads();
+    for (int i = threadIdx.x; i < 16 * a.n_q; i += ES_THREADS) {
+        const int rr = i % 16, t = i / 16;
+        a.qkv[(size_t)t * p.qkv_w + 16 * u + rr] = __float2half_rn(reduced<2>(red, rr / 8, rr % 8, t));
+    }
+}
+
+// Phase 4: ffn[t][8u + j] = silu(gate) * up for the unit's 8 j.
+__device__ void gate_up_unit(const StackArgs& a, const __half* slot, int u, const __half* hs, float* red) {
+    float acc[4] = {0.f, 0.f, 0.f, 0.f};
+    chunk_mma<2, false>(acc, slot, a.width, hs, 0, a.n_q);
+    stash_acc(acc, red);
+    __syncthreads();
+    for (int i = threadIdx.x; i < 8 * a.n_q; i += ES_THREADS) {
+        const int j = i % 8, t = i / 8;
+        const float gs = reduced<2>(red, 0, j, t), us = reduced<2>(red, 1, j, t);
+        a.ffn[(size_t)t * a.d_ff + 8 * u + j] = __float2half_rn(gs / (1.f + __expf(-gs)) * us);
+    }
+}
+
+// Phases 3 and 5: x[t][8u + r] += (A . W^T)[t][8u + r] for the unit's 8 rows
+// of W, K columns of A in chunks of ES_KCHUNK, rounded once.
+__device__ void residual_unit(const StackArgs& a, const Plan& p, Ring& ring, long long& cc, int u, int K,
+                              const __half* A, float* red) {
+    float acc[4] = {0.f, 0.f, 0.f, 0.f};
+    for (int c0 = 0; c0 < K; c0 += ES_KCHUNK) {
+        const __half* slot = ring.acquire(a, p, cc++);
+        chunk_mma<1, true>(acc, slot, min(ES_KCHUNK, K - c0), A + c0, K, a.n_q);
+    }
+    stash_acc(acc, red);
+    __syncthreads();
+    for (int i = threadIdx.x; i < 8 * a.n_q; i += ES_THREADS) {
+        const int r = i % 8, t = i / 8;
+        __half* dst = a.x + (size_t)t * a.width + 8 * u + r;
+        *dst = __float2half_rn(reduced<1>(red, 0, r, t) + __half2float(__ldcg(dst)));
+    }
+}
+
+// ---- phase 2: the attention ----
+
+// A-fragments of 16 query rows through L2 (qkv was written by other blocks).
+template <int D>
+__device__ __forceinline__ void load_q_cg(unsigned (&qa)[D / 16][4], const __half* ra, const __half* rb) {
+    const Lane ln;
+#pragma unroll
+    for (int k = 0; k < D / 16; ++k) {
+        const int c = k * 16 + 2 * ln.q;
+        qa[k][0] = ra ? __ldcg(reinterpret_cast<const unsigned*>(ra + c)) : 0u;
+        qa[k][1] = rb ? __ldcg(reinterpret_cast<const unsigned*>(rb + c)) : 0u;
+        qa[k][2] = ra ? __ldcg(reinterpret_cast<const unsigned*>(ra + c + 8)) : 0u;
+        qa[k][3] = rb ? __ldcg(reinterpret_cast<const unsigned*>(rb + c + 8)) : 0u;
+    }
+}
+
+// Item (head h, split s): the split's cache tiles from the ring (4 warps
+// take 16 keys of each), the own keys on the last split, the 4 warps'
+// states combined into the item's partial; the head's last item merges.
+template <int D>
+__device__ void attention_item(const StackArgs& a, const Plan& p, Ring& ring, long long& cc, int item,
+                               unsigned char* work, int* flag) {
+    const int h = item / a.splits, s = item % a.splits, kvh = h / p.group;
+    int kb, ke;
+    split_keys(a, p, item, kb, ke);
+    const int warp = threadIdx.x >> 5;
+    const bool attends = warp < ATT_WARPS;
+    const Lane ln;
+    const float qk_scale = rsqrtf((float)D) * LOG2E;
+    const bool ra_ok = ln.g < a.n_q, rb_ok = ln.g + 8 < a.n_q;
+    unsigned qa[D / 16][4];
+    WarpAcc<D> acc;
+    acc.init();
+    if (attends)
+        load_q_cg<D>(qa, ra_ok ? a.qkv + (size_t)ln.g * p.qkv_w + (size_t)h * D : nullptr,
+                     rb_ok ? a.qkv + (size_t)(ln.g + 8) * p.qkv_w + (size_t)h * D : nullptr);
+
+    for (int t = 0; t * KT < ke - kb; ++t) {
+        const __half* ks = ring.acquire(a, p, cc++);
+        const __half* vs = ring.acquire(a, p, cc++);
+        const int lim = ke - kb - t * KT - 1 - warp * 16;  // last valid key of the warp's 16
+        if (attends && lim >= 0)
+            attend_slice<D, 16>(acc, qa, ks + warp * 16 * (D + PAD), vs + warp * 16 * (D + PAD), ra_ok ? lim : -1,
+                                rb_ok ? lim : -1, qk_scale);
+    }
+
+    if (s == a.splits - 1) {  // the n_q own keys and values, from qkv
+        __half* ko = reinterpret_cast<__half*>(work);
+        __half* vo = ko + 16 * (D + PAD);
+        for (int i = threadIdx.x; i < 16 * (D / 8); i += ES_THREADS) {
+            const int r = i / (D / 8), c = (i % (D / 8)) * 8;
+            const bool ok = r < a.n_q;
+            const __half* row = a.qkv + (size_t)r * p.qkv_w;
+            const uint4 z = make_uint4(0, 0, 0, 0);
+            *reinterpret_cast<uint4*>(ko + r * (D + PAD) + c) =
+                ok ? ldcg16(row + (size_t)(a.heads + kvh) * D + c) : z;
+            *reinterpret_cast<uint4*>(vo + r * (D + PAD) + c) =
+                ok ? ldcg16(row + (size_t)(a.heads + a.kv_heads + kvh) * D + c) : z;
+        }
+        __syncthreads();
+        if (warp == 0)
+            attend_slice<D, 16>(acc, qa, ko, vo, ra_ok ? a.n_q - 1 : -1, rb_ok ? a.n_q - 1 : -1, qk_scale);
+    }
+    __syncthreads();  // the stash below reuses the own tile's memory
+
+    float* obuf = reinterpret_cast<float*>(work);
+    float* mbuf = obuf + ATT_WARPS * 16 * (MAX_D + 4);
+    float* lbuf = mbuf + ATT_WARPS * 16;
+    if (attends) stash<D>(acc, obuf + warp * 16 * (D + 4), mbuf + warp * 16, lbuf + warp * 16);
+    __syncthreads();
+    for (int x = threadIdx.x; x < a.n_q * (D / 4); x += ES_THREADS) {
+        const int r = x / (D / 4), c = (x % (D / 4)) * 4;
+        float m, l;
+        float4 o;
+        combine<D, ATT_WARPS>(obuf, mbuf, lbuf, 0, r, c, m, l, o);
+        const size_t pi = (size_t)item * 16 + r;
+        *reinterpret_cast<float4*>(a.part_o + pi * D + c) = o;
+        if (c == 0) *reinterpret_cast<float2*>(a.part_ml + pi * 2) = make_float2(m, l);
+    }
+    __threadfence();
+    __syncthreads();
+    if (threadIdx.x == 0) *flag = atomicAdd(a.done + h, 1) == a.splits - 1;
+    __syncthreads();
+    if (*flag) {
+        __threadfence();
+        for (int x = threadIdx.x; x < a.n_q * (D / 4); x += ES_THREADS) {
+            const int i = x / (D / 4), c = (x % (D / 4)) * 4;
+            float m = NEG_INF;
+            for (int sp = 0; sp < a.splits; ++sp)
+                m = fmaxf(m, __ldcg(a.part_ml + (((size_t)h * a.splits + sp) * 16 + i) * 2));
+            float l = 0.f;
+            float4 o = make_float4(0.f, 0.f, 0.f, 0.f);
+            for (int sp = 0; sp < a.splits; ++sp) {
+                const size_t pi = ((size_t)h * a.splits + sp) * 16 + i;
+                const float2 ml = __ldcg(reinterpret_cast<const float2*>(a.part_ml + pi * 2));
+                const float f = ml.x == NEG_INF ? 0.f : exp2f(ml.x - m);  // empty splits weigh 0
+                const float4 v = __ldcg(reinterpret_cast<const float4*>(a.part_o + pi * D + c));
+                l += f * ml.y;
+                o.x += f * v.x;
+                o.y += f * v.y;
+                o.z += f * v.z;
+                o.w += f * v.w;
+            }
+            const float inv = 1.f / l;  // l >= 1: the split holding the row's max adds exp2(0)
+            const __half2 lo = __floats2half2_rn(o.x * inv, o.y * inv), hi = __floats2half2_rn(o.z * inv, o.w * inv);
+            uint2 packed;
+            packed.x = *reinterpret_cast<const unsigned*>(&lo);
+            packed.y = *reinterpret_cast<const unsigned*>(&hi);
+            *reinterpret_cast<uint2*>(a.attn + (size_t)i * p.q_w + (size_t)h * D + c) = packed;
+        }
+        if (threadIdx.x == 0) a.done[h] = 0;
+    }
+    __syncthreads();  // *flag is rewritten by the next item
+}
+
+// ---- the kernel ----
+
+// grid = B blocks, all resident (cooperative launch, one a SM), block
+// ES_THREADS, dynamic shared memory ES_FIXED_BYTES + NS * ES_SLOT_BYTES
+// with 3 <= NS <= 14.
+extern "C" __global__ void __launch_bounds__(ES_THREADS, 1) expert_stack_f16(const StackArgs a) {
+    extern __shared__ __align__(16) unsigned char es_smem[];
+    __shared__ Plan plan;
+    unsigned dyn;
+    asm("mov.u32 %0, %%dynamic_smem_size;\n" : "=r"(dyn));
+    const int slots = min(14, dyn > ES_FIXED_BYTES ? (int)((dyn - ES_FIXED_BYTES) / ES_SLOT_BYTES) : 0);
+    if (slots < 3 || blockDim.x != ES_THREADS) __trap();  // the host never launches it so
+    unsigned char* work = es_smem + (size_t)slots * ES_SLOT_BYTES;
+    unsigned* list = reinterpret_cast<unsigned*>(work + ES_WORK_BYTES);
+    int* flag = reinterpret_cast<int*>(list + ES_MAX_LIST);
+
+    // The plan reads n_visible before the previous kernel is waited for: it
+    // is written by a copy that precedes this launch in stream order, which
+    // programmatic launch does not relax (it orders only kernel after kernel).
+    if (threadIdx.x == 0) {
+        plan.nv = min(max(*a.visible, 0), a.capacity);
+        plan.group = a.heads / a.kv_heads;
+        plan.qkv_w = (a.heads + 2 * a.kv_heads) * a.head_dim;
+        plan.q_w = a.heads * a.head_dim;
+        plan.items = a.heads * a.splits;
+        plan.list = list;
+        build_list(a, plan, list);
+    }
+    __syncthreads();
+    const Plan p = plan;
+    // The weights and the visible cache are constant for the launch: the
+    // first chunks may stream before the previous kernel is waited for.
+    Ring ring{es_smem, slots, (long long)a.n_layers * p.n, 0};
+    for (int i = 0; i < slots - 2; ++i) ring.issue(a, p);
+    wait_for_previous_kernel();
+
+    __half* hs = reinterpret_cast<__half*>(work);
+    float* red = reinterpret_cast<float*>(work + ES_HS_BYTES);
+    const int b = blockIdx.x, bd = (b + 1) % gridDim.x;
+    long long cc = 0;
+    for (int layer = 0; layer < a.n_layers; ++layer) {
+        const StackLayer& L = a.layers[layer];
+        normalize_tokens(a, L.attn_norm, hs);
+        for (int u = range_begin(b, p.qkv_w / 16); u < range_end(b, p.qkv_w / 16); ++u)
+            qkv_unit(a, p, ring.acquire(a, p, cc++), u, hs, red);
+        grid_barrier(a.barrier);
+
+        for (int i = range_begin(b, p.items); i < range_end(b, p.items); ++i) {
+            if (a.head_dim == 128) attention_item<128>(a, p, ring, cc, i, work, flag);
+            else if (a.head_dim == 64) attention_item<64>(a, p, ring, cc, i, work, flag);
+            else attention_item<32>(a, p, ring, cc, i, work, flag);
+        }
+        grid_barrier(a.barrier);
+
+        for (int u = range_begin(b, a.width / 8); u < range_end(b, a.width / 8); ++u)
+            residual_unit(a, p, ring, cc, u, p.q_w, a.attn, red);
+        grid_barrier(a.barrier);
+
+        normalize_tokens(a, L.ffn_norm, hs);
+        for (int u = range_begin(b, a.d_ff / 8); u < range_end(b, a.d_ff / 8); ++u)
+            gate_up_unit(a, ring.acquire(a, p, cc++), u, hs, red);
+        grid_barrier(a.barrier);
+
+        for (int u = range_begin(bd, a.width / 8); u < range_end(bd, a.width / 8); ++u)
+            residual_unit(a, p, ring, cc, u, a.d_ff, a.ffn, red);
+        if (layer + 1 < a.n_layers) grid_barrier(a.barrier);
+    }
+    cp_async_wait_all();
+}

@@ -1,0 +1,373 @@
+//! `expert_stack.cu`: the action expert's whole layer stack in one
+//! persistent, cooperative launch (one block a SM streaming its share of
+//! every weight through a ring of shared memory, grid barriers between the
+//! phases of a layer). Design and times: `docs/kernels/expert_stack.md`.
+
+use super::attention::AttnGeom;
+use crate::{CudaError, DevBuf, Gpu, Result};
+use cudarc::driver::{sys, LaunchConfig};
+
+/// Threads of a block (the `.cu`'s `ES_THREADS`).
+const THREADS: u32 = 256;
+/// One ring slot: a 64-key tile of head_dim 128 with its padding (`ES_SLOT_BYTES`).
+const SLOT_BYTES: usize = 64 * (128 + 8) * 2;
+/// Shared memory besides the ring: the work area, the chunk list and slack
+/// (`ES_FIXED_BYTES`).
+const FIXED_BYTES: usize = WORK_BYTES + 4 * MAX_LIST + 64;
+const WORK_BYTES: usize = {
+    let stash = 4 * 16 * (128 + 4) * 4 + 2 * 4 * 16 * 4;
+    let linear = 16 * (512 + 8) * 2 + 8 * 8 * 20 * 4;
+    if stash > linear {
+        stash
+    } else {
+        linear
+    }
+};
+/// Chunks a block takes in one layer, at most (`ES_MAX_LIST`).
+const MAX_LIST: usize = 256;
+/// Ring slots the kernel uses at most, and needs at least.
+const MAX_SLOTS: usize = 14;
+const MIN_SLOTS: usize = 3;
+/// The kernel's static shared memory (its `Plan`), beside the dynamic.
+const STATIC_BYTES: usize = 64;
+/// Widest expert the kernel takes (`ES_MAX_WIDTH`), and most tokens.
+const MAX_WIDTH: usize = 512;
+const MAX_TOKENS: usize = 16;
+/// K columns of one output-projection chunk (`ES_KCHUNK`).
+const KCHUNK: usize = 1024;
+
+/// The shapes of an expert layer stack.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StackGeom {
+    pub layers: usize,
+    /// Query rows (the expert's tokens).
+    pub tokens: usize,
+    pub width: usize,
+    pub d_ff: usize,
+    pub attn: AttnGeom,
+    pub eps_bits: u32,
+}
+
+impl StackGeom {
+    /// Why the fused kernel cannot run these shapes (then the caller runs the
+    /// layers op by op), or `None`.
+    pub fn unsupported(&self) -> Option<String> {
+        let a = self.attn;
+        let why = if self.layers == 0 || self.tokens == 0 || self.tokens > MAX_TOKENS {
+            format!(
+                "{} tokens, {} layers (1..={MAX_TOKENS} tokens)",
+                self.tokens, self.layers
+            )
+        } else if !self.width.is_multiple_of(32) || self.width > MAX_WIDTH {
+            format!(
+                "width {} (a multiple of 32, at most {MAX_WIDTH})",
+                self.width
+            )
+        } else if self.d_ff == 0 || !self.d_ff.is_multiple_of(32) {
+            format!("d_ff {} (a multiple of 32)", self.d_ff)
+        } else if !matches!(a.head_dim, 32 | 64 | 128)
+            || a.kv_heads == 0
+            || !a.heads.is_multiple_of(a.kv_heads)
+            || !(a.heads * a.head_dim).is_multiple_of(32)
+            || !a.qkv_width().is_multiple_of(16)
+        {
+            format!("attention {a:?} (head_dim 32, 64 or 128; heads a multiple of kv_heads)")
+        } else {
+            return None;
+        };
+        Some(format!("expert_stack: {why}"))
+    }
+}
+
+/// One layer's weights, as device addresses: attention norm, `[q; k; v]`,
+/// output projection, FFN norm, `[gate; up]`, down projection.
+pub type LayerPtrs = [u64; 6];
+
+/// The launch's arguments, laid out as the kernel's `StackArgs`.
+#[repr(C)]
+#[derive(Clone, Copy)]
+struct StackArgs {
+    layers: u64,
+    x: u64,
+    qkv: u64,
+    attn: u64,
+    ffn: u64,
+    k_cache: u64,
+    v_cache: u64,
+    visible: u64,
+    part_o: u64,
+    part_ml: u64,
+    done: u64,
+    barrier: u64,
+    n_layers: i32,
+    n_q: i32,
+    width: i32,
+    d_ff: i32,
+    heads: i32,
+    kv_heads: i32,
+    head_dim: i32,
+    capacity: i32,
+    splits: i32,
+    eps: f32,
+}
+
+/// The prepared launch for one stack and cache capacity: the device table
+/// of the layers' weights, the attention's partials, the counters and the
+/// grid barrier (zero between launches), and the launch shape. Launches of
+/// one `ExpertStack` must not overlap (they share the barrier): the expert
+/// runs on one stream.
+pub struct ExpertStack {
+    pub geom: StackGeom,
+    pub capacity: usize,
+    /// Cache splits a head (`S`).
+    pub splits: usize,
+    /// Ring slots and the dynamic shared memory they take.
+    pub slots: usize,
+    pub smem_bytes: usize,
+    /// Blocks of the launch: one a SM.
+    pub blocks: usize,
+    table: DevBuf,
+    part_o: DevBuf,
+    part_ml: DevBuf,
+    done: DevBuf,
+    barrier: DevBuf,
+}
+
+fn as_i32(v: usize, what: &str) -> Result<i32> {
+    i32::try_from(v).map_err(|_| CudaError::Shape(format!("expert_stack: {what} {v} too large")))
+}
+
+fn device_attr(gpu: &Gpu, a: sys::CUdevice_attribute) -> Result<usize> {
+    Ok(gpu.ctx.attribute(a)?.max(0) as usize)
+}
+
+impl ExpertStack {
+    /// Prepares the launch: checks the shapes, the device (cooperative
+    /// launch, shared memory for at least 3 ring slots, one block a SM
+    /// resident) and that no block's chunk list can overflow at any cache
+    /// length up to `capacity`.
+    pub fn new(gpu: &Gpu, geom: StackGeom, layers: &[LayerPtrs], capacity: usize) -> Result<Self> {
+        if let Some(why) = geom.unsupported() {
+            return Err(CudaError::Shape(why));
+        }
+        if layers.len() != geom.layers {
+            return Err(CudaError::Shape(format!(
+                "expert_stack: {} layer tables for {} layers",
+                layers.len(),
+                geom.layers
+            )));
+        }
+        if let Some(p) = layers.iter().flatten().find(|p| **p % 16 != 0) {
+            return Err(CudaError::Shape(format!(
+                "expert_stack: weight address {p:#x} is not 16-byte aligned"
+            )));
+        }
+        if device_attr(
+            gpu,
+            sys::CUdevice_attribute::CU_DEVICE_ATTRIBUTE_COOPERATIVE_LAUNCH,
+        )? == 0
+        {
+            return Err(CudaError::Shape(
+                "expert_stack: the device has no cooperative launch".into(),
+            ));
+        }
+        let optin = device_attr(
+            gpu,
+            sys::CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MAX_SHARED_MEMORY_PER_BLOCK_OPTIN,
+        )?;
+        let slots = (optin.saturating_sub(STATIC_BYTES + FIXED_BYTES) / SLOT_BYTES).min(MAX_SLOTS);
+        if slots < MIN_SLOTS {
+            return Err(CudaError::Shape(format!(
+                "expert_stack: {optin} bytes of shared memory a block hold {slots} ring slots (at least {MIN_SLOTS})"
+            )));
+        }
+        let smem_bytes = FIXED_BYTES + slots * SLOT_BYTES;
+        let func = gpu.func("expert_stack_f16")?;
+        gpu.ctx.bind_to_thread()?;
+        func.set_attribute(
+            sys::CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES,
+            smem_bytes as i32,
+        )?;
+        let mut resident: std::ffi::c_int = 0;
+        // SAFETY: a valid function handle; the call writes one int.
+        unsafe {
+            sys::cuOccupancyMaxActiveBlocksPerMultiprocessor(
+                &mut resident,
+                func.cu_function(),
+                THREADS as i32,
+                smem_bytes,
+            )
+        }
+        .result()?;
+        if resident < 1 {
+            return Err(CudaError::Shape(format!(
+                "expert_stack: no block of {THREADS} threads and {smem_bytes} bytes of shared memory fits a SM"
+            )));
+        }
+        let blocks = gpu.sm_count;
+        let a = geom.attn;
+        let splits = (blocks / a.heads).max(1);
+        let per_block = |units: usize| units.div_ceil(blocks);
+        let split_len = capacity.div_ceil(splits);
+        let list = per_block(a.qkv_width() / 16)
+            + per_block(a.heads * splits) * 2 * split_len.div_ceil(64)
+            + per_block(geom.width / 8) * (a.heads * a.head_dim).div_ceil(KCHUNK)
+            + per_block(geom.d_ff / 8)
+            + per_block(geom.width / 8) * geom.d_ff.div_ceil(KCHUNK);
+        if list > MAX_LIST {
+            return Err(CudaError::Shape(format!(
+                "expert_stack: a block would take {list} chunks a layer at capacity {capacity} (at most {MAX_LIST})"
+            )));
+        }
+        let table = gpu.alloc(8 * 6 * layers.len())?;
+        let flat: Vec<u64> = layers.iter().flatten().copied().collect();
+        gpu.upload(&table, 0, &flat)?;
+        let parts = a.heads * splits * 16;
+        let done = gpu.alloc(4 * a.heads)?;
+        gpu.memset(&done, 0)?;
+        let barrier = gpu.alloc(8)?;
+        gpu.memset(&barrier, 0)?;
+        Ok(ExpertStack {
+            geom,
+            capacity,
+            splits,
+            slots,
+            smem_bytes,
+            blocks,
+            table,
+            part_o: gpu.alloc(4 * parts * a.head_dim)?,
+            part_ml: gpu.alloc(4 * parts * 2)?,
+            done,
+            barrier,
+        })
+    }
+
+    /// Runs every layer on `x` (`[tokens, width]`, updated in place), with
+    /// `qkv`, `attn` and `ffn` as the layers' activations, attending to
+    /// `k_cache` / `v_cache` (`[layer][kv_head][capacity][head_dim]`)
+    /// positions `0..*visible` (one i32 read on the device, clamped to the
+    /// capacity) and to the tokens' own keys.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run(
+        &self,
+        gpu: &Gpu,
+        x: &DevBuf,
+        qkv: &DevBuf,
+        attn: &DevBuf,
+        ffn: &DevBuf,
+        k_cache: &DevBuf,
+        v_cache: &DevBuf,
+        visible: &DevBuf,
+    ) -> Result<()> {
+        let g = self.geom;
+        let a = g.attn;
+        let cache = 2 * g.layers * a.kv_heads * self.capacity * a.head_dim;
+        for (buf, bytes, what) in [
+            (x, 2 * g.tokens * g.width, "x"),
+            (qkv, 2 * g.tokens * a.qkv_width(), "qkv"),
+            (attn, 2 * g.tokens * a.heads * a.head_dim, "attn"),
+            (ffn, 2 * g.tokens * g.d_ff, "ffn"),
+            (k_cache, cache, "K cache"),
+            (v_cache, cache, "V cache"),
+            (visible, 4, "visible"),
+        ] {
+            if buf.bytes < bytes {
+                return Err(CudaError::Shape(format!(
+                    "expert_stack: {what} holds {} bytes, needs {bytes}",
+                    buf.bytes
+                )));
+            }
+            if buf.ptr % 16 != 0 {
+                return Err(CudaError::Shape(format!(
+                    "expert_stack: {what} is not 16-byte aligned"
+                )));
+            }
+        }
+        let mut args = StackArgs {
+            layers: self.table.ptr,
+            x: x.ptr,
+            qkv: qkv.ptr,
+            attn: attn.ptr,
+            ffn: ffn.ptr,
+            k_cache: k_cache.ptr,
+            v_cache: v_cache.ptr,
+            visible: visible.ptr,
+            part_o: self.part_o.ptr,
+            part_ml: self.part_ml.ptr,
+            done: self.done.ptr,
+            barrier: self.barrier.ptr,
+            n_layers: as_i32(g.layers, "layers")?,
+            n_q: as_i32(g.tokens, "tokens")?,
+            width: as_i32(g.width, "width")?,
+            d_ff: as_i32(g.d_ff, "d_ff")?,
+            heads: as_i32(a.heads, "heads")?,
+            kv_heads: as_i32(a.kv_heads, "kv_heads")?,
+            head_dim: as_i32(a.head_dim, "head_dim")?,
+            capacity: as_i32(self.capacity, "capacity")?,
+            splits: as_i32(self.splits, "splits")?,
+            eps: f32::from_bits(g.eps_bits),
+        };
+        let cfg = LaunchConfig {
+            grid_dim: (self.blocks as u32, 1, 1),
+            block_dim: (THREADS, 1, 1),
+            shared_mem_bytes: self.smem_bytes as u32,
+        };
+        let mut params = [&mut args as *mut StackArgs as *mut std::ffi::c_void];
+        // SAFETY: one parameter, the kernel's `StackArgs`, mirrored above;
+        // every buffer was checked to hold what the shapes read and write.
+        unsafe { gpu.launch_cooperative("expert_stack_f16", cfg, &mut params) }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn geom(tokens: usize, width: usize, d_ff: usize, head_dim: usize) -> StackGeom {
+        StackGeom {
+            layers: 2,
+            tokens,
+            width,
+            d_ff,
+            attn: AttnGeom {
+                heads: 32,
+                kv_heads: 32,
+                head_dim,
+            },
+            eps_bits: 1e-6f32.to_bits(),
+        }
+    }
+
+    #[test]
+    fn the_limits_name_what_is_out_of_range() {
+        assert_eq!(geom(10, 512, 1376, 128).unsupported(), None);
+        assert!(geom(17, 512, 1376, 128)
+            .unsupported()
+            .unwrap()
+            .contains("17 tokens"));
+        assert!(geom(10, 1024, 1376, 128)
+            .unsupported()
+            .unwrap()
+            .contains("width 1024"));
+        assert!(geom(10, 64, 172, 32)
+            .unsupported()
+            .unwrap()
+            .contains("d_ff 172"));
+        assert!(geom(10, 512, 1376, 16)
+            .unsupported()
+            .unwrap()
+            .contains("head_dim"));
+    }
+
+    #[test]
+    fn the_shared_memory_layout_matches_the_kernel() {
+        // ES_SLOT_BYTES, ES_WORK_BYTES (the attention's stash is the larger),
+        // ES_FIXED_BYTES; an H100 (227 KB opt-in) gets 11 slots, sm_86 (99 KB) 3.
+        assert_eq!(SLOT_BYTES, 17408);
+        assert_eq!(WORK_BYTES, 34304);
+        assert_eq!(FIXED_BYTES, 35392);
+        assert_eq!((232448 - STATIC_BYTES - FIXED_BYTES) / SLOT_BYTES, 11);
+        assert_eq!((101376 - STATIC_BYTES - FIXED_BYTES) / SLOT_BYTES, 3);
+        assert_eq!(std::mem::size_of::<StackArgs>(), 136);
+    }
+}
