@@ -341,45 +341,63 @@ __device__ void normalize_tokens(const StackArgs& a, const __half* __restrict__ 
     __syncthreads();
 }
 
-// acc (this warp's C fragment) += A[16 tokens x cols] . slot_rows^T over
-// this warp's k-steps of the chunk: n-tile warp % NT, k-steps warp / NT +
-// i ES_WARPS / NT. A from shared memory (the normalized x, row stride
-// ES_HS_STRIDE) or, A_GLOBAL, from global (row stride a_stride, rows >= n_q
-// zero), both at column offset 0 of `a`.
+// A warp's share of one chunk's A operand: rows g and g + 8 of its k-steps
+// warp / NT + i ES_WARPS / NT, i < 4 (a chunk has at most 4 ES_WARPS / NT
+// k-steps of 32: 512 columns for NT = 2, 1024 for NT = 1).
+struct AFrag {
+    uint4 a[4], b[4];
+};
+
+// From shared memory (the normalized x, row stride ES_HS_STRIDE) or,
+// A_GLOBAL, from global through L2 (row stride a_stride, rows >= n_q zero),
+// columns from `a` on. Global loads are only issued here: the caller may
+// compute on an earlier fragment while they are in flight.
 template <int NT, bool A_GLOBAL>
-__device__ __forceinline__ void chunk_mma(float (&acc)[4], const __half* slot, int cols, const __half* a,
-                                          size_t a_stride, int n_q) {
+__device__ __forceinline__ void load_a(AFrag& f, int cols, const __half* a, size_t a_stride, int n_q) {
+    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
+    const int g = lane >> 2, q = lane & 3;
+    constexpr int STEP = ES_WARPS / NT;
+    const int nks = cols / 32;
+    const __half* ra = A_GLOBAL ? a + (size_t)g * a_stride : a + g * ES_HS_STRIDE;
+    const __half* rb = A_GLOBAL ? a + (size_t)(g + 8) * a_stride : a + (g + 8) * ES_HS_STRIDE;
+    const bool oka = !A_GLOBAL || g < n_q, okb = !A_GLOBAL || g + 8 < n_q;
+    const uint4 z = make_uint4(0, 0, 0, 0);
+#pragma unroll
+    for (int i = 0; i < 4; ++i) {
+        const int ks = warp / NT + i * STEP, k = ks * 32 + q * 8;
+        const bool in = ks < nks;
+        if (A_GLOBAL) {
+            f.a[i] = in && oka ? ldcg16(ra + k) : z;
+            f.b[i] = in && okb ? ldcg16(rb + k) : z;
+        } else {
+            f.a[i] = in ? *reinterpret_cast<const uint4*>(ra + k) : z;
+            f.b[i] = in ? *reinterpret_cast<const uint4*>(rb + k) : z;
+        }
+    }
+}
+
+// acc (this warp's C fragment, n-tile warp % NT) += A . slot_rows^T over
+// the warp's k-steps of the chunk (`cols` columns of swizzled weight rows).
+template <int NT>
+__device__ __forceinline__ void mma_chunk(float (&acc)[4], const __half* slot, int cols, const AFrag& f) {
     const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
     const int g = lane >> 2, q = lane & 3;
     constexpr int STEP = ES_WARPS / NT;
     const int r = (warp % NT) * 8 + g, units = cols / 8, nks = cols / 32;
     const __half* wrow = slot + r * cols;
-    const __half* ra = A_GLOBAL ? a + (size_t)g * a_stride : a + g * ES_HS_STRIDE;
-    const __half* rb = A_GLOBAL ? a + (size_t)(g + 8) * a_stride : a + (g + 8) * ES_HS_STRIDE;
-    const bool oka = !A_GLOBAL || g < n_q, okb = !A_GLOBAL || g + 8 < n_q;
-    const uint4 z = make_uint4(0, 0, 0, 0);
-    for (int ks0 = warp / NT; ks0 < nks; ks0 += 4 * STEP) {
-        uint4 av[4], bv[4], wv[4];
+    uint4 wv[4];
 #pragma unroll
-        for (int i = 0; i < 4; ++i) {  // the batch's loads first
-            const int ks = ks0 + i * STEP, k = ks * 32 + q * 8;
-            const bool in = ks < nks;
-            if (A_GLOBAL) {
-                av[i] = in && oka ? ldcg16(ra + k) : z;
-                bv[i] = in && okb ? ldcg16(rb + k) : z;
-            } else {
-                av[i] = in ? *reinterpret_cast<const uint4*>(ra + k) : z;
-                bv[i] = in ? *reinterpret_cast<const uint4*>(rb + k) : z;
-            }
-            wv[i] = in ? *reinterpret_cast<const uint4*>(wrow + swz(ks * 4 + q, r, units) * 8) : z;
-        }
+    for (int i = 0; i < 4; ++i) {
+        const int ks = warp / NT + i * STEP;
+        wv[i] = ks < nks ? *reinterpret_cast<const uint4*>(wrow + swz(ks * 4 + q, r, units) * 8)
+                         : make_uint4(0, 0, 0, 0);
+    }
 #pragma unroll
-        for (int i = 0; i < 4; ++i) {
-            const unsigned lo[4] = {av[i].x, bv[i].x, av[i].y, bv[i].y};
-            const unsigned hi[4] = {av[i].z, bv[i].z, av[i].w, bv[i].w};
-            mma16816(acc, lo, wv[i].x, wv[i].y);
-            mma16816(acc, hi, wv[i].z, wv[i].w);
-        }
+    for (int i = 0; i < 4; ++i) {
+        const unsigned lo[4] = {f.a[i].x, f.b[i].x, f.a[i].y, f.b[i].y};
+        const unsigned hi[4] = {f.a[i].z, f.b[i].z, f.a[i].w, f.b[i].w};
+        mma16816(acc, lo, wv[i].x, wv[i].y);
+        mma16816(acc, hi, wv[i].z, wv[i].w);
     }
 }
 
@@ -408,7 +426,9 @@ __device__ __forceinline__ float reduced(const float* red, int nt, int r, int t)
 __device__ void qkv_unit(const StackArgs& a, const Plan& p, const __half* slot, int u, const __half* hs,
                          float* red) {
     float acc[4] = {0.f, 0.f, 0.f, 0.f};
-    chunk_mma<2, false>(acc, slot, a.width, hs, 0, a.n_q);
+    AFrag f;
+    load_a<2, false>(f, a.width, hs, 0, a.n_q);
+    mma_chunk<2>(acc, slot, a.width, f);
     stash_acc(acc, red);
     __syncthreads();
     for (int i = threadIdx.x; i < 16 * a.n_q; i += ES_THREADS) {
@@ -420,7 +440,9 @@ __device__ void qkv_unit(const StackArgs& a, const Plan& p, const __half* slot, 
 // Phase 4: ffn[t][8u + j] = silu(gate) * up for the unit's 8 j.
 __device__ void gate_up_unit(const StackArgs& a, const __half* slot, int u, const __half* hs, float* red) {
     float acc[4] = {0.f, 0.f, 0.f, 0.f};
-    chunk_mma<2, false>(acc, slot, a.width, hs, 0, a.n_q);
+    AFrag f;
+    load_a<2, false>(f, a.width, hs, 0, a.n_q);
+    mma_chunk<2>(acc, slot, a.width, f);
     stash_acc(acc, red);
     __syncthreads();
     for (int i = threadIdx.x; i < 8 * a.n_q; i += ES_THREADS) {
@@ -431,13 +453,17 @@ __device__ void gate_up_unit(const StackArgs& a, const __half* slot, int u, cons
 }
 
 // Phases 3 and 5: x[t][8u + r] += (A . W^T)[t][8u + r] for the unit's 8 rows
-// of W, K columns of A in chunks of ES_KCHUNK, rounded once.
+// of W, K columns of A in chunks of ES_KCHUNK, rounded once. Each chunk's A
+// is loaded (from L2) before its weights are waited for.
 __device__ void residual_unit(const StackArgs& a, const Plan& p, Ring& ring, long long& cc, int u, int K,
                               const __half* A, float* red) {
     float acc[4] = {0.f, 0.f, 0.f, 0.f};
+#pragma unroll 1
     for (int c0 = 0; c0 < K; c0 += ES_KCHUNK) {
-        const __half* slot = ring.acquire(a, p, cc++);
-        chunk_mma<1, true>(acc, slot, min(ES_KCHUNK, K - c0), A + c0, K, a.n_q);
+        const int cols = min(ES_KCHUNK, K - c0);
+        AFrag f;
+        load_a<1, true>(f, cols, A + c0, K, a.n_q);
+        mma_chunk<1>(acc, ring.acquire(a, p, cc++), cols, f);
     }
     stash_acc(acc, red);
     __syncthreads();
