@@ -72,6 +72,9 @@ pub struct CudaBackend {
     /// allow (`FASTSLOW_EXPERT_STACK=1`; off by default until it has run on
     /// a card, docs/kernels/expert_stack.md).
     pub fused_expert: bool,
+    /// Its grid barrier counts arrivals in one word that only grows
+    /// (`FASTSLOW_STACK_BARRIER=count`) instead of resetting a count.
+    pub stack_counting_barrier: bool,
     /// The persistent kernel's prepared launches, one per layer stack and
     /// cache capacity.
     stacks: Mutex<Vec<(Vec<LayerPtrs>, ExpertStack)>>,
@@ -131,6 +134,8 @@ impl CudaBackend {
             staging: Mutex::new(None),
             staged_upload: std::env::var("FASTSLOW_STAGED_UPLOAD").is_ok_and(|v| v == "1"),
             fused_expert: std::env::var("FASTSLOW_EXPERT_STACK").is_ok_and(|v| v == "1"),
+            stack_counting_barrier: std::env::var("FASTSLOW_STACK_BARRIER")
+                .is_ok_and(|v| v == "count"),
             stacks: Mutex::new(Vec::new()),
         })
     }
@@ -345,6 +350,7 @@ impl Backend for CudaBackend {
             staging: Mutex::new(None),
             staged_upload: self.staged_upload,
             fused_expert: self.fused_expert,
+            stack_counting_barrier: self.stack_counting_barrier,
             stacks: Mutex::new(Vec::new()),
         })
     }
@@ -661,14 +667,16 @@ impl Backend for CudaBackend {
         let at = match found {
             Some(i) => i,
             None => {
-                let prepared = ExpertStack::new(&self.gpu, geom, &ptrs, kv.shape.capacity)?;
+                let mut prepared = ExpertStack::new(&self.gpu, geom, &ptrs, kv.shape.capacity)?;
+                prepared.counting_barrier = self.stack_counting_barrier;
                 tracing::info!(
-                    "cuda: the expert's {} layers run as one persistent kernel ({} blocks, {} ring slots, {} KB of shared memory, {} cache splits a head)",
+                    "cuda: the expert's {} layers run as one persistent kernel ({} blocks, {} ring slots, {} KB of shared memory, {} cache splits a head, {} grid barrier)",
                     geom.layers,
                     prepared.blocks,
                     prepared.slots,
                     prepared.smem_bytes / 1024,
-                    prepared.splits
+                    prepared.splits,
+                    if prepared.counting_barrier { "counting" } else { "resetting" }
                 );
                 stacks.push((ptrs, prepared));
                 stacks.len() - 1

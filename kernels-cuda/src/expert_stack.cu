@@ -93,10 +93,15 @@ struct StackArgs {
     float* part_o;          // [heads S][16][d]
     float* part_ml;         // [heads S][16][2]
     int* done;              // [heads]: zero between launches
-    unsigned* barrier;      // [2]: arrivals, generation
+    unsigned* barrier;      // [4]: arrivals, generation; then one u64 arrival count (ES_COUNTING_BARRIER)
     int n_layers, n_q, width, d_ff, heads, kv_heads, head_dim, capacity, splits;
+    int flags;              // ES_COUNTING_BARRIER
     float eps;
 };
+
+// The grid barrier counts arrivals in one 64-bit word that only grows
+// instead of resetting a count and bumping a generation.
+#define ES_COUNTING_BARRIER 1
 
 // ---- the grid barrier ----
 
@@ -121,6 +126,33 @@ __device__ __forceinline__ void grid_barrier(unsigned* bar) {
         } else {
             while (ld_acquire(bar + 1) == gen) {
             }
+        }
+        __threadfence();
+    }
+    __syncthreads();
+}
+
+__device__ __forceinline__ unsigned long long ld_acquire64(const unsigned long long* p) {
+    unsigned long long v;
+    asm volatile("ld.acquire.gpu.global.u64 %0, [%1];\n" : "=l"(v) : "l"(p) : "memory");
+    return v;
+}
+
+// The counting barrier: each block adds one to a count that never goes back
+// and waits for it to reach the next multiple of the grid size. One atomic
+// a block and no second round trip through a last arriver. `target` (thread
+// 0's) starts at the count's value when the launch began: launches of one
+// plan run one after the other with the same grid, so the count is a
+// multiple of the grid size between them, and no block can arrive at the
+// first barrier before every block has read it (the barrier needs them
+// all), so each reads the same multiple. 64 bits: no wrap in practice.
+__device__ __forceinline__ void grid_barrier_counting(unsigned long long* count, unsigned long long& target) {
+    __syncthreads();
+    if (threadIdx.x == 0) {
+        target += gridDim.x;
+        __threadfence();
+        atomicAdd(count, 1ull);
+        while (ld_acquire64(count) < target) {
         }
         __threadfence();
     }
@@ -625,6 +657,15 @@ extern "C" __global__ void __launch_bounds__(ES_THREADS, 1) expert_stack_f16(con
     for (int i = 0; i < slots - 2; ++i) ring.issue(a, p);
     wait_for_previous_kernel();
 
+    unsigned long long* count = reinterpret_cast<unsigned long long*>(a.barrier + 2);
+    const bool counting = a.flags & ES_COUNTING_BARRIER;
+    unsigned long long target = 0;
+    if (counting && threadIdx.x == 0) target = ld_acquire64(count) / gridDim.x * gridDim.x;
+    auto barrier = [&]() {
+        if (counting) grid_barrier_counting(count, target);
+        else grid_barrier(a.barrier);
+    };
+
     __half* hs = reinterpret_cast<__half*>(work);
     float* red = reinterpret_cast<float*>(work + ES_HS_BYTES);
     const int b = blockIdx.x, bd = (b + 1) % gridDim.x;
@@ -634,27 +675,27 @@ extern "C" __global__ void __launch_bounds__(ES_THREADS, 1) expert_stack_f16(con
         normalize_tokens(a, L.attn_norm, hs);
         for (int u = range_begin(b, p.qkv_w / 16); u < range_end(b, p.qkv_w / 16); ++u)
             qkv_unit(a, p, ring.acquire(a, p, cc++), u, hs, red);
-        grid_barrier(a.barrier);
+        barrier();
 
         for (int i = range_begin(b, p.items); i < range_end(b, p.items); ++i) {
             if (a.head_dim == 128) attention_item<128>(a, p, ring, cc, i, work, flag);
             else if (a.head_dim == 64) attention_item<64>(a, p, ring, cc, i, work, flag);
             else attention_item<32>(a, p, ring, cc, i, work, flag);
         }
-        grid_barrier(a.barrier);
+        barrier();
 
         for (int u = range_begin(b, a.width / 8); u < range_end(b, a.width / 8); ++u)
             residual_unit(a, p, ring, cc, u, p.q_w, a.attn, red);
-        grid_barrier(a.barrier);
+        barrier();
 
         normalize_tokens(a, L.ffn_norm, hs);
         for (int u = range_begin(b, a.d_ff / 8); u < range_end(b, a.d_ff / 8); ++u)
             gate_up_unit(a, ring.acquire(a, p, cc++), u, hs, red);
-        grid_barrier(a.barrier);
+        barrier();
 
         for (int u = range_begin(bd, a.width / 8); u < range_end(bd, a.width / 8); ++u)
             residual_unit(a, p, ring, cc, u, a.d_ff, a.ffn, red);
-        if (layer + 1 < a.n_layers) grid_barrier(a.barrier);
+        if (layer + 1 < a.n_layers) barrier();
     }
     cp_async_wait_all();
 }

@@ -40,16 +40,21 @@ fn cuda_expert_stack_matches_the_cpu_reference() {
         println!("SKIPPED: no CUDA driver on this machine; the fused expert stack was not run (the NVRTC compile test still checks its source)");
         return;
     }
-    let mut b = CudaBackend::new(0).expect("a CUDA device");
-    b.fused_expert = true;
-    let mut c = Checker::new(&b, 0x57ac);
-    let fused = c.expert_stacks();
-    for r in &c.results {
-        if r.op.starts_with("expert_stack") {
-            println!("{:<140} rel L2 {:.2e}", r.op, r.rel_l2);
+    // Both grid barriers (FASTSLOW_STACK_BARRIER=count: the counting one).
+    for counting in [false, true] {
+        let mut b = CudaBackend::new(0).expect("a CUDA device");
+        b.fused_expert = true;
+        b.stack_counting_barrier = counting;
+        let mut c = Checker::new(&b, 0x57ac);
+        let fused = c.expert_stacks();
+        for r in &c.results {
+            if r.op.starts_with("expert_stack") {
+                println!("{:<140} rel L2 {:.2e}", r.op, r.rel_l2);
+            }
         }
+        assert_eq!(fused, [true, true, true, false], "which shapes ran fused");
+        println!("counting barrier {counting}: passed");
     }
-    assert_eq!(fused, [true, true, true, false], "which shapes ran fused");
 }
 
 /// The harness itself, CPU against CPU on the small shapes: every check runs

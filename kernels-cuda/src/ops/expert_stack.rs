@@ -108,8 +108,12 @@ struct StackArgs {
     head_dim: i32,
     capacity: i32,
     splits: i32,
+    flags: i32,
     eps: f32,
 }
+
+/// `StackArgs::flags`: the counting grid barrier (`ES_COUNTING_BARRIER`).
+const COUNTING_BARRIER: i32 = 1;
 
 /// The prepared launch for one stack and cache capacity: the device table
 /// of the layers' weights, the attention's partials, the counters and the
@@ -126,6 +130,10 @@ pub struct ExpertStack {
     pub smem_bytes: usize,
     /// Blocks of the launch: one a SM.
     pub blocks: usize,
+    /// The grid barrier counts arrivals in one 64-bit word that only grows
+    /// (one atomic a block), instead of a count reset by the last arrival
+    /// and a generation word.
+    pub counting_barrier: bool,
     table: DevBuf,
     part_o: DevBuf,
     part_ml: DevBuf,
@@ -225,7 +233,7 @@ impl ExpertStack {
         let parts = a.heads * splits * 16;
         let done = gpu.alloc(4 * a.heads)?;
         gpu.memset(&done, 0)?;
-        let barrier = gpu.alloc(8)?;
+        let barrier = gpu.alloc(16)?;
         gpu.memset(&barrier, 0)?;
         Ok(ExpertStack {
             geom,
@@ -234,6 +242,7 @@ impl ExpertStack {
             slots,
             smem_bytes,
             blocks,
+            counting_barrier: false,
             table,
             part_o: gpu.alloc(4 * parts * a.head_dim)?,
             part_ml: gpu.alloc(4 * parts * 2)?,
@@ -305,6 +314,11 @@ impl ExpertStack {
             head_dim: as_i32(a.head_dim, "head_dim")?,
             capacity: as_i32(self.capacity, "capacity")?,
             splits: as_i32(self.splits, "splits")?,
+            flags: if self.counting_barrier {
+                COUNTING_BARRIER
+            } else {
+                0
+            },
             eps: f32::from_bits(g.eps_bits),
         };
         let cfg = LaunchConfig {
@@ -368,6 +382,6 @@ mod tests {
         assert_eq!(FIXED_BYTES, 35392);
         assert_eq!((232448 - STATIC_BYTES - FIXED_BYTES) / SLOT_BYTES, 11);
         assert_eq!((101376 - STATIC_BYTES - FIXED_BYTES) / SLOT_BYTES, 3);
-        assert_eq!(std::mem::size_of::<StackArgs>(), 136);
+        assert_eq!(std::mem::size_of::<StackArgs>(), 144);
     }
 }
