@@ -133,6 +133,10 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
 // The merge of kv head kvh's rows (row = h * n_q + i for the group's heads
 // h), by the block that finished last. The partials were written by other
 // blocks of this launch: read through L2 (__ldcg), never a stale L1 line.
+// The used splits and the own keys are taken MERGE_BATCH at a time, every
+// load of a batch issued before any is used (one L2 round trip a batch, not
+// one a split), and folded into a running log-sum-exp state.
+#define MERGE_BATCH 8
 __device__ __forceinline__ void merge_group(const float* __restrict__ part_o, const float* __restrict__ part_ml,
                                             __half* __restrict__ out, int n_q, int heads, int kv_heads,
                                             int head_dim, int splits, int used, int kvh) {
@@ -141,25 +145,42 @@ __device__ __forceinline__ void merge_group(const float* __restrict__ part_o, co
     for (int x = threadIdx.x; x < group * n_q * c4; x += ATT_THREADS) {
         const int row = kvh * group * n_q + x / c4, c = (x % c4) * 4;
         const int h = row / n_q, i = row % n_q;
-        // The used cache splits, then the own keys (split `splits`).
-        float m = NEG_INF;
-        for (int u = 0; u <= used; ++u) {
-            const int s = u == used ? splits : u;
-            m = fmaxf(m, __ldcg(part_ml + (s * per_split + row) * 2));
-        }
-        float l = 0.f;
+        // The used cache splits u < used, then the own keys (split `splits`) as u = used.
+        float m = NEG_INF, l = 0.f;
         float4 o = make_float4(0.f, 0.f, 0.f, 0.f);
-        for (int u = 0; u <= used; ++u) {
-            const int s = u == used ? splits : u;
-            const size_t p = s * per_split + row;
-            const float2 ml = __ldcg(reinterpret_cast<const float2*>(part_ml + p * 2));
-            const float f = ml.x == NEG_INF ? 0.f : exp2f(ml.x - m);  // empty splits weigh 0
-            const float4 v = __ldcg(reinterpret_cast<const float4*>(part_o + p * head_dim + c));
-            l += f * ml.y;
-            o.x += f * v.x;
-            o.y += f * v.y;
-            o.z += f * v.z;
-            o.w += f * v.w;
+        for (int u0 = 0; u0 <= used; u0 += MERGE_BATCH) {
+            float2 ml[MERGE_BATCH];
+            float4 v[MERGE_BATCH];
+#pragma unroll
+            for (int k = 0; k < MERGE_BATCH; ++k) {
+                const int u = u0 + k;
+                const size_t p = (size_t)(u >= used ? splits : u) * per_split + row;
+                const bool in = u <= used;
+                ml[k] = in ? __ldcg(reinterpret_cast<const float2*>(part_ml + p * 2)) : make_float2(NEG_INF, 0.f);
+                v[k] = in ? __ldcg(reinterpret_cast<const float4*>(part_o + p * head_dim + c))
+                          : make_float4(0.f, 0.f, 0.f, 0.f);
+            }
+            float bm = m;
+#pragma unroll
+            for (int k = 0; k < MERGE_BATCH; ++k) bm = fmaxf(bm, ml[k].x);
+            // Empty splits (m = -inf) weigh 0; so does the running state
+            // while it is still empty. bm is finite once the own keys are in.
+            const float rescale = m == NEG_INF ? 0.f : exp2f(m - bm);
+            l *= rescale;
+            o.x *= rescale;
+            o.y *= rescale;
+            o.z *= rescale;
+            o.w *= rescale;
+#pragma unroll
+            for (int k = 0; k < MERGE_BATCH; ++k) {
+                const float f = ml[k].x == NEG_INF ? 0.f : exp2f(ml[k].x - bm);
+                l += f * ml[k].y;
+                o.x += f * v[k].x;
+                o.y += f * v[k].y;
+                o.z += f * v[k].z;
+                o.w += f * v[k].w;
+            }
+            m = bm;
         }
         const float inv = 1.f / l;  // l >= 1: the split holding the row's max adds exp2(0)
         const __half2 lo = __floats2half2_rn(o.x * inv, o.y * inv), hi = __floats2half2_rn(o.z * inv, o.w * inv);
