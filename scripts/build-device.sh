@@ -33,6 +33,9 @@ for line in sys.stdin:
 # The WGSL kernels alone (scripts/device.sh wgpu runs it at llama7b's shapes).
 cargo build --release --locked -p fastslow-kernels-wgsl --example opbench
 cp "${CARGO_TARGET_DIR:-target}/release/examples/opbench" "$out/"
+# The persistent expert kernel alone, timed and traced (scripts/device.sh stack).
+cargo build --release --locked -p fastslow-kernels-cuda --example stack_trace
+cp "${CARGO_TARGET_DIR:-target}/release/examples/stack_trace" "$out/"
 # FASTSLOW_BASELINE_REV=REV: also `fastslow` built at REV (its own worktree and
 # target directory under /tmp), as .dev/bin/fastslow-baseline, for
 # `scripts/device.sh baseline` (the same bench by both binaries in one call).

@@ -184,6 +184,9 @@ PY
       timeout 240 "$bin/backend_ops" cuda_expert_stack --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops-stack.log" \
         | grep -E "rel L2|passed|failed|panicked|error" | tail -24
       [ "${PIPESTATUS[0]}" -eq 0 ] || { status=1; continue; }
+      echo "=== the kernel alone on random weights, timed and traced (stack_trace)"
+      timeout 150 "$bin/stack_trace" 2>&1 | tee "$OUT/stack-trace.txt"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       model="--preset llama7b"
       [ -e /tmp/llama7b/config.json ] && model="--model /tmp/llama7b"
       # fused (resetting barrier), op by op, fused (counting barrier)

@@ -94,6 +94,8 @@ struct StackArgs {
     float* part_ml;         // [heads S][16][2]
     int* done;              // [heads]: zero between launches
     unsigned* barrier;      // [4]: arrivals, generation; then one u64 arrival count (ES_COUNTING_BARRIER)
+    unsigned long long* trace;  // null, or [block][layer][phase][2] (globaltimer ns at the phase's end,
+                                // after its barrier), then [block] (its start)
     int n_layers, n_q, width, d_ff, heads, kv_heads, head_dim, capacity, splits;
     int flags;              // ES_COUNTING_BARRIER
     float eps;
@@ -157,6 +159,15 @@ __device__ __forceinline__ void grid_barrier_counting(unsigned long long* count,
         __threadfence();
     }
     __syncthreads();
+}
+
+// Where `trace` is given, thread 0 of each block stamps the end of each
+// phase (before its barrier) and the moment the barrier let it go.
+__device__ __forceinline__ void stamp(const StackArgs& a, int layer, int phase, int which) {
+    if (a.trace == nullptr || threadIdx.x != 0) return;
+    unsigned long long t;
+    asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));
+    a.trace[(((size_t)blockIdx.x * a.n_layers + layer) * 5 + phase) * 2 + which] = t;
 }
 
 // ---- the work split ----
@@ -651,6 +662,11 @@ extern "C" __global__ void __launch_bounds__(ES_THREADS, 1) expert_stack_f16(con
     }
     __syncthreads();
     const Plan p = plan;
+    if (a.trace != nullptr && threadIdx.x == 0) {  // the block's start, after the trace's phase stamps
+        unsigned long long t;
+        asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));
+        a.trace[(size_t)gridDim.x * a.n_layers * 10 + blockIdx.x] = t;
+    }
     // The weights and the visible cache are constant for the launch: the
     // first chunks may stream before the previous kernel is waited for.
     Ring ring{es_smem, slots, (long long)a.n_layers * p.n, 0};
@@ -661,9 +677,11 @@ extern "C" __global__ void __launch_bounds__(ES_THREADS, 1) expert_stack_f16(con
     const bool counting = a.flags & ES_COUNTING_BARRIER;
     unsigned long long target = 0;
     if (counting && threadIdx.x == 0) target = ld_acquire64(count) / gridDim.x * gridDim.x;
-    auto barrier = [&]() {
+    auto barrier_after = [&](int layer, int phase) {
+        stamp(a, layer, phase, 0);
         if (counting) grid_barrier_counting(count, target);
         else grid_barrier(a.barrier);
+        stamp(a, layer, phase, 1);
     };
 
     __half* hs = reinterpret_cast<__half*>(work);
@@ -675,27 +693,32 @@ extern "C" __global__ void __launch_bounds__(ES_THREADS, 1) expert_stack_f16(con
         normalize_tokens(a, L.attn_norm, hs);
         for (int u = range_begin(b, p.qkv_w / 16); u < range_end(b, p.qkv_w / 16); ++u)
             qkv_unit(a, p, ring.acquire(a, p, cc++), u, hs, red);
-        barrier();
+        barrier_after(layer, 0);
 
         for (int i = range_begin(b, p.items); i < range_end(b, p.items); ++i) {
             if (a.head_dim == 128) attention_item<128>(a, p, ring, cc, i, work, flag);
             else if (a.head_dim == 64) attention_item<64>(a, p, ring, cc, i, work, flag);
             else attention_item<32>(a, p, ring, cc, i, work, flag);
         }
-        barrier();
+        barrier_after(layer, 1);
 
         for (int u = range_begin(b, a.width / 8); u < range_end(b, a.width / 8); ++u)
             residual_unit(a, p, ring, cc, u, p.q_w, a.attn, red);
-        barrier();
+        barrier_after(layer, 2);
 
         normalize_tokens(a, L.ffn_norm, hs);
         for (int u = range_begin(b, a.d_ff / 8); u < range_end(b, a.d_ff / 8); ++u)
             gate_up_unit(a, ring.acquire(a, p, cc++), u, hs, red);
-        barrier();
+        barrier_after(layer, 3);
 
         for (int u = range_begin(bd, a.width / 8); u < range_end(bd, a.width / 8); ++u)
             residual_unit(a, p, ring, cc, u, a.d_ff, a.ffn, red);
-        if (layer + 1 < a.n_layers) barrier();
+        if (layer + 1 < a.n_layers) {
+            barrier_after(layer, 4);
+        } else {
+            stamp(a, layer, 4, 0);
+            stamp(a, layer, 4, 1);
+        }
     }
     cp_async_wait_all();
 }

@@ -99,6 +99,7 @@ struct StackArgs {
     part_ml: u64,
     done: u64,
     barrier: u64,
+    trace: u64,
     n_layers: i32,
     n_q: i32,
     width: i32,
@@ -134,6 +135,9 @@ pub struct ExpertStack {
     /// (one atomic a block), instead of a count reset by the last arrival
     /// and a generation word.
     pub counting_barrier: bool,
+    /// Where set ([`ExpertStack::enable_trace`]), every launch stamps each
+    /// block's phases into it.
+    trace: Option<DevBuf>,
     table: DevBuf,
     part_o: DevBuf,
     part_ml: DevBuf,
@@ -243,6 +247,7 @@ impl ExpertStack {
             smem_bytes,
             blocks,
             counting_barrier: false,
+            trace: None,
             table,
             part_o: gpu.alloc(4 * parts * a.head_dim)?,
             part_ml: gpu.alloc(4 * parts * 2)?,
@@ -305,6 +310,7 @@ impl ExpertStack {
             part_ml: self.part_ml.ptr,
             done: self.done.ptr,
             barrier: self.barrier.ptr,
+            trace: self.trace.as_ref().map_or(0, |t| t.ptr),
             n_layers: as_i32(g.layers, "layers")?,
             n_q: as_i32(g.tokens, "tokens")?,
             width: as_i32(g.width, "width")?,
@@ -330,6 +336,97 @@ impl ExpertStack {
         // SAFETY: one parameter, the kernel's `StackArgs`, mirrored above;
         // every buffer was checked to hold what the shapes read and write.
         unsafe { gpu.launch_cooperative("expert_stack_f16", cfg, &mut params) }
+    }
+}
+
+/// Where one launch's time went, from its trace: per phase of a layer
+/// (1 norm + QKV, 2 attention, 3 o-proj, 4 norm + gate/up, 5 down), the
+/// median over the layers of its critical path (from the barrier that
+/// started it letting the last block go to the last block arriving at the
+/// next) and of the barrier itself (last arrival to last release), in us.
+#[derive(Debug, Clone)]
+pub struct StackTrace {
+    pub phase_us: [f64; 5],
+    pub barrier_us: [f64; 5],
+    /// First block start to last block end.
+    pub total_us: f64,
+}
+
+impl std::fmt::Display for StackTrace {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        const NAMES: [&str; 5] = ["norm+qkv", "attention", "o-proj", "norm+gate/up", "down"];
+        writeln!(
+            f,
+            "one launch: {:.1} us, a layer's phases (median over layers):",
+            self.total_us
+        )?;
+        for ((name, work), wait) in NAMES.iter().zip(self.phase_us).zip(self.barrier_us) {
+            writeln!(
+                f,
+                "  {name:<13} {work:>6.2} us work, {wait:>5.2} us barrier"
+            )?;
+        }
+        Ok(())
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() {
+        0.0
+    } else {
+        v[v.len() / 2]
+    }
+}
+
+impl ExpertStack {
+    /// Every later launch stamps its blocks' phases (a few hundred KB of
+    /// device memory; thread 0 of each block writes one timer value a phase).
+    pub fn enable_trace(&mut self, gpu: &Gpu) -> Result<()> {
+        let n = self.blocks * self.geom.layers * 10 + self.blocks;
+        self.trace = Some(gpu.alloc(8 * n)?);
+        Ok(())
+    }
+
+    /// The last launch's trace, summarized (waits for the stream); `None`
+    /// unless [`ExpertStack::enable_trace`] was called before it.
+    pub fn last_trace(&self, gpu: &Gpu) -> Result<Option<StackTrace>> {
+        let Some(buf) = &self.trace else {
+            return Ok(None);
+        };
+        let (b, l) = (self.blocks, self.geom.layers);
+        let mut t = vec![0u64; b * l * 10 + b];
+        gpu.download(buf, 0, &mut t)?;
+        let at = |block: usize, layer: usize, phase: usize, which: usize| {
+            t[((block * l + layer) * 5 + phase) * 2 + which] as f64 / 1e3
+        };
+        let start = |block: usize| t[b * l * 10 + block] as f64 / 1e3;
+        let max_over = |f: &dyn Fn(usize) -> f64| (0..b).map(f).fold(f64::MIN, f64::max);
+        let (mut phase_us, mut barrier_us) = ([0.0; 5], [0.0; 5]);
+        for phase in 0..5 {
+            let mut work = Vec::new();
+            let mut wait = Vec::new();
+            for layer in 0..l {
+                let began = match (layer, phase) {
+                    (0, 0) => max_over(&start),
+                    (_, 0) => max_over(&|k| at(k, layer - 1, 4, 1)),
+                    _ => max_over(&|k| at(k, layer, phase - 1, 1)),
+                };
+                let arrived = max_over(&|k| at(k, layer, phase, 0));
+                let released = max_over(&|k| at(k, layer, phase, 1));
+                work.push(arrived - began);
+                wait.push(released - arrived);
+            }
+            phase_us[phase] = median(work);
+            barrier_us[phase] = median(wait);
+        }
+        let first = (0..b).map(start).fold(f64::MAX, f64::min);
+        let last = max_over(&|k| at(k, l - 1, 4, 0));
+        Ok(Some(StackTrace {
+            phase_us,
+            barrier_us,
+            total_us: last - first,
+        }))
     }
 }
 
@@ -382,6 +479,6 @@ mod tests {
         assert_eq!(FIXED_BYTES, 35392);
         assert_eq!((232448 - STATIC_BYTES - FIXED_BYTES) / SLOT_BYTES, 11);
         assert_eq!((101376 - STATIC_BYTES - FIXED_BYTES) / SLOT_BYTES, 3);
-        assert_eq!(std::mem::size_of::<StackArgs>(), 144);
+        assert_eq!(std::mem::size_of::<StackArgs>(), 152);
     }
 }
