@@ -554,18 +554,12 @@ __device__ void attention_item(const StackArgs& a, const Plan& p, Ring& ring, lo
         load_q_cg<D>(qa, ra_ok ? a.qkv + (size_t)ln.g * p.qkv_w + (size_t)h * D : nullptr,
                      rb_ok ? a.qkv + (size_t)(ln.g + 8) * p.qkv_w + (size_t)h * D : nullptr);
 
-    for (int t = 0; t * KT < ke - kb; ++t) {
-        const __half* ks = ring.acquire(a, p, cc++);
-        const __half* vs = ring.acquire(a, p, cc++);
-        const int lim = ke - kb - t * KT - 1 - warp * 16;  // last valid key of the warp's 16
-        if (attends && lim >= 0)
-            attend_slice<D, 16>(acc, qa, ks + warp * 16 * (D + PAD), vs + warp * 16 * (D + PAD), ra_ok ? lim : -1,
-                                rb_ok ? lim : -1, qk_scale);
-    }
-
-    if (s == a.splits - 1) {  // the n_q own keys and values, from qkv
-        __half* ko = reinterpret_cast<__half*>(work);
-        __half* vo = ko + 16 * (D + PAD);
+    // The last split's own keys and values (this launch's data, from qkv,
+    // not through the ring), loaded with Q: one L2 round trip for both. The
+    // work area is free until the stash.
+    __half* ko = reinterpret_cast<__half*>(work);
+    __half* vo = ko + 16 * (D + PAD);
+    if (s == a.splits - 1) {
         for (int i = threadIdx.x; i < 16 * (D / 8); i += ES_THREADS) {
             const int r = i / (D / 8), c = (i % (D / 8)) * 8;
             const bool ok = r < a.n_q;
@@ -576,7 +570,19 @@ __device__ void attention_item(const StackArgs& a, const Plan& p, Ring& ring, lo
             *reinterpret_cast<uint4*>(vo + r * (D + PAD) + c) =
                 ok ? ldcg16(row + (size_t)(a.heads + a.kv_heads + kvh) * D + c) : z;
         }
-        __syncthreads();
+    }
+
+    for (int t = 0; t * KT < ke - kb; ++t) {
+        const __half* ks = ring.acquire(a, p, cc++);
+        const __half* vs = ring.acquire(a, p, cc++);
+        const int lim = ke - kb - t * KT - 1 - warp * 16;  // last valid key of the warp's 16
+        if (attends && lim >= 0)
+            attend_slice<D, 16>(acc, qa, ks + warp * 16 * (D + PAD), vs + warp * 16 * (D + PAD), ra_ok ? lim : -1,
+                                rb_ok ? lim : -1, qk_scale);
+    }
+
+    if (s == a.splits - 1) {
+        __syncthreads();  // the own tile (stored at the item's start) is visible
         if (warp == 0)
             attend_slice<D, 16>(acc, qa, ko, vo, ra_ok ? a.n_q - 1 : -1, rb_ok ? a.n_q - 1 : -1, qk_scale);
     }
