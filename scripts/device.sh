@@ -189,12 +189,13 @@ PY
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       model="--preset llama7b"
       [ -e /tmp/llama7b/config.json ] && model="--model /tmp/llama7b"
-      # fused (resetting barrier), op by op, fused (counting barrier)
-      for v in "1 reset" "0 reset" "1 count"; do
+      # fused (resetting barrier, cache splits), op by op, fused (counting barrier), fused (counting, one item a head)
+      for v in "1 reset 0" "0 reset 0" "1 count 0" "1 count 1"; do
         set -- $v
-        echo "=== expert tick, FASTSLOW_EXPERT_STACK=$1 FASTSLOW_STACK_BARRIER=$2"
-        FASTSLOW_EXPERT_STACK=$1 FASTSLOW_STACK_BARRIER=$2 timeout 200 "$bin/fastslow" bench --backend cuda $model --history 40,100 --stages expert \
-          --non-blocking false --json "$OUT/bench-stack$1-$2.json" 2>&1 | tee "$OUT/bench-stack$1-$2.log" | grep -E "^expert|ceiling|persistent|rror"
+        echo "=== expert tick, FASTSLOW_EXPERT_STACK=$1 FASTSLOW_STACK_BARRIER=$2 FASTSLOW_STACK_SPLITS=$3"
+        FASTSLOW_EXPERT_STACK=$1 FASTSLOW_STACK_BARRIER=$2 FASTSLOW_STACK_SPLITS=$3 timeout 200 "$bin/fastslow" bench --backend cuda $model \
+          --history 40,100 --stages expert --non-blocking false --json "$OUT/bench-stack$1-$2-$3.json" 2>&1 \
+          | tee "$OUT/bench-stack$1-$2-$3.log" | grep -E "^expert|ceiling|persistent|rror"
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
       echo "=== the whole tick with an append in flight, fused (FASTSLOW_EXPERT_STACK=1)"

@@ -7,7 +7,7 @@ use crate::backend::{check, Act, AttnShape, Backend, DeviceTensor, KvShape, Rope
 use crate::error::{EngineError, Result};
 use crate::model::transformer::{Transformer, Workspace};
 use fastslow_kernels_cuda::ops::attention::{self, AttnGeom, ExpertScratch, KvLayer};
-use fastslow_kernels_cuda::ops::expert_stack::{ExpertStack, LayerPtrs, StackGeom};
+use fastslow_kernels_cuda::ops::expert_stack::{ExpertStack, LayerPtrs, StackGeom, StackOptions};
 use fastslow_kernels_cuda::ops::{elementwise, linear, norm, rope};
 use fastslow_kernels_cuda::{
     CudaError, DevBuf, Gpu, GpuGraph, Staging, Timer, ACT_NONE, ACT_RELU, ACT_SILU,
@@ -72,13 +72,16 @@ pub struct CudaBackend {
     /// allow (`FASTSLOW_EXPERT_STACK=1`; off by default until it has run on
     /// a card, docs/kernels/expert_stack.md).
     pub fused_expert: bool,
-    /// Its grid barrier counts arrivals in one word that only grows
-    /// (`FASTSLOW_STACK_BARRIER=count`) instead of resetting a count.
-    pub stack_counting_barrier: bool,
+    /// Its variants (`FASTSLOW_STACK_BARRIER=count`, `FASTSLOW_STACK_SPLITS=1`).
+    pub stack_options: StackOptions,
     /// The persistent kernel's prepared launches, one per layer stack and
-    /// cache capacity.
-    stacks: Mutex<Vec<(Vec<LayerPtrs>, ExpertStack)>>,
+    /// cache capacity; `None` where it was refused (then op by op).
+    stacks: Mutex<Vec<PreparedStack>>,
 }
+
+/// A layer stack's weight addresses, the cache capacity, and the persistent
+/// kernel prepared for them (`None`: refused, the layers run op by op).
+type PreparedStack = (Vec<LayerPtrs>, usize, Option<ExpertStack>);
 
 /// Tensors of at least this many fp16 bytes go through the staging slots;
 /// smaller ones (norms, biases) are copied from a host vector.
@@ -134,8 +137,11 @@ impl CudaBackend {
             staging: Mutex::new(None),
             staged_upload: std::env::var("FASTSLOW_STAGED_UPLOAD").is_ok_and(|v| v == "1"),
             fused_expert: std::env::var("FASTSLOW_EXPERT_STACK").is_ok_and(|v| v == "1"),
-            stack_counting_barrier: std::env::var("FASTSLOW_STACK_BARRIER")
-                .is_ok_and(|v| v == "count"),
+            stack_options: StackOptions {
+                counting_barrier: std::env::var("FASTSLOW_STACK_BARRIER")
+                    .is_ok_and(|v| v == "count"),
+                whole_heads: std::env::var("FASTSLOW_STACK_SPLITS").is_ok_and(|v| v == "1"),
+            },
             stacks: Mutex::new(Vec::new()),
         })
     }
@@ -350,7 +356,7 @@ impl Backend for CudaBackend {
             staging: Mutex::new(None),
             staged_upload: self.staged_upload,
             fused_expert: self.fused_expert,
-            stack_counting_barrier: self.stack_counting_barrier,
+            stack_options: self.stack_options,
             stacks: Mutex::new(Vec::new()),
         })
     }
@@ -661,28 +667,47 @@ impl Backend for CudaBackend {
             })
             .collect();
         let mut stacks = self.stacks.lock().unwrap();
-        let found = stacks
-            .iter()
-            .position(|(p, s)| *p == ptrs && s.geom == geom && s.capacity == kv.shape.capacity);
+        let capacity = kv.shape.capacity;
+        let found = stacks.iter().position(|(p, c, s)| {
+            *p == ptrs && *c == capacity && s.as_ref().is_none_or(|s| s.geom == geom)
+        });
         let at = match found {
             Some(i) => i,
             None => {
-                let mut prepared = ExpertStack::new(&self.gpu, geom, &ptrs, kv.shape.capacity)?;
-                prepared.counting_barrier = self.stack_counting_barrier;
-                tracing::info!(
-                    "cuda: the expert's {} layers run as one persistent kernel ({} blocks, {} ring slots, {} KB of shared memory, {} cache splits a head, {} grid barrier)",
-                    geom.layers,
-                    prepared.blocks,
-                    prepared.slots,
-                    prepared.smem_bytes / 1024,
-                    prepared.splits,
-                    if prepared.counting_barrier { "counting" } else { "resetting" }
-                );
-                stacks.push((ptrs, prepared));
+                // A refusal (the device, the list bound at this capacity) is
+                // not an error: the layers run op by op, as without the switch.
+                let prepared = match ExpertStack::new(
+                    &self.gpu,
+                    geom,
+                    &ptrs,
+                    capacity,
+                    self.stack_options,
+                ) {
+                    Ok(s) => {
+                        tracing::info!(
+                            "cuda: the expert's {} layers run as one persistent kernel ({} blocks, {} ring slots, {} KB of shared memory, {} cache splits a head, {:?})",
+                            geom.layers,
+                            s.blocks,
+                            s.slots,
+                            s.smem_bytes / 1024,
+                            s.splits,
+                            s.options
+                        );
+                        Some(s)
+                    }
+                    Err(e) => {
+                        tracing::warn!("cuda: the expert's layers run op by op: {e}");
+                        None
+                    }
+                };
+                stacks.push((ptrs, capacity, prepared));
                 stacks.len() - 1
             }
         };
-        stacks[at].1.run(
+        let Some(stack) = &stacks[at].2 else {
+            return Ok(false);
+        };
+        stack.run(
             &self.gpu,
             &ws.x.buf,
             &ws.qkv.buf,

@@ -7,7 +7,7 @@
 //! (`scripts/device.sh stack` runs the built example).
 
 use fastslow_kernels_cuda::ops::attention::AttnGeom;
-use fastslow_kernels_cuda::ops::expert_stack::{ExpertStack, LayerPtrs, StackGeom};
+use fastslow_kernels_cuda::ops::expert_stack::{ExpertStack, LayerPtrs, StackGeom, StackOptions};
 use fastslow_kernels_cuda::{DevBuf, Gpu};
 
 const LAYERS: usize = 32;
@@ -98,13 +98,17 @@ fn main() {
     );
     let visible = gpu.alloc(4).unwrap();
     println!("{} ({}, {} SMs)", gpu.name, gpu.arch, gpu.sm_count);
-    for counting in [false, true] {
-        let mut stack =
-            ExpertStack::new(&gpu, geom, &ptrs, CAPACITY).unwrap_or_else(|e| panic!("{e}"));
-        stack.counting_barrier = counting;
+    for (counting_barrier, whole_heads) in [(false, false), (true, false), (true, true)] {
+        let options = StackOptions {
+            counting_barrier,
+            whole_heads,
+        };
+        let prepare = || {
+            ExpertStack::new(&gpu, geom, &ptrs, CAPACITY, options).unwrap_or_else(|e| panic!("{e}"))
+        };
+        let mut stack = prepare();
         println!(
-            "=== {} grid barrier: {} blocks, {} ring slots, {} KB shared memory, {} splits a head",
-            if counting { "counting" } else { "resetting" },
+            "=== {options:?}: {} blocks, {} ring slots, {} KB shared memory, {} splits a head",
             stack.blocks,
             stack.slots,
             stack.smem_bytes / 1024,
@@ -137,12 +141,7 @@ fn main() {
             stack.enable_trace(&gpu).unwrap();
             run(&stack);
             print!("{}", stack.last_trace(&gpu).unwrap().expect("traced"));
-            // Untraced again for the next length.
-            stack = {
-                let mut s = ExpertStack::new(&gpu, geom, &ptrs, CAPACITY).unwrap();
-                s.counting_barrier = counting;
-                s
-            };
+            stack = prepare(); // untraced again for the next length
         }
     }
     drop(weights);

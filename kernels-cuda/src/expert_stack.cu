@@ -175,6 +175,26 @@ __device__ __forceinline__ void stamp(const StackArgs& a, int layer, int phase, 
 __device__ __forceinline__ int range_begin(int b, int units) { return (int)((long long)b * units / gridDim.x); }
 __device__ __forceinline__ int range_end(int b, int units) { return (int)((long long)(b + 1) * units / gridDim.x); }
 
+// Phase 1's units of this block. Where the attention items take at most
+// half the blocks (one item a head, no splits), those blocks take no QKV
+// units, so that their ring holds the head's cache when phase 2 starts.
+__device__ __forceinline__ void qkv_range(int items, int units, int& u0, int& u1) {
+    const int b = blockIdx.x, B = gridDim.x;
+    if (items * 2 > B) {
+        u0 = range_begin(b, units);
+        u1 = range_end(b, units);
+        return;
+    }
+    const int upto = range_end(b, items);  // attention blocks among 0..b (one item each)
+    if (upto > range_begin(b, items)) {
+        u0 = u1 = 0;
+        return;
+    }
+    const int rank = b - upto, n = B - items;
+    u0 = (int)((long long)rank * units / n);
+    u1 = (int)((long long)(rank + 1) * units / n);
+}
+
 // Chunk list entries: kind (3 bits) | a (16 bits) | sub (13 bits).
 #define E_QKV 0
 #define E_KV 1
@@ -207,7 +227,9 @@ __device__ void build_list(const StackArgs& a, Plan& p, unsigned* list) {
         list[n++] = e;
     };
     p.start[0] = 0;
-    for (int u = range_begin(b, p.qkv_w / 16); u < range_end(b, p.qkv_w / 16); ++u) push(entry(E_QKV, u, 0));
+    int q0, q1;
+    qkv_range(p.items, p.qkv_w / 16, q0, q1);
+    for (int u = q0; u < q1; ++u) push(entry(E_QKV, u, 0));
     p.start[1] = n;
     for (int i = range_begin(b, p.items); i < range_end(b, p.items); ++i) {
         int kb, ke;
@@ -593,6 +615,22 @@ __device__ void attention_item(const StackArgs& a, const Plan& p, Ring& ring, lo
     float* lbuf = mbuf + ATT_WARPS * 16;
     if (attends) stash<D>(acc, obuf + warp * 16 * (D + 4), mbuf + warp * 16, lbuf + warp * 16);
     __syncthreads();
+    if (a.splits == 1) {  // the head's whole cache was this item's: no partials, no merge
+        for (int x = threadIdx.x; x < a.n_q * (D / 4); x += ES_THREADS) {
+            const int r = x / (D / 4), c = (x % (D / 4)) * 4;
+            float m, l;
+            float4 o;
+            combine<D, ATT_WARPS>(obuf, mbuf, lbuf, 0, r, c, m, l, o);
+            const float inv = 1.f / l;  // l >= 1: the own keys are always there
+            const __half2 lo = __floats2half2_rn(o.x * inv, o.y * inv), hi = __floats2half2_rn(o.z * inv, o.w * inv);
+            uint2 packed;
+            packed.x = *reinterpret_cast<const unsigned*>(&lo);
+            packed.y = *reinterpret_cast<const unsigned*>(&hi);
+            *reinterpret_cast<uint2*>(a.attn + (size_t)r * p.q_w + (size_t)h * D + c) = packed;
+        }
+        __syncthreads();  // the work area is reused by the next item
+        return;
+    }
     for (int x = threadIdx.x; x < a.n_q * (D / 4); x += ES_THREADS) {
         const int r = x / (D / 4), c = (x % (D / 4)) * 4;
         float m, l;
@@ -697,8 +735,9 @@ extern "C" __global__ void __launch_bounds__(ES_THREADS, 1) expert_stack_f16(con
     for (int layer = 0; layer < a.n_layers; ++layer) {
         const StackLayer& L = a.layers[layer];
         normalize_tokens(a, L.attn_norm, hs);
-        for (int u = range_begin(b, p.qkv_w / 16); u < range_end(b, p.qkv_w / 16); ++u)
-            qkv_unit(a, p, ring.acquire(a, p, cc++), u, hs, red);
+        int q0, q1;
+        qkv_range(p.items, p.qkv_w / 16, q0, q1);
+        for (int u = q0; u < q1; ++u) qkv_unit(a, p, ring.acquire(a, p, cc++), u, hs, red);
         barrier_after(layer, 0);
 
         for (int i = range_begin(b, p.items); i < range_end(b, p.items); ++i) {

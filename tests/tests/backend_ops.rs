@@ -2,6 +2,7 @@
 //! `fastslow_tests::ops`). Skips, saying so, where the device is absent.
 
 use fastslow::cuda::CudaBackend;
+use fastslow_kernels_cuda::ops::expert_stack::StackOptions;
 use fastslow_tests::ops::{Checker, OP_TOL};
 
 #[test]
@@ -40,11 +41,15 @@ fn cuda_expert_stack_matches_the_cpu_reference() {
         println!("SKIPPED: no CUDA driver on this machine; the fused expert stack was not run (the NVRTC compile test still checks its source)");
         return;
     }
-    // Both grid barriers (FASTSLOW_STACK_BARRIER=count: the counting one).
-    for counting in [false, true] {
+    // Both grid barriers (FASTSLOW_STACK_BARRIER=count: the counting one),
+    // with cache splits and with one item a head (FASTSLOW_STACK_SPLITS=1).
+    for (counting, whole_heads) in [(false, false), (true, false), (true, true)] {
         let mut b = CudaBackend::new(0).expect("a CUDA device");
         b.fused_expert = true;
-        b.stack_counting_barrier = counting;
+        b.stack_options = StackOptions {
+            counting_barrier: counting,
+            whole_heads,
+        };
         let mut c = Checker::new(&b, 0x57ac);
         let fused = c.expert_stacks();
         for r in &c.results {
@@ -53,7 +58,7 @@ fn cuda_expert_stack_matches_the_cpu_reference() {
             }
         }
         assert_eq!(fused, [true, true, true, false], "which shapes ran fused");
-        println!("counting barrier {counting}: passed");
+        println!("{:?}: passed", b.stack_options);
     }
 }
 

@@ -79,6 +79,20 @@ impl StackGeom {
     }
 }
 
+/// Variants of the kernel, for A/B runs on a card.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StackOptions {
+    /// The grid barrier counts arrivals in one 64-bit word that only grows
+    /// (one atomic a block) instead of a count reset by the last arrival
+    /// and a generation word (`FASTSLOW_STACK_BARRIER=count`).
+    pub counting_barrier: bool,
+    /// One attention item a head (no cache splits, so no partials and no
+    /// merge): the head's block streams its whole cache, and those blocks
+    /// take no QKV units so that their ring holds the cache when the phase
+    /// starts (`FASTSLOW_STACK_SPLITS=1`). Otherwise `SMs / heads` splits.
+    pub whole_heads: bool,
+}
+
 /// One layer's weights, as device addresses: attention norm, `[q; k; v]`,
 /// output projection, FFN norm, `[gate; up]`, down projection.
 pub type LayerPtrs = [u64; 6];
@@ -131,10 +145,7 @@ pub struct ExpertStack {
     pub smem_bytes: usize,
     /// Blocks of the launch: one a SM.
     pub blocks: usize,
-    /// The grid barrier counts arrivals in one 64-bit word that only grows
-    /// (one atomic a block), instead of a count reset by the last arrival
-    /// and a generation word.
-    pub counting_barrier: bool,
+    pub options: StackOptions,
     /// Where set ([`ExpertStack::enable_trace`]), every launch stamps each
     /// block's phases into it.
     trace: Option<DevBuf>,
@@ -158,7 +169,13 @@ impl ExpertStack {
     /// launch, shared memory for at least 3 ring slots, one block a SM
     /// resident) and that no block's chunk list can overflow at any cache
     /// length up to `capacity`.
-    pub fn new(gpu: &Gpu, geom: StackGeom, layers: &[LayerPtrs], capacity: usize) -> Result<Self> {
+    pub fn new(
+        gpu: &Gpu,
+        geom: StackGeom,
+        layers: &[LayerPtrs],
+        capacity: usize,
+        options: StackOptions,
+    ) -> Result<Self> {
         if let Some(why) = geom.unsupported() {
             return Err(CudaError::Shape(why));
         }
@@ -218,10 +235,14 @@ impl ExpertStack {
         }
         let blocks = gpu.sm_count;
         let a = geom.attn;
-        let splits = (blocks / a.heads).max(1);
+        let splits = if options.whole_heads {
+            1
+        } else {
+            (blocks / a.heads).max(1)
+        };
         let per_block = |units: usize| units.div_ceil(blocks);
         let split_len = capacity.div_ceil(splits);
-        let list = per_block(a.qkv_width() / 16)
+        let list = per_block(a.qkv_width() / 16) * 2
             + per_block(a.heads * splits) * 2 * split_len.div_ceil(64)
             + per_block(geom.width / 8) * (a.heads * a.head_dim).div_ceil(KCHUNK)
             + per_block(geom.d_ff / 8)
@@ -246,7 +267,7 @@ impl ExpertStack {
             slots,
             smem_bytes,
             blocks,
-            counting_barrier: false,
+            options,
             trace: None,
             table,
             part_o: gpu.alloc(4 * parts * a.head_dim)?,
@@ -320,7 +341,7 @@ impl ExpertStack {
             head_dim: as_i32(a.head_dim, "head_dim")?,
             capacity: as_i32(self.capacity, "capacity")?,
             splits: as_i32(self.splits, "splits")?,
-            flags: if self.counting_barrier {
+            flags: if self.options.counting_barrier {
                 COUNTING_BARRIER
             } else {
                 0
