@@ -30,6 +30,8 @@
 #                                 expert against fastslow on the same llama7b checkpoint
 #   scripts/device.sh profile     per-kernel GPU time (ncu) of one expert tick and one append
 #                                 on llama7b, summed by kernel (about 3 minutes)
+#   scripts/device.sh stackprofile  ncu (stall reasons, memory) on one launch of the persistent
+#                                 expert kernel (stack_trace)
 #   scripts/device.sh stack       the expert's layers as one persistent kernel
 #                                 (FASTSLOW_EXPERT_STACK=1): its op checks, then the expert
 #                                 tick fused and op by op on llama7b, and the whole tick with
@@ -202,6 +204,17 @@ PY
       FASTSLOW_EXPERT_STACK=1 timeout 200 "$bin/fastslow" bench --backend cuda $model --history 40 --stages LMDrive \
         --json "$OUT/bench-stack-lmdrive.json" 2>&1 | tee "$OUT/bench-stack-lmdrive.log" | tail -8
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      ;;
+    stackprofile)
+      # Where the persistent expert kernel's warps stall: ncu on one launch of
+      # stack_trace (its 6th: resetting barrier, 40 frames, after warm-up).
+      ncu=$(command -v ncu || ls /usr/local/cuda/bin/ncu 2>/dev/null)
+      [ -n "$ncu" ] || { echo "stackprofile: ncu not found"; status=1; continue; }
+      timeout 200 "$ncu" --target-processes all -k regex:expert_stack --launch-skip 5 --launch-count 1 \
+        --section SpeedOfLight --section MemoryWorkloadAnalysis --section WarpStateStats --section SchedulerStats \
+        --section Occupancy "$bin/stack_trace" > "$OUT/ncu-stack.txt" 2>&1
+      [ $? -eq 0 ] || status=1
+      grep -vE "^==PROF==|^  *-+$" "$OUT/ncu-stack.txt" | grep -E "Duration|Throughput|Stall|Warp Cycles|Issued|Eligible|Active|Occupancy|Memory|L1|L2|DRAM|Barrier|Scoreboard|Throttle" | head -60
       ;;
     baseline)
       # The expert tick and the append on llama7b by .dev/bin/fastslow-baseline (built at
