@@ -288,6 +288,7 @@ __device__ __forceinline__ void cp_async_wait_pending(int n) {
 __device__ __forceinline__ void copy_weights(__half* slot, const __half* src0, const __half* src1, int rows,
                                              size_t stride, int cols) {
     const int units = cols / 8;
+#pragma unroll 1
     for (int i = threadIdx.x; i < rows * units; i += ES_THREADS) {
         const int r = i / units, u = i % units;
         const __half* src = (r < 8 ? src0 + (size_t)r * stride : src1 + (size_t)(r - 8) * stride) + u * 8;
@@ -307,7 +308,7 @@ struct Ring {
 
     // Copies chunk `issued` (or nothing past the end) and commits one group,
     // so that the group count always matches the chunk count.
-    __device__ void issue(const StackArgs& a, const Plan& p) {
+    __device__ __noinline__ void issue(const StackArgs& a, const Plan& p) {
         const long long j = issued++;
         if (j < total) {
             const int layer = (int)(j / p.n);
@@ -326,6 +327,7 @@ struct Ring {
                 const __half* src = ((sub & 1) ? a.v_cache : a.k_cache) +
                                     (((size_t)layer * a.kv_heads + kvh) * a.capacity + row0) * d;
                 const int units = d / 8;
+#pragma unroll 1
                 for (int i = threadIdx.x; i < KT * units; i += ES_THREADS) {
                     const int r = i / units, u = i % units;
                     const bool ok = r < valid;  // rows past the split are zero-filled, never read stale
@@ -559,7 +561,7 @@ __device__ __forceinline__ void load_q_cg(unsigned (&qa)[D / 16][4], const __hal
 // take 16 keys of each), the own keys on the last split, the 4 warps'
 // states combined into the item's partial; the head's last item merges.
 template <int D>
-__device__ void attention_item(const StackArgs& a, const Plan& p, Ring& ring, long long& cc, int item,
+__device__ __noinline__ void attention_item(const StackArgs& a, const Plan& p, Ring& ring, long long& cc, int item,
                                unsigned char* work, int* flag) {
     const int h = item / a.splits, s = item % a.splits, kvh = h / p.group;
     int kb, ke;
@@ -594,19 +596,24 @@ __device__ void attention_item(const StackArgs& a, const Plan& p, Ring& ring, lo
         }
     }
 
-    for (int t = 0; t * KT < ke - kb; ++t) {
-        const __half* ks = ring.acquire(a, p, cc++);
-        const __half* vs = ring.acquire(a, p, cc++);
-        const int lim = ke - kb - t * KT - 1 - warp * 16;  // last valid key of the warp's 16
+    // The split's cache tiles from the ring, then (last split) the own tile:
+    // one call site of the unrolled tile math, so that its code is there once.
+    const int tiles = (ke - kb + KT - 1) / KT, own = s == a.splits - 1 ? 1 : 0;
+    for (int t = 0; t < tiles + own; ++t) {
+        const __half *ks, *vs;
+        int lim;  // the last valid key of the warp's 16, or negative
+        if (t < tiles) {
+            ks = ring.acquire(a, p, cc++) + warp * 16 * (D + PAD);
+            vs = ring.acquire(a, p, cc++) + warp * 16 * (D + PAD);
+            lim = ke - kb - t * KT - 1 - warp * 16;
+        } else {
+            __syncthreads();  // the own tile (stored at the item's start) is visible
+            ks = ko;
+            vs = vo;
+            lim = warp == 0 ? a.n_q - 1 : -1;
+        }
         if (attends && lim >= 0)
-            attend_slice<D, 16>(acc, qa, ks + warp * 16 * (D + PAD), vs + warp * 16 * (D + PAD), ra_ok ? lim : -1,
-                                rb_ok ? lim : -1, qk_scale);
-    }
-
-    if (s == a.splits - 1) {
-        __syncthreads();  // the own tile (stored at the item's start) is visible
-        if (warp == 0)
-            attend_slice<D, 16>(acc, qa, ko, vo, ra_ok ? a.n_q - 1 : -1, rb_ok ? a.n_q - 1 : -1, qk_scale);
+            attend_slice<D, 16>(acc, qa, ks, vs, ra_ok ? lim : -1, rb_ok ? lim : -1, qk_scale);
     }
     __syncthreads();  // the stash below reuses the own tile's memory
 
