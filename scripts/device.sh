@@ -30,6 +30,11 @@
 #                                 expert against fastslow on the same llama7b checkpoint
 #   scripts/device.sh profile     per-kernel GPU time (ncu) of one expert tick and one append
 #                                 on llama7b, summed by kernel (about 3 minutes)
+#   scripts/device.sh attn        every op check, then the expert tick and one layer's expert
+#                                 attention on llama7b with the early cache reads on and off
+#                                 (FASTSLOW_ATTN_EARLY) and splits of 64 (FASTSLOW_ATTN_MIN_SPLIT);
+#                                 ATTN_VARIANTS="EARLY:MIN ..." picks them (default "1:0 0:0 1:64";
+#                                 about 2 minutes)
 #   scripts/device.sh stackprofile  ncu (stall reasons, memory) on one launch of the persistent
 #                                 expert kernel (stack_trace)
 #   scripts/device.sh stack       the expert's layers as one persistent kernel
@@ -204,6 +209,24 @@ PY
       FASTSLOW_EXPERT_STACK=1 timeout 200 "$bin/fastslow" bench --backend cuda $model --history 40 --stages LMDrive \
         --json "$OUT/bench-stack-lmdrive.json" 2>&1 | tee "$OUT/bench-stack-lmdrive.log" | tail -8
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      ;;
+    attn)
+      # The expert attention's early cache reads (FASTSLOW_ATTN_EARLY) and
+      # fewer splits (FASTSLOW_ATTN_MIN_SPLIT): every op check (the expert
+      # attention on uploaded and on just-projected rows), then the expert tick
+      # and one layer's attention on llama7b: early on, off, on with splits of 64.
+      echo "=== backend_ops: every CUDA op against the CPU"
+      timeout 150 "$bin/backend_ops" cuda_ops --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops-attn.log" \
+        | grep -E "projected rows over (0|200|1088) of 1088 AttnShape \{ heads: 32|op checks|passed|failed|panicked" | tail -12
+      [ "${PIPESTATUS[0]}" -eq 0 ] || { status=1; continue; }
+      for v in ${ATTN_VARIANTS:-1:0 0:0 1:64}; do
+        set -- ${v/:/ }
+        echo "=== expert tick, FASTSLOW_ATTN_EARLY=$1 FASTSLOW_ATTN_MIN_SPLIT=$2"
+        FASTSLOW_ATTN_EARLY=$1 FASTSLOW_ATTN_MIN_SPLIT=$2 timeout 120 "$bin/fastslow" bench --backend cuda --preset llama7b \
+          --history 40,100 --stages expert --non-blocking false --json "$OUT/bench-attn-early$1-split$2.json" 2>&1 \
+          | tee "$OUT/bench-attn-early$1-split$2.log" | grep -E "^expert|ceiling|rror"
+        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      done
       ;;
     stackprofile)
       # Where the persistent expert kernel's warps stall: ncu on one launch of

@@ -35,6 +35,16 @@
 //   the own keys. At short histories that halves the partials written and
 //   merged (LLaMA-7B, 40 frames: 4 of 9 splits of about 50 keys, not 9 of
 //   22). min_split = 0: every split takes keys, as before.
+// early_cache_reads (early != 0): a cache split reads *visible and copies its first key
+//   and value tile before waiting for the kernel before it (launch_order.cuh),
+//   so that the DRAM fetch overlaps the QKV projection's tail. Neither is
+//   written by any kernel of the expert's launch sequence: the cache rows
+//   below *visible and *visible itself are committed before the sequence
+//   starts (a writer on this stream is at least two kernels back, which a
+//   dependent launch cannot overtake; the host checks that the kernel just
+//   before is one that writes no cache), and rows an append writes on another
+//   stream are never below the committed length. The own keys, the queries,
+//   the partials and the counters are touched only after the wait.
 // The shared tile machinery (attention_tiles.cuh) is placed before this text by compile.rs.
 
 // ---- the kernels ----
@@ -54,7 +64,8 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
                                            const __half* __restrict__ qkv, const __half* __restrict__ k_cache,
                                            const __half* __restrict__ v_cache, const int* __restrict__ visible,
                                            float* __restrict__ part_o, float* __restrict__ part_ml, int n_q,
-                                           int heads, int kv_heads, int capacity, int splits, int used) {
+                                           int heads, int kv_heads, int capacity, int splits, int used,
+                                           bool early_reads) {
     constexpr int MPG = ATT_WARPS / WK;  // 16-row tiles processed at once
     constexpr int SK = KT / WK;          // keys of each tile per warp
     __half* ks = reinterpret_cast<__half*>(smem);
@@ -87,6 +98,12 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
         stride = width;
     }
 
+    // The cache split's first tile does not depend on the kernels before this
+    // one (early_cache_reads above): start copying it before the wait.
+    const bool early = early_reads && s < splits && e > b;
+    if (early) load_tile<D>(ks, vs, kg + (size_t)b * stride, vg + (size_t)b * stride, stride, e - b);
+    if (early_reads) ordered_kernel_entry();
+
     for (int t0 = 0; t0 * 16 < rows; t0 += MPG) {
         const int f0 = (t0 + wm) * 16;  // this warp's first flattened row
         const int fa = f0 + ln.g, fb = f0 + ln.g + 8;
@@ -101,7 +118,8 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
         acc.init();
 
         for (int kt0 = b; kt0 < e; kt0 += KT) {
-            load_tile<D>(ks, vs, kg + (size_t)kt0 * stride, vg + (size_t)kt0 * stride, stride, e - kt0);
+            if (!(early && t0 == 0 && kt0 == b))
+                load_tile<D>(ks, vs, kg + (size_t)kt0 * stride, vg + (size_t)kt0 * stride, stride, e - kt0);
             cp_async_wait_all();
             __syncthreads();
             const int lim = e - kt0 - 1 - wk * SK;  // last valid key of the warp's slice
@@ -136,7 +154,7 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
 // The used splits and the own keys are taken MERGE_BATCH at a time, every
 // load of a batch issued before any is used (one L2 round trip a batch, not
 // one a split), and folded into a running log-sum-exp state.
-#define MERGE_BATCH 8
+#define MERGE_BATCH 16
 __device__ __forceinline__ void merge_group(const float* __restrict__ part_o, const float* __restrict__ part_ml,
                                             __half* __restrict__ out, int n_q, int heads, int kv_heads,
                                             int head_dim, int splits, int used, int kvh) {
@@ -193,6 +211,8 @@ __device__ __forceinline__ void merge_group(const float* __restrict__ part_o, co
 
 // grid (splits + 1, kv_heads), block 128; n_q <= 16, head_dim in {16, 32, 64, 128};
 // min_split: keys a cache split takes at least (0: every split takes keys).
+// early != 0: the cache splits read the cache before the wait (early_cache_reads
+// above); the host passes it only when the kernel before is a projection.
 // k_cache / v_cache: the layer's base, [kv_head][capacity][head_dim].
 // done: kv_heads counters, zero before the launch, zero again after it.
 extern "C" __global__ void __launch_bounds__(ATT_THREADS)
@@ -200,8 +220,9 @@ expert_attention_f16(const __half* __restrict__ qkv, const __half* __restrict__ 
                      const __half* __restrict__ v_cache, const int* __restrict__ visible,
                      float* __restrict__ part_o, float* __restrict__ part_ml, int* __restrict__ done,
                      __half* __restrict__ out, int n_q, int heads, int kv_heads, int head_dim, int capacity,
-                     int splits, int min_split) {
-    ordered_kernel_entry();
+                     int splits, int min_split, int early) {
+    // Without early reads every block waits first, as every other kernel does.
+    if (!early) ordered_kernel_entry();
     const int used = splits_used(visible, capacity, splits, min_split);
     const bool takes_keys = blockIdx.x == splits || (int)blockIdx.x < used;
     __shared__ __align__(16) unsigned char smem[SMEM_BYTES];
@@ -211,24 +232,27 @@ expert_attention_f16(const __half* __restrict__ qkv, const __half* __restrict__ 
     const int tiles = (n_q * (heads / kv_heads) + 15) / 16;
     const int wk = tiles == 1 ? 4 : tiles == 2 ? 2 : 1;
     bool known = false;
-#define SPLIT_CASE(D)                                                                                        \
-    if (head_dim == D) {                                                                                     \
-        known = true;                                                                                        \
-        if (takes_keys && wk == 4)                                                                           \
-            split_body<D, 4>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads,  \
-                             kv_heads, capacity, splits, used);                                              \
-        else if (takes_keys && wk == 2)                                                                      \
-            split_body<D, 2>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads,  \
-                             kv_heads, capacity, splits, used);                                              \
-        else if (takes_keys)                                                                                 \
-            split_body<D, 1>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads,  \
-                             kv_heads, capacity, splits, used);                                              \
+#define SPLIT_CASE(D)                                                                               \
+    if (head_dim == D) {                                                                            \
+        known = true;                                                                               \
+        if (takes_keys && wk == 4)                                                                  \
+            split_body<D, 4>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, \
+                             heads, kv_heads, capacity, splits, used, early != 0);                  \
+        else if (takes_keys && wk == 2)                                                             \
+            split_body<D, 2>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, \
+                             heads, kv_heads, capacity, splits, used, early != 0);                  \
+        else if (takes_keys)                                                                        \
+            split_body<D, 1>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, \
+                             heads, kv_heads, capacity, splits, used, early != 0);                  \
     }
     SPLIT_CASE(16)
     SPLIT_CASE(32)
     SPLIT_CASE(64)
     SPLIT_CASE(128)
 #undef SPLIT_CASE
+    // With early reads split_body waited; a block without keys (or of an
+    // unknown head_dim) waits here.
+    if (early && (!known || !takes_keys)) ordered_kernel_entry();
     if (!known) return;
     // This block's partials are written; the last block of the head merges.
     __threadfence();

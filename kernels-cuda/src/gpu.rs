@@ -94,6 +94,13 @@ pub struct Gpu {
     /// each, fewer splits at short lengths (`FASTSLOW_ATTN_MIN_SPLIT`; 0:
     /// every split, the default).
     pub attn_min_split: usize,
+    /// The expert attention's cache splits copy their first tile before
+    /// waiting for the projection before them (`FASTSLOW_ATTN_EARLY=0`
+    /// turns it off; `expert_attention.cu`).
+    pub attn_early: bool,
+    /// The kernel launched last on this handle's stream (each fork has its
+    /// own): what a dependent launch may overlap ([`Gpu::previous_kernel`]).
+    previous: Arc<Mutex<&'static str>>,
 }
 
 impl Gpu {
@@ -157,12 +164,14 @@ impl Gpu {
             .ok()
             .and_then(|v| v.parse::<usize>().ok())
             .unwrap_or(0);
+        let attn_early = std::env::var("FASTSLOW_ATTN_EARLY").map_or(true, |v| v != "0");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version}, norms fused into projections {}, expert attention splits of at least {attn_min_split} keys",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version}, norms fused into projections {}, expert attention splits of at least {attn_min_split} keys, its early cache reads {}",
             funcs.len(),
             on_off(pdl),
-            on_off(fuse_norm)
+            on_off(fuse_norm),
+            on_off(attn_early)
         );
         let gpu = Gpu {
             ctx,
@@ -177,7 +186,9 @@ impl Gpu {
             tc_version,
             fuse_norm,
             attn_min_split,
+            attn_early,
             yielding: None,
+            previous: Arc::new(Mutex::new("")),
         };
         // Once, not per launch: the kernels' dynamic shared memory limits.
         crate::ops::linear::allow_dynamic_shared_memory(&gpu)?;
@@ -196,6 +207,7 @@ impl Gpu {
         Ok(Gpu {
             stream,
             yielding: None,
+            previous: Arc::new(Mutex::new("")),
             ..self.clone()
         })
     }
@@ -279,7 +291,10 @@ impl Gpu {
         params: &mut [*mut std::ffi::c_void],
         cooperative: bool,
     ) -> Result<()> {
-        let f = self.func(name)?;
+        let (&key, f) = self
+            .funcs
+            .get_key_value(name)
+            .ok_or_else(|| CudaError::Shape(format!("no kernel named {name}")))?;
         self.ctx.bind_to_thread()?;
         let in_flight = match &self.yielding {
             Some(q) if !self.capturing()? => Some(q),
@@ -331,12 +346,22 @@ impl Gpu {
             )
         }
         .result()?;
+        *self.previous.lock().unwrap() = key;
         if let Some(q) = queue.as_deref_mut() {
             let slot = q.launched % q.events.len();
             q.events[slot].record(&self.stream)?;
             q.launched += 1;
         }
         Ok(())
+    }
+
+    /// The name of the kernel launched last on this stream ("" before the
+    /// first). With programmatic dependent launch the next kernel may run
+    /// the code before its wait while that one still runs (but only after
+    /// the one before it has ended), so a kernel that reads data before its
+    /// wait asks whether that kernel could be writing it.
+    pub fn previous_kernel(&self) -> &'static str {
+        *self.previous.lock().unwrap()
     }
 
     /// Whether the stream is being captured into a graph.

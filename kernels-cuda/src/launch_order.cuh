@@ -7,7 +7,9 @@
 // wrote and before it writes anything at all (an earlier kernel may still be
 // reading it), and it does so unconditionally, before any early return:
 // a kernel that finishes without waiting would let the next one overtake the
-// one before it. Only reads of constant data (weights) may come first.
+// one before it. Only reads of constant data (weights) may come first
+// (and, in expert_attention.cu, cache rows that the host knows the kernel just
+// before does not write: anything older has ended before this kernel starts).
 // `allow_next_kernel()` then lets the next kernel's blocks be scheduled as
 // soon as every block of this one is running. On sm_80/86/89 both are empty
 // and kernels run one after the other, as without the attribute.

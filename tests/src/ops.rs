@@ -288,7 +288,10 @@ impl<'a, B: Backend> Checker<'a, B> {
     }
 
     /// The expert's attention of `n_q` rows over `n_visible` cache positions
-    /// (and themselves), the same captured-style scalar set to each length.
+    /// (and themselves), the same captured-style scalar set to each length;
+    /// at each length twice: on uploaded rows, and right after the
+    /// projection that makes them, as in the tick (where the CUDA kernel
+    /// reads the cache while the projection still runs).
     pub fn expert(&mut self, shape: AttnShape, capacity: usize, visible: &[usize], n_q: usize) {
         let rope = Rope::new(shape.head_dim, 10000.0, 1.0);
         let max = *visible.iter().max().unwrap();
@@ -296,20 +299,36 @@ impl<'a, B: Backend> Checker<'a, B> {
         self.fill_cache(shape, &rope, &mut kv, 1, max, 64);
         let (b, c) = (self.b, CpuBackend);
         let (sd, sc) = (b.alloc_scalar().unwrap(), c.alloc_scalar().unwrap());
+        const IN_F: usize = 64;
         for &n_visible in visible {
-            let qkv = pair(b, n_q, shape.qkv_width(), &mut self.rng, 1.0);
             b.set_scalar(&sd, n_visible).unwrap();
             c.set_scalar(&sc, n_visible).unwrap();
-            let mut o = out(b, n_q, shape.q_width());
-            b.expert_attention(&qkv.dev, shape, &kv.0, 0, &sd, &mut o.dev)
-                .unwrap();
-            c.expert_attention(&qkv.cpu, shape, &kv.1, 0, &sc, &mut o.cpu)
-                .unwrap();
-            self.compare(
-                format!("expert_attention {n_q} rows over {n_visible} of {capacity} {shape:?}"),
-                &o.dev,
-                &o.cpu,
-            );
+            for projected in [false, true] {
+                // Poisoned first: no upload between the projection and the attention.
+                let mut o = out(b, n_q, shape.q_width());
+                let qkv = if projected {
+                    let x = pair(b, n_q, IN_F, &mut self.rng, 1.0);
+                    let w = pair(b, shape.qkv_width(), IN_F, &mut self.rng, 0.125);
+                    let mut qkv = out(b, n_q, shape.qkv_width());
+                    b.linear(&x.dev, &w.dev, None, Act::None, &mut qkv.dev)
+                        .unwrap();
+                    c.linear(&x.cpu, &w.cpu, None, Act::None, &mut qkv.cpu)
+                        .unwrap();
+                    qkv
+                } else {
+                    pair(b, n_q, shape.qkv_width(), &mut self.rng, 1.0)
+                };
+                b.expert_attention(&qkv.dev, shape, &kv.0, 0, &sd, &mut o.dev)
+                    .unwrap();
+                c.expert_attention(&qkv.cpu, shape, &kv.1, 0, &sc, &mut o.cpu)
+                    .unwrap();
+                let source = if projected { "projected" } else { "uploaded" };
+                self.compare(
+                    format!("expert_attention {n_q} {source} rows over {n_visible} of {capacity} {shape:?}"),
+                    &o.dev,
+                    &o.cpu,
+                );
+            }
         }
     }
 

@@ -259,6 +259,22 @@ pub fn expert_attention(
     let capacity = as_i32(kv.capacity, "expert_attention capacity")?;
     let splits_ = as_i32(splits, "expert_attention splits")?;
     let min_split = as_i32(gpu.attn_min_split, "expert_attention min_split")?;
+    // The cache splits copy their first tile before waiting for the kernel
+    // before them (expert_attention.cu, early_cache_reads) when that kernel
+    // is one that never writes a cache (in the expert's layers it is always
+    // the QKV projection); after any other, after the wait.
+    let early = i32::from(gpu.attn_early && writes_no_cache(gpu.previous_kernel()));
     launch!(gpu, "expert_attention_f16", split_cfg;
-        qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, head_dim, capacity, splits_, min_split)
+        qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, head_dim, capacity, splits_, min_split, early)
+}
+
+/// Kernels that never write a KV cache (they write activations, partials
+/// and counters), so the expert attention may read the cache while one of
+/// them is still running. Everything else (the rotary append, the generic
+/// copies and gathers, a kernel added later) counts as a possible writer.
+fn writes_no_cache(kernel: &str) -> bool {
+    kernel.starts_with("linear_")
+        || kernel.starts_with("swiglu_")
+        || kernel == "rmsnorm_f16"
+        || kernel == "expert_attention_f16"
 }
