@@ -215,8 +215,8 @@ PY
       # fewer splits (FASTSLOW_ATTN_MIN_SPLIT): every op check (the expert
       # attention on uploaded and on just-projected rows), then the expert tick
       # and one layer's attention on llama7b: early on, off, on with splits of 64.
-      echo "=== backend_ops: every CUDA op against the CPU"
-      timeout 150 "$bin/backend_ops" cuda_ops --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops-attn.log" \
+      echo "=== backend_ops: every CUDA op against the CPU, early reads on"
+      FASTSLOW_ATTN_EARLY=1 timeout 150 "$bin/backend_ops" cuda_ops --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops-attn.log" \
         | grep -E "projected rows over (0|200|1088) of 1088 AttnShape \{ heads: 32|op checks|passed|failed|panicked" | tail -12
       [ "${PIPESTATUS[0]}" -eq 0 ] || { status=1; continue; }
       for v in ${ATTN_VARIANTS:-1:0 0:0 1:64}; do

@@ -154,7 +154,7 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
 // The used splits and the own keys are taken MERGE_BATCH at a time, every
 // load of a batch issued before any is used (one L2 round trip a batch, not
 // one a split), and folded into a running log-sum-exp state.
-#define MERGE_BATCH 16
+#define MERGE_BATCH 8
 __device__ __forceinline__ void merge_group(const float* __restrict__ part_o, const float* __restrict__ part_ml,
                                             __half* __restrict__ out, int n_q, int heads, int kv_heads,
                                             int head_dim, int splits, int used, int kvh) {

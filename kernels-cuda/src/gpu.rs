@@ -95,8 +95,8 @@ pub struct Gpu {
     /// every split, the default).
     pub attn_min_split: usize,
     /// The expert attention's cache splits copy their first tile before
-    /// waiting for the projection before them (`FASTSLOW_ATTN_EARLY=0`
-    /// turns it off; `expert_attention.cu`).
+    /// waiting for the projection before them (`FASTSLOW_ATTN_EARLY=1`;
+    /// off until it has run on a card; `expert_attention.cu`).
     pub attn_early: bool,
     /// The kernel launched last on this handle's stream (each fork has its
     /// own): what a dependent launch may overlap ([`Gpu::previous_kernel`]).
@@ -164,7 +164,8 @@ impl Gpu {
             .ok()
             .and_then(|v| v.parse::<usize>().ok())
             .unwrap_or(0);
-        let attn_early = std::env::var("FASTSLOW_ATTN_EARLY").map_or(true, |v| v != "0");
+        // Off until its op checks and its A/B have run on a card (docs/kernels/attention.md).
+        let attn_early = std::env::var("FASTSLOW_ATTN_EARLY").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
             "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version}, norms fused into projections {}, expert attention splits of at least {attn_min_split} keys, its early cache reads {}",
