@@ -30,11 +30,11 @@
 #                                 expert against fastslow on the same llama7b checkpoint
 #   scripts/device.sh profile     per-kernel GPU time (ncu) of one expert tick and one append
 #                                 on llama7b, summed by kernel (about 3 minutes)
-#   scripts/device.sh attn        every op check, then the expert tick and one layer's expert
-#                                 attention on llama7b with the early cache reads on and off
-#                                 (FASTSLOW_ATTN_EARLY) and splits of 64 (FASTSLOW_ATTN_MIN_SPLIT);
-#                                 ATTN_VARIANTS="EARLY:MIN ..." picks them (default "1:0 0:0 1:64";
-#                                 about 2 minutes)
+#   scripts/device.sh candidates  the switches still off until a card runs them (FASTSLOW_ATTN_EARLY,
+#                                 FASTSLOW_NORM_STATS) on: every op check and the tiny end to end,
+#                                 then expert tick, one layer's attention and append on llama7b
+#                                 for each of CANDIDATES (default: none, each alone, both, early
+#                                 with FASTSLOW_ATTN_MIN_SPLIT=64; about 5 minutes)
 #   scripts/device.sh stackprofile  ncu (stall reasons, memory) on one launch of the persistent
 #                                 expert kernel (stack_trace)
 #   scripts/device.sh stack       the expert's layers as one persistent kernel
@@ -210,21 +210,30 @@ PY
         --json "$OUT/bench-stack-lmdrive.json" 2>&1 | tee "$OUT/bench-stack-lmdrive.log" | tail -8
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
-    attn)
-      # The expert attention's early cache reads (FASTSLOW_ATTN_EARLY) and
-      # fewer splits (FASTSLOW_ATTN_MIN_SPLIT): every op check (the expert
-      # attention on uploaded and on just-projected rows), then the expert tick
-      # and one layer's attention on llama7b: early on, off, on with splits of 64.
-      echo "=== backend_ops: every CUDA op against the CPU, early reads on"
-      FASTSLOW_ATTN_EARLY=1 timeout 150 "$bin/backend_ops" cuda_ops --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops-attn.log" \
-        | grep -E "projected rows over (0|200|1088) of 1088 AttnShape \{ heads: 32|op checks|passed|failed|panicked" | tail -12
+    candidates)
+      # The switches that are off until a card has run them, on together:
+      # every op check (the expert attention also on just-projected rows, the
+      # residual projections handing their norm statistics to the pre-norm
+      # ones) and the tiny end to end; then the expert tick, one layer's
+      # expert attention and the append on llama7b, one variant after another.
+      #   CANDIDATES  space-separated variants, each "-" (the defaults) or
+      #               comma-joined VAR=VALUE settings
+      on="FASTSLOW_ATTN_EARLY=1 FASTSLOW_NORM_STATS=1"
+      echo "=== backend_ops and cuda_end_to_end with $on"
+      env $on timeout 150 "$bin/backend_ops" cuda_ops --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops-candidates.log" \
+        | grep -E "projected rows over (0|200|1088) of 1088 AttnShape \{ heads: 32|residual then pre-norm (linear|swiglu), n (10|4) |op checks|passed|failed|panicked" | tail -16
       [ "${PIPESTATUS[0]}" -eq 0 ] || { status=1; continue; }
-      for v in ${ATTN_VARIANTS:-1:0 0:0 1:64}; do
-        set -- ${v/:/ }
-        echo "=== expert tick, FASTSLOW_ATTN_EARLY=$1 FASTSLOW_ATTN_MIN_SPLIT=$2"
-        FASTSLOW_ATTN_EARLY=$1 FASTSLOW_ATTN_MIN_SPLIT=$2 timeout 120 "$bin/fastslow" bench --backend cuda --preset llama7b \
-          --history 40,100 --stages expert --non-blocking false --json "$OUT/bench-attn-early$1-split$2.json" 2>&1 \
-          | tee "$OUT/bench-attn-early$1-split$2.log" | grep -E "^expert|ceiling|rror"
+      env $on timeout 150 "$bin/cuda_end_to_end" --nocapture --test-threads 1 2>&1 | tee "$OUT/cuda_end_to_end-candidates.log" \
+        | grep -E "mm|rel L2|passed|failed|panicked" | tail -8
+      [ "${PIPESTATUS[0]}" -eq 0 ] || { status=1; continue; }
+      for v in ${CANDIDATES:-- FASTSLOW_ATTN_EARLY=1 FASTSLOW_NORM_STATS=1 FASTSLOW_ATTN_EARLY=1,FASTSLOW_NORM_STATS=1 FASTSLOW_ATTN_EARLY=1,FASTSLOW_ATTN_MIN_SPLIT=64}; do
+        settings=${v//,/ }
+        [ "$v" = - ] && settings=""
+        tag=${v//[^A-Za-z0-9=]/_}
+        echo "=== expert tick and append, ${settings:-defaults}"
+        env $settings timeout 120 "$bin/fastslow" bench --backend cuda --preset llama7b \
+          --history 40,100 --stages expert,append --non-blocking false --json "$OUT/bench-candidates-$tag.json" 2>&1 \
+          | tee "$OUT/bench-candidates-$tag.log" | grep -E "^(expert|append)|ceiling|rror"
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
       ;;

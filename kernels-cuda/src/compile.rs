@@ -49,6 +49,9 @@ pub const SOURCES: &[Source] = &[
             "swiglu_skinny_f16",
             "linear_skinny_normed_f16",
             "swiglu_skinny_normed_f16",
+            "linear_skinny_residual_stats_f16",
+            "linear_skinny_prenormed_f16",
+            "swiglu_skinny_prenormed_f16",
         ],
     },
     Source {

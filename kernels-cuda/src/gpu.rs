@@ -8,6 +8,7 @@ use cudarc::driver::{
     CudaStream, DevicePtr, LaunchConfig,
 };
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 /// Whether the CUDA driver library can be loaded. cudarc panics when it
@@ -33,6 +34,10 @@ impl std::fmt::Debug for DevBuf {
 /// A captured sequence of launches, replayed with one call.
 pub struct GpuGraph {
     graph: CudaGraph,
+    /// The capturing stream's [`Gpu::issued`] and [`Gpu::previous_kernel`]:
+    /// a replay issues work there too.
+    issued: Arc<AtomicU64>,
+    previous: Arc<Mutex<&'static str>>,
 }
 
 // SAFETY: a graph exec handle may be launched from any thread; the driver
@@ -43,7 +48,11 @@ unsafe impl Sync for GpuGraph {}
 
 impl GpuGraph {
     pub fn replay(&self) -> Result<()> {
-        Ok(self.graph.launch()?)
+        self.graph.launch()?;
+        self.issued.fetch_add(1, Ordering::Relaxed);
+        // What the graph's last kernel was is not tracked: count it as unknown.
+        *self.previous.lock().unwrap() = "";
+        Ok(())
     }
 }
 
@@ -101,6 +110,39 @@ pub struct Gpu {
     /// The kernel launched last on this handle's stream (each fork has its
     /// own): what a dependent launch may overlap ([`Gpu::previous_kernel`]).
     previous: Arc<Mutex<&'static str>>,
+    /// Operations issued on this handle's stream so far (launches, copies,
+    /// fills), so that a kernel can tell whether anything ran between it and
+    /// another ([`Gpu::issued`]).
+    issued: Arc<AtomicU64>,
+    /// The residual stream's norm statistics on this stream
+    /// (`FASTSLOW_NORM_STATS=1`, `ops::linear`); `None` when off.
+    pub(crate) norm_stats: Option<Arc<Mutex<NormStats>>>,
+}
+
+/// Partial sums of squares of a residual tensor, written by the projection
+/// that last added into it (`linear_skinny_residual_stats_f16`), so that the
+/// next pre-norm projection can normalize without a norm kernel.
+pub(crate) struct NormStats {
+    /// `[part][16]` fp32, [`NormStats::MAX_PARTS`] parts.
+    pub buf: DevBuf,
+    /// What `buf` holds, if anything.
+    pub holds: Option<StatsOf>,
+}
+
+impl NormStats {
+    pub const MAX_PARTS: usize = 1024;
+}
+
+/// The tensor the statistics describe, and when they were written.
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+pub(crate) struct StatsOf {
+    pub ptr: u64,
+    pub rows: usize,
+    pub cols: usize,
+    pub parts: usize,
+    /// [`Gpu::issued`] right after the writing launch: the statistics are
+    /// current only while nothing else was issued on the stream.
+    pub issued: u64,
 }
 
 impl Gpu {
@@ -166,12 +208,15 @@ impl Gpu {
             .unwrap_or(0);
         // Off until its op checks and its A/B have run on a card (docs/kernels/attention.md).
         let attn_early = std::env::var("FASTSLOW_ATTN_EARLY").is_ok_and(|v| v == "1");
+        // Off until its op checks and its A/B have run on a card (docs/kernels/linear.md).
+        let norm_stats = std::env::var("FASTSLOW_NORM_STATS").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version}, norms fused into projections {}, expert attention splits of at least {attn_min_split} keys, its early cache reads {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version}, norms fused into projections {}, norm statistics carried by the residual projections {}, expert attention splits of at least {attn_min_split} keys, its early cache reads {}",
             funcs.len(),
             on_off(pdl),
             on_off(fuse_norm),
+            on_off(norm_stats),
             on_off(attn_early)
         );
         let gpu = Gpu {
@@ -190,6 +235,13 @@ impl Gpu {
             attn_early,
             yielding: None,
             previous: Arc::new(Mutex::new("")),
+            issued: Arc::new(AtomicU64::new(0)),
+            norm_stats: None,
+        };
+        let gpu = if norm_stats {
+            gpu.with_norm_stats()?
+        } else {
+            gpu
         };
         // Once, not per launch: the kernels' dynamic shared memory limits.
         crate::ops::linear::allow_dynamic_shared_memory(&gpu)?;
@@ -205,12 +257,20 @@ impl Gpu {
     /// wait until the writer's stream was synchronized.
     pub fn fork_stream(&self, priority: i32) -> Result<Gpu> {
         let stream = self.ctx.new_stream_with_priority(priority)?;
-        Ok(Gpu {
+        let fork = Gpu {
             stream,
             yielding: None,
             previous: Arc::new(Mutex::new("")),
+            issued: Arc::new(AtomicU64::new(0)),
+            norm_stats: None,
             ..self.clone()
-        })
+        };
+        // Each stream its own statistics: the two streams' layers run at once.
+        if self.norm_stats.is_some() {
+            fork.with_norm_stats()
+        } else {
+            Ok(fork)
+        }
     }
 
     /// [`Gpu::fork_stream`] for work that yields to another stream's: each
@@ -348,12 +408,30 @@ impl Gpu {
         }
         .result()?;
         *self.previous.lock().unwrap() = key;
+        self.note_issued();
         if let Some(q) = queue.as_deref_mut() {
             let slot = q.launched % q.events.len();
             q.events[slot].record(&self.stream)?;
             q.launched += 1;
         }
         Ok(())
+    }
+
+    /// This handle with its own norm-statistics buffer (allocated here, never
+    /// during a graph capture).
+    fn with_norm_stats(mut self) -> Result<Gpu> {
+        let buf = self.alloc(NormStats::MAX_PARTS * 16 * 4)?;
+        self.norm_stats = Some(Arc::new(Mutex::new(NormStats { buf, holds: None })));
+        Ok(self)
+    }
+
+    /// How many operations were issued on this stream so far.
+    pub fn issued(&self) -> u64 {
+        self.issued.load(Ordering::Relaxed)
+    }
+
+    pub(crate) fn note_issued(&self) {
+        self.issued.fetch_add(1, Ordering::Relaxed);
     }
 
     /// The name of the kernel launched last on this stream ("" before the
@@ -406,6 +484,7 @@ impl Gpu {
         unsafe {
             result::memcpy_htod_async(dst.ptr + offset as u64, data, self.stream.cu_stream())
         }?;
+        self.note_issued();
         Ok(())
     }
 
@@ -416,6 +495,7 @@ impl Gpu {
         unsafe {
             result::memcpy_dtoh_async(out, src.ptr + offset as u64, self.stream.cu_stream())
         }?;
+        self.note_issued();
         self.sync()
     }
 
@@ -439,6 +519,7 @@ impl Gpu {
                 self.stream.cu_stream(),
             )
         }?;
+        self.note_issued();
         Ok(())
     }
 
@@ -446,6 +527,7 @@ impl Gpu {
     pub fn memset(&self, dst: &DevBuf, value: u8) -> Result<()> {
         // SAFETY: the whole buffer.
         unsafe { result::memset_d8_async(dst.ptr, value, dst.bytes, self.stream.cu_stream()) }?;
+        self.note_issued();
         Ok(())
     }
 
@@ -479,7 +561,11 @@ impl Gpu {
         issued?;
         let graph = ended?.ok_or_else(|| CudaError::Shape("captured an empty graph".into()))?;
         graph.upload()?;
-        Ok(GpuGraph { graph })
+        Ok(GpuGraph {
+            graph,
+            issued: self.issued.clone(),
+            previous: self.previous.clone(),
+        })
     }
 }
 

@@ -16,6 +16,20 @@
 // from there, so the norm costs no launch of its own. Only on the vector
 // path (in_f % 8 == 0, 16-byte aligned); the launcher checks that.
 //
+// Norm statistics carried between kernels (FASTSLOW_NORM_STATS=1; the host
+// decides when, ops/linear.rs):
+//   linear_skinny_residual_stats_f16: out += x . w^T (the residual stream), and
+//     each row block rb also writes the sum of squares of its rounded outputs,
+//     ss_part[rb * 16 + t] for each token t < n <= 16;
+//   linear_skinny_prenormed_f16 / swiglu_skinny_prenormed_f16: the projection
+//     of rmsnorm(x) * gamma for an x whose partial sums of squares are in
+//     ss_part (`parts` row blocks): inv[t] = rsqrt(sum_rb ss_part[rb * 16 + t]
+//     / in_f + eps), the x fragments multiplied by gamma's (fp16, as
+//     rmsnorm_f16 multiplies by its weight) and the fp32 sums by inv[t]:
+//     (x * gamma) . w * inv = (rmsnorm(x) * gamma) . w. So the pre-norms of a
+//     layer need no kernel of their own, and no block re-reads x for them.
+//     Vector path only; the sums are taken in a fixed order (deterministic).
+//
 // These are memory-bound: every weight byte is read from DRAM exactly once
 // per launch, for all n tokens at once. The arithmetic (n <= 16 dot products
 // per weight) goes to mma.sync m16n8k16 so that it costs nothing next to the
@@ -121,6 +135,25 @@ __device__ __forceinline__ uint4 norm8(uint4 v, uint4 w, float inv) {
     return v;
 }
 
+// v * g on 8 halves (fp16 products).
+__device__ __forceinline__ uint4 hmul8(uint4 v, uint4 g) {
+    __half2* h = reinterpret_cast<__half2*>(&v);
+    const __half2* m = reinterpret_cast<const __half2*>(&g);
+#pragma unroll
+    for (int i = 0; i < 4; ++i) h[i] = __hmul2(h[i], m[i]);
+    return v;
+}
+
+// What the norm-statistics variants add to a row block (see the header):
+// PRE reads gamma (shared, K halves) and inv (shared, one per token), STATS writes
+// ss_part through sq (shared, 16 x SK_MAX_ROWS floats).
+struct NormCarry {
+    const __half* gamma;
+    const float* inv;
+    float* ss_part;
+    float* sq;
+};
+
 __device__ __forceinline__ float sumsq8(uint4 v) {
     const __half2* h = reinterpret_cast<const __half2*>(&v);
     float s = 0.f;
@@ -157,12 +190,15 @@ __device__ __forceinline__ void normalize_chunk(const __half* __restrict__ x, co
 // rows d_ff + j0 + 8(i - G/2) + c; `rows` is d_ff then, else out_f.
 // NORM: the chunk's tokens come normalized from shared memory `hs` (row t at
 // t * norm_stride(K)) instead of from x.
-template <int G, bool VEC, bool SWIGLU, bool NORM>
+// PRE / STATS: the norm-statistics variants (NormCarry).
+template <int G, bool VEC, bool SWIGLU, bool NORM, bool PRE = false, bool STATS = false>
 __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const __half* __restrict__ w,
                                              const __half* __restrict__ bias, __half* __restrict__ out, int n,
                                              int K, int rows, int epi, int t0, int rb, float* red,
-                                             const __half* hs) {
+                                             const __half* hs, NormCarry nc = {}) {
     static_assert(!NORM || VEC, "the normalized path is vector-only");
+    static_assert(!PRE || (VEC && !NORM), "the pre-normed path is vector-only");
+    static_assert(!STATS || !SWIGLU, "statistics come from the residual projection");
     // k-steps in flight per warp (the general path holds 8 scalars per load: fewer).
     constexpr int U = VEC ? (G == 1 ? 8 : 4) : (G == 1 ? 2 : 1);
     constexpr int OUT_PER_BLOCK = SWIGLU ? 4 * G : 8 * G;
@@ -223,6 +259,16 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
         }
 #pragma unroll
         for (int u = 0; u < U; ++u) {
+            if constexpr (PRE) {
+                // gamma from shared memory as it is consumed (not with the batch's
+                // loads: 16 more registers a k-step would spill).
+                const int k = (ks0 + u * nw) * 32 + q * 8;
+                if (k < K) {
+                    const uint4 gv = *reinterpret_cast<const uint4*>(nc.gamma + k);
+                    av[u] = hmul8(av[u], gv);
+                    bv[u] = hmul8(bv[u], gv);
+                }
+            }
 #pragma unroll
             for (int i = 0; i < G; ++i) {
                 mma_16816(acc[i], av[u].x, bv[u].x, av[u].y, bv[u].y, wv[u][i].x, wv[u][i].y);
@@ -246,7 +292,10 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
     for (int idx = threadIdx.x; idx < OUT_PER_BLOCK * ntok; idx += blockDim.x) {
         const int c = idx % OUT_PER_BLOCK, t = idx / OUT_PER_BLOCK;  // c fastest: coalesced stores
         const int o = rb * OUT_PER_BLOCK + c;
-        if (o >= rows) continue;
+        if (o >= rows) {
+            if constexpr (STATS) nc.sq[t * SK_MAX_ROWS + c] = 0.f;
+            continue;
+        }
         if constexpr (SWIGLU) {
             // gate row c of the block is reduced row (c / 8) * 8 + c % 8 = c (c < 4G), up is c + 4G.
             float gs = 0.f, us = 0.f;
@@ -254,18 +303,37 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
                 gs += red[(wi * SK_MAX_ROWS + c) * SK_RED_STRIDE + t];
                 us += red[(wi * SK_MAX_ROWS + c + 4 * G) * SK_RED_STRIDE + t];
             }
+            if constexpr (PRE) {
+                gs *= nc.inv[t];
+                us *= nc.inv[t];
+            }
             out[(size_t)(t0 + t) * rows + o] = __float2half_rn(gs / (1.f + __expf(-gs)) * us);
         } else {
             float s = 0.f;
             for (int wi = 0; wi < nw; ++wi) s += red[(wi * SK_MAX_ROWS + c) * SK_RED_STRIDE + t];
+            if constexpr (PRE) s *= nc.inv[t];
             if (bias != nullptr) s += __half2float(bias[o]);
             s = act_apply(s, epi & EPI_ACT_MASK);
             __half* dst = out + (size_t)(t0 + t) * rows + o;
             if (epi & EPI_ACCUMULATE) s += __half2float(*dst);
-            *dst = __float2half_rn(s);
+            const __half h = __float2half_rn(s);
+            *dst = h;
+            if constexpr (STATS) {
+                const float f = __half2float(h);
+                nc.sq[t * SK_MAX_ROWS + c] = f * f;
+            }
         }
     }
-    __syncthreads();  // `red` is reused by the next row block
+    if constexpr (STATS) {
+        // The row block's sum of squares per token, in a fixed order.
+        __syncthreads();
+        if (threadIdx.x < (unsigned)ntok) {
+            float ss = 0.f;
+            for (int c = 0; c < OUT_PER_BLOCK; ++c) ss += nc.sq[threadIdx.x * SK_MAX_ROWS + c];
+            nc.ss_part[(size_t)rb * 16 + threadIdx.x] = ss;
+        }
+    }
+    __syncthreads();  // `red` (and `sq`) are reused by the next row block
 }
 
 // Every row block and token chunk for one configuration. Not inlined: each
@@ -278,6 +346,17 @@ __device__ __noinline__ void skinny_all(const __half* x, const __half* w, const 
     for (int t0 = 0; t0 < n; t0 += 16)
         for (int rb = blockIdx.x; rb < nrb; rb += gridDim.x)
             skinny_block<G, VEC, SWIGLU, false>(x, w, bias, out, n, K, rows, epi, t0, rb, red, nullptr);
+}
+
+// The norm-statistics variants (n <= 16, one token chunk; vector path for
+// PRE), separate functions so that the plain variants keep their registers.
+template <int G, bool VEC, bool SWIGLU, bool PRE, bool STATS>
+__device__ __noinline__ void skinny_all_carry(const __half* x, const __half* w, __half* out, int n, int K,
+                                              int rows, int epi, float* red, NormCarry nc) {
+    const int per_block = SWIGLU ? 4 * G : 8 * G;
+    const int nrb = (rows + per_block - 1) / per_block;
+    for (int rb = blockIdx.x; rb < nrb; rb += gridDim.x)
+        skinny_block<G, VEC, SWIGLU, false, PRE, STATS>(x, w, nullptr, out, n, K, rows, epi, 0, rb, red, nullptr, nc);
 }
 
 // The same with x normalized first, each 16-token chunk into `hs` (a
@@ -353,6 +432,86 @@ __device__ __forceinline__ void skinny_normed_dispatch(const __half* x, const __
     constexpr int GS = SWIGLU ? 2 : 1;
     if (small) skinny_all_normed<GS, SWIGLU>(x, w, bias, out, n, K, rows, epi, red, norm_w, eps, sk_norm_rows);
     else skinny_all_normed<4, SWIGLU>(x, w, bias, out, n, K, rows, epi, red, norm_w, eps, sk_norm_rows);
+}
+
+// The residual projection writing its statistics (STATS), or a projection
+// of the normalized residual from them (PRE; then x, w and gamma 16-byte
+// aligned, K % 8 == 0 and K halves of dynamic shared memory for gamma, else
+// the output is left untouched: the launcher never asks). n <= 16, else
+// nothing is written either.
+template <bool SWIGLU, bool PRE, bool STATS>
+__device__ __forceinline__ void skinny_carry_dispatch(const __half* x, const __half* w, __half* out, int n, int K,
+                                                      int rows, int epi, const __half* gamma, float* ss_part,
+                                                      int parts, float eps) {
+    __shared__ __align__(16) float red[SK_MAX_WARPS * SK_MAX_ROWS * SK_RED_STRIDE];
+    __shared__ float sq[STATS ? 16 * SK_MAX_ROWS : 1];
+    __shared__ float inv[16];
+    extern __shared__ __align__(16) __half sk_gamma[];  // PRE: K halves
+    const bool small = gridDim.x >= (unsigned)((rows + 7) / 8);
+    prefetch_first_rows<SWIGLU>(w, K, rows, small ? 8 : (SWIGLU ? 16 : 32));
+    const bool vec = (K & 7) == 0 &&
+                     ((reinterpret_cast<size_t>(x) | reinterpret_cast<size_t>(w) |
+                       reinterpret_cast<size_t>(PRE ? gamma : w)) & 15) == 0;
+    bool fits = true;
+    if constexpr (PRE) {
+        unsigned dyn_smem;
+        asm("mov.u32 %0, %%dynamic_smem_size;\n" : "=r"(dyn_smem));
+        fits = vec && dyn_smem >= (unsigned)K * 2;
+        // gamma is a weight (constant): staged before the wait.
+        if (fits)
+            for (int k = threadIdx.x * 8; k < K; k += blockDim.x * 8)
+                *reinterpret_cast<uint4*>(sk_gamma + k) = ld_x(gamma + k, true);
+    }
+    ordered_kernel_entry();
+    if ((blockDim.x & 31) != 0 || blockDim.x > 32 * SK_MAX_WARPS || n <= 0 || n > 16 || rows <= 0 || !fits) return;
+    if constexpr (PRE) {
+        // inv[t] from the producer's row blocks: warp w sums tokens w, w + nw, ...
+        // (lane j takes parts j, j + 32, ...; then a fixed butterfly).
+        const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, nw = blockDim.x >> 5;
+        for (int t = warp; t < n; t += nw) {
+            float s = 0.f;
+            for (int p = lane; p < parts; p += 32) s += __ldcg(ss_part + (size_t)p * 16 + t);
+#pragma unroll
+            for (int o = 16; o > 0; o >>= 1) s += __shfl_xor_sync(0xffffffffu, s, o);
+            if (lane == 0) inv[t] = rsqrtf(s / (float)K + eps);
+        }
+        __syncthreads();
+    }
+    const NormCarry nc{sk_gamma, inv, ss_part, sq};
+    constexpr int GS = SWIGLU ? 2 : 1;
+    if (vec) {
+        if (small) skinny_all_carry<GS, true, SWIGLU, PRE, STATS>(x, w, out, n, K, rows, epi, red, nc);
+        else skinny_all_carry<4, true, SWIGLU, PRE, STATS>(x, w, out, n, K, rows, epi, red, nc);
+    } else if constexpr (!PRE) {
+        if (small) skinny_all_carry<GS, false, SWIGLU, false, STATS>(x, w, out, n, K, rows, epi, red, nc);
+        else skinny_all_carry<4, false, SWIGLU, false, STATS>(x, w, out, n, K, rows, epi, red, nc);
+    }
+}
+
+// residual += x . w^T, and ss_part[rb * 16 + t] = the sums of squares of
+// each row block's rounded outputs (rb < ceil(out_f / rows a block)).
+extern "C" __global__ void __launch_bounds__(512)
+linear_skinny_residual_stats_f16(const __half* __restrict__ x, const __half* __restrict__ w,
+                                 __half* __restrict__ residual, int n, int in_f, int out_f,
+                                 float* __restrict__ ss_part) {
+    skinny_carry_dispatch<false, false, true>(x, w, residual, n, in_f, out_f, EPI_ACCUMULATE, nullptr, ss_part, 0,
+                                              0.f);
+}
+
+// out = (rmsnorm(x) * gamma) . w^T, x's statistics in ss_part (`parts` row blocks).
+extern "C" __global__ void __launch_bounds__(512)
+linear_skinny_prenormed_f16(const __half* __restrict__ x, const __half* __restrict__ w, __half* __restrict__ out,
+                            int n, int in_f, int out_f, const __half* __restrict__ gamma,
+                            float* __restrict__ ss_part, int parts, float eps) {
+    skinny_carry_dispatch<false, true, false>(x, w, out, n, in_f, out_f, 0, gamma, ss_part, parts, eps);
+}
+
+// out = swiglu(rmsnorm(x) * gamma), as linear_skinny_prenormed_f16.
+extern "C" __global__ void __launch_bounds__(512)
+swiglu_skinny_prenormed_f16(const __half* __restrict__ x, const __half* __restrict__ w_gate_up,
+                            __half* __restrict__ out, int n, int in_f, int d_ff, const __half* __restrict__ gamma,
+                            float* __restrict__ ss_part, int parts, float eps) {
+    skinny_carry_dispatch<true, true, false>(x, w_gate_up, out, n, in_f, d_ff, 0, gamma, ss_part, parts, eps);
 }
 
 extern "C" __global__ void __launch_bounds__(512)

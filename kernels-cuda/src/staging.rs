@@ -85,6 +85,7 @@ impl Gpu {
                     self.stream.cu_stream(),
                 )
             }?;
+            self.note_issued();
             slot.drained.record(&self.stream)?;
             at += piece;
         }

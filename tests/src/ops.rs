@@ -177,6 +177,63 @@ impl<'a, B: Backend> Checker<'a, B> {
         self.compare(format!("{op} n {n} [{in_f} -> {out_f}]"), &o.dev, &o.cpu);
     }
 
+    /// A layer's hand-over: `residual += a · woᵀ`, then at once (nothing
+    /// issued in between, as in the layers) the pre-norm projection of the
+    /// residual, `rmsnorm_linear` or `rmsnorm_swiglu` into `out_f` (d_ff).
+    /// Where the backend carries the norm statistics from the first to the
+    /// second (CUDA, `FASTSLOW_NORM_STATS=1`) this checks that path. Both
+    /// outputs are compared.
+    pub fn residual_then_prenorm(
+        &mut self,
+        n: usize,
+        attn_f: usize,
+        width: usize,
+        out_f: usize,
+        swiglu: bool,
+    ) {
+        let (b, c) = (self.b, CpuBackend);
+        let a = pair(b, n, attn_f, &mut self.rng, 1.0);
+        let wo = pair(
+            b,
+            width,
+            attn_f,
+            &mut self.rng,
+            1.0 / (attn_f as f32).sqrt(),
+        );
+        let mut r = pair(b, n, width, &mut self.rng, 1.5);
+        let norm = pair(b, 1, width, &mut self.rng, 1.0);
+        let w_rows = if swiglu { 2 * out_f } else { out_f };
+        let w = pair(b, w_rows, width, &mut self.rng, 1.0 / (width as f32).sqrt());
+        let mut normed = out(b, n, width);
+        let mut o = out(b, n, out_f);
+        let eps = 1e-5;
+        b.linear_residual(&a.dev, &wo.dev, &mut r.dev).unwrap();
+        c.linear_residual(&a.cpu, &wo.cpu, &mut r.cpu).unwrap();
+        if swiglu {
+            b.rmsnorm_swiglu(&r.dev, &norm.dev, eps, &w.dev, &mut normed.dev, &mut o.dev)
+                .unwrap();
+            c.rmsnorm_swiglu(&r.cpu, &norm.cpu, eps, &w.cpu, &mut normed.cpu, &mut o.cpu)
+                .unwrap();
+        } else {
+            b.rmsnorm_linear(&r.dev, &norm.dev, eps, &w.dev, &mut normed.dev, &mut o.dev)
+                .unwrap();
+            c.rmsnorm_linear(&r.cpu, &norm.cpu, eps, &w.cpu, &mut normed.cpu, &mut o.cpu)
+                .unwrap();
+        }
+        let what = format!("n {n} [{attn_f} -> {width}] then [{width} -> {out_f}]");
+        self.compare(
+            format!("residual then pre-norm, the residual, {what}"),
+            &r.dev,
+            &r.cpu,
+        );
+        let op = if swiglu { "swiglu" } else { "linear" };
+        self.compare(
+            format!("residual then pre-norm {op}, {what}"),
+            &o.dev,
+            &o.cpu,
+        );
+    }
+
     pub fn swiglu(&mut self, n: usize, in_f: usize, d_ff: usize) {
         let (b, c) = (self.b, CpuBackend);
         let x = pair(b, n, in_f, &mut self.rng, 1.0);
@@ -556,6 +613,20 @@ impl<'a, B: Backend> Checker<'a, B> {
             (200, 4096, 11008),
         ] {
             self.rmsnorm_projection(n, in_f, d_ff, true);
+        }
+        // A residual projection handing its rows to the next pre-norm
+        // projection: the expert's (both hand-overs of a layer), the
+        // append's, one token, 16, and past the skinny kernels.
+        for (n, attn_f, width, out_f, swiglu) in [
+            (10, 4096, 512, 12288, false),
+            (10, 1376, 512, 1376, true),
+            (4, 4096, 4096, 12288, false),
+            (4, 11008, 4096, 11008, true),
+            (1, 172, 64, 96, false),
+            (16, 512, 512, 1376, true),
+            (17, 128, 128, 344, true),
+        ] {
+            self.residual_then_prenorm(n, attn_f, width, out_f, swiglu);
         }
         let tiny = AttnShape {
             heads: 4,

@@ -76,6 +76,8 @@ fn the_harness_runs_on_the_cpu_backend() {
     c.linear_residual(3, 172, 64);
     c.rmsnorm_projection(4, 128, 96, false);
     c.rmsnorm_projection(2, 64, 172, true);
+    c.residual_then_prenorm(3, 172, 64, 96, false);
+    c.residual_then_prenorm(2, 64, 64, 172, true);
     let tiny = AttnShape {
         heads: 4,
         kv_heads: 2,

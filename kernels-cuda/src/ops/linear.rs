@@ -9,6 +9,7 @@
 //! gives the design and the floors.
 
 use super::{need, norm};
+use crate::gpu::{NormStats, StatsOf};
 use crate::{launch, CudaError, DevBuf, Gpu, Result, ACT_NONE, ACT_SILU};
 use cudarc::driver::{sys::CUfunction_attribute, LaunchConfig};
 
@@ -213,6 +214,8 @@ pub(crate) fn allow_dynamic_shared_memory(gpu: &Gpu) -> Result<()> {
         ("swiglu_tc2_f16", TC_SMEM_BYTES as usize),
         ("linear_skinny_normed_f16", NORM_SMEM_MAX),
         ("swiglu_skinny_normed_f16", NORM_SMEM_MAX),
+        ("linear_skinny_prenormed_f16", NORM_SMEM_MAX),
+        ("swiglu_skinny_prenormed_f16", NORM_SMEM_MAX),
     ];
     for (name, bytes) in limits {
         gpu.func(name)?.set_attribute(
@@ -411,6 +414,11 @@ pub fn swiglu(
 
 /// `residual[n, out_f] += x[n, in_f] · w[out_f, in_f]ᵀ`, rounded once: the
 /// output projections (attention, FFN down) adding into the residual stream.
+///
+/// With norm statistics on ([`Gpu`]'s `FASTSLOW_NORM_STATS=1`) and at most
+/// [`SKINNY_MAX_TOKENS`] tokens, the kernel also leaves the sums of squares
+/// of `residual`'s rows on the stream, for the next pre-norm projection of
+/// `residual` to use if nothing else is issued in between ([`rmsnorm_linear`]).
 #[allow(clippy::too_many_arguments)]
 pub fn linear_residual(
     gpu: &Gpu,
@@ -422,7 +430,52 @@ pub fn linear_residual(
     out_f: usize,
 ) -> Result<()> {
     let epi = ACT_NONE | EPI_ACCUMULATE;
+    if let Some(stats) = &gpu.norm_stats {
+        let cfg = skinny_cfg(gpu, Kind::Linear, in_f, out_f, 0);
+        let parts = stats_parts(&cfg, out_f);
+        if (1..=SKINNY_MAX_TOKENS).contains(&n) && parts <= NormStats::MAX_PARTS {
+            let (nn, k, o) = check(Kind::Linear, x, w, None, epi, residual, n, in_f, out_f)?;
+            let mut stats = stats.lock().unwrap();
+            let (xp, wp, rp, sp) = (x.ptr, w.ptr, residual.ptr, stats.buf.ptr);
+            launch!(gpu, "linear_skinny_residual_stats_f16", cfg; xp, wp, rp, nn, k, o, sp)?;
+            stats.holds = Some(StatsOf {
+                ptr: residual.ptr,
+                rows: n,
+                cols: out_f,
+                parts,
+                issued: gpu.issued(),
+            });
+            return Ok(());
+        }
+    }
     run_linear(gpu, Path::Auto, x, w, None, epi, residual, (n, in_f, out_f))
+}
+
+/// Row blocks of a skinny launch over `rows` outputs (as the kernel derives
+/// its configuration from the grid: 8 rows a block when the grid has a block
+/// for each 8, else 32): the parts of its norm statistics.
+fn stats_parts(cfg: &LaunchConfig, rows: usize) -> usize {
+    let small = cfg.grid_dim.0 as usize >= rows.div_ceil(8);
+    rows.div_ceil(if small { 8 } else { 32 })
+}
+
+/// The statistics of `x` on this stream, if the launch just before wrote
+/// them for exactly this tensor and the pre-normed kernel can take it.
+fn current_stats(
+    gpu: &Gpu,
+    x: &DevBuf,
+    w: &DevBuf,
+    norm_w: &DevBuf,
+    n: usize,
+    in_f: usize,
+) -> Option<(u64, usize)> {
+    let stats = gpu.norm_stats.as_ref()?.lock().unwrap();
+    let of = stats.holds?;
+    let current = of.ptr == x.ptr && of.rows == n && of.cols == in_f && of.issued == gpu.issued();
+    let fits = in_f.is_multiple_of(8)
+        && (x.ptr | w.ptr | norm_w.ptr).is_multiple_of(16)
+        && in_f * 2 <= NORM_SMEM_MAX;
+    (current && fits).then_some((stats.buf.ptr, of.parts))
 }
 
 /// `out = rmsnorm(x) * norm_w · wᵀ`: the norm inside the skinny kernel where
@@ -488,6 +541,18 @@ fn pre_normed(
     out: &DevBuf,
     (n, in_f, rows): (usize, usize, usize),
 ) -> Result<()> {
+    if let Some((sp, parts)) = current_stats(gpu, x, w, norm_w, n, in_f) {
+        let (nn, k, o) = check(kind, x, w, None, ACT_NONE, out, n, in_f, rows)?;
+        need(norm_w, 0, in_f, "norm weight")?;
+        let cfg = skinny_cfg(gpu, kind, in_f, rows, (in_f * 2) as u32);
+        let (xp, wp, op, gp) = (x.ptr, w.ptr, out.ptr, norm_w.ptr);
+        let parts = to_i32(parts, "norm statistics parts")?;
+        let name = match kind {
+            Kind::Linear => "linear_skinny_prenormed_f16",
+            Kind::Swiglu => "swiglu_skinny_prenormed_f16",
+        };
+        return launch!(gpu, name, cfg; xp, wp, op, nn, k, o, gp, sp, parts, eps);
+    }
     if can_fuse_norm(gpu, x, w, norm_w, n, in_f) {
         let norm = Some((norm_w, eps));
         return run(
