@@ -47,6 +47,31 @@ fn out<B: Backend>(b: &B, rows: usize, cols: usize) -> Pair<B> {
     with_data(b, rows, cols, vec![f32::NAN; rows * cols])
 }
 
+/// `o = rmsnorm_linear(x)` (or `rmsnorm_swiglu`) on both backends, eps
+/// 1e-5, `normed` the norm's scratch rows. Issues nothing else on the device.
+fn prenorm_projection<B: Backend>(
+    b: &B,
+    x: &Pair<B>,
+    norm: &Pair<B>,
+    w: &Pair<B>,
+    (normed, o): (&mut Pair<B>, &mut Pair<B>),
+    swiglu: bool,
+) {
+    let c = CpuBackend;
+    let eps = 1e-5;
+    if swiglu {
+        b.rmsnorm_swiglu(&x.dev, &norm.dev, eps, &w.dev, &mut normed.dev, &mut o.dev)
+            .unwrap();
+        c.rmsnorm_swiglu(&x.cpu, &norm.cpu, eps, &w.cpu, &mut normed.cpu, &mut o.cpu)
+            .unwrap();
+    } else {
+        b.rmsnorm_linear(&x.dev, &norm.dev, eps, &w.dev, &mut normed.dev, &mut o.dev)
+            .unwrap();
+        c.rmsnorm_linear(&x.cpu, &norm.cpu, eps, &w.cpu, &mut normed.cpu, &mut o.cpu)
+            .unwrap();
+    }
+}
+
 /// Results of one op check.
 #[derive(Debug, Clone)]
 pub struct OpResult {
@@ -150,25 +175,14 @@ impl<'a, B: Backend> Checker<'a, B> {
     /// with `out_f` = d_ff): the norm fused into the projection where the
     /// backend does that, the scratch rows poisoned too.
     pub fn rmsnorm_projection(&mut self, n: usize, in_f: usize, out_f: usize, swiglu: bool) {
-        let (b, c) = (self.b, CpuBackend);
+        let b = self.b;
         let x = pair(b, n, in_f, &mut self.rng, 1.5);
         let norm = pair(b, 1, in_f, &mut self.rng, 1.0);
         let w_rows = if swiglu { 2 * out_f } else { out_f };
         let w = pair(b, w_rows, in_f, &mut self.rng, 1.0 / (in_f as f32).sqrt());
         let mut normed = out(b, n, in_f);
         let mut o = out(b, n, out_f);
-        let eps = 1e-5;
-        if swiglu {
-            b.rmsnorm_swiglu(&x.dev, &norm.dev, eps, &w.dev, &mut normed.dev, &mut o.dev)
-                .unwrap();
-            c.rmsnorm_swiglu(&x.cpu, &norm.cpu, eps, &w.cpu, &mut normed.cpu, &mut o.cpu)
-                .unwrap();
-        } else {
-            b.rmsnorm_linear(&x.dev, &norm.dev, eps, &w.dev, &mut normed.dev, &mut o.dev)
-                .unwrap();
-            c.rmsnorm_linear(&x.cpu, &norm.cpu, eps, &w.cpu, &mut normed.cpu, &mut o.cpu)
-                .unwrap();
-        }
+        prenorm_projection(b, &x, &norm, &w, (&mut normed, &mut o), swiglu);
         let op = if swiglu {
             "rmsnorm_swiglu"
         } else {
@@ -204,22 +218,12 @@ impl<'a, B: Backend> Checker<'a, B> {
         let norm = pair(b, 1, width, &mut self.rng, 1.0);
         let w_rows = if swiglu { 2 * out_f } else { out_f };
         let w = pair(b, w_rows, width, &mut self.rng, 1.0 / (width as f32).sqrt());
+        // Every device buffer first: nothing issued between the two projections.
         let mut normed = out(b, n, width);
         let mut o = out(b, n, out_f);
-        let eps = 1e-5;
         b.linear_residual(&a.dev, &wo.dev, &mut r.dev).unwrap();
         c.linear_residual(&a.cpu, &wo.cpu, &mut r.cpu).unwrap();
-        if swiglu {
-            b.rmsnorm_swiglu(&r.dev, &norm.dev, eps, &w.dev, &mut normed.dev, &mut o.dev)
-                .unwrap();
-            c.rmsnorm_swiglu(&r.cpu, &norm.cpu, eps, &w.cpu, &mut normed.cpu, &mut o.cpu)
-                .unwrap();
-        } else {
-            b.rmsnorm_linear(&r.dev, &norm.dev, eps, &w.dev, &mut normed.dev, &mut o.dev)
-                .unwrap();
-            c.rmsnorm_linear(&r.cpu, &norm.cpu, eps, &w.cpu, &mut normed.cpu, &mut o.cpu)
-                .unwrap();
-        }
+        prenorm_projection(b, &r, &norm, &w, (&mut normed, &mut o), swiglu);
         let what = format!("n {n} [{attn_f} -> {width}] then [{width} -> {out_f}]");
         self.compare(
             format!("residual then pre-norm, the residual, {what}"),

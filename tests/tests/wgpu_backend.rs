@@ -112,6 +112,9 @@ fn small_suite(c: &mut Checker<'_, WgpuBackend>) {
     for (n, in_f, d_ff) in [(4, 128, 344), (17, 64, 172)] {
         c.rmsnorm_projection(n, in_f, d_ff, true);
     }
+    // A residual projection handing its rows to the next pre-norm projection.
+    c.residual_then_prenorm(10, 128, 64, 192, false);
+    c.residual_then_prenorm(4, 344, 128, 344, true);
     for shape in [TINY, FIXTURE] {
         c.causal(shape, 0, 1);
         c.causal(shape, 0, 40);

@@ -325,9 +325,14 @@ fn can_fuse_norm(
 ) -> bool {
     gpu.fuse_norm
         && n <= SKINNY_MAX_TOKENS
-        && in_f.is_multiple_of(8)
-        && (x.ptr | w.ptr | norm_w.ptr).is_multiple_of(16)
+        && vector_layout(&[x, w, norm_w], in_f)
         && n.min(16) * norm_stride(in_f) * 2 <= NORM_SMEM_MAX
+}
+
+/// The skinny kernels' vector path: rows of a multiple of 8 halves and
+/// every base 16-byte aligned (so every row is).
+fn vector_layout(bufs: &[&DevBuf], in_f: usize) -> bool {
+    in_f.is_multiple_of(8) && bufs.iter().all(|b| b.ptr.is_multiple_of(16))
 }
 
 fn run_linear(
@@ -459,22 +464,15 @@ fn stats_parts(cfg: &LaunchConfig, rows: usize) -> usize {
     rows.div_ceil(if small { 8 } else { 32 })
 }
 
-/// The statistics of `x` on this stream, if the launch just before wrote
-/// them for exactly this tensor and the pre-normed kernel can take it.
-fn current_stats(
-    gpu: &Gpu,
-    x: &DevBuf,
-    w: &DevBuf,
-    norm_w: &DevBuf,
-    n: usize,
-    in_f: usize,
-) -> Option<(u64, usize)> {
+/// The statistics of `x` (`bufs`: x, w, the norm weight) on this stream, if
+/// the launch just before wrote them for exactly this tensor and the
+/// pre-normed kernel can take it.
+fn current_stats(gpu: &Gpu, bufs: [&DevBuf; 3], n: usize, in_f: usize) -> Option<(u64, usize)> {
     let stats = gpu.norm_stats.as_ref()?.lock().unwrap();
     let of = stats.holds?;
+    let x = bufs[0];
     let current = of.ptr == x.ptr && of.rows == n && of.cols == in_f && of.issued == gpu.issued();
-    let fits = in_f.is_multiple_of(8)
-        && (x.ptr | w.ptr | norm_w.ptr).is_multiple_of(16)
-        && in_f * 2 <= NORM_SMEM_MAX;
+    let fits = vector_layout(&bufs, in_f) && in_f * 2 <= NORM_SMEM_MAX;
     (current && fits).then_some((stats.buf.ptr, of.parts))
 }
 
@@ -541,7 +539,7 @@ fn pre_normed(
     out: &DevBuf,
     (n, in_f, rows): (usize, usize, usize),
 ) -> Result<()> {
-    if let Some((sp, parts)) = current_stats(gpu, x, w, norm_w, n, in_f) {
+    if let Some((sp, parts)) = current_stats(gpu, [x, w, norm_w], n, in_f) {
         let (nn, k, o) = check(kind, x, w, None, ACT_NONE, out, n, in_f, rows)?;
         need(norm_w, 0, in_f, "norm weight")?;
         let cfg = skinny_cfg(gpu, kind, in_f, rows, (in_f * 2) as u32);
