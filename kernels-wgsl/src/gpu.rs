@@ -2,7 +2,7 @@
 //! the recorder that turns kernel launches into compute passes of one
 //! pending command encoder, submitted only when the host needs a result.
 
-use crate::shaders::{compose, Kernel, Reduce};
+use crate::shaders::{compose, Kernel, Load, Reduce};
 use crate::{Result, WgpuError};
 use half::f16;
 use std::collections::HashMap;
@@ -128,7 +128,8 @@ impl DevTensor {
 /// buffers (in [`Kernel::bindings`] order) and its grid.
 pub struct Dispatch<'a> {
     pub kernel: Kernel,
-    /// `vec4` loads (projections whose reduced dimension is a multiple of 4).
+    /// Vector loads (projections whose reduced dimension is a multiple of
+    /// [`Gpu::vector_load`]'s values).
     pub vec4: bool,
     /// Values of the kernel's pipeline constants ([`Kernel::overrides`]):
     /// the token count of the skinny projections, the query count and
@@ -180,6 +181,8 @@ pub struct Gpu {
     pub queue: wgpu::Queue,
     pub info: wgpu::AdapterInfo,
     pub storage: Storage,
+    /// The projections' vector load ([`Gpu::vector_load`]).
+    vector_load: Load,
     /// How the kernels that reduce across a workgroup do it.
     pub reduce: Reduce,
     /// Whether the adapter has subgroup operations (`SUBGROUP`).
@@ -317,6 +320,18 @@ impl Gpu {
             None if has_f16 => Storage::F16,
             None => Storage::F32,
         };
+        // 16-byte loads of 8 packed halves need unpack2x16float.
+        let vector_load = match storage {
+            Storage::F16
+                if adapter
+                    .get_downlevel_capabilities()
+                    .flags
+                    .contains(wgpu::DownlevelFlags::SHADER_F16_IN_F32) =>
+            {
+                Load::Packed8
+            }
+            _ => Load::Vec4,
+        };
         let has_subgroups = adapter.features().contains(wgpu::Features::SUBGROUP);
         let reduce = match opts.reduce {
             Some(Reduce::Subgroup) if !has_subgroups => {
@@ -395,6 +410,16 @@ impl Gpu {
             }
         );
         tracing::info!(
+            "wgpu projection loads: {}",
+            match vector_load {
+                Load::Packed8 => "16 bytes, 8 packed halves (the adapter has SHADER_F16_IN_F32)",
+                _ if storage == Storage::F16 => {
+                    "8 bytes, vec4<f16> (the adapter lacks SHADER_F16_IN_F32)"
+                }
+                _ => "16 bytes, vec4<f32>",
+            }
+        );
+        tracing::info!(
             "wgpu reductions: {}; buffers split above {} bytes",
             match (reduce, has_subgroups) {
                 (Reduce::Subgroup, _) =>
@@ -410,6 +435,7 @@ impl Gpu {
             queue,
             info,
             storage,
+            vector_load,
             reduce,
             has_subgroups,
             max_buffer,
@@ -462,6 +488,7 @@ impl Gpu {
             queue: self.queue.clone(),
             info: self.info.clone(),
             storage: self.storage,
+            vector_load: self.vector_load,
             reduce: self.reduce,
             has_subgroups: self.has_subgroups,
             max_buffer: self.max_buffer,
@@ -949,6 +976,12 @@ impl Gpu {
             .clone()
     }
 
+    /// The projections' vector load: 8 packed halves (16 bytes) in f16
+    /// storage where the adapter has `SHADER_F16_IN_F32`, else `vec4<S>`.
+    pub fn vector_load(&self) -> Load {
+        self.vector_load
+    }
+
     fn pipe(&self, k: Kernel, vec4: bool, consts: [u32; 2]) -> Result<Arc<Pipe>> {
         let names = k.overrides();
         let consts = std::array::from_fn(|i| if i < names.len() { consts[i] } else { 0 });
@@ -963,7 +996,8 @@ impl Gpu {
             modules
                 .entry((src.name, vec4 && src.vector))
                 .or_insert_with(|| {
-                    let text = compose(src, self.storage, vec4, self.reduce);
+                    let load = if vec4 { self.vector_load } else { Load::Scalar };
+                    let text = compose(src, self.storage, load, self.reduce);
                     self.device
                         .create_shader_module(wgpu::ShaderModuleDescriptor {
                             label: Some(src.name),

@@ -1,7 +1,8 @@
 // Skinny projections for 1..16 tokens: every weight row is read once and
 // used for all tokens. `V` is the load type chosen by the host prelude:
-// `vec4<S>` when in_f % 4 == 0 (in_v = in_f / 4), `S` otherwise (in_v =
-// in_f); `vdot` multiplies two of them in fp32.
+// 16 bytes when in_f is a multiple of its values (f16 storage: 8 halves
+// packed in a vec4<u32>, in_v = in_f / 8; f32: vec4<f32>, in_v = in_f / 4),
+// `S` otherwise (in_v = in_f); `vdot` multiplies two of them in fp32.
 //
 // Workgroup: 128 threads = RPW (4) weight rows x 32 lanes. Lane l of row
 // group g accumulates, for each of the NTOK tokens (a pipeline constant, so

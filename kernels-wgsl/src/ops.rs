@@ -283,12 +283,13 @@ fn project(
     };
     let (nb, nargs, norm_on) = norm_binding(gpu, norm, in_f)?;
     let skinny = n <= SKINNY_MAX_TOKENS;
-    let vec4 = skinny && in_f.is_multiple_of(4);
+    let width = gpu.vector_load().values();
+    let vec4 = skinny && in_f.is_multiple_of(width);
     let (kernel, ntok, in_words) = if skinny {
         (
             Kernel::LinearSkinny,
             u(n),
-            if vec4 { in_f / 4 } else { in_f },
+            if vec4 { in_f / width } else { in_f },
         )
     } else {
         (Kernel::LinearTiled, 0, in_f)
@@ -346,12 +347,13 @@ fn swiglu_with(
     let ob = out.single("swiglu out")?;
     let (nb, nargs, norm_on) = norm_binding(gpu, norm, in_f)?;
     let skinny = n <= SKINNY_MAX_TOKENS;
-    let vec4 = skinny && in_f.is_multiple_of(4);
+    let width = gpu.vector_load().values();
+    let vec4 = skinny && in_f.is_multiple_of(width);
     let (kernel, ntok, in_words) = if skinny {
         (
             Kernel::SwigluSkinny,
             u(n),
-            if vec4 { in_f / 4 } else { in_f },
+            if vec4 { in_f / width } else { in_f },
         )
     } else {
         (Kernel::SwigluTiled, 0, in_f)

@@ -3,8 +3,8 @@
 //! Every file is written against two names the host defines in a prelude:
 //! `S`, the storage type (`f16` where the adapter has `SHADER_F16`, `f32`
 //! otherwise; the math is fp32 either way), and, for the projections, `V`
-//! with `vdot` (the load type: `vec4<S>` when the reduced dimension is a
-//! multiple of 4, `S` otherwise). Binding 0 of every kernel is its argument
+//! with `vdot` (the load type, [`Load`]: 16 bytes where the reduced
+//! dimension is a multiple of the load's values, `S` otherwise). Binding 0 of every kernel is its argument
 //! block (a window of the argument ring, bound with a dynamic offset).
 
 use crate::gpu::Storage;
@@ -214,39 +214,69 @@ impl Kernel {
     }
 }
 
+/// How the projections load their reduced dimension (`V` in the prelude).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Load {
+    /// One value at a time (`V = S`): any length.
+    Scalar,
+    /// `vec4<S>`: 16 bytes in f32 storage, 8 in f16.
+    Vec4,
+    /// 8 halves packed in a `vec4<u32>` (16 bytes), unpacked with
+    /// `unpack2x16float`: f16 storage on adapters with `SHADER_F16_IN_F32`.
+    Packed8,
+}
+
+impl Load {
+    /// Values a load takes (the reduced dimension must be a multiple).
+    pub fn values(self) -> usize {
+        match self {
+            Load::Scalar => 1,
+            Load::Vec4 => 4,
+            Load::Packed8 => 8,
+        }
+    }
+}
+
 /// The prelude that defines `S` (and `V`, `vdot` for the projections).
-pub fn prelude(storage: Storage, vec4: bool) -> String {
+pub fn prelude(storage: Storage, load: Load) -> String {
     let mut s = String::new();
     match storage {
         Storage::F16 => s.push_str("enable f16;\nalias S = f16;\n"),
         Storage::F32 => s.push_str("alias S = f32;\n"),
     }
     // vdot3(w, x, g): the dot of w and x scaled by g; vsq(x): x . x.
-    if vec4 {
-        s.push_str(
+    s.push_str(match load {
+        Load::Packed8 => {
+            "alias V = vec4<u32>;\n\
+             fn lo4(a: V) -> vec4<f32> { return vec4<f32>(unpack2x16float(a.x), unpack2x16float(a.y)); }\n\
+             fn hi4(a: V) -> vec4<f32> { return vec4<f32>(unpack2x16float(a.z), unpack2x16float(a.w)); }\n\
+             fn vdot(a: V, b: V) -> f32 { return dot(lo4(a), lo4(b)) + dot(hi4(a), hi4(b)); }\n\
+             fn vdot3(a: V, b: V, c: V) -> f32 { return dot(lo4(a) * lo4(c), lo4(b)) + dot(hi4(a) * hi4(c), hi4(b)); }\n\
+             fn vsq(a: V) -> f32 { return dot(lo4(a), lo4(a)) + dot(hi4(a), hi4(a)); }\n"
+        }
+        Load::Vec4 => {
             "alias V = vec4<S>;\n\
              fn vdot(a: V, b: V) -> f32 { return dot(vec4<f32>(a), vec4<f32>(b)); }\n\
              fn vdot3(a: V, b: V, c: V) -> f32 { return dot(vec4<f32>(a) * vec4<f32>(c), vec4<f32>(b)); }\n\
-             fn vsq(a: V) -> f32 { let f = vec4<f32>(a); return dot(f, f); }\n",
-        );
-    } else {
-        s.push_str(
+             fn vsq(a: V) -> f32 { let f = vec4<f32>(a); return dot(f, f); }\n"
+        }
+        Load::Scalar => {
             "alias V = S;\n\
              fn vdot(a: V, b: V) -> f32 { return f32(a) * f32(b); }\n\
              fn vdot3(a: V, b: V, c: V) -> f32 { return f32(a) * f32(c) * f32(b); }\n\
-             fn vsq(a: V) -> f32 { return f32(a) * f32(a); }\n",
-        );
-    }
+             fn vsq(a: V) -> f32 { return f32(a) * f32(a); }\n"
+        }
+    });
     s
 }
 
-/// The full text of `src` for `storage`, the load width (`vec4` applies
-/// only to files that use `V`) and the reductions (only files that reduce).
-pub fn compose(src: Source, storage: Storage, vec4: bool, reduce: Reduce) -> String {
+/// The full text of `src` for `storage`, the load (it applies only to files
+/// that use `V`) and the reductions (only files that reduce).
+pub fn compose(src: Source, storage: Storage, load: Load, reduce: Reduce) -> String {
     let mut s = if src.vector {
-        prelude(storage, vec4)
+        prelude(storage, load)
     } else {
-        prelude(storage, false)
+        prelude(storage, Load::Scalar)
             .lines()
             .filter(|l| l.starts_with("enable") || l.starts_with("alias S"))
             .map(|l| format!("{l}\n"))
@@ -260,31 +290,39 @@ pub fn compose(src: Source, storage: Storage, vec4: bool, reduce: Reduce) -> Str
 }
 
 /// Every composed variant of every source: `(label, text)`; labels name
-/// the storage, `vec4` and `subgroup` where they apply.
+/// the storage, the load and `subgroup` where they apply.
 pub fn all_variants() -> Vec<(String, String)> {
     let mut out = Vec::new();
     for src in SOURCES {
         for storage in [Storage::F16, Storage::F32] {
-            let widths: &[bool] = if src.vector { &[true, false] } else { &[false] };
+            let loads: &[Load] = match (src.vector, storage) {
+                (false, _) => &[Load::Scalar],
+                (true, Storage::F16) => &[Load::Packed8, Load::Vec4, Load::Scalar],
+                (true, Storage::F32) => &[Load::Vec4, Load::Scalar],
+            };
             let reductions: &[Reduce] = if src.reduces {
                 &[Reduce::Workgroup, Reduce::Subgroup]
             } else {
                 &[Reduce::Workgroup]
             };
-            for &vec4 in widths {
+            for &load in loads {
                 for &reduce in reductions {
                     out.push((
                         format!(
                             "{} ({storage:?}{}{})",
                             src.name,
-                            if vec4 { ", vec4" } else { "" },
+                            if load == Load::Scalar {
+                                String::new()
+                            } else {
+                                format!(", {load:?}")
+                            },
                             if reduce == Reduce::Subgroup {
                                 ", subgroup"
                             } else {
                                 ""
                             }
                         ),
-                        compose(src, storage, vec4, reduce),
+                        compose(src, storage, load, reduce),
                     ));
                 }
             }

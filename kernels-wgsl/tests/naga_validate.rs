@@ -1,10 +1,10 @@
 //! Every WGSL source, in every variant the host composes (f16 and f32
-//! storage; vec4 and scalar loads for the projections; workgroup-tree and
+//! storage; packed, vec4 and scalar loads for the projections; workgroup-tree and
 //! subgroup reductions for the files that reduce), parses with naga's
 //! WGSL front end and passes its validator (the same naga wgpu 30 runs), and
 //! every kernel's entry point exists.
 
-use fastslow_kernels_wgsl::shaders::{all_variants, compose, Kernel, Reduce, SOURCES};
+use fastslow_kernels_wgsl::shaders::{all_variants, compose, Kernel, Load, Reduce, SOURCES};
 use fastslow_kernels_wgsl::Storage;
 use naga::valid::{Capabilities, ValidationFlags, Validator};
 
@@ -13,7 +13,12 @@ fn validate(label: &str, text: &str) -> naga::Module {
         .unwrap_or_else(|e| panic!("{label}: parse error\n{}", e.emit_to_string(text)));
     Validator::new(
         ValidationFlags::all(),
-        Capabilities::SHADER_FLOAT16 | Capabilities::SUBGROUP,
+        // unpack2x16float (the packed f16 loads) needs SHADER_FLOAT16_IN_FLOAT32,
+        // which wgpu grants with DownlevelFlags::SHADER_F16_IN_F32; the host
+        // composes that variant only on such adapters (Gpu::vector_load).
+        Capabilities::SHADER_FLOAT16
+            | Capabilities::SUBGROUP
+            | Capabilities::SHADER_FLOAT16_IN_FLOAT32,
     )
     .validate(&module)
     .unwrap_or_else(|e| panic!("{label}: validation error\n{}", e.emit_to_string(text)));
@@ -23,12 +28,13 @@ fn validate(label: &str, text: &str) -> naga::Module {
 #[test]
 fn every_wgsl_variant_validates_with_naga() {
     let variants = all_variants();
-    // 2 storages each, twice for the vec4 file and for the 2 that reduce.
+    // 2 storages each; the projections' file 3 more (f16: packed and vec4
+    // loads besides scalar; f32: vec4); twice for the 2 that reduce.
     let reducing = SOURCES.iter().filter(|s| s.reduces).count();
     assert_eq!(reducing, 2);
     assert_eq!(
         variants.len(),
-        2 * SOURCES.len() + 2 + 2 * reducing,
+        2 * SOURCES.len() + 3 + 2 * reducing,
         "variants: {variants:?}"
     );
     for (label, text) in &variants {
@@ -40,11 +46,11 @@ fn every_wgsl_variant_validates_with_naga() {
 #[test]
 fn every_kernel_entry_point_exists_with_its_bindings() {
     for k in Kernel::ALL {
-        for (storage, reduce) in [
-            (Storage::F16, Reduce::Workgroup),
-            (Storage::F32, Reduce::Subgroup),
+        for (storage, load, reduce) in [
+            (Storage::F16, Load::Packed8, Reduce::Workgroup),
+            (Storage::F32, Load::Vec4, Reduce::Subgroup),
         ] {
-            let text = compose(k.source(), storage, k.source().vector, reduce);
+            let text = compose(k.source(), storage, load, reduce);
             let m = validate(k.source().name, &text);
             let ep = m
                 .entry_points
