@@ -2,7 +2,9 @@
 // values (the embedding lookup; picking the rows the heads read). `src` is
 // one chunk of a row-split tensor: the host groups the picked rows by chunk
 // and dispatches once per chunk, with chunk-local source rows.
-// Grid: (ceil(cols / 256), n).
+// Rows are copied in `V`s, the projections' vector load (16 bytes where
+// the row length is a multiple of its values, else one value): `cols` is
+// the row length in `V`s. Grid: (ceil(cols / 256), n).
 
 struct Params {
     n: u32,
@@ -13,8 +15,8 @@ struct Params {
 }
 
 @group(0) @binding(0) var<storage, read> p: Params;
-@group(0) @binding(1) var<storage, read> src: array<S>;
-@group(0) @binding(2) var<storage, read_write> dst: array<S>;
+@group(0) @binding(1) var<storage, read> src: array<V>;
+@group(0) @binding(2) var<storage, read_write> dst: array<V>;
 
 @compute @workgroup_size(256)
 fn gather(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {

@@ -102,6 +102,10 @@ pub fn gather_rows(
     dst_row: usize,
 ) -> Result<()> {
     let db = dst.single("gather_rows dst")?;
+    // Whole rows in 16-byte loads where the row length allows.
+    let width = gpu.vector_load().values();
+    let vec4 = src.cols.is_multiple_of(width);
+    let row_words = if vec4 { src.cols / width } else { src.cols };
     let per_dispatch = ((ARGS_WINDOW as usize) / 4 - 4) / 2;
     let mut ds = Vec::new();
     for c in &src.chunks {
@@ -113,15 +117,15 @@ pub fn gather_rows(
             .collect();
         for part in pairs.chunks(2 * per_dispatch) {
             let n = part.len() / 2;
-            let mut args = vec![u(n), u(src.cols), 0, 0];
+            let mut args = vec![u(n), u(row_words), 0, 0];
             args.extend_from_slice(part);
             ds.push(Dispatch {
                 kernel: Kernel::Gather,
-                vec4: false,
+                vec4,
                 consts: [0; 2],
                 args,
                 bufs: vec![&c.buf, db],
-                groups: [u(src.cols.div_ceil(256)), u(n), 1],
+                groups: [u(row_words.div_ceil(256)), u(n), 1],
             });
         }
     }

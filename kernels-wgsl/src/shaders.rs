@@ -14,7 +14,7 @@ use crate::gpu::Storage;
 pub struct Source {
     pub name: &'static str,
     pub text: &'static str,
-    /// Whether the file uses `V` / `vdot` (the projections).
+    /// Whether the file uses `V` (the projections, with `vdot`; the row gather).
     pub vector: bool,
     /// Whether the file uses `Lanes`, `wg_sum` and `wg_max` (the reduction
     /// prelude, [`Reduce`]).
@@ -63,7 +63,7 @@ pub const ADD: Source = Source {
 pub const GATHER: Source = Source {
     name: "gather.wgsl",
     text: include_str!("gather.wgsl"),
-    vector: false,
+    vector: true,
     reduces: false,
 };
 pub const LINEAR_SKINNY: Source = Source {

@@ -28,13 +28,16 @@ fn validate(label: &str, text: &str) -> naga::Module {
 #[test]
 fn every_wgsl_variant_validates_with_naga() {
     let variants = all_variants();
-    // 2 storages each; the projections' file 3 more (f16: packed and vec4
-    // loads besides scalar; f32: vec4); twice for the 2 that reduce.
+    // 2 storages each; the 2 files that use `V` (the projections, the
+    // gather) 3 more each (f16: packed and vec4 loads besides scalar; f32:
+    // vec4); twice for the 2 that reduce.
     let reducing = SOURCES.iter().filter(|s| s.reduces).count();
     assert_eq!(reducing, 2);
+    let vector = SOURCES.iter().filter(|s| s.vector).count();
+    assert_eq!(vector, 2);
     assert_eq!(
         variants.len(),
-        2 * SOURCES.len() + 3 + 2 * reducing,
+        2 * SOURCES.len() + 3 * vector + 2 * reducing,
         "variants: {variants:?}"
     );
     for (label, text) in &variants {
