@@ -31,10 +31,11 @@
 #   scripts/device.sh profile     per-kernel GPU time (ncu) of one expert tick and one append
 #                                 on llama7b, summed by kernel (about 3 minutes)
 #   scripts/device.sh candidates  the switches still off until a card runs them (FASTSLOW_ATTN_EARLY,
-#                                 FASTSLOW_NORM_STATS) on: every op check and the tiny end to end,
-#                                 then expert tick, one layer's attention and append on llama7b
-#                                 for each of CANDIDATES (default: none, each alone, both, early
-#                                 with FASTSLOW_ATTN_MIN_SPLIT=64; about 5 minutes)
+#                                 FASTSLOW_ATTN_MERGE16, FASTSLOW_NORM_STATS) on: every op check and
+#                                 the tiny end to end, then expert tick, one layer's attention and
+#                                 append on llama7b for each of CANDIDATES (default: none, each
+#                                 alone, all three, early with FASTSLOW_ATTN_MIN_SPLIT=64; about 6
+#                                 minutes)
 #   scripts/device.sh stackprofile  ncu (stall reasons, memory) on one launch of the persistent
 #                                 expert kernel (stack_trace)
 #   scripts/device.sh stack       the expert's layers as one persistent kernel
@@ -218,7 +219,7 @@ PY
       # expert attention and the append on llama7b, one variant after another.
       #   CANDIDATES  space-separated variants, each "-" (the defaults) or
       #               comma-joined VAR=VALUE settings
-      on="FASTSLOW_ATTN_EARLY=1 FASTSLOW_NORM_STATS=1"
+      on="FASTSLOW_ATTN_EARLY=1 FASTSLOW_ATTN_MERGE16=1 FASTSLOW_NORM_STATS=1"
       echo "=== backend_ops and cuda_end_to_end with $on"
       env $on timeout 150 "$bin/backend_ops" cuda_ops --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops-candidates.log" \
         | grep -E "projected rows over (0|200|1088) of 1088 AttnShape \{ heads: 32|residual then pre-norm (linear|swiglu), n (10|4) |op checks|passed|failed|panicked" | tail -16
@@ -226,7 +227,7 @@ PY
       env $on timeout 150 "$bin/cuda_end_to_end" --nocapture --test-threads 1 2>&1 | tee "$OUT/cuda_end_to_end-candidates.log" \
         | grep -E "mm|rel L2|passed|failed|panicked" | tail -8
       [ "${PIPESTATUS[0]}" -eq 0 ] || { status=1; continue; }
-      for v in ${CANDIDATES:-- FASTSLOW_ATTN_EARLY=1 FASTSLOW_NORM_STATS=1 FASTSLOW_ATTN_EARLY=1,FASTSLOW_NORM_STATS=1 FASTSLOW_ATTN_EARLY=1,FASTSLOW_ATTN_MIN_SPLIT=64}; do
+      for v in ${CANDIDATES:-- FASTSLOW_ATTN_EARLY=1 FASTSLOW_ATTN_MERGE16=1 FASTSLOW_NORM_STATS=1 FASTSLOW_ATTN_EARLY=1,FASTSLOW_ATTN_MERGE16=1,FASTSLOW_NORM_STATS=1 FASTSLOW_ATTN_EARLY=1,FASTSLOW_ATTN_MIN_SPLIT=64}; do
         settings=${v//,/ }
         [ "$v" = - ] && settings=""
         tag=${v//[^A-Za-z0-9=]/_}

@@ -153,8 +153,10 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
 // blocks of this launch: read through L2 (__ldcg), never a stale L1 line.
 // The used splits and the own keys are taken MERGE_BATCH at a time, every
 // load of a batch issued before any is used (one L2 round trip a batch, not
-// one a split), and folded into a running log-sum-exp state.
-#define MERGE_BATCH 8
+// one a split), and folded into a running log-sum-exp state. MERGE_BATCH 8,
+// or 16 (merge_batch = 16, FASTSLOW_ATTN_MERGE16=1: one round trip for up
+// to 15 splits and the own keys instead of two at 9 + 1; same registers).
+template <int MERGE_BATCH>
 __device__ __forceinline__ void merge_group(const float* __restrict__ part_o, const float* __restrict__ part_ml,
                                             __half* __restrict__ out, int n_q, int heads, int kv_heads,
                                             int head_dim, int splits, int used, int kvh) {
@@ -213,6 +215,7 @@ __device__ __forceinline__ void merge_group(const float* __restrict__ part_o, co
 // min_split: keys a cache split takes at least (0: every split takes keys).
 // early != 0: the cache splits read the cache before the wait (early_cache_reads
 // above); the host passes it only when the kernel before is a projection.
+// merge_batch: partials the merge loads at once, 8 or 16 (merge_group).
 // k_cache / v_cache: the layer's base, [kv_head][capacity][head_dim].
 // done: kv_heads counters, zero before the launch, zero again after it.
 extern "C" __global__ void __launch_bounds__(ATT_THREADS)
@@ -220,7 +223,7 @@ expert_attention_f16(const __half* __restrict__ qkv, const __half* __restrict__ 
                      const __half* __restrict__ v_cache, const int* __restrict__ visible,
                      float* __restrict__ part_o, float* __restrict__ part_ml, int* __restrict__ done,
                      __half* __restrict__ out, int n_q, int heads, int kv_heads, int head_dim, int capacity,
-                     int splits, int min_split, int early) {
+                     int splits, int min_split, int early, int merge_batch) {
     // Without early reads every block waits first, as every other kernel does.
     if (!early) ordered_kernel_entry();
     const int used = splits_used(visible, capacity, splits, min_split);
@@ -262,6 +265,9 @@ expert_attention_f16(const __half* __restrict__ qkv, const __half* __restrict__ 
     __syncthreads();
     if (!is_last) return;
     __threadfence();
-    merge_group(part_o, part_ml, out, n_q, heads, kv_heads, head_dim, splits, used, kvh);
+    if (merge_batch == 16)
+        merge_group<16>(part_o, part_ml, out, n_q, heads, kv_heads, head_dim, splits, used, kvh);
+    else
+        merge_group<8>(part_o, part_ml, out, n_q, heads, kv_heads, head_dim, splits, used, kvh);
     if (threadIdx.x == 0) done[kvh] = 0;
 }

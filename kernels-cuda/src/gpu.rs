@@ -107,6 +107,9 @@ pub struct Gpu {
     /// waiting for the projection before them (`FASTSLOW_ATTN_EARLY=1`;
     /// off until it has run on a card; `expert_attention.cu`).
     pub attn_early: bool,
+    /// The expert attention's merge loads 16 partials at once, not 8
+    /// (`FASTSLOW_ATTN_MERGE16=1`; off until it has run on a card).
+    pub attn_merge16: bool,
     /// The kernel launched last on this handle's stream (each fork has its
     /// own): what a dependent launch may overlap ([`Gpu::previous_kernel`]).
     previous: Arc<Mutex<&'static str>>,
@@ -208,16 +211,18 @@ impl Gpu {
             .unwrap_or(0);
         // Off until its op checks and its A/B have run on a card (docs/kernels/attention.md).
         let attn_early = std::env::var("FASTSLOW_ATTN_EARLY").is_ok_and(|v| v == "1");
+        let attn_merge16 = std::env::var("FASTSLOW_ATTN_MERGE16").is_ok_and(|v| v == "1");
         // Off until its op checks and its A/B have run on a card (docs/kernels/linear.md).
         let norm_stats = std::env::var("FASTSLOW_NORM_STATS").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version}, norms fused into projections {}, norm statistics carried by the residual projections {}, expert attention splits of at least {attn_min_split} keys, its early cache reads {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version}, norms fused into projections {}, norm statistics carried by the residual projections {}, expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {}",
             funcs.len(),
             on_off(pdl),
             on_off(fuse_norm),
             on_off(norm_stats),
-            on_off(attn_early)
+            on_off(attn_early),
+            if attn_merge16 { 16 } else { 8 }
         );
         let gpu = Gpu {
             ctx,
@@ -233,6 +238,7 @@ impl Gpu {
             fuse_norm,
             attn_min_split,
             attn_early,
+            attn_merge16,
             yielding: None,
             previous: Arc::new(Mutex::new("")),
             issued: Arc::new(AtomicU64::new(0)),

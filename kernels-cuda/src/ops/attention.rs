@@ -264,8 +264,10 @@ pub fn expert_attention(
     // is one that never writes a cache (in the expert's layers it is always
     // the QKV projection); after any other, after the wait.
     let early = i32::from(gpu.attn_early && writes_no_cache(gpu.previous_kernel()));
+    let merge_batch: i32 = if gpu.attn_merge16 { 16 } else { 8 };
     launch!(gpu, "expert_attention_f16", split_cfg;
-        qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, head_dim, capacity, splits_, min_split, early)
+        qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, head_dim, capacity, splits_, min_split, early,
+        merge_batch)
 }
 
 /// Kernels that never write a KV cache (they write activations, partials
