@@ -10,12 +10,14 @@
 //   source; one dispatch for both). All NQ queries of head h are
 //   staged (pre-scaled, fp32) in workgroup memory, rows padded to D + 1 so
 //   that threads reading the same dim of different queries hit different
-//   banks; keys go in blocks of 32: scores of every (query, key) pair, with
-//   consecutive threads on consecutive queries of one key (a warp reads a
-//   few key rows per load, not 32 rows 2 D bytes apart: v1 did, uncoalesced),
-//   a per-query online softmax in fp32,
-//   then P.V with each thread owning NC = ceil(NQ D / 128) (query, dim)
-//   outputs. NQ and D are pipeline constants, so every loop bound is known
+//   banks; keys go in blocks of BK = 12: the block's keys are first copied
+//   into workgroup memory (coalesced, all loads of a thread independent; v2
+//   read them from the buffer inside each thread's 128-long dot product, one
+//   dependent global load a multiply-add), then the scores of every (query,
+//   key) pair, consecutive threads on consecutive queries of one key; a
+//   per-query online softmax in fp32 while the other threads copy the
+//   block's values over the keys; then P.V with each thread owning NC =
+//   ceil(NQ D / 128) (query, dim) outputs. NQ and D are pipeline constants, so every loop bound is known
 //   when the pipeline is built. It writes unnormalised partials: m (running
 //   max), l (sum of exp), o. An empty split writes m = -3e38, l = 0, o = 0.
 // expert_merge, one thread per (query, head, dim): the log-sum-exp merge
@@ -47,35 +49,40 @@ struct Params {
 @group(0) @binding(7) var<storage, read_write> out: array<S>;
 
 const WG: u32 = 128u;
-const BK: u32 = 32u;
+const BK: u32 = 12u;
 const NQ_MAX: u32 = 16u;
 const NEG: f32 = -3.0e38;
+// Row stride of the staged keys and values: D + 2 values, so that the rows
+// of one column fall in different banks for 2- and 4-byte values alike.
+const KS: u32 = 130u; // 128 + 2
 
 override NQ: u32 = 10u;
 override D: u32 = 128u;
 override NC: u32 = (NQ * D + WG - 1u) / WG;
 
 override QS_STRIDE: u32 = D + 1u;
+// 15.4 KB in f32 storage, 12.3 KB in f16: within WebGPU's default 16 KB.
 var<workgroup> qs: array<f32, 2064>; // NQ_MAX * (128 + 1)
-var<workgroup> ss: array<f32, 512>; // NQ_MAX * BK
+var<workgroup> kv: array<S, 1560>; // BK * KS: the block's keys, then its values
+var<workgroup> ss: array<f32, 192>; // NQ_MAX * BK
 var<workgroup> ms: array<f32, NQ_MAX>;
 var<workgroup> ls: array<f32, NQ_MAX>;
 var<workgroup> als: array<f32, NQ_MAX>;
 
 // Element `idx` of the keys (values) of this block's source: the cache, or
 // the own keys of `qkv` (`own` is the same for the whole workgroup).
-fn key_at(own: bool, idx: u32) -> f32 {
+fn key_at(own: bool, idx: u32) -> S {
     if (own) {
-        return f32(qkv[idx]);
+        return qkv[idx];
     }
-    return f32(kcache[idx]);
+    return kcache[idx];
 }
 
-fn value_at(own: bool, idx: u32) -> f32 {
+fn value_at(own: bool, idx: u32) -> S {
     if (own) {
-        return f32(qkv[idx]);
+        return qkv[idx];
     }
-    return f32(vcache[idx]);
+    return vcache[idx];
 }
 
 @compute @workgroup_size(128)
@@ -108,28 +115,35 @@ fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
         ms[lid] = NEG;
         ls[lid] = 0.0;
     }
-    workgroupBarrier();
 
     var acc: array<f32, NQ_MAX>;
     for (var b0 = k0; b0 < k1; b0 += BK) {
         let nb = min(BK, k1 - b0);
-        // Scores of every (query, key) pair of the block.
+        // The block's keys into workgroup memory, coalesced (consecutive
+        // threads, consecutive dims), every load of a thread independent.
+        for (var e = lid; e < nb * D; e += WG) {
+            let kk = e / D;
+            let j = e % D;
+            kv[kk * KS + j] = key_at(own, kb0 + (b0 + kk) * key_stride + j);
+        }
+        workgroupBarrier();
+        // Scores of every (query, key) pair of the block, from workgroup memory.
         for (var e = lid; e < NQ * BK; e += WG) {
             let i = e % NQ;
             let kk = e / NQ;
             var sc = NEG;
             if (kk < nb) {
-                let kb = kb0 + (b0 + kk) * key_stride;
                 var a = 0.0;
                 for (var j = 0u; j < D; j++) {
-                    a = fma(qs[i * QS_STRIDE + j], key_at(own, kb + j), a);
+                    a = fma(qs[i * QS_STRIDE + j], f32(kv[kk * KS + j]), a);
                 }
                 sc = a;
             }
             ss[i * BK + kk] = sc;
         }
         workgroupBarrier();
-        // Online softmax, one thread per query.
+        // Online softmax, one thread per query; then everyone stages the
+        // block's values where its keys were.
         if (lid < NQ) {
             let i = lid;
             var mb = NEG;
@@ -151,6 +165,11 @@ fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
             ms[i] = m_new;
             als[i] = alpha;
         }
+        for (var e = lid; e < nb * D; e += WG) {
+            let kk = e / D;
+            let j = e % D;
+            kv[kk * KS + j] = value_at(own, vb0 + (b0 + kk) * key_stride + j);
+        }
         workgroupBarrier();
         // P.V: thread lid owns outputs e = lid + WG c.
         for (var c = 0u; c < NC; c++) {
@@ -160,7 +179,7 @@ fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
                 let j = e % D;
                 var a = acc[c] * als[i];
                 for (var kk = 0u; kk < nb; kk++) {
-                    a = fma(ss[i * BK + kk], value_at(own, vb0 + (b0 + kk) * key_stride + j), a);
+                    a = fma(ss[i * BK + kk], f32(kv[kk * KS + j]), a);
                 }
                 acc[c] = a;
             }
