@@ -164,6 +164,11 @@ PY
           --json "$OUT/bench-llama7b-$b.json" 2>&1 | tee "$OUT/bench-llama7b-$b.log" | tail -13
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
+      # The causal attention's staged scores (off by default until timed here).
+      echo "=== wgpu append with FASTSLOW_WGPU_CAUSAL_STAGED=1"
+      FASTSLOW_WGPU_CAUSAL_STAGED=1 "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages append \
+        --non-blocking false --json "$OUT/bench-llama7b-wgpu-staged.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-staged.log" | tail -6
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     ab)
       # The checkpoint of `llama7b` when it is there (loads faster than a preset is made).

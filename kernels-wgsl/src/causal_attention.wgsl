@@ -2,7 +2,11 @@
 // (query row, query head); the row at absolute position start + row
 // attends to cache positions 0 ..= its own (grouped heads: query head h
 // reads kv head h / (heads / kv_heads)). Keys stream in blocks of 128, one
-// key per thread for the scores (q staged in workgroup memory, pre-scaled),
+// key per thread for the softmax; with STAGED the scores are computed from
+// keys copied into workgroup memory SB at a time (below), without it each
+// thread reads its key's row from the buffer (32 rows 2 d bytes apart a
+// warp load, one dependent load a multiply-add); q staged in workgroup
+// memory, pre-scaled;
 // an online softmax in fp32 (running max and sum by `wg_max` / `wg_sum`,
 // the host's reduction prelude: subgroups where the adapter has them),
 // and P.V with thread t owning dimension t % d of key subset t / d; the
@@ -30,9 +34,25 @@ struct Params {
 const WG: u32 = 128u;
 const NEG: f32 = -3.0e38;
 
+// Keys are scored SB at a time from workgroup memory: the sub-block's rows
+// (row stride KS = 128 + 2 values: the rows of one column in different
+// banks) are copied in with coalesced, independent loads, then thread t
+// takes key t % SB over dims [part d / P, (part + 1) d / P), part = t / SB,
+// and P partials a key are summed. 8.3 KB in f32 storage.
+// STAGED = 0 (a pipeline constant; the default until a GPU has timed the
+// staged form, FASTSLOW_WGPU_CAUSAL_STAGED=1): each thread scores its own
+// key straight from the buffer, as v1 did.
+override STAGED: u32 = 0u;
+const SB: u32 = 16u;
+const P: u32 = 8u; // WG / SB
+const KS: u32 = 130u;
+
 var<workgroup> qs: array<f32, WG>;
 var<workgroup> ps: array<f32, WG>;
 var<workgroup> red: array<f32, WG>;
+var<workgroup> kst: array<S, 2080>; // SB * KS
+var<workgroup> part: array<f32, WG>; // P * SB
+var<workgroup> scores: array<f32, WG>;
 
 @compute @workgroup_size(128)
 fn causal_attention(
@@ -57,10 +77,43 @@ fn causal_attention(
     var m = NEG;
     var l = 0.0;
     var o = 0.0;
+    let sk = lid % SB;
+    let sp = lid / SB;
+    let per = (d + P - 1u) / P;
+    let e0 = min(sp * per, d);
+    let e1 = min(e0 + per, d);
     for (var b0 = 0u; b0 < nk; b0 += WG) {
+        let kend = min(WG, nk - b0);
+        // The block's scores, SB keys at a time; scores[k] for key b0 + k.
+        for (var k0 = 0u; STAGED != 0u && k0 < kend; k0 += SB) {
+            let nsb = min(SB, kend - k0);
+            for (var x = lid; x < nsb * d; x += WG) {
+                let kk = x / d;
+                kst[kk * KS + x % d] = kc[kv_base + (b0 + k0 + kk) * d + x % d];
+            }
+            workgroupBarrier();
+            var acc = 0.0;
+            if (sk < nsb) {
+                for (var e = e0; e < e1; e++) {
+                    acc = fma(qs[e], f32(kst[sk * KS + e]), acc);
+                }
+            }
+            part[sp * SB + sk] = acc;
+            workgroupBarrier();
+            if (lid < nsb) {
+                var t = 0.0;
+                for (var q = 0u; q < P; q++) {
+                    t += part[q * SB + lid];
+                }
+                scores[k0 + lid] = t;
+            }
+        }
+        workgroupBarrier();
         let key = b0 + lid;
         var s = NEG;
-        if (key < nk) {
+        if (key < nk && STAGED != 0u) {
+            s = scores[lid];
+        } else if (key < nk) {
             let kb = kv_base + key * d;
             var acc = 0.0;
             for (var e = 0u; e < d; e++) {
@@ -78,7 +131,6 @@ fn causal_attention(
         let lb = wg_sum(lid, ln, pv);
         l = l * alpha + lb;
         o = o * alpha;
-        let kend = min(WG, nk - b0);
         for (var kk = sub; kk < kend; kk += nsub) {
             o = fma(ps[kk], f32(vc[kv_base + (b0 + kk) * d + j]), o);
         }

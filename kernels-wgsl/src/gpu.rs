@@ -50,6 +50,9 @@ pub struct GpuOptions {
     /// has `SUBGROUP`, unless `FASTSLOW_WGPU_SUBGROUPS=0`, else workgroup
     /// trees. Asking for subgroups on an adapter without them is an error.
     pub reduce: Option<Reduce>,
+    /// The causal attention scores keys staged in workgroup memory;
+    /// `None`: `FASTSLOW_WGPU_CAUSAL_STAGED=1` (off until a GPU has timed it).
+    pub causal_staged: Option<bool>,
 }
 
 /// Bytes of one argument block (the binding window of the argument ring).
@@ -183,6 +186,8 @@ pub struct Gpu {
     pub storage: Storage,
     /// The projections' vector load ([`Gpu::vector_load`]).
     vector_load: Load,
+    /// The causal attention's staged scores ([`GpuOptions::causal_staged`]).
+    pub causal_staged: bool,
     /// How the kernels that reduce across a workgroup do it.
     pub reduce: Reduce,
     /// Whether the adapter has subgroup operations (`SUBGROUP`).
@@ -332,6 +337,9 @@ impl Gpu {
             }
             _ => Load::Vec4,
         };
+        let causal_staged = opts
+            .causal_staged
+            .unwrap_or_else(|| std::env::var("FASTSLOW_WGPU_CAUSAL_STAGED").as_deref() == Ok("1"));
         let has_subgroups = adapter.features().contains(wgpu::Features::SUBGROUP);
         let reduce = match opts.reduce {
             Some(Reduce::Subgroup) if !has_subgroups => {
@@ -436,6 +444,7 @@ impl Gpu {
             info,
             storage,
             vector_load,
+            causal_staged,
             reduce,
             has_subgroups,
             max_buffer,
@@ -489,6 +498,7 @@ impl Gpu {
             info: self.info.clone(),
             storage: self.storage,
             vector_load: self.vector_load,
+            causal_staged: self.causal_staged,
             reduce: self.reduce,
             has_subgroups: self.has_subgroups,
             max_buffer: self.max_buffer,

@@ -483,7 +483,7 @@ pub fn causal_attention(
     gpu.run(&[Dispatch {
         kernel: Kernel::CausalAttention,
         vec4: false,
-        consts: [0; 2],
+        consts: [u32::from(gpu.causal_staged), 0],
         args: vec![
             u(qkv.rows),
             u(g.heads),

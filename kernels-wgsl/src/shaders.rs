@@ -175,6 +175,7 @@ impl Kernel {
         match self {
             Kernel::LinearSkinny | Kernel::SwigluSkinny => &["NTOK", "NORM"],
             Kernel::ExpertSplit => &["NQ", "D"],
+            Kernel::CausalAttention => &["STAGED"],
             _ => &[],
         }
     }

@@ -144,12 +144,14 @@ fn wgpu_ops_match_the_cpu_reference() {
 /// The f32-storage variant of every kernel (the one adapters without
 /// SHADER_F16 run), wherever the adapter defaulted to f16, with the
 /// workgroup-tree reductions (the ones adapters without SUBGROUP run),
-/// wherever the adapter defaulted to subgroups.
+/// wherever the adapter defaulted to subgroups, and the causal attention's
+/// staged scores (off by default until a GPU has timed them).
 #[test]
 fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
     let Some(b) = backend_with(&GpuOptions {
         storage: Some(Storage::F32),
         reduce: Some(Reduce::Workgroup),
+        causal_staged: Some(true),
         ..GpuOptions::default()
     }) else {
         return;
@@ -158,7 +160,10 @@ fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
     assert_eq!(b.gpu.reduce, Reduce::Workgroup);
     let mut c = Checker::new(&b, 0xf32);
     small_suite(&mut c);
-    report(&c, "f32 storage, workgroup reductions");
+    report(
+        &c,
+        "f32 storage, workgroup reductions, staged causal scores",
+    );
 }
 
 /// Subgroup reductions are the default where the adapter has them (lavapipe
