@@ -214,7 +214,8 @@ __device__ __forceinline__ void merge_group(const float* __restrict__ part_o, co
 // grid (splits + 1, kv_heads), block 128; n_q <= 16, head_dim in {16, 32, 64, 128};
 // min_split: keys a cache split takes at least (0: every split takes keys).
 // early != 0: the cache splits read the cache before the wait (early_cache_reads
-// above); the host passes it only when the kernel before is a projection.
+// above); the host passes it only when the kernel before writes no cache
+// (ops::attention::writes_no_cache: in the layers, the QKV projection).
 // merge_batch: partials the merge loads at once, 8 or 16 (merge_group).
 // k_cache / v_cache: the layer's base, [kv_head][capacity][head_dim].
 // done: kv_heads counters, zero before the launch, zero again after it.
