@@ -224,14 +224,15 @@ PY
       # expert attention and the append on llama7b, one variant after another.
       #   CANDIDATES  space-separated variants, each "-" (the defaults) or
       #               comma-joined VAR=VALUE settings
+      # A failed check does not stop the timings: a switch whose op fails stays off.
       on="FASTSLOW_ATTN_EARLY=1 FASTSLOW_ATTN_MERGE16=1 FASTSLOW_NORM_STATS=1"
       echo "=== backend_ops and cuda_end_to_end with $on"
       env $on timeout 150 "$bin/backend_ops" cuda_ops --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops-candidates.log" \
         | grep -E "projected rows over (0|416|1088) of 1088 AttnShape \{ heads: 32|residual then pre-norm (linear|swiglu), n (10|4) |op checks|passed|failed|panicked" | tail -16
-      [ "${PIPESTATUS[0]}" -eq 0 ] || { status=1; continue; }
+      [ "${PIPESTATUS[0]}" -eq 0 ] || { status=1; echo "FAILED (the timings below still run; the failing check names its op)"; }
       env $on timeout 150 "$bin/cuda_end_to_end" --nocapture --test-threads 1 2>&1 | tee "$OUT/cuda_end_to_end-candidates.log" \
         | grep -E "mm|rel L2|passed|failed|panicked" | tail -8
-      [ "${PIPESTATUS[0]}" -eq 0 ] || { status=1; continue; }
+      [ "${PIPESTATUS[0]}" -eq 0 ] || { status=1; echo "FAILED (the timings below still run; the failing check names its op)"; }
       for v in ${CANDIDATES:-- FASTSLOW_ATTN_EARLY=1 FASTSLOW_ATTN_MERGE16=1 FASTSLOW_NORM_STATS=1 FASTSLOW_ATTN_EARLY=1,FASTSLOW_ATTN_MERGE16=1,FASTSLOW_NORM_STATS=1 FASTSLOW_ATTN_EARLY=1,FASTSLOW_ATTN_MIN_SPLIT=64}; do
         settings=${v//,/ }
         [ "$v" = - ] && settings=""
