@@ -82,12 +82,17 @@ fn group_index(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
 }
 
 // Sums the 32 lane partials of (row group g, token t) for thread lid < RPW * NTOK.
+// Thread lid starts at lane lid % 32 and wraps: at each step the threads of
+// a warp read 32 different banks (in lane order they would all read the same
+// one, the rows of `red` being 32-float aligned). Each sum still takes its
+// 32 partials in a fixed order.
 fn lane_sum(lid: u32) -> f32 {
     let g = lid % RPW;
     let t = lid / RPW;
+    let base = t * WG + g * LANES;
     var s = 0.0;
     for (var l = 0u; l < LANES; l++) {
-        s += red[t * WG + g * LANES + l];
+        s += red[base + (l + lid) % LANES];
     }
     return s;
 }
