@@ -65,17 +65,25 @@ struct Lane {
     }
 };
 
+// Two halves at p, through L2 only when L2 (data other blocks of this
+// launch wrote: never a stale L1 line).
+template <bool L2>
+__device__ __forceinline__ unsigned ld_half2(const __half* p) {
+    const unsigned* u = reinterpret_cast<const unsigned*>(p);
+    return L2 ? __ldcg(u) : *u;
+}
+
 // A-fragments of 16 query rows (row g at qa, row g + 8 at qb; null: zeros).
-template <int D>
+template <int D, bool L2 = false>
 __device__ __forceinline__ void load_q(unsigned (&qa)[D / 16][4], const __half* ra, const __half* rb) {
     const Lane ln;
 #pragma unroll
     for (int k = 0; k < D / 16; ++k) {
         const int c = k * 16 + 2 * ln.q;
-        qa[k][0] = ra ? *reinterpret_cast<const unsigned*>(ra + c) : 0u;
-        qa[k][1] = rb ? *reinterpret_cast<const unsigned*>(rb + c) : 0u;
-        qa[k][2] = ra ? *reinterpret_cast<const unsigned*>(ra + c + 8) : 0u;
-        qa[k][3] = rb ? *reinterpret_cast<const unsigned*>(rb + c + 8) : 0u;
+        qa[k][0] = ra ? ld_half2<L2>(ra + c) : 0u;
+        qa[k][1] = rb ? ld_half2<L2>(rb + c) : 0u;
+        qa[k][2] = ra ? ld_half2<L2>(ra + c + 8) : 0u;
+        qa[k][3] = rb ? ld_half2<L2>(rb + c + 8) : 0u;
     }
 }
 

@@ -489,15 +489,21 @@ __device__ __forceinline__ float reduced(const float* red, int nt, int r, int t)
     return s;
 }
 
-// Phase 1: qkv[t][16u + r] for the unit's 16 rows.
-__device__ void qkv_unit(const StackArgs& a, const Plan& p, const __half* slot, int u, const __half* hs,
-                         float* red) {
+// The unit's 16 weight rows (one ring slot) against the normalized tokens
+// hs, the warps' partials stashed in red for `reduced`.
+__device__ __forceinline__ void normed_unit(const StackArgs& a, const __half* slot, const __half* hs, float* red) {
     float acc[4] = {0.f, 0.f, 0.f, 0.f};
     AFrag f;
     load_a<2, false>(f, a.width, hs, 0, a.n_q);
     mma_chunk<2>(acc, slot, a.width, f);
     stash_acc(acc, red);
     __syncthreads();
+}
+
+// Phase 1: qkv[t][16u + r] for the unit's 16 rows.
+__device__ void qkv_unit(const StackArgs& a, const Plan& p, const __half* slot, int u, const __half* hs,
+                         float* red) {
+    normed_unit(a, slot, hs, red);
     for (int i = threadIdx.x; i < 16 * a.n_q; i += ES_THREADS) {
         const int rr = i % 16, t = i / 16;
         a.qkv[(size_t)t * p.qkv_w + 16 * u + rr] = __float2half_rn(reduced<2>(red, rr / 8, rr % 8, t));
@@ -506,12 +512,7 @@ __device__ void qkv_unit(const StackArgs& a, const Plan& p, const __half* slot, 
 
 // Phase 4: ffn[t][8u + j] = silu(gate) * up for the unit's 8 j.
 __device__ void gate_up_unit(const StackArgs& a, const __half* slot, int u, const __half* hs, float* red) {
-    float acc[4] = {0.f, 0.f, 0.f, 0.f};
-    AFrag f;
-    load_a<2, false>(f, a.width, hs, 0, a.n_q);
-    mma_chunk<2>(acc, slot, a.width, f);
-    stash_acc(acc, red);
-    __syncthreads();
+    normed_unit(a, slot, hs, red);
     for (int i = threadIdx.x; i < 8 * a.n_q; i += ES_THREADS) {
         const int j = i % 8, t = i / 8;
         const float gs = reduced<2>(red, 0, j, t), us = reduced<2>(red, 1, j, t);
@@ -543,20 +544,6 @@ __device__ void residual_unit(const StackArgs& a, const Plan& p, Ring& ring, lon
 
 // ---- phase 2: the attention ----
 
-// A-fragments of 16 query rows through L2 (qkv was written by other blocks).
-template <int D>
-__device__ __forceinline__ void load_q_cg(unsigned (&qa)[D / 16][4], const __half* ra, const __half* rb) {
-    const Lane ln;
-#pragma unroll
-    for (int k = 0; k < D / 16; ++k) {
-        const int c = k * 16 + 2 * ln.q;
-        qa[k][0] = ra ? __ldcg(reinterpret_cast<const unsigned*>(ra + c)) : 0u;
-        qa[k][1] = rb ? __ldcg(reinterpret_cast<const unsigned*>(rb + c)) : 0u;
-        qa[k][2] = ra ? __ldcg(reinterpret_cast<const unsigned*>(ra + c + 8)) : 0u;
-        qa[k][3] = rb ? __ldcg(reinterpret_cast<const unsigned*>(rb + c + 8)) : 0u;
-    }
-}
-
 // Item (head h, split s): the split's cache tiles from the ring (4 warps
 // take 16 keys of each), the own keys on the last split, the 4 warps'
 // states combined into the item's partial; the head's last item merges.
@@ -575,7 +562,8 @@ __device__ __noinline__ void attention_item(const StackArgs& a, const Plan& p, R
     WarpAcc<D> acc;
     acc.init();
     if (attends)
-        load_q_cg<D>(qa, ra_ok ? a.qkv + (size_t)ln.g * p.qkv_w + (size_t)h * D : nullptr,
+        // Through L2: qkv was written by other blocks.
+        load_q<D, true>(qa, ra_ok ? a.qkv + (size_t)ln.g * p.qkv_w + (size_t)h * D : nullptr,
                      rb_ok ? a.qkv + (size_t)(ln.g + 8) * p.qkv_w + (size_t)h * D : nullptr);
 
     // The last split's own keys and values (this launch's data, from qkv,

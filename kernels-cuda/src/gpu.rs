@@ -308,8 +308,14 @@ impl Gpu {
     }
 
     pub fn func(&self, name: &str) -> Result<&CudaFunction> {
+        Ok(self.func_entry(name)?.1)
+    }
+
+    /// The kernel and its name as compiled (`'static`, for `previous_kernel`).
+    fn func_entry(&self, name: &str) -> Result<(&'static str, &CudaFunction)> {
         self.funcs
-            .get(name)
+            .get_key_value(name)
+            .map(|(&k, f)| (k, f))
             .ok_or_else(|| CudaError::Shape(format!("no kernel named {name}")))
     }
 
@@ -358,10 +364,7 @@ impl Gpu {
         params: &mut [*mut std::ffi::c_void],
         cooperative: bool,
     ) -> Result<()> {
-        let (&key, f) = self
-            .funcs
-            .get_key_value(name)
-            .ok_or_else(|| CudaError::Shape(format!("no kernel named {name}")))?;
+        let (key, f) = self.func_entry(name)?;
         self.ctx.bind_to_thread()?;
         let in_flight = match &self.yielding {
             Some(q) if !self.capturing()? => Some(q),

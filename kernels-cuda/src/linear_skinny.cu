@@ -185,6 +185,13 @@ __device__ __forceinline__ void normalize_chunk(const __half* __restrict__ x, co
     __syncthreads();
 }
 
+// Dynamic shared memory this launch was given.
+__device__ __forceinline__ unsigned dynamic_smem_bytes() {
+    unsigned bytes;
+    asm("mov.u32 %0, %%dynamic_smem_size;\n" : "=r"(bytes));
+    return bytes;
+}
+
 // One row block (ROWS = 8 G rows) for 16 tokens starting at t0.
 // SWIGLU: groups [0, G/2) are gate rows j0 + 8i + c, groups [G/2, G) the up
 // rows d_ff + j0 + 8(i - G/2) + c; `rows` is d_ff then, else out_f.
@@ -423,8 +430,7 @@ __device__ __forceinline__ void skinny_normed_dispatch(const __half* x, const __
     prefetch_first_rows<SWIGLU>(w, K, rows, small ? 8 : (SWIGLU ? 16 : 32));
     ordered_kernel_entry();
     if ((blockDim.x & 31) != 0 || blockDim.x > 32 * SK_MAX_WARPS || n <= 0 || rows <= 0) return;
-    unsigned dyn_smem;
-    asm("mov.u32 %0, %%dynamic_smem_size;\n" : "=r"(dyn_smem));
+    const unsigned dyn_smem = dynamic_smem_bytes();
     const bool aligned =
         (K & 7) == 0 &&
         ((reinterpret_cast<size_t>(x) | reinterpret_cast<size_t>(w) | reinterpret_cast<size_t>(norm_w)) & 15) == 0;
@@ -454,9 +460,7 @@ __device__ __forceinline__ void skinny_carry_dispatch(const __half* x, const __h
                        reinterpret_cast<size_t>(PRE ? gamma : w)) & 15) == 0;
     bool fits = true;
     if constexpr (PRE) {
-        unsigned dyn_smem;
-        asm("mov.u32 %0, %%dynamic_smem_size;\n" : "=r"(dyn_smem));
-        fits = vec && dyn_smem >= (unsigned)K * 2;
+        fits = vec && dynamic_smem_bytes() >= (unsigned)K * 2;
         // gamma is a weight (constant): staged before the wait.
         if (fits)
             for (int k = threadIdx.x * 8; k < K; k += blockDim.x * 8)

@@ -108,7 +108,9 @@ fn causal_attention(
                 scores[k0 + lid] = t;
             }
         }
-        workgroupBarrier();
+        if (STAGED != 0u) {
+            workgroupBarrier();
+        }
         let key = b0 + lid;
         var s = NEG;
         if (key < nk && STAGED != 0u) {

@@ -103,9 +103,7 @@ pub fn gather_rows(
 ) -> Result<()> {
     let db = dst.single("gather_rows dst")?;
     // Whole rows in 16-byte loads where the row length allows.
-    let width = gpu.vector_load().values();
-    let vec4 = src.cols.is_multiple_of(width);
-    let row_words = if vec4 { src.cols / width } else { src.cols };
+    let (vec4, row_words) = vector_words(gpu, src.cols);
     let per_dispatch = ((ARGS_WINDOW as usize) / 4 - 4) / 2;
     let mut ds = Vec::new();
     for c in &src.chunks {
@@ -179,6 +177,17 @@ struct Norm {
 
 impl Norm {
     const NONE: Norm = Norm { in_f: 0, eps: 0.0 };
+}
+
+/// Whether rows of `len` values take the vector load ([`Gpu::vector_load`]),
+/// and their length in loads.
+fn vector_words(gpu: &Gpu, len: usize) -> (bool, usize) {
+    let width = gpu.vector_load().values();
+    if len.is_multiple_of(width) {
+        (true, len / width)
+    } else {
+        (false, len)
+    }
 }
 
 /// The grid of a projection over `rows` weight rows and `n` tokens.
@@ -287,14 +296,10 @@ fn project(
     };
     let (nb, nargs, norm_on) = norm_binding(gpu, norm, in_f)?;
     let skinny = n <= SKINNY_MAX_TOKENS;
-    let width = gpu.vector_load().values();
-    let vec4 = skinny && in_f.is_multiple_of(width);
+    let (vec4, words) = vector_words(gpu, in_f);
+    let vec4 = skinny && vec4;
     let (kernel, ntok, in_words) = if skinny {
-        (
-            Kernel::LinearSkinny,
-            u(n),
-            if vec4 { in_f / width } else { in_f },
-        )
+        (Kernel::LinearSkinny, u(n), words)
     } else {
         (Kernel::LinearTiled, 0, in_f)
     };
@@ -351,14 +356,10 @@ fn swiglu_with(
     let ob = out.single("swiglu out")?;
     let (nb, nargs, norm_on) = norm_binding(gpu, norm, in_f)?;
     let skinny = n <= SKINNY_MAX_TOKENS;
-    let width = gpu.vector_load().values();
-    let vec4 = skinny && in_f.is_multiple_of(width);
+    let (vec4, words) = vector_words(gpu, in_f);
+    let vec4 = skinny && vec4;
     let (kernel, ntok, in_words) = if skinny {
-        (
-            Kernel::SwigluSkinny,
-            u(n),
-            if vec4 { in_f / width } else { in_f },
-        )
+        (Kernel::SwigluSkinny, u(n), words)
     } else {
         (Kernel::SwigluTiled, 0, in_f)
     };
