@@ -13,7 +13,7 @@
 #                                 dependent launch on and off (FASTSLOW_PDL), both
 #                                 tensor-core projection versions (FASTSLOW_TC), the
 #                                 norms fused into the projections (FASTSLOW_FUSE_NORM), and
-#                                 the expert attention's fewer splits (FASTSLOW_ATTN_MIN_SPLIT=64)
+#                                 the expert attention's every split (FASTSLOW_ATTN_MIN_SPLIT=0)
 #   scripts/device.sh baseline    expert tick and append by .dev/bin/fastslow-baseline (built at
 #                                 FASTSLOW_BASELINE_REV) against .dev/bin/fastslow, alternating
 #   scripts/device.sh quick       the op checks, then expert tick and append with programmatic
@@ -30,12 +30,12 @@
 #                                 expert against fastslow on the same llama7b checkpoint
 #   scripts/device.sh profile     per-kernel GPU time (ncu) of one expert tick and one append
 #                                 on llama7b, summed by kernel (about 3 minutes)
-#   scripts/device.sh candidates  the switches still off until a card runs them (FASTSLOW_ATTN_EARLY,
-#                                 FASTSLOW_ATTN_MERGE16, FASTSLOW_NORM_STATS) on: every op check and
+#   scripts/device.sh candidates  the switches that are off by default on (CANDIDATES_ON; default
+#                                 FASTSLOW_ATTN_MERGE16=1 FASTSLOW_NORM_STATS=1): every op check and
 #                                 the tiny end to end, then expert tick, one layer's attention and
-#                                 append on llama7b for each of CANDIDATES (default: none, each
-#                                 alone, all three, early with FASTSLOW_ATTN_MIN_SPLIT=64; about 6
-#                                 minutes)
+#                                 append on llama7b for each of CANDIDATES (default: the defaults,
+#                                 each of those alone, norm statistics and early reads off; about
+#                                 5 minutes)
 #   scripts/device.sh stackprofile  ncu (stall reasons, memory) on one launch of the persistent
 #                                 expert kernel (stack_trace)
 #   scripts/device.sh stack       the expert's layers as one persistent kernel
@@ -111,9 +111,9 @@ for what in "$@"; do
           | tee "$OUT/$1-fuse$2-queue$3.log" | grep -E "passed|failed|panicked|mm|worst" | tail -8
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
-      echo "=== backend_ops with the expert attention's splits of at least 64 keys (FASTSLOW_ATTN_MIN_SPLIT=64)"
-      FASTSLOW_ATTN_MIN_SPLIT=64 "$bin/backend_ops" cuda_ops --nocapture --test-threads 1 2>&1 \
-        | tee "$OUT/backend_ops-minsplit64.log" | grep -E "passed|failed|panicked|worst" | tail -4
+      echo "=== backend_ops with the expert attention's every split (FASTSLOW_ATTN_MIN_SPLIT=0; the default is 64)"
+      FASTSLOW_ATTN_MIN_SPLIT=0 "$bin/backend_ops" cuda_ops --nocapture --test-threads 1 2>&1 \
+        | tee "$OUT/backend_ops-minsplit0.log" | grep -E "passed|failed|panicked|worst" | tail -4
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     loadtime)
@@ -183,9 +183,9 @@ PY
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
         nb=false  # the non-blocking figure (issue 6) from the first variant only (a plain slow stream)
       done
-      echo "=== the expert with its attention's splits of at least 64 keys (FASTSLOW_ATTN_MIN_SPLIT=64)"
-      FASTSLOW_ATTN_MIN_SPLIT=64 "$bin/fastslow" bench --backend cuda $model --history 40,100 --stages expert \
-        --non-blocking false --json "$OUT/bench-minsplit64.json" 2>&1 | tee "$OUT/bench-minsplit64.log"
+      echo "=== the expert with its attention's every split (FASTSLOW_ATTN_MIN_SPLIT=0; the default is 64)"
+      FASTSLOW_ATTN_MIN_SPLIT=0 "$bin/fastslow" bench --backend cuda $model --history 40,100 --stages expert \
+        --non-blocking false --json "$OUT/bench-minsplit0.json" 2>&1 | tee "$OUT/bench-minsplit0.log"
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       echo "=== the non-blocking figure with the slow stream yielding to ticks (FASTSLOW_SLOW_QUEUE=2, the default)"
       FASTSLOW_SLOW_QUEUE=2 "$bin/fastslow" bench --backend cuda $model --history 40 --stages LMDrive \
@@ -217,7 +217,7 @@ PY
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     candidates)
-      # The switches that are off until a card has run them, on together:
+      # The switches that are off by default, on together (CANDIDATES_ON):
       # every op check (the expert attention also on just-projected rows, the
       # residual projections handing their norm statistics to the pre-norm
       # ones) and the tiny end to end; then the expert tick, one layer's
@@ -225,7 +225,7 @@ PY
       #   CANDIDATES  space-separated variants, each "-" (the defaults) or
       #               comma-joined VAR=VALUE settings
       # A failed check does not stop the timings: a switch whose op fails stays off.
-      on="FASTSLOW_ATTN_EARLY=1 FASTSLOW_ATTN_MERGE16=1 FASTSLOW_NORM_STATS=1"
+      on=${CANDIDATES_ON:-FASTSLOW_ATTN_MERGE16=1 FASTSLOW_NORM_STATS=1}
       echo "=== backend_ops and cuda_end_to_end with $on"
       env $on timeout 150 "$bin/backend_ops" cuda_ops --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops-candidates.log" \
         | grep -E "projected rows over (0|416|1088) of 1088 AttnShape \{ heads: 32|residual then pre-norm (linear|swiglu), n (10|4) |op checks|passed|failed|panicked" | tail -16
@@ -233,7 +233,7 @@ PY
       env $on timeout 150 "$bin/cuda_end_to_end" --nocapture --test-threads 1 2>&1 | tee "$OUT/cuda_end_to_end-candidates.log" \
         | grep -E "mm|rel L2|passed|failed|panicked" | tail -8
       [ "${PIPESTATUS[0]}" -eq 0 ] || { status=1; echo "FAILED (the timings below still run; the failing check names its op)"; }
-      for v in ${CANDIDATES:-- FASTSLOW_ATTN_EARLY=1 FASTSLOW_ATTN_MERGE16=1 FASTSLOW_NORM_STATS=1 FASTSLOW_ATTN_EARLY=1,FASTSLOW_ATTN_MERGE16=1,FASTSLOW_NORM_STATS=1 FASTSLOW_ATTN_EARLY=1,FASTSLOW_ATTN_MIN_SPLIT=64}; do
+      for v in ${CANDIDATES:-- FASTSLOW_ATTN_MERGE16=1 FASTSLOW_NORM_STATS=1 FASTSLOW_NORM_STATS=0 FASTSLOW_ATTN_EARLY=0}; do
         settings=${v//,/ }
         [ "$v" = - ] && settings=""
         tag=${v//[^A-Za-z0-9=]/_}

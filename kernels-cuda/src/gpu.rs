@@ -100,16 +100,20 @@ pub struct Gpu {
     /// rows fit (`FASTSLOW_FUSE_NORM=1`; `ops::linear::rmsnorm_linear`).
     pub fuse_norm: bool,
     /// The expert attention's cache splits take at least this many keys
-    /// each, fewer splits at short lengths (`FASTSLOW_ATTN_MIN_SPLIT`; 0:
-    /// every split, the default).
+    /// each, fewer splits at short lengths (`FASTSLOW_ATTN_MIN_SPLIT`; 64 by
+    /// default, 0: every split).
     pub attn_min_split: usize,
     /// The expert attention's cache splits copy their first tile before
-    /// waiting for the projection before them (`FASTSLOW_ATTN_EARLY=1`;
-    /// off until it has run on a card; `expert_attention.cu`).
+    /// waiting for the projection before them (on; `FASTSLOW_ATTN_EARLY=0`
+    /// turns it off; `expert_attention.cu`).
     pub attn_early: bool,
     /// The expert attention's merge loads 16 partials at once, not 8
-    /// (`FASTSLOW_ATTN_MERGE16=1`; off until it has run on a card).
+    /// (`FASTSLOW_ATTN_MERGE16=1`; off: slower on the H200).
     pub attn_merge16: bool,
+    /// The residual projections carry norm statistics (when `norm_stats` is
+    /// on) only into residual streams at least this wide: 4096 by default,
+    /// the backbone's (`FASTSLOW_NORM_STATS=1`: every width).
+    pub norm_stats_min_cols: usize,
     /// The kernel launched last on this handle's stream (each fork has its
     /// own): what a dependent launch may overlap ([`Gpu::previous_kernel`]).
     previous: Arc<Mutex<&'static str>>,
@@ -204,19 +208,27 @@ impl Gpu {
         };
         // Off: slower on the H100 (expert tick 1.11 -> 1.36 ms, docs/kernels/linear.md).
         let fuse_norm = std::env::var("FASTSLOW_FUSE_NORM").is_ok_and(|v| v == "1");
-        // Off (0) until measured on a card (docs/kernels/attention.md).
+        // 64 and early reads: expert tick 1.023 -> 0.951-0.959 ms on the H200,
+        // merge batch 16 slower (docs/kernels/attention.md).
         let attn_min_split = std::env::var("FASTSLOW_ATTN_MIN_SPLIT")
             .ok()
             .and_then(|v| v.parse::<usize>().ok())
-            .unwrap_or(0);
-        // Off until its op checks and its A/B have run on a card (docs/kernels/attention.md).
-        let attn_early = std::env::var("FASTSLOW_ATTN_EARLY").is_ok_and(|v| v == "1");
+            .unwrap_or(64);
+        let attn_early = std::env::var("FASTSLOW_ATTN_EARLY").map_or(true, |v| v != "0");
         let attn_merge16 = std::env::var("FASTSLOW_ATTN_MERGE16").is_ok_and(|v| v == "1");
-        // Off until its op checks and its A/B have run on a card (docs/kernels/linear.md).
-        let norm_stats = std::env::var("FASTSLOW_NORM_STATS").is_ok_and(|v| v == "1");
+        // On the H200 the statistics took the append 4.87 -> 4.75 ms but the
+        // expert tick (512 wide) 1.02 -> 1.13 ms: by default only from 4096
+        // columns up (docs/kernels/linear.md).
+        let norm_stats_env = std::env::var("FASTSLOW_NORM_STATS");
+        let norm_stats = norm_stats_env.as_deref() != Ok("0");
+        let norm_stats_min_cols = if norm_stats_env.as_deref() == Ok("1") {
+            0
+        } else {
+            4096
+        };
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version}, norms fused into projections {}, norm statistics carried by the residual projections {}, expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version}, norms fused into projections {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {}",
             funcs.len(),
             on_off(pdl),
             on_off(fuse_norm),
@@ -239,6 +251,7 @@ impl Gpu {
             attn_min_split,
             attn_early,
             attn_merge16,
+            norm_stats_min_cols,
             yielding: None,
             previous: Arc::new(Mutex::new("")),
             issued: Arc::new(AtomicU64::new(0)),

@@ -195,7 +195,8 @@ impl<'a, B: Backend> Checker<'a, B> {
     /// issued in between, as in the layers) the pre-norm projection of the
     /// residual, `rmsnorm_linear` or `rmsnorm_swiglu` into `out_f` (d_ff).
     /// Where the backend carries the norm statistics from the first to the
-    /// second (CUDA, `FASTSLOW_NORM_STATS=1`) this checks that path. Both
+    /// second (CUDA: by default into residuals 4096 wide, with
+    /// `FASTSLOW_NORM_STATS=1` into every width) this checks that path. Both
     /// outputs are compared.
     pub fn residual_then_prenorm(
         &mut self,

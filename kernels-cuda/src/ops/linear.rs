@@ -420,8 +420,9 @@ pub fn swiglu(
 /// `residual[n, out_f] += x[n, in_f] · w[out_f, in_f]ᵀ`, rounded once: the
 /// output projections (attention, FFN down) adding into the residual stream.
 ///
-/// With norm statistics on ([`Gpu`]'s `FASTSLOW_NORM_STATS=1`) and at most
-/// [`SKINNY_MAX_TOKENS`] tokens, the kernel also leaves the sums of squares
+/// With norm statistics on ([`Gpu`]'s `FASTSLOW_NORM_STATS`), at most
+/// [`SKINNY_MAX_TOKENS`] tokens and a residual at least
+/// [`Gpu::norm_stats_min_cols`] wide, the kernel also leaves the sums of squares
 /// of `residual`'s rows on the stream, for the next pre-norm projection of
 /// `residual` to use if nothing else is issued in between ([`rmsnorm_linear`]).
 #[allow(clippy::too_many_arguments)]
@@ -438,7 +439,8 @@ pub fn linear_residual(
     if let Some(stats) = &gpu.norm_stats {
         let cfg = skinny_cfg(gpu, Kind::Linear, in_f, out_f, 0);
         let parts = stats_parts(&cfg, out_f);
-        if (1..=SKINNY_MAX_TOKENS).contains(&n) && parts <= NormStats::MAX_PARTS {
+        let wide = out_f >= gpu.norm_stats_min_cols;
+        if (1..=SKINNY_MAX_TOKENS).contains(&n) && parts <= NormStats::MAX_PARTS && wide {
             let (nn, k, o) = check(Kind::Linear, x, w, None, epi, residual, n, in_f, out_f)?;
             let mut stats = stats.lock().unwrap();
             let (xp, wp, rp, sp) = (x.ptr, w.ptr, residual.ptr, stats.buf.ptr);
