@@ -209,6 +209,9 @@ fn main() {
         b.expert_attention(g, 10, 200, &[0, 104, 200], 50);
         b.linear(104, 128, 256, 10);
         b.swiglu(104, 128, 344, 10);
+        // A prefill-sized tile grid (the tiny shapes' are one or two tiles).
+        b.linear(200, 1024, 1024, 3);
+        b.swiglu(200, 1024, 1024, 3);
         b.gather(10000, 64, 50);
     }
     println!(

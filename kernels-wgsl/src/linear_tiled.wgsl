@@ -1,12 +1,22 @@
 // Tiled matrix product for prefill (more than 16 tokens):
 // out[t][col0 + r] = epilogue(x[t] . w[w_row0 + r]) over a 64 (tokens) x 64
-// (weight rows) output tile per workgroup, K staged through workgroup
-// memory in slices of 16 (converted to fp32 on load, zero-filled past the
-// edges), 16 x 16 threads each owning a 4 x 4 block of outputs (strided by
-// 16 so neighbouring threads read neighbouring rows). Grid:
-// (ceil(rows / 64), ceil(n / 64)). Epilogues as in linear_skinny.wgsl:
-// bias + activation (+ out when `accumulate`), or the fused SwiGLU (gate rows from `w`, up rows from
-// `u`, both tiles accumulated by the same threads).
+// (weight rows) output tile per workgroup of 16 x 16 threads. K is staged
+// through workgroup memory in slices of 16, converted to fp32 on load and
+// zero-filled past the edges, stored K-major as vec4s of 4 consecutive
+// tokens (or weight rows): thread (tx, ty) owns tokens 4 ty .. 4 ty + 3 and
+// rows 4 tx .. 4 tx + 3, and each step of the slice is two 16-byte reads
+// of workgroup memory (the 16 threads of a row read 16 consecutive vec4s,
+// the others broadcast) and four vec4 FMAs.
+//
+// The accumulators are named vec4s, never an array: naga emits loops that
+// drivers may not unroll (gfx-rs/wgpu#6521), and a dynamically indexed
+// function-local array then lives in local memory, one load and one store
+// an FMA. v1 (an array of 16, K slices read with a stride of 16 words: an
+// 8-way bank conflict) ran at 0.35 TFLOP/s on the H200.
+//
+// Grid: (ceil(rows / 64), ceil(n / 64)). Epilogues as in linear_skinny.wgsl:
+// bias + activation (+ out when `accumulate`), or the fused SwiGLU (gate
+// rows from `w`, up rows from `u`, both accumulated by the same threads).
 
 struct Params {
     n: u32,
@@ -33,10 +43,13 @@ struct Params {
 const TM: u32 = 64u;
 const TN: u32 = 64u;
 const TK: u32 = 16u;
+// vec4s in one K step of a tile: 64 / 4.
+const QV: u32 = 16u;
 
-var<workgroup> xs: array<f32, 1024>; // TM * TK
-var<workgroup> ws: array<f32, 1024>; // TN * TK
-var<workgroup> us: array<f32, 1024>; // TN * TK (SwiGLU only)
+// [TK][QV] vec4s: slice row k, values 4 q .. 4 q + 3 of the tile.
+var<workgroup> xs: array<vec4<f32>, 256>;
+var<workgroup> ws: array<vec4<f32>, 256>;
+var<workgroup> us: array<vec4<f32>, 256>; // SwiGLU only
 
 fn act(v: f32, code: u32) -> f32 {
     if (code == 1u) {
@@ -48,48 +61,81 @@ fn act(v: f32, code: u32) -> f32 {
     return v;
 }
 
-fn load_x(t0: u32, k0: u32, lid: u32) {
-    for (var e = 0u; e < 4u; e++) {
-        let idx = lid + e * 256u;
-        let row = idx / TK;
-        let kk = idx % TK;
-        let t = t0 + row;
-        let k = k0 + kk;
+// Thread lid stages 4 consecutive k of one tile row (row lid / 4, k from
+// 4 (lid % 4)): one value of each of 4 slice rows.
+fn stage_x(t0: u32, k0: u32, lid: u32) {
+    let row = lid / 4u;
+    let kq = (lid % 4u) * 4u;
+    let t = t0 + row;
+    for (var c = 0u; c < 4u; c++) {
+        let k = k0 + kq + c;
         var v = 0.0;
         if (t < p.n && k < p.in_f) {
             v = f32(x[t * p.in_f + k]);
         }
-        xs[idx] = v;
+        xs[(kq + c) * QV + row / 4u][row % 4u] = v;
     }
 }
 
-fn load_w(r0: u32, k0: u32, lid: u32) {
-    for (var e = 0u; e < 4u; e++) {
-        let idx = lid + e * 256u;
-        let row = idx / TK;
-        let kk = idx % TK;
-        let r = r0 + row;
-        let k = k0 + kk;
+fn stage_w(r0: u32, k0: u32, lid: u32) {
+    let row = lid / 4u;
+    let kq = (lid % 4u) * 4u;
+    let r = r0 + row;
+    for (var c = 0u; c < 4u; c++) {
+        let k = k0 + kq + c;
         var v = 0.0;
         if (r < p.rows && k < p.in_f) {
             v = f32(w[(p.w_row0 + r) * p.in_f + k]);
         }
-        ws[idx] = v;
+        ws[(kq + c) * QV + row / 4u][row % 4u] = v;
     }
 }
 
-fn load_u(r0: u32, k0: u32, lid: u32) {
-    for (var e = 0u; e < 4u; e++) {
-        let idx = lid + e * 256u;
-        let row = idx / TK;
-        let kk = idx % TK;
-        let r = r0 + row;
-        let k = k0 + kk;
+fn stage_u(r0: u32, k0: u32, lid: u32) {
+    let row = lid / 4u;
+    let kq = (lid % 4u) * 4u;
+    let r = r0 + row;
+    for (var c = 0u; c < 4u; c++) {
+        let k = k0 + kq + c;
         var v = 0.0;
         if (r < p.rows && k < p.in_f) {
             v = f32(u[(p.up_row0 + r) * p.in_f + k]);
         }
-        us[idx] = v;
+        us[(kq + c) * QV + row / 4u][row % 4u] = v;
+    }
+}
+
+// One output row's 4 columns: token t, rows r .. r + 3 of the tile.
+fn store_linear(t: u32, r: u32, acc: vec4<f32>) {
+    if (t >= p.n) {
+        return;
+    }
+    for (var j = 0u; j < 4u; j++) {
+        let rr = r + j;
+        if (rr < p.rows) {
+            var v = acc[j];
+            if (p.has_bias != 0u) {
+                v += f32(bias[p.col0 + rr]);
+            }
+            let o = t * p.out_cols + p.col0 + rr;
+            v = act(v, p.act);
+            if (p.accumulate != 0u) {
+                v += f32(out[o]);
+            }
+            out[o] = S(v);
+        }
+    }
+}
+
+fn store_swiglu(t: u32, r: u32, gate: vec4<f32>, up: vec4<f32>) {
+    if (t >= p.n) {
+        return;
+    }
+    for (var j = 0u; j < 4u; j++) {
+        let rr = r + j;
+        if (rr < p.rows) {
+            out[t * p.out_cols + p.col0 + rr] = S(act(gate[j], 2u) * up[j]);
+        }
     }
 }
 
@@ -101,44 +147,31 @@ fn linear_tiled(
 ) {
     let r0 = wid.x * TN;
     let t0 = wid.y * TM;
-    var acc: array<f32, 16>;
+    // a{i}: token 4 ty + i, rows 4 tx .. 4 tx + 3.
+    var a0 = vec4<f32>(0.0);
+    var a1 = vec4<f32>(0.0);
+    var a2 = vec4<f32>(0.0);
+    var a3 = vec4<f32>(0.0);
     for (var k0 = 0u; k0 < p.in_f; k0 += TK) {
-        load_x(t0, k0, lid);
-        load_w(r0, k0, lid);
+        stage_x(t0, k0, lid);
+        stage_w(r0, k0, lid);
         workgroupBarrier();
         for (var kk = 0u; kk < TK; kk++) {
-            var xv: array<f32, 4>;
-            var wv: array<f32, 4>;
-            for (var i = 0u; i < 4u; i++) {
-                xv[i] = xs[(li.y + 16u * i) * TK + kk];
-                wv[i] = ws[(li.x + 16u * i) * TK + kk];
-            }
-            for (var i = 0u; i < 4u; i++) {
-                for (var j = 0u; j < 4u; j++) {
-                    acc[i * 4u + j] = fma(xv[i], wv[j], acc[i * 4u + j]);
-                }
-            }
+            let xv = xs[kk * QV + li.y];
+            let wv = ws[kk * QV + li.x];
+            a0 = fma(vec4<f32>(xv.x), wv, a0);
+            a1 = fma(vec4<f32>(xv.y), wv, a1);
+            a2 = fma(vec4<f32>(xv.z), wv, a2);
+            a3 = fma(vec4<f32>(xv.w), wv, a3);
         }
         workgroupBarrier();
     }
-    for (var i = 0u; i < 4u; i++) {
-        let t = t0 + li.y + 16u * i;
-        for (var j = 0u; j < 4u; j++) {
-            let r = r0 + li.x + 16u * j;
-            if (t < p.n && r < p.rows) {
-                var v = acc[i * 4u + j];
-                if (p.has_bias != 0u) {
-                    v += f32(bias[p.col0 + r]);
-                }
-                let o = t * p.out_cols + p.col0 + r;
-                v = act(v, p.act);
-                if (p.accumulate != 0u) {
-                    v += f32(out[o]);
-                }
-                out[o] = S(v);
-            }
-        }
-    }
+    let t = t0 + 4u * li.y;
+    let r = r0 + 4u * li.x;
+    store_linear(t, r, a0);
+    store_linear(t + 1u, r, a1);
+    store_linear(t + 2u, r, a2);
+    store_linear(t + 3u, r, a3);
 }
 
 @compute @workgroup_size(16, 16)
@@ -149,39 +182,38 @@ fn swiglu_tiled(
 ) {
     let r0 = wid.x * TN;
     let t0 = wid.y * TM;
-    var ag: array<f32, 16>;
-    var au: array<f32, 16>;
+    var g0 = vec4<f32>(0.0);
+    var g1 = vec4<f32>(0.0);
+    var g2 = vec4<f32>(0.0);
+    var g3 = vec4<f32>(0.0);
+    var u0 = vec4<f32>(0.0);
+    var u1 = vec4<f32>(0.0);
+    var u2 = vec4<f32>(0.0);
+    var u3 = vec4<f32>(0.0);
     for (var k0 = 0u; k0 < p.in_f; k0 += TK) {
-        load_x(t0, k0, lid);
-        load_w(r0, k0, lid);
-        load_u(r0, k0, lid);
+        stage_x(t0, k0, lid);
+        stage_w(r0, k0, lid);
+        stage_u(r0, k0, lid);
         workgroupBarrier();
         for (var kk = 0u; kk < TK; kk++) {
-            var xv: array<f32, 4>;
-            var gv: array<f32, 4>;
-            var uv: array<f32, 4>;
-            for (var i = 0u; i < 4u; i++) {
-                xv[i] = xs[(li.y + 16u * i) * TK + kk];
-                gv[i] = ws[(li.x + 16u * i) * TK + kk];
-                uv[i] = us[(li.x + 16u * i) * TK + kk];
-            }
-            for (var i = 0u; i < 4u; i++) {
-                for (var j = 0u; j < 4u; j++) {
-                    ag[i * 4u + j] = fma(xv[i], gv[j], ag[i * 4u + j]);
-                    au[i * 4u + j] = fma(xv[i], uv[j], au[i * 4u + j]);
-                }
-            }
+            let xv = xs[kk * QV + li.y];
+            let gv = ws[kk * QV + li.x];
+            let uv = us[kk * QV + li.x];
+            g0 = fma(vec4<f32>(xv.x), gv, g0);
+            g1 = fma(vec4<f32>(xv.y), gv, g1);
+            g2 = fma(vec4<f32>(xv.z), gv, g2);
+            g3 = fma(vec4<f32>(xv.w), gv, g3);
+            u0 = fma(vec4<f32>(xv.x), uv, u0);
+            u1 = fma(vec4<f32>(xv.y), uv, u1);
+            u2 = fma(vec4<f32>(xv.z), uv, u2);
+            u3 = fma(vec4<f32>(xv.w), uv, u3);
         }
         workgroupBarrier();
     }
-    for (var i = 0u; i < 4u; i++) {
-        let t = t0 + li.y + 16u * i;
-        for (var j = 0u; j < 4u; j++) {
-            let r = r0 + li.x + 16u * j;
-            if (t < p.n && r < p.rows) {
-                let gate = ag[i * 4u + j];
-                out[t * p.out_cols + p.col0 + r] = S(act(gate, 2u) * au[i * 4u + j]);
-            }
-        }
-    }
+    let t = t0 + 4u * li.y;
+    let r = r0 + 4u * li.x;
+    store_swiglu(t, r, g0, u0);
+    store_swiglu(t + 1u, r, g1, u1);
+    store_swiglu(t + 2u, r, g2, u2);
+    store_swiglu(t + 3u, r, g3, u3);
 }
