@@ -5,10 +5,16 @@
 // `S` otherwise (in_v = in_f); `vdot` multiplies two of them in fp32.
 //
 // Workgroup: 128 threads = RPW (4) weight rows x 32 lanes. Lane l of row
-// group g accumulates, for each of the NTOK tokens (a pipeline constant, so
-// the accumulators stay in registers), the partial dot product over
-// k = l, l + 32, ...; the 32 partials of each (row, token) are summed from
-// workgroup memory by one thread. Epilogues:
+// group g accumulates, for each of the NTOK tokens (a pipeline constant),
+// the partial dot product over k = l, l + 32, ...; the 32 partials of each
+// (row, token) are summed from workgroup memory by one thread.
+//
+// The accumulators are the four named vec4s of `Acc` (tokens 4 q .. 4 q + 3
+// in `a{q}`), updated by straight-line code in which every token past NTOK
+// is a branch on a constant: never a function-local array indexed in a
+// loop, which a driver that does not unroll naga's loops keeps in local
+// memory (a load and a store for each token of each step; v1 did that).
+// Epilogues:
 //
 //   linear: out[t][col0 + r] = act(x[t] . w[w_row0 + r] + bias[col0 + r])
 //           (+ out[t][col0 + r] when `accumulate`: the residual stream)
@@ -48,12 +54,11 @@ struct Params {
 
 override NTOK: u32 = 16u;
 override NORM: u32 = 0u;
-const NT_MAX: u32 = 16u;
 const LANES: u32 = 32u;
 const RPW: u32 = 4u;
 const WG: u32 = 128u;
 
-var<workgroup> red: array<f32, 2048>; // NT_MAX * WG
+var<workgroup> red: array<f32, 2048>; // 16 tokens * WG
 
 fn act(v: f32, code: u32) -> f32 {
     if (code == 1u) {
@@ -65,11 +70,153 @@ fn act(v: f32, code: u32) -> f32 {
     return v;
 }
 
-// 1 / rms of token t from its lanes' sums of squares (NORM only): the sums
-// go through `red` like the dot products (every row group holds the same).
-fn stash(lid: u32, vals: array<f32, NT_MAX>) {
+// Per-token partial sums: token t in component t % 4 of a{t / 4}.
+struct Acc {
+    a0: vec4<f32>,
+    a1: vec4<f32>,
+    a2: vec4<f32>,
+    a3: vec4<f32>,
+}
+
+fn zero_acc() -> Acc {
+    return Acc(vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0));
+}
+
+fn tok(a: Acc, t: u32) -> f32 {
+    switch (t / 4u) {
+        case 0u: {
+            return a.a0[t % 4u];
+        }
+        case 1u: {
+            return a.a1[t % 4u];
+        }
+        case 2u: {
+            return a.a2[t % 4u];
+        }
+        default: {
+            return a.a3[t % 4u];
+        }
+    }
+}
+
+// One lane's term of a dot product: w . x, or (w * gamma) . x with NORM.
+fn term(wv: V, xv: V, gv: V) -> f32 {
+    if (NORM != 0u) {
+        return vdot3(wv, xv, gv);
+    }
+    return vdot(wv, xv);
+}
+
+// `acc` plus the terms of weight load `wv` (norm weight `gv`) with every
+// token's x at load index k.
+fn dots(acc: Acc, wv: V, gv: V, k: u32) -> Acc {
+    var a = acc;
+    a.a0.x += term(wv, x[k], gv);
+    if (NTOK > 1u) {
+        a.a0.y += term(wv, x[p.in_v + k], gv);
+    }
+    if (NTOK > 2u) {
+        a.a0.z += term(wv, x[2u * p.in_v + k], gv);
+    }
+    if (NTOK > 3u) {
+        a.a0.w += term(wv, x[3u * p.in_v + k], gv);
+    }
+    if (NTOK > 4u) {
+        a.a1.x += term(wv, x[4u * p.in_v + k], gv);
+    }
+    if (NTOK > 5u) {
+        a.a1.y += term(wv, x[5u * p.in_v + k], gv);
+    }
+    if (NTOK > 6u) {
+        a.a1.z += term(wv, x[6u * p.in_v + k], gv);
+    }
+    if (NTOK > 7u) {
+        a.a1.w += term(wv, x[7u * p.in_v + k], gv);
+    }
+    if (NTOK > 8u) {
+        a.a2.x += term(wv, x[8u * p.in_v + k], gv);
+    }
+    if (NTOK > 9u) {
+        a.a2.y += term(wv, x[9u * p.in_v + k], gv);
+    }
+    if (NTOK > 10u) {
+        a.a2.z += term(wv, x[10u * p.in_v + k], gv);
+    }
+    if (NTOK > 11u) {
+        a.a2.w += term(wv, x[11u * p.in_v + k], gv);
+    }
+    if (NTOK > 12u) {
+        a.a3.x += term(wv, x[12u * p.in_v + k], gv);
+    }
+    if (NTOK > 13u) {
+        a.a3.y += term(wv, x[13u * p.in_v + k], gv);
+    }
+    if (NTOK > 14u) {
+        a.a3.z += term(wv, x[14u * p.in_v + k], gv);
+    }
+    if (NTOK > 15u) {
+        a.a3.w += term(wv, x[15u * p.in_v + k], gv);
+    }
+    return a;
+}
+
+// `acc` plus every token's x . x at load index k (NORM only).
+fn squares(acc: Acc, k: u32) -> Acc {
+    var a = acc;
+    a.a0.x += vsq(x[k]);
+    if (NTOK > 1u) {
+        a.a0.y += vsq(x[p.in_v + k]);
+    }
+    if (NTOK > 2u) {
+        a.a0.z += vsq(x[2u * p.in_v + k]);
+    }
+    if (NTOK > 3u) {
+        a.a0.w += vsq(x[3u * p.in_v + k]);
+    }
+    if (NTOK > 4u) {
+        a.a1.x += vsq(x[4u * p.in_v + k]);
+    }
+    if (NTOK > 5u) {
+        a.a1.y += vsq(x[5u * p.in_v + k]);
+    }
+    if (NTOK > 6u) {
+        a.a1.z += vsq(x[6u * p.in_v + k]);
+    }
+    if (NTOK > 7u) {
+        a.a1.w += vsq(x[7u * p.in_v + k]);
+    }
+    if (NTOK > 8u) {
+        a.a2.x += vsq(x[8u * p.in_v + k]);
+    }
+    if (NTOK > 9u) {
+        a.a2.y += vsq(x[9u * p.in_v + k]);
+    }
+    if (NTOK > 10u) {
+        a.a2.z += vsq(x[10u * p.in_v + k]);
+    }
+    if (NTOK > 11u) {
+        a.a2.w += vsq(x[11u * p.in_v + k]);
+    }
+    if (NTOK > 12u) {
+        a.a3.x += vsq(x[12u * p.in_v + k]);
+    }
+    if (NTOK > 13u) {
+        a.a3.y += vsq(x[13u * p.in_v + k]);
+    }
+    if (NTOK > 14u) {
+        a.a3.z += vsq(x[14u * p.in_v + k]);
+    }
+    if (NTOK > 15u) {
+        a.a3.w += vsq(x[15u * p.in_v + k]);
+    }
+    return a;
+}
+
+// The partials go through `red`, token-major; the sums of squares (NORM
+// only) the same way (every row group holds the same).
+fn stash(lid: u32, vals: Acc) {
     for (var t = 0u; t < NTOK; t++) {
-        red[t * WG + lid] = vals[t];
+        red[t * WG + lid] = tok(vals, t);
     }
 }
 
@@ -106,23 +253,18 @@ fn linear_skinny(
     let g = lid / LANES;
     let lane = lid % LANES;
     let r = group_index(wid, nwg) * RPW + g;
-    var acc: array<f32, NT_MAX>;
-    var ss: array<f32, NT_MAX>;
+    var acc = zero_acc();
+    var ss = zero_acc();
     if (r < p.rows) {
         let wbase = (p.w_row0 + r) * p.in_v;
         for (var k = lane; k < p.in_v; k += LANES) {
             let wv = w[wbase + k];
             if (NORM != 0u) {
                 let gv = gamma[k];
-                for (var t = 0u; t < NTOK; t++) {
-                    let xv = x[t * p.in_v + k];
-                    acc[t] += vdot3(wv, xv, gv);
-                    ss[t] += vsq(xv);
-                }
+                acc = dots(acc, wv, gv, k);
+                ss = squares(ss, k);
             } else {
-                for (var t = 0u; t < NTOK; t++) {
-                    acc[t] += vdot(wv, x[t * p.in_v + k]);
-                }
+                acc = dots(acc, wv, wv, k);
             }
         }
     }
@@ -166,9 +308,9 @@ fn swiglu_skinny(
     let g = lid / LANES;
     let lane = lid % LANES;
     let r = group_index(wid, nwg) * RPW + g;
-    var ag: array<f32, NT_MAX>;
-    var au: array<f32, NT_MAX>;
-    var ss: array<f32, NT_MAX>;
+    var ag = zero_acc();
+    var au = zero_acc();
+    var ss = zero_acc();
     if (r < p.rows) {
         let gbase = (p.w_row0 + r) * p.in_v;
         let ubase = (p.up_row0 + r) * p.in_v;
@@ -177,18 +319,12 @@ fn swiglu_skinny(
             let uv = u[ubase + k];
             if (NORM != 0u) {
                 let nv = gamma[k];
-                for (var t = 0u; t < NTOK; t++) {
-                    let xv = x[t * p.in_v + k];
-                    ag[t] += vdot3(gv, xv, nv);
-                    au[t] += vdot3(uv, xv, nv);
-                    ss[t] += vsq(xv);
-                }
+                ag = dots(ag, gv, nv, k);
+                au = dots(au, uv, nv, k);
+                ss = squares(ss, k);
             } else {
-                for (var t = 0u; t < NTOK; t++) {
-                    let xv = x[t * p.in_v + k];
-                    ag[t] += vdot(gv, xv);
-                    au[t] += vdot(uv, xv);
-                }
+                ag = dots(ag, gv, gv, k);
+                au = dots(au, uv, uv, k);
             }
         }
     }
