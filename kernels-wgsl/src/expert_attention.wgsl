@@ -8,25 +8,31 @@
 //   splits) of kv head h / group; block (splits, h) takes the nq own keys
 //   and values from `qkv` (a branch uniform over the workgroup picks the
 //   source; one dispatch for both). All NQ queries of head h are
-//   staged (pre-scaled, fp32) in workgroup memory, rows padded to D + 1 so
-//   that threads reading the same dim of different queries hit different
-//   banks; keys go in blocks of BK = 12: the block's keys are first copied
-//   into workgroup memory (coalesced, all loads of a thread independent; v2
-//   read them from the buffer inside each thread's 128-long dot product, one
-//   dependent global load a multiply-add), then the scores of every (query,
-//   key) pair, consecutive threads on consecutive queries of one key; a
-//   per-query online softmax in fp32 while the other threads copy the
-//   block's values over the keys; then P.V with each thread owning NC =
-//   ceil(NQ D / 128) (query, dim) outputs. NQ and D are pipeline constants, so every loop bound is known
-//   when the pipeline is built. It writes unnormalised partials: m (running
-//   max), l (sum of exp), o. An empty split writes m = -3e38, l = 0, o = 0.
+//   staged (pre-scaled, fp32) in workgroup memory as vec4s, rows padded by
+//   one vec4 so that threads reading the same dims of different rows hit
+//   different banks; keys go in blocks of BK = 12: the block's keys are
+//   first copied into workgroup memory as fp32 (coalesced, all loads of a
+//   thread independent; zero past the block's end), then the scores of
+//   every (query, key) pair, 16 bytes of q and of k a step, consecutive
+//   threads on consecutive queries of one key; a per-query online softmax
+//   in fp32 while the other threads copy the block's values over the keys;
+//   then P.V: thread lid owns dim lid % D of the queries lid / D + G c (G =
+//   128 / D), reads each value once for all of them and the queries' P four
+//   keys at a time. v4 (session 8): the P.V partials are the named vec4s of
+//   `Acc`, updated by straight-line code (v3 kept them in a function-local
+//   array indexed in a loop, which a driver that does not unroll naga's
+//   loops puts in local memory), and the scores read vec4s (v3: one value,
+//   128 steps a score). NQ and D are pipeline constants, so every loop
+//   bound is known when the pipeline is built. It writes unnormalised
+//   partials: m (running max), l (sum of exp), o. An empty split writes
+//   m = -3e38, l = 0, o = 0.
 // expert_merge, one thread per (query, head, dim): the log-sum-exp merge
 //   out = sum_s exp(m_s - M) o_s / sum_s exp(m_s - M) l_s, M = max_s m_s.
 //   The own-keys split is never empty, so the denominator is at least 1.
 //
 // Partials of split s (the own keys: s = splits), head h, query i at
 // q = (s heads + h) nq + i: ml[2q] = m, ml[2q + 1] = l, po[q d + j] = o_j.
-// Limits: nq <= 16, head_dim <= 128.
+// Limits: nq <= 16, head_dim <= 128 and a multiple of 4.
 
 struct Params {
     nq: u32,
@@ -50,24 +56,35 @@ struct Params {
 
 const WG: u32 = 128u;
 const BK: u32 = 12u;
+// Vec4s of one block's P row (BK / 4).
+const BQ: u32 = 3u;
 const NQ_MAX: u32 = 16u;
 const NEG: f32 = -3.0e38;
-// Row stride of the staged keys and values: D + 2 values, so that the rows
-// of one column fall in different banks for 2- and 4-byte values alike.
-const KS: u32 = 130u; // 128 + 2
+// Row stride of the staged queries, keys and values in vec4s: 128 / 4 + 1,
+// so that the rows of one column fall in different banks.
+const RS: u32 = 33u;
 
 override NQ: u32 = 10u;
 override D: u32 = 128u;
-override NC: u32 = (NQ * D + WG - 1u) / WG;
+// P.V: thread lid owns dim lid % D of queries lid / D + G c, c < NCQ.
+override G: u32 = WG / D;
+override NCQ: u32 = (NQ + G - 1u) / G;
 
-override QS_STRIDE: u32 = D + 1u;
-// 15.4 KB in f32 storage, 12.3 KB in f16: within WebGPU's default 16 KB.
-var<workgroup> qs: array<f32, 2064>; // NQ_MAX * (128 + 1)
-var<workgroup> kv: array<S, 1560>; // BK * KS: the block's keys, then its values
-var<workgroup> ss: array<f32, 192>; // NQ_MAX * BK
+// 15.7 KB: within WebGPU's default 16 KB.
+var<workgroup> qs4: array<vec4<f32>, 528>; // NQ_MAX * RS, pre-scaled queries
+var<workgroup> kv4: array<vec4<f32>, 396>; // BK * RS: the block's keys, then its values
+var<workgroup> ss4: array<vec4<f32>, 48>; // NQ_MAX * BQ: scores, then P
 var<workgroup> ms: array<f32, NQ_MAX>;
 var<workgroup> ls: array<f32, NQ_MAX>;
 var<workgroup> als: array<f32, NQ_MAX>;
+
+// Per-slot accumulators of P.V: slot c in component c % 4 of a{c / 4}.
+struct Acc {
+    a0: vec4<f32>,
+    a1: vec4<f32>,
+    a2: vec4<f32>,
+    a3: vec4<f32>,
+}
 
 // Element `idx` of the keys (values) of this block's source: the cache, or
 // the own keys of `qkv` (`own` is the same for the whole workgroup).
@@ -85,6 +102,146 @@ fn value_at(own: bool, idx: u32) -> S {
     return vcache[idx];
 }
 
+// Rows kk < nb of the block from `base + (b0 + kk) stride + j`, keys or
+// values, into kv4 as fp32; rows past nb are zero (P is 0 there, and 0 x a
+// stale value must not be NaN).
+fn stage(own: bool, values: bool, base: u32, stride: u32, b0: u32, nb: u32, lid: u32) {
+    for (var e = lid; e < BK * D; e += WG) {
+        let kk = e / D;
+        let j = e % D;
+        var v = 0.0;
+        if (kk < nb) {
+            let idx = base + (b0 + kk) * stride + j;
+            if (values) {
+                v = f32(value_at(own, idx));
+            } else {
+                v = f32(key_at(own, idx));
+            }
+        }
+        kv4[kk * RS + j / 4u][j % 4u] = v;
+    }
+}
+
+fn set_p(i: u32, kk: u32, v: f32) {
+    ss4[i * BQ + kk / 4u][kk % 4u] = v;
+}
+
+fn get_p(i: u32, kk: u32) -> f32 {
+    return ss4[i * BQ + kk / 4u][kk % 4u];
+}
+
+// Every slot rescaled by its query's alpha (the block's new maximum).
+fn rescale(acc: Acc, qg: u32) -> Acc {
+    var a = acc;
+    a.a0.x *= als[min(qg, NQ_MAX - 1u)];
+    if (NCQ > 1u) {
+        a.a0.y *= als[min(qg + 1u * G, NQ_MAX - 1u)];
+    }
+    if (NCQ > 2u) {
+        a.a0.z *= als[min(qg + 2u * G, NQ_MAX - 1u)];
+    }
+    if (NCQ > 3u) {
+        a.a0.w *= als[min(qg + 3u * G, NQ_MAX - 1u)];
+    }
+    if (NCQ > 4u) {
+        a.a1.x *= als[min(qg + 4u * G, NQ_MAX - 1u)];
+    }
+    if (NCQ > 5u) {
+        a.a1.y *= als[min(qg + 5u * G, NQ_MAX - 1u)];
+    }
+    if (NCQ > 6u) {
+        a.a1.z *= als[min(qg + 6u * G, NQ_MAX - 1u)];
+    }
+    if (NCQ > 7u) {
+        a.a1.w *= als[min(qg + 7u * G, NQ_MAX - 1u)];
+    }
+    if (NCQ > 8u) {
+        a.a2.x *= als[min(qg + 8u * G, NQ_MAX - 1u)];
+    }
+    if (NCQ > 9u) {
+        a.a2.y *= als[min(qg + 9u * G, NQ_MAX - 1u)];
+    }
+    if (NCQ > 10u) {
+        a.a2.z *= als[min(qg + 10u * G, NQ_MAX - 1u)];
+    }
+    if (NCQ > 11u) {
+        a.a2.w *= als[min(qg + 11u * G, NQ_MAX - 1u)];
+    }
+    if (NCQ > 12u) {
+        a.a3.x *= als[min(qg + 12u * G, NQ_MAX - 1u)];
+    }
+    if (NCQ > 13u) {
+        a.a3.y *= als[min(qg + 13u * G, NQ_MAX - 1u)];
+    }
+    if (NCQ > 14u) {
+        a.a3.z *= als[min(qg + 14u * G, NQ_MAX - 1u)];
+    }
+    if (NCQ > 15u) {
+        a.a3.w *= als[min(qg + 15u * G, NQ_MAX - 1u)];
+    }
+    return a;
+}
+
+// Every slot plus its query's P (keys 4 kq .. 4 kq + 3) . the values vv of
+// those keys at this thread's dim.
+fn pv(acc: Acc, qg: u32, kq: u32, vv: vec4<f32>) -> Acc {
+    var a = acc;
+    a.a0.x += dot(ss4[min(qg, NQ_MAX - 1u) * BQ + kq], vv);
+    if (NCQ > 1u) {
+        a.a0.y += dot(ss4[min(qg + 1u * G, NQ_MAX - 1u) * BQ + kq], vv);
+    }
+    if (NCQ > 2u) {
+        a.a0.z += dot(ss4[min(qg + 2u * G, NQ_MAX - 1u) * BQ + kq], vv);
+    }
+    if (NCQ > 3u) {
+        a.a0.w += dot(ss4[min(qg + 3u * G, NQ_MAX - 1u) * BQ + kq], vv);
+    }
+    if (NCQ > 4u) {
+        a.a1.x += dot(ss4[min(qg + 4u * G, NQ_MAX - 1u) * BQ + kq], vv);
+    }
+    if (NCQ > 5u) {
+        a.a1.y += dot(ss4[min(qg + 5u * G, NQ_MAX - 1u) * BQ + kq], vv);
+    }
+    if (NCQ > 6u) {
+        a.a1.z += dot(ss4[min(qg + 6u * G, NQ_MAX - 1u) * BQ + kq], vv);
+    }
+    if (NCQ > 7u) {
+        a.a1.w += dot(ss4[min(qg + 7u * G, NQ_MAX - 1u) * BQ + kq], vv);
+    }
+    if (NCQ > 8u) {
+        a.a2.x += dot(ss4[min(qg + 8u * G, NQ_MAX - 1u) * BQ + kq], vv);
+    }
+    if (NCQ > 9u) {
+        a.a2.y += dot(ss4[min(qg + 9u * G, NQ_MAX - 1u) * BQ + kq], vv);
+    }
+    if (NCQ > 10u) {
+        a.a2.z += dot(ss4[min(qg + 10u * G, NQ_MAX - 1u) * BQ + kq], vv);
+    }
+    if (NCQ > 11u) {
+        a.a2.w += dot(ss4[min(qg + 11u * G, NQ_MAX - 1u) * BQ + kq], vv);
+    }
+    if (NCQ > 12u) {
+        a.a3.x += dot(ss4[min(qg + 12u * G, NQ_MAX - 1u) * BQ + kq], vv);
+    }
+    if (NCQ > 13u) {
+        a.a3.y += dot(ss4[min(qg + 13u * G, NQ_MAX - 1u) * BQ + kq], vv);
+    }
+    if (NCQ > 14u) {
+        a.a3.z += dot(ss4[min(qg + 14u * G, NQ_MAX - 1u) * BQ + kq], vv);
+    }
+    if (NCQ > 15u) {
+        a.a3.w += dot(ss4[min(qg + 15u * G, NQ_MAX - 1u) * BQ + kq], vv);
+    }
+    return a;
+}
+
+fn store_o(q0: u32, i: u32, j: u32, v: f32) {
+    if (i < NQ) {
+        po[(q0 + i) * D + j] = v;
+    }
+}
+
+// Limits: NQ <= 16, D <= 128 and a multiple of 4.
 @compute @workgroup_size(128)
 fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let h = wid.y;
@@ -109,37 +266,35 @@ fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     for (var e = lid; e < NQ * D; e += WG) {
         let i = e / D;
         let j = e % D;
-        qs[i * QS_STRIDE + j] = f32(qkv[i * p.qkv_cols + h * D + j]) * p.scale;
+        qs4[i * RS + j / 4u][j % 4u] = f32(qkv[i * p.qkv_cols + h * D + j]) * p.scale;
     }
     if (lid < NQ_MAX) {
         ms[lid] = NEG;
         ls[lid] = 0.0;
     }
 
-    var acc: array<f32, NQ_MAX>;
+    let j = lid % D;
+    let qg = lid / D;
+    let owner = lid < G * D;
+    var acc = Acc(vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0));
     for (var b0 = k0; b0 < k1; b0 += BK) {
         let nb = min(BK, k1 - b0);
-        // The block's keys into workgroup memory, coalesced (consecutive
-        // threads, consecutive dims), every load of a thread independent.
-        for (var e = lid; e < nb * D; e += WG) {
-            let kk = e / D;
-            let j = e % D;
-            kv[kk * KS + j] = key_at(own, kb0 + (b0 + kk) * key_stride + j);
-        }
+        stage(own, false, kb0, key_stride, b0, nb, lid);
         workgroupBarrier();
-        // Scores of every (query, key) pair of the block, from workgroup memory.
+        // Scores of every (query, key) pair of the block, 16 bytes a read:
+        // consecutive threads on consecutive queries of one key.
         for (var e = lid; e < NQ * BK; e += WG) {
             let i = e % NQ;
             let kk = e / NQ;
             var sc = NEG;
             if (kk < nb) {
                 var a = 0.0;
-                for (var j = 0u; j < D; j++) {
-                    a = fma(qs[i * QS_STRIDE + j], f32(kv[kk * KS + j]), a);
+                for (var j4 = 0u; j4 < D / 4u; j4++) {
+                    a += dot(qs4[i * RS + j4], kv4[kk * RS + j4]);
                 }
                 sc = a;
             }
-            ss[i * BK + kk] = sc;
+            set_p(i, kk, sc);
         }
         workgroupBarrier();
         // Online softmax, one thread per query; then everyone stages the
@@ -148,7 +303,7 @@ fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
             let i = lid;
             var mb = NEG;
             for (var kk = 0u; kk < nb; kk++) {
-                mb = max(mb, ss[i * BK + kk]);
+                mb = max(mb, get_p(i, kk));
             }
             let m_new = max(ms[i], mb);
             let alpha = exp(ms[i] - m_new);
@@ -156,42 +311,83 @@ fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
             for (var kk = 0u; kk < BK; kk++) {
                 var pv = 0.0;
                 if (kk < nb) {
-                    pv = exp(ss[i * BK + kk] - m_new);
+                    pv = exp(get_p(i, kk) - m_new);
                 }
-                ss[i * BK + kk] = pv;
+                set_p(i, kk, pv);
                 sum += pv;
             }
             ls[i] = ls[i] * alpha + sum;
             ms[i] = m_new;
             als[i] = alpha;
         }
-        for (var e = lid; e < nb * D; e += WG) {
-            let kk = e / D;
-            let j = e % D;
-            kv[kk * KS + j] = value_at(own, vb0 + (b0 + kk) * key_stride + j);
-        }
+        stage(own, true, vb0, key_stride, b0, nb, lid);
         workgroupBarrier();
-        // P.V: thread lid owns outputs e = lid + WG c.
-        for (var c = 0u; c < NC; c++) {
-            let e = lid + WG * c;
-            if (e < NQ * D) {
-                let i = e / D;
-                let j = e % D;
-                var a = acc[c] * als[i];
-                for (var kk = 0u; kk < nb; kk++) {
-                    a = fma(ss[i * BK + kk], f32(kv[kk * KS + j]), a);
-                }
-                acc[c] = a;
+        // P.V: one value read a key for all of the thread's queries.
+        if (owner) {
+            acc = rescale(acc, qg);
+            for (var kq = 0u; kq < BQ; kq++) {
+                let r = 4u * kq * RS;
+                let c = j / 4u;
+                let vv = vec4<f32>(
+                    kv4[r + c][j % 4u],
+                    kv4[r + RS + c][j % 4u],
+                    kv4[r + 2u * RS + c][j % 4u],
+                    kv4[r + 3u * RS + c][j % 4u],
+                );
+                acc = pv(acc, qg, kq, vv);
             }
         }
         workgroupBarrier();
     }
 
     let q0 = (s * p.heads + h) * NQ;
-    for (var c = 0u; c < NC; c++) {
-        let e = lid + WG * c;
-        if (e < NQ * D) {
-            po[q0 * D + e] = acc[c];
+    if (owner) {
+        let a = acc;
+        store_o(q0, qg, j, a.a0.x);
+        if (NCQ > 1u) {
+            store_o(q0, qg + 1u * G, j, a.a0.y);
+        }
+        if (NCQ > 2u) {
+            store_o(q0, qg + 2u * G, j, a.a0.z);
+        }
+        if (NCQ > 3u) {
+            store_o(q0, qg + 3u * G, j, a.a0.w);
+        }
+        if (NCQ > 4u) {
+            store_o(q0, qg + 4u * G, j, a.a1.x);
+        }
+        if (NCQ > 5u) {
+            store_o(q0, qg + 5u * G, j, a.a1.y);
+        }
+        if (NCQ > 6u) {
+            store_o(q0, qg + 6u * G, j, a.a1.z);
+        }
+        if (NCQ > 7u) {
+            store_o(q0, qg + 7u * G, j, a.a1.w);
+        }
+        if (NCQ > 8u) {
+            store_o(q0, qg + 8u * G, j, a.a2.x);
+        }
+        if (NCQ > 9u) {
+            store_o(q0, qg + 9u * G, j, a.a2.y);
+        }
+        if (NCQ > 10u) {
+            store_o(q0, qg + 10u * G, j, a.a2.z);
+        }
+        if (NCQ > 11u) {
+            store_o(q0, qg + 11u * G, j, a.a2.w);
+        }
+        if (NCQ > 12u) {
+            store_o(q0, qg + 12u * G, j, a.a3.x);
+        }
+        if (NCQ > 13u) {
+            store_o(q0, qg + 13u * G, j, a.a3.y);
+        }
+        if (NCQ > 14u) {
+            store_o(q0, qg + 14u * G, j, a.a3.z);
+        }
+        if (NCQ > 15u) {
+            store_o(q0, qg + 15u * G, j, a.a3.w);
         }
     }
     if (lid < NQ) {
