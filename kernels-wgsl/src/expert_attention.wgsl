@@ -69,6 +69,8 @@ override D: u32 = 128u;
 // P.V: thread lid owns dim lid % D of queries lid / D + G c, c < NCQ.
 override G: u32 = WG / D;
 override NCQ: u32 = (NQ + G - 1u) / G;
+// Staging: elements of a block a thread copies (at most 12: BK D / WG).
+override NE: u32 = (BK * D + WG - 1u) / WG;
 
 // 15.7 KB: within WebGPU's default 16 KB.
 var<workgroup> qs4: array<vec4<f32>, 528>; // NQ_MAX * RS, pre-scaled queries
@@ -104,21 +106,107 @@ fn value_at(own: bool, idx: u32) -> S {
 
 // Rows kk < nb of the block from `base + (b0 + kk) stride + j`, keys or
 // values, into kv4 as fp32; rows past nb are zero (P is 0 there, and 0 x a
-// stale value must not be NaN).
+// stale value must not be NaN). Thread lid takes elements lid + WG c, c <
+// NE: all its loads are issued before any store (a loop of load-then-store
+// would wait for each load in turn where the driver does not unroll it).
 fn stage(own: bool, values: bool, base: u32, stride: u32, b0: u32, nb: u32, lid: u32) {
-    for (var e = lid; e < BK * D; e += WG) {
-        let kk = e / D;
+    let v0 = stage_load(own, values, base, stride, b0, nb, lid);
+    var v1 = 0.0;
+    if (NE > 1u) {
+        v1 = stage_load(own, values, base, stride, b0, nb, lid + 1u * WG);
+    }
+    var v2 = 0.0;
+    if (NE > 2u) {
+        v2 = stage_load(own, values, base, stride, b0, nb, lid + 2u * WG);
+    }
+    var v3 = 0.0;
+    if (NE > 3u) {
+        v3 = stage_load(own, values, base, stride, b0, nb, lid + 3u * WG);
+    }
+    var v4 = 0.0;
+    if (NE > 4u) {
+        v4 = stage_load(own, values, base, stride, b0, nb, lid + 4u * WG);
+    }
+    var v5 = 0.0;
+    if (NE > 5u) {
+        v5 = stage_load(own, values, base, stride, b0, nb, lid + 5u * WG);
+    }
+    var v6 = 0.0;
+    if (NE > 6u) {
+        v6 = stage_load(own, values, base, stride, b0, nb, lid + 6u * WG);
+    }
+    var v7 = 0.0;
+    if (NE > 7u) {
+        v7 = stage_load(own, values, base, stride, b0, nb, lid + 7u * WG);
+    }
+    var v8 = 0.0;
+    if (NE > 8u) {
+        v8 = stage_load(own, values, base, stride, b0, nb, lid + 8u * WG);
+    }
+    var v9 = 0.0;
+    if (NE > 9u) {
+        v9 = stage_load(own, values, base, stride, b0, nb, lid + 9u * WG);
+    }
+    var v10 = 0.0;
+    if (NE > 10u) {
+        v10 = stage_load(own, values, base, stride, b0, nb, lid + 10u * WG);
+    }
+    var v11 = 0.0;
+    if (NE > 11u) {
+        v11 = stage_load(own, values, base, stride, b0, nb, lid + 11u * WG);
+    }
+    stage_store(lid, v0);
+    if (NE > 1u) {
+        stage_store(lid + 1u * WG, v1);
+    }
+    if (NE > 2u) {
+        stage_store(lid + 2u * WG, v2);
+    }
+    if (NE > 3u) {
+        stage_store(lid + 3u * WG, v3);
+    }
+    if (NE > 4u) {
+        stage_store(lid + 4u * WG, v4);
+    }
+    if (NE > 5u) {
+        stage_store(lid + 5u * WG, v5);
+    }
+    if (NE > 6u) {
+        stage_store(lid + 6u * WG, v6);
+    }
+    if (NE > 7u) {
+        stage_store(lid + 7u * WG, v7);
+    }
+    if (NE > 8u) {
+        stage_store(lid + 8u * WG, v8);
+    }
+    if (NE > 9u) {
+        stage_store(lid + 9u * WG, v9);
+    }
+    if (NE > 10u) {
+        stage_store(lid + 10u * WG, v10);
+    }
+    if (NE > 11u) {
+        stage_store(lid + 11u * WG, v11);
+    }
+}
+
+fn stage_load(own: bool, values: bool, base: u32, stride: u32, b0: u32, nb: u32, e: u32) -> f32 {
+    let kk = e / D;
+    if (kk >= nb) {
+        return 0.0;
+    }
+    let idx = base + (b0 + kk) * stride + e % D;
+    if (values) {
+        return f32(value_at(own, idx));
+    }
+    return f32(key_at(own, idx));
+}
+
+fn stage_store(e: u32, v: f32) {
+    if (e < BK * D) {
         let j = e % D;
-        var v = 0.0;
-        if (kk < nb) {
-            let idx = base + (b0 + kk) * stride + j;
-            if (values) {
-                v = f32(value_at(own, idx));
-            } else {
-                v = f32(key_at(own, idx));
-            }
-        }
-        kv4[kk * RS + j / 4u][j % 4u] = v;
+        kv4[(e / D) * RS + j / 4u][j % 4u] = v;
     }
 }
 
