@@ -51,8 +51,13 @@ pub struct GpuOptions {
     /// trees. Asking for subgroups on an adapter without them is an error.
     pub reduce: Option<Reduce>,
     /// The causal attention scores keys staged in workgroup memory;
-    /// `None`: `FASTSLOW_WGPU_CAUSAL_STAGED=1` (off until a GPU has timed it).
+    /// `None`: `FASTSLOW_WGPU_CAUSAL_STAGED=1` (off: slower on lavapipe and
+    /// on the H200).
     pub causal_staged: Option<bool>,
+    /// The skinny projections take their reduced dimension two loads a lane
+    /// at a time (both issued before either is used); `None`:
+    /// `FASTSLOW_WGPU_SKINNY_PAIRS=1` (off until a GPU has timed it).
+    pub skinny_pairs: Option<bool>,
 }
 
 /// Bytes of one argument block (the binding window of the argument ring).
@@ -135,16 +140,17 @@ pub struct Dispatch<'a> {
     /// [`Gpu::vector_load`]'s values).
     pub vec4: bool,
     /// Values of the kernel's pipeline constants ([`Kernel::overrides`]):
-    /// the token count of the skinny projections, the query count and
-    /// head_dim of the expert attention; unused elsewhere.
-    pub consts: [u32; 2],
+    /// the token count, the fused norm and the paired steps of the skinny
+    /// projections, the query count and head_dim of the expert attention,
+    /// the causal attention's staging; unused elsewhere.
+    pub consts: [u32; 3],
     pub args: Vec<u32>,
     pub bufs: Vec<&'a Buf>,
     pub groups: [u32; 3],
 }
 
 /// A pipeline's identity: kernel, vec4 loads, pipeline constants.
-type PipeKey = (Kernel, bool, [u32; 2]);
+type PipeKey = (Kernel, bool, [u32; 3]);
 
 struct Pipe {
     pipeline: wgpu::ComputePipeline,
@@ -188,6 +194,8 @@ pub struct Gpu {
     vector_load: Load,
     /// The causal attention's staged scores ([`GpuOptions::causal_staged`]).
     pub causal_staged: bool,
+    /// The skinny projections' paired steps ([`GpuOptions::skinny_pairs`]).
+    pub skinny_pairs: bool,
     /// How the kernels that reduce across a workgroup do it.
     pub reduce: Reduce,
     /// Whether the adapter has subgroup operations (`SUBGROUP`).
@@ -340,6 +348,9 @@ impl Gpu {
         let causal_staged = opts
             .causal_staged
             .unwrap_or_else(|| std::env::var("FASTSLOW_WGPU_CAUSAL_STAGED").as_deref() == Ok("1"));
+        let skinny_pairs = opts
+            .skinny_pairs
+            .unwrap_or_else(|| std::env::var("FASTSLOW_WGPU_SKINNY_PAIRS").as_deref() == Ok("1"));
         let has_subgroups = adapter.features().contains(wgpu::Features::SUBGROUP);
         let reduce = match opts.reduce {
             Some(Reduce::Subgroup) if !has_subgroups => {
@@ -418,13 +429,23 @@ impl Gpu {
             }
         );
         tracing::info!(
-            "wgpu projection loads: {}",
+            "wgpu projection loads: {}; skinny steps {}; causal scores {}",
             match vector_load {
                 Load::Packed8 => "16 bytes, 8 packed halves (the adapter has SHADER_F16_IN_F32)",
                 _ if storage == Storage::F16 => {
                     "8 bytes, vec4<f16> (the adapter lacks SHADER_F16_IN_F32)"
                 }
                 _ => "16 bytes, vec4<f32>",
+            },
+            if skinny_pairs {
+                "two loads a lane (FASTSLOW_WGPU_SKINNY_PAIRS)"
+            } else {
+                "one load a lane"
+            },
+            if causal_staged {
+                "from staged keys"
+            } else {
+                "from the buffer"
             }
         );
         tracing::info!(
@@ -445,6 +466,7 @@ impl Gpu {
             storage,
             vector_load,
             causal_staged,
+            skinny_pairs,
             reduce,
             has_subgroups,
             max_buffer,
@@ -499,6 +521,7 @@ impl Gpu {
             storage: self.storage,
             vector_load: self.vector_load,
             causal_staged: self.causal_staged,
+            skinny_pairs: self.skinny_pairs,
             reduce: self.reduce,
             has_subgroups: self.has_subgroups,
             max_buffer: self.max_buffer,
@@ -992,7 +1015,7 @@ impl Gpu {
         self.vector_load
     }
 
-    fn pipe(&self, k: Kernel, vec4: bool, consts: [u32; 2]) -> Result<Arc<Pipe>> {
+    fn pipe(&self, k: Kernel, vec4: bool, consts: [u32; 3]) -> Result<Arc<Pipe>> {
         let names = k.overrides();
         let consts = std::array::from_fn(|i| if i < names.len() { consts[i] } else { 0 });
         let key = (k, vec4, consts);

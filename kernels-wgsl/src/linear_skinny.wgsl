@@ -54,6 +54,8 @@ struct Params {
 
 override NTOK: u32 = 16u;
 override NORM: u32 = 0u;
+// 1: the K loop takes two loads a lane a step (`FASTSLOW_WGPU_SKINNY_PAIRS=1`).
+override PAIRS: u32 = 0u;
 const LANES: u32 = 32u;
 const RPW: u32 = 4u;
 const WG: u32 = 128u;
@@ -257,7 +259,21 @@ fn linear_skinny(
     var ss = zero_acc();
     if (r < p.rows) {
         let wbase = (p.w_row0 + r) * p.in_v;
-        for (var k = lane; k < p.in_v; k += LANES) {
+        var k = lane;
+        // PAIRS: two weight loads issued before either is used.
+        for (; PAIRS != 0u && k + LANES < p.in_v; k += 2u * LANES) {
+            let wa = w[wbase + k];
+            let wb = w[wbase + k + LANES];
+            if (NORM != 0u) {
+                let ga = gamma[k];
+                let gb = gamma[k + LANES];
+                acc = dots(dots(acc, wa, ga, k), wb, gb, k + LANES);
+                ss = squares(squares(ss, k), k + LANES);
+            } else {
+                acc = dots(dots(acc, wa, wa, k), wb, wb, k + LANES);
+            }
+        }
+        for (; k < p.in_v; k += LANES) {
             let wv = w[wbase + k];
             if (NORM != 0u) {
                 let gv = gamma[k];
@@ -314,7 +330,24 @@ fn swiglu_skinny(
     if (r < p.rows) {
         let gbase = (p.w_row0 + r) * p.in_v;
         let ubase = (p.up_row0 + r) * p.in_v;
-        for (var k = lane; k < p.in_v; k += LANES) {
+        var k = lane;
+        for (; PAIRS != 0u && k + LANES < p.in_v; k += 2u * LANES) {
+            let ga = w[gbase + k];
+            let gb = w[gbase + k + LANES];
+            let ua = u[ubase + k];
+            let ub = u[ubase + k + LANES];
+            if (NORM != 0u) {
+                let na = gamma[k];
+                let nb = gamma[k + LANES];
+                ag = dots(dots(ag, ga, na, k), gb, nb, k + LANES);
+                au = dots(dots(au, ua, na, k), ub, nb, k + LANES);
+                ss = squares(squares(ss, k), k + LANES);
+            } else {
+                ag = dots(dots(ag, ga, ga, k), gb, gb, k + LANES);
+                au = dots(dots(au, ua, ua, k), ub, ub, k + LANES);
+            }
+        }
+        for (; k < p.in_v; k += LANES) {
             let gv = w[gbase + k];
             let uv = u[ubase + k];
             if (NORM != 0u) {

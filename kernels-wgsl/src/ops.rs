@@ -57,7 +57,7 @@ pub fn rmsnorm(gpu: &Gpu, x: &DevTensor, w: &DevTensor, eps: f32, out: &DevTenso
         ds.push(Dispatch {
             kernel: Kernel::Rmsnorm,
             vec4: false,
-            consts: [0; 2],
+            consts: [0; 3],
             args: vec![u(xc.rows), u(x.cols), eps.to_bits(), 0],
             bufs: vec![&xc.buf, wb, &oc.buf],
             groups: [u(xc.rows), 1, 1],
@@ -79,7 +79,7 @@ pub fn add(gpu: &Gpu, x: &DevTensor, y: &DevTensor) -> Result<()> {
             Dispatch {
                 kernel: Kernel::Add,
                 vec4: false,
-                consts: [0; 2],
+                consts: [0; 3],
                 args: vec![u(n), 0, 0, 0],
                 bufs: vec![&xc.buf, &yc.buf],
                 groups: gpu.grid((n as u64).div_ceil(256)),
@@ -120,7 +120,7 @@ pub fn gather_rows(
             ds.push(Dispatch {
                 kernel: Kernel::Gather,
                 vec4,
-                consts: [0; 2],
+                consts: [0; 3],
                 args,
                 bufs: vec![&c.buf, db],
                 groups: [u(row_words.div_ceil(256)), u(n), 1],
@@ -309,7 +309,7 @@ fn project(
         .map(|c| Dispatch {
             kernel,
             vec4,
-            consts: [ntok, norm_on],
+            consts: [ntok, norm_on, u32::from(gpu.skinny_pairs)],
             args: proj_args(
                 n,
                 in_words,
@@ -374,7 +374,7 @@ fn swiglu_with(
         ds.push(Dispatch {
             kernel,
             vec4,
-            consts: [ntok, norm_on],
+            consts: [ntok, norm_on, u32::from(gpu.skinny_pairs)],
             args: proj_args(
                 n,
                 in_words,
@@ -441,7 +441,7 @@ pub fn rope_kv_append(
     gpu.run(&[Dispatch {
         kernel: Kernel::RopeKvAppend,
         vec4: false,
-        consts: [0; 2],
+        consts: [0; 3],
         args: vec![
             u(qkv.rows),
             u(g.heads),
@@ -484,7 +484,7 @@ pub fn causal_attention(
     gpu.run(&[Dispatch {
         kernel: Kernel::CausalAttention,
         vec4: false,
-        consts: [u32::from(gpu.causal_staged), 0],
+        consts: [u32::from(gpu.causal_staged), 0, 0],
         args: vec![
             u(qkv.rows),
             u(g.heads),
@@ -568,7 +568,7 @@ pub fn expert_attention(
     ];
     let qb = qkv.single("expert qkv")?;
     let ob = out.single("expert out")?;
-    let consts = [u(nq), u(d)];
+    let consts = [u(nq), u(d), 0];
     gpu.run(&[
         // The cache splits and, as split `splits`, the own keys.
         Dispatch {
@@ -582,7 +582,7 @@ pub fn expert_attention(
         Dispatch {
             kernel: Kernel::ExpertMerge,
             vec4: false,
-            consts: [0; 2],
+            consts: [0; 3],
             args,
             bufs: vec![&scratch.po, &scratch.ml, ob],
             groups: gpu.grid(((nq * g.heads * g.head_dim) as u64).div_ceil(128)),

@@ -173,7 +173,7 @@ impl Kernel {
     /// Names of the pipeline constants a dispatch sets (`Dispatch::consts`).
     pub fn overrides(self) -> &'static [&'static str] {
         match self {
-            Kernel::LinearSkinny | Kernel::SwigluSkinny => &["NTOK", "NORM"],
+            Kernel::LinearSkinny | Kernel::SwigluSkinny => &["NTOK", "NORM", "PAIRS"],
             Kernel::ExpertSplit => &["NQ", "D"],
             Kernel::CausalAttention => &["STAGED"],
             _ => &[],

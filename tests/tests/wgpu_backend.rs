@@ -144,25 +144,28 @@ fn wgpu_ops_match_the_cpu_reference() {
 /// The f32-storage variant of every kernel (the one adapters without
 /// SHADER_F16 run), wherever the adapter defaulted to f16, with the
 /// workgroup-tree reductions (the ones adapters without SUBGROUP run),
-/// wherever the adapter defaulted to subgroups, and the causal attention's
-/// staged scores (off by default until a GPU has timed them).
+/// wherever the adapter defaulted to subgroups, the causal attention's
+/// staged scores and the skinny projections' paired steps (both off by
+/// default).
 #[test]
 fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
     let Some(b) = backend_with(&GpuOptions {
         storage: Some(Storage::F32),
         reduce: Some(Reduce::Workgroup),
         causal_staged: Some(true),
+        skinny_pairs: Some(true),
         ..GpuOptions::default()
     }) else {
         return;
     };
     assert!(b.name().ends_with("f32"), "{}", b.name());
+    assert!(b.gpu.skinny_pairs);
     assert_eq!(b.gpu.reduce, Reduce::Workgroup);
     let mut c = Checker::new(&b, 0xf32);
     small_suite(&mut c);
     report(
         &c,
-        "f32 storage, workgroup reductions, staged causal scores",
+        "f32 storage, workgroup reductions, staged causal scores, paired skinny steps",
     );
 }
 
