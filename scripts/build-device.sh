@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Builds, here, everything the device machine runs (it has no Rust): the
-# release `fastslow` binary and the test executables that touch CUDA,
+# release `fastslow` binary and the test executables that touch the GPU,
 # stripped, into .dev/bin (git-ignored). Then `scripts/device.sh` runs them
 # there; docs/DEVICE.md says how to call it.
 set -euo pipefail
@@ -13,7 +13,7 @@ cargo test --release --locked --no-run --message-format=json \
     -p fastslow-tests -p fastslow-kernels-cuda 2>/dev/null \
   | python3 -c '
 import json, sys, shutil
-wanted = {"backend_ops", "cuda_end_to_end", "nvrtc"}
+wanted = {"backend_ops", "cuda_end_to_end", "nvrtc", "wgpu_backend"}
 for line in sys.stdin:
     m = json.loads(line)
     exe = m.get("executable")
@@ -48,7 +48,7 @@ if [ -n "${FASTSLOW_BASELINE_REV:-}" ]; then
   git -C "$tree" rev-parse HEAD > "$out/baseline-rev.txt"
   git worktree remove --force "$tree"
 fi
-strip "$out"/fastslow* "$out"/backend_ops "$out"/cuda_end_to_end "$out"/nvrtc "$out"/stages "$out"/opbench
+strip "$out"/fastslow* "$out"/backend_ops "$out"/cuda_end_to_end "$out"/nvrtc "$out"/wgpu_backend "$out"/stages "$out"/opbench
 cp tests/fixtures/make_fixture.py tests/fixtures/torch_reference.py "$out/"
 ls -la "$out"
 du -sh "$out"

@@ -7,8 +7,10 @@
 #   scripts/device.sh bench       the CUDA demo, and fastslow bench --backend cuda on llama7b
 #   scripts/device.sh llama7b     llama7b end to end: synth, prefill cpu vs cuda, replay cpu vs cuda
 #   scripts/device.sh wgpu        wgpu through Vulkan on the GPU (carry .gl too, from
-#                                 scripts/fetch-vulkan-loader.sh): each WGSL kernel alone at
-#                                 llama7b's shapes (opbench), then the llama7b bench, wgpu then cuda
+#                                 scripts/fetch-vulkan-loader.sh): every WGSL op check on the GPU,
+#                                 each WGSL kernel alone at llama7b's shapes (opbench, also with
+#                                 paired skinny steps), then the llama7b bench, wgpu then cuda, the
+#                                 wgpu prefill, and the switches' wgpu variants (about 6 minutes)
 #   scripts/device.sh ab          prefill, append and expert on llama7b with programmatic
 #                                 dependent launch on and off (FASTSLOW_PDL), both
 #                                 tensor-core projection versions (FASTSLOW_TC), the
@@ -155,8 +157,18 @@ PY
       vulkan_setup
       model="--preset llama7b"
       [ -e /tmp/llama7b/config.json ] && model="--model /tmp/llama7b"
-      # Each WGSL kernel alone at llama7b's shapes (device timestamps): which are slow.
+      # Every WGSL op against the CPU reference on this GPU (both storages,
+      # both reductions, the staged causal scores and paired skinny steps).
+      "$bin/wgpu_backend" --nocapture --test-threads 1 2>&1 | grep -v XDG_RUNTIME | tee "$OUT/wgpu_backend.log" \
+        | grep -E "op checks|passed|failed|panicked" | tail -8
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      # Each WGSL kernel alone at llama7b's shapes (device timestamps): which are
+      # slow; then the skinny rows again with paired steps (off by default).
       SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME | tee "$OUT/opbench-llama7b-wgpu.txt"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      echo "=== opbench with FASTSLOW_WGPU_SKINNY_PAIRS=1"
+      FASTSLOW_WGPU_SKINNY_PAIRS=1 SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
+        | tee "$OUT/opbench-llama7b-wgpu-pairs.txt" | grep -E "skinny n|swiglu n (10|4) "
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       # Issue 4's figures: the expert tick and the append, wgpu then cuda, same call.
       for b in wgpu cuda; do
@@ -164,6 +176,15 @@ PY
           --json "$OUT/bench-llama7b-$b.json" 2>&1 | tee "$OUT/bench-llama7b-$b.log" | tail -13
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
+      # The prefill through the tiled GEMM (v1 took 6.3 s on the H200).
+      echo "=== wgpu prefill at 40 frames"
+      "$bin/fastslow" bench --backend wgpu $model --history 40 --stages prefill --runs 5 --warmup 1 --non-blocking false \
+        --json "$OUT/bench-llama7b-wgpu-prefill.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-prefill.log" | grep -E "^prefill|on the device"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      echo "=== wgpu expert tick and append with FASTSLOW_WGPU_SKINNY_PAIRS=1"
+      FASTSLOW_WGPU_SKINNY_PAIRS=1 "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages "expert,append" \
+        --non-blocking false --json "$OUT/bench-llama7b-wgpu-pairs.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-pairs.log" | tail -10
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       # The causal attention's staged scores (off by default until timed here).
       echo "=== wgpu append with FASTSLOW_WGPU_CAUSAL_STAGED=1"
       FASTSLOW_WGPU_CAUSAL_STAGED=1 "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages append \
