@@ -245,6 +245,7 @@ PY
       # expert attention and the append on llama7b, one variant after another.
       #   CANDIDATES  space-separated variants, each "-" (the defaults) or
       #               comma-joined VAR=VALUE settings
+      #   CANDIDATES_STAGES  the bench's stages (default expert,append; prefill for FASTSLOW_TC)
       # A failed check does not stop the timings: a switch whose op fails stays off.
       on=${CANDIDATES_ON:-FASTSLOW_ATTN_MERGE16=1 FASTSLOW_NORM_STATS=1}
       echo "=== backend_ops and cuda_end_to_end with $on"
@@ -260,8 +261,8 @@ PY
         tag=${v//[^A-Za-z0-9=]/_}
         echo "=== expert tick and append, ${settings:-defaults}"
         env $settings timeout 120 "$bin/fastslow" bench --backend cuda --preset llama7b \
-          --history 40,100 --stages expert,append --non-blocking false --json "$OUT/bench-candidates-$tag.json" 2>&1 \
-          | tee "$OUT/bench-candidates-$tag.log" | grep -E "^(expert|append)|ceiling|rror"
+          --history 40,100 --stages "${CANDIDATES_STAGES:-expert,append}" --non-blocking false --json "$OUT/bench-candidates-$tag.json" 2>&1 \
+          | tee "$OUT/bench-candidates-$tag.log" | grep -E "^(expert|append|prefill)|ceiling|rror"
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
       ;;
