@@ -46,10 +46,13 @@ const TK: u32 = 16u;
 // vec4s in one K step of a tile: 64 / 4.
 const QV: u32 = 16u;
 
-// [TK][QV] vec4s: slice row k, values 4 q .. 4 q + 3 of the tile.
-var<workgroup> xs: array<vec4<f32>, 256>;
-var<workgroup> ws: array<vec4<f32>, 256>;
-var<workgroup> us: array<vec4<f32>, 256>; // SwiGLU only
+// Three [TK][QV] tiles of vec4s (slice row k, values 4 q .. 4 q + 3 of the
+// tile) at XS, WS and US (SwiGLU only): one array, as naga takes no
+// pointer to workgroup memory as an argument.
+const XS: u32 = 0u;
+const WS: u32 = 256u;
+const US: u32 = 512u;
+var<workgroup> tiles: array<vec4<f32>, 768>;
 
 fn act(v: f32, code: u32) -> f32 {
     if (code == 1u) {
@@ -61,48 +64,48 @@ fn act(v: f32, code: u32) -> f32 {
     return v;
 }
 
+// Value (row, k) of the x tile (src 0), the weight rows (1) or the up rows
+// (2), zero past the edges.
+fn tile_value(src: u32, row: u32, k: u32) -> f32 {
+    if (k >= p.in_f) {
+        return 0.0;
+    }
+    switch (src) {
+        case 0u: {
+            if (row < p.n) {
+                return f32(x[row * p.in_f + k]);
+            }
+        }
+        case 1u: {
+            if (row < p.rows) {
+                return f32(w[(p.w_row0 + row) * p.in_f + k]);
+            }
+        }
+        default: {
+            if (row < p.rows) {
+                return f32(u[(p.up_row0 + row) * p.in_f + k]);
+            }
+        }
+    }
+    return 0.0;
+}
+
 // Thread lid stages 4 consecutive k of one tile row (row lid / 4, k from
-// 4 (lid % 4)): one value of each of 4 slice rows.
-fn stage_x(t0: u32, k0: u32, lid: u32) {
+// 4 (lid % 4)) of source `src` starting at row0: one value of each of 4
+// slice rows of the tile at `dst`, all 4 loads before the stores.
+fn stage(dst: u32, src: u32, row0: u32, k0: u32, lid: u32) {
     let row = lid / 4u;
     let kq = (lid % 4u) * 4u;
-    let t = t0 + row;
-    for (var c = 0u; c < 4u; c++) {
-        let k = k0 + kq + c;
-        var v = 0.0;
-        if (t < p.n && k < p.in_f) {
-            v = f32(x[t * p.in_f + k]);
-        }
-        xs[(kq + c) * QV + row / 4u][row % 4u] = v;
-    }
-}
-
-fn stage_w(r0: u32, k0: u32, lid: u32) {
-    let row = lid / 4u;
-    let kq = (lid % 4u) * 4u;
-    let r = r0 + row;
-    for (var c = 0u; c < 4u; c++) {
-        let k = k0 + kq + c;
-        var v = 0.0;
-        if (r < p.rows && k < p.in_f) {
-            v = f32(w[(p.w_row0 + r) * p.in_f + k]);
-        }
-        ws[(kq + c) * QV + row / 4u][row % 4u] = v;
-    }
-}
-
-fn stage_u(r0: u32, k0: u32, lid: u32) {
-    let row = lid / 4u;
-    let kq = (lid % 4u) * 4u;
-    let r = r0 + row;
-    for (var c = 0u; c < 4u; c++) {
-        let k = k0 + kq + c;
-        var v = 0.0;
-        if (r < p.rows && k < p.in_f) {
-            v = f32(u[(p.up_row0 + r) * p.in_f + k]);
-        }
-        us[(kq + c) * QV + row / 4u][row % 4u] = v;
-    }
+    let v0 = tile_value(src, row0 + row, k0 + kq);
+    let v1 = tile_value(src, row0 + row, k0 + kq + 1u);
+    let v2 = tile_value(src, row0 + row, k0 + kq + 2u);
+    let v3 = tile_value(src, row0 + row, k0 + kq + 3u);
+    let q = row / 4u;
+    let c = row % 4u;
+    tiles[dst + kq * QV + q][c] = v0;
+    tiles[dst + (kq + 1u) * QV + q][c] = v1;
+    tiles[dst + (kq + 2u) * QV + q][c] = v2;
+    tiles[dst + (kq + 3u) * QV + q][c] = v3;
 }
 
 // One output row's 4 columns: token t, rows r .. r + 3 of the tile.
@@ -153,12 +156,12 @@ fn linear_tiled(
     var a2 = vec4<f32>(0.0);
     var a3 = vec4<f32>(0.0);
     for (var k0 = 0u; k0 < p.in_f; k0 += TK) {
-        stage_x(t0, k0, lid);
-        stage_w(r0, k0, lid);
+        stage(XS, 0u, t0, k0, lid);
+        stage(WS, 1u, r0, k0, lid);
         workgroupBarrier();
         for (var kk = 0u; kk < TK; kk++) {
-            let xv = xs[kk * QV + li.y];
-            let wv = ws[kk * QV + li.x];
+            let xv = tiles[XS + kk * QV + li.y];
+            let wv = tiles[WS + kk * QV + li.x];
             a0 = fma(vec4<f32>(xv.x), wv, a0);
             a1 = fma(vec4<f32>(xv.y), wv, a1);
             a2 = fma(vec4<f32>(xv.z), wv, a2);
@@ -191,14 +194,14 @@ fn swiglu_tiled(
     var u2 = vec4<f32>(0.0);
     var u3 = vec4<f32>(0.0);
     for (var k0 = 0u; k0 < p.in_f; k0 += TK) {
-        stage_x(t0, k0, lid);
-        stage_w(r0, k0, lid);
-        stage_u(r0, k0, lid);
+        stage(XS, 0u, t0, k0, lid);
+        stage(WS, 1u, r0, k0, lid);
+        stage(US, 2u, r0, k0, lid);
         workgroupBarrier();
         for (var kk = 0u; kk < TK; kk++) {
-            let xv = xs[kk * QV + li.y];
-            let gv = ws[kk * QV + li.x];
-            let uv = us[kk * QV + li.x];
+            let xv = tiles[XS + kk * QV + li.y];
+            let gv = tiles[WS + kk * QV + li.x];
+            let uv = tiles[US + kk * QV + li.x];
             g0 = fma(vec4<f32>(xv.x), gv, g0);
             g1 = fma(vec4<f32>(xv.y), gv, g1);
             g2 = fma(vec4<f32>(xv.z), gv, g2);

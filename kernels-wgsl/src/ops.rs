@@ -326,7 +326,7 @@ fn project(
             bufs: if skinny {
                 vec![xb, &c.buf, bb, ob, nb]
             } else {
-                vec![xb, &c.buf, bb, ob]
+                vec![xb, &c.buf, bb, ob, gpu.dummy()]
             },
             groups: proj_grid(gpu, n, c.rows),
         })

@@ -189,8 +189,9 @@ impl Kernel {
             Kernel::Add => &[(1, false), (2, true)],
             // src, dst (rw)
             Kernel::Gather => &[(1, true), (2, false)],
-            // x, w, bias, out (rw) [, the norm weight (skinny)]
-            Kernel::LinearTiled => &[(1, true), (2, true), (3, true), (4, false)],
+            // x, w, bias, out (rw) [, the norm weight (skinny)] [, a dummy for
+            // the up rows the tiled file's staging names (tiled)]
+            Kernel::LinearTiled => &[(1, true), (2, true), (3, true), (4, false), (5, true)],
             Kernel::LinearSkinny => &[(1, true), (2, true), (3, true), (4, false), (6, true)],
             // x, gate rows, out (rw), up rows [, the norm weight (skinny)]
             Kernel::SwigluTiled => &[(1, true), (2, true), (4, false), (5, true)],
