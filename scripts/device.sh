@@ -185,9 +185,15 @@ PY
       FASTSLOW_WGPU_SKINNY_PAIRS=1 "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages "expert,append" \
         --non-blocking false --json "$OUT/bench-llama7b-wgpu-pairs.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-pairs.log" | tail -10
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      # The append's causal attention one workgroup a (row, head), as before
+      # session 8 (on by default: the split kernels).
+      echo "=== wgpu append with FASTSLOW_WGPU_APPEND_SPLIT=0"
+      FASTSLOW_WGPU_APPEND_SPLIT=0 "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages append \
+        --non-blocking false --json "$OUT/bench-llama7b-wgpu-nosplit.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-nosplit.log" | tail -6
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       # The causal attention's staged scores (off by default until timed here).
-      echo "=== wgpu append with FASTSLOW_WGPU_CAUSAL_STAGED=1"
-      FASTSLOW_WGPU_CAUSAL_STAGED=1 "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages append \
+      echo "=== wgpu append with FASTSLOW_WGPU_CAUSAL_STAGED=1 FASTSLOW_WGPU_APPEND_SPLIT=0"
+      FASTSLOW_WGPU_CAUSAL_STAGED=1 FASTSLOW_WGPU_APPEND_SPLIT=0 "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages append \
         --non-blocking false --json "$OUT/bench-llama7b-wgpu-staged.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-staged.log" | tail -6
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;

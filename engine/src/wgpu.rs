@@ -54,6 +54,24 @@ impl WgpuKv {
             capacity: self.shape.capacity,
         }
     }
+
+    /// The split attention's scratch for `shape`, made on first use (the
+    /// expert's attention and the backbone's short causal attention share
+    /// it: each records its two dispatches back to back).
+    fn scratch_for(
+        &self,
+        gpu: &Gpu,
+        shape: AttnShape,
+    ) -> Result<std::sync::MutexGuard<'_, Option<ExpertScratch>>> {
+        let mut scratch = self.scratch.lock().unwrap();
+        if scratch
+            .as_ref()
+            .is_none_or(|sc| sc.heads != shape.heads || sc.head_dim != shape.head_dim)
+        {
+            *scratch = Some(ops::expert_scratch(gpu, geom(shape), self.shape.capacity)?);
+        }
+        Ok(scratch)
+    }
 }
 
 pub struct WgpuBackend {
@@ -451,12 +469,14 @@ impl Backend for WgpuBackend {
         out: &mut WgpuTensor,
     ) -> Result<()> {
         check::causal_attention(qkv, shape, kv.shape, layer, start, out)?;
+        let scratch = kv.scratch_for(&self.gpu, shape)?;
         Ok(ops::causal_attention(
             &self.gpu,
             &qkv.t,
             geom(shape),
             kv.layer(layer),
             start,
+            scratch.as_ref(),
             &out.t,
         )?)
     }
@@ -470,7 +490,6 @@ impl Backend for WgpuBackend {
         n_visible: &Buf,
         out: &mut WgpuTensor,
     ) -> Result<()> {
-        let s = kv.shape;
         check::expert_attention(qkv, shape, kv.shape, layer, out)?;
         if qkv.t.rows > ops::EXPERT_MAX_QUERIES {
             return Err(shape_err(
@@ -482,13 +501,7 @@ impl Backend for WgpuBackend {
                 ),
             ));
         }
-        let mut scratch = kv.scratch.lock().unwrap();
-        if scratch
-            .as_ref()
-            .is_none_or(|sc| sc.heads != shape.heads || sc.head_dim != shape.head_dim)
-        {
-            *scratch = Some(ops::expert_scratch(&self.gpu, geom(shape), s.capacity)?);
-        }
+        let scratch = kv.scratch_for(&self.gpu, shape)?;
         Ok(ops::expert_attention(
             &self.gpu,
             &qkv.t,

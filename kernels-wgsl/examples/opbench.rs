@@ -113,6 +113,33 @@ impl Bench<'_> {
         );
     }
 
+    /// The backbone's causal attention of `n` new rows at position `start`
+    /// (their keys already in the cache), by the split kernels (as the
+    /// append runs it, up to 16 rows) and by one workgroup a (row, head).
+    fn causal_attention(&self, g: AttnGeom, n: usize, start: usize, capacity: usize, reps: usize) {
+        let kv_values = g.kv_heads * capacity * g.head_dim;
+        let (k, v) = (self.tensor(1, kv_values), self.tensor(1, kv_values));
+        let qkv = self.tensor(n, (g.heads + 2 * g.kv_heads) * g.head_dim);
+        let out = self.tensor(n, g.heads * g.head_dim);
+        let scratch = ops::expert_scratch(self.gpu, g, capacity).unwrap();
+        let kv = || KvLayer {
+            k: k.single("k").unwrap(),
+            v: v.single("v").unwrap(),
+            capacity,
+        };
+        let values = (2 * g.kv_heads * (start + n) * g.head_dim) as f64;
+        let flops = (4 * n * g.heads * (start + n) * g.head_dim) as f64;
+        for (how, sc) in [("split", Some(&scratch)), ("per row", None)] {
+            self.time(
+                &format!("causal_attention {n} rows at {start} ({how})"),
+                values,
+                flops,
+                reps,
+                || ops::causal_attention(self.gpu, &qkv, g, kv(), start, sc, &out).unwrap(),
+            );
+        }
+    }
+
     /// The expert's attention: `n_q` queries over `visible` cache positions.
     fn expert_attention(
         &self,
@@ -187,6 +214,7 @@ fn main() {
             head_dim: 128,
         };
         b.expert_attention(g, 10, 512, &[200, 440], 50);
+        b.causal_attention(g, 4, 196, 512, 50);
         // The backbone's append (4 rows) and a prefill's projection.
         b.rmsnorm(4, 4096, 50);
         b.linear(4, 4096, 3 * 4096, 10);
@@ -207,6 +235,7 @@ fn main() {
             head_dim: 32,
         };
         b.expert_attention(g, 10, 200, &[0, 104, 200], 50);
+        b.causal_attention(g, 4, 100, 200, 50);
         b.linear(104, 128, 256, 10);
         b.swiglu(104, 128, 344, 10);
         // A prefill-sized tile grid (the tiny shapes' are one or two tiles).

@@ -30,6 +30,12 @@
 //   out = sum_s exp(m_s - M) o_s / sum_s exp(m_s - M) l_s, M = max_s m_s.
 //   The own-keys split is never empty, so the denominator is at least 1.
 //
+// With CAUSAL (a pipeline constant) and `nv_fixed` the same kernels are the
+// backbone's short causal attention (up to 16 new rows at positions start
+// .. over the cache): the cache part is positions 0 .. start (nv_fixed =
+// start), the own keys are the new rows' rotated keys in `qkv`, and own
+// query i sees own keys 0 ..= i.
+//
 // Partials of split s (the own keys: s = splits), head h, query i at
 // q = (s heads + h) nq + i: ml[2q] = m, ml[2q + 1] = l, po[q d + j] = o_j.
 // Limits: nq <= 16, head_dim <= 128 and a multiple of 4.
@@ -43,6 +49,9 @@ struct Params {
     qkv_cols: u32,
     splits: u32,
     scale: f32,
+    // The cache positions to attend: u32 max: `visible[0]` (the expert,
+    // read when the work runs), else this many (a short causal attention).
+    nv_fixed: u32,
 }
 
 @group(0) @binding(0) var<storage, read> p: Params;
@@ -66,6 +75,7 @@ const RS: u32 = 33u;
 
 override NQ: u32 = 10u;
 override D: u32 = 128u;
+override CAUSAL: u32 = 0u;
 // P.V: thread lid owns dim lid % D of queries lid / D + G c, c < NCQ.
 override G: u32 = WG / D;
 override NCQ: u32 = (NQ + G - 1u) / G;
@@ -343,7 +353,11 @@ fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     var vb0 = (p.heads + p.kv_heads + g) * D;
     var key_stride = p.qkv_cols;
     if (!own) {
-        let nv = min(visible[0], p.cap);
+        var nv = p.nv_fixed;
+        if (nv == 0xffffffffu) {
+            nv = visible[0];
+        }
+        nv = min(nv, p.cap);
         k0 = s * nv / p.splits;
         k1 = (s + 1u) * nv / p.splits;
         kb0 = g * p.cap * D;
@@ -375,7 +389,10 @@ fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
             let i = e % NQ;
             let kk = e / NQ;
             var sc = NEG;
-            if (kk < nb) {
+            // CAUSAL: own query i sees own keys 0 ..= i (rows of a short
+            // causal attention whose cache part is the positions before them).
+            let masked = CAUSAL != 0u && own && b0 + kk > i;
+            if (kk < nb && !masked) {
                 var a = 0.0;
                 for (var j4 = 0u; j4 < D / 4u; j4++) {
                     a += dot(qs4[i * RS + j4], kv4[kk * RS + j4]);

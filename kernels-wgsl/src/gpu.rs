@@ -58,6 +58,10 @@ pub struct GpuOptions {
     /// at a time (both issued before either is used); `None`:
     /// `FASTSLOW_WGPU_SKINNY_PAIRS=1` (off until a GPU has timed it).
     pub skinny_pairs: Option<bool>,
+    /// Causal attention of up to 16 rows (the append) takes the expert
+    /// attention's split kernels with a causal mask; `None`: on unless
+    /// `FASTSLOW_WGPU_APPEND_SPLIT=0`.
+    pub append_split: Option<bool>,
 }
 
 /// Bytes of one argument block (the binding window of the argument ring).
@@ -196,6 +200,9 @@ pub struct Gpu {
     pub causal_staged: bool,
     /// The skinny projections' paired steps ([`GpuOptions::skinny_pairs`]).
     pub skinny_pairs: bool,
+    /// Short causal attention through the split kernels
+    /// ([`GpuOptions::append_split`]).
+    pub append_split: bool,
     /// How the kernels that reduce across a workgroup do it.
     pub reduce: Reduce,
     /// Whether the adapter has subgroup operations (`SUBGROUP`).
@@ -351,6 +358,9 @@ impl Gpu {
         let skinny_pairs = opts
             .skinny_pairs
             .unwrap_or_else(|| std::env::var("FASTSLOW_WGPU_SKINNY_PAIRS").as_deref() == Ok("1"));
+        let append_split = opts
+            .append_split
+            .unwrap_or_else(|| std::env::var("FASTSLOW_WGPU_APPEND_SPLIT").as_deref() != Ok("0"));
         let has_subgroups = adapter.features().contains(wgpu::Features::SUBGROUP);
         let reduce = match opts.reduce {
             Some(Reduce::Subgroup) if !has_subgroups => {
@@ -467,6 +477,7 @@ impl Gpu {
             vector_load,
             causal_staged,
             skinny_pairs,
+            append_split,
             reduce,
             has_subgroups,
             max_buffer,
@@ -522,6 +533,7 @@ impl Gpu {
             vector_load: self.vector_load,
             causal_staged: self.causal_staged,
             skinny_pairs: self.skinny_pairs,
+            append_split: self.append_split,
             reduce: self.reduce,
             has_subgroups: self.has_subgroups,
             max_buffer: self.max_buffer,

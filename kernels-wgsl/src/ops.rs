@@ -467,18 +467,29 @@ fn check_head_dim(op: &str, d: usize) -> Result<()> {
 }
 
 /// Causal attention of the rows of `qkv` (positions `start..`) over the
-/// cache positions up to each row's own.
+/// cache positions up to each row's own. Up to [`EXPERT_MAX_QUERIES`] rows
+/// with a `scratch` (and [`Gpu::append_split`]) take the split kernels of
+/// the expert attention with its causal mask: the cache part is positions
+/// `0..start` in splits, the rows' own keys (rotated in `qkv` by
+/// [`rope_kv_append`]) the last split; more rows, one workgroup per (row,
+/// head) over keys `0..=start + row`.
 pub fn causal_attention(
     gpu: &Gpu,
     qkv: &DevTensor,
     g: AttnGeom,
     kv: KvLayer<'_>,
     start: usize,
+    scratch: Option<&ExpertScratch>,
     out: &DevTensor,
 ) -> Result<()> {
     check_head_dim("causal_attention", g.head_dim)?;
     if qkv.rows == 0 {
         return Ok(());
+    }
+    let short = qkv.rows <= EXPERT_MAX_QUERIES && g.head_dim.is_multiple_of(4);
+    if let Some(scratch) = scratch.filter(|_| gpu.append_split && short) {
+        let fixed = Visible::Fixed(u(start));
+        return split_attention(gpu, qkv, g, kv, fixed, scratch, out);
     }
     let scale = 1.0 / (g.head_dim as f32).sqrt();
     gpu.run(&[Dispatch {
@@ -542,10 +553,37 @@ pub fn expert_attention(
     scratch: &ExpertScratch,
     out: &DevTensor,
 ) -> Result<()> {
+    split_attention(gpu, qkv, g, kv, Visible::Device(visible), scratch, out)
+}
+
+/// How many cache positions the split attention takes.
+#[derive(Clone, Copy)]
+enum Visible<'a> {
+    /// The u32 in this buffer when the work runs, no mask (the expert).
+    Device(&'a Buf),
+    /// This many, and own query i sees own keys 0..=i (a short causal
+    /// attention at position `start`).
+    Fixed(u32),
+}
+
+fn split_attention(
+    gpu: &Gpu,
+    qkv: &DevTensor,
+    g: AttnGeom,
+    kv: KvLayer<'_>,
+    visible: Visible<'_>,
+    scratch: &ExpertScratch,
+    out: &DevTensor,
+) -> Result<()> {
     let nq = qkv.rows;
-    if nq == 0 || nq > EXPERT_MAX_QUERIES || g.head_dim > 128 || g.head_dim == 0 {
+    if nq == 0
+        || nq > EXPERT_MAX_QUERIES
+        || g.head_dim > 128
+        || g.head_dim == 0
+        || !g.head_dim.is_multiple_of(4)
+    {
         return Err(shape(format!(
-            "expert_attention: {nq} queries (1 to {EXPERT_MAX_QUERIES}), head_dim {} (at most 128)",
+            "expert_attention: {nq} queries (1 to {EXPERT_MAX_QUERIES}), head_dim {} (a multiple of 4, at most 128)",
             g.head_dim
         )));
     }
@@ -556,6 +594,10 @@ pub fn expert_attention(
     }
     let scale = 1.0 / (g.head_dim as f32).sqrt();
     let d = g.head_dim;
+    let (visible, nv_fixed, causal) = match visible {
+        Visible::Device(b) => (b, u32::MAX, 0),
+        Visible::Fixed(n) => (gpu.dummy(), n, 1),
+    };
     let args = vec![
         u(nq),
         u(g.heads),
@@ -565,10 +607,11 @@ pub fn expert_attention(
         u(g.qkv_cols()),
         u(scratch.splits),
         scale.to_bits(),
+        nv_fixed,
     ];
     let qb = qkv.single("expert qkv")?;
     let ob = out.single("expert out")?;
-    let consts = [u(nq), u(d), 0];
+    let consts = [u(nq), u(d), causal];
     gpu.run(&[
         // The cache splits and, as split `splits`, the own keys.
         Dispatch {

@@ -174,7 +174,7 @@ impl Kernel {
     pub fn overrides(self) -> &'static [&'static str] {
         match self {
             Kernel::LinearSkinny | Kernel::SwigluSkinny => &["NTOK", "NORM", "PAIRS"],
-            Kernel::ExpertSplit => &["NQ", "D"],
+            Kernel::ExpertSplit => &["NQ", "D", "CAUSAL"],
             Kernel::CausalAttention => &["STAGED"],
             _ => &[],
         }
