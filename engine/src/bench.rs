@@ -260,7 +260,10 @@ fn sig3(v: f64) -> String {
     format!("{v:.decimals$}")
 }
 
-/// Measured copy bandwidth (GB/s, read + write) and matrix rate (TFLOP/s).
+/// Measured copy bandwidth (GB/s, read + write) and matrix rate (TFLOP/s),
+/// from the device's own time where the backend has timestamps (wgpu; the
+/// wall clock around one submit added a third to the copy on the H200),
+/// else the timing's (CUDA events, the CPU's clock).
 pub fn ceilings<B: Backend>(b: &B, copy_values: usize, gemm: usize) -> Result<(f64, f64)> {
     let cols = 4096;
     let rows = copy_values / cols;
@@ -269,7 +272,8 @@ pub fn ceilings<B: Backend>(b: &B, copy_values: usize, gemm: usize) -> Result<(f
     let all: Vec<usize> = (0..rows).collect();
     let t = time(b, 3, 20, || b.gather_rows(&src, &all, &mut dst, 0))?;
     let value_bytes = b.value_bytes() as f64;
-    let copy = 2.0 * (rows * cols) as f64 * value_bytes / (t.median_ms * 1e-3) / 1e9;
+    let copy_ms = t.device_median_ms.unwrap_or(t.median_ms);
+    let copy = 2.0 * (rows * cols) as f64 * value_bytes / (copy_ms * 1e-3) / 1e9;
 
     let mut rng = Rng::new(1);
     let mut x = b.alloc(gemm, gemm)?;
@@ -279,7 +283,8 @@ pub fn ceilings<B: Backend>(b: &B, copy_values: usize, gemm: usize) -> Result<(f
     b.write_rows(&mut w, 0, &vals)?;
     let mut out = b.alloc(gemm, gemm)?;
     let t = time(b, 2, 10, || b.linear(&x, &w, None, Act::None, &mut out))?;
-    let tflops = 2.0 * (gemm as f64).powi(3) / (t.median_ms * 1e-3) / 1e12;
+    let gemm_ms = t.device_median_ms.unwrap_or(t.median_ms);
+    let tflops = 2.0 * (gemm as f64).powi(3) / (gemm_ms * 1e-3) / 1e12;
     Ok((copy, tflops))
 }
 
