@@ -7,7 +7,7 @@
 //! Absent backends are named as skipped. `fastslow bench` gives the same
 //! stages next to their floors; these are for tracking changes over time.
 
-use criterion::{criterion_group, criterion_main, Criterion};
+use criterion::{criterion_group, criterion_main, Criterion, SamplingMode};
 use fastslow::backend::Backend;
 use fastslow::cache::{plan, FrameRef};
 use fastslow::model::{Piece, Workspace};
@@ -53,6 +53,24 @@ fn stages<B: Backend>(c: &mut Criterion, backend: B, preset: Preset) {
 
     let mut g = c.benchmark_group(group_name);
     g.sample_size(20);
+    // A backend whose prefill takes over 0.1 s (wgpu through Vulkan: 6.3 s on
+    // the H200 with the tiled GEMM v1) is sampled flat, 10 samples of one
+    // iteration each, so that the group's legacy and frameskip ticks (a
+    // prefill each) end within a device call. Timed on its second run (the
+    // first builds pipelines).
+    let mut prefill = || {
+        model
+            .backbone
+            .forward(b, &pieces, &mut kv, 0, &mut ws)
+            .unwrap();
+        b.synchronize().unwrap()
+    };
+    prefill();
+    let once = std::time::Instant::now();
+    prefill();
+    if once.elapsed().as_secs_f64() > 0.1 {
+        g.sample_size(10).sampling_mode(SamplingMode::Flat);
+    }
     g.bench_function(format!("prefill / rebuild ({h} frames)"), |bench| {
         bench.iter(|| {
             model
