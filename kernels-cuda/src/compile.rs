@@ -50,6 +50,7 @@ pub const SOURCES: &[Source] = &[
             "linear_skinny_normed_f16",
             "swiglu_skinny_normed_f16",
             "linear_skinny_residual_stats_f16",
+            "linear_skinny_splitk_f16",
             "linear_skinny_prenormed_f16",
             "swiglu_skinny_prenormed_f16",
         ],

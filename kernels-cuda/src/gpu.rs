@@ -124,6 +124,23 @@ pub struct Gpu {
     /// The residual stream's norm statistics on this stream
     /// (`FASTSLOW_NORM_STATS=1`, `ops::linear`); `None` when off.
     pub(crate) norm_stats: Option<Arc<Mutex<NormStats>>>,
+    /// The split-K skinny projection's partial sums and counters on this
+    /// stream (`FASTSLOW_SPLIT_K=1`, `ops::linear`); `None` when off.
+    pub(crate) split_k: Option<Arc<SplitKScratch>>,
+}
+
+/// What `linear_skinny_splitk_f16` needs beside its operands: the fp32 sums
+/// of each part of K and a counter a row block (zero between launches; the
+/// kernel's last block of each row block resets its own).
+pub(crate) struct SplitKScratch {
+    pub part: DevBuf,
+    pub counters: DevBuf,
+}
+
+impl SplitKScratch {
+    /// Most parts of K, and most output rows a split launch takes.
+    pub const MAX_PARTS: usize = 4;
+    pub const MAX_ROWS: usize = 2048;
 }
 
 /// Partial sums of squares of a residual tensor, written by the projection
@@ -226,13 +243,16 @@ impl Gpu {
         } else {
             4096
         };
+        // Off until its op checks and its A/B have run on a card (docs/kernels/linear.md).
+        let split_k = std::env::var("FASTSLOW_SPLIT_K").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version}, norms fused into projections {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version}, norms fused into projections {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {}",
             funcs.len(),
             on_off(pdl),
             on_off(fuse_norm),
             on_off(norm_stats),
+            on_off(split_k),
             on_off(attn_early),
             if attn_merge16 { 16 } else { 8 }
         );
@@ -256,12 +276,14 @@ impl Gpu {
             previous: Arc::new(Mutex::new("")),
             issued: Arc::new(AtomicU64::new(0)),
             norm_stats: None,
+            split_k: None,
         };
         let gpu = if norm_stats {
             gpu.with_norm_stats()?
         } else {
             gpu
         };
+        let gpu = if split_k { gpu.with_split_k()? } else { gpu };
         // Once, not per launch: the kernels' dynamic shared memory limits.
         crate::ops::linear::allow_dynamic_shared_memory(&gpu)?;
         Ok(gpu)
@@ -282,11 +304,18 @@ impl Gpu {
             previous: Arc::new(Mutex::new("")),
             issued: Arc::new(AtomicU64::new(0)),
             norm_stats: None,
+            split_k: None,
             ..self.clone()
         };
-        // Each stream its own statistics: the two streams' layers run at once.
-        if self.norm_stats.is_some() {
-            fork.with_norm_stats()
+        // Each stream its own statistics and split-K scratch: the two
+        // streams' layers run at once.
+        let fork = if self.norm_stats.is_some() {
+            fork.with_norm_stats()?
+        } else {
+            fork
+        };
+        if self.split_k.is_some() {
+            fork.with_split_k()
         } else {
             Ok(fork)
         }
@@ -444,6 +473,17 @@ impl Gpu {
     fn with_norm_stats(mut self) -> Result<Gpu> {
         let buf = self.alloc(NormStats::MAX_PARTS * 16 * 4)?;
         self.norm_stats = Some(Arc::new(Mutex::new(NormStats { buf, holds: None })));
+        Ok(self)
+    }
+
+    /// This handle with its own split-K scratch, the counters zeroed
+    /// (allocated here, never during a graph capture).
+    fn with_split_k(mut self) -> Result<Gpu> {
+        let part = self.alloc(SplitKScratch::MAX_PARTS * 16 * SplitKScratch::MAX_ROWS * 4)?;
+        let counters = self.alloc(SplitKScratch::MAX_ROWS.div_ceil(8) * 4)?;
+        self.memset(&counters, 0)?;
+        self.sync()?;
+        self.split_k = Some(Arc::new(SplitKScratch { part, counters }));
         Ok(self)
     }
 

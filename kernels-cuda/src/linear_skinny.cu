@@ -30,6 +30,16 @@
 //     layer need no kernel of their own, and no block re-reads x for them.
 //     Vector path only; the sums are taken in a fixed order (deterministic).
 //
+// Split K (linear_skinny_splitk_f16, FASTSLOW_SPLIT_K=1; the host decides
+// when, ops/linear.rs): the 8-row configuration with gridDim.y = ny > 1
+// parts of K. Block (rb, ky) sums its part's k-steps as above and writes
+// its fp32 sums to part[(ky * 16 + t) * rows + o]; the last block of row
+// block rb to arrive (a counter a row block, reset by that block) adds the
+// ny parts in order ky = 0, 1, ... (deterministic) and runs the epilogue.
+// For projections with few rows and long rows (the expert's o_proj, 4096 ->
+// 512: 64 blocks of 8 rows, each streaming 64 KB through one SM), so that
+// ny times the SMs stream the weights. n <= 16.
+//
 // These are memory-bound: every weight byte is read from DRAM exactly once
 // per launch, for all n tokens at once. The arithmetic (n <= 16 dot products
 // per weight) goes to mma.sync m16n8k16 so that it costs nothing next to the
@@ -154,6 +164,13 @@ struct NormCarry {
     float* sq;
 };
 
+// What the split-K variant adds to a row block (see the header).
+struct SplitK {
+    float* part;    // [ny][16][rows] fp32 sums of each part of K
+    int* counters;  // one a row block, zero between launches
+    int ky, ny;     // this block's part of K, and how many parts
+};
+
 __device__ __forceinline__ float sumsq8(uint4 v) {
     const __half2* h = reinterpret_cast<const __half2*>(&v);
     float s = 0.f;
@@ -185,6 +202,45 @@ __device__ __forceinline__ void normalize_chunk(const __half* __restrict__ x, co
     __syncthreads();
 }
 
+// The split-K row block's end (8 rows, `red` holding its warps' sums of
+// its part of K): its sums to `part`, then, in the last block of the row
+// block to arrive, the ny parts added in a fixed order and the epilogue.
+// Ends with a barrier, as skinny_block does.
+__device__ __forceinline__ void split_epilogue(const __half* __restrict__ bias, __half* __restrict__ out, int K,
+                                               int rows, int epi, int t0, int rb, int ntok, int nw,
+                                               const float* red, SplitK sk) {
+    __shared__ int sk_last;
+    for (int idx = threadIdx.x; idx < 8 * ntok; idx += blockDim.x) {
+        const int c = idx % 8, t = idx / 8, o = rb * 8 + c;
+        if (o >= rows) continue;
+        float s = 0.f;
+        for (int wi = 0; wi < nw; ++wi) s += red[(wi * SK_MAX_ROWS + c) * SK_RED_STRIDE + t];
+        sk.part[((size_t)sk.ky * 16 + t) * rows + o] = s;
+    }
+    // Release the sums before counting this part in; the last part to
+    // arrive acquires every part's after its count.
+    __threadfence();
+    __syncthreads();
+    if (threadIdx.x == 0) sk_last = atomicAdd(sk.counters + rb, 1) == sk.ny - 1;
+    __syncthreads();
+    if (sk_last) {
+        __threadfence();
+        for (int idx = threadIdx.x; idx < 8 * ntok; idx += blockDim.x) {
+            const int c = idx % 8, t = idx / 8, o = rb * 8 + c;
+            if (o >= rows) continue;
+            float s = 0.f;
+            for (int y = 0; y < sk.ny; ++y) s += __ldcg(sk.part + ((size_t)y * 16 + t) * rows + o);
+            if (bias != nullptr) s += __half2float(bias[o]);
+            s = act_apply(s, epi & EPI_ACT_MASK);
+            __half* dst = out + (size_t)(t0 + t) * rows + o;
+            if (epi & EPI_ACCUMULATE) s += __half2float(*dst);
+            *dst = __float2half_rn(s);
+        }
+        if (threadIdx.x == 0) sk.counters[rb] = 0;  // for the next launch (stream order)
+    }
+    __syncthreads();  // `red` is reused by the next row block
+}
+
 // Dynamic shared memory this launch was given.
 __device__ __forceinline__ unsigned dynamic_smem_bytes() {
     unsigned bytes;
@@ -198,20 +254,25 @@ __device__ __forceinline__ unsigned dynamic_smem_bytes() {
 // NORM: the chunk's tokens come normalized from shared memory `hs` (row t at
 // t * norm_stride(K)) instead of from x.
 // PRE / STATS: the norm-statistics variants (NormCarry).
-template <int G, bool VEC, bool SWIGLU, bool NORM, bool PRE = false, bool STATS = false>
+// SPLIT: this block sums only its part of K (SplitK).
+template <int G, bool VEC, bool SWIGLU, bool NORM, bool PRE = false, bool STATS = false, bool SPLIT = false>
 __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const __half* __restrict__ w,
                                              const __half* __restrict__ bias, __half* __restrict__ out, int n,
                                              int K, int rows, int epi, int t0, int rb, float* red,
-                                             const __half* hs, NormCarry nc = {}) {
+                                             const __half* hs, NormCarry nc = {}, SplitK sk = {}) {
     static_assert(!NORM || VEC, "the normalized path is vector-only");
     static_assert(!PRE || (VEC && !NORM), "the pre-normed path is vector-only");
     static_assert(!STATS || !SWIGLU, "statistics come from the residual projection");
+    static_assert(!SPLIT || (G == 1 && !SWIGLU && !NORM && !PRE && !STATS), "split K: plain linear, 8 rows a block");
     // k-steps in flight per warp (the general path holds 8 scalars per load: fewer).
     constexpr int U = VEC ? (G == 1 ? 8 : 4) : (G == 1 ? 2 : 1);
     constexpr int OUT_PER_BLOCK = SWIGLU ? 4 * G : 8 * G;
     const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, nw = blockDim.x >> 5;
     const int g = lane >> 2, q = lane & 3;
     const int nks = (K + 31) >> 5;
+    // The k-steps of this block: all, or its part of them (SPLIT).
+    const int ks_lo = SPLIT ? (int)((long long)nks * sk.ky / sk.ny) : 0;
+    const int ks_hi = SPLIT ? (int)((long long)nks * (sk.ky + 1) / sk.ny) : nks;
 
     // This lane's two token rows (g and g + 8) and its weight row in each group.
     const int ta = t0 + g, tb = t0 + g + 8;
@@ -238,13 +299,14 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
 #pragma unroll
     for (int i = 0; i < G; ++i) acc[i][0] = acc[i][1] = acc[i][2] = acc[i][3] = 0.f;
 
-    for (int ks0 = warp; ks0 < nks; ks0 += nw * U) {
+    for (int ks0 = ks_lo + warp; ks0 < ks_hi; ks0 += nw * U) {
         uint4 av[U], bv[U], wv[U][G];
         // Issue every load of the batch first (weights from DRAM, x from L1/L2).
 #pragma unroll
         for (int u = 0; u < U; ++u) {
             const int k = (ks0 + u * nw) * 32 + q * 8;
-            const bool kin = k < K;  // VEC: K % 8 == 0, so the 8 halves are all in or all out
+            // VEC: K % 8 == 0, so the 8 halves are all in or all out.
+            const bool kin = k < K && (!SPLIT || ks0 + u * nw < ks_hi);
             if constexpr (NORM) {
                 const uint4 z = make_uint4(0, 0, 0, 0);
                 av[u] = (kin && ta_ok) ? *reinterpret_cast<const uint4*>(xa + k) : z;
@@ -296,6 +358,10 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
     }
     __syncthreads();
     const int ntok = min(16, n - t0);
+    if constexpr (SPLIT) {
+        split_epilogue(bias, out, K, rows, epi, t0, rb, ntok, nw, red, sk);
+        return;
+    }
     for (int idx = threadIdx.x; idx < OUT_PER_BLOCK * ntok; idx += blockDim.x) {
         const int c = idx % OUT_PER_BLOCK, t = idx / OUT_PER_BLOCK;  // c fastest: coalesced stores
         const int o = rb * OUT_PER_BLOCK + c;
@@ -364,6 +430,16 @@ __device__ __noinline__ void skinny_all_carry(const __half* x, const __half* w, 
     const int nrb = (rows + per_block - 1) / per_block;
     for (int rb = blockIdx.x; rb < nrb; rb += gridDim.x)
         skinny_block<G, VEC, SWIGLU, false, PRE, STATS>(x, w, nullptr, out, n, K, rows, epi, 0, rb, red, nullptr, nc);
+}
+
+// The split-K variant (8 rows a block, n <= 16, one token chunk).
+template <bool VEC>
+__device__ __noinline__ void skinny_all_split(const __half* x, const __half* w, const __half* bias, __half* out,
+                                              int n, int K, int rows, int epi, float* red, SplitK sk) {
+    const int nrb = (rows + 7) / 8;
+    for (int rb = blockIdx.x; rb < nrb; rb += gridDim.x)
+        skinny_block<1, VEC, false, false, false, false, true>(x, w, bias, out, n, K, rows, epi, 0, rb, red, nullptr,
+                                                                {}, sk);
 }
 
 // The same with x normalized first, each 16-token chunk into `hs` (a
@@ -522,6 +598,22 @@ extern "C" __global__ void __launch_bounds__(512)
 linear_skinny_f16(const __half* __restrict__ x, const __half* __restrict__ w, const __half* __restrict__ bias,
                   __half* __restrict__ out, int n, int in_f, int out_f, int epi) {
     skinny_dispatch<false>(x, w, bias, out, n, in_f, out_f, epi);
+}
+
+// out = act(x . w^T + bias) (+ out), K split in gridDim.y parts (n <= 16;
+// part: gridDim.y x 16 x out_f floats; counters: ceil(out_f / 8) ints, zero).
+extern "C" __global__ void __launch_bounds__(512)
+linear_skinny_splitk_f16(const __half* __restrict__ x, const __half* __restrict__ w, const __half* __restrict__ bias,
+                         __half* __restrict__ out, int n, int in_f, int out_f, int epi, float* __restrict__ part,
+                         int* __restrict__ counters) {
+    __shared__ __align__(16) float red[SK_MAX_WARPS * SK_MAX_ROWS * SK_RED_STRIDE];
+    prefetch_first_rows<false>(w, in_f, out_f, 8);
+    ordered_kernel_entry();
+    if ((blockDim.x & 31) != 0 || blockDim.x > 32 * SK_MAX_WARPS || n <= 0 || n > 16 || out_f <= 0) return;
+    const SplitK sk{part, counters, (int)blockIdx.y, (int)gridDim.y};
+    const bool vec = (in_f & 7) == 0 && ((reinterpret_cast<size_t>(x) | reinterpret_cast<size_t>(w)) & 15) == 0;
+    if (vec) skinny_all_split<true>(x, w, bias, out, n, in_f, out_f, epi, red, sk);
+    else skinny_all_split<false>(x, w, bias, out, n, in_f, out_f, epi, red, sk);
 }
 
 extern "C" __global__ void __launch_bounds__(512)

@@ -9,7 +9,7 @@
 //! gives the design and the floors.
 
 use super::{need, norm};
-use crate::gpu::{NormStats, StatsOf};
+use crate::gpu::{NormStats, SplitKScratch, StatsOf};
 use crate::{launch, CudaError, DevBuf, Gpu, Result, ACT_NONE, ACT_SILU};
 use cudarc::driver::{sys::CUfunction_attribute, LaunchConfig};
 
@@ -167,6 +167,38 @@ fn skinny_cfg(
     }
 }
 
+/// The split-K launch of a skinny linear projection (`FASTSLOW_SPLIT_K=1`),
+/// if it pays: the 8-row configuration (`skinny`, as [`skinny_cfg`] chose
+/// it) leaves at least half the SMs without a row block, and the rows are
+/// long (at least 2048: the expert's o_proj, 4096 -> 512). Then K is split
+/// in as many parts (up to 4) as give every SM a block, each block's warps
+/// sized for its part.
+fn split_k_cfg(
+    gpu: &Gpu,
+    kind: Kind,
+    n: usize,
+    in_f: usize,
+    rows: usize,
+    skinny: &LaunchConfig,
+) -> Option<LaunchConfig> {
+    let blocks = rows.div_ceil(8);
+    let small = skinny.grid_dim.0 as usize == blocks;
+    let fits = n <= 16 && rows <= SplitKScratch::MAX_ROWS;
+    if !matches!(kind, Kind::Linear) || !small || !fits || in_f < 2048 {
+        return None;
+    }
+    let parts = (gpu.sm_count / blocks).min(SplitKScratch::MAX_PARTS);
+    if parts < 2 {
+        return None;
+    }
+    let warps = in_f.div_ceil(32).div_ceil(parts).div_ceil(8).clamp(1, 16);
+    Some(LaunchConfig {
+        grid_dim: (blocks as u32, parts as u32, 1),
+        block_dim: (32 * warps as u32, 1, 1),
+        shared_mem_bytes: 0,
+    })
+}
+
 /// Launch of the tensor-core kernels. Tiles of 128 tokens x 128 weight rows
 /// when that gives 1.5 blocks per SM, else 64 tokens x 128 rows if that
 /// does, else 64 x 64 so that more SMs stream the weights; the
@@ -304,6 +336,12 @@ fn run(
     };
     let (xp, wp, op, e) = (x.ptr, w.ptr, out.ptr, epi);
     let bp: u64 = bias.map_or(0, |b| b.ptr);
+    if let (Some(sk), true, false) = (&gpu.split_k, skinny, norm.is_some()) {
+        if let Some(cfg) = split_k_cfg(gpu, kind, n, in_f, rows, &cfg) {
+            let (pp, cp) = (sk.part.ptr, sk.counters.ptr);
+            return launch!(gpu, "linear_skinny_splitk_f16", cfg; xp, wp, bp, op, nn, k, o, e, pp, cp);
+        }
+    }
     match (kind, norm.is_some()) {
         (Kind::Linear, true) => launch!(gpu, name, cfg; xp, wp, bp, op, nn, k, o, e, np, eps),
         (Kind::Swiglu, true) => launch!(gpu, name, cfg; xp, wp, op, nn, k, o, np, eps),
