@@ -545,15 +545,30 @@ __device__ __forceinline__ void skinny_carry_dispatch(const __half* x, const __h
     ordered_kernel_entry();
     if ((blockDim.x & 31) != 0 || blockDim.x > 32 * SK_MAX_WARPS || n <= 0 || n > 16 || rows <= 0 || !fits) return;
     if constexpr (PRE) {
-        // inv[t] from the producer's row blocks: warp w sums tokens w, w + nw, ...
-        // (lane j takes parts j, j + 32, ...; then a fixed butterfly).
-        const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, nw = blockDim.x >> 5;
-        for (int t = warp; t < n; t += nw) {
-            float s = 0.f;
-            for (int p = lane; p < parts; p += 32) s += __ldcg(ss_part + (size_t)p * 16 + t);
+        // inv[t] from the producer's row blocks. Thread i takes token i % 16
+        // and parts i / 16, i / 16 + ng, ... (ng = blockDim.x / 16 groups),
+        // 16 loads issued at once a batch (they are L2 round trips on the
+        // critical path: one after the other, a warp a token, they cost the
+        // 512-wide expert more than its norm kernels did), then the groups'
+        // sums in group order: deterministic.
+        const int t = threadIdx.x & 15, grp = threadIdx.x >> 4, ng = blockDim.x >> 4;
+        float s = 0.f;
+        for (int p0 = grp; p0 < parts; p0 += 16 * ng) {
+            float v[16];
 #pragma unroll
-            for (int o = 16; o > 0; o >>= 1) s += __shfl_xor_sync(0xffffffffu, s, o);
-            if (lane == 0) inv[t] = rsqrtf(s / (float)K + eps);
+            for (int j = 0; j < 16; ++j) {
+                const int p = p0 + j * ng;
+                v[j] = (p < parts && t < n) ? __ldcg(ss_part + (size_t)p * 16 + t) : 0.f;
+            }
+#pragma unroll
+            for (int j = 0; j < 16; ++j) s += v[j];
+        }
+        red[grp * 16 + t] = s;  // red is free until the row blocks start
+        __syncthreads();
+        if (threadIdx.x < (unsigned)n) {
+            float total = 0.f;
+            for (int g = 0; g < ng; ++g) total += red[g * 16 + threadIdx.x];
+            inv[threadIdx.x] = rsqrtf(total / (float)K + eps);
         }
         __syncthreads();
     }
