@@ -62,16 +62,6 @@ const WG: u32 = 128u;
 
 var<workgroup> red: array<f32, 2048>; // 16 tokens * WG
 
-fn act(v: f32, code: u32) -> f32 {
-    if (code == 1u) {
-        return max(v, 0.0);
-    }
-    if (code == 2u) {
-        return v / (1.0 + exp(-v));
-    }
-    return v;
-}
-
 // Per-token partial sums: token t in component t % 4 of a{t / 4}.
 struct Acc {
     a0: vec4<f32>,
@@ -302,15 +292,7 @@ fn linear_skinny(
         let rr = group_index(wid, nwg) * RPW + lid % RPW;
         let t = lid / RPW;
         if (rr < p.rows) {
-            if (p.has_bias != 0u) {
-                v += f32(bias[p.col0 + rr]);
-            }
-            let o = t * p.out_cols + p.col0 + rr;
-            v = act(v, p.act);
-            if (p.accumulate != 0u) {
-                v += f32(out[o]);
-            }
-            out[o] = S(v);
+            store_linear_out(t, rr, v);
         }
     }
 }
@@ -388,7 +370,7 @@ fn swiglu_skinny(
         let rr = group_index(wid, nwg) * RPW + lid % RPW;
         let t = lid / RPW;
         if (rr < p.rows) {
-            out[t * p.out_cols + p.col0 + rr] = S(act(gate, 2u) * up);
+            store_swiglu_out(t, rr, gate, up);
         }
     }
 }

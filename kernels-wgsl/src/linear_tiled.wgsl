@@ -54,16 +54,6 @@ const WS: u32 = 256u;
 const US: u32 = 512u;
 var<workgroup> tiles: array<vec4<f32>, 768>;
 
-fn act(v: f32, code: u32) -> f32 {
-    if (code == 1u) {
-        return max(v, 0.0);
-    }
-    if (code == 2u) {
-        return v / (1.0 + exp(-v));
-    }
-    return v;
-}
-
 // Value (row, k) of the x tile (src 0), the weight rows (1) or the up rows
 // (2), zero past the edges.
 fn tile_value(src: u32, row: u32, k: u32) -> f32 {
@@ -116,16 +106,7 @@ fn store_linear(t: u32, r: u32, acc: vec4<f32>) {
     for (var j = 0u; j < 4u; j++) {
         let rr = r + j;
         if (rr < p.rows) {
-            var v = acc[j];
-            if (p.has_bias != 0u) {
-                v += f32(bias[p.col0 + rr]);
-            }
-            let o = t * p.out_cols + p.col0 + rr;
-            v = act(v, p.act);
-            if (p.accumulate != 0u) {
-                v += f32(out[o]);
-            }
-            out[o] = S(v);
+            store_linear_out(t, rr, acc[j]);
         }
     }
 }
@@ -137,7 +118,7 @@ fn store_swiglu(t: u32, r: u32, gate: vec4<f32>, up: vec4<f32>) {
     for (var j = 0u; j < 4u; j++) {
         let rr = r + j;
         if (rr < p.rows) {
-            out[t * p.out_cols + p.col0 + rr] = S(act(gate[j], 2u) * up[j]);
+            store_swiglu_out(t, rr, gate[j], up[j]);
         }
     }
 }

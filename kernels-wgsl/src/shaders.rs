@@ -19,6 +19,9 @@ pub struct Source {
     /// Whether the file uses `Lanes`, `wg_sum` and `wg_max` (the reduction
     /// prelude, [`Reduce`]).
     pub reduces: bool,
+    /// Whether the file uses the projections' epilogues
+    /// (`projection_epilogue.wgsl`: `act`, `store_linear_out`, `store_swiglu_out`).
+    pub projects: bool,
 }
 
 /// How the files that reduce across a workgroup do it: the prelude
@@ -53,48 +56,56 @@ pub const RMSNORM: Source = Source {
     text: include_str!("rmsnorm.wgsl"),
     vector: false,
     reduces: true,
+    projects: false,
 };
 pub const ADD: Source = Source {
     name: "add.wgsl",
     text: include_str!("add.wgsl"),
     vector: false,
     reduces: false,
+    projects: false,
 };
 pub const GATHER: Source = Source {
     name: "gather.wgsl",
     text: include_str!("gather.wgsl"),
     vector: true,
     reduces: false,
+    projects: false,
 };
 pub const LINEAR_SKINNY: Source = Source {
     name: "linear_skinny.wgsl",
     text: include_str!("linear_skinny.wgsl"),
     vector: true,
     reduces: false,
+    projects: true,
 };
 pub const LINEAR_TILED: Source = Source {
     name: "linear_tiled.wgsl",
     text: include_str!("linear_tiled.wgsl"),
     vector: false,
     reduces: false,
+    projects: true,
 };
 pub const ROPE_APPEND: Source = Source {
     name: "rope_append.wgsl",
     text: include_str!("rope_append.wgsl"),
     vector: false,
     reduces: false,
+    projects: false,
 };
 pub const CAUSAL_ATTENTION: Source = Source {
     name: "causal_attention.wgsl",
     text: include_str!("causal_attention.wgsl"),
     vector: false,
     reduces: true,
+    projects: false,
 };
 pub const EXPERT_ATTENTION: Source = Source {
     name: "expert_attention.wgsl",
     text: include_str!("expert_attention.wgsl"),
     vector: false,
     reduces: false,
+    projects: false,
 };
 
 /// Every source file, for validation.
@@ -286,6 +297,9 @@ pub fn compose(src: Source, storage: Storage, load: Load, reduce: Reduce) -> Str
     };
     if src.reduces {
         s.push_str(reduce.prelude());
+    }
+    if src.projects {
+        s.push_str(include_str!("projection_epilogue.wgsl"));
     }
     s.push_str(src.text);
     s
