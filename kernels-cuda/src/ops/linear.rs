@@ -174,7 +174,7 @@ fn skinny_cfg(
 /// in as many parts (up to 4) as give every SM a block, each block's warps
 /// sized for its part.
 fn split_k_cfg(
-    gpu: &Gpu,
+    sm_count: usize,
     kind: Kind,
     n: usize,
     in_f: usize,
@@ -187,7 +187,7 @@ fn split_k_cfg(
     if !matches!(kind, Kind::Linear) || !small || !fits || in_f < 2048 {
         return None;
     }
-    let parts = (gpu.sm_count / blocks).min(SplitKScratch::MAX_PARTS);
+    let parts = (sm_count / blocks).min(SplitKScratch::MAX_PARTS);
     if parts < 2 {
         return None;
     }
@@ -337,7 +337,7 @@ fn run(
     let (xp, wp, op, e) = (x.ptr, w.ptr, out.ptr, epi);
     let bp: u64 = bias.map_or(0, |b| b.ptr);
     if let (Some(sk), true, false) = (&gpu.split_k, skinny, norm.is_some()) {
-        if let Some(cfg) = split_k_cfg(gpu, kind, n, in_f, rows, &cfg) {
+        if let Some(cfg) = split_k_cfg(gpu.sm_count, kind, n, in_f, rows, &cfg) {
             let (pp, cp) = (sk.part.ptr, sk.counters.ptr);
             return launch!(gpu, "linear_skinny_splitk_f16", cfg; xp, wp, bp, op, nn, k, o, e, pp, cp);
         }
@@ -683,4 +683,39 @@ pub fn swiglu_tc(
     d_ff: usize,
 ) -> Result<()> {
     run_swiglu(gpu, Path::Tc, x, w_gate_up, out, (n, in_f, d_ff))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A skinny launch of `blocks` row blocks (what `skinny_cfg` returns).
+    fn skinny(blocks: usize) -> LaunchConfig {
+        LaunchConfig {
+            grid_dim: (blocks as u32, 1, 1),
+            block_dim: (512, 1, 1),
+            shared_mem_bytes: 0,
+        }
+    }
+
+    #[test]
+    fn split_k_takes_the_short_grids_of_long_rows_only() {
+        // The expert's o_proj on 132 SMs: 64 row blocks of 8, K in 2 parts
+        // of 64 k-steps, 8 warps each.
+        let cfg = split_k_cfg(132, Kind::Linear, 10, 4096, 512, &skinny(64)).unwrap();
+        assert_eq!(cfg.grid_dim, (64, 2, 1));
+        assert_eq!(cfg.block_dim, (256, 1, 1));
+        // A handful of rows: as many parts as the SMs allow, at most 4.
+        let cfg = split_k_cfg(132, Kind::Linear, 1, 4096, 10, &skinny(2)).unwrap();
+        assert_eq!(cfg.grid_dim, (2, 4, 1));
+        assert_eq!(cfg.block_dim, (128, 1, 1));
+        // Rows too short (the expert's down, 1376 -> 512), the grid already
+        // big (32-row blocks), too many rows or tokens, SwiGLU, too few SMs.
+        assert!(split_k_cfg(132, Kind::Linear, 10, 1376, 512, &skinny(64)).is_none());
+        assert!(split_k_cfg(132, Kind::Linear, 4, 4096, 4096, &skinny(128)).is_none());
+        assert!(split_k_cfg(132, Kind::Linear, 4, 4096, 4096, &skinny(512)).is_none());
+        assert!(split_k_cfg(132, Kind::Linear, 17, 4096, 512, &skinny(64)).is_none());
+        assert!(split_k_cfg(132, Kind::Swiglu, 10, 4096, 512, &skinny(64)).is_none());
+        assert!(split_k_cfg(84, Kind::Linear, 10, 4096, 512, &skinny(64)).is_none());
+    }
 }
