@@ -14,7 +14,7 @@
 // is a branch on a constant: never a function-local array indexed in a
 // loop, which a driver that does not unroll naga's loops keeps in local
 // memory (a load and a store for each token of each step; v1 did that).
-// Epilogues:
+// Epilogues (projection_epilogue.wgsl, shared with linear_tiled.wgsl):
 //
 //   linear: out[t][col0 + r] = act(x[t] . w[w_row0 + r] + bias[col0 + r])
 //           (+ out[t][col0 + r] when `accumulate`: the residual stream)

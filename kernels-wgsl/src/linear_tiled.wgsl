@@ -14,9 +14,10 @@
 // an FMA. v1 (an array of 16, K slices read with a stride of 16 words: an
 // 8-way bank conflict) ran at 0.35 TFLOP/s on the H200.
 //
-// Grid: (ceil(rows / 64), ceil(n / 64)). Epilogues as in linear_skinny.wgsl:
-// bias + activation (+ out when `accumulate`), or the fused SwiGLU (gate
-// rows from `w`, up rows from `u`, both accumulated by the same threads).
+// Grid: (ceil(rows / 64), ceil(n / 64)). Epilogues (projection_epilogue.wgsl,
+// shared with linear_skinny.wgsl): bias + activation (+ out when
+// `accumulate`), or the fused SwiGLU (gate rows from `w`, up rows from `u`,
+// both accumulated by the same threads).
 
 struct Params {
     n: u32,
