@@ -18,6 +18,7 @@
 #                                 the expert attention's every split (FASTSLOW_ATTN_MIN_SPLIT=0)
 #   scripts/device.sh baseline    expert tick and append by .dev/bin/fastslow-baseline (built at
 #                                 FASTSLOW_BASELINE_REV) against .dev/bin/fastslow, alternating
+#                                 (BASELINE_WGPU=1: also on wgpu, carrying .gl)
 #   scripts/device.sh quick       the op checks, then expert tick and append with programmatic
 #                                 dependent launch on and off (about 4 minutes)
 #   scripts/device.sh realtime    replay --realtime on llama7b, with a plain slow stream
@@ -299,6 +300,17 @@ PY
           [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
         done
       done
+      # BASELINE_WGPU=1 (carry .gl too): the same for the wgpu backend, once
+      # each (a change of the WGSL kernels measured against the build before).
+      if [ "${BASELINE_WGPU:-0}" = 1 ]; then
+        vulkan_setup
+        for exe in fastslow-baseline fastslow fastslow-baseline fastslow; do
+          echo "=== $exe (wgpu)"
+          "$bin/$exe" bench --backend wgpu --model /tmp/llama7b --history 40 --stages "append,expert" --runs 30 \
+            --non-blocking false 2>&1 | grep -E "^(append|expert)|on the device|ceilings" | tee -a "$OUT/baseline-wgpu.log"
+          [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+        done
+      fi
       ;;
     quick)
       "$bin/backend_ops" --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops.log" | grep -E "passed|failed|panicked" | tail -4
