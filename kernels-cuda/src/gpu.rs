@@ -278,12 +278,7 @@ impl Gpu {
             norm_stats: None,
             split_k: None,
         };
-        let gpu = if norm_stats {
-            gpu.with_norm_stats()?
-        } else {
-            gpu
-        };
-        let gpu = if split_k { gpu.with_split_k()? } else { gpu };
+        let gpu = gpu.with_scratch(norm_stats, split_k)?;
         // Once, not per launch: the kernels' dynamic shared memory limits.
         crate::ops::linear::allow_dynamic_shared_memory(&gpu)?;
         Ok(gpu)
@@ -309,16 +304,7 @@ impl Gpu {
         };
         // Each stream its own statistics and split-K scratch: the two
         // streams' layers run at once.
-        let fork = if self.norm_stats.is_some() {
-            fork.with_norm_stats()?
-        } else {
-            fork
-        };
-        if self.split_k.is_some() {
-            fork.with_split_k()
-        } else {
-            Ok(fork)
-        }
+        fork.with_scratch(self.norm_stats.is_some(), self.split_k.is_some())
     }
 
     /// [`Gpu::fork_stream`] for work that yields to another stream's: each
@@ -468,22 +454,21 @@ impl Gpu {
         Ok(())
     }
 
-    /// This handle with its own norm-statistics buffer (allocated here, never
-    /// during a graph capture).
-    fn with_norm_stats(mut self) -> Result<Gpu> {
-        let buf = self.alloc(NormStats::MAX_PARTS * 16 * 4)?;
-        self.norm_stats = Some(Arc::new(Mutex::new(NormStats { buf, holds: None })));
-        Ok(self)
-    }
-
-    /// This handle with its own split-K scratch, the counters zeroed
-    /// (allocated here, never during a graph capture).
-    fn with_split_k(mut self) -> Result<Gpu> {
-        let part = self.alloc(SplitKScratch::MAX_PARTS * 16 * SplitKScratch::MAX_ROWS * 4)?;
-        let counters = self.alloc(SplitKScratch::MAX_ROWS.div_ceil(8) * 4)?;
-        self.memset(&counters, 0)?;
-        self.sync()?;
-        self.split_k = Some(Arc::new(SplitKScratch { part, counters }));
+    /// This handle with its own norm-statistics buffer and split-K scratch
+    /// (the counters zeroed) where those are on: allocated here, never during
+    /// a graph capture.
+    fn with_scratch(mut self, norm_stats: bool, split_k: bool) -> Result<Gpu> {
+        if norm_stats {
+            let buf = self.alloc(NormStats::MAX_PARTS * 16 * 4)?;
+            self.norm_stats = Some(Arc::new(Mutex::new(NormStats { buf, holds: None })));
+        }
+        if split_k {
+            let part = self.alloc(SplitKScratch::MAX_PARTS * 16 * SplitKScratch::MAX_ROWS * 4)?;
+            let counters = self.alloc(SplitKScratch::MAX_ROWS.div_ceil(8) * 4)?;
+            self.memset(&counters, 0)?;
+            self.sync()?;
+            self.split_k = Some(Arc::new(SplitKScratch { part, counters }));
+        }
         Ok(self)
     }
 

@@ -202,20 +202,38 @@ __device__ __forceinline__ void normalize_chunk(const __half* __restrict__ x, co
     __syncthreads();
 }
 
+// Reduced row c, token t of a row block: the sum of its nw warps' partials
+// in `red`, in warp order.
+__device__ __forceinline__ float warps_sum(const float* red, int nw, int c, int t) {
+    float s = 0.f;
+    for (int wi = 0; wi < nw; ++wi) s += red[(wi * SK_MAX_ROWS + c) * SK_RED_STRIDE + t];
+    return s;
+}
+
+// The linear epilogue of one output: act(s + bias[o]) (+ *dst with
+// EPI_ACCUMULATE), rounded once into *dst; returns what was stored.
+__device__ __forceinline__ __half store_linear_out(float s, const __half* __restrict__ bias, int o, int epi,
+                                                   __half* dst) {
+    if (bias != nullptr) s += __half2float(bias[o]);
+    s = act_apply(s, epi & EPI_ACT_MASK);
+    if (epi & EPI_ACCUMULATE) s += __half2float(*dst);
+    const __half h = __float2half_rn(s);
+    *dst = h;
+    return h;
+}
+
 // The split-K row block's end (8 rows, `red` holding its warps' sums of
 // its part of K): its sums to `part`, then, in the last block of the row
 // block to arrive, the ny parts added in a fixed order and the epilogue.
 // Ends with a barrier, as skinny_block does.
-__device__ __forceinline__ void split_epilogue(const __half* __restrict__ bias, __half* __restrict__ out, int K,
-                                               int rows, int epi, int t0, int rb, int ntok, int nw,
-                                               const float* red, SplitK sk) {
+__device__ __forceinline__ void split_epilogue(const __half* __restrict__ bias, __half* __restrict__ out, int rows,
+                                               int epi, int t0, int rb, int ntok, int nw, const float* red,
+                                               SplitK sk) {
     __shared__ int sk_last;
     for (int idx = threadIdx.x; idx < 8 * ntok; idx += blockDim.x) {
         const int c = idx % 8, t = idx / 8, o = rb * 8 + c;
         if (o >= rows) continue;
-        float s = 0.f;
-        for (int wi = 0; wi < nw; ++wi) s += red[(wi * SK_MAX_ROWS + c) * SK_RED_STRIDE + t];
-        sk.part[((size_t)sk.ky * 16 + t) * rows + o] = s;
+        sk.part[((size_t)sk.ky * 16 + t) * rows + o] = warps_sum(red, nw, c, t);
     }
     // Release the sums before counting this part in; the last part to
     // arrive acquires every part's after its count.
@@ -230,11 +248,7 @@ __device__ __forceinline__ void split_epilogue(const __half* __restrict__ bias, 
             if (o >= rows) continue;
             float s = 0.f;
             for (int y = 0; y < sk.ny; ++y) s += __ldcg(sk.part + ((size_t)y * 16 + t) * rows + o);
-            if (bias != nullptr) s += __half2float(bias[o]);
-            s = act_apply(s, epi & EPI_ACT_MASK);
-            __half* dst = out + (size_t)(t0 + t) * rows + o;
-            if (epi & EPI_ACCUMULATE) s += __half2float(*dst);
-            *dst = __float2half_rn(s);
+            store_linear_out(s, bias, o, epi, out + (size_t)(t0 + t) * rows + o);
         }
         if (threadIdx.x == 0) sk.counters[rb] = 0;  // for the next launch (stream order)
     }
@@ -359,7 +373,7 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
     __syncthreads();
     const int ntok = min(16, n - t0);
     if constexpr (SPLIT) {
-        split_epilogue(bias, out, K, rows, epi, t0, rb, ntok, nw, red, sk);
+        split_epilogue(bias, out, rows, epi, t0, rb, ntok, nw, red, sk);
         return;
     }
     for (int idx = threadIdx.x; idx < OUT_PER_BLOCK * ntok; idx += blockDim.x) {
@@ -371,26 +385,16 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
         }
         if constexpr (SWIGLU) {
             // gate row c of the block is reduced row (c / 8) * 8 + c % 8 = c (c < 4G), up is c + 4G.
-            float gs = 0.f, us = 0.f;
-            for (int wi = 0; wi < nw; ++wi) {
-                gs += red[(wi * SK_MAX_ROWS + c) * SK_RED_STRIDE + t];
-                us += red[(wi * SK_MAX_ROWS + c + 4 * G) * SK_RED_STRIDE + t];
-            }
+            float gs = warps_sum(red, nw, c, t), us = warps_sum(red, nw, c + 4 * G, t);
             if constexpr (PRE) {
                 gs *= nc.inv[t];
                 us *= nc.inv[t];
             }
             out[(size_t)(t0 + t) * rows + o] = __float2half_rn(gs / (1.f + __expf(-gs)) * us);
         } else {
-            float s = 0.f;
-            for (int wi = 0; wi < nw; ++wi) s += red[(wi * SK_MAX_ROWS + c) * SK_RED_STRIDE + t];
+            float s = warps_sum(red, nw, c, t);
             if constexpr (PRE) s *= nc.inv[t];
-            if (bias != nullptr) s += __half2float(bias[o]);
-            s = act_apply(s, epi & EPI_ACT_MASK);
-            __half* dst = out + (size_t)(t0 + t) * rows + o;
-            if (epi & EPI_ACCUMULATE) s += __half2float(*dst);
-            const __half h = __float2half_rn(s);
-            *dst = h;
+            const __half h = store_linear_out(s, bias, o, epi, out + (size_t)(t0 + t) * rows + o);
             if constexpr (STATS) {
                 const float f = __half2float(h);
                 nc.sq[t * SK_MAX_ROWS + c] = f * f;

@@ -182,9 +182,8 @@ fn split_k_cfg(
     skinny: &LaunchConfig,
 ) -> Option<LaunchConfig> {
     let blocks = rows.div_ceil(8);
-    let small = skinny.grid_dim.0 as usize == blocks;
     let fits = n <= 16 && rows <= SplitKScratch::MAX_ROWS;
-    if !matches!(kind, Kind::Linear) || !small || !fits || in_f < 2048 {
+    if !matches!(kind, Kind::Linear) || !eight_row_blocks(skinny, rows) || !fits || in_f < 2048 {
         return None;
     }
     let parts = (sm_count / blocks).min(SplitKScratch::MAX_PARTS);
@@ -496,12 +495,17 @@ pub fn linear_residual(
     run_linear(gpu, Path::Auto, x, w, None, epi, residual, (n, in_f, out_f))
 }
 
-/// Row blocks of a skinny launch over `rows` outputs (as the kernel derives
-/// its configuration from the grid: 8 rows a block when the grid has a block
-/// for each 8, else 32): the parts of its norm statistics.
+/// Whether a skinny launch over `rows` outputs runs 8 rows a block: the
+/// kernel derives its configuration from the grid, 8 rows a block when the
+/// grid has a block for each 8 (else 32 for linear).
+fn eight_row_blocks(cfg: &LaunchConfig, rows: usize) -> bool {
+    cfg.grid_dim.0 as usize >= rows.div_ceil(8)
+}
+
+/// Row blocks of a skinny launch over `rows` outputs: the parts of its norm
+/// statistics.
 fn stats_parts(cfg: &LaunchConfig, rows: usize) -> usize {
-    let small = cfg.grid_dim.0 as usize >= rows.div_ceil(8);
-    rows.div_ceil(if small { 8 } else { 32 })
+    rows.div_ceil(if eight_row_blocks(cfg, rows) { 8 } else { 32 })
 }
 
 /// The statistics of `x` (`bufs`: x, w, the norm weight) on this stream, if
