@@ -72,13 +72,7 @@ fn stages<B: Backend>(c: &mut Criterion, backend: B, preset: Preset) {
         g.sample_size(10).sampling_mode(SamplingMode::Flat);
     }
     g.bench_function(format!("prefill / rebuild ({h} frames)"), |bench| {
-        bench.iter(|| {
-            model
-                .backbone
-                .forward(b, &pieces, &mut kv, 0, &mut ws)
-                .unwrap();
-            b.synchronize().unwrap()
-        })
+        bench.iter(&mut prefill)
     });
     g.bench_function(
         format!("legacy full recompute ({h} frames + heads)"),

@@ -486,7 +486,7 @@ pub fn causal_attention(
     if qkv.rows == 0 {
         return Ok(());
     }
-    let short = qkv.rows <= EXPERT_MAX_QUERIES && g.head_dim.is_multiple_of(4);
+    let short = split_fits(qkv.rows, g.head_dim);
     if let Some(scratch) = scratch.filter(|_| gpu.append_split && short) {
         let fixed = Visible::Fixed(u(start));
         return split_attention(gpu, qkv, g, kv, fixed, scratch, out);
@@ -566,6 +566,14 @@ enum Visible<'a> {
     Fixed(u32),
 }
 
+/// What the split kernels take: 1 to [`EXPERT_MAX_QUERIES`] queries, a
+/// head_dim of at most 128 and a multiple of 4.
+fn split_fits(nq: usize, head_dim: usize) -> bool {
+    (1..=EXPERT_MAX_QUERIES).contains(&nq)
+        && (4..=128).contains(&head_dim)
+        && head_dim.is_multiple_of(4)
+}
+
 fn split_attention(
     gpu: &Gpu,
     qkv: &DevTensor,
@@ -576,12 +584,7 @@ fn split_attention(
     out: &DevTensor,
 ) -> Result<()> {
     let nq = qkv.rows;
-    if nq == 0
-        || nq > EXPERT_MAX_QUERIES
-        || g.head_dim > 128
-        || g.head_dim == 0
-        || !g.head_dim.is_multiple_of(4)
-    {
+    if !split_fits(nq, g.head_dim) {
         return Err(shape(format!(
             "expert_attention: {nq} queries (1 to {EXPERT_MAX_QUERIES}), head_dim {} (a multiple of 4, at most 128)",
             g.head_dim
