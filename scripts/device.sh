@@ -407,8 +407,9 @@ PY
       #   SANITIZE_FILTER   a libtest name filter passed to every binary (default: none)
       #   SANITIZE_LEAKS=1  memcheck also reports device memory leaked at exit
       #   SANITIZE_TIMEOUT  seconds per binary and tool (default 540)
-      #   SANITIZE_STRESS_TICKS  ticks of the async check (default 2000; 100 under racecheck,
-      #                     which did not finish 2000 in 255 s on the H100)
+      #   SANITIZE_STRESS_TICKS  ticks of the async check (default 2000; 10 under racecheck,
+      #                     which did not finish 2000 in 255 s on the H100; 10 took 117 s
+      #                     on the H200)
       cs=$(command -v compute-sanitizer || ls /usr/local/cuda/bin/compute-sanitizer 2>/dev/null)
       if [ -z "$cs" ]; then echo "sanitize: compute-sanitizer not found"; status=1; continue; fi
       "$cs" --version | tail -1
@@ -429,9 +430,9 @@ PY
           start=$SECONDS
           # --nocapture: the async check prints its progress (FASTSLOW_STRESS_PROGRESS), so a
           # run cut by the timeout shows how far it got. Racecheck is the slowest tool: the
-          # async check runs SANITIZE_STRESS_TICKS ticks (default 2000, 100 under racecheck).
+          # async check runs SANITIZE_STRESS_TICKS ticks (default 2000, 10 under racecheck).
           ticks=${SANITIZE_STRESS_TICKS:-2000}
-          [ "$tool" = racecheck ] && ticks=${SANITIZE_STRESS_TICKS:-100}
+          [ "$tool" = racecheck ] && ticks=${SANITIZE_STRESS_TICKS:-10}
           FASTSLOW_STRESS_TICKS=$ticks FASTSLOW_STRESS_PROGRESS=1 timeout "${SANITIZE_TIMEOUT:-540}" \
             "$cs" "${opts[@]}" "$bin/$t" --test-threads 1 --nocapture ${SANITIZE_FILTER:-} >> "$log" 2>&1
           rc=$?
