@@ -188,6 +188,14 @@ PY
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       # The append's causal attention one workgroup a (row, head), as before
       # session 8 (on by default: the split kernels).
+      # Each op its own compute pass, as before session 9 (on by default: one
+      # open pass across ops).
+      echo "=== opbench, then the expert tick and append, with FASTSLOW_WGPU_SHARED_PASS=0"
+      FASTSLOW_WGPU_SHARED_PASS=0 SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
+        | tee "$OUT/opbench-llama7b-wgpu-pass-per-op.txt" | grep -E "rmsnorm|n 10 \[|200 \(|n 4 \[4096 -> 4096"
+      FASTSLOW_WGPU_SHARED_PASS=0 "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages "expert,append" \
+        --non-blocking false --json "$OUT/bench-llama7b-wgpu-pass-per-op.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-pass-per-op.log" | tail -10
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       echo "=== wgpu append with FASTSLOW_WGPU_APPEND_SPLIT=0"
       FASTSLOW_WGPU_APPEND_SPLIT=0 "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages append \
         --non-blocking false --json "$OUT/bench-llama7b-wgpu-nosplit.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-nosplit.log" | tail -6

@@ -62,6 +62,14 @@ pub struct GpuOptions {
     /// attention's split kernels with a causal mask; `None`: on unless
     /// `FASTSLOW_WGPU_APPEND_SPLIT=0`.
     pub append_split: Option<bool>,
+    /// Consecutive [`Gpu::run`] calls record into one open compute pass
+    /// (each op its own pass otherwise: a pass boundary costs a command
+    /// buffer split in wgpu, and on some drivers much more than a
+    /// dispatch). The order and visibility between dispatches are the same
+    /// either way: WebGPU orders the dispatches of a pass and wgpu places
+    /// its barriers between them. `None`: on unless
+    /// `FASTSLOW_WGPU_SHARED_PASS=0`.
+    pub shared_pass: Option<bool>,
 }
 
 /// Bytes of one argument block (the binding window of the argument ring).
@@ -162,6 +170,11 @@ struct Pipe {
 
 #[derive(Default)]
 struct Recorder {
+    /// The open compute pass of `encoder`, kept across [`Gpu::run`] calls
+    /// ([`GpuOptions::shared_pass`]); ended before anything else is recorded
+    /// into the encoder and before it is submitted. Declared first: it must
+    /// drop before the encoder.
+    pass: Option<wgpu::ComputePass<'static>>,
     encoder: Option<wgpu::CommandEncoder>,
     /// Host copy of the argument ring's used part, written before each submit.
     args: Vec<u8>,
@@ -203,6 +216,8 @@ pub struct Gpu {
     /// Short causal attention through the split kernels
     /// ([`GpuOptions::append_split`]).
     pub append_split: bool,
+    /// Ops share one open compute pass ([`GpuOptions::shared_pass`]).
+    pub shared_pass: bool,
     /// How the kernels that reduce across a workgroup do it.
     pub reduce: Reduce,
     /// Whether the adapter has subgroup operations (`SUBGROUP`).
@@ -361,6 +376,9 @@ impl Gpu {
         let append_split = opts
             .append_split
             .unwrap_or_else(|| std::env::var("FASTSLOW_WGPU_APPEND_SPLIT").as_deref() != Ok("0"));
+        let shared_pass = opts
+            .shared_pass
+            .unwrap_or_else(|| std::env::var("FASTSLOW_WGPU_SHARED_PASS").as_deref() != Ok("0"));
         let has_subgroups = adapter.features().contains(wgpu::Features::SUBGROUP);
         let reduce = match opts.reduce {
             Some(Reduce::Subgroup) if !has_subgroups => {
@@ -478,6 +496,7 @@ impl Gpu {
             causal_staged,
             skinny_pairs,
             append_split,
+            shared_pass,
             reduce,
             has_subgroups,
             max_buffer,
@@ -534,6 +553,7 @@ impl Gpu {
             causal_staged: self.causal_staged,
             skinny_pairs: self.skinny_pairs,
             append_split: self.append_split,
+            shared_pass: self.shared_pass,
             reduce: self.reduce,
             has_subgroups: self.has_subgroups,
             max_buffer: self.max_buffer,
@@ -581,8 +601,10 @@ impl Gpu {
         self.timestamps.is_some()
     }
 
-    /// The pending encoder, made when there is none.
+    /// The pending encoder, made when there is none, with no pass open
+    /// (an open one is ended: the caller records something else).
     fn pending<'r>(&self, rec: &'r mut Recorder) -> &'r mut wgpu::CommandEncoder {
+        rec.pass = None;
         rec.encoder.get_or_insert_with(|| {
             self.device
                 .create_command_encoder(&wgpu::CommandEncoderDescriptor::default())
@@ -962,6 +984,7 @@ impl Gpu {
             self.queue.write_buffer(&self.args_buf, 0, &rec.args);
             rec.args.clear();
         }
+        rec.pass = None;
         if let Some(enc) = rec.encoder.take() {
             self.queue.submit([enc.finish()]);
             rec.submits += 1;
@@ -1093,7 +1116,8 @@ impl Gpu {
         }
     }
 
-    /// Records `ds` as one compute pass of the pending encoder.
+    /// Records `ds` into the pending encoder's open compute pass (a pass of
+    /// their own without [`GpuOptions::shared_pass`]).
     pub fn run(&self, ds: &[Dispatch<'_>]) -> Result<()> {
         let started = std::time::Instant::now();
         let pipes: Vec<Arc<Pipe>> = ds
@@ -1163,15 +1187,21 @@ impl Gpu {
             };
             recorded.push((offset, bg));
         }
-        {
-            let mut pass = self
+        if rec.pass.is_none() {
+            let pass = self
                 .pending(&mut rec)
-                .begin_compute_pass(&wgpu::ComputePassDescriptor::default());
-            for ((d, p), (offset, bg)) in ds.iter().zip(&pipes).zip(&recorded) {
-                pass.set_pipeline(&p.pipeline);
-                pass.set_bind_group(0, bg, &[*offset]);
-                pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
-            }
+                .begin_compute_pass(&wgpu::ComputePassDescriptor::default())
+                .forget_lifetime();
+            rec.pass = Some(pass);
+        }
+        let pass = rec.pass.as_mut().expect("a pass was opened above");
+        for ((d, p), (offset, bg)) in ds.iter().zip(&pipes).zip(&recorded) {
+            pass.set_pipeline(&p.pipeline);
+            pass.set_bind_group(0, bg, &[*offset]);
+            pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
+        }
+        if !self.shared_pass {
+            rec.pass = None;
         }
         rec.dispatches += ds.len() as u64;
         rec.record_ns += started.elapsed().as_nanos() as u64;

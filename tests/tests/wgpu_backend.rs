@@ -146,6 +146,7 @@ fn wgpu_ops_match_the_cpu_reference() {
 /// workgroup-tree reductions (the ones adapters without SUBGROUP run),
 /// wherever the adapter defaulted to subgroups, the causal attention's
 /// staged scores and the skinny projections' paired steps (both off by
+/// default), each op in a compute pass of its own (one shared pass by
 /// default).
 #[test]
 fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
@@ -154,18 +155,20 @@ fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
         reduce: Some(Reduce::Workgroup),
         causal_staged: Some(true),
         skinny_pairs: Some(true),
+        shared_pass: Some(false),
         ..GpuOptions::default()
     }) else {
         return;
     };
     assert!(b.name().ends_with("f32"), "{}", b.name());
     assert!(b.gpu.skinny_pairs);
+    assert!(!b.gpu.shared_pass);
     assert_eq!(b.gpu.reduce, Reduce::Workgroup);
     let mut c = Checker::new(&b, 0xf32);
     small_suite(&mut c);
     report(
         &c,
-        "f32 storage, workgroup reductions, staged causal scores, paired skinny steps",
+        "f32 storage, workgroup reductions, staged causal scores, paired skinny steps, a pass an op",
     );
 }
 
