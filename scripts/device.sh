@@ -200,11 +200,8 @@ PY
       FASTSLOW_WGPU_APPEND_SPLIT=0 "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages append \
         --non-blocking false --json "$OUT/bench-llama7b-wgpu-nosplit.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-nosplit.log" | tail -6
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
-      # The causal attention's staged scores (off by default until timed here).
-      echo "=== wgpu append with FASTSLOW_WGPU_CAUSAL_STAGED=1 FASTSLOW_WGPU_APPEND_SPLIT=0"
-      FASTSLOW_WGPU_CAUSAL_STAGED=1 FASTSLOW_WGPU_APPEND_SPLIT=0 "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages append \
-        --non-blocking false --json "$OUT/bench-llama7b-wgpu-staged.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-staged.log" | tail -6
-      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      # (The causal attention's staged scores, FASTSLOW_WGPU_CAUSAL_STAGED=1, were
+      # slower on the H200 in session 8 and are off; the op checks still run them.)
       ;;
     ab)
       # The checkpoint of `llama7b` when it is there (loads faster than a preset is made).
