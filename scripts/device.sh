@@ -159,17 +159,18 @@ PY
       model="--preset llama7b"
       [ -e /tmp/llama7b/config.json ] && model="--model /tmp/llama7b"
       # Every WGSL op against the CPU reference on this GPU (both storages,
-      # both reductions, the staged causal scores and paired skinny steps).
+      # both reductions, the staged causal scores, both skinny steps, a pass an op).
       "$bin/wgpu_backend" --nocapture --test-threads 1 2>&1 | grep -v XDG_RUNTIME | tee "$OUT/wgpu_backend.log" \
         | grep -E "op checks|passed|failed|panicked" | tail -8
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       # Each WGSL kernel alone at llama7b's shapes (device timestamps): which are
-      # slow; then the skinny rows again with paired steps (off by default).
+      # slow; then the skinny rows again with single steps (paired by default
+      # on a GPU since session 9).
       SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME | tee "$OUT/opbench-llama7b-wgpu.txt"
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
-      echo "=== opbench with FASTSLOW_WGPU_SKINNY_PAIRS=1"
-      FASTSLOW_WGPU_SKINNY_PAIRS=1 SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
-        | tee "$OUT/opbench-llama7b-wgpu-pairs.txt" | grep -E "skinny n|swiglu n (10|4) "
+      echo "=== opbench with FASTSLOW_WGPU_SKINNY_PAIRS=0"
+      FASTSLOW_WGPU_SKINNY_PAIRS=0 SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
+        | tee "$OUT/opbench-llama7b-wgpu-single.txt" | grep -E "skinny n|swiglu n (10|4) "
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       # Issue 4's figures: the expert tick and the append, wgpu then cuda, same call.
       for b in wgpu cuda; do
@@ -182,14 +183,14 @@ PY
       "$bin/fastslow" bench --backend wgpu $model --history 40 --stages prefill --runs 5 --warmup 1 --non-blocking false \
         --json "$OUT/bench-llama7b-wgpu-prefill.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-prefill.log" | grep -E "^prefill|on the device"
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
-      echo "=== wgpu expert tick and append with FASTSLOW_WGPU_SKINNY_PAIRS=1"
-      FASTSLOW_WGPU_SKINNY_PAIRS=1 "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages "expert,append" \
-        --non-blocking false --json "$OUT/bench-llama7b-wgpu-pairs.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-pairs.log" | tail -10
+      echo "=== wgpu expert tick and append with FASTSLOW_WGPU_SKINNY_PAIRS=0"
+      FASTSLOW_WGPU_SKINNY_PAIRS=0 "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages "expert,append" \
+        --non-blocking false --json "$OUT/bench-llama7b-wgpu-single.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-single.log" | tail -10
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       # The append's causal attention one workgroup a (row, head), as before
       # session 8 (on by default: the split kernels).
-      # Each op its own compute pass, as before session 9 (on by default: one
-      # open pass across ops).
+      # Each op its own compute pass, as before session 9 (by default one open
+      # pass across ops: the expert tick 11.0 -> 7.9 ms on the H200).
       echo "=== opbench, then the expert tick and append, with FASTSLOW_WGPU_SHARED_PASS=0"
       FASTSLOW_WGPU_SHARED_PASS=0 SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
         | tee "$OUT/opbench-llama7b-wgpu-pass-per-op.txt" | grep -E "rmsnorm|n 10 \[|200 \(|n 4 \[4096 -> 4096"

@@ -55,8 +55,10 @@ pub struct GpuOptions {
     /// on the H200).
     pub causal_staged: Option<bool>,
     /// The skinny projections take their reduced dimension two loads a lane
-    /// at a time (both issued before either is used); `None`:
-    /// `FASTSLOW_WGPU_SKINNY_PAIRS=1` (off until a GPU has timed it).
+    /// at a time (both issued before either is used; the sums are the same
+    /// bits either way); `None`: `FASTSLOW_WGPU_SKINNY_PAIRS=1` on, `=0`
+    /// off, unset on except on a CPU adapter (faster on the H200 through
+    /// Vulkan, slower on lavapipe).
     pub skinny_pairs: Option<bool>,
     /// Causal attention of up to 16 rows (the append) takes the expert
     /// attention's split kernels with a causal mask; `None`: on unless
@@ -370,9 +372,13 @@ impl Gpu {
         let causal_staged = opts
             .causal_staged
             .unwrap_or_else(|| std::env::var("FASTSLOW_WGPU_CAUSAL_STAGED").as_deref() == Ok("1"));
-        let skinny_pairs = opts
-            .skinny_pairs
-            .unwrap_or_else(|| std::env::var("FASTSLOW_WGPU_SKINNY_PAIRS").as_deref() == Ok("1"));
+        let skinny_pairs = opts.skinny_pairs.unwrap_or_else(|| {
+            match std::env::var("FASTSLOW_WGPU_SKINNY_PAIRS").as_deref() {
+                Ok("1") => true,
+                Ok("0") => false,
+                _ => info.device_type != wgpu::DeviceType::Cpu,
+            }
+        });
         let append_split = opts
             .append_split
             .unwrap_or_else(|| std::env::var("FASTSLOW_WGPU_APPEND_SPLIT").as_deref() != Ok("0"));

@@ -145,31 +145,36 @@ fn wgpu_ops_match_the_cpu_reference() {
 /// SHADER_F16 run), wherever the adapter defaulted to f16, with the
 /// workgroup-tree reductions (the ones adapters without SUBGROUP run),
 /// wherever the adapter defaulted to subgroups, the causal attention's
-/// staged scores and the skinny projections' paired steps (both off by
-/// default), each op in a compute pass of its own (one shared pass by
-/// default).
+/// staged scores (off by default), the skinny steps the adapter does not
+/// take by default (paired on a GPU, single on a CPU adapter), each op in
+/// a compute pass of its own (one shared pass by default).
 #[test]
 fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
+    // The skinny steps the adapter does not take by default.
+    let Some(default) = backend() else { return };
+    let pairs = !default.gpu.skinny_pairs;
+    drop(default);
     let Some(b) = backend_with(&GpuOptions {
         storage: Some(Storage::F32),
         reduce: Some(Reduce::Workgroup),
         causal_staged: Some(true),
-        skinny_pairs: Some(true),
+        skinny_pairs: Some(pairs),
         shared_pass: Some(false),
         ..GpuOptions::default()
     }) else {
         return;
     };
     assert!(b.name().ends_with("f32"), "{}", b.name());
-    assert!(b.gpu.skinny_pairs);
+    assert_eq!(b.gpu.skinny_pairs, pairs);
     assert!(!b.gpu.shared_pass);
     assert_eq!(b.gpu.reduce, Reduce::Workgroup);
     let mut c = Checker::new(&b, 0xf32);
     small_suite(&mut c);
-    report(
-        &c,
-        "f32 storage, workgroup reductions, staged causal scores, paired skinny steps, a pass an op",
+    let what = format!(
+        "f32 storage, workgroup reductions, staged causal scores, {} skinny steps, a pass an op",
+        if pairs { "paired" } else { "single" }
     );
+    report(&c, &what);
 }
 
 /// Subgroup reductions are the default where the adapter has them (lavapipe
