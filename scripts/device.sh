@@ -189,6 +189,17 @@ PY
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       # The append's causal attention one workgroup a (row, head), as before
       # session 8 (on by default: the split kernels).
+      # Smaller splits of the split attention (the expert's and the append's):
+      # session 9 measured the expert attention at 126 us a layer from DRAM,
+      # half the tick, with 2 splits of 100 keys a head at 40 frames.
+      for keys in 48 24; do
+        echo "=== opbench and the expert tick and append with FASTSLOW_WGPU_SPLIT_KEYS=$keys"
+        FASTSLOW_WGPU_SPLIT_KEYS=$keys SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
+          | tee "$OUT/opbench-llama7b-wgpu-split$keys.txt" | grep -E "attention"
+        FASTSLOW_WGPU_SPLIT_KEYS=$keys "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages "expert,append" \
+          --non-blocking false --json "$OUT/bench-llama7b-wgpu-split$keys.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-split$keys.log" | tail -10
+        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      done
       # Each op its own compute pass, as before session 9 (by default one open
       # pass across ops: the expert tick 11.0 -> 7.9 ms on the H200).
       echo "=== opbench, then the expert tick and append, with FASTSLOW_WGPU_SHARED_PASS=0"

@@ -140,38 +140,50 @@ impl Bench<'_> {
         }
     }
 
-    /// The expert's attention: `n_q` queries over `visible` cache positions.
+    /// The expert's attention: `n_q` queries over `visible` cache positions
+    /// of a cache of `capacity` (which sets the splits), cycling over
+    /// `layers` caches: 1 reads the same one every launch (from L2 where it
+    /// fits), 32 reads each layer's from DRAM, as the tick does.
     fn expert_attention(
         &self,
         g: AttnGeom,
         n_q: usize,
         capacity: usize,
         visible: &[u32],
+        layers: usize,
         reps: usize,
     ) {
         let kv_values = g.kv_heads * capacity * g.head_dim;
-        let (k, v) = (self.tensor(1, kv_values), self.tensor(1, kv_values));
+        let caches: Vec<(DevTensor, DevTensor)> = (0..layers)
+            .map(|_| (self.tensor(1, kv_values), self.tensor(1, kv_values)))
+            .collect();
         let qkv = self.tensor(n_q, (g.heads + 2 * g.kv_heads) * g.head_dim);
         let out = self.tensor(n_q, g.heads * g.head_dim);
         let vis = self.gpu.buffer(4, "visible").unwrap();
         let scratch = ops::expert_scratch(self.gpu, g, capacity).unwrap();
-        let kv = || KvLayer {
-            k: k.single("k").unwrap(),
-            v: v.single("v").unwrap(),
-            capacity,
-        };
         for &nv in visible {
             self.gpu.write_raw(&vis, 0, &nv.to_le_bytes()).unwrap();
             let values = (2 * g.kv_heads * nv as usize * g.head_dim) as f64;
+            let mut layer = 0;
             self.time(
                 &format!(
-                    "expert_attention {n_q} q over {nv} ({} heads, d {})",
-                    g.heads, g.head_dim
+                    "expert_attention {n_q} q over {nv} of {capacity}, {} splits{}",
+                    scratch.splits,
+                    if layers > 1 { ", 32 caches" } else { "" }
                 ),
                 values,
                 (4 * n_q * g.heads * (nv as usize + n_q) * g.head_dim) as f64,
                 reps,
-                || ops::expert_attention(self.gpu, &qkv, g, kv(), &vis, &scratch, &out).unwrap(),
+                || {
+                    let (k, v) = &caches[layer % layers];
+                    layer += 1;
+                    let kv = KvLayer {
+                        k: k.single("k").unwrap(),
+                        v: v.single("v").unwrap(),
+                        capacity,
+                    };
+                    ops::expert_attention(self.gpu, &qkv, g, kv, &vis, &scratch, &out).unwrap()
+                },
             );
         }
     }
@@ -213,7 +225,13 @@ fn main() {
             kv_heads: 32,
             head_dim: 128,
         };
-        b.expert_attention(g, 10, 512, &[200, 440], 50);
+        // As the tick reads it at 40 frames (the bench's capacity 208 at
+        // --history 40, 448 at 40,100): the same cache each launch, then
+        // 32 layers' caches from DRAM; 0 visible is the fixed cost.
+        b.expert_attention(g, 10, 512, &[0, 200, 440], 1, 50);
+        b.expert_attention(g, 10, 208, &[200], 1, 50);
+        b.expert_attention(g, 10, 208, &[200], 32, 64);
+        b.expert_attention(g, 10, 448, &[200], 32, 64);
         b.causal_attention(g, 4, 196, 512, 50);
         // The backbone's append (4 rows) and a prefill's projection.
         b.rmsnorm(4, 4096, 50);
@@ -234,7 +252,7 @@ fn main() {
             kv_heads: 2,
             head_dim: 32,
         };
-        b.expert_attention(g, 10, 200, &[0, 104, 200], 50);
+        b.expert_attention(g, 10, 200, &[0, 104, 200], 1, 50);
         b.causal_attention(g, 4, 100, 200, 50);
         b.linear(104, 128, 256, 10);
         b.swiglu(104, 128, 344, 10);

@@ -72,6 +72,10 @@ pub struct GpuOptions {
     /// its barriers between them. `None`: on unless
     /// `FASTSLOW_WGPU_SHARED_PASS=0`.
     pub shared_pass: Option<bool>,
+    /// Cache positions a split of the split attention is sized for (the
+    /// splits are `capacity / split_keys`, 1 to [`crate::ops::MAX_SPLITS`]);
+    /// `None`: `FASTSLOW_WGPU_SPLIT_KEYS`, else 128.
+    pub split_keys: Option<usize>,
 }
 
 /// Bytes of one argument block (the binding window of the argument ring).
@@ -220,6 +224,8 @@ pub struct Gpu {
     pub append_split: bool,
     /// Ops share one open compute pass ([`GpuOptions::shared_pass`]).
     pub shared_pass: bool,
+    /// Cache positions a split is sized for ([`GpuOptions::split_keys`]).
+    pub split_keys: usize,
     /// How the kernels that reduce across a workgroup do it.
     pub reduce: Reduce,
     /// Whether the adapter has subgroup operations (`SUBGROUP`).
@@ -385,6 +391,22 @@ impl Gpu {
         let shared_pass = opts
             .shared_pass
             .unwrap_or_else(|| std::env::var("FASTSLOW_WGPU_SHARED_PASS").as_deref() != Ok("0"));
+        let split_keys = match opts.split_keys {
+            Some(k) => k,
+            None => match std::env::var("FASTSLOW_WGPU_SPLIT_KEYS") {
+                Ok(v) => v.parse().map_err(|_| {
+                    WgpuError::Device(format!(
+                        "FASTSLOW_WGPU_SPLIT_KEYS={v:?}: not a count of positions"
+                    ))
+                })?,
+                Err(_) => 128,
+            },
+        };
+        if split_keys == 0 {
+            return Err(WgpuError::Device(
+                "split_keys (FASTSLOW_WGPU_SPLIT_KEYS) must be at least 1".into(),
+            ));
+        }
         let has_subgroups = adapter.features().contains(wgpu::Features::SUBGROUP);
         let reduce = match opts.reduce {
             Some(Reduce::Subgroup) if !has_subgroups => {
@@ -493,6 +515,14 @@ impl Gpu {
             },
             max_buffer
         );
+        tracing::info!(
+            "wgpu split attention: splits of about {split_keys} cache positions (FASTSLOW_WGPU_SPLIT_KEYS), {}",
+            if shared_pass {
+                "ops in one open compute pass"
+            } else {
+                "a compute pass an op (FASTSLOW_WGPU_SHARED_PASS=0)"
+            }
+        );
         let mut gpu = Gpu {
             device,
             queue,
@@ -503,6 +533,7 @@ impl Gpu {
             skinny_pairs,
             append_split,
             shared_pass,
+            split_keys,
             reduce,
             has_subgroups,
             max_buffer,
@@ -560,6 +591,7 @@ impl Gpu {
             skinny_pairs: self.skinny_pairs,
             append_split: self.append_split,
             shared_pass: self.shared_pass,
+            split_keys: self.split_keys,
             reduce: self.reduce,
             has_subgroups: self.has_subgroups,
             max_buffer: self.max_buffer,

@@ -525,13 +525,19 @@ pub struct ExpertScratch {
     ml: Buf,
 }
 
-/// Cache splits for a capacity: about 128 positions each, 1 to 8.
-pub fn expert_splits(capacity: usize) -> usize {
-    capacity.div_ceil(128).clamp(1, 8)
+/// Most cache splits of the split attention.
+pub const MAX_SPLITS: usize = 32;
+
+/// Cache splits for a capacity: about `split_keys` positions each (128 by
+/// default, [`crate::GpuOptions::split_keys`]), 1 to 8 at the default, to
+/// [`MAX_SPLITS`] for smaller splits.
+pub fn expert_splits(capacity: usize, split_keys: usize) -> usize {
+    let most = if split_keys >= 128 { 8 } else { MAX_SPLITS };
+    capacity.div_ceil(split_keys.max(1)).clamp(1, most)
 }
 
 pub fn expert_scratch(gpu: &Gpu, g: AttnGeom, capacity: usize) -> Result<ExpertScratch> {
-    let splits = expert_splits(capacity);
+    let splits = expert_splits(capacity, gpu.split_keys);
     let q = (splits + 1) * g.heads * EXPERT_MAX_QUERIES;
     Ok(ExpertScratch {
         splits,
@@ -634,4 +640,23 @@ fn split_attention(
             groups: gpu.grid(((nq * g.heads * g.head_dim) as u64).div_ceil(128)),
         },
     ])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn splits_follow_the_capacity_and_the_split_size() {
+        // The default: about 128 positions a split, at most 8.
+        assert_eq!(expert_splits(1, 128), 1);
+        assert_eq!(expert_splits(208, 128), 2);
+        assert_eq!(expert_splits(448, 128), 4);
+        assert_eq!(expert_splits(100_000, 128), 8);
+        // Smaller splits, at most MAX_SPLITS.
+        assert_eq!(expert_splits(208, 24), 9);
+        assert_eq!(expert_splits(448, 48), 10);
+        assert_eq!(expert_splits(100_000, 24), MAX_SPLITS);
+        assert_eq!(expert_splits(0, 24), 1);
+    }
 }

@@ -147,7 +147,9 @@ fn wgpu_ops_match_the_cpu_reference() {
 /// wherever the adapter defaulted to subgroups, the causal attention's
 /// staged scores (off by default), the skinny steps the adapter does not
 /// take by default (paired on a GPU, single on a CPU adapter), each op in
-/// a compute pass of its own (one shared pass by default).
+/// a compute pass of its own (one shared pass by default), and the split
+/// attention in splits of 24 cache positions (128 by default: more splits,
+/// up to `MAX_SPLITS`).
 #[test]
 fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
     // The skinny steps the adapter does not take by default.
@@ -160,6 +162,7 @@ fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
         causal_staged: Some(true),
         skinny_pairs: Some(pairs),
         shared_pass: Some(false),
+        split_keys: Some(24),
         ..GpuOptions::default()
     }) else {
         return;
@@ -171,7 +174,7 @@ fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
     let mut c = Checker::new(&b, 0xf32);
     small_suite(&mut c);
     let what = format!(
-        "f32 storage, workgroup reductions, staged causal scores, {} skinny steps, a pass an op",
+        "f32 storage, workgroup reductions, staged causal scores, {} skinny steps, a pass an op, splits of 24 positions",
         if pairs { "paired" } else { "single" }
     );
     report(&c, &what);
