@@ -10,19 +10,23 @@
 //   source; one dispatch for both). All NQ queries of head h are
 //   staged (pre-scaled, fp32) in workgroup memory as vec4s, rows padded by
 //   one vec4 so that threads reading the same dims of different rows hit
-//   different banks; keys go in blocks of BK = 12: the block's keys are
-//   first copied into workgroup memory as fp32 (coalesced, all loads of a
-//   thread independent; zero past the block's end), then the scores of
+//   different banks; keys go in blocks of BK = 12: the block's keys and
+//   values are loaded together (coalesced, all loads of a thread
+//   independent; zero past the block's end), the keys copied into
+//   workgroup memory as fp32, then the scores of
 //   every (query, key) pair, 16 bytes of q and of k a step, consecutive
 //   threads on consecutive queries of one key; a per-query online softmax
-//   in fp32 while the other threads copy the block's values over the keys;
+//   in fp32 while the other threads copy the block's values (already in
+//   their registers) over the keys;
 //   then P.V: thread lid owns dim lid % D of the queries lid / D + G c (G =
 //   128 / D), reads each value once for all of them and the queries' P four
 //   keys at a time. v4 (session 8): the P.V partials are the named vec4s of
 //   `Acc`, updated by straight-line code (v3 kept them in a function-local
 //   array indexed in a loop, which a driver that does not unroll naga's
 //   loops puts in local memory), and the scores read vec4s (v3: one value,
-//   128 steps a score). NQ and D are pipeline constants, so every loop
+//   128 steps a score). v5 (session 9): a block's values are fetched with
+//   its keys, one DRAM round trip a block instead of two in a row. NQ and
+//   D are pipeline constants, so every loop
 //   bound is known when the pipeline is built. It writes unnormalised
 //   partials: m (running max), l (sum of exp), o. An empty split writes
 //   m = -3e38, l = 0, o = 0.
@@ -114,90 +118,103 @@ fn value_at(own: bool, idx: u32) -> S {
     return vcache[idx];
 }
 
+// A thread's share of one block's keys or values on their way to kv4:
+// elements lid + WG c, c < NE (at most 12), as fp32.
+struct Staged {
+    v0: f32,
+    v1: f32,
+    v2: f32,
+    v3: f32,
+    v4: f32,
+    v5: f32,
+    v6: f32,
+    v7: f32,
+    v8: f32,
+    v9: f32,
+    v10: f32,
+    v11: f32,
+}
+
 // Rows kk < nb of the block from `base + (b0 + kk) stride + j`, keys or
-// values, into kv4 as fp32; rows past nb are zero (P is 0 there, and 0 x a
-// stale value must not be NaN). Thread lid takes elements lid + WG c, c <
-// NE: all its loads are issued before any store (a loop of load-then-store
-// would wait for each load in turn where the driver does not unroll it).
-fn stage(own: bool, values: bool, base: u32, stride: u32, b0: u32, nb: u32, lid: u32) {
-    let v0 = stage_load(own, values, base, stride, b0, nb, lid);
-    var v1 = 0.0;
+// values, loaded (rows past nb are zero: P is 0 there, and 0 x a stale
+// value must not be NaN). Every load is issued before any is used (a loop
+// of load-then-store would wait for each load in turn where the driver
+// does not unroll it), and a block's values are fetched with its keys
+// (v5): one DRAM round trip a block, not one for each.
+fn stage_fetch(own: bool, values: bool, base: u32, stride: u32, b0: u32, nb: u32, lid: u32) -> Staged {
+    var st = Staged(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    st.v0 = stage_load(own, values, base, stride, b0, nb, lid);
     if (NE > 1u) {
-        v1 = stage_load(own, values, base, stride, b0, nb, lid + 1u * WG);
-    }
-    var v2 = 0.0;
-    if (NE > 2u) {
-        v2 = stage_load(own, values, base, stride, b0, nb, lid + 2u * WG);
-    }
-    var v3 = 0.0;
-    if (NE > 3u) {
-        v3 = stage_load(own, values, base, stride, b0, nb, lid + 3u * WG);
-    }
-    var v4 = 0.0;
-    if (NE > 4u) {
-        v4 = stage_load(own, values, base, stride, b0, nb, lid + 4u * WG);
-    }
-    var v5 = 0.0;
-    if (NE > 5u) {
-        v5 = stage_load(own, values, base, stride, b0, nb, lid + 5u * WG);
-    }
-    var v6 = 0.0;
-    if (NE > 6u) {
-        v6 = stage_load(own, values, base, stride, b0, nb, lid + 6u * WG);
-    }
-    var v7 = 0.0;
-    if (NE > 7u) {
-        v7 = stage_load(own, values, base, stride, b0, nb, lid + 7u * WG);
-    }
-    var v8 = 0.0;
-    if (NE > 8u) {
-        v8 = stage_load(own, values, base, stride, b0, nb, lid + 8u * WG);
-    }
-    var v9 = 0.0;
-    if (NE > 9u) {
-        v9 = stage_load(own, values, base, stride, b0, nb, lid + 9u * WG);
-    }
-    var v10 = 0.0;
-    if (NE > 10u) {
-        v10 = stage_load(own, values, base, stride, b0, nb, lid + 10u * WG);
-    }
-    var v11 = 0.0;
-    if (NE > 11u) {
-        v11 = stage_load(own, values, base, stride, b0, nb, lid + 11u * WG);
-    }
-    stage_store(lid, v0);
-    if (NE > 1u) {
-        stage_store(lid + 1u * WG, v1);
+        st.v1 = stage_load(own, values, base, stride, b0, nb, lid + 1u * WG);
     }
     if (NE > 2u) {
-        stage_store(lid + 2u * WG, v2);
+        st.v2 = stage_load(own, values, base, stride, b0, nb, lid + 2u * WG);
     }
     if (NE > 3u) {
-        stage_store(lid + 3u * WG, v3);
+        st.v3 = stage_load(own, values, base, stride, b0, nb, lid + 3u * WG);
     }
     if (NE > 4u) {
-        stage_store(lid + 4u * WG, v4);
+        st.v4 = stage_load(own, values, base, stride, b0, nb, lid + 4u * WG);
     }
     if (NE > 5u) {
-        stage_store(lid + 5u * WG, v5);
+        st.v5 = stage_load(own, values, base, stride, b0, nb, lid + 5u * WG);
     }
     if (NE > 6u) {
-        stage_store(lid + 6u * WG, v6);
+        st.v6 = stage_load(own, values, base, stride, b0, nb, lid + 6u * WG);
     }
     if (NE > 7u) {
-        stage_store(lid + 7u * WG, v7);
+        st.v7 = stage_load(own, values, base, stride, b0, nb, lid + 7u * WG);
     }
     if (NE > 8u) {
-        stage_store(lid + 8u * WG, v8);
+        st.v8 = stage_load(own, values, base, stride, b0, nb, lid + 8u * WG);
     }
     if (NE > 9u) {
-        stage_store(lid + 9u * WG, v9);
+        st.v9 = stage_load(own, values, base, stride, b0, nb, lid + 9u * WG);
     }
     if (NE > 10u) {
-        stage_store(lid + 10u * WG, v10);
+        st.v10 = stage_load(own, values, base, stride, b0, nb, lid + 10u * WG);
     }
     if (NE > 11u) {
-        stage_store(lid + 11u * WG, v11);
+        st.v11 = stage_load(own, values, base, stride, b0, nb, lid + 11u * WG);
+    }
+    return st;
+}
+
+// The fetched share into kv4.
+fn stage_put(lid: u32, st: Staged) {
+    stage_store(lid, st.v0);
+    if (NE > 1u) {
+        stage_store(lid + 1u * WG, st.v1);
+    }
+    if (NE > 2u) {
+        stage_store(lid + 2u * WG, st.v2);
+    }
+    if (NE > 3u) {
+        stage_store(lid + 3u * WG, st.v3);
+    }
+    if (NE > 4u) {
+        stage_store(lid + 4u * WG, st.v4);
+    }
+    if (NE > 5u) {
+        stage_store(lid + 5u * WG, st.v5);
+    }
+    if (NE > 6u) {
+        stage_store(lid + 6u * WG, st.v6);
+    }
+    if (NE > 7u) {
+        stage_store(lid + 7u * WG, st.v7);
+    }
+    if (NE > 8u) {
+        stage_store(lid + 8u * WG, st.v8);
+    }
+    if (NE > 9u) {
+        stage_store(lid + 9u * WG, st.v9);
+    }
+    if (NE > 10u) {
+        stage_store(lid + 10u * WG, st.v10);
+    }
+    if (NE > 11u) {
+        stage_store(lid + 11u * WG, st.v11);
     }
 }
 
@@ -381,7 +398,9 @@ fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     var acc = Acc(vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0));
     for (var b0 = k0; b0 < k1; b0 += BK) {
         let nb = min(BK, k1 - b0);
-        stage(own, false, kb0, key_stride, b0, nb, lid);
+        let keys = stage_fetch(own, false, kb0, key_stride, b0, nb, lid);
+        let vals = stage_fetch(own, true, vb0, key_stride, b0, nb, lid);
+        stage_put(lid, keys);
         workgroupBarrier();
         // Scores of every (query, key) pair of the block, 16 bytes a read:
         // consecutive threads on consecutive queries of one key.
@@ -402,8 +421,8 @@ fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
             set_p(i, kk, sc);
         }
         workgroupBarrier();
-        // Online softmax, one thread per query; then everyone stages the
-        // block's values where its keys were.
+        // Online softmax, one thread per query; then everyone puts the
+        // block's values (fetched with its keys) where its keys were.
         if (lid < NQ) {
             let i = lid;
             var mb = NEG;
@@ -425,7 +444,7 @@ fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
             ms[i] = m_new;
             als[i] = alpha;
         }
-        stage(own, true, vb0, key_stride, b0, nb, lid);
+        stage_put(lid, vals);
         workgroupBarrier();
         // P.V: one value read a key for all of the thread's queries.
         if (owner) {
