@@ -93,6 +93,12 @@ pub struct Gpu {
     /// Which tensor-core projection kernels run (`FASTSLOW_TC`: 1 or 2,
     /// `linear_tc.cu`).
     pub tc_version: u8,
+    /// The tensor-core projections pick their tile by whole waves of
+    /// resident blocks (`FASTSLOW_TC_WAVES=1`; `ops::linear::tc_tiles`).
+    pub tc_waves: bool,
+    /// Shared memory an SM has for resident blocks, in bytes (how many
+    /// tensor-core blocks of 96 KB fit at once).
+    pub smem_per_sm: usize,
     /// Set on a yielding fork: its launches call its hook and wait for
     /// their queue to drain below the depth.
     yielding: Option<Arc<Mutex<InFlight>>>,
@@ -215,6 +221,9 @@ impl Gpu {
         let sm_count = ctx
             .attribute(sys::CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MULTIPROCESSOR_COUNT)?
             as usize;
+        let smem_per_sm = ctx.attribute(
+            sys::CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MAX_SHARED_MEMORY_PER_MULTIPROCESSOR,
+        )? as usize;
         let name = ctx.name()?;
         // On by default since the H100 A/B of 2026-12-15 (expert tick 1.20 -> 1.11 ms,
         // append 6.08 -> 5.75 ms; docs/kernels/linear.md); `FASTSLOW_PDL=0` turns it off.
@@ -223,6 +232,8 @@ impl Gpu {
             Ok("2") => 2,
             _ => 1,
         };
+        // Off until its A/B has run on a card (docs/kernels/linear.md).
+        let tc_waves = std::env::var("FASTSLOW_TC_WAVES").is_ok_and(|v| v == "1");
         // Off: slower on the H100 (expert tick 1.11 -> 1.36 ms, docs/kernels/linear.md).
         let fuse_norm = std::env::var("FASTSLOW_FUSE_NORM").is_ok_and(|v| v == "1");
         // 64 and early reads: expert tick 1.023 -> 0.951-0.959 ms on the H200,
@@ -247,9 +258,10 @@ impl Gpu {
         let split_k = std::env::var("FASTSLOW_SPLIT_K").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version}, norms fused into projections {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {}",
             funcs.len(),
             on_off(pdl),
+            on_off(tc_waves),
             on_off(fuse_norm),
             on_off(norm_stats),
             on_off(split_k),
@@ -267,6 +279,8 @@ impl Gpu {
             compile_ms,
             pdl,
             tc_version,
+            tc_waves,
+            smem_per_sm,
             fuse_norm,
             attn_min_split,
             attn_early,

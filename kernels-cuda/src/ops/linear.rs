@@ -198,28 +198,18 @@ fn split_k_cfg(
     })
 }
 
-/// Launch of the tensor-core kernels. Tiles of 128 tokens x 128 weight rows
-/// when that gives 1.5 blocks per SM, else 64 tokens x 128 rows if that
-/// does, else 64 x 64 so that more SMs stream the weights; the
+/// Launch of the tensor-core kernels, in the tiles of [`tc_tiles`]; the
 /// kernel reads the tile shape off the grid (gridDim.x = token tiles,
 /// gridDim.y = weight-row tiles; a swiglu tile of 128 rows is 64 j).
 fn tc_cfg(gpu: &Gpu, kind: Kind, n: usize, rows: usize) -> LaunchConfig {
-    let (per128, per64) = match kind {
-        Kind::Linear => (128, 64),
-        Kind::Swiglu => (64, 32),
-    };
-    let (n128, n64) = (rows.div_ceil(per128), rows.div_ceil(per64));
-    let (m128, m64) = (n.div_ceil(128), n.div_ceil(64));
-    // Thresholds from H100 measurements (4096 x 4096: n = 200 is fastest in
-    // 64 x 64 tiles, n = 400 in 64 x 128, n = 1024 in 128 x 128).
-    let enough = |blocks: usize| 2 * blocks >= 3 * gpu.sm_count;
-    let (m_tiles, n_tiles) = if enough(m128 * n128) {
-        (m128, n128)
-    } else if enough(m64 * n128) {
-        (m64, n128)
-    } else {
-        (m64, n64)
-    };
+    let (m_tiles, n_tiles) = tc_tiles(
+        gpu.sm_count,
+        tc_slots_per_sm(gpu),
+        gpu.tc_waves,
+        kind,
+        n,
+        rows,
+    );
     // The kernel strides over tiles, so clamping the grid stays correct.
     LaunchConfig {
         grid_dim: (
@@ -230,6 +220,66 @@ fn tc_cfg(gpu: &Gpu, kind: Kind, n: usize, rows: usize) -> LaunchConfig {
         block_dim: (TC_THREADS, 1, 1),
         shared_mem_bytes: TC_SMEM_BYTES,
     }
+}
+
+/// Tensor-core blocks an SM holds at once: its shared memory over the
+/// ring's (and 1 KB the driver reserves a block), at least 1.
+fn tc_slots_per_sm(gpu: &Gpu) -> usize {
+    (gpu.smem_per_sm / (TC_SMEM_BYTES as usize + 1024)).max(1)
+}
+
+/// The (token tiles, weight-row tiles) of a tensor-core launch of `n` tokens
+/// over `rows` output rows (d_ff for swiglu).
+///
+/// By default (from H100 measurements, 4096 x 4096: n = 200 is fastest in
+/// 64 x 64 tiles, n = 400 in 64 x 128, n = 1024 in 128 x 128): tiles of 128
+/// tokens x 128 weight rows when that gives 1.5 blocks an SM, else 64 x 128
+/// if that does, else 64 x 64, so that more SMs stream the weights.
+///
+/// `by_waves` (`FASTSLOW_TC_WAVES=1`): the tile whose launch takes the
+/// fewest block-times, counting whole waves of `slots_per_sm x sm_count`
+/// resident blocks, a 64 x 128 block costing 0.59 and a 64 x 64 block 0.36
+/// of a 128 x 128 one (half and a quarter of the work at 85 % and 70 % of
+/// its rate: the rates that make this rule give the three H100 thresholds
+/// above). Where the default leaves a last, mostly idle wave (LLaMA-7B's
+/// gate and up at n = 200: 344 blocks of 128 x 128 on 264 slots) it takes
+/// smaller tiles, and where one wave of big tiles fits (its QKV at n =
+/// 200: 192 blocks) it keeps them.
+fn tc_tiles(
+    sm_count: usize,
+    slots_per_sm: usize,
+    by_waves: bool,
+    kind: Kind,
+    n: usize,
+    rows: usize,
+) -> (usize, usize) {
+    let (per128, per64) = match kind {
+        Kind::Linear => (128, 64),
+        Kind::Swiglu => (64, 32),
+    };
+    let (n128, n64) = (rows.div_ceil(per128), rows.div_ceil(per64));
+    let (m128, m64) = (n.div_ceil(128), n.div_ceil(64));
+    let options = [(m128, n128, 1.0), (m64, n128, 0.59), (m64, n64, 0.36)];
+    if by_waves {
+        let slots = (slots_per_sm * sm_count).max(1);
+        let cost = |&(m, r, block): &(usize, usize, f64)| (m * r).div_ceil(slots) as f64 * block;
+        // The first (largest) of the cheapest: ties keep the bigger tiles.
+        let best = options.iter().fold(options[0], |best, o| {
+            if cost(o) < cost(&best) - 1e-9 {
+                *o
+            } else {
+                best
+            }
+        });
+        return (best.0, best.1);
+    }
+    let enough = |blocks: usize| 2 * blocks >= 3 * sm_count;
+    let pick = options
+        .iter()
+        .take(2)
+        .find(|(m, r, _)| enough(m * r))
+        .unwrap_or(&options[2]);
+    (pick.0, pick.1)
 }
 
 /// Raises the dynamic shared memory limit of the kernels that need more
@@ -692,6 +742,29 @@ pub fn swiglu_tc(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tensor_core_tiles_by_default_and_by_waves() {
+        // An H100 / H200: 132 SMs, two 96 KB blocks an SM.
+        let tiles = |waves, kind, n, rows| tc_tiles(132, 2, waves, kind, n, rows);
+        // The default: the H100's measured thresholds at 4096 x 4096.
+        assert_eq!(tiles(false, Kind::Linear, 200, 4096), (4, 64)); // 64 x 64
+        assert_eq!(tiles(false, Kind::Linear, 400, 4096), (7, 32)); // 64 x 128
+        assert_eq!(tiles(false, Kind::Linear, 1024, 4096), (8, 32)); // 128 x 128
+        assert_eq!(tiles(false, Kind::Swiglu, 200, 11008), (2, 172));
+        assert_eq!(tiles(false, Kind::Linear, 200, 12288), (4, 96));
+        // By waves: the same three at 4096 x 4096 ...
+        assert_eq!(tiles(true, Kind::Linear, 200, 4096), (4, 64));
+        assert_eq!(tiles(true, Kind::Linear, 400, 4096), (7, 32));
+        assert_eq!(tiles(true, Kind::Linear, 1024, 4096), (8, 32));
+        // ... gate and up at n = 200 in 64 x 128 (688 blocks, 3 waves, not
+        // 344 blocks of 128 x 128 in 2), QKV in one wave of 128 x 128.
+        assert_eq!(tiles(true, Kind::Swiglu, 200, 11008), (4, 172));
+        assert_eq!(tiles(true, Kind::Linear, 200, 12288), (2, 96));
+        // A small card (28 SMs, one block each): 64 x 128, 5 waves at 0.59
+        // against 3 of 128 x 128 at 1.0 and 10 of 64 x 64 at 0.36.
+        assert_eq!(tc_tiles(28, 1, true, Kind::Linear, 200, 4096), (4, 32));
+    }
 
     /// A skinny launch of `blocks` row blocks (what `skinny_cfg` returns).
     fn skinny(blocks: usize) -> LaunchConfig {
