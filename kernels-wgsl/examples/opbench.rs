@@ -57,36 +57,60 @@ impl Bench<'_> {
 
     /// A skinny or tiled projection `[n, in_f] -> [n, out_f]` (tiled above 16 rows).
     fn linear(&self, n: usize, in_f: usize, out_f: usize, reps: usize) {
-        let (x, w, o) = (
-            self.tensor(n, in_f),
-            self.tensor(out_f, in_f),
-            self.tensor(n, out_f),
-        );
+        self.linear_over(n, in_f, out_f, 1, reps);
+    }
+
+    /// [`Bench::linear`] cycling over `copies` weight matrices: 1 reads the
+    /// same weights every launch (from L2 where they fit), 32 reads each
+    /// layer's from DRAM, as the tick does.
+    fn linear_over(&self, n: usize, in_f: usize, out_f: usize, copies: usize, reps: usize) {
+        let x = self.tensor(n, in_f);
+        let ws: Vec<DevTensor> = (0..copies).map(|_| self.tensor(out_f, in_f)).collect();
+        let o = self.tensor(n, out_f);
         let kind = if n <= 16 { "skinny" } else { "tiled" };
         let values = (out_f * in_f + n * (in_f + out_f)) as f64;
+        let mut i = 0;
         self.time(
-            &format!("linear {kind} n {n} [{in_f} -> {out_f}]"),
+            &format!(
+                "linear {kind} n {n} [{in_f} -> {out_f}]{}",
+                if copies > 1 { ", 32 weights" } else { "" }
+            ),
             values,
             (2 * n * in_f * out_f) as f64,
             reps,
-            || ops::linear(self.gpu, &x, &w, None, 0, &o).unwrap(),
+            || {
+                let w = &ws[i % copies];
+                i += 1;
+                ops::linear(self.gpu, &x, w, None, 0, &o).unwrap()
+            },
         );
     }
 
     /// SwiGLU over the stacked gate and up projections `[n, in_f] -> [n, d_ff]`.
     fn swiglu(&self, n: usize, in_f: usize, d_ff: usize, reps: usize) {
-        let (x, w, o) = (
-            self.tensor(n, in_f),
-            self.tensor(2 * d_ff, in_f),
-            self.tensor(n, d_ff),
-        );
+        self.swiglu_over(n, in_f, d_ff, 1, reps);
+    }
+
+    /// [`Bench::swiglu`] cycling over `copies` weight matrices.
+    fn swiglu_over(&self, n: usize, in_f: usize, d_ff: usize, copies: usize, reps: usize) {
+        let x = self.tensor(n, in_f);
+        let ws: Vec<DevTensor> = (0..copies).map(|_| self.tensor(2 * d_ff, in_f)).collect();
+        let o = self.tensor(n, d_ff);
         let values = (2 * d_ff * in_f + n * (in_f + d_ff)) as f64;
+        let mut i = 0;
         self.time(
-            &format!("swiglu n {n} [{in_f} -> 2 x {d_ff}]"),
+            &format!(
+                "swiglu n {n} [{in_f} -> 2 x {d_ff}]{}",
+                if copies > 1 { ", 32 weights" } else { "" }
+            ),
             values,
             (4 * n * in_f * d_ff) as f64,
             reps,
-            || ops::swiglu(self.gpu, &x, &w, &o).unwrap(),
+            || {
+                let w = &ws[i % copies];
+                i += 1;
+                ops::swiglu(self.gpu, &x, w, &o).unwrap()
+            },
         );
     }
 
@@ -220,6 +244,11 @@ fn main() {
         b.linear(10, 4096, 512, 50);
         b.swiglu(10, 512, 1376, 50);
         b.linear(10, 1376, 512, 50);
+        // The same from 32 layers' weights (DRAM), as the tick reads them.
+        b.linear_over(10, 512, 3 * 4096, 32, 64);
+        b.linear_over(10, 4096, 512, 32, 64);
+        b.swiglu_over(10, 512, 1376, 32, 64);
+        b.linear_over(10, 1376, 512, 32, 64);
         let g = AttnGeom {
             heads: 32,
             kv_heads: 32,
