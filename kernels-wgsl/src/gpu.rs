@@ -1,6 +1,7 @@
 //! The device: adapter selection, buffers split into whole-row chunks, and
-//! the recorder that turns kernel launches into compute passes of one
-//! pending command encoder, submitted only when the host needs a result.
+//! the recorder that turns kernel launches into dispatches of one open
+//! compute pass of one pending command encoder, submitted only when the
+//! host needs a result.
 
 use crate::shaders::{compose, Kernel, Load, Reduce};
 use crate::{Result, WgpuError};
