@@ -31,7 +31,9 @@
 //   partials: m (running max), l (sum of exp), o. An empty split writes
 //   m = -3e38, l = 0, o = 0.
 // expert_merge, one thread per (query, head, dim): the log-sum-exp merge
-//   out = sum_s exp(m_s - M) o_s / sum_s exp(m_s - M) l_s, M = max_s m_s.
+//   out = sum_s exp(m_s - M) o_s / sum_s exp(m_s - M) l_s, M = max_s m_s,
+//   four splits' partials loaded at once (session 9: up to 33 partials
+//   with small splits, FASTSLOW_WGPU_SPLIT_KEYS).
 //   The own-keys split is never empty, so the denominator is at least 1.
 //
 // With CAUSAL (a pipeline constant) and `nv_fixed` the same kernels are the
@@ -534,20 +536,58 @@ fn expert_merge(
     let j = idx % d;
     let h = (idx / d) % p.heads;
     let i = idx / (d * p.heads);
+    // The partials four splits a step, all loads of a step issued before
+    // any is used (a loop of one load a step waits a round trip a split
+    // where the driver does not unroll it), added in split order.
+    let parts = p.splits + 1u;
     var big = NEG;
-    for (var s = 0u; s <= p.splits; s++) {
-        big = max(big, ml[2u * ((s * p.heads + h) * p.nq + i)]);
+    for (var s = 0u; s < parts; s += 4u) {
+        let m0 = merge_m(s, parts, h, i);
+        let m1 = merge_m(s + 1u, parts, h, i);
+        let m2 = merge_m(s + 2u, parts, h, i);
+        let m3 = merge_m(s + 3u, parts, h, i);
+        big = max(max(big, max(m0, m1)), max(m2, m3));
     }
     var num = 0.0;
     var den = 0.0;
-    for (var s = 0u; s <= p.splits; s++) {
-        let q = (s * p.heads + h) * p.nq + i;
-        let l = ml[2u * q + 1u];
-        if (l > 0.0) {
-            let wgt = exp(ml[2u * q] - big);
-            num += wgt * po[q * d + j];
-            den += wgt * l;
-        }
+    for (var s = 0u; s < parts; s += 4u) {
+        let t0 = merge_term(s, parts, h, i, j, big);
+        let t1 = merge_term(s + 1u, parts, h, i, j, big);
+        let t2 = merge_term(s + 2u, parts, h, i, j, big);
+        let t3 = merge_term(s + 3u, parts, h, i, j, big);
+        num += t0.x;
+        den += t0.y;
+        num += t1.x;
+        den += t1.y;
+        num += t2.x;
+        den += t2.y;
+        num += t3.x;
+        den += t3.y;
     }
     out[i * p.heads * d + h * d + j] = S(num / den);
+}
+
+// Split s's running max for query i of head h (NEG past the last split).
+fn merge_m(s: u32, parts: u32, h: u32, i: u32) -> f32 {
+    if (s >= parts) {
+        return NEG;
+    }
+    return ml[2u * ((s * p.heads + h) * p.nq + i)];
+}
+
+// Split s's (weighted o_j, weighted l) against the overall max `big`;
+// (0, 0) for an empty split or past the last.
+fn merge_term(s: u32, parts: u32, h: u32, i: u32, j: u32, big: f32) -> vec2<f32> {
+    if (s >= parts) {
+        return vec2<f32>(0.0);
+    }
+    let q = (s * p.heads + h) * p.nq + i;
+    let m = ml[2u * q];
+    let l = ml[2u * q + 1u];
+    let o = po[q * p.d + j];
+    if (l > 0.0) {
+        let wgt = exp(m - big);
+        return vec2<f32>(wgt * o, wgt * l);
+    }
+    return vec2<f32>(0.0);
 }
