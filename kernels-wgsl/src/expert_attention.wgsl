@@ -239,6 +239,37 @@ fn stage_store(e: u32, v: f32) {
     }
 }
 
+// q . k of the staged query row at qr and key row at kr (vec4 offsets),
+// four vec4 pairs a step with all eight reads issued before any is used
+// (one read pair a step waits a workgroup-memory round trip each where the
+// driver does not unroll naga's loop), in four partial sums.
+fn score(qr: u32, kr: u32) -> f32 {
+    let n4 = D / 4u;
+    var a0 = 0.0;
+    var a1 = 0.0;
+    var a2 = 0.0;
+    var a3 = 0.0;
+    var j4 = 0u;
+    for (; j4 + 4u <= n4; j4 += 4u) {
+        let q0 = qs4[qr + j4];
+        let q1 = qs4[qr + j4 + 1u];
+        let q2 = qs4[qr + j4 + 2u];
+        let q3 = qs4[qr + j4 + 3u];
+        let k0 = kv4[kr + j4];
+        let k1 = kv4[kr + j4 + 1u];
+        let k2 = kv4[kr + j4 + 2u];
+        let k3 = kv4[kr + j4 + 3u];
+        a0 += dot(q0, k0);
+        a1 += dot(q1, k1);
+        a2 += dot(q2, k2);
+        a3 += dot(q3, k3);
+    }
+    for (; j4 < n4; j4++) {
+        a0 += dot(qs4[qr + j4], kv4[kr + j4]);
+    }
+    return (a0 + a1) + (a2 + a3);
+}
+
 fn set_p(i: u32, kk: u32, v: f32) {
     ss4[i * BQ + kk / 4u][kk % 4u] = v;
 }
@@ -414,11 +445,7 @@ fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
             // causal attention whose cache part is the positions before them).
             let masked = CAUSAL != 0u && own && b0 + kk > i;
             if (kk < nb && !masked) {
-                var a = 0.0;
-                for (var j4 = 0u; j4 < D / 4u; j4++) {
-                    a += dot(qs4[i * RS + j4], kv4[kk * RS + j4]);
-                }
-                sc = a;
+                sc = score(i * RS, kk * RS);
             }
             set_p(i, kk, sc);
         }

@@ -126,6 +126,19 @@ fn small_suite(c: &mut Checker<'_, WgpuBackend>) {
     }
     c.expert(TINY, 64, &[0, 3, 64], 16);
     c.expert(FIXTURE, 64, &[0, 17], 1);
+    // Head dims whose vec4 count is not a multiple of 4 (the split
+    // attention's score tail; the causal attention takes divisors of 128).
+    for head_dim in [20, 8] {
+        let odd = AttnShape {
+            heads: 2,
+            kv_heads: 1,
+            head_dim,
+        };
+        if 128 % head_dim == 0 {
+            c.causal(odd, 20, 4);
+        }
+        c.expert(odd, 64, &[0, 29], 10);
+    }
 }
 
 #[test]
