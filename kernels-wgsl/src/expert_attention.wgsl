@@ -25,7 +25,10 @@
 //   array indexed in a loop, which a driver that does not unroll naga's
 //   loops puts in local memory), and the scores read vec4s (v3: one value,
 //   128 steps a score). v5 (session 9): a block's values are fetched with
-//   its keys, one DRAM round trip a block instead of two in a row. NQ and
+//   its keys, one DRAM round trip a block instead of two in a row; the
+//   queries, the scores and the softmax issue their loads before using
+//   them (eight query elements, four vec4 pairs, a query's three vec4s of
+//   scores), where v4 waited a round trip a step. NQ and
 //   D are pipeline constants, so every loop
 //   bound is known when the pipeline is built. It writes unnormalised
 //   partials: m (running max), l (sum of exp), o. An empty split writes
@@ -239,6 +242,41 @@ fn stage_store(e: u32, v: f32) {
     }
 }
 
+// Query elements lid + WG (c0 + c), c < 8, of head h into qs4, pre-scaled
+// fp32: the eight loads issued before any store.
+fn stage_queries(h: u32, lid: u32, c0: u32) {
+    let v0 = query_load(h, lid + 0u * WG + c0 * WG);
+    let v1 = query_load(h, lid + 1u * WG + c0 * WG);
+    let v2 = query_load(h, lid + 2u * WG + c0 * WG);
+    let v3 = query_load(h, lid + 3u * WG + c0 * WG);
+    let v4 = query_load(h, lid + 4u * WG + c0 * WG);
+    let v5 = query_load(h, lid + 5u * WG + c0 * WG);
+    let v6 = query_load(h, lid + 6u * WG + c0 * WG);
+    let v7 = query_load(h, lid + 7u * WG + c0 * WG);
+    query_store(lid + 0u * WG + c0 * WG, v0);
+    query_store(lid + 1u * WG + c0 * WG, v1);
+    query_store(lid + 2u * WG + c0 * WG, v2);
+    query_store(lid + 3u * WG + c0 * WG, v3);
+    query_store(lid + 4u * WG + c0 * WG, v4);
+    query_store(lid + 5u * WG + c0 * WG, v5);
+    query_store(lid + 6u * WG + c0 * WG, v6);
+    query_store(lid + 7u * WG + c0 * WG, v7);
+}
+
+fn query_load(h: u32, e: u32) -> f32 {
+    if (e >= NQ * D) {
+        return 0.0;
+    }
+    return f32(qkv[(e / D) * p.qkv_cols + h * D + e % D]) * p.scale;
+}
+
+fn query_store(e: u32, v: f32) {
+    if (e < NQ * D) {
+        let j = e % D;
+        qs4[(e / D) * RS + j / 4u][j % 4u] = v;
+    }
+}
+
 // q . k of the staged query row at qr and key row at kr (vec4 offsets),
 // four vec4 pairs a step with all eight reads issued before any is used
 // (one read pair a step waits a workgroup-memory round trip each where the
@@ -272,10 +310,6 @@ fn score(qr: u32, kr: u32) -> f32 {
 
 fn set_p(i: u32, kk: u32, v: f32) {
     ss4[i * BQ + kk / 4u][kk % 4u] = v;
-}
-
-fn get_p(i: u32, kk: u32) -> f32 {
-    return ss4[i * BQ + kk / 4u][kk % 4u];
 }
 
 // Every slot rescaled by its query's alpha (the block's new maximum).
@@ -415,10 +449,10 @@ fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
         key_stride = D;
     }
 
-    for (var e = lid; e < NQ * D; e += WG) {
-        let i = e / D;
-        let j = e % D;
-        qs4[i * RS + j / 4u][j % 4u] = f32(qkv[i * p.qkv_cols + h * D + j]) * p.scale;
+    // The queries, eight elements a thread at a time (loads first).
+    stage_queries(h, lid, 0u);
+    if (NQ * D > 8u * WG) {
+        stage_queries(h, lid, 8u);
     }
     if (lid < NQ_MAX) {
         ms[lid] = NEG;
@@ -452,24 +486,26 @@ fn expert_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
         workgroupBarrier();
         // Online softmax, one thread per query; then everyone puts the
         // block's values (fetched with its keys) where its keys were.
+        // A query's BK = 12 scores are its BQ = 3 vec4s of ss4, read at
+        // once; the scores of keys past nb (and masked ones) are NEG, so
+        // they leave the maximum alone, and P is 0 there.
         if (lid < NQ) {
             let i = lid;
-            var mb = NEG;
-            for (var kk = 0u; kk < nb; kk++) {
-                mb = max(mb, get_p(i, kk));
-            }
-            let m_new = max(ms[i], mb);
+            let r = i * BQ;
+            let s0 = ss4[r];
+            let s1 = ss4[r + 1u];
+            let s2 = ss4[r + 2u];
+            let m4 = max(max(s0, s1), s2);
+            let m_new = max(ms[i], max(max(m4.x, m4.y), max(m4.z, m4.w)));
             let alpha = exp(ms[i] - m_new);
-            var sum = 0.0;
-            for (var kk = 0u; kk < BK; kk++) {
-                var pv = 0.0;
-                if (kk < nb) {
-                    pv = exp(get_p(i, kk) - m_new);
-                }
-                set_p(i, kk, pv);
-                sum += pv;
-            }
-            ls[i] = ls[i] * alpha + sum;
+            let mv = vec4<f32>(m_new);
+            let e0 = select(vec4<f32>(0.0), exp(s0 - mv), vec4<u32>(0u, 1u, 2u, 3u) < vec4<u32>(nb));
+            let e1 = select(vec4<f32>(0.0), exp(s1 - mv), vec4<u32>(4u, 5u, 6u, 7u) < vec4<u32>(nb));
+            let e2 = select(vec4<f32>(0.0), exp(s2 - mv), vec4<u32>(8u, 9u, 10u, 11u) < vec4<u32>(nb));
+            ss4[r] = e0;
+            ss4[r + 1u] = e1;
+            ss4[r + 2u] = e2;
+            ls[i] = ls[i] * alpha + dot(e0 + e1 + e2, vec4<f32>(1.0));
             ms[i] = m_new;
             als[i] = alpha;
         }
