@@ -223,17 +223,30 @@ fn group_index(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
 // Sums the 32 lane partials of (row group g, token t) for thread lid < RPW * NTOK.
 // Thread lid starts at lane lid % 32 and wraps: at each step the threads of
 // a warp read 32 different banks (in lane order they would all read the same
-// one, the rows of `red` being 32-float aligned). Each sum still takes its
-// 32 partials in a fixed order.
+// one, the rows of `red` being 32-float aligned). Four partials a step, all
+// read before any is added, into four sums (one read a step waits a
+// workgroup-memory round trip each where the driver does not unroll the
+// loop: 32 in a row before v3, session 9). Each sum still takes its 32
+// partials in a fixed order.
 fn lane_sum(lid: u32) -> f32 {
     let g = lid % RPW;
     let t = lid / RPW;
     let base = t * WG + g * LANES;
-    var s = 0.0;
-    for (var l = 0u; l < LANES; l++) {
-        s += red[base + (l + lid) % LANES];
+    var s0 = 0.0;
+    var s1 = 0.0;
+    var s2 = 0.0;
+    var s3 = 0.0;
+    for (var l = 0u; l < LANES; l += 4u) {
+        let v0 = red[base + (l + lid) % LANES];
+        let v1 = red[base + (l + 1u + lid) % LANES];
+        let v2 = red[base + (l + 2u + lid) % LANES];
+        let v3 = red[base + (l + 3u + lid) % LANES];
+        s0 += v0;
+        s1 += v1;
+        s2 += v2;
+        s3 += v3;
     }
-    return s;
+    return (s0 + s1) + (s2 + s3);
 }
 
 @compute @workgroup_size(128)
