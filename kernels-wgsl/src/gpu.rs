@@ -74,7 +74,8 @@ pub struct GpuOptions {
     /// `FASTSLOW_WGPU_SHARED_PASS=0`.
     pub shared_pass: Option<bool>,
     /// Cache positions a split of the split attention is sized for (the
-    /// splits are `capacity / split_keys`, 1 to [`crate::ops::MAX_SPLITS`]);
+    /// splits are `capacity / split_keys`: 1 to 8 from 128 up, to
+    /// [`crate::ops::MAX_SPLITS`] below; [`crate::ops::expert_splits`]);
     /// `None`: `FASTSLOW_WGPU_SPLIT_KEYS`, else 128.
     pub split_keys: Option<usize>,
 }
