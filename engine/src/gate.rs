@@ -76,7 +76,7 @@ impl CriticalGate {
     }
 
     /// Returns once every section open now has closed, or at once when the
-    /// ticks are not paced ([`Sections::paced`]). Sections opened after the
+    /// ticks are not paced (`Sections::paced`). Sections opened after the
     /// call do not hold it: the waiting work passes after at most the tick
     /// in progress.
     pub fn wait_for_open_sections(&self) {

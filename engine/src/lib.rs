@@ -4,7 +4,7 @@
 //!
 //! - [`backend`]: the op trait every backend implements; [`cpu`]: the reference;
 //!   [`cuda`]: hand-written CUDA kernels; [`wgpu`]: WGSL kernels on any adapter.
-//! - [`bench`]: per-stage timings next to their bandwidth and FLOP floors;
+//! - [`bench`](mod@bench): per-stage timings next to their bandwidth and FLOP floors;
 //!   [`figures`]: its `results.json` and plots, drawn by [`plot`] (a small
 //!   scene rendered to SVG and to PNG, with its own encoder and font).
 //! - [`model`]: the backbone, the LMDrive heads and the expert, written once.

@@ -1,6 +1,6 @@
 //! The slow system's work: appends, rebuilds and legacy recomputes, each
-//! followed by the LMDrive heads, run by an [`Executor`] either inline on the
-//! ticking thread ([`crate::agent::Execution::Sync`]) or by a [`Worker`]
+//! followed by the LMDrive heads, run by an `Executor` either inline on the
+//! ticking thread ([`crate::agent::Execution::Sync`]) or by a `Worker`
 //! thread with its own backend handle ([`crate::backend::Backend::fork`]:
 //! its own CUDA stream, wgpu recorder, CPU thread pool), so that a tick
 //! never waits for it ([`crate::agent::Execution::Async`]).

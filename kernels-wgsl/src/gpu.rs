@@ -347,7 +347,7 @@ fn align_up(v: u64, a: u64) -> u64 {
 }
 
 impl Gpu {
-    /// Opens the adapter [`pick_adapter`] chooses; a clear error (never a
+    /// Opens the adapter `pick_adapter` chooses; a clear error (never a
     /// panic) when there is none. Logs the adapter, the storage precision
     /// and the reduction strategy.
     pub fn new(opts: &GpuOptions) -> Result<Gpu> {

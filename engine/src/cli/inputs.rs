@@ -179,8 +179,8 @@ impl InputFile {
     }
 }
 
-/// A `prefill` input: `instruction` I32 [T], `frames` [F, n_visual, hidden],
-/// optional `notice` I32 [M] with `notice_frame` I32 [1].
+/// A `prefill` input: `instruction` I32 `[T]`, `frames` `[F, n_visual,
+/// hidden]`, optional `notice` I32 `[M]` with `notice_frame` I32 `[1]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PrefillInput {
     pub instruction: Vec<u32>,
@@ -242,9 +242,9 @@ pub fn read_prefill_input(mut f: InputFile, c: &ModelConfig) -> Result<PrefillIn
     })
 }
 
-/// A `replay` episode: `instruction` I32 [T], `frames` [ticks, n_visual,
-/// hidden], `speed` [ticks], `target` [ticks, 2], `control` [ticks, 3],
-/// optional `prev_waypoints` [ticks, n_waypoints, 2].
+/// A `replay` episode: `instruction` I32 `[T]`, `frames` `[ticks, n_visual,
+/// hidden]`, `speed` `[ticks]`, `target` `[ticks, 2]`, `control` `[ticks,
+/// 3]`, optional `prev_waypoints` `[ticks, n_waypoints, 2]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Episode {
     pub instruction: Vec<u32>,

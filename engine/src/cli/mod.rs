@@ -186,7 +186,7 @@ pub enum Command {
         /// Checkpoint directory.
         #[arg(long)]
         model: PathBuf,
-        /// safetensors with `instruction` I32 [T], `frames` [F, 4, hidden], optional `notice` I32 [M] and `notice_frame` I32 [1].
+        /// safetensors with `instruction` I32 `[T]`, `frames` `[F, 4, hidden]`, optional `notice` I32 `[M]` and `notice_frame` I32 `[1]`.
         #[arg(long)]
         input: PathBuf,
         /// safetensors written with `hidden` F32 [N, hidden], `waypoints` [F, 5, 2], `end_logits` [F, 2].
@@ -278,7 +278,7 @@ pub enum Command {
         /// Checkpoint directory.
         #[arg(long)]
         model: PathBuf,
-        /// safetensors with `instruction` I32 [T], `frames` [ticks, 4, hidden], `speed` [ticks], `target` [ticks, 2], `control` [ticks, 3], optional `prev_waypoints` [ticks, 5, 2].
+        /// safetensors with `instruction` I32 `[T]`, `frames` `[ticks, 4, hidden]`, `speed` `[ticks]`, `target` `[ticks, 2]`, `control` `[ticks, 3]`, optional `prev_waypoints` `[ticks, 5, 2]`.
         #[arg(long)]
         episode: PathBuf,
         /// safetensors written with `waypoints`, `visible_frames`, `appended` (0 none, 1 append, 2 rebuild, 3 recompute), `end_prob`.

@@ -167,7 +167,7 @@ pub struct HeadsOut {
 }
 
 impl HeadsOut {
-    /// softmax(end)[1] at read token `i`: LMDrive's episode-end probability.
+    /// `softmax(end)[1]` at read token `i`: LMDrive's episode-end probability.
     pub fn end_prob(&self, i: usize) -> f32 {
         let [a, b] = self.end_logits[i];
         1.0 / (1.0 + (a - b).exp())

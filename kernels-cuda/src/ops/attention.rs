@@ -83,7 +83,7 @@ pub(crate) fn as_i32(x: usize, what: &str) -> Result<i32> {
 /// the launch's query count):
 /// `partial_ml[2p] = m` (running max of score * log2(e), -inf if the split
 /// is empty), `partial_ml[2p + 1] = l` (sum of exp2(score * log2(e) - m)),
-/// `partial_o[p * head_dim + d]` = sum of exp2(score * log2(e) - m) * v[d]
+/// `partial_o[p * head_dim + d]` = sum of exp2(score * log2(e) - m) * `v[d]`
 /// (unnormalized; 0 if empty).
 /// `done` holds one i32 counter per kv head (zero between launches): the
 /// last block of a head to finish merges its rows.

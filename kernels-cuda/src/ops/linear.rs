@@ -571,7 +571,7 @@ fn current_stats(gpu: &Gpu, bufs: [&DevBuf; 3], n: usize, in_f: usize) -> Option
 }
 
 /// `out = rmsnorm(x) * norm_w · wᵀ`: the norm inside the skinny kernel where
-/// it can be ([`can_fuse_norm`]), else `normed = rmsnorm(x) * norm_w` first
+/// it can be (`can_fuse_norm`), else `normed = rmsnorm(x) * norm_w` first
 /// (`normed` is scratch; unspecified afterwards).
 #[allow(clippy::too_many_arguments)]
 pub fn rmsnorm_linear(
