@@ -189,6 +189,16 @@ PY
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       # The append's causal attention one workgroup a (row, head), as before
       # session 8 (on by default: the split kernels).
+      # More lanes a long skinny row (the expert's [4096 -> 512]: 128
+      # workgroups at 32 lanes; session 9, default 32).
+      for lanes in 64 128; do
+        echo "=== opbench and the expert tick and append with FASTSLOW_WGPU_SKINNY_LANES=$lanes"
+        FASTSLOW_WGPU_SKINNY_LANES=$lanes SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
+          | tee "$OUT/opbench-llama7b-wgpu-lanes$lanes.txt" | grep -E "skinny|swiglu"
+        FASTSLOW_WGPU_SKINNY_LANES=$lanes "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages "expert,append" \
+          --non-blocking false --json "$OUT/bench-llama7b-wgpu-lanes$lanes.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-lanes$lanes.log" | tail -10
+        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      done
       # Smaller splits of the split attention (the expert's and the append's):
       # session 9 measured the expert attention at 126 us a layer from DRAM,
       # half the tick, with 2 splits of 100 keys a head at 40 frames.

@@ -78,6 +78,13 @@ pub struct GpuOptions {
     /// [`crate::ops::MAX_SPLITS`] below; [`crate::ops::expert_splits`]);
     /// `None`: `FASTSLOW_WGPU_SPLIT_KEYS`, else 128.
     pub split_keys: Option<usize>,
+    /// The most lanes a skinny projection gives one weight row: 32 (one
+    /// subgroup's worth, 4 rows a workgroup), 64 or 128 (one row a
+    /// workgroup); a row takes the most of those that leave each lane at
+    /// least 4 K steps (`ops::skinny_lanes`), so long rows on few outputs
+    /// (the expert's `[4096 -> 512]`: 128 workgroups at 32) get more
+    /// workgroups. `None`: `FASTSLOW_WGPU_SKINNY_LANES`, else 32.
+    pub skinny_lanes: Option<usize>,
 }
 
 /// Bytes of one argument block (the binding window of the argument ring).
@@ -163,14 +170,14 @@ pub struct Dispatch<'a> {
     /// the token count, the fused norm and the paired steps of the skinny
     /// projections, the query count and head_dim of the expert attention,
     /// the causal attention's staging; unused elsewhere.
-    pub consts: [u32; 3],
+    pub consts: [u32; 4],
     pub args: Vec<u32>,
     pub bufs: Vec<&'a Buf>,
     pub groups: [u32; 3],
 }
 
 /// A pipeline's identity: kernel, vec4 loads, pipeline constants.
-type PipeKey = (Kernel, bool, [u32; 3]);
+type PipeKey = (Kernel, bool, [u32; 4]);
 
 struct Pipe {
     pipeline: wgpu::ComputePipeline,
@@ -228,6 +235,8 @@ pub struct Gpu {
     pub shared_pass: bool,
     /// Cache positions a split is sized for ([`GpuOptions::split_keys`]).
     pub split_keys: usize,
+    /// The most lanes a skinny projection's row takes ([`GpuOptions::skinny_lanes`]).
+    pub skinny_lanes: usize,
     /// How the kernels that reduce across a workgroup do it.
     pub reduce: Reduce,
     /// Whether the adapter has subgroup operations (`SUBGROUP`).
@@ -409,6 +418,18 @@ impl Gpu {
                 "split_keys (FASTSLOW_WGPU_SPLIT_KEYS) must be at least 1".into(),
             ));
         }
+        let skinny_lanes = match opts.skinny_lanes {
+            Some(l) => l,
+            None => match std::env::var("FASTSLOW_WGPU_SKINNY_LANES") {
+                Ok(v) => v.parse().unwrap_or(0),
+                Err(_) => 32,
+            },
+        };
+        if ![32, 64, 128].contains(&skinny_lanes) {
+            return Err(WgpuError::Device(format!(
+                "skinny_lanes (FASTSLOW_WGPU_SKINNY_LANES) {skinny_lanes}: 32, 64 or 128"
+            )));
+        }
         let has_subgroups = adapter.features().contains(wgpu::Features::SUBGROUP);
         let reduce = match opts.reduce {
             Some(Reduce::Subgroup) if !has_subgroups => {
@@ -518,7 +539,7 @@ impl Gpu {
             max_buffer
         );
         tracing::info!(
-            "wgpu split attention: splits of about {split_keys} cache positions (FASTSLOW_WGPU_SPLIT_KEYS), {}",
+            "wgpu split attention: splits of about {split_keys} cache positions (FASTSLOW_WGPU_SPLIT_KEYS); skinny rows up to {skinny_lanes} lanes (FASTSLOW_WGPU_SKINNY_LANES); {}",
             if shared_pass {
                 "ops in one open compute pass"
             } else {
@@ -536,6 +557,7 @@ impl Gpu {
             append_split,
             shared_pass,
             split_keys,
+            skinny_lanes,
             reduce,
             has_subgroups,
             max_buffer,
@@ -594,6 +616,7 @@ impl Gpu {
             append_split: self.append_split,
             shared_pass: self.shared_pass,
             split_keys: self.split_keys,
+            skinny_lanes: self.skinny_lanes,
             reduce: self.reduce,
             has_subgroups: self.has_subgroups,
             max_buffer: self.max_buffer,
@@ -1090,7 +1113,7 @@ impl Gpu {
         self.vector_load
     }
 
-    fn pipe(&self, k: Kernel, vec4: bool, consts: [u32; 3]) -> Result<Arc<Pipe>> {
+    fn pipe(&self, k: Kernel, vec4: bool, consts: [u32; 4]) -> Result<Arc<Pipe>> {
         let names = k.overrides();
         let consts = std::array::from_fn(|i| if i < names.len() { consts[i] } else { 0 });
         let key = (k, vec4, consts);

@@ -4,10 +4,12 @@
 // packed in a vec4<u32>, in_v = in_f / 8; f32: vec4<f32>, in_v = in_f / 4),
 // `S` otherwise (in_v = in_f); `vdot` multiplies two of them in fp32.
 //
-// Workgroup: 128 threads = RPW (4) weight rows x 32 lanes. Lane l of row
-// group g accumulates, for each of the NTOK tokens (a pipeline constant),
-// the partial dot product over k = l, l + 32, ...; the 32 partials of each
-// (row, token) are summed from workgroup memory by one thread.
+// Workgroup: 128 threads = RPW weight rows x LANES lanes (4 x 32 by
+// default; 2 x 64 or 1 x 128 for long rows on few outputs, both pipeline
+// constants). Lane l of row group g accumulates, for each of the NTOK
+// tokens (a pipeline constant), the partial dot product over k = l, l +
+// LANES, ...; the LANES partials of each (row, token) are summed from
+// workgroup memory by one thread.
 //
 // The accumulators are the four named vec4s of `Acc` (tokens 4 q .. 4 q + 3
 // in `a{q}`), updated by straight-line code in which every token past NTOK
@@ -56,9 +58,11 @@ override NTOK: u32 = 16u;
 override NORM: u32 = 0u;
 // 1: the K loop takes two loads a lane a step (`FASTSLOW_WGPU_SKINNY_PAIRS=1`).
 override PAIRS: u32 = 0u;
-const LANES: u32 = 32u;
-const RPW: u32 = 4u;
+// Lanes a weight row (32, 64 or 128: the host's `ops::skinny_lanes`) and
+// rows a workgroup.
+override LANES: u32 = 32u;
 const WG: u32 = 128u;
+override RPW: u32 = WG / LANES;
 
 var<workgroup> red: array<f32, 2048>; // 16 tokens * WG
 
@@ -220,13 +224,13 @@ fn group_index(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return wid.x + wid.y * nwg.x;
 }
 
-// Sums the 32 lane partials of (row group g, token t) for thread lid < RPW * NTOK.
-// Thread lid starts at lane lid % 32 and wraps: at each step the threads of
-// a warp read 32 different banks (in lane order they would all read the same
-// one, the rows of `red` being 32-float aligned). Four partials a step, all
+// Sums the LANES lane partials of (row group g, token t) for thread lid <
+// RPW * NTOK. Thread lid starts at lane lid % LANES and wraps: at each step
+// the threads of a warp read different banks (in lane order they would all
+// read the same one, the rows of `red` being 32-float aligned). Four partials a step, all
 // read before any is added, into four sums (one read a step waits a
 // workgroup-memory round trip each where the driver does not unroll the
-// loop: 32 in a row before v3, session 9). Each sum still takes its 32
+// loop: 32 in a row before v3, session 9). Each sum still takes its
 // partials in a fixed order.
 fn lane_sum(lid: u32) -> f32 {
     let g = lid % RPW;

@@ -57,7 +57,7 @@ pub fn rmsnorm(gpu: &Gpu, x: &DevTensor, w: &DevTensor, eps: f32, out: &DevTenso
         ds.push(Dispatch {
             kernel: Kernel::Rmsnorm,
             vec4: false,
-            consts: [0; 3],
+            consts: [0; 4],
             args: vec![u(xc.rows), u(x.cols), eps.to_bits(), 0],
             bufs: vec![&xc.buf, wb, &oc.buf],
             groups: [u(xc.rows), 1, 1],
@@ -79,7 +79,7 @@ pub fn add(gpu: &Gpu, x: &DevTensor, y: &DevTensor) -> Result<()> {
             Dispatch {
                 kernel: Kernel::Add,
                 vec4: false,
-                consts: [0; 3],
+                consts: [0; 4],
                 args: vec![u(n), 0, 0, 0],
                 bufs: vec![&xc.buf, &yc.buf],
                 groups: gpu.grid((n as u64).div_ceil(256)),
@@ -120,7 +120,7 @@ pub fn gather_rows(
             ds.push(Dispatch {
                 kernel: Kernel::Gather,
                 vec4,
-                consts: [0; 3],
+                consts: [0; 4],
                 args,
                 bufs: vec![&c.buf, db],
                 groups: [u(row_words.div_ceil(256)), u(n), 1],
@@ -191,9 +191,21 @@ fn vector_words(gpu: &Gpu, len: usize) -> (bool, usize) {
 }
 
 /// The grid of a projection over `rows` weight rows and `n` tokens.
-fn proj_grid(gpu: &Gpu, n: usize, rows: usize) -> [u32; 3] {
+/// Lanes a skinny projection gives each weight row of `in_words` load
+/// words: the most of 32, 64 and 128 (up to `most`) that leave every lane
+/// at least 4 steps of the row.
+pub fn skinny_lanes(in_words: usize, most: usize) -> usize {
+    [128, 64]
+        .into_iter()
+        .find(|&l| l <= most && in_words >= 4 * l)
+        .unwrap_or(32)
+}
+
+/// The grid of a projection of `n` tokens over `rows` weight rows: a
+/// workgroup of 128 threads a 128 / `lanes` rows for the skinny kernels.
+fn proj_grid(gpu: &Gpu, n: usize, rows: usize, lanes: usize) -> [u32; 3] {
     if n <= SKINNY_MAX_TOKENS {
-        gpu.grid(rows.div_ceil(4) as u64)
+        gpu.grid(rows.div_ceil(128 / lanes) as u64)
     } else {
         [u(rows.div_ceil(64)), u(n.div_ceil(64)), 1]
     }
@@ -303,13 +315,14 @@ fn project(
     } else {
         (Kernel::LinearTiled, 0, in_f)
     };
+    let lanes = skinny_lanes(in_words, gpu.skinny_lanes);
     let ds: Vec<Dispatch<'_>> = w
         .chunks
         .iter()
         .map(|c| Dispatch {
             kernel,
             vec4,
-            consts: [ntok, norm_on, u32::from(gpu.skinny_pairs)],
+            consts: [ntok, norm_on, u32::from(gpu.skinny_pairs), u(lanes)],
             args: proj_args(
                 n,
                 in_words,
@@ -328,7 +341,7 @@ fn project(
             } else {
                 vec![xb, &c.buf, bb, ob, gpu.dummy()]
             },
-            groups: proj_grid(gpu, n, c.rows),
+            groups: proj_grid(gpu, n, c.rows, lanes),
         })
         .collect();
     gpu.run(&ds)
@@ -363,6 +376,7 @@ fn swiglu_with(
     } else {
         (Kernel::SwigluTiled, 0, in_f)
     };
+    let lanes = skinny_lanes(in_words, gpu.skinny_lanes);
     let mut ds = Vec::new();
     let mut j = 0;
     while j < f {
@@ -374,7 +388,7 @@ fn swiglu_with(
         ds.push(Dispatch {
             kernel,
             vec4,
-            consts: [ntok, norm_on, u32::from(gpu.skinny_pairs)],
+            consts: [ntok, norm_on, u32::from(gpu.skinny_pairs), u(lanes)],
             args: proj_args(
                 n,
                 in_words,
@@ -393,7 +407,7 @@ fn swiglu_with(
             } else {
                 vec![xb, &cg.buf, ob, &cu.buf]
             },
-            groups: proj_grid(gpu, n, len),
+            groups: proj_grid(gpu, n, len, lanes),
         });
         j += len;
     }
@@ -441,7 +455,7 @@ pub fn rope_kv_append(
     gpu.run(&[Dispatch {
         kernel: Kernel::RopeKvAppend,
         vec4: false,
-        consts: [0; 3],
+        consts: [0; 4],
         args: vec![
             u(qkv.rows),
             u(g.heads),
@@ -495,7 +509,7 @@ pub fn causal_attention(
     gpu.run(&[Dispatch {
         kernel: Kernel::CausalAttention,
         vec4: false,
-        consts: [u32::from(gpu.causal_staged), 0, 0],
+        consts: [u32::from(gpu.causal_staged), 0, 0, 0],
         args: vec![
             u(qkv.rows),
             u(g.heads),
@@ -620,7 +634,7 @@ fn split_attention(
     ];
     let qb = qkv.single("expert qkv")?;
     let ob = out.single("expert out")?;
-    let consts = [u(nq), u(d), causal];
+    let consts = [u(nq), u(d), causal, 0];
     gpu.run(&[
         // The cache splits and, as split `splits`, the own keys.
         Dispatch {
@@ -634,7 +648,7 @@ fn split_attention(
         Dispatch {
             kernel: Kernel::ExpertMerge,
             vec4: false,
-            consts: [0; 3],
+            consts: [0; 4],
             args,
             bufs: vec![&scratch.po, &scratch.ml, ob],
             groups: gpu.grid(((nq * g.heads * g.head_dim) as u64).div_ceil(128)),
@@ -658,5 +672,19 @@ mod tests {
         assert_eq!(expert_splits(448, 48), 10);
         assert_eq!(expert_splits(100_000, 24), MAX_SPLITS);
         assert_eq!(expert_splits(0, 24), 1);
+    }
+
+    #[test]
+    fn skinny_rows_take_lanes_by_their_length() {
+        // At most 32 (the default): every row 32.
+        assert_eq!(skinny_lanes(512, 32), 32);
+        // At most 128: the expert's [4096 -> 512] (512 words of 8 halves)
+        // 128 lanes, [1376 -> 512] (172) and [512 -> 12288] (64) 32; 64
+        // where 128 would leave a lane under 4 steps.
+        assert_eq!(skinny_lanes(512, 128), 128);
+        assert_eq!(skinny_lanes(172, 128), 32);
+        assert_eq!(skinny_lanes(64, 128), 32);
+        assert_eq!(skinny_lanes(300, 128), 64);
+        assert_eq!(skinny_lanes(1376, 64), 64);
     }
 }

@@ -113,6 +113,16 @@ fn small_suite(c: &mut Checker<'_, WgpuBackend>) {
     for (n, in_f, d_ff) in [(4, 128, 344), (17, 64, 172)] {
         c.rmsnorm_projection(n, in_f, d_ff, true);
     }
+    // Long rows on few outputs: 64 and 128 lanes a row where the backend
+    // allows them (`skinny_lanes`; 2048 halves are 256 words of 8, 512 of 4).
+    for n in [1, 4, 10, 16] {
+        c.linear(n, 2048, 24, n % 2 == 0, acts[n % 3]);
+        c.linear(n, 4096, 9, false, Act::None);
+        c.swiglu(n, 2048, 20);
+    }
+    c.linear_residual(10, 2048, 40);
+    c.rmsnorm_projection(10, 2048, 40, false);
+    c.rmsnorm_projection(4, 2048, 20, true);
     // A residual projection handing its rows to the next pre-norm projection.
     c.residual_then_prenorm(10, 128, 64, 192, false);
     c.residual_then_prenorm(4, 344, 128, 344, true);
@@ -160,9 +170,10 @@ fn wgpu_ops_match_the_cpu_reference() {
 /// wherever the adapter defaulted to subgroups, the causal attention's
 /// staged scores (off by default), the skinny steps the adapter does not
 /// take by default (paired on a GPU, single on a CPU adapter), each op in
-/// a compute pass of its own (one shared pass by default), and the split
-/// attention in splits of 24 cache positions (128 by default: more splits,
-/// up to `MAX_SPLITS`).
+/// a compute pass of its own (one shared pass by default), long skinny
+/// rows on up to 128 lanes (32 by default), and the split attention in
+/// splits of 24 cache positions (128 by default: more splits, up to
+/// `MAX_SPLITS`).
 #[test]
 fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
     // The skinny steps the adapter does not take by default.
@@ -176,6 +187,7 @@ fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
         skinny_pairs: Some(pairs),
         shared_pass: Some(false),
         split_keys: Some(24),
+        skinny_lanes: Some(128),
         ..GpuOptions::default()
     }) else {
         return;
@@ -187,7 +199,7 @@ fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
     let mut c = Checker::new(&b, 0xf32);
     small_suite(&mut c);
     let what = format!(
-        "f32 storage, workgroup reductions, staged causal scores, {} skinny steps, a pass an op, splits of 24 positions",
+        "f32 storage, workgroup reductions, staged causal scores, {} skinny steps, up to 128 lanes a row, a pass an op, splits of 24 positions",
         if pairs { "paired" } else { "single" }
     );
     report(&c, &what);
@@ -219,6 +231,8 @@ fn wgpu_reduces_with_subgroups_where_the_adapter_has_them() {
 fn wgpu_split_buffers_match_the_cpu_reference() {
     let Some(b) = backend_with(&GpuOptions {
         max_buffer_bytes: Some(32 << 10),
+        // Also the adapter's storage with 64 and 128 lanes a long row.
+        skinny_lanes: Some(128),
         ..GpuOptions::default()
     }) else {
         return;
@@ -232,6 +246,12 @@ fn wgpu_split_buffers_match_the_cpu_reference() {
         c.linear(n, 128, 256, true, Act::Silu);
         c.linear(n, 172, 300, false, Act::None);
         c.swiglu(n, 128, 344);
+    }
+    // Long rows (their activations within the 8192 values that stay whole).
+    for n in [1, 2] {
+        c.linear(n, 4096, 3, true, Act::Relu);
+        c.linear(2 * n, 2048, 12, false, Act::None);
+        c.swiglu(2 * n, 2048, 6);
     }
     let mut w = b.alloc(300, 172).unwrap();
     b.write_rows(&mut w, 0, &vec![0.5; 300 * 172]).unwrap();
