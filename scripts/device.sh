@@ -8,9 +8,11 @@
 #   scripts/device.sh llama7b     llama7b end to end: synth, prefill cpu vs cuda, replay cpu vs cuda
 #   scripts/device.sh wgpu        wgpu through Vulkan on the GPU (carry .gl too, from
 #                                 scripts/fetch-vulkan-loader.sh): every WGSL op check on the GPU,
-#                                 each WGSL kernel alone at llama7b's shapes (opbench, also with
-#                                 paired skinny steps), then the llama7b bench, wgpu then cuda, the
-#                                 wgpu prefill, and the switches' wgpu variants (about 6 minutes)
+#                                 each WGSL kernel alone at llama7b's shapes (opbench), the llama7b
+#                                 bench, wgpu then cuda, the wgpu prefill, then each of the wgpu
+#                                 switches' variants, opbench and bench (WGPU_VARIANTS: a
+#                                 space-separated list of FASTSLOW_WGPU_ settings without the
+#                                 prefix, e.g. "SPLIT_KEYS=24"; about 7 minutes)
 #   scripts/device.sh ab          prefill, append and expert on llama7b with programmatic
 #                                 dependent launch on and off (FASTSLOW_PDL), both
 #                                 tensor-core projection versions (FASTSLOW_TC), the
@@ -164,13 +166,8 @@ PY
         | grep -E "op checks|passed|failed|panicked" | tail -8
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       # Each WGSL kernel alone at llama7b's shapes (device timestamps): which are
-      # slow; then the skinny rows again with single steps (paired by default
-      # on a GPU since session 9).
+      # slow, from L2 and from DRAM.
       SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME | tee "$OUT/opbench-llama7b-wgpu.txt"
-      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
-      echo "=== opbench with FASTSLOW_WGPU_SKINNY_PAIRS=0"
-      FASTSLOW_WGPU_SKINNY_PAIRS=0 SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
-        | tee "$OUT/opbench-llama7b-wgpu-single.txt" | grep -E "skinny n|swiglu n (10|4) "
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       # Issue 4's figures: the expert tick and the append, wgpu then cuda, same call.
       for b in wgpu cuda; do
@@ -178,50 +175,28 @@ PY
           --json "$OUT/bench-llama7b-$b.json" 2>&1 | tee "$OUT/bench-llama7b-$b.log" | tail -13
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
-      # The prefill through the tiled GEMM (v1 took 6.3 s on the H200).
+      # The prefill through the tiled GEMM (v1 6.3 s, v2 0.25 s on the H200).
       echo "=== wgpu prefill at 40 frames"
       "$bin/fastslow" bench --backend wgpu $model --history 40 --stages prefill --runs 5 --warmup 1 --non-blocking false \
         --json "$OUT/bench-llama7b-wgpu-prefill.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-prefill.log" | grep -E "^prefill|on the device"
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
-      echo "=== wgpu expert tick and append with FASTSLOW_WGPU_SKINNY_PAIRS=0"
-      FASTSLOW_WGPU_SKINNY_PAIRS=0 "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages "expert,append" \
-        --non-blocking false --json "$OUT/bench-llama7b-wgpu-single.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-single.log" | tail -10
-      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
-      # The append's causal attention one workgroup a (row, head), as before
-      # session 8 (on by default: the split kernels).
-      # More lanes a long skinny row (the expert's [4096 -> 512]: 128
-      # workgroups at 32 lanes; session 9, default 32).
-      for lanes in 64 128; do
-        echo "=== opbench and the expert tick and append with FASTSLOW_WGPU_SKINNY_LANES=$lanes"
-        FASTSLOW_WGPU_SKINNY_LANES=$lanes SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
-          | tee "$OUT/opbench-llama7b-wgpu-lanes$lanes.txt" | grep -E "skinny|swiglu"
-        FASTSLOW_WGPU_SKINNY_LANES=$lanes "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages "expert,append" \
-          --non-blocking false --json "$OUT/bench-llama7b-wgpu-lanes$lanes.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-lanes$lanes.log" | tail -10
+      # The switches' A/Bs (docs/DEVICE.md), each its opbench and the expert
+      # tick and append at 40 and 100 frames:
+      #   SKINNY_PAIRS=0       single skinny steps (paired on GPUs since session 9)
+      #   SKINNY_LANES=64/128  more lanes a long skinny row (session 9; default 32)
+      #   SPLIT_KEYS=48/24     smaller splits of the split attention (session 9; 128)
+      #   SHARED_PASS=0        a compute pass an op (before session 9)
+      #   APPEND_SPLIT=0       the append's causal attention a workgroup a (row,
+      #                        head), as before session 8
+      for v in ${WGPU_VARIANTS:-SKINNY_PAIRS=0 SKINNY_LANES=64 SKINNY_LANES=128 SPLIT_KEYS=48 SPLIT_KEYS=24 SHARED_PASS=0 APPEND_SPLIT=0}; do
+        tag=$(echo "${v%=*}" | tr 'A-Z_' 'a-z-')${v#*=}
+        echo "=== opbench, then the expert tick and append, with FASTSLOW_WGPU_$v"
+        env "FASTSLOW_WGPU_$v" SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
+          | tee "$OUT/opbench-llama7b-wgpu-$tag.txt" | grep -E "rmsnorm \[10|n 10 \[|n 4 \[4096 -> 4096|attention"
+        env "FASTSLOW_WGPU_$v" "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages "expert,append" \
+          --non-blocking false --json "$OUT/bench-llama7b-wgpu-$tag.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-$tag.log" | tail -10
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
-      # Smaller splits of the split attention (the expert's and the append's):
-      # session 9 measured the expert attention at 126 us a layer from DRAM,
-      # half the tick, with 2 splits of 100 keys a head at 40 frames.
-      for keys in 48 24; do
-        echo "=== opbench and the expert tick and append with FASTSLOW_WGPU_SPLIT_KEYS=$keys"
-        FASTSLOW_WGPU_SPLIT_KEYS=$keys SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
-          | tee "$OUT/opbench-llama7b-wgpu-split$keys.txt" | grep -E "attention"
-        FASTSLOW_WGPU_SPLIT_KEYS=$keys "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages "expert,append" \
-          --non-blocking false --json "$OUT/bench-llama7b-wgpu-split$keys.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-split$keys.log" | tail -10
-        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
-      done
-      # Each op its own compute pass, as before session 9 (by default one open
-      # pass across ops: the expert tick 11.0 -> 7.9 ms on the H200).
-      echo "=== opbench, then the expert tick and append, with FASTSLOW_WGPU_SHARED_PASS=0"
-      FASTSLOW_WGPU_SHARED_PASS=0 SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
-        | tee "$OUT/opbench-llama7b-wgpu-pass-per-op.txt" | grep -E "rmsnorm|n 10 \[|200 \(|n 4 \[4096 -> 4096"
-      FASTSLOW_WGPU_SHARED_PASS=0 "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages "expert,append" \
-        --non-blocking false --json "$OUT/bench-llama7b-wgpu-pass-per-op.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-pass-per-op.log" | tail -10
-      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
-      echo "=== wgpu append with FASTSLOW_WGPU_APPEND_SPLIT=0"
-      FASTSLOW_WGPU_APPEND_SPLIT=0 "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages append \
-        --non-blocking false --json "$OUT/bench-llama7b-wgpu-nosplit.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-nosplit.log" | tail -6
-      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       # (The causal attention's staged scores, FASTSLOW_WGPU_CAUSAL_STAGED=1, were
       # slower on the H200 in session 8 and are off; the op checks still run them.)
       ;;
