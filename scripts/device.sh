@@ -181,14 +181,15 @@ PY
         --json "$OUT/bench-llama7b-wgpu-prefill.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-prefill.log" | grep -E "^prefill|on the device"
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       # The switches' A/Bs (docs/DEVICE.md), each its opbench and the expert
-      # tick and append at 40 and 100 frames:
+      # tick and append at 40 and 100 frames, the likeliest gains first (a
+      # call cut by its limit keeps those):
       #   SKINNY_PAIRS=0       single skinny steps (paired on GPUs since session 9)
       #   SKINNY_LANES=64/128  more lanes a long skinny row (session 9; default 32)
       #   SPLIT_KEYS=48/24     smaller splits of the split attention (session 9; 128)
       #   SHARED_PASS=0        a compute pass an op (before session 9)
       #   APPEND_SPLIT=0       the append's causal attention a workgroup a (row,
       #                        head), as before session 8
-      for v in ${WGPU_VARIANTS:-SKINNY_PAIRS=0 SKINNY_LANES=64 SKINNY_LANES=128 SPLIT_KEYS=48 SPLIT_KEYS=24 SHARED_PASS=0 APPEND_SPLIT=0}; do
+      for v in ${WGPU_VARIANTS:-SPLIT_KEYS=24 SKINNY_LANES=128 APPEND_SPLIT=0 SPLIT_KEYS=48 SKINNY_LANES=64 SKINNY_PAIRS=0 SHARED_PASS=0}; do
         tag=$(echo "${v%=*}" | tr 'A-Z_' 'a-z-')${v#*=}
         echo "=== opbench, then the expert tick and append, with FASTSLOW_WGPU_$v"
         env "FASTSLOW_WGPU_$v" SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
