@@ -277,6 +277,27 @@ impl Gpu {
     }
 }
 
+/// A switch from the environment: `1` on, `0` off, unset (or anything
+/// else) `default`.
+fn env_switch(name: &str, default: bool) -> bool {
+    match std::env::var(name).as_deref() {
+        Ok("1") => true,
+        Ok("0") => false,
+        _ => default,
+    }
+}
+
+/// A count from the environment, `default` where unset; an error names a
+/// value that is not one.
+fn env_count(name: &str, default: usize) -> Result<usize> {
+    match std::env::var(name) {
+        Ok(v) => v
+            .parse()
+            .map_err(|_| WgpuError::Device(format!("{name}={v:?}: not a count"))),
+        Err(_) => Ok(default),
+    }
+}
+
 fn adapter_rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
     let ty = match info.device_type {
         wgpu::DeviceType::DiscreteGpu => 0,
@@ -388,30 +409,22 @@ impl Gpu {
         };
         let causal_staged = opts
             .causal_staged
-            .unwrap_or_else(|| std::env::var("FASTSLOW_WGPU_CAUSAL_STAGED").as_deref() == Ok("1"));
+            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_CAUSAL_STAGED", false));
         let skinny_pairs = opts.skinny_pairs.unwrap_or_else(|| {
-            match std::env::var("FASTSLOW_WGPU_SKINNY_PAIRS").as_deref() {
-                Ok("1") => true,
-                Ok("0") => false,
-                _ => info.device_type != wgpu::DeviceType::Cpu,
-            }
+            env_switch(
+                "FASTSLOW_WGPU_SKINNY_PAIRS",
+                info.device_type != wgpu::DeviceType::Cpu,
+            )
         });
         let append_split = opts
             .append_split
-            .unwrap_or_else(|| std::env::var("FASTSLOW_WGPU_APPEND_SPLIT").as_deref() != Ok("0"));
+            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_APPEND_SPLIT", true));
         let shared_pass = opts
             .shared_pass
-            .unwrap_or_else(|| std::env::var("FASTSLOW_WGPU_SHARED_PASS").as_deref() != Ok("0"));
+            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_SHARED_PASS", true));
         let split_keys = match opts.split_keys {
             Some(k) => k,
-            None => match std::env::var("FASTSLOW_WGPU_SPLIT_KEYS") {
-                Ok(v) => v.parse().map_err(|_| {
-                    WgpuError::Device(format!(
-                        "FASTSLOW_WGPU_SPLIT_KEYS={v:?}: not a count of positions"
-                    ))
-                })?,
-                Err(_) => 128,
-            },
+            None => env_count("FASTSLOW_WGPU_SPLIT_KEYS", 128)?,
         };
         if split_keys == 0 {
             return Err(WgpuError::Device(
@@ -420,10 +433,7 @@ impl Gpu {
         }
         let skinny_lanes = match opts.skinny_lanes {
             Some(l) => l,
-            None => match std::env::var("FASTSLOW_WGPU_SKINNY_LANES") {
-                Ok(v) => v.parse().unwrap_or(0),
-                Err(_) => 32,
-            },
+            None => env_count("FASTSLOW_WGPU_SKINNY_LANES", 32)?,
         };
         if ![32, 64, 128].contains(&skinny_lanes) {
             return Err(WgpuError::Device(format!(
@@ -439,9 +449,7 @@ impl Gpu {
                 )))
             }
             Some(r) => r,
-            None if has_subgroups
-                && std::env::var("FASTSLOW_WGPU_SUBGROUPS").as_deref() != Ok("0") =>
-            {
+            None if has_subgroups && env_switch("FASTSLOW_WGPU_SUBGROUPS", true) => {
                 Reduce::Subgroup
             }
             None => Reduce::Workgroup,

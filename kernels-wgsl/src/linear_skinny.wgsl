@@ -156,6 +156,23 @@ fn dots(acc: Acc, wv: V, gv: V, k: u32) -> Acc {
     return a;
 }
 
+// `acc` plus the terms of weight load `wv` at load index k, times the norm
+// weight there with NORM.
+fn weight_dots(acc: Acc, wv: V, k: u32) -> Acc {
+    if (NORM != 0u) {
+        return dots(acc, wv, gamma[k], k);
+    }
+    return dots(acc, wv, wv, k);
+}
+
+// With NORM, `ss` plus every token's x . x at load index k; else `ss`.
+fn norm_squares(ss: Acc, k: u32) -> Acc {
+    if (NORM != 0u) {
+        return squares(ss, k);
+    }
+    return ss;
+}
+
 // `acc` plus every token's x . x at load index k (NORM only).
 fn squares(acc: Acc, k: u32) -> Acc {
     var a = acc;
@@ -271,24 +288,12 @@ fn linear_skinny(
         for (; PAIRS != 0u && k + LANES < p.in_v; k += 2u * LANES) {
             let wa = w[wbase + k];
             let wb = w[wbase + k + LANES];
-            if (NORM != 0u) {
-                let ga = gamma[k];
-                let gb = gamma[k + LANES];
-                acc = dots(dots(acc, wa, ga, k), wb, gb, k + LANES);
-                ss = squares(squares(ss, k), k + LANES);
-            } else {
-                acc = dots(dots(acc, wa, wa, k), wb, wb, k + LANES);
-            }
+            acc = weight_dots(weight_dots(acc, wa, k), wb, k + LANES);
+            ss = norm_squares(norm_squares(ss, k), k + LANES);
         }
         for (; k < p.in_v; k += LANES) {
-            let wv = w[wbase + k];
-            if (NORM != 0u) {
-                let gv = gamma[k];
-                acc = dots(acc, wv, gv, k);
-                ss = squares(ss, k);
-            } else {
-                acc = dots(acc, wv, wv, k);
-            }
+            acc = weight_dots(acc, w[wbase + k], k);
+            ss = norm_squares(ss, k);
         }
     }
     stash(lid, acc);
@@ -335,29 +340,16 @@ fn swiglu_skinny(
             let gb = w[gbase + k + LANES];
             let ua = u[ubase + k];
             let ub = u[ubase + k + LANES];
-            if (NORM != 0u) {
-                let na = gamma[k];
-                let nb = gamma[k + LANES];
-                ag = dots(dots(ag, ga, na, k), gb, nb, k + LANES);
-                au = dots(dots(au, ua, na, k), ub, nb, k + LANES);
-                ss = squares(squares(ss, k), k + LANES);
-            } else {
-                ag = dots(dots(ag, ga, ga, k), gb, gb, k + LANES);
-                au = dots(dots(au, ua, ua, k), ub, ub, k + LANES);
-            }
+            ag = weight_dots(weight_dots(ag, ga, k), gb, k + LANES);
+            au = weight_dots(weight_dots(au, ua, k), ub, k + LANES);
+            ss = norm_squares(norm_squares(ss, k), k + LANES);
         }
         for (; k < p.in_v; k += LANES) {
             let gv = w[gbase + k];
             let uv = u[ubase + k];
-            if (NORM != 0u) {
-                let nv = gamma[k];
-                ag = dots(ag, gv, nv, k);
-                au = dots(au, uv, nv, k);
-                ss = squares(ss, k);
-            } else {
-                ag = dots(ag, gv, gv, k);
-                au = dots(au, uv, uv, k);
-            }
+            ag = weight_dots(ag, gv, k);
+            au = weight_dots(au, uv, k);
+            ss = norm_squares(ss, k);
         }
     }
     stash(lid, ag);

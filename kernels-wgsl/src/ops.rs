@@ -201,8 +201,9 @@ pub fn skinny_lanes(in_words: usize, most: usize) -> usize {
         .unwrap_or(32)
 }
 
-/// The grid of a projection of `n` tokens over `rows` weight rows: a
-/// workgroup of 128 threads a 128 / `lanes` rows for the skinny kernels.
+/// The grid of a projection of `n` tokens over `rows` weight rows: for the
+/// skinny kernels a workgroup of 128 threads for each 128 / `lanes` rows
+/// (`lanes` is not read for the tiled ones).
 fn proj_grid(gpu: &Gpu, n: usize, rows: usize, lanes: usize) -> [u32; 3] {
     if n <= SKINNY_MAX_TOKENS {
         gpu.grid(rows.div_ceil(128 / lanes) as u64)
@@ -310,12 +311,16 @@ fn project(
     let skinny = n <= SKINNY_MAX_TOKENS;
     let (vec4, words) = vector_words(gpu, in_f);
     let vec4 = skinny && vec4;
-    let (kernel, ntok, in_words) = if skinny {
-        (Kernel::LinearSkinny, u(n), words)
+    let (kernel, ntok, in_words, lanes) = if skinny {
+        (
+            Kernel::LinearSkinny,
+            u(n),
+            words,
+            skinny_lanes(words, gpu.skinny_lanes),
+        )
     } else {
-        (Kernel::LinearTiled, 0, in_f)
+        (Kernel::LinearTiled, 0, in_f, 32)
     };
-    let lanes = skinny_lanes(in_words, gpu.skinny_lanes);
     let ds: Vec<Dispatch<'_>> = w
         .chunks
         .iter()
@@ -371,12 +376,16 @@ fn swiglu_with(
     let skinny = n <= SKINNY_MAX_TOKENS;
     let (vec4, words) = vector_words(gpu, in_f);
     let vec4 = skinny && vec4;
-    let (kernel, ntok, in_words) = if skinny {
-        (Kernel::SwigluSkinny, u(n), words)
+    let (kernel, ntok, in_words, lanes) = if skinny {
+        (
+            Kernel::SwigluSkinny,
+            u(n),
+            words,
+            skinny_lanes(words, gpu.skinny_lanes),
+        )
     } else {
-        (Kernel::SwigluTiled, 0, in_f)
+        (Kernel::SwigluTiled, 0, in_f, 32)
     };
-    let lanes = skinny_lanes(in_words, gpu.skinny_lanes);
     let mut ds = Vec::new();
     let mut j = 0;
     while j < f {
