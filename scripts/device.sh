@@ -175,6 +175,12 @@ PY
           --json "$OUT/bench-llama7b-$b.json" 2>&1 | tee "$OUT/bench-llama7b-$b.log" | tail -13
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
+      # Where the wgpu expert tick and append spend their device time: a
+      # timestamp after every dispatch (FASTSLOW_WGPU_PROFILE), summed by kernel.
+      echo "=== wgpu profile: device time by dispatch, llama7b at 40 frames"
+      FASTSLOW_WGPU_PROFILE=1 "$bin/fastslow" bench --backend wgpu $model --history 40 --stages "expert,append" \
+        --runs 10 --warmup 3 --non-blocking false 2>&1 | grep -v INFO | tee "$OUT/profile-llama7b-wgpu.log" | head -70
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       # The prefill through the tiled GEMM (v1 6.3 s, v2 0.25 s on the H200).
       echo "=== wgpu prefill at 40 frames"
       "$bin/fastslow" bench --backend wgpu $model --history 40 --stages prefill --runs 5 --warmup 1 --non-blocking false \

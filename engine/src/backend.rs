@@ -232,6 +232,13 @@ pub trait Backend: Send + Sync + 'static {
     fn last_device_ms(&self) -> Option<f64> {
         None
     }
+    /// Where the backend profiles its timed runs (wgpu with
+    /// `FASTSLOW_WGPU_PROFILE=1`): the device time of every kernel since the
+    /// last call, per timed run, as a table; the totals start again. `None`
+    /// elsewhere (CUDA's per-kernel times come from ncu).
+    fn profile_report(&self) -> Option<String> {
+        None
+    }
 
     /// `dst[dst_row + i] = src[rows[i]]`: the embedding gather, and picking the
     /// rows the heads read.

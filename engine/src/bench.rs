@@ -234,6 +234,8 @@ pub fn time<B: Backend>(
         f()?;
     }
     b.synchronize()?;
+    // A profile (where the backend keeps one) of these runs only.
+    let _ = b.profile_report();
     let mut samples = Vec::with_capacity(runs);
     let mut device = Vec::with_capacity(runs);
     for _ in 0..runs {
@@ -363,6 +365,9 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
                 d,
                 timing.median_ms - d
             );
+        }
+        if let Some(profile) = b.profile_report() {
+            println!("{profile}");
         }
         stages.push(row);
     };

@@ -334,6 +334,13 @@ impl Backend for WgpuBackend {
         *self.last_device_ms.lock().unwrap()
     }
 
+    fn profile_report(&self) -> Option<String> {
+        self.gpu
+            .profile_take()
+            .filter(|p| p.runs > 0)
+            .map(|p| p.table())
+    }
+
     fn gather_rows(
         &self,
         src: &WgpuTensor,

@@ -85,6 +85,13 @@ pub struct GpuOptions {
     /// (the expert's `[4096 -> 512]`: 128 workgroups at 32) get more
     /// workgroups. `None`: `FASTSLOW_WGPU_SKINNY_LANES`, else 32.
     pub skinny_lanes: Option<usize>,
+    /// A device timestamp after every dispatch of each timed run
+    /// ([`Gpu::timestamp_start`] .. [`Gpu::timestamp_end`]), summed by
+    /// kernel, grid and bound bytes ([`Gpu::profile_take`]): where a tick's device time
+    /// goes, barriers and launch gaps counted with the dispatch after them.
+    /// Needs `TIMESTAMP_QUERY_INSIDE_PASSES` (an error otherwise). `None`:
+    /// `FASTSLOW_WGPU_PROFILE=1` on, else off.
+    pub profile: Option<bool>,
 }
 
 /// Bytes of one argument block (the binding window of the argument ring).
@@ -200,7 +207,72 @@ struct Recorder {
     /// Host time spent recording dispatches and submitting, nanoseconds.
     record_ns: u64,
     submit_ns: u64,
+    /// The dispatches of the timed run being recorded, where profiling
+    /// ([`GpuOptions::profile`]): query `i + 1` is written after `marks[i]`.
+    marks: Vec<String>,
+    /// Whether a timed run is being recorded (between `timestamp_start`
+    /// and `timestamp_end`).
+    profiling: bool,
+    /// Marks past the query set's capacity (not timed).
+    unmarked: u64,
+    /// The marks resolved by `timestamp_end`, read by `timestamp_ms`.
+    resolved_marks: Vec<String>,
+    profile: ProfileTotals,
 }
+
+/// Device time summed by dispatch label over the profiled runs.
+#[derive(Debug, Clone, Default)]
+pub struct ProfileTotals {
+    /// Timed runs summed.
+    pub runs: u64,
+    /// (label: kernel entry, grid and the bytes of the buffers it binds,
+    /// total nanoseconds, dispatches), in
+    /// the order first seen.
+    pub rows: Vec<(String, f64, u64)>,
+    /// Dispatches past the query set's capacity, not timed.
+    pub untimed: u64,
+}
+
+impl ProfileTotals {
+    /// One line a label, the most time first: dispatches a run, us a run,
+    /// us a dispatch, share of the profiled time; then the total.
+    pub fn table(&self) -> String {
+        let runs = self.runs.max(1) as f64;
+        let total: f64 = self.rows.iter().map(|r| r.1).sum();
+        let mut rows: Vec<&(String, f64, u64)> = self.rows.iter().collect();
+        rows.sort_by(|a, b| b.1.total_cmp(&a.1));
+        let mut out = format!(
+            "  device time by dispatch, mean of {} profiled runs (each dispatch counts from the timestamp before it):\n  {:<52} {:>9} {:>11} {:>11} {:>6}\n",
+            self.runs, "kernel grid bound", "per run", "us a run", "us each", "share"
+        );
+        for (label, ns, n) in rows {
+            out += &format!(
+                "  {:<52} {:>9.1} {:>11.2} {:>11.2} {:>5.1}%\n",
+                label,
+                *n as f64 / runs,
+                ns / runs * 1e-3,
+                ns / *n as f64 * 1e-3,
+                100.0 * ns / total.max(f64::MIN_POSITIVE)
+            );
+        }
+        out += &format!(
+            "  {:<52} {:>9.1} {:>11.2}",
+            "all",
+            self.rows.iter().map(|r| r.2).sum::<u64>() as f64 / runs,
+            total / runs * 1e-3
+        );
+        if self.untimed > 0 {
+            out += &format!(
+                "\n  ({} dispatches past the {PROFILE_QUERIES} timestamps of a run were not timed)",
+                self.untimed
+            );
+        }
+        out
+    }
+}
+
+/// Timestamps a profiled run can hold (the start and one a dispatch).
+const PROFILE_QUERIES: u32 = wgpu::QUERY_SET_MAX_QUERIES;
 
 /// Counters of the work recorded so far.
 #[derive(Debug, Clone, Copy, Default)]
@@ -260,9 +332,12 @@ pub struct Gpu {
     /// Device timestamps around timed work, where the adapter has
     /// `TIMESTAMP_QUERY_INSIDE_ENCODERS` (each handle its own pair).
     timestamps: Option<Timestamps>,
+    /// A timestamp after every dispatch of a timed run, where profiling.
+    profile: Option<Timestamps>,
 }
 
-/// A pair of timestamp queries and the buffer they resolve into.
+/// Timestamp queries (a pair, or [`PROFILE_QUERIES`] for the profile) and
+/// the buffer they resolve into.
 struct Timestamps {
     set: wgpu::QuerySet,
     resolved: Buf,
@@ -467,6 +542,19 @@ impl Gpu {
         if has_timestamps {
             features |= timestamp_features;
         }
+        let profile = opts
+            .profile
+            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_PROFILE", false));
+        if profile {
+            let need = timestamp_features | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES;
+            if !adapter.features().contains(need) {
+                return Err(WgpuError::Device(format!(
+                    "profiling (FASTSLOW_WGPU_PROFILE) needs timestamps inside passes, which {} lacks",
+                    info.name
+                )));
+            }
+            features |= need;
+        }
         let limits = adapter.limits();
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("fastslow"),
@@ -580,15 +668,21 @@ impl Gpu {
             modules: Arc::new(Mutex::new(HashMap::new())),
             pipes: Arc::new(Mutex::new(HashMap::new())),
             timestamps: None,
+            profile: None,
             rec: Mutex::new(Recorder::default()),
         };
         gpu.dummy = Some(gpu.buffer(16, "dummy")?);
         if has_timestamps {
-            gpu.timestamps = Some(gpu.timestamp_pair()?);
+            gpu.timestamps = Some(gpu.timestamp_set(2)?);
+        }
+        if profile {
+            gpu.profile = Some(gpu.timestamp_set(PROFILE_QUERIES)?);
         }
         tracing::info!(
             "wgpu timing: {}",
-            if has_timestamps {
+            if profile {
+                "wall clock, device timestamps around each timed run and after each of its dispatches (FASTSLOW_WGPU_PROFILE)"
+            } else if has_timestamps {
                 "wall clock, and device timestamps around each timed run"
             } else {
                 "wall clock only (the adapter lacks TIMESTAMP_QUERY_INSIDE_ENCODERS)"
@@ -640,22 +734,26 @@ impl Gpu {
             pipes: self.pipes.clone(),
             rec: Mutex::new(Recorder::default()),
             timestamps: None,
+            profile: None,
         };
         gpu.dummy = Some(gpu.buffer(16, "dummy")?);
         if self.timestamps.is_some() {
-            gpu.timestamps = Some(gpu.timestamp_pair()?);
+            gpu.timestamps = Some(gpu.timestamp_set(2)?);
+        }
+        if self.profile.is_some() {
+            gpu.profile = Some(gpu.timestamp_set(PROFILE_QUERIES)?);
         }
         Ok(gpu)
     }
 
-    fn timestamp_pair(&self) -> Result<Timestamps> {
+    fn timestamp_set(&self, count: u32) -> Result<Timestamps> {
         let set = self.device.create_query_set(&wgpu::QuerySetDescriptor {
             label: Some("fastslow timestamps"),
             ty: wgpu::QueryType::Timestamp,
-            count: 2,
+            count,
         });
         let resolved = self.buffer_for(
-            2 * 8,
+            count as u64 * 8,
             "fastslow timestamps resolved",
             wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
         )?;
@@ -688,6 +786,12 @@ impl Gpu {
         let Some(ts) = &self.timestamps else { return };
         let mut rec = self.rec.lock().unwrap();
         self.pending(&mut rec).write_timestamp(&ts.set, 0);
+        if let Some(p) = &self.profile {
+            self.pending(&mut rec).write_timestamp(&p.set, 0);
+            rec.marks.clear();
+            rec.unmarked = 0;
+            rec.profiling = true;
+        }
     }
 
     /// Marks the end of the timed work (recorded, not submitted: the work
@@ -698,6 +802,15 @@ impl Gpu {
         let enc = self.pending(&mut rec);
         enc.write_timestamp(&ts.set, 1);
         enc.resolve_query_set(&ts.set, 0..2, &ts.resolved.buf, 0);
+        if let Some(p) = &self.profile {
+            if rec.profiling {
+                let n = rec.marks.len() as u32 + 1;
+                self.pending(&mut rec)
+                    .resolve_query_set(&p.set, 0..n, &p.resolved.buf, 0);
+                rec.resolved_marks = std::mem::take(&mut rec.marks);
+                rec.profiling = false;
+            }
+        }
     }
 
     /// The device time between [`Gpu::timestamp_start`] and
@@ -713,7 +826,50 @@ impl Gpu {
             .remove(0);
         let t0 = u64::from_le_bytes(raw[0..8].try_into().unwrap());
         let t1 = u64::from_le_bytes(raw[8..16].try_into().unwrap());
+        self.profile_add()?;
         Ok((t1 > t0).then(|| (t1 - t0) as f64 * ts.period_ns * 1e-6))
+    }
+
+    /// Adds the last resolved profiled run to the totals: each dispatch
+    /// gets the time from the timestamp before it to its own (the barrier
+    /// and launch before it, and its run).
+    fn profile_add(&self) -> Result<()> {
+        let Some(p) = &self.profile else {
+            return Ok(());
+        };
+        let marks = std::mem::take(&mut self.rec.lock().unwrap().resolved_marks);
+        if marks.is_empty() {
+            return Ok(());
+        }
+        let bytes = (marks.len() as u64 + 1) * 8;
+        let raw = self.read_buffers(&[(&p.resolved, bytes)])?.remove(0);
+        let stamps: Vec<u64> = raw
+            .chunks_exact(8)
+            .map(|c| u64::from_le_bytes(c.try_into().unwrap()))
+            .collect();
+        let mut rec = self.rec.lock().unwrap();
+        let untimed = rec.unmarked;
+        let totals = &mut rec.profile;
+        totals.runs += 1;
+        totals.untimed += untimed;
+        for (label, w) in marks.into_iter().zip(stamps.windows(2)) {
+            let ns = w[1].saturating_sub(w[0]) as f64 * p.period_ns;
+            match totals.rows.iter_mut().find(|r| r.0 == label) {
+                Some(r) => {
+                    r.1 += ns;
+                    r.2 += 1;
+                }
+                None => totals.rows.push((label, ns, 1)),
+            }
+        }
+        Ok(())
+    }
+
+    /// The profile summed since the last call (`None` unless profiling,
+    /// [`GpuOptions::profile`]), and a fresh start.
+    pub fn profile_take(&self) -> Option<ProfileTotals> {
+        self.profile.as_ref()?;
+        Some(std::mem::take(&mut self.rec.lock().unwrap().profile))
     }
 
     /// A small buffer bound in place of an absent optional input.
@@ -1265,11 +1421,29 @@ impl Gpu {
                 .forget_lifetime();
             rec.pass = Some(pass);
         }
+        let rec = &mut *rec;
         let pass = rec.pass.as_mut().expect("a pass was opened above");
         for ((d, p), (offset, bg)) in ds.iter().zip(&pipes).zip(&recorded) {
             pass.set_pipeline(&p.pipeline);
             pass.set_bind_group(0, bg, &[*offset]);
             pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
+            if let (Some(prof), true) = (&self.profile, rec.profiling) {
+                let query = rec.marks.len() as u32 + 1;
+                if query < PROFILE_QUERIES {
+                    pass.write_timestamp(&prof.set, query);
+                    // The grid and the bound bytes tell apart the ops of
+                    // one kernel (o_proj and down share a grid).
+                    let [x, y, z] = d.groups;
+                    let bound: u64 = d.bufs.iter().map(|b| b.size).sum();
+                    rec.marks.push(format!(
+                        "{} {x}x{y}x{z} {:.2} MB",
+                        d.kernel.entry(),
+                        bound as f64 * 1e-6
+                    ));
+                } else {
+                    rec.unmarked += 1;
+                }
+            }
         }
         if !self.shared_pass {
             rec.pass = None;

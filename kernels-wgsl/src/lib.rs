@@ -14,7 +14,7 @@ pub mod gpu;
 pub mod ops;
 pub mod shaders;
 
-pub use gpu::{Buf, DevTensor, Gpu, GpuOptions, Storage};
+pub use gpu::{Buf, DevTensor, Gpu, GpuOptions, ProfileTotals, Storage};
 pub use shaders::Reduce;
 
 /// Errors of the wgpu kernels.

@@ -389,3 +389,56 @@ fn wgpu_timings_carry_device_time_where_the_adapter_has_timestamps() {
     let stats = b.gpu.stats();
     assert!(stats.record_ms > 0.0 && stats.submit_ms > 0.0, "{stats:?}");
 }
+
+/// With profiling on (`GpuOptions::profile`, `FASTSLOW_WGPU_PROFILE=1`),
+/// every dispatch of a timed run gets a timestamp: the profile counts each
+/// dispatch of each run under its kernel and grid, and its times add up to
+/// no more than the run's own device time. Without profiling there is none.
+#[test]
+fn wgpu_profile_times_every_dispatch_of_a_timed_run() {
+    let Some(plain) = backend() else { return };
+    assert!(plain.profile_report().is_none());
+    let b = match WgpuBackend::with_options(&GpuOptions {
+        profile: Some(true),
+        ..GpuOptions::default()
+    }) {
+        Ok(b) => b,
+        Err(e) => {
+            // The only refusal left once an adapter opened.
+            assert!(e.to_string().contains("timestamps inside passes"), "{e}");
+            println!("SKIPPED: {} cannot profile: {e}", plain.name());
+            return;
+        }
+    };
+    let (rows, cols, runs) = (64, 1024, 4);
+    let src = b.alloc(rows, cols).unwrap();
+    let mut dst = b.alloc(rows, cols).unwrap();
+    let mut x = b.alloc(rows, cols).unwrap();
+    let all: Vec<usize> = (0..rows).collect();
+    let t = fastslow::bench::time(&b, 1, runs, || {
+        b.gather_rows(&src, &all, &mut dst, 0)?;
+        b.add(&mut x, &dst)?;
+        b.add(&mut x, &dst)
+    })
+    .unwrap();
+    let p = b.gpu.profile_take().expect("profiling");
+    println!("{}", p.table());
+    assert_eq!(p.runs, runs as u64);
+    let count = |entry: &str| -> u64 {
+        p.rows
+            .iter()
+            .filter(|r| r.0.starts_with(entry))
+            .map(|r| r.2)
+            .sum()
+    };
+    assert_eq!(count("gather "), runs as u64, "{:?}", p.rows);
+    assert_eq!(count("add "), 2 * runs as u64, "{:?}", p.rows);
+    let per_run_ms: f64 = p.rows.iter().map(|r| r.1).sum::<f64>() * 1e-6 / runs as f64;
+    let device = t.device_median_ms.expect("profiling implies timestamps");
+    assert!(
+        per_run_ms > 0.0 && per_run_ms <= 1.5 * device,
+        "profile {per_run_ms} ms a run, device {device} ms"
+    );
+    // Taken: the totals start again.
+    assert_eq!(b.gpu.profile_take().unwrap().runs, 0);
+}
