@@ -36,11 +36,11 @@
 #   scripts/device.sh profile     per-kernel GPU time (ncu) of one expert tick and one append
 #                                 on llama7b, summed by kernel (about 3 minutes)
 #   scripts/device.sh candidates  the switches that are off by default on (CANDIDATES_ON; default
-#                                 FASTSLOW_ATTN_MERGE16=1 FASTSLOW_NORM_STATS=1 FASTSLOW_SPLIT_K=1): every op check and
+#                                 FASTSLOW_PREFETCH=1 FASTSLOW_NORM_STATS=1 FASTSLOW_SPLIT_K=1): every op check and
 #                                 the tiny end to end, then expert tick, one layer's attention and
 #                                 append on llama7b for each of CANDIDATES (default: the defaults,
-#                                 each of those alone, norm statistics and early reads off; about
-#                                 5 minutes)
+#                                 each of those alone, prefetch with split K, the defaults again;
+#                                 about 5 minutes)
 #   scripts/device.sh stackprofile  ncu (stall reasons, memory) on one launch of the persistent
 #                                 expert kernel (stack_trace)
 #   scripts/device.sh stack       the expert's layers as one persistent kernel
@@ -263,7 +263,7 @@ PY
       #               comma-joined VAR=VALUE settings
       #   CANDIDATES_STAGES  the bench's stages (default expert,append; prefill for FASTSLOW_TC)
       # A failed check does not stop the timings: a switch whose op fails stays off.
-      on=${CANDIDATES_ON:-FASTSLOW_ATTN_MERGE16=1 FASTSLOW_NORM_STATS=1 FASTSLOW_SPLIT_K=1}
+      on=${CANDIDATES_ON:-FASTSLOW_PREFETCH=1 FASTSLOW_NORM_STATS=1 FASTSLOW_SPLIT_K=1}
       echo "=== backend_ops and cuda_end_to_end with $on"
       env $on timeout 150 "$bin/backend_ops" cuda_ops --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops-candidates.log" \
         | grep -E "projected rows over (0|416|1088) of 1088 AttnShape \{ heads: 32|residual then pre-norm (linear|swiglu), n (10|4) |op checks|passed|failed|panicked" | tail -16
@@ -271,7 +271,7 @@ PY
       env $on timeout 150 "$bin/cuda_end_to_end" --nocapture --test-threads 1 2>&1 | tee "$OUT/cuda_end_to_end-candidates.log" \
         | grep -E "mm|rel L2|passed|failed|panicked" | tail -8
       [ "${PIPESTATUS[0]}" -eq 0 ] || { status=1; echo "FAILED (the timings below still run; the failing check names its op)"; }
-      for v in ${CANDIDATES:-- FASTSLOW_SPLIT_K=1 FASTSLOW_ATTN_MERGE16=1 FASTSLOW_NORM_STATS=1 FASTSLOW_NORM_STATS=0 FASTSLOW_ATTN_EARLY=0}; do
+      for v in ${CANDIDATES:-- FASTSLOW_PREFETCH=1 FASTSLOW_SPLIT_K=1 FASTSLOW_NORM_STATS=1 FASTSLOW_PREFETCH=1,FASTSLOW_SPLIT_K=1 -}; do
         settings=${v//,/ }
         [ "$v" = - ] && settings=""
         tag=${v//[^A-Za-z0-9=]/_}

@@ -240,6 +240,15 @@ pub trait Backend: Send + Sync + 'static {
         None
     }
 
+    /// A hint: `weights` (constant tensors) are read by the ops issued soon
+    /// after, so the backend may start moving them closer while the ops
+    /// before run (CUDA with `FASTSLOW_PREFETCH=1`: into L2, where they fit
+    /// in half of it). Never changes a result; nothing by default.
+    fn prefetch(&self, weights: &[&Self::Tensor]) -> Result<()> {
+        let _ = weights;
+        Ok(())
+    }
+
     /// `dst[dst_row + i] = src[rows[i]]`: the embedding gather, and picking the
     /// rows the heads read.
     fn gather_rows(

@@ -588,6 +588,12 @@ impl Backend for CudaBackend {
         )?)
     }
 
+    fn prefetch(&self, weights: &[&CudaTensor]) -> Result<()> {
+        let bufs: Vec<&DevBuf> = weights.iter().map(|t| &t.buf).collect();
+        fastslow_kernels_cuda::ops::prefetch::prefetch(&self.gpu, &bufs)?;
+        Ok(())
+    }
+
     fn expert_attention(
         &self,
         qkv: &CudaTensor,

@@ -85,6 +85,12 @@ pub const SOURCES: &[Source] = &[
         kernels: &["expert_attention_f16"],
     },
     Source {
+        name: "prefetch.cu",
+        prelude: "",
+        code: include_str!("prefetch.cu"),
+        kernels: &["prefetch_to_l2"],
+    },
+    Source {
         name: "expert_stack.cu",
         prelude: ATTENTION_TILES,
         code: include_str!("expert_stack.cu"),

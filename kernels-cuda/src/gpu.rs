@@ -72,6 +72,18 @@ struct InFlight {
     before_launch: fn(),
 }
 
+/// How [`Gpu::launch_with`] launches.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Launch {
+    /// After the previous kernel (programmatic where `pdl` is on).
+    Ordered,
+    /// Every block resident at once, after the previous kernel has ended.
+    Cooperative,
+    /// As `Ordered`, for a kernel that writes nothing: the stream's
+    /// previous kernel and issued count stay.
+    Hint,
+}
+
 /// A clone shares the context, the stream and the kernels;
 /// [`Gpu::fork_stream`] gives a handle with a stream of its own.
 #[derive(Clone)]
@@ -120,6 +132,12 @@ pub struct Gpu {
     /// on) only into residual streams at least this wide: 4096 by default,
     /// the backbone's (`FASTSLOW_NORM_STATS=1`: every width).
     pub norm_stats_min_cols: usize,
+    /// Weight prefetch hints launch `prefetch_to_l2` (`FASTSLOW_PREFETCH=1`;
+    /// off until a card has run it; `ops::prefetch`).
+    pub prefetch: bool,
+    /// The device's L2 cache in bytes (a prefetch hint larger than half of
+    /// it is dropped: it would evict itself).
+    pub l2_bytes: usize,
     /// The kernel launched last on this handle's stream (each fork has its
     /// own): what a dependent launch may overlap ([`Gpu::previous_kernel`]).
     previous: Arc<Mutex<&'static str>>,
@@ -221,6 +239,8 @@ impl Gpu {
         let sm_count = ctx
             .attribute(sys::CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MULTIPROCESSOR_COUNT)?
             as usize;
+        let l2_bytes =
+            ctx.attribute(sys::CUdevice_attribute::CU_DEVICE_ATTRIBUTE_L2_CACHE_SIZE)? as usize;
         let smem_per_sm = ctx.attribute(
             sys::CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MAX_SHARED_MEMORY_PER_MULTIPROCESSOR,
         )? as usize;
@@ -256,15 +276,19 @@ impl Gpu {
         };
         // Off until its op checks and its A/B have run on a card (docs/kernels/linear.md).
         let split_k = std::env::var("FASTSLOW_SPLIT_K").is_ok_and(|v| v == "1");
+        // Off until its A/B has run on a card (docs/kernels/linear.md).
+        let prefetch = std::env::var("FASTSLOW_PREFETCH").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {}",
             funcs.len(),
             on_off(pdl),
             on_off(tc_waves),
             on_off(fuse_norm),
             on_off(norm_stats),
             on_off(split_k),
+            on_off(prefetch),
+            l2_bytes >> 20,
             on_off(attn_early),
             if attn_merge16 { 16 } else { 8 }
         );
@@ -286,6 +310,8 @@ impl Gpu {
             attn_early,
             attn_merge16,
             norm_stats_min_cols,
+            prefetch,
+            l2_bytes,
             yielding: None,
             previous: Arc::new(Mutex::new("")),
             issued: Arc::new(AtomicU64::new(0)),
@@ -376,7 +402,25 @@ impl Gpu {
         params: &mut [*mut std::ffi::c_void],
     ) -> Result<()> {
         // SAFETY: the caller's guarantee, passed on.
-        unsafe { self.launch_with(name, cfg, params, false) }
+        unsafe { self.launch_with(name, cfg, params, Launch::Ordered) }
+    }
+
+    /// Launches a kernel that writes nothing (a hint such as
+    /// `prefetch_to_l2`) as [`Gpu::launch_raw`] does, but leaves
+    /// [`Gpu::previous_kernel`] and [`Gpu::issued`] as they were: what the
+    /// next kernel may overlap and whether the norm statistics are current
+    /// do not change with it.
+    ///
+    /// # Safety
+    /// As [`Gpu::launch_raw`].
+    pub unsafe fn launch_hint(
+        &self,
+        name: &str,
+        cfg: LaunchConfig,
+        params: &mut [*mut std::ffi::c_void],
+    ) -> Result<()> {
+        // SAFETY: the caller's guarantee, passed on.
+        unsafe { self.launch_with(name, cfg, params, Launch::Hint) }
     }
 
     /// Launches `name` cooperatively: every block of the grid is resident at
@@ -394,7 +438,7 @@ impl Gpu {
         params: &mut [*mut std::ffi::c_void],
     ) -> Result<()> {
         // SAFETY: the caller's guarantee, passed on.
-        unsafe { self.launch_with(name, cfg, params, true) }
+        unsafe { self.launch_with(name, cfg, params, Launch::Cooperative) }
     }
 
     /// # Safety
@@ -404,8 +448,9 @@ impl Gpu {
         name: &str,
         cfg: LaunchConfig,
         params: &mut [*mut std::ffi::c_void],
-        cooperative: bool,
+        how: Launch,
     ) -> Result<()> {
+        let cooperative = how == Launch::Cooperative;
         let (key, f) = self.func_entry(name)?;
         self.ctx.bind_to_thread()?;
         let in_flight = match &self.yielding {
@@ -458,8 +503,10 @@ impl Gpu {
             )
         }
         .result()?;
-        *self.previous.lock().unwrap() = key;
-        self.note_issued();
+        if how != Launch::Hint {
+            *self.previous.lock().unwrap() = key;
+            self.note_issued();
+        }
         if let Some(q) = queue.as_deref_mut() {
             let slot = q.launched % q.events.len();
             q.events[slot].record(&self.stream)?;

@@ -143,6 +143,10 @@ impl<B: Backend> Transformer<B> {
                 &mut ws.h,
                 &mut ws.qkv,
             )?;
+            // The rest of the layer's weights start on their way while the
+            // attention waits on its own reads, the next layer's QKV while
+            // the FFN runs (a hint: `Backend::prefetch`).
+            b.prefetch(&[&layer.wo, &layer.w_gate_up, &layer.w_down])?;
             match &mut attention {
                 Attention::Causal { kv, start, rope } => {
                     b.rope_kv_append(&mut ws.qkv, self.shape, rope, kv, i, *start)?;
@@ -153,6 +157,9 @@ impl<B: Backend> Transformer<B> {
                 }
             }
             b.linear_residual(&ws.attn, &layer.wo, &mut ws.x)?;
+            if let Some(next) = self.layers.get(i + 1) {
+                b.prefetch(&[&next.wqkv])?;
+            }
             b.rmsnorm_swiglu(
                 &ws.x,
                 &layer.ffn_norm,

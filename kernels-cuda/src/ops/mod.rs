@@ -7,6 +7,7 @@ pub mod elementwise;
 pub mod expert_stack;
 pub mod linear;
 pub mod norm;
+pub mod prefetch;
 pub mod rope;
 
 use crate::{CudaError, DevBuf, Result};
