@@ -191,11 +191,12 @@ PY
       # call cut by its limit keeps those):
       #   SKINNY_PAIRS=0       single skinny steps (paired on GPUs since session 9)
       #   SKINNY_LANES=64/128  more lanes a long skinny row (session 9; default 32)
+      #   SKINNY_MIN_LANES=16  16 lanes a short skinny row (session 10; default 32)
       #   SPLIT_KEYS=48/24     smaller splits of the split attention (session 9; 128)
       #   SHARED_PASS=0        a compute pass an op (before session 9)
       #   APPEND_SPLIT=0       the append's causal attention a workgroup a (row,
       #                        head), as before session 8
-      for v in ${WGPU_VARIANTS:-SPLIT_KEYS=24 SKINNY_LANES=128 APPEND_SPLIT=0 SPLIT_KEYS=48 SKINNY_LANES=64 SKINNY_PAIRS=0 SHARED_PASS=0}; do
+      for v in ${WGPU_VARIANTS:-SPLIT_KEYS=24 SKINNY_LANES=128 SKINNY_MIN_LANES=16 APPEND_SPLIT=0 SPLIT_KEYS=48 SKINNY_LANES=64 SKINNY_PAIRS=0 SHARED_PASS=0}; do
         tag=$(echo "${v%=*}" | tr 'A-Z_' 'a-z-')${v#*=}
         echo "=== opbench, then the expert tick and append, with FASTSLOW_WGPU_$v"
         env "FASTSLOW_WGPU_$v" SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \

@@ -85,6 +85,12 @@ pub struct GpuOptions {
     /// (the expert's `[4096 -> 512]`: 128 workgroups at 32) get more
     /// workgroups. `None`: `FASTSLOW_WGPU_SKINNY_LANES`, else 32.
     pub skinny_lanes: Option<usize>,
+    /// The fewest lanes a skinny projection gives one weight row: 32, or
+    /// 16 (8 rows a workgroup) for short rows (fewer than 128 load words:
+    /// the expert's 512-wide inputs), whose lanes then take 4 steps each
+    /// instead of 2 and whose lane sums are half as long. `None`:
+    /// `FASTSLOW_WGPU_SKINNY_MIN_LANES`, else 32.
+    pub skinny_min_lanes: Option<usize>,
     /// A device timestamp after every dispatch of each timed run
     /// ([`Gpu::timestamp_start`] .. [`Gpu::timestamp_end`]), summed by
     /// kernel, grid and bound bytes ([`Gpu::profile_take`]): where a tick's device time
@@ -309,6 +315,8 @@ pub struct Gpu {
     pub split_keys: usize,
     /// The most lanes a skinny projection's row takes ([`GpuOptions::skinny_lanes`]).
     pub skinny_lanes: usize,
+    /// The fewest ([`GpuOptions::skinny_min_lanes`]).
+    pub skinny_min_lanes: usize,
     /// How the kernels that reduce across a workgroup do it.
     pub reduce: Reduce,
     /// Whether the adapter has subgroup operations (`SUBGROUP`).
@@ -515,6 +523,15 @@ impl Gpu {
                 "skinny_lanes (FASTSLOW_WGPU_SKINNY_LANES) {skinny_lanes}: 32, 64 or 128"
             )));
         }
+        let skinny_min_lanes = match opts.skinny_min_lanes {
+            Some(l) => l,
+            None => env_count("FASTSLOW_WGPU_SKINNY_MIN_LANES", 32)?,
+        };
+        if ![16, 32].contains(&skinny_min_lanes) {
+            return Err(WgpuError::Device(format!(
+                "skinny_min_lanes (FASTSLOW_WGPU_SKINNY_MIN_LANES) {skinny_min_lanes}: 16 or 32"
+            )));
+        }
         let has_subgroups = adapter.features().contains(wgpu::Features::SUBGROUP);
         let reduce = match opts.reduce {
             Some(Reduce::Subgroup) if !has_subgroups => {
@@ -635,7 +652,7 @@ impl Gpu {
             max_buffer
         );
         tracing::info!(
-            "wgpu split attention: splits of about {split_keys} cache positions (FASTSLOW_WGPU_SPLIT_KEYS); skinny rows up to {skinny_lanes} lanes (FASTSLOW_WGPU_SKINNY_LANES); {}",
+            "wgpu split attention: splits of about {split_keys} cache positions (FASTSLOW_WGPU_SPLIT_KEYS); skinny rows {skinny_min_lanes} to {skinny_lanes} lanes (FASTSLOW_WGPU_SKINNY_MIN_LANES, FASTSLOW_WGPU_SKINNY_LANES); {}",
             if shared_pass {
                 "ops in one open compute pass"
             } else {
@@ -654,6 +671,7 @@ impl Gpu {
             shared_pass,
             split_keys,
             skinny_lanes,
+            skinny_min_lanes,
             reduce,
             has_subgroups,
             max_buffer,
@@ -719,6 +737,7 @@ impl Gpu {
             shared_pass: self.shared_pass,
             split_keys: self.split_keys,
             skinny_lanes: self.skinny_lanes,
+            skinny_min_lanes: self.skinny_min_lanes,
             reduce: self.reduce,
             has_subgroups: self.has_subgroups,
             max_buffer: self.max_buffer,

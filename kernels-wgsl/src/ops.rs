@@ -192,13 +192,13 @@ fn vector_words(gpu: &Gpu, len: usize) -> (bool, usize) {
 
 /// The grid of a projection over `rows` weight rows and `n` tokens.
 /// Lanes a skinny projection gives each weight row of `in_words` load
-/// words: the most of 32, 64 and 128 (up to `most`) that leave every lane
-/// at least 4 steps of the row.
-pub fn skinny_lanes(in_words: usize, most: usize) -> usize {
-    [128, 64]
+/// words: the most of 16, 32, 64 and 128 from `least` up to `most` that
+/// leave every lane at least 4 steps of the row (`least` where none does).
+pub fn skinny_lanes(in_words: usize, least: usize, most: usize) -> usize {
+    [128, 64, 32, 16]
         .into_iter()
-        .find(|&l| l <= most && in_words >= 4 * l)
-        .unwrap_or(32)
+        .find(|&l| l <= most && l >= least && in_words >= 4 * l)
+        .unwrap_or(least)
 }
 
 /// The grid of a projection of `n` tokens over `rows` weight rows: for the
@@ -316,7 +316,7 @@ fn project(
             Kernel::LinearSkinny,
             u(n),
             words,
-            skinny_lanes(words, gpu.skinny_lanes),
+            skinny_lanes(words, gpu.skinny_min_lanes, gpu.skinny_lanes),
         )
     } else {
         (Kernel::LinearTiled, 0, in_f, 32)
@@ -381,7 +381,7 @@ fn swiglu_with(
             Kernel::SwigluSkinny,
             u(n),
             words,
-            skinny_lanes(words, gpu.skinny_lanes),
+            skinny_lanes(words, gpu.skinny_min_lanes, gpu.skinny_lanes),
         )
     } else {
         (Kernel::SwigluTiled, 0, in_f, 32)
@@ -685,15 +685,22 @@ mod tests {
 
     #[test]
     fn skinny_rows_take_lanes_by_their_length() {
-        // At most 32 (the default): every row 32.
-        assert_eq!(skinny_lanes(512, 32), 32);
-        // At most 128: the expert's [4096 -> 512] (512 words of 8 halves)
+        // 32 to 32 (the defaults): every row 32.
+        assert_eq!(skinny_lanes(512, 32, 32), 32);
+        assert_eq!(skinny_lanes(64, 32, 32), 32);
+        // Up to 128: the expert's [4096 -> 512] (512 words of 8 halves)
         // 128 lanes, [1376 -> 512] (172) and [512 -> 12288] (64) 32; 64
         // where 128 would leave a lane under 4 steps.
-        assert_eq!(skinny_lanes(512, 128), 128);
-        assert_eq!(skinny_lanes(172, 128), 32);
-        assert_eq!(skinny_lanes(64, 128), 32);
-        assert_eq!(skinny_lanes(300, 128), 64);
-        assert_eq!(skinny_lanes(1376, 64), 64);
+        assert_eq!(skinny_lanes(512, 32, 128), 128);
+        assert_eq!(skinny_lanes(172, 32, 128), 32);
+        assert_eq!(skinny_lanes(64, 32, 128), 32);
+        assert_eq!(skinny_lanes(300, 32, 128), 64);
+        assert_eq!(skinny_lanes(1376, 32, 64), 64);
+        // From 16: the short rows (64 words) 16, the others as before; a
+        // row too short for 4 steps at 16 still takes 16.
+        assert_eq!(skinny_lanes(64, 16, 32), 16);
+        assert_eq!(skinny_lanes(172, 16, 32), 32);
+        assert_eq!(skinny_lanes(512, 16, 128), 128);
+        assert_eq!(skinny_lanes(10, 16, 32), 16);
     }
 }

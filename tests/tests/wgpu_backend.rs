@@ -188,6 +188,7 @@ fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
         shared_pass: Some(false),
         split_keys: Some(24),
         skinny_lanes: Some(128),
+        skinny_min_lanes: Some(16),
         ..GpuOptions::default()
     }) else {
         return;
@@ -199,7 +200,7 @@ fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
     let mut c = Checker::new(&b, 0xf32);
     small_suite(&mut c);
     let what = format!(
-        "f32 storage, workgroup reductions, staged causal scores, {} skinny steps, up to 128 lanes a row, a pass an op, splits of 24 positions",
+        "f32 storage, workgroup reductions, staged causal scores, {} skinny steps, 16 to 128 lanes a row, a pass an op, splits of 24 positions",
         if pairs { "paired" } else { "single" }
     );
     report(&c, &what);
@@ -231,8 +232,10 @@ fn wgpu_reduces_with_subgroups_where_the_adapter_has_them() {
 fn wgpu_split_buffers_match_the_cpu_reference() {
     let Some(b) = backend_with(&GpuOptions {
         max_buffer_bytes: Some(32 << 10),
-        // Also the adapter's storage with 64 and 128 lanes a long row.
+        // Also the adapter's storage with 64 and 128 lanes a long row, 16
+        // a short one.
         skinny_lanes: Some(128),
+        skinny_min_lanes: Some(16),
         ..GpuOptions::default()
     }) else {
         return;
