@@ -196,12 +196,14 @@ PY
       #   SHARED_PASS=0        a compute pass an op (before session 9)
       #   APPEND_SPLIT=0       the append's causal attention a workgroup a (row,
       #                        head), as before session 8
-      for v in ${WGPU_VARIANTS:-SPLIT_KEYS=24 SKINNY_LANES=128 SKINNY_MIN_LANES=16 APPEND_SPLIT=0 SPLIT_KEYS=48 SKINNY_LANES=64 SKINNY_PAIRS=0 SHARED_PASS=0}; do
-        tag=$(echo "${v%=*}" | tr 'A-Z_' 'a-z-')${v#*=}
-        echo "=== opbench, then the expert tick and append, with FASTSLOW_WGPU_$v"
-        env "FASTSLOW_WGPU_$v" SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
+      # A variant may join several settings with commas (SPLIT_KEYS=24,SKINNY_MIN_LANES=16).
+      for v in ${WGPU_VARIANTS:-SPLIT_KEYS=24 SKINNY_MIN_LANES=16 SKINNY_LANES=128 APPEND_SPLIT=0 SPLIT_KEYS=12 SPLIT_KEYS=48 SKINNY_LANES=64 SKINNY_PAIRS=0 SHARED_PASS=0}; do
+        tag=$(echo "$v" | tr 'A-Z_,' 'a-z-+' | tr -d '=')
+        settings="FASTSLOW_WGPU_${v//,/ FASTSLOW_WGPU_}"
+        echo "=== opbench, then the expert tick and append, with $settings"
+        env $settings SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
           | tee "$OUT/opbench-llama7b-wgpu-$tag.txt" | grep -E "rmsnorm \[10|n 10 \[|n 4 \[4096 -> 4096|attention"
-        env "FASTSLOW_WGPU_$v" "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages "expert,append" \
+        env $settings "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages "expert,append" \
           --non-blocking false --json "$OUT/bench-llama7b-wgpu-$tag.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-$tag.log" | tail -10
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
