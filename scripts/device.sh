@@ -12,7 +12,8 @@
 #                                 bench, wgpu then cuda, the wgpu prefill, then each of the wgpu
 #                                 switches' variants, opbench and bench (WGPU_VARIANTS: a
 #                                 space-separated list of FASTSLOW_WGPU_ settings without the
-#                                 prefix, e.g. "SPLIT_KEYS=24"; about 7 minutes)
+#                                 prefix, e.g. "SPLIT_KEYS=24"; about 7 minutes; WGPU_QUICK=1: no
+#                                 opbench and no prefill, for a short call)
 #   scripts/device.sh ab          prefill, append and expert on llama7b with programmatic
 #                                 dependent launch on and off (FASTSLOW_PDL), both
 #                                 tensor-core projection versions (FASTSLOW_TC), the
@@ -167,8 +168,11 @@ PY
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       # Each WGSL kernel alone at llama7b's shapes (device timestamps): which are
       # slow, from L2 and from DRAM.
-      SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME | tee "$OUT/opbench-llama7b-wgpu.txt"
-      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      # (WGPU_QUICK=1 skips the opbench runs and the prefill: a short call.)
+      if [ "${WGPU_QUICK:-0}" != 1 ]; then
+        SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME | tee "$OUT/opbench-llama7b-wgpu.txt"
+        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      fi
       # Issue 4's figures: the expert tick and the append, wgpu then cuda, same call.
       for b in wgpu cuda; do
         "$bin/fastslow" bench --backend $b $model --history 40,100 --stages "expert,append" --non-blocking false \
@@ -182,10 +186,12 @@ PY
         --runs 10 --warmup 3 --non-blocking false 2>&1 | grep -v INFO | tee "$OUT/profile-llama7b-wgpu.log" | head -70
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       # The prefill through the tiled GEMM (v1 6.3 s, v2 0.25 s on the H200).
-      echo "=== wgpu prefill at 40 frames"
-      "$bin/fastslow" bench --backend wgpu $model --history 40 --stages prefill --runs 5 --warmup 1 --non-blocking false \
-        --json "$OUT/bench-llama7b-wgpu-prefill.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-prefill.log" | grep -E "^prefill|on the device"
-      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      if [ "${WGPU_QUICK:-0}" != 1 ]; then
+        echo "=== wgpu prefill at 40 frames"
+        "$bin/fastslow" bench --backend wgpu $model --history 40 --stages prefill --runs 5 --warmup 1 --non-blocking false \
+          --json "$OUT/bench-llama7b-wgpu-prefill.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-prefill.log" | grep -E "^prefill|on the device"
+        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      fi
       # The switches' A/Bs (docs/DEVICE.md), each its opbench and the expert
       # tick and append at 40 and 100 frames, the likeliest gains first (a
       # call cut by its limit keeps those):
@@ -201,7 +207,7 @@ PY
         tag=$(echo "$v" | tr 'A-Z_,' 'a-z-+' | tr -d '=')
         settings="FASTSLOW_WGPU_${v//,/ FASTSLOW_WGPU_}"
         echo "=== opbench, then the expert tick and append, with $settings"
-        env $settings SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
+        [ "${WGPU_QUICK:-0}" = 1 ] || env $settings SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
           | tee "$OUT/opbench-llama7b-wgpu-$tag.txt" | grep -E "rmsnorm \[10|n 10 \[|n 4 \[4096 -> 4096|attention"
         env $settings "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages "expert,append" \
           --non-blocking false --json "$OUT/bench-llama7b-wgpu-$tag.json" 2>&1 | tee "$OUT/bench-llama7b-wgpu-$tag.log" | tail -10
