@@ -19,18 +19,15 @@ pub fn prefetch(gpu: &Gpu, bufs: &[&DevBuf]) -> Result<bool> {
         )));
     }
     let total: usize = bufs.iter().map(|b| b.bytes).sum();
-    if !gpu.prefetch || total == 0 || total > gpu.l2_bytes / 2 {
+    let Some(blocks) = prefetch_blocks(gpu.prefetch, total, gpu.l2_bytes, gpu.sm_count) else {
         return Ok(false);
-    }
+    };
     let mut ptrs = [0u64; MAX_RANGES];
     let mut bytes = [0u64; MAX_RANGES];
     for (i, b) in bufs.iter().enumerate() {
         ptrs[i] = b.ptr;
         bytes[i] = b.bytes as u64;
     }
-    // About 8 lines of 128 bytes a thread, at most a block an SM.
-    let lines = total.div_ceil(128);
-    let blocks = lines.div_ceil(256 * 8).clamp(1, gpu.sm_count);
     let cfg = LaunchConfig {
         grid_dim: (blocks as u32, 1, 1),
         block_dim: (256, 1, 1),
@@ -53,4 +50,39 @@ pub fn prefetch(gpu: &Gpu, bufs: &[&DevBuf]) -> Result<bool> {
     // prefetches, it reads and writes nothing.
     unsafe { gpu.launch_hint("prefetch_to_l2", cfg, &mut params)? };
     Ok(true)
+}
+
+/// The blocks of 256 threads a hint of `total` bytes launches: about 8
+/// lines of 128 bytes a thread, at most a block an SM; `None` (no launch)
+/// when hints are off, empty, or over half the L2 (`l2_bytes`).
+fn prefetch_blocks(on: bool, total: usize, l2_bytes: usize, sm_count: usize) -> Option<usize> {
+    if !on || total == 0 || total > l2_bytes / 2 {
+        return None;
+    }
+    Some(
+        total
+            .div_ceil(128)
+            .div_ceil(256 * 8)
+            .clamp(1, sm_count.max(1)),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::prefetch_blocks;
+
+    #[test]
+    fn hints_launch_where_they_fit_in_half_the_l2() {
+        let (l2, sms) = (50 << 20, 132);
+        // The expert's FFN-side weights (8.2 MB) and next QKV (12.6 MB).
+        assert_eq!(prefetch_blocks(true, 8_200_000, l2, sms), Some(32));
+        assert_eq!(prefetch_blocks(true, 12_582_912, l2, sms), Some(48));
+        // A 7B backbone matrix (100 MB) is dropped, as is anything when off.
+        assert_eq!(prefetch_blocks(true, 100 << 20, l2, sms), None);
+        assert_eq!(prefetch_blocks(false, 8_200_000, l2, sms), None);
+        assert_eq!(prefetch_blocks(true, 0, l2, sms), None);
+        // Small hints take one block; large ones at most a block an SM.
+        assert_eq!(prefetch_blocks(true, 4096, l2, sms), Some(1));
+        assert_eq!(prefetch_blocks(true, 25 << 20, l2, 8), Some(8));
+    }
 }
