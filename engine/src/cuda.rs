@@ -589,8 +589,7 @@ impl Backend for CudaBackend {
     }
 
     fn prefetch(&self, weights: &[&CudaTensor]) -> Result<()> {
-        let bufs: Vec<&DevBuf> = weights.iter().map(|t| &t.buf).collect();
-        fastslow_kernels_cuda::ops::prefetch::prefetch(&self.gpu, &bufs)?;
+        fastslow_kernels_cuda::ops::prefetch::prefetch(&self.gpu, weights.iter().map(|t| &t.buf))?;
         Ok(())
     }
 

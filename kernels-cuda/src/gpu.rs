@@ -679,16 +679,23 @@ impl Gpu {
 
 /// Launches kernel `$name` with `cfg`; every argument must be a place
 /// (a variable) of the kernel parameter's exact type (`u64` for pointers,
-/// `i32`, `f32`), so that it outlives the launch call.
+/// `i32`, `f32`), so that it outlives the launch call. `launch!(hint gpu,
+/// ...)` launches a kernel that writes nothing ([`Gpu::launch_hint`]).
 #[macro_export]
 macro_rules! launch {
-    ($gpu:expr, $name:expr, $cfg:expr; $($arg:expr),* $(,)?) => {{
+    (hint $gpu:expr, $name:expr, $cfg:expr; $($arg:expr),* $(,)?) => {
+        $crate::launch!(@with launch_hint, $gpu, $name, $cfg; $($arg),*)
+    };
+    (@with $method:ident, $gpu:expr, $name:expr, $cfg:expr; $($arg:expr),* $(,)?) => {{
         let cfg: cudarc::driver::LaunchConfig = $cfg;
         let gpu: &$crate::Gpu = $gpu;
         let name: &str = $name;
         let mut params = [$( &$arg as *const _ as *mut ::core::ffi::c_void ),*];
         // SAFETY: argument types match the kernel's signature (each wrapper is
         // written beside its .cu source) and every pointer was range-checked.
-        unsafe { gpu.launch_raw(name, cfg, &mut params) }
+        unsafe { gpu.$method(name, cfg, &mut params) }
     }};
+    ($gpu:expr, $name:expr, $cfg:expr; $($arg:expr),* $(,)?) => {
+        $crate::launch!(@with launch_raw, $gpu, $name, $cfg; $($arg),*)
+    };
 }

@@ -1,6 +1,6 @@
 //! `prefetch.cu`: weight prefetch hints into L2.
 
-use crate::{CudaError, DevBuf, Gpu, Result};
+use crate::{launch, CudaError, DevBuf, Gpu, Result};
 use cudarc::driver::LaunchConfig;
 
 /// Ranges one hint launch takes.
@@ -11,23 +11,23 @@ pub const MAX_RANGES: usize = 4;
 /// and they fit in half of the L2 (a larger hint would evict itself before
 /// its reader ran); nothing otherwise. Never changes a result; returns
 /// whether it launched.
-pub fn prefetch(gpu: &Gpu, bufs: &[&DevBuf]) -> Result<bool> {
-    if bufs.len() > MAX_RANGES {
-        return Err(CudaError::Shape(format!(
-            "prefetch: {} ranges, at most {MAX_RANGES}",
-            bufs.len()
-        )));
+pub fn prefetch<'a>(gpu: &Gpu, bufs: impl IntoIterator<Item = &'a DevBuf>) -> Result<bool> {
+    if !gpu.prefetch {
+        return Ok(false);
     }
-    let total: usize = bufs.iter().map(|b| b.bytes).sum();
-    let Some(blocks) = prefetch_blocks(gpu.prefetch, total, gpu.l2_bytes, gpu.sm_count) else {
+    let (mut ptrs, mut bytes) = ([0u64; MAX_RANGES], [0u64; MAX_RANGES]);
+    for (i, b) in bufs.into_iter().enumerate() {
+        if i == MAX_RANGES {
+            return Err(CudaError::Shape(format!(
+                "prefetch: more than {MAX_RANGES} ranges"
+            )));
+        }
+        (ptrs[i], bytes[i]) = (b.ptr, b.bytes as u64);
+    }
+    let total = bytes.iter().sum::<u64>() as usize;
+    let Some(blocks) = prefetch_blocks(true, total, gpu.l2_bytes, gpu.sm_count) else {
         return Ok(false);
     };
-    let mut ptrs = [0u64; MAX_RANGES];
-    let mut bytes = [0u64; MAX_RANGES];
-    for (i, b) in bufs.iter().enumerate() {
-        ptrs[i] = b.ptr;
-        bytes[i] = b.bytes as u64;
-    }
     let cfg = LaunchConfig {
         grid_dim: (blocks as u32, 1, 1),
         block_dim: (256, 1, 1),
@@ -35,20 +35,7 @@ pub fn prefetch(gpu: &Gpu, bufs: &[&DevBuf]) -> Result<bool> {
     };
     let [p0, p1, p2, p3] = ptrs;
     let [b0, b1, b2, b3] = bytes;
-    let mut params = [
-        &p0 as *const _ as *mut core::ffi::c_void,
-        &b0 as *const _ as *mut _,
-        &p1 as *const _ as *mut _,
-        &b1 as *const _ as *mut _,
-        &p2 as *const _ as *mut _,
-        &b2 as *const _ as *mut _,
-        &p3 as *const _ as *mut _,
-        &b3 as *const _ as *mut _,
-    ];
-    // SAFETY: eight parameters of the kernel's types (pointers and u64
-    // byte counts), each range inside a live buffer; the kernel only
-    // prefetches, it reads and writes nothing.
-    unsafe { gpu.launch_hint("prefetch_to_l2", cfg, &mut params)? };
+    launch!(hint gpu, "prefetch_to_l2", cfg; p0, b0, p1, b1, p2, b2, p3, b3)?;
     Ok(true)
 }
 
