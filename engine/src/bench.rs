@@ -295,6 +295,26 @@ fn sig3(v: f64) -> String {
     format!("{v:.decimals$}")
 }
 
+/// How long [`ceilings`] runs each of its ops before timing it.
+const CEILING_WARMUP: std::time::Duration = std::time::Duration::from_millis(200);
+
+/// Runs `f` until `wall` has passed (at least once), waiting for the device
+/// after each run so that the time is the device's, not the queue's.
+fn warm_for<B: Backend>(
+    b: &B,
+    wall: std::time::Duration,
+    mut f: impl FnMut() -> Result<()>,
+) -> Result<()> {
+    let start = std::time::Instant::now();
+    loop {
+        f()?;
+        b.synchronize()?;
+        if start.elapsed() >= wall {
+            return Ok(());
+        }
+    }
+}
+
 /// Measured copy bandwidth (GB/s, read + write) and matrix rate (TFLOP/s),
 /// from the device's own time where the backend has timestamps (wgpu; the
 /// wall clock around one submit added a third to the copy on the H200),
@@ -305,6 +325,11 @@ pub fn ceilings<B: Backend>(b: &B, copy_values: usize, gemm: usize) -> Result<(f
     let src = b.alloc(rows, cols)?;
     let mut dst = b.alloc(rows, cols)?;
     let all: Vec<usize> = (0..rows).collect();
+    // A card idles at low clocks and ramps up over tens of milliseconds:
+    // three warm-up copies (about 1 ms on an H200) left the rate anywhere
+    // from 2.4 to 3.0 TB/s between processes (session 11), and every floor
+    // with it. Warm up for a fixed wall time instead.
+    warm_for(b, CEILING_WARMUP, || b.gather_rows(&src, &all, &mut dst, 0))?;
     let t = time(b, 3, 20, || b.gather_rows(&src, &all, &mut dst, 0))?;
     let value_bytes = b.value_bytes() as f64;
     let copy_ms = t.device_median_ms.unwrap_or(t.median_ms);
@@ -317,6 +342,9 @@ pub fn ceilings<B: Backend>(b: &B, copy_values: usize, gemm: usize) -> Result<(f
     b.write_rows(&mut x, 0, &vals)?;
     b.write_rows(&mut w, 0, &vals)?;
     let mut out = b.alloc(gemm, gemm)?;
+    warm_for(b, CEILING_WARMUP, || {
+        b.linear(&x, &w, None, Act::None, &mut out)
+    })?;
     let t = time(b, 2, 10, || b.linear(&x, &w, None, Act::None, &mut out))?;
     let gemm_ms = t.device_median_ms.unwrap_or(t.median_ms);
     let tflops = 2.0 * (gemm as f64).powi(3) / (gemm_ms * 1e-3) / 1e12;
