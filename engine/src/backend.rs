@@ -136,6 +136,33 @@ pub trait DeviceTensor {
     fn cols(&self) -> usize;
 }
 
+/// The host's side of recorded work ([`Backend::host_work`]): cumulative
+/// since the backend was made, or per run in a [`crate::bench::Timing`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct HostWork {
+    pub dispatches: f64,
+    pub submits: f64,
+    /// Recording the dispatches (validation, pipeline and bind-group
+    /// lookups, encoding), ms.
+    pub record_ms: f64,
+    /// Submitting (ending the pass, finishing the encoder, the queue's
+    /// submit), ms.
+    pub submit_ms: f64,
+}
+
+impl HostWork {
+    /// What happened between `before` and `self`, per run of `runs`.
+    pub fn per_run_since(self, before: HostWork, runs: usize) -> HostWork {
+        let n = runs.max(1) as f64;
+        HostWork {
+            dispatches: (self.dispatches - before.dispatches) / n,
+            submits: (self.submits - before.submits) / n,
+            record_ms: (self.record_ms - before.record_ms) / n,
+            submit_ms: (self.submit_ms - before.submit_ms) / n,
+        }
+    }
+}
+
 /// The ops the models are written against.
 pub trait Backend: Send + Sync + 'static {
     /// A 2-D row-major tensor in device memory (weights and activations).
@@ -238,6 +265,13 @@ pub trait Backend: Send + Sync + 'static {
     /// table ([`crate::bench::time_table`]); the totals start again. `None`
     /// elsewhere.
     fn profile_report(&self) -> Option<String> {
+        None
+    }
+    /// Where the host records and submits the work itself (wgpu): the
+    /// counts and host time of that since the backend was made, so that a
+    /// timing can say how much of its wall clock the host's side was.
+    /// `None` elsewhere (CUDA's launches and graph replays are not counted).
+    fn host_work(&self) -> Option<HostWork> {
         None
     }
 

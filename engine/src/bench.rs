@@ -4,7 +4,7 @@
 //! device with the backend's own ops (a device-to-device copy; its own
 //! GEMM). Timed with the backend's timers (CUDA events) after warm-up.
 
-use crate::backend::{Act, Backend, DeviceTensor};
+use crate::backend::{Act, Backend, DeviceTensor, HostWork};
 use crate::cache::{plan, FrameRef};
 use crate::checkpoint::ModelConfig;
 use crate::error::{EngineError, Result};
@@ -116,6 +116,10 @@ pub struct Timing {
     /// `median_ms` is host recording, submitting and waiting.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub device_median_ms: Option<f64>,
+    /// The host's recording and submitting, mean a run, where the backend
+    /// counts it ([`Backend::host_work`]: wgpu).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub host: Option<HostWork>,
 }
 
 impl Timing {
@@ -128,6 +132,7 @@ impl Timing {
             p99_ms: at(0.99),
             runs: samples.len(),
             device_median_ms: None,
+            host: None,
         }
     }
 
@@ -139,6 +144,12 @@ impl Timing {
             p99_ms: self.p99_ms * factor,
             runs: self.runs,
             device_median_ms: self.device_median_ms.map(|d| d * factor),
+            host: self.host.map(|h| HostWork {
+                dispatches: h.dispatches * factor,
+                submits: h.submits * factor,
+                record_ms: h.record_ms * factor,
+                submit_ms: h.submit_ms * factor,
+            }),
         }
     }
 }
@@ -236,6 +247,7 @@ pub fn time<B: Backend>(
     b.synchronize()?;
     // A profile (where the backend keeps one) of these runs only.
     let _ = b.profile_report();
+    let host_before = b.host_work();
     let mut samples = Vec::with_capacity(runs);
     let mut device = Vec::with_capacity(runs);
     for _ in 0..runs {
@@ -247,6 +259,9 @@ pub fn time<B: Backend>(
     let mut timing = Timing::of(samples);
     if device.len() == runs && runs > 0 {
         timing.device_median_ms = Some(Timing::of(device).median_ms);
+    }
+    if let (Some(before), Some(after)) = (host_before, b.host_work()) {
+        timing.host = Some(after.per_run_since(before, runs));
     }
     Ok(timing)
 }
@@ -425,6 +440,12 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
                 "",
                 d,
                 timing.median_ms - d
+            );
+        }
+        if let Some(h) = timing.host {
+            println!(
+                "{:<28} {:>4} host a run: {:.0} dispatches in {:.1} submits, recording {:.3} ms, submitting {:.3} ms",
+                "", "", h.dispatches, h.submits, h.record_ms, h.submit_ms
             );
         }
         if let Some(profile) = b.profile_report() {

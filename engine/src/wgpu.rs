@@ -7,7 +7,7 @@
 //! graphs: `capture` returns `None` and the expert runs its work directly
 //! every tick, reading `n_visible` from a device buffer all the same.
 
-use crate::backend::{check, Act, AttnShape, Backend, DeviceTensor, KvShape, Rope};
+use crate::backend::{check, Act, AttnShape, Backend, DeviceTensor, HostWork, KvShape, Rope};
 use crate::error::{EngineError, Result};
 use fastslow_kernels_wgsl::ops::{self, AttnGeom, ExpertScratch, KvLayer};
 use fastslow_kernels_wgsl::{Buf, DevTensor, Gpu, GpuOptions, Storage, WgpuError};
@@ -332,6 +332,16 @@ impl Backend for WgpuBackend {
 
     fn last_device_ms(&self) -> Option<f64> {
         *self.last_device_ms.lock().unwrap()
+    }
+
+    fn host_work(&self) -> Option<HostWork> {
+        let s = self.gpu.stats();
+        Some(HostWork {
+            dispatches: s.dispatches as f64,
+            submits: s.submits as f64,
+            record_ms: s.record_ms,
+            submit_ms: s.submit_ms,
+        })
     }
 
     fn profile_report(&self) -> Option<String> {

@@ -375,7 +375,8 @@ fn wgpu_async_ticks_match_the_cpu_on_their_snapshots() {
 
 /// Where the adapter has device timestamps (lavapipe does), the bench's
 /// timings carry the device's own time beside the wall clock: positive and
-/// never more than the wall-clock time around the same work.
+/// never more than the wall-clock time around the same work; and the
+/// host's recording and submitting a run.
 #[test]
 fn wgpu_timings_carry_device_time_where_the_adapter_has_timestamps() {
     let Some(b) = backend() else { return };
@@ -400,6 +401,15 @@ fn wgpu_timings_carry_device_time_where_the_adapter_has_timestamps() {
     assert!(device > 0.0 && device <= t.median_ms, "{t:?}");
     let stats = b.gpu.stats();
     assert!(stats.record_ms > 0.0 && stats.submit_ms > 0.0, "{stats:?}");
+    // The host's side, per run: one gather a run (one dispatch here, the
+    // rows in order being one copy), and at least one submit a run (the
+    // timer's end waits for the work).
+    let host = t.host.expect("wgpu counts its host work");
+    assert_eq!(host.dispatches, 1.0, "{host:?}");
+    assert!(
+        host.submits >= 1.0 && host.record_ms > 0.0 && host.submit_ms > 0.0,
+        "{host:?}"
+    );
 }
 
 /// With profiling on (`GpuOptions::profile`, `FASTSLOW_WGPU_PROFILE=1`),
