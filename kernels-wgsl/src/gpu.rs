@@ -102,6 +102,13 @@ pub struct GpuOptions {
     /// host records the rest (a tick records its ~200 dispatches before the
     /// device starts otherwise). `None`: `FASTSLOW_WGPU_SUBMIT_EVERY`, else 0.
     pub submit_every: Option<usize>,
+    /// With `submit_every` N > 0: the first submit after the host last
+    /// waited for the device comes after N dispatches, each next one after
+    /// twice as many as the one before (N, 2N, 4N, ...), so that an idle
+    /// device starts early and a long tick still takes few submits (each
+    /// costs the host a fixed 15-40 us here). `None`:
+    /// `FASTSLOW_WGPU_SUBMIT_GROW=1` on, else off (every N).
+    pub submit_grow: Option<bool>,
     /// A device timestamp after every dispatch of each timed run
     /// ([`Gpu::timestamp_start`] .. [`Gpu::timestamp_end`]), summed by
     /// kernel, grid and bound bytes ([`Gpu::profile_take`]): where a tick's device time
@@ -222,6 +229,9 @@ struct Recorder {
     dispatches: u64,
     /// Dispatches recorded since the last submit.
     unsubmitted: usize,
+    /// Dispatches the next forced submit waits for (with `submit_grow`;
+    /// 0: `submit_every`, as after the host waited for the device).
+    submit_after: usize,
     submits: u64,
     /// Host time spent recording dispatches and submitting, nanoseconds.
     record_ns: u64,
@@ -299,6 +309,8 @@ pub struct Gpu {
     pub skinny_min_lanes: usize,
     /// Dispatches between submits, 0: none forced ([`GpuOptions::submit_every`]).
     pub submit_every: usize,
+    /// Whether that doubles after each submit ([`GpuOptions::submit_grow`]).
+    pub submit_grow: bool,
     /// How the kernels that reduce across a workgroup do it.
     pub reduce: Reduce,
     /// Whether the adapter has subgroup operations (`SUBGROUP`).
@@ -518,6 +530,9 @@ impl Gpu {
             Some(n) => n,
             None => env_count("FASTSLOW_WGPU_SUBMIT_EVERY", 0)?,
         };
+        let submit_grow = opts
+            .submit_grow
+            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_SUBMIT_GROW", false));
         let has_subgroups = adapter.features().contains(wgpu::Features::SUBGROUP);
         let reduce = match opts.reduce {
             Some(Reduce::Subgroup) if !has_subgroups => {
@@ -644,7 +659,9 @@ impl Gpu {
             } else {
                 "a compute pass an op (FASTSLOW_WGPU_SHARED_PASS=0)"
             },
-            if submit_every > 0 {
+            if submit_every > 0 && submit_grow {
+                format!("submits after {submit_every}, then twice as many dispatches each (FASTSLOW_WGPU_SUBMIT_EVERY, FASTSLOW_WGPU_SUBMIT_GROW)")
+            } else if submit_every > 0 {
                 format!("a submit every {submit_every} dispatches (FASTSLOW_WGPU_SUBMIT_EVERY)")
             } else {
                 "submits when needed".to_string()
@@ -664,6 +681,7 @@ impl Gpu {
             skinny_lanes,
             skinny_min_lanes,
             submit_every,
+            submit_grow,
             reduce,
             has_subgroups,
             max_buffer,
@@ -731,6 +749,7 @@ impl Gpu {
             skinny_lanes: self.skinny_lanes,
             skinny_min_lanes: self.skinny_min_lanes,
             submit_every: self.submit_every,
+            submit_grow: self.submit_grow,
             reduce: self.reduce,
             has_subgroups: self.has_subgroups,
             max_buffer: self.max_buffer,
@@ -1177,6 +1196,8 @@ impl Gpu {
             off += n;
         }
         self.submit(&mut rec);
+        // The host waits for the device below: the next work starts an idle one.
+        rec.submit_after = 0;
         let (tx, rx) = std::sync::mpsc::channel();
         staging.map_async(wgpu::MapMode::Read, 0..total, move |r| {
             let _ = tx.send(r);
@@ -1209,6 +1230,7 @@ impl Gpu {
         {
             let mut rec = self.rec.lock().unwrap();
             self.submit(&mut rec);
+            rec.submit_after = 0;
         }
         self.device
             .poll(wgpu::PollType::wait_indefinitely())
@@ -1478,8 +1500,14 @@ impl Gpu {
         rec.dispatches += ds.len() as u64;
         rec.unsubmitted += ds.len();
         rec.record_ns += started.elapsed().as_nanos() as u64;
-        if self.submit_every > 0 && rec.unsubmitted >= self.submit_every {
-            self.submit(rec);
+        if self.submit_every > 0 {
+            let after = rec.submit_after.max(self.submit_every);
+            if rec.unsubmitted >= after {
+                self.submit(rec);
+                if self.submit_grow {
+                    rec.submit_after = 2 * after;
+                }
+            }
         }
         Ok(())
     }

@@ -245,6 +245,9 @@ fn wgpu_split_buffers_match_the_cpu_reference() {
         // a short one.
         skinny_lanes: Some(128),
         skinny_min_lanes: Some(16),
+        // And submits after 2, 4, 8, ... dispatches.
+        submit_every: Some(2),
+        submit_grow: Some(true),
         ..GpuOptions::default()
     }) else {
         return;
@@ -467,4 +470,44 @@ fn wgpu_profile_times_every_dispatch_of_a_timed_run() {
     );
     // Taken: the totals start again.
     assert_eq!(b.gpu.profile_take().unwrap().runs, 0);
+}
+
+/// A submit every N dispatches (`FASTSLOW_WGPU_SUBMIT_EVERY`), and with
+/// `FASTSLOW_WGPU_SUBMIT_GROW` after N, then 2N, 4N, ... dispatches from
+/// the host's last wait: the submits counted, and the result the same.
+#[test]
+fn wgpu_submits_every_n_dispatches_or_after_growing_runs() {
+    let expect = [(0, false, 0), (2, false, 7), (2, true, 3)];
+    let mut results = Vec::new();
+    for (every, grow, submits) in expect {
+        let Some(b) = backend_with(&GpuOptions {
+            submit_every: Some(every),
+            submit_grow: Some(grow),
+            ..GpuOptions::default()
+        }) else {
+            return;
+        };
+        let mut x = b.alloc(2, 64).unwrap();
+        let mut y = b.alloc(2, 64).unwrap();
+        let vals: Vec<f32> = (0..128).map(|i| (i % 7) as f32 * 0.25 - 0.5).collect();
+        b.write_rows(&mut x, 0, &vals).unwrap();
+        b.write_rows(&mut y, 0, &vals).unwrap();
+        b.synchronize().unwrap();
+        let before = b.gpu.stats().submits;
+        // 14 dispatches: every 2 -> 7 submits; 2, 4, 8 -> after 2, 6, 14.
+        for _ in 0..14 {
+            b.add(&mut x, &y).unwrap();
+        }
+        let forced = b.gpu.stats().submits - before;
+        assert_eq!(forced, submits, "every {every}, grow {grow}");
+        results.push(b.read(&x).unwrap());
+    }
+    // x + 14 y = 15 y, the same whichever way it was submitted.
+    for r in &results {
+        assert_eq!(r, &results[0]);
+    }
+    let want: Vec<f32> = (0..128)
+        .map(|i| 15.0 * ((i % 7) as f32 * 0.25 - 0.5))
+        .collect();
+    assert_eq!(results[0], want);
 }
