@@ -96,6 +96,16 @@ pub struct GpuOptions {
     /// `FASTSLOW_WGPU_SKINNY_MIN_LANES`, else 16 (the H200, session 11:
     /// the expert tick 5.459 -> 5.016 ms against 32).
     pub skinny_min_lanes: Option<usize>,
+    /// The most weight rows a skinny projection's thread takes over one x
+    /// load (1, 2 or 4): a projection takes the most that leave it at least
+    /// [`crate::ops::SKINNY_MIN_GROUPS`] workgroups (`ops::skinny_rows`), so
+    /// that each x value is loaded and converted once for that many rows.
+    /// `None`: `FASTSLOW_WGPU_SKINNY_ROWS`, else 1 (one row a thread).
+    pub skinny_rows: Option<usize>,
+    /// The fewest workgroups a projection keeps when its threads take
+    /// several rows; `None`: [`crate::ops::SKINNY_MIN_GROUPS`] (the op
+    /// checks set 1, so that small shapes take several rows too).
+    pub skinny_min_groups: Option<usize>,
     /// The pending work is submitted after every this many dispatches (0:
     /// only when something needs it: a read, a write, the argument ring
     /// full), so that the device starts on a tick's first layers while the
@@ -198,17 +208,17 @@ pub struct Dispatch<'a> {
     /// [`Gpu::vector_load`]'s values).
     pub vec4: bool,
     /// Values of the kernel's pipeline constants ([`Kernel::overrides`]):
-    /// the token count, the fused norm and the paired steps of the skinny
-    /// projections, the query count and head_dim of the expert attention,
+    /// the token count, the fused norm, the paired steps, the lanes a row
+    /// and the rows a thread of the skinny projections, the query count and head_dim of the expert attention,
     /// the causal attention's staging; unused elsewhere.
-    pub consts: [u32; 4],
+    pub consts: [u32; 5],
     pub args: Vec<u32>,
     pub bufs: Vec<&'a Buf>,
     pub groups: [u32; 3],
 }
 
 /// A pipeline's identity: kernel, vec4 loads, pipeline constants.
-type PipeKey = (Kernel, bool, [u32; 4]);
+type PipeKey = (Kernel, bool, [u32; 5]);
 
 struct Pipe {
     pipeline: wgpu::ComputePipeline,
@@ -307,6 +317,10 @@ pub struct Gpu {
     pub skinny_lanes: usize,
     /// The fewest ([`GpuOptions::skinny_min_lanes`]).
     pub skinny_min_lanes: usize,
+    /// The most rows a thread ([`GpuOptions::skinny_rows`]).
+    pub skinny_rows: usize,
+    /// ([`GpuOptions::skinny_min_groups`]).
+    pub skinny_min_groups: usize,
     /// Dispatches between submits, 0: none forced ([`GpuOptions::submit_every`]).
     pub submit_every: usize,
     /// Whether that doubles after each submit ([`GpuOptions::submit_grow`]).
@@ -526,6 +540,18 @@ impl Gpu {
                 "skinny_min_lanes (FASTSLOW_WGPU_SKINNY_MIN_LANES) {skinny_min_lanes}: 16 or 32"
             )));
         }
+        let skinny_rows = match opts.skinny_rows {
+            Some(r) => r,
+            None => env_count("FASTSLOW_WGPU_SKINNY_ROWS", 1)?,
+        };
+        if ![1, 2, 4].contains(&skinny_rows) {
+            return Err(WgpuError::Device(format!(
+                "skinny_rows (FASTSLOW_WGPU_SKINNY_ROWS) {skinny_rows}: 1, 2 or 4"
+            )));
+        }
+        let skinny_min_groups = opts
+            .skinny_min_groups
+            .unwrap_or(crate::ops::SKINNY_MIN_GROUPS);
         let submit_every = match opts.submit_every {
             Some(n) => n,
             None => env_count("FASTSLOW_WGPU_SUBMIT_EVERY", 0)?,
@@ -653,7 +679,7 @@ impl Gpu {
             max_buffer
         );
         tracing::info!(
-            "wgpu split attention: splits of about {split_keys} cache positions (FASTSLOW_WGPU_SPLIT_KEYS); skinny rows {skinny_min_lanes} to {skinny_lanes} lanes (FASTSLOW_WGPU_SKINNY_MIN_LANES, FASTSLOW_WGPU_SKINNY_LANES); {}; {}",
+            "wgpu split attention: splits of about {split_keys} cache positions (FASTSLOW_WGPU_SPLIT_KEYS); skinny rows {skinny_min_lanes} to {skinny_lanes} lanes (FASTSLOW_WGPU_SKINNY_MIN_LANES, FASTSLOW_WGPU_SKINNY_LANES), up to {skinny_rows} a thread (FASTSLOW_WGPU_SKINNY_ROWS); {}; {}",
             if shared_pass {
                 "ops in one open compute pass"
             } else {
@@ -680,6 +706,8 @@ impl Gpu {
             split_keys,
             skinny_lanes,
             skinny_min_lanes,
+            skinny_rows,
+            skinny_min_groups,
             submit_every,
             submit_grow,
             reduce,
@@ -747,6 +775,8 @@ impl Gpu {
             shared_pass: self.shared_pass,
             split_keys: self.split_keys,
             skinny_lanes: self.skinny_lanes,
+            skinny_rows: self.skinny_rows,
+            skinny_min_groups: self.skinny_min_groups,
             skinny_min_lanes: self.skinny_min_lanes,
             submit_every: self.submit_every,
             submit_grow: self.submit_grow,
@@ -1312,7 +1342,7 @@ impl Gpu {
         self.vector_load
     }
 
-    fn pipe(&self, k: Kernel, vec4: bool, consts: [u32; 4]) -> Result<Arc<Pipe>> {
+    fn pipe(&self, k: Kernel, vec4: bool, consts: [u32; 5]) -> Result<Arc<Pipe>> {
         let names = k.overrides();
         let consts = std::array::from_fn(|i| if i < names.len() { consts[i] } else { 0 });
         let key = (k, vec4, consts);

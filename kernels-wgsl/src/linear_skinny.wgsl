@@ -4,12 +4,13 @@
 // packed in a vec4<u32>, in_v = in_f / 8; f32: vec4<f32>, in_v = in_f / 4),
 // `S` otherwise (in_v = in_f); `vdot` multiplies two of them in fp32.
 //
-// Workgroup: 128 threads = RPW weight rows x LANES lanes (4 x 32 by
-// default; 2 x 64 or 1 x 128 for long rows on few outputs, both pipeline
+// Workgroup: 128 threads = RPW row groups x LANES lanes (4 x 32 by
+// default; 8 x 16 for short rows, 2 x 64 or 1 x 128 for long rows on few
+// outputs), each row group ROWS weight rows (1, 2 or 4; all pipeline
 // constants). Lane l of row group g accumulates, for each of the NTOK
-// tokens (a pipeline constant), the partial dot product over k = l, l +
-// LANES, ...; the LANES partials of each (row, token) are summed from
-// workgroup memory by one thread.
+// tokens (a pipeline constant) and each of its rows, the partial dot
+// product over k = l, l + LANES, ...; the LANES partials of each (row,
+// token) are summed from workgroup memory by one thread, a row at a time.
 //
 // The accumulators are the four named vec4s of `Acc` (tokens 4 q .. 4 q + 3
 // in `a{q}`), updated by straight-line code in which every token past NTOK
@@ -58,11 +59,12 @@ override NTOK: u32 = 16u;
 override NORM: u32 = 0u;
 // 1: the K loop takes two loads a lane a step (`FASTSLOW_WGPU_SKINNY_PAIRS=1`).
 override PAIRS: u32 = 0u;
-// Lanes a weight row (32, 64 or 128: the host's `ops::skinny_lanes`) and
-// rows a workgroup.
+// Lanes a weight row (16, 32, 64 or 128: the host's `ops::skinny_lanes`),
+// row groups a workgroup, and rows a thread (1, 2 or 4: `ops::skinny_rows`).
 override LANES: u32 = 32u;
 const WG: u32 = 128u;
 override RPW: u32 = WG / LANES;
+override ROWS: u32 = 1u;
 
 var<workgroup> red: array<f32, 2048>; // 16 tokens * WG
 
@@ -103,126 +105,209 @@ fn term(wv: V, xv: V, gv: V) -> f32 {
     return vdot(wv, xv);
 }
 
-// `acc` plus the terms of weight load `wv` (norm weight `gv`) with every
-// token's x at load index k.
-fn dots(acc: Acc, wv: V, gv: V, k: u32) -> Acc {
-    var a = acc;
-    a.a0.x += term(wv, x[k], gv);
+// Up to four weight rows a thread (ROWS, a pipeline constant: 1, 2 or 4),
+// all of them over the same x: token t's partial sums in t{t}, row i in its
+// component i; with NORM, token t's x . x in sq. Each x load (and its
+// unpacking to fp32) then serves ROWS rows instead of one: the skinny
+// projections convert every x value once a row, which for 10 tokens is
+// ten conversions for each weight value's one (docs/kernels/wgsl.md,
+// session 12).
+struct Rows {
+    t0: vec4<f32>,
+    t1: vec4<f32>,
+    t2: vec4<f32>,
+    t3: vec4<f32>,
+    t4: vec4<f32>,
+    t5: vec4<f32>,
+    t6: vec4<f32>,
+    t7: vec4<f32>,
+    t8: vec4<f32>,
+    t9: vec4<f32>,
+    t10: vec4<f32>,
+    t11: vec4<f32>,
+    t12: vec4<f32>,
+    t13: vec4<f32>,
+    t14: vec4<f32>,
+    t15: vec4<f32>,
+    sq: Acc,
+}
+
+fn zero_rows() -> Rows {
+    return Rows(vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), zero_acc());
+}
+
+// The terms of one x load with the thread's weight loads at the same k
+// (rows past ROWS are zero and never loaded).
+fn terms(xv: V, w0: V, w1: V, w2: V, w3: V, gv: V) -> vec4<f32> {
+    var v = vec4<f32>(term(w0, xv, gv), 0.0, 0.0, 0.0);
+    if (ROWS > 1u) {
+        v.y = term(w1, xv, gv);
+    }
+    if (ROWS > 2u) {
+        v.z = term(w2, xv, gv);
+        v.w = term(w3, xv, gv);
+    }
+    return v;
+}
+
+// `a` plus every token's terms of the weight loads w0..w3 at load index k
+// (times the norm weight there with NORM), and with NORM every token's
+// x . x: one x load a token for all the thread's rows.
+fn rows_dots(a: Rows, k: u32, w0: V, w1: V, w2: V, w3: V) -> Rows {
+    var r = a;
+    var gv = w0;
+    if (NORM != 0u) {
+        gv = gamma[k];
+    }
+    {
+        let x0 = x[k];
+        r.t0 += terms(x0, w0, w1, w2, w3, gv);
+        if (NORM != 0u) {
+            r.sq.a0.x += vsq(x0);
+        }
+    }
     if (NTOK > 1u) {
-        a.a0.y += term(wv, x[p.in_v + k], gv);
+        let x1 = x[p.in_v + k];
+        r.t1 += terms(x1, w0, w1, w2, w3, gv);
+        if (NORM != 0u) {
+            r.sq.a0.y += vsq(x1);
+        }
     }
     if (NTOK > 2u) {
-        a.a0.z += term(wv, x[2u * p.in_v + k], gv);
+        let x2 = x[2u * p.in_v + k];
+        r.t2 += terms(x2, w0, w1, w2, w3, gv);
+        if (NORM != 0u) {
+            r.sq.a0.z += vsq(x2);
+        }
     }
     if (NTOK > 3u) {
-        a.a0.w += term(wv, x[3u * p.in_v + k], gv);
+        let x3 = x[3u * p.in_v + k];
+        r.t3 += terms(x3, w0, w1, w2, w3, gv);
+        if (NORM != 0u) {
+            r.sq.a0.w += vsq(x3);
+        }
     }
     if (NTOK > 4u) {
-        a.a1.x += term(wv, x[4u * p.in_v + k], gv);
+        let x4 = x[4u * p.in_v + k];
+        r.t4 += terms(x4, w0, w1, w2, w3, gv);
+        if (NORM != 0u) {
+            r.sq.a1.x += vsq(x4);
+        }
     }
     if (NTOK > 5u) {
-        a.a1.y += term(wv, x[5u * p.in_v + k], gv);
+        let x5 = x[5u * p.in_v + k];
+        r.t5 += terms(x5, w0, w1, w2, w3, gv);
+        if (NORM != 0u) {
+            r.sq.a1.y += vsq(x5);
+        }
     }
     if (NTOK > 6u) {
-        a.a1.z += term(wv, x[6u * p.in_v + k], gv);
+        let x6 = x[6u * p.in_v + k];
+        r.t6 += terms(x6, w0, w1, w2, w3, gv);
+        if (NORM != 0u) {
+            r.sq.a1.z += vsq(x6);
+        }
     }
     if (NTOK > 7u) {
-        a.a1.w += term(wv, x[7u * p.in_v + k], gv);
+        let x7 = x[7u * p.in_v + k];
+        r.t7 += terms(x7, w0, w1, w2, w3, gv);
+        if (NORM != 0u) {
+            r.sq.a1.w += vsq(x7);
+        }
     }
     if (NTOK > 8u) {
-        a.a2.x += term(wv, x[8u * p.in_v + k], gv);
+        let x8 = x[8u * p.in_v + k];
+        r.t8 += terms(x8, w0, w1, w2, w3, gv);
+        if (NORM != 0u) {
+            r.sq.a2.x += vsq(x8);
+        }
     }
     if (NTOK > 9u) {
-        a.a2.y += term(wv, x[9u * p.in_v + k], gv);
+        let x9 = x[9u * p.in_v + k];
+        r.t9 += terms(x9, w0, w1, w2, w3, gv);
+        if (NORM != 0u) {
+            r.sq.a2.y += vsq(x9);
+        }
     }
     if (NTOK > 10u) {
-        a.a2.z += term(wv, x[10u * p.in_v + k], gv);
+        let x10 = x[10u * p.in_v + k];
+        r.t10 += terms(x10, w0, w1, w2, w3, gv);
+        if (NORM != 0u) {
+            r.sq.a2.z += vsq(x10);
+        }
     }
     if (NTOK > 11u) {
-        a.a2.w += term(wv, x[11u * p.in_v + k], gv);
+        let x11 = x[11u * p.in_v + k];
+        r.t11 += terms(x11, w0, w1, w2, w3, gv);
+        if (NORM != 0u) {
+            r.sq.a2.w += vsq(x11);
+        }
     }
     if (NTOK > 12u) {
-        a.a3.x += term(wv, x[12u * p.in_v + k], gv);
+        let x12 = x[12u * p.in_v + k];
+        r.t12 += terms(x12, w0, w1, w2, w3, gv);
+        if (NORM != 0u) {
+            r.sq.a3.x += vsq(x12);
+        }
     }
     if (NTOK > 13u) {
-        a.a3.y += term(wv, x[13u * p.in_v + k], gv);
+        let x13 = x[13u * p.in_v + k];
+        r.t13 += terms(x13, w0, w1, w2, w3, gv);
+        if (NORM != 0u) {
+            r.sq.a3.y += vsq(x13);
+        }
     }
     if (NTOK > 14u) {
-        a.a3.z += term(wv, x[14u * p.in_v + k], gv);
+        let x14 = x[14u * p.in_v + k];
+        r.t14 += terms(x14, w0, w1, w2, w3, gv);
+        if (NORM != 0u) {
+            r.sq.a3.z += vsq(x14);
+        }
     }
     if (NTOK > 15u) {
-        a.a3.w += term(wv, x[15u * p.in_v + k], gv);
+        let x15 = x[15u * p.in_v + k];
+        r.t15 += terms(x15, w0, w1, w2, w3, gv);
+        if (NORM != 0u) {
+            r.sq.a3.w += vsq(x15);
+        }
     }
-    return a;
+    return r;
 }
 
-// `acc` plus the terms of weight load `wv` at load index k, times the norm
-// weight there with NORM.
-fn weight_dots(acc: Acc, wv: V, k: u32) -> Acc {
-    if (NORM != 0u) {
-        return dots(acc, wv, gamma[k], k);
-    }
-    return dots(acc, wv, wv, k);
+// Row i's per-token partials (component i of every token).
+fn row_of(a: Rows, i: u32) -> Acc {
+    return Acc(
+        vec4<f32>(a.t0[i], a.t1[i], a.t2[i], a.t3[i]),
+        vec4<f32>(a.t4[i], a.t5[i], a.t6[i], a.t7[i]),
+        vec4<f32>(a.t8[i], a.t9[i], a.t10[i], a.t11[i]),
+        vec4<f32>(a.t12[i], a.t13[i], a.t14[i], a.t15[i]),
+    );
 }
 
-// With NORM, `ss` plus every token's x . x at load index k; else `ss`.
-fn norm_squares(ss: Acc, k: u32) -> Acc {
-    if (NORM != 0u) {
-        return squares(ss, k);
+// Weight load k of the row at `base` when the thread has a row `i`, else
+// zero (not loaded).
+fn wload(i: u32, base: u32, k: u32) -> V {
+    if (ROWS > i) {
+        return w[base + k];
     }
-    return ss;
+    return V();
 }
 
-// `acc` plus every token's x . x at load index k (NORM only).
-fn squares(acc: Acc, k: u32) -> Acc {
-    var a = acc;
-    a.a0.x += vsq(x[k]);
-    if (NTOK > 1u) {
-        a.a0.y += vsq(x[p.in_v + k]);
+fn uload(i: u32, base: u32, k: u32) -> V {
+    if (ROWS > i) {
+        return u[base + k];
     }
-    if (NTOK > 2u) {
-        a.a0.z += vsq(x[2u * p.in_v + k]);
+    return V();
+}
+
+// The load index of row i of a thread whose first row is r0 (rows RPW
+// apart), clamped to r0 past the projection's rows (its sums are dropped).
+fn row_base(r0: u32, i: u32, row0: u32) -> u32 {
+    var r = r0 + i * RPW;
+    if (r >= p.rows) {
+        r = r0;
     }
-    if (NTOK > 3u) {
-        a.a0.w += vsq(x[3u * p.in_v + k]);
-    }
-    if (NTOK > 4u) {
-        a.a1.x += vsq(x[4u * p.in_v + k]);
-    }
-    if (NTOK > 5u) {
-        a.a1.y += vsq(x[5u * p.in_v + k]);
-    }
-    if (NTOK > 6u) {
-        a.a1.z += vsq(x[6u * p.in_v + k]);
-    }
-    if (NTOK > 7u) {
-        a.a1.w += vsq(x[7u * p.in_v + k]);
-    }
-    if (NTOK > 8u) {
-        a.a2.x += vsq(x[8u * p.in_v + k]);
-    }
-    if (NTOK > 9u) {
-        a.a2.y += vsq(x[9u * p.in_v + k]);
-    }
-    if (NTOK > 10u) {
-        a.a2.z += vsq(x[10u * p.in_v + k]);
-    }
-    if (NTOK > 11u) {
-        a.a2.w += vsq(x[11u * p.in_v + k]);
-    }
-    if (NTOK > 12u) {
-        a.a3.x += vsq(x[12u * p.in_v + k]);
-    }
-    if (NTOK > 13u) {
-        a.a3.y += vsq(x[13u * p.in_v + k]);
-    }
-    if (NTOK > 14u) {
-        a.a3.z += vsq(x[14u * p.in_v + k]);
-    }
-    if (NTOK > 15u) {
-        a.a3.w += vsq(x[15u * p.in_v + k]);
-    }
-    return a;
+    return (row0 + r) * p.in_v;
 }
 
 // The partials go through `red`, token-major; the sums of squares (NORM
@@ -270,6 +355,8 @@ fn lane_sum(lid: u32) -> f32 {
     return (s0 + s1) + (s2 + s3);
 }
 
+// The workgroup's rows: RPW row groups of ROWS rows each; thread (g, lane)
+// takes rows first + g + i RPW, i < ROWS (`first` = the workgroup's first).
 @compute @workgroup_size(128)
 fn linear_skinny(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -278,47 +365,66 @@ fn linear_skinny(
 ) {
     let g = lid / LANES;
     let lane = lid % LANES;
-    let r = group_index(wid, nwg) * RPW + g;
-    var acc = zero_acc();
-    var ss = zero_acc();
-    if (r < p.rows) {
-        let wbase = (p.w_row0 + r) * p.in_v;
+    let first = group_index(wid, nwg) * RPW * ROWS;
+    let r0 = first + g;
+    var a = zero_rows();
+    if (r0 < p.rows) {
+        let b0 = row_base(r0, 0u, p.w_row0);
+        let b1 = row_base(r0, 1u, p.w_row0);
+        let b2 = row_base(r0, 2u, p.w_row0);
+        let b3 = row_base(r0, 3u, p.w_row0);
         var k = lane;
-        // PAIRS: two weight loads issued before either is used.
+        // PAIRS: two weight loads a row issued before either is used.
         for (; PAIRS != 0u && k + LANES < p.in_v; k += 2u * LANES) {
-            let wa = w[wbase + k];
-            let wb = w[wbase + k + LANES];
-            acc = weight_dots(weight_dots(acc, wa, k), wb, k + LANES);
-            ss = norm_squares(norm_squares(ss, k), k + LANES);
+            let k1 = k + LANES;
+            let wa0 = wload(0u, b0, k);
+            let wa1 = wload(1u, b1, k);
+            let wa2 = wload(2u, b2, k);
+            let wa3 = wload(3u, b3, k);
+            let wb0 = wload(0u, b0, k1);
+            let wb1 = wload(1u, b1, k1);
+            let wb2 = wload(2u, b2, k1);
+            let wb3 = wload(3u, b3, k1);
+            a = rows_dots(rows_dots(a, k, wa0, wa1, wa2, wa3), k1, wb0, wb1, wb2, wb3);
         }
         for (; k < p.in_v; k += LANES) {
-            acc = weight_dots(acc, w[wbase + k], k);
-            ss = norm_squares(ss, k);
+            a = rows_dots(a, k, wload(0u, b0, k), wload(1u, b1, k), wload(2u, b2, k), wload(3u, b3, k));
         }
     }
-    stash(lid, acc);
-    workgroupBarrier();
-    var v = 0.0;
-    if (lid < RPW * NTOK) {
-        v = lane_sum(lid);
-    }
-    if (NORM != 0u) {
-        workgroupBarrier();
-        stash(lid, ss);
+    let inv = norm_scale(lid, a.sq);
+    for (var i = 0u; i < ROWS; i++) {
+        stash(lid, row_of(a, i));
         workgroupBarrier();
         if (lid < RPW * NTOK) {
-            v *= inv_rms(lane_sum(lid));
+            let rr = first + i * RPW + lid % RPW;
+            let t = lid / RPW;
+            let v = lane_sum(lid) * inv;
+            if (rr < p.rows) {
+                store_linear_out(t, rr, v);
+            }
         }
-    }
-    if (lid < RPW * NTOK) {
-        let rr = group_index(wid, nwg) * RPW + lid % RPW;
-        let t = lid / RPW;
-        if (rr < p.rows) {
-            store_linear_out(t, rr, v);
-        }
+        workgroupBarrier();
     }
 }
 
+// With NORM, 1 / rms of token lid / RPW for the threads lid < RPW * NTOK
+// that sum a row's lanes (every row group holds the same sums of squares);
+// 1 elsewhere. Ends with a barrier (`red` is free again).
+fn norm_scale(lid: u32, sq: Acc) -> f32 {
+    var inv = 1.0;
+    if (NORM != 0u) {
+        stash(lid, sq);
+        workgroupBarrier();
+        if (lid < RPW * NTOK) {
+            inv = inv_rms(lane_sum(lid));
+        }
+        workgroupBarrier();
+    }
+    return inv;
+}
+
+// As linear_skinny, with each row j's gate row (w_row0 + j of w) and up
+// row (up_row0 + j of u): 2 ROWS weight rows a thread over one x load.
 @compute @workgroup_size(128)
 fn swiglu_skinny(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -327,59 +433,65 @@ fn swiglu_skinny(
 ) {
     let g = lid / LANES;
     let lane = lid % LANES;
-    let r = group_index(wid, nwg) * RPW + g;
-    var ag = zero_acc();
-    var au = zero_acc();
-    var ss = zero_acc();
-    if (r < p.rows) {
-        let gbase = (p.w_row0 + r) * p.in_v;
-        let ubase = (p.up_row0 + r) * p.in_v;
+    let first = group_index(wid, nwg) * RPW * ROWS;
+    let r0 = first + g;
+    var ag = zero_rows();
+    var au = zero_rows();
+    if (r0 < p.rows) {
+        let g0 = row_base(r0, 0u, p.w_row0);
+        let g1 = row_base(r0, 1u, p.w_row0);
+        let g2 = row_base(r0, 2u, p.w_row0);
+        let g3 = row_base(r0, 3u, p.w_row0);
+        let u0 = row_base(r0, 0u, p.up_row0);
+        let u1 = row_base(r0, 1u, p.up_row0);
+        let u2 = row_base(r0, 2u, p.up_row0);
+        let u3 = row_base(r0, 3u, p.up_row0);
         var k = lane;
         for (; PAIRS != 0u && k + LANES < p.in_v; k += 2u * LANES) {
-            let ga = w[gbase + k];
-            let gb = w[gbase + k + LANES];
-            let ua = u[ubase + k];
-            let ub = u[ubase + k + LANES];
-            ag = weight_dots(weight_dots(ag, ga, k), gb, k + LANES);
-            au = weight_dots(weight_dots(au, ua, k), ub, k + LANES);
-            ss = norm_squares(norm_squares(ss, k), k + LANES);
+            let k1 = k + LANES;
+            let ga0 = wload(0u, g0, k);
+            let ga1 = wload(1u, g1, k);
+            let ga2 = wload(2u, g2, k);
+            let ga3 = wload(3u, g3, k);
+            let gb0 = wload(0u, g0, k1);
+            let gb1 = wload(1u, g1, k1);
+            let gb2 = wload(2u, g2, k1);
+            let gb3 = wload(3u, g3, k1);
+            let ua0 = uload(0u, u0, k);
+            let ua1 = uload(1u, u1, k);
+            let ua2 = uload(2u, u2, k);
+            let ua3 = uload(3u, u3, k);
+            let ub0 = uload(0u, u0, k1);
+            let ub1 = uload(1u, u1, k1);
+            let ub2 = uload(2u, u2, k1);
+            let ub3 = uload(3u, u3, k1);
+            ag = rows_dots(rows_dots(ag, k, ga0, ga1, ga2, ga3), k1, gb0, gb1, gb2, gb3);
+            au = rows_dots(rows_dots(au, k, ua0, ua1, ua2, ua3), k1, ub0, ub1, ub2, ub3);
         }
         for (; k < p.in_v; k += LANES) {
-            let gv = w[gbase + k];
-            let uv = u[ubase + k];
-            ag = weight_dots(ag, gv, k);
-            au = weight_dots(au, uv, k);
-            ss = norm_squares(ss, k);
+            ag = rows_dots(ag, k, wload(0u, g0, k), wload(1u, g1, k), wload(2u, g2, k), wload(3u, g3, k));
+            au = rows_dots(au, k, uload(0u, u0, k), uload(1u, u1, k), uload(2u, u2, k), uload(3u, u3, k));
         }
     }
-    stash(lid, ag);
-    workgroupBarrier();
-    var gate = 0.0;
-    if (lid < RPW * NTOK) {
-        gate = lane_sum(lid);
-    }
-    workgroupBarrier();
-    stash(lid, au);
-    workgroupBarrier();
-    var up = 0.0;
-    if (lid < RPW * NTOK) {
-        up = lane_sum(lid);
-    }
-    if (NORM != 0u) {
+    let inv = norm_scale(lid, ag.sq);
+    for (var i = 0u; i < ROWS; i++) {
+        stash(lid, row_of(ag, i));
         workgroupBarrier();
-        stash(lid, ss);
+        var gate = 0.0;
+        if (lid < RPW * NTOK) {
+            gate = lane_sum(lid) * inv;
+        }
+        workgroupBarrier();
+        stash(lid, row_of(au, i));
         workgroupBarrier();
         if (lid < RPW * NTOK) {
-            let inv = inv_rms(lane_sum(lid));
-            gate *= inv;
-            up *= inv;
+            let up = lane_sum(lid) * inv;
+            let rr = first + i * RPW + lid % RPW;
+            let t = lid / RPW;
+            if (rr < p.rows) {
+                store_swiglu_out(t, rr, gate, up);
+            }
         }
-    }
-    if (lid < RPW * NTOK) {
-        let rr = group_index(wid, nwg) * RPW + lid % RPW;
-        let t = lid / RPW;
-        if (rr < p.rows) {
-            store_swiglu_out(t, rr, gate, up);
-        }
+        workgroupBarrier();
     }
 }

@@ -57,7 +57,7 @@ pub fn rmsnorm(gpu: &Gpu, x: &DevTensor, w: &DevTensor, eps: f32, out: &DevTenso
         ds.push(Dispatch {
             kernel: Kernel::Rmsnorm,
             vec4: false,
-            consts: [0; 4],
+            consts: [0; 5],
             args: vec![u(xc.rows), u(x.cols), eps.to_bits(), 0],
             bufs: vec![&xc.buf, wb, &oc.buf],
             groups: [u(xc.rows), 1, 1],
@@ -79,7 +79,7 @@ pub fn add(gpu: &Gpu, x: &DevTensor, y: &DevTensor) -> Result<()> {
             Dispatch {
                 kernel: Kernel::Add,
                 vec4: false,
-                consts: [0; 4],
+                consts: [0; 5],
                 args: vec![u(n), 0, 0, 0],
                 bufs: vec![&xc.buf, &yc.buf],
                 groups: gpu.grid((n as u64).div_ceil(256)),
@@ -120,7 +120,7 @@ pub fn gather_rows(
             ds.push(Dispatch {
                 kernel: Kernel::Gather,
                 vec4,
-                consts: [0; 4],
+                consts: [0; 5],
                 args,
                 bufs: vec![&c.buf, db],
                 groups: [u(row_words.div_ceil(256)), u(n), 1],
@@ -201,12 +201,28 @@ pub fn skinny_lanes(in_words: usize, least: usize, most: usize) -> usize {
         .unwrap_or(least)
 }
 
+/// The fewest workgroups a skinny projection keeps when its threads take
+/// several rows ([`skinny_rows`]) by default: about two an SM of a large GPU (132 on
+/// the H100 and H200), so that every SM streams weights.
+pub const SKINNY_MIN_GROUPS: usize = 256;
+
+/// Weight rows a skinny projection's thread takes over each x load: the
+/// most of 4, 2 and 1 up to `most` that leave `rows` rows at least
+/// `min_groups` workgroups of `128 / lanes` row groups (1 where none does).
+pub fn skinny_rows(rows: usize, lanes: usize, most: usize, min_groups: usize) -> usize {
+    let groups = 128 / lanes;
+    [4, 2]
+        .into_iter()
+        .find(|&r| r <= most && rows.div_ceil(groups * r) >= min_groups)
+        .unwrap_or(1)
+}
+
 /// The grid of a projection of `n` tokens over `rows` weight rows: for the
-/// skinny kernels a workgroup of 128 threads for each 128 / `lanes` rows
-/// (`lanes` is not read for the tiled ones).
-fn proj_grid(gpu: &Gpu, n: usize, rows: usize, lanes: usize) -> [u32; 3] {
+/// skinny kernels a workgroup of 128 threads for each `128 / lanes` row
+/// groups of `per_thread` rows (neither is read for the tiled ones).
+fn proj_grid(gpu: &Gpu, n: usize, rows: usize, lanes: usize, per_thread: usize) -> [u32; 3] {
     if n <= SKINNY_MAX_TOKENS {
-        gpu.grid(rows.div_ceil(128 / lanes) as u64)
+        gpu.grid(rows.div_ceil(128 / lanes * per_thread) as u64)
     } else {
         [u(rows.div_ceil(64)), u(n.div_ceil(64)), 1]
     }
@@ -324,29 +340,38 @@ fn project(
     let ds: Vec<Dispatch<'_>> = w
         .chunks
         .iter()
-        .map(|c| Dispatch {
-            kernel,
-            vec4,
-            consts: [ntok, norm_on, u32::from(gpu.skinny_pairs), u(lanes)],
-            args: proj_args(
-                n,
-                in_words,
-                w.rows,
-                c.row0,
-                c.rows,
-                0,
-                0,
-                bias.is_some(),
-                act,
-                accumulate,
-                nargs,
-            ),
-            bufs: if skinny {
-                vec![xb, &c.buf, bb, ob, nb]
-            } else {
-                vec![xb, &c.buf, bb, ob, gpu.dummy()]
-            },
-            groups: proj_grid(gpu, n, c.rows, lanes),
+        .map(|c| {
+            let per_thread = skinny_rows(c.rows, lanes, gpu.skinny_rows, gpu.skinny_min_groups);
+            Dispatch {
+                kernel,
+                vec4,
+                consts: [
+                    ntok,
+                    norm_on,
+                    u32::from(gpu.skinny_pairs),
+                    u(lanes),
+                    u(per_thread),
+                ],
+                args: proj_args(
+                    n,
+                    in_words,
+                    w.rows,
+                    c.row0,
+                    c.rows,
+                    0,
+                    0,
+                    bias.is_some(),
+                    act,
+                    accumulate,
+                    nargs,
+                ),
+                bufs: if skinny {
+                    vec![xb, &c.buf, bb, ob, nb]
+                } else {
+                    vec![xb, &c.buf, bb, ob, gpu.dummy()]
+                },
+                groups: proj_grid(gpu, n, c.rows, lanes, per_thread),
+            }
         })
         .collect();
     gpu.run(&ds)
@@ -394,10 +419,17 @@ fn swiglu_with(
         let len = (cg.row0 + cg.rows - j)
             .min(cu.row0 + cu.rows - (f + j))
             .min(f - j);
+        let per_thread = skinny_rows(len, lanes, gpu.skinny_rows, gpu.skinny_min_groups);
         ds.push(Dispatch {
             kernel,
             vec4,
-            consts: [ntok, norm_on, u32::from(gpu.skinny_pairs), u(lanes)],
+            consts: [
+                ntok,
+                norm_on,
+                u32::from(gpu.skinny_pairs),
+                u(lanes),
+                u(per_thread),
+            ],
             args: proj_args(
                 n,
                 in_words,
@@ -416,7 +448,7 @@ fn swiglu_with(
             } else {
                 vec![xb, &cg.buf, ob, &cu.buf]
             },
-            groups: proj_grid(gpu, n, len, lanes),
+            groups: proj_grid(gpu, n, len, lanes, per_thread),
         });
         j += len;
     }
@@ -464,7 +496,7 @@ pub fn rope_kv_append(
     gpu.run(&[Dispatch {
         kernel: Kernel::RopeKvAppend,
         vec4: false,
-        consts: [0; 4],
+        consts: [0; 5],
         args: vec![
             u(qkv.rows),
             u(g.heads),
@@ -518,7 +550,7 @@ pub fn causal_attention(
     gpu.run(&[Dispatch {
         kernel: Kernel::CausalAttention,
         vec4: false,
-        consts: [u32::from(gpu.causal_staged), 0, 0, 0],
+        consts: [u32::from(gpu.causal_staged), 0, 0, 0, 0],
         args: vec![
             u(qkv.rows),
             u(g.heads),
@@ -643,7 +675,7 @@ fn split_attention(
     ];
     let qb = qkv.single("expert qkv")?;
     let ob = out.single("expert out")?;
-    let consts = [u(nq), u(d), causal, 0];
+    let consts = [u(nq), u(d), causal, 0, 0];
     gpu.run(&[
         // The cache splits and, as split `splits`, the own keys.
         Dispatch {
@@ -657,7 +689,7 @@ fn split_attention(
         Dispatch {
             kernel: Kernel::ExpertMerge,
             vec4: false,
-            consts: [0; 4],
+            consts: [0; 5],
             args,
             bufs: vec![&scratch.po, &scratch.ml, ob],
             groups: gpu.grid(((nq * g.heads * g.head_dim) as u64).div_ceil(128)),
@@ -681,6 +713,25 @@ mod tests {
         assert_eq!(expert_splits(448, 48), 10);
         assert_eq!(expert_splits(100_000, 24), MAX_SPLITS);
         assert_eq!(expert_splits(0, 24), 1);
+    }
+
+    #[test]
+    fn skinny_threads_take_rows_while_the_grid_stays_wide() {
+        // The expert's QKV (12288 rows, 16 lanes: 8 row groups) takes 4;
+        // its o_proj (512 rows, 32 lanes) and SwiGLU (1376, 16) keep 1;
+        // the backbone's projections (4096 and more rows, 32 lanes) take 4.
+        let m = SKINNY_MIN_GROUPS;
+        assert_eq!(skinny_rows(12288, 16, 4, m), 4);
+        assert_eq!(skinny_rows(512, 32, 4, m), 1);
+        assert_eq!(skinny_rows(1376, 16, 4, m), 1);
+        assert_eq!(skinny_rows(4096, 32, 4, m), 4);
+        assert_eq!(skinny_rows(11008, 32, 4, m), 4);
+        // Two where four would leave too few; never more than asked.
+        assert_eq!(skinny_rows(2048, 32, 4, m), 2);
+        assert_eq!(skinny_rows(12288, 16, 2, m), 2);
+        assert_eq!(skinny_rows(12288, 16, 1, m), 1);
+        // The op checks' threshold of 1: every shape takes what it is given.
+        assert_eq!(skinny_rows(3, 32, 4, 1), 4);
     }
 
     #[test]

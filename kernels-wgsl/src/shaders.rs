@@ -184,7 +184,9 @@ impl Kernel {
     /// Names of the pipeline constants a dispatch sets (`Dispatch::consts`).
     pub fn overrides(self) -> &'static [&'static str] {
         match self {
-            Kernel::LinearSkinny | Kernel::SwigluSkinny => &["NTOK", "NORM", "PAIRS", "LANES"],
+            Kernel::LinearSkinny | Kernel::SwigluSkinny => {
+                &["NTOK", "NORM", "PAIRS", "LANES", "ROWS"]
+            }
             Kernel::ExpertSplit => &["NQ", "D", "CAUSAL"],
             Kernel::CausalAttention => &["STAGED"],
             _ => &[],

@@ -193,6 +193,9 @@ fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
         skinny_min_lanes: Some(32),
         append_split: Some(true),
         submit_every: Some(3),
+        // Four rows a thread in every projection, however small.
+        skinny_rows: Some(4),
+        skinny_min_groups: Some(1),
         ..GpuOptions::default()
     }) else {
         return;
@@ -209,7 +212,7 @@ fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
         "a submit every 3 dispatches: {stats:?}"
     );
     let what = format!(
-        "f32 storage, workgroup reductions, staged causal scores, {} skinny steps, 32 to 128 lanes a row, a pass an op, splits of 128 positions, the append through the split kernels, a submit every 3 dispatches",
+        "f32 storage, workgroup reductions, staged causal scores, {} skinny steps, 32 to 128 lanes and four rows a thread, a pass an op, splits of 128 positions, the append through the split kernels, a submit every 3 dispatches",
         if pairs { "paired" } else { "single" }
     );
     report(&c, &what);
@@ -245,7 +248,10 @@ fn wgpu_split_buffers_match_the_cpu_reference() {
         // a short one.
         skinny_lanes: Some(128),
         skinny_min_lanes: Some(16),
-        // And submits after 2, 4, 8, ... dispatches.
+        // Two rows a thread in every projection; and submits after 2, 4,
+        // 8, ... dispatches.
+        skinny_rows: Some(2),
+        skinny_min_groups: Some(1),
         submit_every: Some(2),
         submit_grow: Some(true),
         ..GpuOptions::default()
