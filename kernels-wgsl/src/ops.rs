@@ -217,6 +217,18 @@ pub fn skinny_rows(rows: usize, lanes: usize, most: usize, min_groups: usize) ->
         .unwrap_or(1)
 }
 
+/// The skinny projections' pipeline constants (`NTOK`, `NORM`, `PAIRS`,
+/// `LANES`, `ROWS`; the tiled ones read none).
+fn skinny_consts(gpu: &Gpu, ntok: u32, norm_on: u32, lanes: usize, per_thread: usize) -> [u32; 5] {
+    [
+        ntok,
+        norm_on,
+        u32::from(gpu.skinny_pairs),
+        u(lanes),
+        u(per_thread),
+    ]
+}
+
 /// The grid of a projection of `n` tokens over `rows` weight rows: for the
 /// skinny kernels a workgroup of 128 threads for each `128 / lanes` row
 /// groups of `per_thread` rows (neither is read for the tiled ones).
@@ -345,13 +357,7 @@ fn project(
             Dispatch {
                 kernel,
                 vec4,
-                consts: [
-                    ntok,
-                    norm_on,
-                    u32::from(gpu.skinny_pairs),
-                    u(lanes),
-                    u(per_thread),
-                ],
+                consts: skinny_consts(gpu, ntok, norm_on, lanes, per_thread),
                 args: proj_args(
                     n,
                     in_words,
@@ -423,13 +429,7 @@ fn swiglu_with(
         ds.push(Dispatch {
             kernel,
             vec4,
-            consts: [
-                ntok,
-                norm_on,
-                u32::from(gpu.skinny_pairs),
-                u(lanes),
-                u(per_thread),
-            ],
+            consts: skinny_consts(gpu, ntok, norm_on, lanes, per_thread),
             args: proj_args(
                 n,
                 in_words,
