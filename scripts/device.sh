@@ -214,6 +214,8 @@ PY
       #                        while the host records the rest (session 11; default 0)
       #   SUBMIT_EVERY=8,SUBMIT_GROW=1  submits after 8, 16, 32, ... dispatches (session 12)
       #   SKINNY_ROWS=4/2      up to 4 (2) weight rows a skinny thread over one x load (session 12; 1)
+      #   ROW_CAUSAL=1 / ROW_EXPERT=1  the append's / the expert's attention by row
+      #                        (row_attention.wgsl: vector loads, no merge; session 12; off)
       #   SKINNY_PAIRS=0       single skinny steps (paired on GPUs since session 9)
       #   SKINNY_LANES=64      more lanes a long skinny row (128 doubled the append; 32)
       #   SKINNY_MIN_LANES=32  32 lanes a short skinny row (16 since session 11)
@@ -222,7 +224,7 @@ PY
       #   APPEND_SPLIT=1       the append's causal attention through the split
       #                        kernels (sessions 8-10; a workgroup a (row, head) since 11)
       # A variant may join several settings with commas (SPLIT_KEYS=24,SKINNY_MIN_LANES=16).
-      for v in ${WGPU_VARIANTS:-SKINNY_ROWS=4 SUBMIT_EVERY=8,SUBMIT_GROW=1 SKINNY_ROWS=4,SUBMIT_EVERY=8,SUBMIT_GROW=1 SKINNY_ROWS=2 SUBMIT_EVERY=32 SUBMIT_EVERY=16 SPLIT_KEYS=48 SKINNY_LANES=64 SKINNY_MIN_LANES=32 APPEND_SPLIT=1 SKINNY_PAIRS=0 SHARED_PASS=0}; do
+      for v in ${WGPU_VARIANTS:-ROW_CAUSAL=1,ROW_EXPERT=1 SKINNY_ROWS=4 SUBMIT_EVERY=8,SUBMIT_GROW=1 SKINNY_ROWS=4,SUBMIT_EVERY=8,SUBMIT_GROW=1 SKINNY_ROWS=2 SUBMIT_EVERY=32 SUBMIT_EVERY=16 SPLIT_KEYS=48 SKINNY_LANES=64 SKINNY_MIN_LANES=32 APPEND_SPLIT=1 SKINNY_PAIRS=0 SHARED_PASS=0}; do
         tag=$(echo "$v" | tr 'A-Z_,' 'a-z-+' | tr -d '=')
         settings="FASTSLOW_WGPU_${v//,/ FASTSLOW_WGPU_}"
         echo "=== opbench, then the expert tick and append, with $settings"

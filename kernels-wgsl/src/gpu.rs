@@ -67,6 +67,16 @@ pub struct GpuOptions {
     /// (the H200, session 11: the append at 40 / 100 frames 9.907 / 11.507
     /// ms with the split kernels, 8.827 / 9.953 without).
     pub append_split: Option<bool>,
+    /// The backbone's causal attention through `row_attention.wgsl` (a
+    /// workgroup a (row, head), a key row read by consecutive threads with
+    /// vector loads, every load of a block issued at once) where it does
+    /// not take the split kernels; `None`: `FASTSLOW_WGPU_ROW_CAUSAL=1` on,
+    /// else off (`causal_attention.wgsl`).
+    pub row_causal: Option<bool>,
+    /// The expert's attention through `row_attention.wgsl` (one dispatch, no
+    /// split and no merge); `None`: `FASTSLOW_WGPU_ROW_EXPERT=1` on, else
+    /// off (the split kernels).
+    pub row_expert: Option<bool>,
     /// Consecutive [`Gpu::run`] calls record into one open compute pass
     /// (each op its own pass otherwise: a pass boundary costs a command
     /// buffer split in wgpu, and on some drivers much more than a
@@ -309,6 +319,10 @@ pub struct Gpu {
     /// Short causal attention through the split kernels
     /// ([`GpuOptions::append_split`]).
     pub append_split: bool,
+    /// ([`GpuOptions::row_causal`]).
+    pub row_causal: bool,
+    /// ([`GpuOptions::row_expert`]).
+    pub row_expert: bool,
     /// Ops share one open compute pass ([`GpuOptions::shared_pass`]).
     pub shared_pass: bool,
     /// Cache positions a split is sized for ([`GpuOptions::split_keys`]).
@@ -510,6 +524,12 @@ impl Gpu {
         let append_split = opts
             .append_split
             .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_APPEND_SPLIT", false));
+        let row_causal = opts
+            .row_causal
+            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_ROW_CAUSAL", false));
+        let row_expert = opts
+            .row_expert
+            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_ROW_EXPERT", false));
         let shared_pass = opts
             .shared_pass
             .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_SHARED_PASS", true));
@@ -702,6 +722,8 @@ impl Gpu {
             causal_staged,
             skinny_pairs,
             append_split,
+            row_causal,
+            row_expert,
             shared_pass,
             split_keys,
             skinny_lanes,
@@ -772,6 +794,8 @@ impl Gpu {
             causal_staged: self.causal_staged,
             skinny_pairs: self.skinny_pairs,
             append_split: self.append_split,
+            row_causal: self.row_causal,
+            row_expert: self.row_expert,
             shared_pass: self.shared_pass,
             split_keys: self.split_keys,
             skinny_lanes: self.skinny_lanes,

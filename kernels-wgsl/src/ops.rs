@@ -546,6 +546,9 @@ pub fn causal_attention(
         let fixed = Visible::Fixed(u(start));
         return split_attention(gpu, qkv, g, kv, fixed, scratch, out);
     }
+    if gpu.row_causal {
+        return row_attention(gpu, qkv, g, kv, RowKeys::Causal(u(start)), out);
+    }
     let scale = 1.0 / (g.head_dim as f32).sqrt();
     gpu.run(&[Dispatch {
         kernel: Kernel::CausalAttention,
@@ -614,7 +617,65 @@ pub fn expert_attention(
     scratch: &ExpertScratch,
     out: &DevTensor,
 ) -> Result<()> {
+    // (The split kernels take the head dims that do not divide 128.)
+    if gpu.row_expert && check_head_dim("expert_attention", g.head_dim).is_ok() {
+        return row_attention(gpu, qkv, g, kv, RowKeys::Expert(visible), out);
+    }
     split_attention(gpu, qkv, g, kv, Visible::Device(visible), scratch, out)
+}
+
+/// The keys of [`row_attention`]'s rows.
+#[derive(Clone, Copy)]
+enum RowKeys<'a> {
+    /// Row r at position `start + r` sees cache positions `0..=start + r`.
+    Causal(u32),
+    /// Every row sees cache positions `0..` the u32 in this buffer (when the
+    /// work runs), then every row's own key and value in `qkv`.
+    Expert(&'a Buf),
+}
+
+/// Attention of each row of `qkv` over its keys, a workgroup a (row,
+/// head), one dispatch (`row_attention.wgsl`); vector loads where the head
+/// and the `qkv` rows are whole loads.
+fn row_attention(
+    gpu: &Gpu,
+    qkv: &DevTensor,
+    g: AttnGeom,
+    kv: KvLayer<'_>,
+    keys: RowKeys<'_>,
+    out: &DevTensor,
+) -> Result<()> {
+    let width = gpu.vector_load().values();
+    let vec4 = g.head_dim.is_multiple_of(width) && g.qkv_cols().is_multiple_of(width);
+    let scale = 1.0 / (g.head_dim as f32).sqrt();
+    let (start, causal, own, visible) = match keys {
+        RowKeys::Causal(start) => (start, 1, 0, gpu.dummy()),
+        RowKeys::Expert(b) => (u32::MAX, 0, u(qkv.rows), b),
+    };
+    gpu.run(&[Dispatch {
+        kernel: Kernel::RowAttention,
+        vec4,
+        consts: [0; 5],
+        args: vec![
+            u(g.heads),
+            u(g.kv_heads),
+            u(g.head_dim),
+            u(kv.capacity),
+            u(g.qkv_cols()),
+            scale.to_bits(),
+            start,
+            causal,
+            own,
+        ],
+        bufs: vec![
+            qkv.single("row attention qkv")?,
+            kv.k,
+            kv.v,
+            visible,
+            out.single("row attention out")?,
+        ],
+        groups: [u(qkv.rows), u(g.heads), 1],
+    }])
 }
 
 /// How many cache positions the split attention takes.

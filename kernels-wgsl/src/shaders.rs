@@ -100,6 +100,13 @@ pub const CAUSAL_ATTENTION: Source = Source {
     reduces: true,
     projects: false,
 };
+pub const ROW_ATTENTION: Source = Source {
+    name: "row_attention.wgsl",
+    text: include_str!("row_attention.wgsl"),
+    vector: true,
+    reduces: true,
+    projects: false,
+};
 pub const EXPERT_ATTENTION: Source = Source {
     name: "expert_attention.wgsl",
     text: include_str!("expert_attention.wgsl"),
@@ -109,7 +116,7 @@ pub const EXPERT_ATTENTION: Source = Source {
 };
 
 /// Every source file, for validation.
-pub const SOURCES: [Source; 8] = [
+pub const SOURCES: [Source; 9] = [
     RMSNORM,
     ADD,
     GATHER,
@@ -117,6 +124,7 @@ pub const SOURCES: [Source; 8] = [
     LINEAR_TILED,
     ROPE_APPEND,
     CAUSAL_ATTENTION,
+    ROW_ATTENTION,
     EXPERT_ATTENTION,
 ];
 
@@ -133,12 +141,13 @@ pub enum Kernel {
     SwigluTiled,
     RopeKvAppend,
     CausalAttention,
+    RowAttention,
     ExpertSplit,
     ExpertMerge,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 11] = [
+    pub const ALL: [Kernel; 12] = [
         Kernel::Rmsnorm,
         Kernel::Add,
         Kernel::Gather,
@@ -148,6 +157,7 @@ impl Kernel {
         Kernel::SwigluTiled,
         Kernel::RopeKvAppend,
         Kernel::CausalAttention,
+        Kernel::RowAttention,
         Kernel::ExpertSplit,
         Kernel::ExpertMerge,
     ];
@@ -161,6 +171,7 @@ impl Kernel {
             Kernel::LinearTiled | Kernel::SwigluTiled => LINEAR_TILED,
             Kernel::RopeKvAppend => ROPE_APPEND,
             Kernel::CausalAttention => CAUSAL_ATTENTION,
+            Kernel::RowAttention => ROW_ATTENTION,
             Kernel::ExpertSplit | Kernel::ExpertMerge => EXPERT_ATTENTION,
         }
     }
@@ -176,6 +187,7 @@ impl Kernel {
             Kernel::SwigluTiled => "swiglu_tiled",
             Kernel::RopeKvAppend => "rope_kv_append",
             Kernel::CausalAttention => "causal_attention",
+            Kernel::RowAttention => "row_attention",
             Kernel::ExpertSplit => "expert_split",
             Kernel::ExpertMerge => "expert_merge",
         }
@@ -213,6 +225,8 @@ impl Kernel {
             Kernel::RopeKvAppend => &[(1, false), (2, true), (3, false), (4, false)],
             // qkv, k cache, v cache, out (rw)
             Kernel::CausalAttention => &[(1, true), (2, true), (3, true), (4, false)],
+            // qkv, k cache, v cache, visible, out (rw)
+            Kernel::RowAttention => &[(1, true), (2, true), (3, true), (4, true), (5, false)],
             // qkv (queries, and the own keys and values), k cache, v cache,
             // n_visible, partial o (rw), partial m/l (rw)
             Kernel::ExpertSplit => &[
@@ -259,7 +273,9 @@ pub fn prelude(storage: Storage, load: Load) -> String {
         Storage::F16 => s.push_str("enable f16;\nalias S = f16;\n"),
         Storage::F32 => s.push_str("alias S = f32;\n"),
     }
-    // vdot3(w, x, g): the dot of w and x scaled by g; vsq(x): x . x.
+    // vdot3(w, x, g): the dot of w and x scaled by g; vsq(x): x . x; VW:
+    // the values of one load, vlo / vhi: values 0..3 and 4..7 of one as
+    // fp32 (zero past VW).
     s.push_str(match load {
         Load::Packed8 => {
             "alias V = vec4<u32>;\n\
@@ -267,19 +283,28 @@ pub fn prelude(storage: Storage, load: Load) -> String {
              fn hi4(a: V) -> vec4<f32> { return vec4<f32>(unpack2x16float(a.z), unpack2x16float(a.w)); }\n\
              fn vdot(a: V, b: V) -> f32 { return dot(lo4(a), lo4(b)) + dot(hi4(a), hi4(b)); }\n\
              fn vdot3(a: V, b: V, c: V) -> f32 { return dot(lo4(a) * lo4(c), lo4(b)) + dot(hi4(a) * hi4(c), hi4(b)); }\n\
-             fn vsq(a: V) -> f32 { return dot(lo4(a), lo4(a)) + dot(hi4(a), hi4(a)); }\n"
+             fn vsq(a: V) -> f32 { return dot(lo4(a), lo4(a)) + dot(hi4(a), hi4(a)); }\n\
+             const VW: u32 = 8u;\n\
+             fn vlo(a: V) -> vec4<f32> { return lo4(a); }\n\
+             fn vhi(a: V) -> vec4<f32> { return hi4(a); }\n"
         }
         Load::Vec4 => {
             "alias V = vec4<S>;\n\
              fn vdot(a: V, b: V) -> f32 { return dot(vec4<f32>(a), vec4<f32>(b)); }\n\
              fn vdot3(a: V, b: V, c: V) -> f32 { return dot(vec4<f32>(a) * vec4<f32>(c), vec4<f32>(b)); }\n\
-             fn vsq(a: V) -> f32 { let f = vec4<f32>(a); return dot(f, f); }\n"
+             fn vsq(a: V) -> f32 { let f = vec4<f32>(a); return dot(f, f); }\n\
+             const VW: u32 = 4u;\n\
+             fn vlo(a: V) -> vec4<f32> { return vec4<f32>(a); }\n\
+             fn vhi(a: V) -> vec4<f32> { return vec4<f32>(0.0); }\n"
         }
         Load::Scalar => {
             "alias V = S;\n\
              fn vdot(a: V, b: V) -> f32 { return f32(a) * f32(b); }\n\
              fn vdot3(a: V, b: V, c: V) -> f32 { return f32(a) * f32(c) * f32(b); }\n\
-             fn vsq(a: V) -> f32 { return f32(a) * f32(a); }\n"
+             fn vsq(a: V) -> f32 { return f32(a) * f32(a); }\n\
+             const VW: u32 = 1u;\n\
+             fn vlo(a: V) -> vec4<f32> { return vec4<f32>(f32(a), 0.0, 0.0, 0.0); }\n\
+             fn vhi(a: V) -> vec4<f32> { return vec4<f32>(0.0); }\n"
         }
     });
     s

@@ -28,18 +28,18 @@ fn validate(label: &str, text: &str) -> naga::Module {
 #[test]
 fn every_wgsl_variant_validates_with_naga() {
     let variants = all_variants();
-    // 2 storages each; the 2 files that use `V` (the projections, the
-    // gather) 3 more each (f16: packed and vec4 loads besides scalar; f32:
-    // vec4); twice for the 2 that reduce.
+    // Per file: 2 storages, and for the 3 that use `V` (the projections,
+    // the gather, the attention by row) 3 more loads (f16: packed and vec4
+    // besides scalar; f32: vec4); twice each for the 3 that reduce.
     let reducing = SOURCES.iter().filter(|s| s.reduces).count();
-    assert_eq!(reducing, 2);
+    assert_eq!(reducing, 3);
     let vector = SOURCES.iter().filter(|s| s.vector).count();
-    assert_eq!(vector, 2);
-    assert_eq!(
-        variants.len(),
-        2 * SOURCES.len() + 3 * vector + 2 * reducing,
-        "variants: {variants:?}"
-    );
+    assert_eq!(vector, 3);
+    let expected: usize = SOURCES
+        .iter()
+        .map(|s| (if s.vector { 5 } else { 2 }) * (if s.reduces { 2 } else { 1 }))
+        .sum();
+    assert_eq!(variants.len(), expected, "variants: {variants:?}");
     for (label, text) in &variants {
         validate(label, text);
         println!("naga: {label} ok");

@@ -126,6 +126,11 @@ fn small_suite(c: &mut Checker<'_, WgpuBackend>) {
     // A residual projection handing its rows to the next pre-norm projection.
     c.residual_then_prenorm(10, 128, 64, 192, false);
     c.residual_then_prenorm(4, 344, 128, 344, true);
+    attention_suite(c);
+}
+
+/// The causal and the expert attention at the suite's shapes.
+fn attention_suite<B: Backend>(c: &mut Checker<'_, B>) {
     for shape in [TINY, FIXTURE] {
         c.causal(shape, 0, 1);
         c.causal(shape, 0, 40);
@@ -137,8 +142,9 @@ fn small_suite(c: &mut Checker<'_, WgpuBackend>) {
     c.expert(TINY, 64, &[0, 3, 64], 16);
     c.expert(FIXTURE, 64, &[0, 17], 1);
     // Head dims whose vec4 count is not a multiple of 4 (the split
-    // attention's score tail; the causal attention takes divisors of 128).
-    for head_dim in [20, 8] {
+    // attention's score tail; the causal attention takes divisors of 128),
+    // and one whose rows are no whole packed load (4: the scalar load).
+    for head_dim in [20, 8, 4] {
         let odd = AttnShape {
             heads: 2,
             kv_heads: 1,
@@ -148,6 +154,34 @@ fn small_suite(c: &mut Checker<'_, WgpuBackend>) {
             c.causal(odd, 20, 4);
         }
         c.expert(odd, 64, &[0, 29], 10);
+    }
+}
+
+/// The attention by row (`row_attention.wgsl`, `FASTSLOW_WGPU_ROW_CAUSAL`
+/// and `FASTSLOW_WGPU_ROW_EXPERT`): the attention checks in the adapter's
+/// storage (packed loads of 8 halves where it has f16) and in f32 (loads
+/// of 4), and at LLaMA-7B's heads (blocks of 128 keys, 16 loads a thread).
+#[test]
+fn wgpu_attention_by_row_matches_the_cpu_reference() {
+    for storage in [None, Some(Storage::F32)] {
+        let Some(b) = backend_with(&GpuOptions {
+            storage,
+            row_causal: Some(true),
+            row_expert: Some(true),
+            ..GpuOptions::default()
+        }) else {
+            return;
+        };
+        let mut c = Checker::new(&b, 0x20a);
+        attention_suite(&mut c);
+        let llama = AttnShape {
+            heads: 32,
+            kv_heads: 32,
+            head_dim: 128,
+        };
+        c.causal(llama, 203, 4);
+        c.expert(llama, 448, &[0, 200, 440], 10);
+        report(&c, &format!("attention by row, {}", b.name()));
     }
 }
 
