@@ -14,6 +14,9 @@
 #                                 space-separated list of FASTSLOW_WGPU_ settings without the
 #                                 prefix, e.g. "SPLIT_KEYS=24"; about 7 minutes; WGPU_QUICK=1: no
 #                                 opbench and no prefill, for a short call)
+#   scripts/device.sh wgpuab      a short wgpu A/B: the row attention's op checks on the GPU,
+#                                 then expert tick and append at 40 frames, the defaults and
+#                                 each of WGPU_VARIANTS, then CUDA (about 2 minutes)
 #   scripts/device.sh ab          prefill, append and expert on llama7b with programmatic
 #                                 dependent launch on and off (FASTSLOW_PDL), both
 #                                 tensor-core projection versions (FASTSLOW_TC), the
@@ -236,6 +239,27 @@ PY
       done
       # (The causal attention's staged scores, FASTSLOW_WGPU_CAUSAL_STAGED=1, were
       # slower on the H200 in session 8 and are off; the op checks still run them.)
+      ;;
+    wgpuab)
+      vulkan_setup
+      llama7b_model
+      "$bin/wgpu_backend" wgpu_attention_by_row --nocapture --test-threads 1 2>&1 | grep -v XDG_RUNTIME \
+        | tee "$OUT/wgpu_backend-row.log" | grep -E "op checks|passed|failed|panicked" | tail -4
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      for v in - ${WGPU_VARIANTS:-ROW_CAUSAL=1,ROW_EXPERT=1,SKINNY_ROWS=4,SUBMIT_EVERY=8,SUBMIT_GROW=1}; do
+        settings=""
+        [ "$v" = - ] || settings="FASTSLOW_WGPU_${v//,/ FASTSLOW_WGPU_}"
+        tag=$(echo "$v" | tr 'A-Z_,' 'a-z-+' | tr -d '=')
+        echo "=== wgpu, ${settings:-defaults}"
+        env $settings "$bin/fastslow" bench --backend wgpu $model --history 40 --stages "expert,append" --runs 50 \
+          --non-blocking false --json "$OUT/bench-wgpuab-$tag.json" 2>&1 | grep -v INFO | tee "$OUT/bench-wgpuab-$tag.log" \
+          | grep -E "^(expert|append)|host a run|on the device|rror"
+        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      done
+      echo "=== cuda"
+      "$bin/fastslow" bench --backend cuda $model --history 40 --stages "expert,append" --runs 50 --non-blocking false \
+        --json "$OUT/bench-wgpuab-cuda.json" 2>&1 | grep -v INFO | tee "$OUT/bench-wgpuab-cuda.log" | grep -E "^(expert|append)|rror"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     ab)
       llama7b_model
