@@ -99,6 +99,13 @@ candidate() {
 }
 # The Vulkan loader carried in .gl (scripts/fetch-vulkan-loader.sh) and the
 # NVIDIA driver's ICD, for wgpu on the GPU.
+# A wgpu variant: "-" (the defaults) or comma-joined settings without the
+# FASTSLOW_WGPU_ prefix, as $settings (for env) and $tag (for file names).
+wgpu_variant() {
+  settings=""
+  [ "$1" = - ] || settings="FASTSLOW_WGPU_${1//,/ FASTSLOW_WGPU_}"
+  tag=$(echo "$1" | tr 'A-Z_,' 'a-z-+' | tr -d '=')
+}
 vulkan_setup() {
   for f in .gl/*.deb; do dpkg -x "$f" /; done
   ldconfig
@@ -228,8 +235,7 @@ PY
       #                        kernels (sessions 8-10; a workgroup a (row, head) since 11)
       # A variant may join several settings with commas (SPLIT_KEYS=24,SKINNY_MIN_LANES=16).
       for v in ${WGPU_VARIANTS:-ROW_CAUSAL=1,ROW_EXPERT=1 SKINNY_ROWS=4 SUBMIT_EVERY=8,SUBMIT_GROW=1 SKINNY_ROWS=4,SUBMIT_EVERY=8,SUBMIT_GROW=1 SKINNY_ROWS=2 SUBMIT_EVERY=32 SUBMIT_EVERY=16 SPLIT_KEYS=48 SKINNY_LANES=64 SKINNY_MIN_LANES=32 APPEND_SPLIT=1 SKINNY_PAIRS=0 SHARED_PASS=0}; do
-        tag=$(echo "$v" | tr 'A-Z_,' 'a-z-+' | tr -d '=')
-        settings="FASTSLOW_WGPU_${v//,/ FASTSLOW_WGPU_}"
+        wgpu_variant "$v"
         echo "=== opbench, then the expert tick and append, with $settings"
         [ "${WGPU_QUICK:-0}" = 1 ] || env $settings SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
           | tee "$OUT/opbench-llama7b-wgpu-$tag.txt" | grep -E "rmsnorm \[10|n 10 \[|n 4 \[4096 -> 4096|attention"
@@ -247,9 +253,7 @@ PY
         | tee "$OUT/wgpu_backend-row.log" | grep -E "op checks|passed|failed|panicked" | tail -4
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       for v in - ${WGPU_VARIANTS:-ROW_CAUSAL=1,ROW_EXPERT=1,SKINNY_ROWS=4,SUBMIT_EVERY=8,SUBMIT_GROW=1}; do
-        settings=""
-        [ "$v" = - ] || settings="FASTSLOW_WGPU_${v//,/ FASTSLOW_WGPU_}"
-        tag=$(echo "$v" | tr 'A-Z_,' 'a-z-+' | tr -d '=')
+        wgpu_variant "$v"
         echo "=== wgpu, ${settings:-defaults}"
         env $settings "$bin/fastslow" bench --backend wgpu $model --history 40 --stages "expert,append" --runs 50 \
           --non-blocking false --json "$OUT/bench-wgpuab-$tag.json" 2>&1 | grep -v INFO | tee "$OUT/bench-wgpuab-$tag.log" \

@@ -153,12 +153,22 @@ pub struct HostWork {
 impl HostWork {
     /// What happened between `before` and `self`, per run of `runs`.
     pub fn per_run_since(self, before: HostWork, runs: usize) -> HostWork {
-        let n = runs.max(1) as f64;
         HostWork {
-            dispatches: (self.dispatches - before.dispatches) / n,
-            submits: (self.submits - before.submits) / n,
-            record_ms: (self.record_ms - before.record_ms) / n,
-            submit_ms: (self.submit_ms - before.submit_ms) / n,
+            dispatches: self.dispatches - before.dispatches,
+            submits: self.submits - before.submits,
+            record_ms: self.record_ms - before.record_ms,
+            submit_ms: self.submit_ms - before.submit_ms,
+        }
+        .scaled(1.0 / runs.max(1) as f64)
+    }
+
+    /// Every figure times `factor`.
+    pub fn scaled(self, factor: f64) -> HostWork {
+        HostWork {
+            dispatches: self.dispatches * factor,
+            submits: self.submits * factor,
+            record_ms: self.record_ms * factor,
+            submit_ms: self.submit_ms * factor,
         }
     }
 }

@@ -144,12 +144,7 @@ impl Timing {
             p99_ms: self.p99_ms * factor,
             runs: self.runs,
             device_median_ms: self.device_median_ms.map(|d| d * factor),
-            host: self.host.map(|h| HostWork {
-                dispatches: h.dispatches * factor,
-                submits: h.submits * factor,
-                record_ms: h.record_ms * factor,
-                submit_ms: h.submit_ms * factor,
-            }),
+            host: self.host.map(|h| h.scaled(factor)),
         }
     }
 }

@@ -138,135 +138,135 @@ fn zero_rows() -> Rows {
 
 // The terms of one x load with the thread's weight loads at the same k
 // (rows past ROWS are zero and never loaded).
-fn terms(xv: V, w0: V, w1: V, w2: V, w3: V, gv: V) -> vec4<f32> {
-    var v = vec4<f32>(term(w0, xv, gv), 0.0, 0.0, 0.0);
+fn terms(xv: V, ws: W4, gv: V) -> vec4<f32> {
+    var v = vec4<f32>(term(ws.w0, xv, gv), 0.0, 0.0, 0.0);
     if (ROWS > 1u) {
-        v.y = term(w1, xv, gv);
+        v.y = term(ws.w1, xv, gv);
     }
     if (ROWS > 2u) {
-        v.z = term(w2, xv, gv);
-        v.w = term(w3, xv, gv);
+        v.z = term(ws.w2, xv, gv);
+        v.w = term(ws.w3, xv, gv);
     }
     return v;
 }
 
-// `a` plus every token's terms of the weight loads w0..w3 at load index k
+// `a` plus every token's terms of the weight loads `ws` at load index k
 // (times the norm weight there with NORM), and with NORM every token's
 // x . x: one x load a token for all the thread's rows.
-fn rows_dots(a: Rows, k: u32, w0: V, w1: V, w2: V, w3: V) -> Rows {
+fn rows_dots(a: Rows, k: u32, ws: W4) -> Rows {
     var r = a;
-    var gv = w0;
+    var gv = ws.w0;
     if (NORM != 0u) {
         gv = gamma[k];
     }
     {
         let x0 = x[k];
-        r.t0 += terms(x0, w0, w1, w2, w3, gv);
+        r.t0 += terms(x0, ws, gv);
         if (NORM != 0u) {
             r.sq.a0.x += vsq(x0);
         }
     }
     if (NTOK > 1u) {
         let x1 = x[p.in_v + k];
-        r.t1 += terms(x1, w0, w1, w2, w3, gv);
+        r.t1 += terms(x1, ws, gv);
         if (NORM != 0u) {
             r.sq.a0.y += vsq(x1);
         }
     }
     if (NTOK > 2u) {
         let x2 = x[2u * p.in_v + k];
-        r.t2 += terms(x2, w0, w1, w2, w3, gv);
+        r.t2 += terms(x2, ws, gv);
         if (NORM != 0u) {
             r.sq.a0.z += vsq(x2);
         }
     }
     if (NTOK > 3u) {
         let x3 = x[3u * p.in_v + k];
-        r.t3 += terms(x3, w0, w1, w2, w3, gv);
+        r.t3 += terms(x3, ws, gv);
         if (NORM != 0u) {
             r.sq.a0.w += vsq(x3);
         }
     }
     if (NTOK > 4u) {
         let x4 = x[4u * p.in_v + k];
-        r.t4 += terms(x4, w0, w1, w2, w3, gv);
+        r.t4 += terms(x4, ws, gv);
         if (NORM != 0u) {
             r.sq.a1.x += vsq(x4);
         }
     }
     if (NTOK > 5u) {
         let x5 = x[5u * p.in_v + k];
-        r.t5 += terms(x5, w0, w1, w2, w3, gv);
+        r.t5 += terms(x5, ws, gv);
         if (NORM != 0u) {
             r.sq.a1.y += vsq(x5);
         }
     }
     if (NTOK > 6u) {
         let x6 = x[6u * p.in_v + k];
-        r.t6 += terms(x6, w0, w1, w2, w3, gv);
+        r.t6 += terms(x6, ws, gv);
         if (NORM != 0u) {
             r.sq.a1.z += vsq(x6);
         }
     }
     if (NTOK > 7u) {
         let x7 = x[7u * p.in_v + k];
-        r.t7 += terms(x7, w0, w1, w2, w3, gv);
+        r.t7 += terms(x7, ws, gv);
         if (NORM != 0u) {
             r.sq.a1.w += vsq(x7);
         }
     }
     if (NTOK > 8u) {
         let x8 = x[8u * p.in_v + k];
-        r.t8 += terms(x8, w0, w1, w2, w3, gv);
+        r.t8 += terms(x8, ws, gv);
         if (NORM != 0u) {
             r.sq.a2.x += vsq(x8);
         }
     }
     if (NTOK > 9u) {
         let x9 = x[9u * p.in_v + k];
-        r.t9 += terms(x9, w0, w1, w2, w3, gv);
+        r.t9 += terms(x9, ws, gv);
         if (NORM != 0u) {
             r.sq.a2.y += vsq(x9);
         }
     }
     if (NTOK > 10u) {
         let x10 = x[10u * p.in_v + k];
-        r.t10 += terms(x10, w0, w1, w2, w3, gv);
+        r.t10 += terms(x10, ws, gv);
         if (NORM != 0u) {
             r.sq.a2.z += vsq(x10);
         }
     }
     if (NTOK > 11u) {
         let x11 = x[11u * p.in_v + k];
-        r.t11 += terms(x11, w0, w1, w2, w3, gv);
+        r.t11 += terms(x11, ws, gv);
         if (NORM != 0u) {
             r.sq.a2.w += vsq(x11);
         }
     }
     if (NTOK > 12u) {
         let x12 = x[12u * p.in_v + k];
-        r.t12 += terms(x12, w0, w1, w2, w3, gv);
+        r.t12 += terms(x12, ws, gv);
         if (NORM != 0u) {
             r.sq.a3.x += vsq(x12);
         }
     }
     if (NTOK > 13u) {
         let x13 = x[13u * p.in_v + k];
-        r.t13 += terms(x13, w0, w1, w2, w3, gv);
+        r.t13 += terms(x13, ws, gv);
         if (NORM != 0u) {
             r.sq.a3.y += vsq(x13);
         }
     }
     if (NTOK > 14u) {
         let x14 = x[14u * p.in_v + k];
-        r.t14 += terms(x14, w0, w1, w2, w3, gv);
+        r.t14 += terms(x14, ws, gv);
         if (NORM != 0u) {
             r.sq.a3.z += vsq(x14);
         }
     }
     if (NTOK > 15u) {
         let x15 = x[15u * p.in_v + k];
-        r.t15 += terms(x15, w0, w1, w2, w3, gv);
+        r.t15 += terms(x15, ws, gv);
         if (NORM != 0u) {
             r.sq.a3.w += vsq(x15);
         }
@@ -284,30 +284,48 @@ fn row_of(a: Rows, i: u32) -> Acc {
     );
 }
 
-// Weight load k of the row at `base` when the thread has a row `i`, else
-// zero (not loaded).
-fn wload(i: u32, base: u32, k: u32) -> V {
-    if (ROWS > i) {
-        return w[base + k];
-    }
-    return V();
+// A thread's weight loads at one k, one a row (rows past ROWS zero).
+struct W4 {
+    w0: V,
+    w1: V,
+    w2: V,
+    w3: V,
 }
 
-fn uload(i: u32, base: u32, k: u32) -> V {
-    if (ROWS > i) {
-        return u[base + k];
-    }
-    return V();
+// The load indices of a thread's rows r0 + i RPW, i < 4, of the weight
+// whose row 0 is row0; rows past the projection's clamped to r0 (their
+// sums are dropped).
+fn row_bases(r0: u32, row0: u32) -> vec4<u32> {
+    let r = vec4<u32>(r0) + vec4<u32>(0u, 1u, 2u, 3u) * RPW;
+    let rows = select(r, vec4<u32>(r0), r >= vec4<u32>(p.rows));
+    return (vec4<u32>(row0) + rows) * p.in_v;
 }
 
-// The load index of row i of a thread whose first row is r0 (rows RPW
-// apart), clamped to r0 past the projection's rows (its sums are dropped).
-fn row_base(r0: u32, i: u32, row0: u32) -> u32 {
-    var r = r0 + i * RPW;
-    if (r >= p.rows) {
-        r = r0;
+// Load k of each of the thread's ROWS rows of `w` (bases from row_bases);
+// the others are not loaded.
+fn wloads(b: vec4<u32>, k: u32) -> W4 {
+    var ws = W4(w[b.x + k], V(), V(), V());
+    if (ROWS > 1u) {
+        ws.w1 = w[b.y + k];
     }
-    return (row0 + r) * p.in_v;
+    if (ROWS > 2u) {
+        ws.w2 = w[b.z + k];
+        ws.w3 = w[b.w + k];
+    }
+    return ws;
+}
+
+// The same from `u` (SwiGLU's up rows).
+fn uloads(b: vec4<u32>, k: u32) -> W4 {
+    var ws = W4(u[b.x + k], V(), V(), V());
+    if (ROWS > 1u) {
+        ws.w1 = u[b.y + k];
+    }
+    if (ROWS > 2u) {
+        ws.w2 = u[b.z + k];
+        ws.w3 = u[b.w + k];
+    }
+    return ws;
 }
 
 // The partials go through `red`, token-major; the sums of squares (NORM
@@ -369,26 +387,16 @@ fn linear_skinny(
     let r0 = first + g;
     var a = zero_rows();
     if (r0 < p.rows) {
-        let b0 = row_base(r0, 0u, p.w_row0);
-        let b1 = row_base(r0, 1u, p.w_row0);
-        let b2 = row_base(r0, 2u, p.w_row0);
-        let b3 = row_base(r0, 3u, p.w_row0);
+        let b = row_bases(r0, p.w_row0);
         var k = lane;
         // PAIRS: two weight loads a row issued before either is used.
         for (; PAIRS != 0u && k + LANES < p.in_v; k += 2u * LANES) {
-            let k1 = k + LANES;
-            let wa0 = wload(0u, b0, k);
-            let wa1 = wload(1u, b1, k);
-            let wa2 = wload(2u, b2, k);
-            let wa3 = wload(3u, b3, k);
-            let wb0 = wload(0u, b0, k1);
-            let wb1 = wload(1u, b1, k1);
-            let wb2 = wload(2u, b2, k1);
-            let wb3 = wload(3u, b3, k1);
-            a = rows_dots(rows_dots(a, k, wa0, wa1, wa2, wa3), k1, wb0, wb1, wb2, wb3);
+            let wa = wloads(b, k);
+            let wb = wloads(b, k + LANES);
+            a = rows_dots(rows_dots(a, k, wa), k + LANES, wb);
         }
         for (; k < p.in_v; k += LANES) {
-            a = rows_dots(a, k, wload(0u, b0, k), wload(1u, b1, k), wload(2u, b2, k), wload(3u, b3, k));
+            a = rows_dots(a, k, wloads(b, k));
         }
     }
     let inv = norm_scale(lid, a.sq);
@@ -438,39 +446,20 @@ fn swiglu_skinny(
     var ag = zero_rows();
     var au = zero_rows();
     if (r0 < p.rows) {
-        let g0 = row_base(r0, 0u, p.w_row0);
-        let g1 = row_base(r0, 1u, p.w_row0);
-        let g2 = row_base(r0, 2u, p.w_row0);
-        let g3 = row_base(r0, 3u, p.w_row0);
-        let u0 = row_base(r0, 0u, p.up_row0);
-        let u1 = row_base(r0, 1u, p.up_row0);
-        let u2 = row_base(r0, 2u, p.up_row0);
-        let u3 = row_base(r0, 3u, p.up_row0);
+        let gb = row_bases(r0, p.w_row0);
+        let ub = row_bases(r0, p.up_row0);
         var k = lane;
         for (; PAIRS != 0u && k + LANES < p.in_v; k += 2u * LANES) {
-            let k1 = k + LANES;
-            let ga0 = wload(0u, g0, k);
-            let ga1 = wload(1u, g1, k);
-            let ga2 = wload(2u, g2, k);
-            let ga3 = wload(3u, g3, k);
-            let gb0 = wload(0u, g0, k1);
-            let gb1 = wload(1u, g1, k1);
-            let gb2 = wload(2u, g2, k1);
-            let gb3 = wload(3u, g3, k1);
-            let ua0 = uload(0u, u0, k);
-            let ua1 = uload(1u, u1, k);
-            let ua2 = uload(2u, u2, k);
-            let ua3 = uload(3u, u3, k);
-            let ub0 = uload(0u, u0, k1);
-            let ub1 = uload(1u, u1, k1);
-            let ub2 = uload(2u, u2, k1);
-            let ub3 = uload(3u, u3, k1);
-            ag = rows_dots(rows_dots(ag, k, ga0, ga1, ga2, ga3), k1, gb0, gb1, gb2, gb3);
-            au = rows_dots(rows_dots(au, k, ua0, ua1, ua2, ua3), k1, ub0, ub1, ub2, ub3);
+            let ga = wloads(gb, k);
+            let gc = wloads(gb, k + LANES);
+            let ua = uloads(ub, k);
+            let uc = uloads(ub, k + LANES);
+            ag = rows_dots(rows_dots(ag, k, ga), k + LANES, gc);
+            au = rows_dots(rows_dots(au, k, ua), k + LANES, uc);
         }
         for (; k < p.in_v; k += LANES) {
-            ag = rows_dots(ag, k, wload(0u, g0, k), wload(1u, g1, k), wload(2u, g2, k), wload(3u, g3, k));
-            au = rows_dots(au, k, uload(0u, u0, k), uload(1u, u1, k), uload(2u, u2, k), uload(3u, u3, k));
+            ag = rows_dots(ag, k, wloads(gb, k));
+            au = rows_dots(au, k, uloads(ub, k));
         }
     }
     let inv = norm_scale(lid, ag.sq);
