@@ -36,6 +36,9 @@ cp "${CARGO_TARGET_DIR:-target}/release/examples/opbench" "$out/"
 # The persistent expert kernel alone, timed and traced (scripts/device.sh stack).
 cargo build --release --locked -p fastslow-kernels-cuda --example stack_trace
 cp "${CARGO_TARGET_DIR:-target}/release/examples/stack_trace" "$out/"
+# A dependent kernel's cost apart from its work (scripts/device.sh launchfloor).
+cargo build --release --locked -p fastslow-kernels-cuda --example launch_floor
+cp "${CARGO_TARGET_DIR:-target}/release/examples/launch_floor" "$out/"
 # FASTSLOW_BASELINE_REV=REV: also `fastslow` built at REV (its own worktree and
 # target directory under /tmp), as .dev/bin/fastslow-baseline, for
 # `scripts/device.sh baseline` (the same bench by both binaries in one call).
@@ -48,7 +51,7 @@ if [ -n "${FASTSLOW_BASELINE_REV:-}" ]; then
   git -C "$tree" rev-parse HEAD > "$out/baseline-rev.txt"
   git worktree remove --force "$tree"
 fi
-strip "$out"/fastslow* "$out"/backend_ops "$out"/cuda_end_to_end "$out"/nvrtc "$out"/wgpu_backend "$out"/stages "$out"/opbench
+strip "$out"/fastslow* "$out"/backend_ops "$out"/cuda_end_to_end "$out"/nvrtc "$out"/wgpu_backend "$out"/stages "$out"/opbench "$out"/launch_floor "$out"/stack_trace
 cp tests/fixtures/make_fixture.py tests/fixtures/torch_reference.py "$out/"
 ls -la "$out"
 du -sh "$out"

@@ -49,6 +49,11 @@
 #                                 the defaults and FASTSLOW_PREFETCH=1; " ": none)
 #   scripts/device.sh stackprofile  ncu (stall reasons, memory) on one launch of the persistent
 #                                 expert kernel (stack_trace)
+#   scripts/device.sh launchfloor what a dependent kernel costs apart from its work: chains of
+#                                 224 chain_step kernels in a graph, PDL on and off, with and
+#                                 without a DRAM read a kernel (launch_floor; seconds)
+#   scripts/device.sh expertncu   ncu (stall reasons, memory, launch) on the expert tick's
+#                                 attention and skinny projections, 8 launches (about 2 minutes)
 #   scripts/device.sh stack       the expert's layers as one persistent kernel
 #                                 (FASTSLOW_EXPERT_STACK=1): its op checks, then the expert
 #                                 tick fused and op by op on llama7b, and the whole tick with
@@ -284,6 +289,24 @@ PY
       FASTSLOW_SLOW_QUEUE=2 "$bin/fastslow" bench --backend cuda $model --history 40 --stages LMDrive \
         --json "$OUT/bench-slowqueue2.json" 2>&1 | tee "$OUT/bench-slowqueue2.log" | tail -8
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      ;;
+    launchfloor)
+      timeout 60 "$bin/launch_floor" 2>&1 | tee "$OUT/launch-floor.txt"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      ;;
+    expertncu)
+      # Why the tick's kernels take 3-4 times their bytes: where their warps
+      # stall (an instruction fetch shows as "No Instruction"), one layer's worth.
+      ncu=$(command -v ncu || ls /usr/local/cuda/bin/ncu 2>/dev/null)
+      [ -n "$ncu" ] || { echo "expertncu: ncu not found"; status=1; continue; }
+      llama7b_model
+      timeout 150 "$ncu" -k regex:"expert_attention|linear_skinny|swiglu_skinny|rmsnorm" --launch-skip 100 --launch-count 8 \
+        --section SpeedOfLight --section MemoryWorkloadAnalysis --section WarpStateStats --section SchedulerStats \
+        --section LaunchStats --section Occupancy --section InstructionStats \
+        "$bin/fastslow" bench --backend cuda --model /tmp/llama7b --history 40 --stages expert --runs 2 --warmup 1 \
+        --non-blocking false > "$OUT/ncu-expert.txt" 2>&1
+      [ $? -eq 0 ] || status=1
+      grep -E "^  [a-z_]+.*\(|Duration|DRAM Throughput|Stall|Warp Cycles Per Issued|No Eligible|Registers|Achieved Occupancy" "$OUT/ncu-expert.txt" | head -120
       ;;
     stack)
       echo "=== backend_ops: the fused expert stack against the CPU and the CUDA ops"

@@ -91,6 +91,12 @@ pub const SOURCES: &[Source] = &[
         kernels: &["prefetch_to_l2"],
     },
     Source {
+        name: "launch_floor.cu",
+        prelude: "",
+        code: include_str!("launch_floor.cu"),
+        kernels: &["chain_step"],
+    },
+    Source {
         name: "expert_stack.cu",
         prelude: ATTENTION_TILES,
         code: include_str!("expert_stack.cu"),
