@@ -52,6 +52,10 @@
 #   scripts/device.sh launchfloor what a dependent kernel costs apart from its work: chains of
 #                                 224 chain_step kernels in a graph, PDL on and off, with and
 #                                 without a DRAM read a kernel (launch_floor; seconds)
+#   scripts/device.sh cudaprofile the CUDA expert tick and append at 40 frames, device time by
+#                                 kernel (FASTSLOW_CUDA_PROFILE=1)
+#   scripts/device.sh stacktrace  the persistent expert kernel alone, timed and traced
+#   DEVICE_BUDGET=S scripts/device.sh T1 T2 ...   skips a target whose usual time no longer fits in S s
 #   scripts/device.sh expertncu   ncu (stall reasons, memory, launch) on the expert tick's
 #                                 attention and skinny projections, 8 launches (about 2 minutes)
 #   scripts/device.sh stack       the expert's layers as one persistent kernel
@@ -118,8 +122,26 @@ vulkan_setup() {
   [ -e "$icd" ] && export VK_DRIVER_FILES=$icd
   export WGPU_BACKEND=vulkan
 }
+# DEVICE_BUDGET=S: a target whose usual time (below; 0 where not known) no
+# longer fits in the S seconds from the script's start is skipped, so that a
+# session with little device time can name every target it wants in order
+# of value and get as many as fit.
+usual_seconds() {
+  case "$1" in
+    launchfloor) echo 20 ;;
+    cudaprofile) echo 45 ;;
+    stacktrace) echo 30 ;;
+    expertncu) echo 90 ;;
+    wgpuab) set -- ${WGPU_VARIANTS:-one}; echo $((60 + 25 * $#)) ;;
+    *) echo 0 ;;
+  esac
+}
 status=0
 for what in "$@"; do
+  if [ -n "${DEVICE_BUDGET:-}" ] && [ $((SECONDS + $(usual_seconds "$what"))) -gt "$DEVICE_BUDGET" ]; then
+    echo "=== $what skipped: about $(usual_seconds "$what") s, $((DEVICE_BUDGET - SECONDS)) s of DEVICE_BUDGET left"
+    continue
+  fi
   case "$what" in
     tests)
       "$bin/nvrtc" --nocapture 2>&1 | grep -E "test result|sm_90|FAILED|panicked" | tail -3
@@ -288,6 +310,19 @@ PY
       echo "=== the non-blocking figure with the slow stream yielding to ticks (FASTSLOW_SLOW_QUEUE=2, the default)"
       FASTSLOW_SLOW_QUEUE=2 "$bin/fastslow" bench --backend cuda $model --history 40 --stages LMDrive \
         --json "$OUT/bench-slowqueue2.json" 2>&1 | tee "$OUT/bench-slowqueue2.log" | tail -8
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      ;;
+    cudaprofile)
+      # Device time by kernel of the expert tick and the append (FASTSLOW_CUDA_PROFILE:
+      # each kernel between events, eager, so each kernel's whole duration; kernels-cuda/src/profile.rs).
+      llama7b_model
+      FASTSLOW_CUDA_PROFILE=1 timeout 60 "$bin/fastslow" bench --backend cuda --model /tmp/llama7b --history 40 \
+        --stages expert,append --runs 20 --warmup 3 --non-blocking false > "$OUT/profile-cuda.log" 2>&1
+      [ $? -eq 0 ] || status=1
+      head -c 6000 "$OUT/profile-cuda.log"
+      ;;
+    stacktrace)
+      timeout 60 "$bin/stack_trace" 2>&1 | tee "$OUT/stack-trace.txt"
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     launchfloor)
