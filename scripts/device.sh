@@ -106,8 +106,18 @@ candidate() {
   [ "$1" = - ] && settings=""
   tag=${1//[^A-Za-z0-9=]/_}
 }
-# The Vulkan loader carried in .gl (scripts/fetch-vulkan-loader.sh) and the
-# NVIDIA driver's ICD, for wgpu on the GPU.
+# The CUDA device time by kernel (FASTSLOW_CUDA_PROFILE=1: each kernel between
+# events, eagerly, so each kernel's whole duration; kernels-cuda/src/profile.rs)
+# of candidate $1 on llama7b at 40 frames, stages $2.
+cuda_profile() {
+  candidate "$1"
+  llama7b_model
+  echo "=== cuda profile: device time by kernel, llama7b at 40 frames, ${settings:-defaults}"
+  env $settings FASTSLOW_CUDA_PROFILE=1 timeout 120 "$bin/fastslow" bench --backend cuda $model --history 40 \
+    --stages "$2" --runs 20 --warmup 3 --non-blocking false 2>&1 | grep -v INFO \
+    | tee "$OUT/profile-cuda-$tag.log" | grep -E "^(expert|append|prefill)|all|between| [0-9.]+%$" | head -60
+  [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+}
 # A wgpu variant: "-" (the defaults) or comma-joined settings without the
 # FASTSLOW_WGPU_ prefix, as $settings (for env) and $tag (for file names).
 wgpu_variant() {
@@ -115,6 +125,13 @@ wgpu_variant() {
   [ "$1" = - ] || settings="FASTSLOW_WGPU_${1//,/ FASTSLOW_WGPU_}"
   tag=$(echo "$1" | tr 'A-Z_,' 'a-z-+' | tr -d '=')
 }
+# ncu, as $ncu; false (the target fails) where the machine has none.
+find_ncu() {
+  ncu=$(command -v ncu || ls /usr/local/cuda/bin/ncu 2>/dev/null)
+  [ -n "$ncu" ] || { echo "$1: ncu not found"; return 1; }
+}
+# The Vulkan loader carried in .gl (scripts/fetch-vulkan-loader.sh) and the
+# NVIDIA driver's ICD, for wgpu on the GPU.
 vulkan_setup() {
   for f in .gl/*.deb; do dpkg -x "$f" /; done
   ldconfig
@@ -313,13 +330,7 @@ PY
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     cudaprofile)
-      # Device time by kernel of the expert tick and the append (FASTSLOW_CUDA_PROFILE:
-      # each kernel between events, eager, so each kernel's whole duration; kernels-cuda/src/profile.rs).
-      llama7b_model
-      FASTSLOW_CUDA_PROFILE=1 timeout 60 "$bin/fastslow" bench --backend cuda --model /tmp/llama7b --history 40 \
-        --stages expert,append --runs 20 --warmup 3 --non-blocking false > "$OUT/profile-cuda.log" 2>&1
-      [ $? -eq 0 ] || status=1
-      head -c 6000 "$OUT/profile-cuda.log"
+      cuda_profile - expert,append
       ;;
     stacktrace)
       timeout 60 "$bin/stack_trace" 2>&1 | tee "$OUT/stack-trace.txt"
@@ -332,8 +343,7 @@ PY
     expertncu)
       # Why the tick's kernels take 3-4 times their bytes: where their warps
       # stall (an instruction fetch shows as "No Instruction"), one layer's worth.
-      ncu=$(command -v ncu || ls /usr/local/cuda/bin/ncu 2>/dev/null)
-      [ -n "$ncu" ] || { echo "expertncu: ncu not found"; status=1; continue; }
+      find_ncu expertncu || { status=1; continue; }
       llama7b_model
       timeout 150 "$ncu" -k regex:"expert_attention|linear_skinny|swiglu_skinny|rmsnorm" --launch-skip 100 --launch-count 8 \
         --section SpeedOfLight --section MemoryWorkloadAnalysis --section WarpStateStats --section SchedulerStats \
@@ -397,19 +407,13 @@ PY
       # between events, eagerly (FASTSLOW_CUDA_PROFILE), for each of
       # CANDIDATES_PROFILE (default: the defaults and the prefetch hints; " ": none).
       for v in ${CANDIDATES_PROFILE:-- FASTSLOW_PREFETCH=1}; do
-        candidate "$v"
-        echo "=== cuda profile: device time by kernel, llama7b at 40 frames, ${settings:-defaults}"
-        env $settings FASTSLOW_CUDA_PROFILE=1 timeout 120 "$bin/fastslow" bench --backend cuda $model --history 40 \
-          --stages "${CANDIDATES_STAGES:-expert,append}" --runs 20 --warmup 3 --non-blocking false 2>&1 | grep -v INFO \
-          | tee "$OUT/profile-cuda-$tag.log" | grep -E "^(expert|append|prefill)|all|between| [0-9.]+%$" | head -60
-        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+        cuda_profile "$v" "${CANDIDATES_STAGES:-expert,append}"
       done
       ;;
     stackprofile)
       # Where the persistent expert kernel's warps stall: ncu on one launch of
       # stack_trace (its 6th: resetting barrier, 40 frames, after warm-up).
-      ncu=$(command -v ncu || ls /usr/local/cuda/bin/ncu 2>/dev/null)
-      [ -n "$ncu" ] || { echo "stackprofile: ncu not found"; status=1; continue; }
+      find_ncu stackprofile || { status=1; continue; }
       timeout 200 "$ncu" --target-processes all -k regex:expert_stack --launch-skip 5 --launch-count 1 \
         --section SpeedOfLight --section MemoryWorkloadAnalysis --section WarpStateStats --section SchedulerStats \
         --section Occupancy "$bin/stack_trace" > "$OUT/ncu-stack.txt" 2>&1
@@ -496,8 +500,7 @@ PY
       # the append on llama7b. The bench's ceilings and the history's prefill get profiled
       # too, so each stage is profiled twice, with 1 and with 3 timed runs: the difference,
       # halved, is exactly one run's kernels.
-      ncu=$(command -v ncu || ls /usr/local/cuda/bin/ncu 2>/dev/null)
-      [ -n "$ncu" ] || { echo "profile: ncu not found"; status=1; continue; }
+      find_ncu profile || { status=1; continue; }
       llama7b_inputs
       for stage in "expert tick" "append"; do
         tag=${stage%% *}

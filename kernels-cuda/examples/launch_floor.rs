@@ -10,7 +10,7 @@
 //! (`scripts/device.sh launchfloor` runs the built example).
 
 use cudarc::driver::LaunchConfig;
-use fastslow_kernels_cuda::{launch, DevBuf, Gpu};
+use fastslow_kernels_cuda::{launch, DevBuf, Gpu, BENCH_SOURCES};
 
 const CHAIN: usize = 224;
 const THREADS: u32 = 128;
@@ -18,10 +18,23 @@ const REPLAYS: usize = 30;
 
 struct Row {
     what: &'static str,
+    /// Blocks an SM (0: one block in all).
     blocks_per_sm: u32,
     /// 16-byte loads a thread of the cold range (x 2 KB a block at 128 threads).
     cold_loads: i32,
     early: i32,
+}
+
+impl Row {
+    /// The grid on `sms` SMs (0 blocks an SM: one block).
+    fn blocks(&self, sms: usize) -> u32 {
+        (self.blocks_per_sm * sms as u32).max(1)
+    }
+
+    /// Bytes of the cold range one kernel reads.
+    fn cold_bytes(&self, sms: usize) -> u64 {
+        self.blocks(sms) as u64 * self.cold_loads as u64 * THREADS as u64 * 16
+    }
 }
 
 const ROWS: &[Row] = &[
@@ -76,17 +89,13 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 /// Microseconds a kernel of the chain, median over the replays.
 fn time_chain(gpu: &Gpu, bufs: &[DevBuf; 2], cold: &DevBuf, row: &Row, graph: bool) -> f64 {
-    let blocks = if row.blocks_per_sm == 0 {
-        1
-    } else {
-        row.blocks_per_sm * gpu.sm_count as u32
-    };
+    let blocks = row.blocks(gpu.sm_count);
     let cfg = LaunchConfig {
         grid_dim: (blocks, 1, 1),
         block_dim: (THREADS, 1, 1),
         shared_mem_bytes: 0,
     };
-    let cold_step = blocks as u64 * row.cold_loads as u64 * THREADS as u64 * 16;
+    let cold_step = row.cold_bytes(gpu.sm_count);
     assert!(
         cold_step * CHAIN as u64 <= cold.bytes as u64,
         "cold range too small"
@@ -121,6 +130,8 @@ fn time_chain(gpu: &Gpu, bufs: &[DevBuf; 2], cold: &DevBuf, row: &Row, graph: bo
 
 fn main() {
     let mut gpu = Gpu::new(0).unwrap_or_else(|e| panic!("{e}"));
+    gpu.load_sources(BENCH_SOURCES)
+        .unwrap_or_else(|e| panic!("{e}"));
     println!("{} ({}, {} SMs)", gpu.name, gpu.arch, gpu.sm_count);
     let max_threads = 4 * gpu.sm_count * THREADS as usize;
     let bufs = [
@@ -136,12 +147,7 @@ fn main() {
     let pdl_here = gpu.pdl;
     println!("{CHAIN} dependent kernels of {THREADS} threads a block, a CUDA graph each; us a kernel, median of {REPLAYS}");
     for row in ROWS {
-        let blocks = if row.blocks_per_sm == 0 {
-            1
-        } else {
-            row.blocks_per_sm as usize * gpu.sm_count
-        };
-        let cold_bytes = blocks * row.cold_loads as usize * THREADS as usize * 16;
+        let cold_bytes = row.cold_bytes(gpu.sm_count);
         let mut cells = Vec::new();
         for pdl in [true, false] {
             if pdl && !pdl_here {

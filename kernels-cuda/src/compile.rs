@@ -91,18 +91,22 @@ pub const SOURCES: &[Source] = &[
         kernels: &["prefetch_to_l2"],
     },
     Source {
-        name: "launch_floor.cu",
-        prelude: "",
-        code: include_str!("launch_floor.cu"),
-        kernels: &["chain_step"],
-    },
-    Source {
         name: "expert_stack.cu",
         prelude: ATTENTION_TILES,
         code: include_str!("expert_stack.cu"),
         kernels: &["expert_stack_f16"],
     },
 ];
+
+/// Sources only benchmarks launch ([`Gpu::load_sources`](crate::Gpu::load_sources)
+/// loads them where wanted), so that no engine start compiles and loads
+/// them; NVRTC checks them with [`SOURCES`] (`tests/nvrtc.rs`).
+pub const BENCH_SOURCES: &[Source] = &[Source {
+    name: "launch_floor.cu",
+    prelude: "",
+    code: include_str!("launch_floor.cu"),
+    kernels: &["chain_step"],
+}];
 
 /// Where the CUDA headers are looked for: `FASTSLOW_CUDA_INCLUDE` (a
 /// `:`-separated list), then `$CUDA_PATH/include`, then `/usr/local/cuda/include`.

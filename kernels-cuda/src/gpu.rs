@@ -1,13 +1,14 @@
 //! One CUDA device: its context, the stream every launch goes on, the
 //! compiled kernels, and plain device buffers addressed by raw pointers.
 
-use crate::compile::{compile_all, SOURCES};
+use crate::compile::{compile_all, compile_source, Source, SOURCES};
 use crate::profile::{KernelTimes, Profiler};
 use crate::{CudaError, Result};
 use cudarc::driver::{
     result, sys, CudaContext, CudaEvent, CudaFunction, CudaGraph, CudaModule, CudaSlice,
     CudaStream, DevicePtr, LaunchConfig,
 };
+use cudarc::nvrtc::Ptx;
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -83,6 +84,23 @@ enum Launch {
     /// As `Ordered`, for a kernel that writes nothing: the stream's
     /// previous kernel and issued count stay.
     Hint,
+}
+
+/// Loads each compiled source as a module and its kernels by name.
+fn load_modules(
+    ctx: &Arc<CudaContext>,
+    compiled: Vec<(&'static Source, Ptx)>,
+    funcs: &mut HashMap<&'static str, CudaFunction>,
+    modules: &mut Vec<Arc<CudaModule>>,
+) -> Result<()> {
+    for (src, ptx) in compiled {
+        let module = ctx.load_module(ptx)?;
+        for k in src.kernels {
+            funcs.insert(*k, module.load_function(k)?);
+        }
+        modules.push(module);
+    }
+    Ok(())
 }
 
 /// A clone shares the context, the stream and the kernels;
@@ -229,13 +247,7 @@ impl Gpu {
         let compile_ms = t0.elapsed().as_secs_f64() * 1e3;
         let mut funcs = HashMap::new();
         let mut modules = Vec::new();
-        for (src, ptx) in compiled {
-            let module = ctx.load_module(ptx)?;
-            for k in src.kernels {
-                funcs.insert(*k, module.load_function(k)?);
-            }
-            modules.push(module);
-        }
+        load_modules(&ctx, compiled, &mut funcs, &mut modules)?;
         debug_assert_eq!(
             funcs.len(),
             SOURCES.iter().map(|s| s.kernels.len()).sum::<usize>()
@@ -391,6 +403,17 @@ impl Gpu {
     pub fn stream_priorities(&self) -> Result<(i32, i32)> {
         self.ctx.bind_to_thread()?;
         Ok(result::stream::get_priority_range()?)
+    }
+
+    /// Compiles and loads `sources` beside the engine's kernels (a
+    /// benchmark's own, [`BENCH_SOURCES`](crate::BENCH_SOURCES)), for this
+    /// handle and the clones made after.
+    pub fn load_sources(&mut self, sources: &'static [Source]) -> Result<()> {
+        let compiled = sources
+            .iter()
+            .map(|s| Ok((s, compile_source(s, &self.arch)?)))
+            .collect::<Result<Vec<_>>>()?;
+        load_modules(&self.ctx, compiled, &mut self.funcs, &mut self._modules)
     }
 
     pub fn func(&self, name: &str) -> Result<&CudaFunction> {

@@ -7,22 +7,23 @@
 // also streams cold_loads 16-byte values of `cold`, a range no kernel of the
 // chain read before (so from DRAM), as a projection streams its weights:
 // after the wait, or before it (early != 0) as constant data may be.
+// The sum of the thread's `loads` 16-byte values of block b's part of `cold`,
+// cold[(b * loads + k) * blockDim.x + t]: coalesced, all in flight.
+__device__ __forceinline__ float cold_sum(const float4* __restrict__ cold, int loads) {
+    const float4* c = cold + (size_t)blockIdx.x * loads * blockDim.x + threadIdx.x;
+    float sum = 0.f;
+#pragma unroll 8
+    for (int k = 0; k < loads; ++k) sum += __ldcs(c + (size_t)k * blockDim.x).x;
+    return sum;
+}
+
 extern "C" __global__ void __launch_bounds__(256)
 chain_step(const float4* __restrict__ src, float4* __restrict__ dst, const float4* __restrict__ cold,
            int cold_loads, int early) {
     const size_t i = (size_t)blockIdx.x * blockDim.x + threadIdx.x;
-    // Block b's threads read cold[(b * cold_loads + k) * blockDim.x + t]: coalesced, all in flight.
-    const float4* c = cold + (size_t)blockIdx.x * cold_loads * blockDim.x + threadIdx.x;
-    float sum = 0.f;
-    if (early) {
-#pragma unroll 8
-        for (int k = 0; k < cold_loads; ++k) sum += __ldcs(c + (size_t)k * blockDim.x).x;
-    }
+    float sum = early ? cold_sum(cold, cold_loads) : 0.f;
     ordered_kernel_entry();
-    if (!early) {
-#pragma unroll 8
-        for (int k = 0; k < cold_loads; ++k) sum += __ldcs(c + (size_t)k * blockDim.x).x;
-    }
+    if (!early) sum = cold_sum(cold, cold_loads);
     float4 v = __ldcg(src + i);
     v.x += 1.f + sum;
     dst[i] = v;

@@ -23,7 +23,7 @@ mod profile;
 mod staging;
 
 pub use compile::{
-    compile_all, compile_source, cuda_include_dirs, nvrtc_available, Source, SOURCES,
+    compile_all, compile_source, cuda_include_dirs, nvrtc_available, Source, BENCH_SOURCES, SOURCES,
 };
 pub use gpu::{driver_available, DevBuf, Gpu, GpuGraph, Timer};
 pub use profile::KernelTimes;

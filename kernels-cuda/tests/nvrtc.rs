@@ -4,7 +4,9 @@
 //! test says so and skips, unless `FASTSLOW_REQUIRE_NVRTC=1` (set by `.ci/run`,
 //! which installs NVRTC), in which case absence fails.
 
-use fastslow_kernels_cuda::{compile_source, cuda_include_dirs, nvrtc_available, SOURCES};
+use fastslow_kernels_cuda::{
+    compile_source, cuda_include_dirs, nvrtc_available, BENCH_SOURCES, SOURCES,
+};
 use rayon::prelude::*;
 
 #[test]
@@ -22,7 +24,12 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
     // the checks in order.
     let jobs: Vec<_> = ["sm_80", "sm_86", "sm_90"]
         .into_iter()
-        .flat_map(|arch| SOURCES.iter().map(move |src| (arch, src)))
+        .flat_map(|arch| {
+            SOURCES
+                .iter()
+                .chain(BENCH_SOURCES)
+                .map(move |src| (arch, src))
+        })
         .collect();
     let compiled: Vec<_> = jobs
         .par_iter()

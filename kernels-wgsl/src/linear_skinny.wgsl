@@ -315,7 +315,8 @@ fn wloads(b: vec4<u32>, k: u32) -> W4 {
     return ws;
 }
 
-// The same from `u` (SwiGLU's up rows).
+// The same from `u` (SwiGLU's up rows; WGSL takes no storage buffer as an
+// argument, so each binding has its loader).
 fn uloads(b: vec4<u32>, k: u32) -> W4 {
     var ws = W4(u[b.x + k], V(), V(), V());
     if (ROWS > 1u) {
