@@ -195,7 +195,9 @@ __device__ __forceinline__ void qkv_range(int items, int units, int& u0, int& u1
     u1 = (int)((long long)(rank + 1) * units / n);
 }
 
-// Chunk list entries: kind (3 bits) | a (16 bits) | sub (13 bits).
+// Chunk list entries: kind (3 bits) | a (16 bits) | sub (13 bits); a cache
+// tile (E_KV) as kind | V (1) | valid rows - 1 (6) | kv head (7) | first
+// row (15), decoded once here so that the producer divides nothing.
 #define E_QKV 0
 #define E_KV 1
 #define E_O 2
@@ -203,6 +205,13 @@ __device__ __forceinline__ void qkv_range(int items, int units, int& u0, int& u1
 #define E_DOWN 4
 __device__ __forceinline__ unsigned entry(int kind, int a, int sub) {
     return ((unsigned)kind << 29) | ((unsigned)a << 13) | (unsigned)sub;
+}
+#define ES_KV_MAX_ROWS 32768
+#define ES_KV_MAX_HEADS 128
+__device__ __forceinline__ unsigned kv_entry(int v, int valid, int kvh, int row0) {
+    static_assert(KT == 64, "valid - 1 takes 6 bits");
+    return ((unsigned)E_KV << 29) | ((unsigned)v << 28) | ((unsigned)(valid - 1) << 22) | ((unsigned)kvh << 15) |
+           (unsigned)row0;
 }
 
 struct Plan {
@@ -234,9 +243,12 @@ __device__ void build_list(const StackArgs& a, Plan& p, unsigned* list) {
     for (int i = range_begin(b, p.items); i < range_end(b, p.items); ++i) {
         int kb, ke;
         split_keys(a, p, i, kb, ke);
-        for (int t = 0; t * KT < ke - kb; ++t) {
-            push(entry(E_KV, i, 2 * t));
-            push(entry(E_KV, i, 2 * t + 1));
+        const int kvh = (i / a.splits) / p.group;
+        if (ke > ES_KV_MAX_ROWS || kvh >= ES_KV_MAX_HEADS) __trap();  // the host bounds both
+        for (int row0 = kb; row0 < ke; row0 += KT) {
+            const int valid = min(KT, ke - row0);
+            push(kv_entry(0, valid, kvh, row0));
+            push(kv_entry(1, valid, kvh, row0));
         }
     }
     p.start[2] = n;
@@ -283,77 +295,102 @@ __device__ __forceinline__ void cp_async_wait_pending(int n) {
     }
 }
 
+// f(r, u) for every 16-byte unit u < units of every row r < rows, the
+// block's threads taking consecutive units: (r, u) is stepped by
+// ES_THREADS units with a carry, so that only the first step divides.
+template <class F>
+__device__ __forceinline__ void for_each_unit(int rows, int units, F&& f) {
+    const int step_r = ES_THREADS / units, step_u = ES_THREADS - step_r * units;
+    int r = threadIdx.x / units, u = threadIdx.x - r * units;
+#pragma unroll 1
+    while (r < rows) {
+        f(r, u);
+        u += step_u;
+        r += step_r;
+        if (u >= units) {
+            u -= units;
+            ++r;
+        }
+    }
+}
+
 // rows x cols halves (rows [0, 8) from src0, [8, 16) from src1, row stride
 // `stride`) into a slot as swizzled weight rows of `cols` halves.
 __device__ __forceinline__ void copy_weights(__half* slot, const __half* src0, const __half* src1, int rows,
                                              size_t stride, int cols) {
     const int units = cols / 8;
-#pragma unroll 1
-    for (int i = threadIdx.x; i < rows * units; i += ES_THREADS) {
-        const int r = i / units, u = i % units;
+    for_each_unit(rows, units, [&](int r, int u) {
         const __half* src = (r < 8 ? src0 + (size_t)r * stride : src1 + (size_t)(r - 8) * stride) + u * 8;
         cp_async16(slot + r * cols + swz(u, r, units) * 8, src, true);
-    }
+    });
 }
 
+// The block's chunks in the order it takes them: layer after layer, each
+// layer's list. The positions are counters stepped by one a chunk (no
+// division on the way to a copy or a wait).
 struct Ring {
     unsigned char* base;
-    int slots;
-    long long total;  // chunks of the whole launch: layers x entries a layer
-    long long issued;
+    const unsigned* list;
+    int slots, per_layer, layers;
+    int layer, next;  // the next chunk to issue: entry `next` of `layer` (layer == layers: past the end)
+    int issue_slot;   // its slot
+    int take_slot;    // the slot of the next chunk acquire returns
 
-    __device__ __half* slot(long long j) const {
-        return reinterpret_cast<__half*>(base + (size_t)(j % slots) * ES_SLOT_BYTES);
-    }
+    __device__ Ring(unsigned char* base, const unsigned* list, int slots, int per_layer, int layers)
+        : base(base), list(list), slots(slots), per_layer(per_layer), layers(layers),
+          layer(per_layer > 0 ? 0 : layers), next(0), issue_slot(0), take_slot(0) {}
 
-    // Copies chunk `issued` (or nothing past the end) and commits one group,
+    // Copies the next chunk (or nothing past the end) and commits one group,
     // so that the group count always matches the chunk count.
     __device__ __noinline__ void issue(const StackArgs& a, const Plan& p) {
-        const long long j = issued++;
-        if (j < total) {
-            const int layer = (int)(j / p.n);
-            const unsigned e = p.list[j % p.n];
-            const int kind = e >> 29, x = (e >> 13) & 0xffff, sub = e & 0x1fff;
+        if (layer < layers) {
+            const unsigned e = list[next];
+            const int kind = e >> 29;
             const StackLayer& L = a.layers[layer];
-            __half* dst = slot(j);
-            if (kind == E_QKV) {
-                const __half* w = L.wqkv + (size_t)16 * x * a.width;
-                copy_weights(dst, w, w + (size_t)8 * a.width, 16, a.width, a.width);
-            } else if (kind == E_KV) {
-                int kb, ke;
-                split_keys(a, p, x, kb, ke);
-                const int d = a.head_dim, kvh = (x / a.splits) / p.group, t = sub >> 1;
-                const int row0 = kb + t * KT, valid = min(KT, ke - row0);
-                const __half* src = ((sub & 1) ? a.v_cache : a.k_cache) +
+            __half* dst = reinterpret_cast<__half*>(base + (size_t)issue_slot * ES_SLOT_BYTES);
+            if (kind == E_KV) {
+                const int valid = ((e >> 22) & 63) + 1, kvh = (e >> 15) & 127, row0 = e & 0x7fff;
+                const int d = a.head_dim;
+                const __half* src = (((e >> 28) & 1) ? a.v_cache : a.k_cache) +
                                     (((size_t)layer * a.kv_heads + kvh) * a.capacity + row0) * d;
-                const int units = d / 8;
-#pragma unroll 1
-                for (int i = threadIdx.x; i < KT * units; i += ES_THREADS) {
-                    const int r = i / units, u = i % units;
+                for_each_unit(KT, d / 8, [&](int r, int u) {
                     const bool ok = r < valid;  // rows past the split are zero-filled, never read stale
                     cp_async16(dst + r * (d + PAD) + u * 8, ok ? src + (size_t)r * d + u * 8 : src, ok);
+                });
+            } else {
+                const int x = (e >> 13) & 0xffff, sub = e & 0x1fff;
+                if (kind == E_QKV) {
+                    const __half* w = L.wqkv + (size_t)16 * x * a.width;
+                    copy_weights(dst, w, w + (size_t)8 * a.width, 16, a.width, a.width);
+                } else if (kind == E_O || kind == E_DOWN) {
+                    const bool o = kind == E_O;
+                    const int K = o ? p.q_w : a.d_ff, c0 = sub * ES_KCHUNK, cols = min(ES_KCHUNK, K - c0);
+                    const __half* w = (o ? L.wo : L.w_down) + (size_t)8 * x * K + c0;
+                    copy_weights(dst, w, w, 8, K, cols);
+                } else {  // E_GU: gate rows 8x.. and the up rows d_ff + 8x..
+                    const __half* g = L.w_gate_up + (size_t)8 * x * a.width;
+                    copy_weights(dst, g, g + (size_t)a.d_ff * a.width, 16, a.width, a.width);
                 }
-            } else if (kind == E_O || kind == E_DOWN) {
-                const bool o = kind == E_O;
-                const int K = o ? p.q_w : a.d_ff, c0 = sub * ES_KCHUNK, cols = min(ES_KCHUNK, K - c0);
-                const __half* w = (o ? L.wo : L.w_down) + (size_t)8 * x * K + c0;
-                copy_weights(dst, w, w, 8, K, cols);
-            } else {  // E_GU: gate rows 8x.. and the up rows d_ff + 8x..
-                const __half* g = L.w_gate_up + (size_t)8 * x * a.width;
-                copy_weights(dst, g, g + (size_t)a.d_ff * a.width, 16, a.width, a.width);
+            }
+            if (++next == per_layer) {
+                next = 0;
+                ++layer;
             }
         }
+        if (++issue_slot == slots) issue_slot = 0;
         cp_async_commit();
     }
 
-    // The next chunk (index j), with chunk j - 1 still valid: frees slot j - 2
-    // for chunk j + slots - 2, then waits for chunk j.
-    __device__ __half* acquire(const StackArgs& a, const Plan& p, long long j) {
+    // The next chunk (j), with chunk j - 1 still valid: frees slot j - 2 for
+    // chunk j + slots - 2, then waits for chunk j.
+    __device__ __half* acquire(const StackArgs& a, const Plan& p) {
         __syncthreads();  // every thread is done with slot j - 2
         issue(a, p);
         cp_async_wait_pending(slots - 2);
         __syncthreads();
-        return slot(j);
+        __half* s = reinterpret_cast<__half*>(base + (size_t)take_slot * ES_SLOT_BYTES);
+        if (++take_slot == slots) take_slot = 0;
+        return s;
     }
 };
 
@@ -523,15 +560,15 @@ __device__ void gate_up_unit(const StackArgs& a, const __half* slot, int u, cons
 // Phases 3 and 5: x[t][8u + r] += (A . W^T)[t][8u + r] for the unit's 8 rows
 // of W, K columns of A in chunks of ES_KCHUNK, rounded once. Each chunk's A
 // is loaded (from L2) before its weights are waited for.
-__device__ void residual_unit(const StackArgs& a, const Plan& p, Ring& ring, long long& cc, int u, int K,
-                              const __half* A, float* red) {
+__device__ void residual_unit(const StackArgs& a, const Plan& p, Ring& ring, int u, int K, const __half* A,
+                              float* red) {
     float acc[4] = {0.f, 0.f, 0.f, 0.f};
 #pragma unroll 1
     for (int c0 = 0; c0 < K; c0 += ES_KCHUNK) {
         const int cols = min(ES_KCHUNK, K - c0);
         AFrag f;
         load_a<1, true>(f, cols, A + c0, K, a.n_q);
-        mma_chunk<1>(acc, ring.acquire(a, p, cc++), cols, f);
+        mma_chunk<1>(acc, ring.acquire(a, p), cols, f);
     }
     stash_acc(acc, red);
     __syncthreads();
@@ -548,7 +585,7 @@ __device__ void residual_unit(const StackArgs& a, const Plan& p, Ring& ring, lon
 // take 16 keys of each), the own keys on the last split, the 4 warps'
 // states combined into the item's partial; the head's last item merges.
 template <int D>
-__device__ __noinline__ void attention_item(const StackArgs& a, const Plan& p, Ring& ring, long long& cc, int item,
+__device__ __noinline__ void attention_item(const StackArgs& a, const Plan& p, Ring& ring, int item,
                                unsigned char* work, int* flag) {
     const int h = item / a.splits, s = item % a.splits, kvh = h / p.group;
     int kb, ke;
@@ -591,8 +628,8 @@ __device__ __noinline__ void attention_item(const StackArgs& a, const Plan& p, R
         const __half *ks, *vs;
         int lim;  // the last valid key of the warp's 16, or negative
         if (t < tiles) {
-            ks = ring.acquire(a, p, cc++) + warp * 16 * (D + PAD);
-            vs = ring.acquire(a, p, cc++) + warp * 16 * (D + PAD);
+            ks = ring.acquire(a, p) + warp * 16 * (D + PAD);
+            vs = ring.acquire(a, p) + warp * 16 * (D + PAD);
             lim = ke - kb - t * KT - 1 - warp * 16;
         } else {
             __syncthreads();  // the own tile (stored at the item's start) is visible
@@ -708,7 +745,7 @@ extern "C" __global__ void __launch_bounds__(ES_THREADS, 1) expert_stack_f16(con
     }
     // The weights and the visible cache are constant for the launch: the
     // first chunks may stream before the previous kernel is waited for.
-    Ring ring{es_smem, slots, (long long)a.n_layers * p.n, 0};
+    Ring ring(es_smem, p.list, slots, p.n, a.n_layers);
     for (int i = 0; i < slots - 2; ++i) ring.issue(a, p);
     wait_for_previous_kernel();
 
@@ -726,33 +763,32 @@ extern "C" __global__ void __launch_bounds__(ES_THREADS, 1) expert_stack_f16(con
     __half* hs = reinterpret_cast<__half*>(work);
     float* red = reinterpret_cast<float*>(work + ES_HS_BYTES);
     const int b = blockIdx.x, bd = (b + 1) % gridDim.x;
-    long long cc = 0;
     for (int layer = 0; layer < a.n_layers; ++layer) {
         const StackLayer& L = a.layers[layer];
         normalize_tokens(a, L.attn_norm, hs);
         int q0, q1;
         qkv_range(p.items, p.qkv_w / 16, q0, q1);
-        for (int u = q0; u < q1; ++u) qkv_unit(a, p, ring.acquire(a, p, cc++), u, hs, red);
+        for (int u = q0; u < q1; ++u) qkv_unit(a, p, ring.acquire(a, p), u, hs, red);
         barrier_after(layer, 0);
 
         for (int i = range_begin(b, p.items); i < range_end(b, p.items); ++i) {
-            if (a.head_dim == 128) attention_item<128>(a, p, ring, cc, i, work, flag);
-            else if (a.head_dim == 64) attention_item<64>(a, p, ring, cc, i, work, flag);
-            else attention_item<32>(a, p, ring, cc, i, work, flag);
+            if (a.head_dim == 128) attention_item<128>(a, p, ring, i, work, flag);
+            else if (a.head_dim == 64) attention_item<64>(a, p, ring, i, work, flag);
+            else attention_item<32>(a, p, ring, i, work, flag);
         }
         barrier_after(layer, 1);
 
         for (int u = range_begin(b, a.width / 8); u < range_end(b, a.width / 8); ++u)
-            residual_unit(a, p, ring, cc, u, p.q_w, a.attn, red);
+            residual_unit(a, p, ring, u, p.q_w, a.attn, red);
         barrier_after(layer, 2);
 
         normalize_tokens(a, L.ffn_norm, hs);
         for (int u = range_begin(b, a.d_ff / 8); u < range_end(b, a.d_ff / 8); ++u)
-            gate_up_unit(a, ring.acquire(a, p, cc++), u, hs, red);
+            gate_up_unit(a, ring.acquire(a, p), u, hs, red);
         barrier_after(layer, 3);
 
         for (int u = range_begin(bd, a.width / 8); u < range_end(bd, a.width / 8); ++u)
-            residual_unit(a, p, ring, cc, u, a.d_ff, a.ffn, red);
+            residual_unit(a, p, ring, u, a.d_ff, a.ffn, red);
         if (layer + 1 < a.n_layers) {
             barrier_after(layer, 4);
         } else {

@@ -35,6 +35,10 @@ const MAX_WIDTH: usize = 512;
 const MAX_TOKENS: usize = 16;
 /// K columns of one output-projection chunk (`ES_KCHUNK`).
 const KCHUNK: usize = 1024;
+/// Cache rows and kv heads a cache tile's chunk entry can name
+/// (`ES_KV_MAX_ROWS`, `ES_KV_MAX_HEADS`).
+const KV_MAX_ROWS: usize = 32768;
+const KV_MAX_HEADS: usize = 128;
 
 /// The shapes of an expert layer stack.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -233,8 +237,16 @@ impl ExpertStack {
                 "expert_stack: no block of {THREADS} threads and {smem_bytes} bytes of shared memory fits a SM"
             )));
         }
-        let blocks = gpu.sm_count;
         let a = geom.attn;
+        // A cache tile's chunk entry holds its first row in 15 bits and its
+        // kv head in 7 (`kv_entry` in expert_stack.cu).
+        if capacity > KV_MAX_ROWS || a.kv_heads > KV_MAX_HEADS {
+            return Err(CudaError::Shape(format!(
+                "expert_stack: cache capacity {capacity} and {} kv heads (at most {KV_MAX_ROWS} and {KV_MAX_HEADS})",
+                a.kv_heads
+            )));
+        }
+        let blocks = gpu.sm_count;
         let splits = if options.whole_heads {
             1
         } else {
