@@ -459,8 +459,8 @@ fn wgpu_timings_carry_device_time_where_the_adapter_has_timestamps() {
 /// every dispatch of a timed run gets a timestamp: the profile counts each
 /// dispatch of each run under its kernel and grid, a write in the middle of
 /// a run (which submits the work before it) starts a row of its own (the
-/// wait for the next submit), and the times add up to no more than the
-/// run's own device time. Without profiling there is none.
+/// wait for the next submit), and a run's times add up to no more than the
+/// slowest run's time. Without profiling there is none.
 #[test]
 fn wgpu_profile_times_every_dispatch_of_a_timed_run() {
     let Some(plain) = backend() else { return };
@@ -502,11 +502,17 @@ fn wgpu_profile_times_every_dispatch_of_a_timed_run() {
             (fastslow_kernels_wgsl::gpu::NEW_SUBMIT_MARK, 1),
         ],
     );
+    // The profile's mean a run against the slowest run's wall time (the
+    // p99 of 4 runs): every profiled interval lies inside its run, whose
+    // device time is inside its wall time. Not the device median: on a
+    // loaded host one run's wait for the host's next submit can be larger
+    // than the other runs' whole device time, and it counts in the mean.
     let per_run_ms: f64 = p.rows.iter().map(|r| r.1).sum::<f64>() * 1e-6 / runs as f64;
-    let device = t.device_median_ms.expect("profiling implies timestamps");
+    assert!(t.device_median_ms.is_some(), "profiling implies timestamps");
     assert!(
-        per_run_ms > 0.0 && per_run_ms <= 1.5 * device,
-        "profile {per_run_ms} ms a run, device {device} ms"
+        per_run_ms > 0.0 && per_run_ms <= 1.5 * t.p99_ms,
+        "profile {per_run_ms} ms a run, the slowest run {} ms",
+        t.p99_ms
     );
     // Taken: the totals start again.
     assert_eq!(b.gpu.profile_take().unwrap().runs, 0);
