@@ -54,7 +54,8 @@
 #                                 without a DRAM read a kernel (launch_floor; seconds)
 #   scripts/device.sh cudaprofile the CUDA expert tick and append at 40 frames, device time by
 #                                 kernel (FASTSLOW_CUDA_PROFILE=1)
-#   scripts/device.sh stacktrace  the persistent expert kernel alone, timed and traced
+#   scripts/device.sh stacktrace  the persistent expert kernel's op checks, then the kernel alone,
+#                                 timed and traced
 #   DEVICE_BUDGET=S scripts/device.sh T1 T2 ...   skips a target whose usual time no longer fits in S s
 #   scripts/device.sh expertncu   ncu (stall reasons, memory, launch) on the expert tick's
 #                                 attention and skinny projections, 8 launches (about 2 minutes)
@@ -147,7 +148,7 @@ usual_seconds() {
   case "$1" in
     launchfloor) echo 20 ;;
     cudaprofile) echo 45 ;;
-    stacktrace) echo 30 ;;
+    stacktrace) echo 50 ;;
     expertncu) echo 90 ;;
     wgpuab) set -- ${WGPU_VARIANTS:-one}; echo $((60 + 25 * $#)) ;;
     *) echo 0 ;;
@@ -333,6 +334,10 @@ PY
       cuda_profile - expert,append
       ;;
     stacktrace)
+      # Its op checks first: a time of a kernel that computes wrong values says nothing.
+      timeout 60 "$bin/backend_ops" cuda_expert_stack --nocapture 2>&1 | tee "$OUT/stack-check.txt" \
+        | grep -E "passed|failed|panicked|SKIPPED" | tail -6
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       timeout 60 "$bin/stack_trace" 2>&1 | tee "$OUT/stack-trace.txt"
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
