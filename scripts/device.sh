@@ -16,7 +16,8 @@
 #                                 opbench and no prefill, for a short call)
 #   scripts/device.sh wgpuab      a short wgpu A/B: the row attention's op checks on the GPU,
 #                                 then expert tick and append at 40 frames, the defaults and
-#                                 each of WGPU_VARIANTS, then CUDA (about 2 minutes)
+#                                 each of WGPU_VARIANTS (each after the f16 op checks under its
+#                                 switches), then CUDA (about 2 minutes)
 #   scripts/device.sh ab          prefill, append and expert on llama7b with programmatic
 #                                 dependent launch on and off (FASTSLOW_PDL), both
 #                                 tensor-core projection versions (FASTSLOW_TC), the
@@ -150,7 +151,7 @@ usual_seconds() {
     cudaprofile) echo 45 ;;
     stacktrace) echo 50 ;;
     expertncu) echo 90 ;;
-    wgpuab) set -- ${WGPU_VARIANTS:-one}; echo $((60 + 25 * $#)) ;;
+    wgpuab) set -- ${WGPU_VARIANTS:-one}; echo $((60 + 35 * $#)) ;;
     *) echo 0 ;;
   esac
 }
@@ -299,6 +300,13 @@ PY
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       for v in - ${WGPU_VARIANTS:-ROW_CAUSAL=1,ROW_EXPERT=1,SKINNY_ROWS=4,SUBMIT_EVERY=8,SUBMIT_GROW=1}; do
         wgpu_variant "$v"
+        if [ -n "$settings" ]; then
+          # The f16 op checks under the variant's switches first (the f32 suite
+          # runs some of them on lavapipe in CI, the GPU's f16 path nowhere else).
+          env $settings "$bin/wgpu_backend" wgpu_ops_match_the_cpu_reference --exact --nocapture 2>&1 \
+            | grep -v XDG_RUNTIME | tee "$OUT/wgpu_backend-ops-$tag.log" | grep -E "op checks|passed|failed|panicked" | tail -3
+          [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+        fi
         echo "=== wgpu, ${settings:-defaults}"
         env $settings "$bin/fastslow" bench --backend wgpu $model --history 40 --stages "expert,append" --runs 50 \
           --non-blocking false --json "$OUT/bench-wgpuab-$tag.json" 2>&1 | grep -v INFO | tee "$OUT/bench-wgpuab-$tag.log" \
