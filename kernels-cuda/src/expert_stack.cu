@@ -586,7 +586,7 @@ __device__ void residual_unit(const StackArgs& a, const Plan& p, Ring& ring, int
 // states combined into the item's partial; the head's last item merges.
 template <int D>
 __device__ __noinline__ void attention_item(const StackArgs& a, const Plan& p, Ring& ring, int item,
-                               unsigned char* work, int* flag) {
+                                           unsigned char* work, int* flag) {
     const int h = item / a.splits, s = item % a.splits, kvh = h / p.group;
     int kb, ke;
     split_keys(a, p, item, kb, ke);
