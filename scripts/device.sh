@@ -149,7 +149,7 @@ usual_seconds() {
   case "$1" in
     launchfloor) echo 20 ;;
     cudaprofile) echo 45 ;;
-    stacktrace) echo 50 ;;
+    stacktrace) echo 70 ;;
     expertncu) echo 90 ;;
     wgpuab) set -- ${WGPU_VARIANTS:-one}; echo $((60 + 35 * $#)) ;;
     *) echo 0 ;;

@@ -72,7 +72,8 @@ pub struct CudaBackend {
     /// allow (`FASTSLOW_EXPERT_STACK=1`; off by default until it has run on
     /// a card, docs/kernels/expert_stack.md).
     pub fused_expert: bool,
-    /// Its variants (`FASTSLOW_STACK_BARRIER=count`, `FASTSLOW_STACK_SPLITS=1`).
+    /// Its variants (`FASTSLOW_STACK_BARRIER=count`, `FASTSLOW_STACK_SPLITS=1`,
+    /// `FASTSLOW_STACK_PRODUCER=1`).
     pub stack_options: StackOptions,
     /// The persistent kernel's prepared launches, one per layer stack and
     /// cache capacity; `None` where it was refused (then op by op).
@@ -141,6 +142,7 @@ impl CudaBackend {
                 counting_barrier: std::env::var("FASTSLOW_STACK_BARRIER")
                     .is_ok_and(|v| v == "count"),
                 whole_heads: std::env::var("FASTSLOW_STACK_SPLITS").is_ok_and(|v| v == "1"),
+                producer_warp: std::env::var("FASTSLOW_STACK_PRODUCER").is_ok_and(|v| v == "1"),
             },
             stacks: Mutex::new(Vec::new()),
         })

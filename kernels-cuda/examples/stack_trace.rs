@@ -2,7 +2,8 @@
 //! expert shapes on random weights: its time per launch (CUDA events,
 //! median of 50) with the bandwidth it implies, then one traced launch:
 //! where a layer's time goes, phase by phase and barrier by barrier. Both
-//! grid barriers, at 40 and 100 frames of history.
+//! grid barriers and both rings (the consumer's own copies, v3, and the
+//! producer warp's, v4), at 40 and 100 frames of history.
 //! `cargo run --release -p fastslow-kernels-cuda --example stack_trace`
 //! (`scripts/device.sh stack` runs the built example).
 
@@ -98,10 +99,17 @@ fn main() {
     );
     let visible = gpu.alloc(4).unwrap();
     println!("{} ({}, {} SMs)", gpu.name, gpu.arch, gpu.sm_count);
-    for (counting_barrier, whole_heads) in [(false, false), (true, false), (true, true)] {
+    for (counting_barrier, whole_heads, producer_warp) in [
+        (false, false, false),
+        (true, false, false),
+        (true, true, false),
+        (false, false, true),
+        (true, false, true),
+    ] {
         let options = StackOptions {
             counting_barrier,
             whole_heads,
+            producer_warp,
         };
         let prepare = || {
             ExpertStack::new(&gpu, geom, &ptrs, CAPACITY, options).unwrap_or_else(|e| panic!("{e}"))

@@ -96,6 +96,16 @@ pub const SOURCES: &[Source] = &[
         code: include_str!("expert_stack.cu"),
         kernels: &["expert_stack_f16"],
     },
+    // The same text with a producer warp (`ES_PRODUCER_WARP`).
+    Source {
+        name: "expert_stack_ws.cu",
+        prelude: concat!(
+            include_str!("attention_tiles.cuh"),
+            "#define ES_PRODUCER_WARP 1\n"
+        ),
+        code: include_str!("expert_stack.cu"),
+        kernels: &["expert_stack_ws_f16"],
+    },
 ];
 
 /// Sources only benchmarks launch ([`Gpu::load_sources`](crate::Gpu::load_sources)

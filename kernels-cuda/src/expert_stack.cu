@@ -48,13 +48,29 @@
 // dynamic shared memory size (the host gives as much as the device allows:
 // 11 slots on an H100, 3 on sm_86).
 //
+// Two kernels from this text: expert_stack_f16, whose 8 warps copy each
+// chunk themselves (each thread its share, as it takes the chunk slots - 2
+// before), and expert_stack_ws_f16 (compile.rs defines ES_PRODUCER_WARP),
+// whose ninth warp alone streams the ring, signalling each slot with an
+// mbarrier, so that the 8 consumer warps neither issue copies nor wait on
+// copy groups (`StackOptions::producer_warp`).
+//
 // Limits (the host checks them and runs the op-by-op path otherwise):
 // n_q <= 16, width % 32 == 0 and <= 512, d_ff % 32 == 0, heads * head_dim
 // % 32 == 0, head_dim in {32, 64, 128}, heads % kv_heads == 0, all base
 // pointers 16-byte aligned. The shared tile machinery (attention_tiles.cuh)
 // is placed before this text by compile.rs.
 
-#define ES_THREADS 256
+#define ES_THREADS 256  // the consumer: 8 warps share every phase's work
+// expert_stack_ws_f16 (compile.rs defines ES_PRODUCER_WARP for it) adds a
+// ninth warp that only streams the ring (below, "the ring").
+#ifdef ES_PRODUCER_WARP
+#define ES_BLOCK_THREADS (ES_THREADS + 32)
+#define ES_KERNEL expert_stack_ws_f16
+#else
+#define ES_BLOCK_THREADS ES_THREADS
+#define ES_KERNEL expert_stack_f16
+#endif
 #define ES_WARPS 8
 #define ES_MAX_TOKENS 16
 #define ES_MAX_WIDTH 512
@@ -105,6 +121,17 @@ struct StackArgs {
 // instead of resetting a count and bumping a generation.
 #define ES_COUNTING_BARRIER 1
 
+// A barrier of the consumer's threads: the whole block without a producer
+// warp, named barrier 1 of ES_THREADS threads with one (the producer never
+// waits for the consumer's phases).
+__device__ __forceinline__ void consumer_sync() {
+#ifdef ES_PRODUCER_WARP
+    asm volatile("bar.sync 1, %0;\n" ::"n"(ES_THREADS) : "memory");
+#else
+    __syncthreads();
+#endif
+}
+
 // ---- the grid barrier ----
 
 __device__ __forceinline__ unsigned ld_acquire(const unsigned* p) {
@@ -117,7 +144,7 @@ __device__ __forceinline__ unsigned ld_acquire(const unsigned* p) {
 // generation the others wait on. The count is zero again afterwards, so the
 // next barrier (and the next launch) starts from a clean state.
 __device__ __forceinline__ void grid_barrier(unsigned* bar) {
-    __syncthreads();
+    consumer_sync();
     if (threadIdx.x == 0) {
         const unsigned gen = ld_acquire(bar + 1);  // cannot move before this block arrives
         __threadfence();
@@ -131,7 +158,7 @@ __device__ __forceinline__ void grid_barrier(unsigned* bar) {
         }
         __threadfence();
     }
-    __syncthreads();
+    consumer_sync();
 }
 
 __device__ __forceinline__ unsigned long long ld_acquire64(const unsigned long long* p) {
@@ -149,7 +176,7 @@ __device__ __forceinline__ unsigned long long ld_acquire64(const unsigned long l
 // first barrier before every block has read it (the barrier needs them
 // all), so each reads the same multiple. 64 bits: no wrap in practice.
 __device__ __forceinline__ void grid_barrier_counting(unsigned long long* count, unsigned long long& target) {
-    __syncthreads();
+    consumer_sync();
     if (threadIdx.x == 0) {
         target += gridDim.x;
         __threadfence();
@@ -158,7 +185,7 @@ __device__ __forceinline__ void grid_barrier_counting(unsigned long long* count,
         }
         __threadfence();
     }
-    __syncthreads();
+    consumer_sync();
 }
 
 // Where `trace` is given, thread 0 of each block stamps the end of each
@@ -295,13 +322,14 @@ __device__ __forceinline__ void cp_async_wait_pending(int n) {
     }
 }
 
-// f(r, u) for every 16-byte unit u < units of every row r < rows, the
-// block's threads taking consecutive units: (r, u) is stepped by
-// ES_THREADS units with a carry, so that only the first step divides.
+// f(r, u) for every 16-byte unit u < units of every row r < rows, shared by
+// `threads` threads (this one is `tid`) taking consecutive units: (r, u) is
+// stepped by `threads` units with a carry, so that only the first step
+// divides.
 template <class F>
-__device__ __forceinline__ void for_each_unit(int rows, int units, F&& f) {
-    const int step_r = ES_THREADS / units, step_u = ES_THREADS - step_r * units;
-    int r = threadIdx.x / units, u = threadIdx.x - r * units;
+__device__ __forceinline__ void for_each_unit(int rows, int units, int tid, int threads, F&& f) {
+    const int step_r = threads / units, step_u = threads - step_r * units;
+    int r = tid / units, u = tid - r * units;
 #pragma unroll 1
     while (r < rows) {
         f(r, u);
@@ -317,17 +345,57 @@ __device__ __forceinline__ void for_each_unit(int rows, int units, F&& f) {
 // rows x cols halves (rows [0, 8) from src0, [8, 16) from src1, row stride
 // `stride`) into a slot as swizzled weight rows of `cols` halves.
 __device__ __forceinline__ void copy_weights(__half* slot, const __half* src0, const __half* src1, int rows,
-                                             size_t stride, int cols) {
+                                             size_t stride, int cols, int tid, int threads) {
     const int units = cols / 8;
-    for_each_unit(rows, units, [&](int r, int u) {
+    for_each_unit(rows, units, tid, threads, [&](int r, int u) {
         const __half* src = (r < 8 ? src0 + (size_t)r * stride : src1 + (size_t)(r - 8) * stride) + u * 8;
         cp_async16(slot + r * cols + swz(u, r, units) * 8, src, true);
     });
 }
 
+// This thread's share (of `threads`) of the copies of chunk list entry e of
+// `layer` into the slot at dst.
+__device__ __forceinline__ void copy_chunk(const StackArgs& a, const Plan& p, unsigned e, int layer, __half* dst,
+                                           int tid, int threads) {
+    const int kind = e >> 29;
+    const StackLayer& L = a.layers[layer];
+    if (kind == E_KV) {
+        const int valid = ((e >> 22) & 63) + 1, kvh = (e >> 15) & 127, row0 = e & 0x7fff;
+        const int d = a.head_dim;
+        const __half* src = (((e >> 28) & 1) ? a.v_cache : a.k_cache) +
+                            (((size_t)layer * a.kv_heads + kvh) * a.capacity + row0) * d;
+        for_each_unit(KT, d / 8, tid, threads, [&](int r, int u) {
+            const bool ok = r < valid;  // rows past the split are zero-filled, never read stale
+            cp_async16(dst + r * (d + PAD) + u * 8, ok ? src + (size_t)r * d + u * 8 : src, ok);
+        });
+        return;
+    }
+    const int x = (e >> 13) & 0xffff, sub = e & 0x1fff;
+    if (kind == E_QKV) {
+        const __half* w = L.wqkv + (size_t)16 * x * a.width;
+        copy_weights(dst, w, w + (size_t)8 * a.width, 16, a.width, a.width, tid, threads);
+    } else if (kind == E_O || kind == E_DOWN) {
+        const bool o = kind == E_O;
+        const int K = o ? p.q_w : a.d_ff, c0 = sub * ES_KCHUNK, cols = min(ES_KCHUNK, K - c0);
+        const __half* w = (o ? L.wo : L.w_down) + (size_t)8 * x * K + c0;
+        copy_weights(dst, w, w, 8, K, cols, tid, threads);
+    } else {  // E_GU: gate rows 8x.. and the up rows d_ff + 8x..
+        const __half* g = L.w_gate_up + (size_t)8 * x * a.width;
+        copy_weights(dst, g, g + (size_t)a.d_ff * a.width, 16, a.width, a.width, tid, threads);
+    }
+}
+
+__device__ __forceinline__ __half* slot_at(unsigned char* base, int s) {
+    return reinterpret_cast<__half*>(base + (size_t)s * ES_SLOT_BYTES);
+}
+
+#ifndef ES_PRODUCER_WARP
+
 // The block's chunks in the order it takes them: layer after layer, each
-// layer's list. The positions are counters stepped by one a chunk (no
-// division on the way to a copy or a wait).
+// layer's list. Every consumer thread copies its share of a chunk when it
+// takes the chunk slots - 2 before it (one cp.async group a chunk). The
+// positions are counters stepped by one a chunk (no division on the way to
+// a copy or a wait).
 struct Ring {
     unsigned char* base;
     const unsigned* list;
@@ -344,34 +412,7 @@ struct Ring {
     // so that the group count always matches the chunk count.
     __device__ __noinline__ void issue(const StackArgs& a, const Plan& p) {
         if (layer < layers) {
-            const unsigned e = list[next];
-            const int kind = e >> 29;
-            const StackLayer& L = a.layers[layer];
-            __half* dst = reinterpret_cast<__half*>(base + (size_t)issue_slot * ES_SLOT_BYTES);
-            if (kind == E_KV) {
-                const int valid = ((e >> 22) & 63) + 1, kvh = (e >> 15) & 127, row0 = e & 0x7fff;
-                const int d = a.head_dim;
-                const __half* src = (((e >> 28) & 1) ? a.v_cache : a.k_cache) +
-                                    (((size_t)layer * a.kv_heads + kvh) * a.capacity + row0) * d;
-                for_each_unit(KT, d / 8, [&](int r, int u) {
-                    const bool ok = r < valid;  // rows past the split are zero-filled, never read stale
-                    cp_async16(dst + r * (d + PAD) + u * 8, ok ? src + (size_t)r * d + u * 8 : src, ok);
-                });
-            } else {
-                const int x = (e >> 13) & 0xffff, sub = e & 0x1fff;
-                if (kind == E_QKV) {
-                    const __half* w = L.wqkv + (size_t)16 * x * a.width;
-                    copy_weights(dst, w, w + (size_t)8 * a.width, 16, a.width, a.width);
-                } else if (kind == E_O || kind == E_DOWN) {
-                    const bool o = kind == E_O;
-                    const int K = o ? p.q_w : a.d_ff, c0 = sub * ES_KCHUNK, cols = min(ES_KCHUNK, K - c0);
-                    const __half* w = (o ? L.wo : L.w_down) + (size_t)8 * x * K + c0;
-                    copy_weights(dst, w, w, 8, K, cols);
-                } else {  // E_GU: gate rows 8x.. and the up rows d_ff + 8x..
-                    const __half* g = L.w_gate_up + (size_t)8 * x * a.width;
-                    copy_weights(dst, g, g + (size_t)a.d_ff * a.width, 16, a.width, a.width);
-                }
-            }
+            copy_chunk(a, p, list[next], layer, slot_at(base, issue_slot), threadIdx.x, ES_THREADS);
             if (++next == per_layer) {
                 next = 0;
                 ++layer;
@@ -381,18 +422,115 @@ struct Ring {
         cp_async_commit();
     }
 
+    // Before the first acquire: the first slots - 2 chunks in flight.
+    __device__ void start(const StackArgs& a, const Plan& p) {
+        for (int i = 0; i < slots - 2; ++i) issue(a, p);
+    }
+
     // The next chunk (j), with chunk j - 1 still valid: frees slot j - 2 for
     // chunk j + slots - 2, then waits for chunk j.
     __device__ __half* acquire(const StackArgs& a, const Plan& p) {
-        __syncthreads();  // every thread is done with slot j - 2
+        consumer_sync();  // every thread is done with slot j - 2
         issue(a, p);
         cp_async_wait_pending(slots - 2);
-        __syncthreads();
-        __half* s = reinterpret_cast<__half*>(base + (size_t)take_slot * ES_SLOT_BYTES);
+        consumer_sync();
+        __half* s = slot_at(base, take_slot);
         if (++take_slot == slots) take_slot = 0;
         return s;
     }
 };
+
+#else  // ES_PRODUCER_WARP
+
+// The same chunks, copied by the producer warp alone: it fills slot after
+// slot and signals each slot's `full` mbarrier when its copies have landed
+// (cp.async.mbarrier.arrive.noinc, one arrival a lane); the consumer waits
+// on `full`, and frees a slot (thread 0 arrives on its `empty` mbarrier)
+// when it takes the chunk two after it, as above. The consumer's threads
+// issue no copy and wait for no copy group: a chunk costs them one barrier
+// and one mbarrier test. mbarrier and cp.async.mbarrier.arrive are sm_80.
+
+__device__ __forceinline__ void mbar_init(unsigned bar, unsigned count) {
+    asm volatile("mbarrier.init.shared.b64 [%0], %1;\n" ::"r"(bar), "r"(count) : "memory");
+}
+
+__device__ __forceinline__ void mbar_arrive(unsigned bar) {
+    asm volatile("{\n .reg .b64 state;\n mbarrier.arrive.shared.b64 state, [%0];\n}\n" ::"r"(bar) : "memory");
+}
+
+// Waits until the phase of parity `parity` has completed.
+__device__ __forceinline__ void mbar_wait(unsigned bar, int parity) {
+    unsigned done;
+    do {
+        asm volatile(
+            "{\n .reg .pred p;\n mbarrier.test_wait.parity.shared.b64 p, [%1], %2;\n selp.u32 %0, 1, 0, p;\n}\n"
+            : "=r"(done)
+            : "r"(bar), "r"(parity)
+            : "memory");
+    } while (!done);
+}
+
+// Arrives on the mbarrier once this thread's earlier cp.async copies have landed.
+__device__ __forceinline__ void mbar_arrive_on_copies(unsigned bar) {
+    asm volatile("cp.async.mbarrier.arrive.noinc.shared.b64 [%0];\n" ::"r"(bar) : "memory");
+}
+
+struct Ring {
+    unsigned char* base;
+    unsigned full, empty;  // the slots' mbarriers (shared addresses, 8 bytes apart)
+    int slots;
+    int take_slot, take_round;  // the next chunk acquire returns: its slot, and how often the ring wrapped before it
+    int release_slot, held;     // the oldest chunk taken and not freed, and how many are (at most 2)
+
+    __device__ Ring(unsigned char* base, unsigned full, unsigned empty, int slots)
+        : base(base), full(full), empty(empty), slots(slots), take_slot(0), take_round(0), release_slot(0),
+          held(0) {}
+
+    __device__ void start(const StackArgs&, const Plan&) {}
+
+    __device__ __half* acquire(const StackArgs&, const Plan&) {
+        consumer_sync();  // every consumer thread is done with chunk j - 2 (and with the work area)
+        if (held == 2) {
+            if (threadIdx.x == 0) mbar_arrive(empty + 8 * release_slot);
+            if (++release_slot == slots) release_slot = 0;
+            --held;
+        }
+        mbar_wait(full + 8 * take_slot, take_round & 1);
+        __half* s = slot_at(base, take_slot);
+        if (++take_slot == slots) {
+            take_slot = 0;
+            ++take_round;
+        }
+        ++held;
+        return s;
+    }
+};
+
+// The producer warp: every chunk of every layer, in the consumer's order.
+// A slot's k-th fill (k >= 1) waits for its k-th release. Like the consumer
+// above, it waits for the previous kernel once slots - 2 chunks are in
+// flight (the weights and the visible cache are constant for the launch).
+__device__ void produce(const StackArgs& a, const Plan& p, unsigned char* base, unsigned full, unsigned empty,
+                        int slots) {
+    const int lane = threadIdx.x & 31;
+    int slot = 0, round = 0, issued = 0;
+    for (int layer = 0; layer < a.n_layers; ++layer) {
+        for (int i = 0; i < p.n; ++i) {
+            if (round > 0) mbar_wait(empty + 8 * slot, (round - 1) & 1);
+            copy_chunk(a, p, p.list[i], layer, slot_at(base, slot), lane, 32);
+            mbar_arrive_on_copies(full + 8 * slot);
+            if (++slot == slots) {
+                slot = 0;
+                ++round;
+            }
+            if (++issued == slots - 2) wait_for_previous_kernel();
+        }
+    }
+    if (issued < slots - 2) wait_for_previous_kernel();
+    cp_async_wait_all();
+}
+
+#endif  // ES_PRODUCER_WARP
 
 // ---- the projections ----
 
@@ -442,7 +580,7 @@ __device__ void normalize_tokens(const StackArgs& a, const __half* __restrict__ 
             *reinterpret_cast<uint4*>(row + k) = v[i];
         }
     }
-    __syncthreads();
+    consumer_sync();
 }
 
 // A warp's share of one chunk's A operand: rows g and g + 8 of its k-steps
@@ -534,7 +672,7 @@ __device__ __forceinline__ void normed_unit(const StackArgs& a, const __half* sl
     load_a<2, false>(f, a.width, hs, 0, a.n_q);
     mma_chunk<2>(acc, slot, a.width, f);
     stash_acc(acc, red);
-    __syncthreads();
+    consumer_sync();
 }
 
 // Phase 1: qkv[t][16u + r] for the unit's 16 rows.
@@ -571,7 +709,7 @@ __device__ void residual_unit(const StackArgs& a, const Plan& p, Ring& ring, int
         mma_chunk<1>(acc, ring.acquire(a, p), cols, f);
     }
     stash_acc(acc, red);
-    __syncthreads();
+    consumer_sync();
     for (int i = threadIdx.x; i < 8 * a.n_q; i += ES_THREADS) {
         const int r = i % 8, t = i / 8;
         __half* dst = a.x + (size_t)t * a.width + 8 * u + r;
@@ -632,7 +770,7 @@ __device__ __noinline__ void attention_item(const StackArgs& a, const Plan& p, R
             vs = ring.acquire(a, p) + warp * 16 * (D + PAD);
             lim = ke - kb - t * KT - 1 - warp * 16;
         } else {
-            __syncthreads();  // the own tile (stored at the item's start) is visible
+            consumer_sync();  // the own tile (stored at the item's start) is visible
             ks = ko;
             vs = vo;
             lim = warp == 0 ? a.n_q - 1 : -1;
@@ -640,13 +778,13 @@ __device__ __noinline__ void attention_item(const StackArgs& a, const Plan& p, R
         if (attends && lim >= 0)
             attend_slice<D, 16>(acc, qa, ks, vs, ra_ok ? lim : -1, rb_ok ? lim : -1, qk_scale);
     }
-    __syncthreads();  // the stash below reuses the own tile's memory
+    consumer_sync();  // the stash below reuses the own tile's memory
 
     float* obuf = reinterpret_cast<float*>(work);
     float* mbuf = obuf + ATT_WARPS * 16 * (MAX_D + 4);
     float* lbuf = mbuf + ATT_WARPS * 16;
     if (attends) stash<D>(acc, obuf + warp * 16 * (D + 4), mbuf + warp * 16, lbuf + warp * 16);
-    __syncthreads();
+    consumer_sync();
     if (a.splits == 1) {  // the head's whole cache was this item's: no partials, no merge
         for (int x = threadIdx.x; x < a.n_q * (D / 4); x += ES_THREADS) {
             const int r = x / (D / 4), c = (x % (D / 4)) * 4;
@@ -660,7 +798,7 @@ __device__ __noinline__ void attention_item(const StackArgs& a, const Plan& p, R
             packed.y = *reinterpret_cast<const unsigned*>(&hi);
             *reinterpret_cast<uint2*>(a.attn + (size_t)r * p.q_w + (size_t)h * D + c) = packed;
         }
-        __syncthreads();  // the work area is reused by the next item
+        consumer_sync();  // the work area is reused by the next item
         return;
     }
     for (int x = threadIdx.x; x < a.n_q * (D / 4); x += ES_THREADS) {
@@ -673,9 +811,9 @@ __device__ __noinline__ void attention_item(const StackArgs& a, const Plan& p, R
         if (c == 0) *reinterpret_cast<float2*>(a.part_ml + pi * 2) = make_float2(m, l);
     }
     __threadfence();
-    __syncthreads();
+    consumer_sync();
     if (threadIdx.x == 0) *flag = atomicAdd(a.done + h, 1) == a.splits - 1;
-    __syncthreads();
+    consumer_sync();
     if (*flag) {
         __threadfence();
         for (int x = threadIdx.x; x < a.n_q * (D / 4); x += ES_THREADS) {
@@ -705,21 +843,25 @@ __device__ __noinline__ void attention_item(const StackArgs& a, const Plan& p, R
         }
         if (threadIdx.x == 0) a.done[h] = 0;
     }
-    __syncthreads();  // *flag is rewritten by the next item
+    consumer_sync();  // *flag is rewritten by the next item
 }
 
 // ---- the kernel ----
 
 // grid = B blocks, all resident (cooperative launch, one a SM), block
-// ES_THREADS, dynamic shared memory ES_FIXED_BYTES + NS * ES_SLOT_BYTES
+// ES_BLOCK_THREADS, dynamic shared memory ES_FIXED_BYTES + NS * ES_SLOT_BYTES
 // with 3 <= NS <= 14.
-extern "C" __global__ void __launch_bounds__(ES_THREADS, 1) expert_stack_f16(const StackArgs a) {
+extern "C" __global__ void __launch_bounds__(ES_BLOCK_THREADS, 1) ES_KERNEL(const StackArgs a) {
     extern __shared__ __align__(16) unsigned char es_smem[];
     __shared__ Plan plan;
+#ifdef ES_PRODUCER_WARP
+    __shared__ __align__(8) unsigned long long es_mbar[2 * 14];  // full[14], then empty[14]
+    const unsigned full = smem_u32(es_mbar), empty = full + 8 * 14;
+#endif
     unsigned dyn;
     asm("mov.u32 %0, %%dynamic_smem_size;\n" : "=r"(dyn));
     const int slots = min(14, dyn > ES_FIXED_BYTES ? (int)((dyn - ES_FIXED_BYTES) / ES_SLOT_BYTES) : 0);
-    if (slots < 3 || blockDim.x != ES_THREADS) __trap();  // the host never launches it so
+    if (slots < 3 || blockDim.x != ES_BLOCK_THREADS) __trap();  // the host never launches it so
     unsigned char* work = es_smem + (size_t)slots * ES_SLOT_BYTES;
     unsigned* list = reinterpret_cast<unsigned*>(work + ES_WORK_BYTES);
     int* flag = reinterpret_cast<int*>(list + ES_MAX_LIST);
@@ -735,6 +877,12 @@ extern "C" __global__ void __launch_bounds__(ES_THREADS, 1) expert_stack_f16(con
         plan.items = a.heads * a.splits;
         plan.list = list;
         build_list(a, plan, list);
+#ifdef ES_PRODUCER_WARP
+        for (int s = 0; s < slots; ++s) {
+            mbar_init(full + 8 * s, 32);  // the producer's lanes, once their copies land
+            mbar_init(empty + 8 * s, 1);  // consumer thread 0
+        }
+#endif
     }
     __syncthreads();
     const Plan p = plan;
@@ -745,8 +893,16 @@ extern "C" __global__ void __launch_bounds__(ES_THREADS, 1) expert_stack_f16(con
     }
     // The weights and the visible cache are constant for the launch: the
     // first chunks may stream before the previous kernel is waited for.
+#ifdef ES_PRODUCER_WARP
+    if (threadIdx.x >= ES_THREADS) {  // the producer warp (it waits for the previous kernel itself)
+        produce(a, p, es_smem, full, empty, slots);
+        return;
+    }
+    Ring ring(es_smem, full, empty, slots);
+#else
     Ring ring(es_smem, p.list, slots, p.n, a.n_layers);
-    for (int i = 0; i < slots - 2; ++i) ring.issue(a, p);
+#endif
+    ring.start(a, p);
     wait_for_previous_kernel();
 
     unsigned long long* count = reinterpret_cast<unsigned long long*>(a.barrier + 2);

@@ -42,24 +42,33 @@ fn cuda_expert_stack_matches_the_cpu_reference() {
         return;
     }
     // Both grid barriers (FASTSLOW_STACK_BARRIER=count: the counting one),
-    // with cache splits and with one item a head (FASTSLOW_STACK_SPLITS=1).
-    for (counting, whole_heads) in [(false, false), (true, false), (true, true)] {
-        let mut b = CudaBackend::new(0).expect("a CUDA device");
-        b.fused_expert = true;
-        b.stack_options = StackOptions {
-            counting_barrier: counting,
-            whole_heads,
-        };
-        let mut c = Checker::new(&b, 0x57ac);
-        let fused = c.expert_stacks();
-        for r in &c.results {
-            if r.op.starts_with("expert_stack") {
-                println!("{:<140} rel L2 {:.2e}", r.op, r.rel_l2);
-            }
+    // with cache splits and with one item a head (FASTSLOW_STACK_SPLITS=1),
+    // each ring: the consumer's own copies and the producer warp's
+    // (FASTSLOW_STACK_PRODUCER=1).
+    for producer_warp in [false, true] {
+        for (counting, whole_heads) in [(false, false), (true, false), (true, true)] {
+            check_stack(StackOptions {
+                counting_barrier: counting,
+                whole_heads,
+                producer_warp,
+            });
         }
-        assert_eq!(fused, [true, true, true, false], "which shapes ran fused");
-        println!("{:?}: passed", b.stack_options);
     }
+}
+
+fn check_stack(options: StackOptions) {
+    let mut b = CudaBackend::new(0).expect("a CUDA device");
+    b.fused_expert = true;
+    b.stack_options = options;
+    let mut c = Checker::new(&b, 0x57ac);
+    let fused = c.expert_stacks();
+    for r in &c.results {
+        if r.op.starts_with("expert_stack") {
+            println!("{:<140} rel L2 {:.2e}", r.op, r.rel_l2);
+        }
+    }
+    assert_eq!(fused, [true, true, true, false], "which shapes ran fused");
+    println!("{options:?}: passed");
 }
 
 /// The harness itself, CPU against CPU on the small shapes: every check runs

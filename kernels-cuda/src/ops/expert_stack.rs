@@ -7,8 +7,10 @@ use super::attention::AttnGeom;
 use crate::{CudaError, DevBuf, Gpu, Result};
 use cudarc::driver::{sys, LaunchConfig};
 
-/// Threads of a block (the `.cu`'s `ES_THREADS`).
+/// Threads of a block (the `.cu`'s `ES_THREADS`), and with the producer
+/// warp (`ES_BLOCK_THREADS` of `expert_stack_ws_f16`).
 const THREADS: u32 = 256;
+const THREADS_WITH_PRODUCER: u32 = THREADS + 32;
 /// One ring slot: a 64-key tile of head_dim 128 with its padding (`ES_SLOT_BYTES`).
 const SLOT_BYTES: usize = 64 * (128 + 8) * 2;
 /// Shared memory besides the ring: the work area, the chunk list and slack
@@ -28,8 +30,10 @@ const MAX_LIST: usize = 256;
 /// Ring slots the kernel uses at most, and needs at least.
 const MAX_SLOTS: usize = 14;
 const MIN_SLOTS: usize = 3;
-/// The kernel's static shared memory (its `Plan`), beside the dynamic.
+/// The kernel's static shared memory (its `Plan`), beside the dynamic, and
+/// with the producer warp's mbarriers (two of 8 bytes a slot).
 const STATIC_BYTES: usize = 64;
+const STATIC_BYTES_WITH_PRODUCER: usize = STATIC_BYTES + 2 * 8 * MAX_SLOTS;
 /// Widest expert the kernel takes (`ES_MAX_WIDTH`), and most tokens.
 const MAX_WIDTH: usize = 512;
 const MAX_TOKENS: usize = 16;
@@ -95,6 +99,25 @@ pub struct StackOptions {
     /// take no QKV units so that their ring holds the cache when the phase
     /// starts (`FASTSLOW_STACK_SPLITS=1`). Otherwise `SMs / heads` splits.
     pub whole_heads: bool,
+    /// A ninth warp streams the ring alone and signals each slot with an
+    /// mbarrier (`expert_stack_ws_f16`); the 8 consumer warps issue no copy
+    /// (`FASTSLOW_STACK_PRODUCER=1`). Otherwise every thread copies its share
+    /// of a chunk as it takes the chunk `slots - 2` before.
+    pub producer_warp: bool,
+}
+
+impl StackOptions {
+    fn kernel(&self) -> (&'static str, u32, usize) {
+        if self.producer_warp {
+            (
+                "expert_stack_ws_f16",
+                THREADS_WITH_PRODUCER,
+                STATIC_BYTES_WITH_PRODUCER,
+            )
+        } else {
+            ("expert_stack_f16", THREADS, STATIC_BYTES)
+        }
+    }
 }
 
 /// One layer's weights, as device addresses: attention norm, `[q; k; v]`,
@@ -208,14 +231,15 @@ impl ExpertStack {
             gpu,
             sys::CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MAX_SHARED_MEMORY_PER_BLOCK_OPTIN,
         )?;
-        let slots = (optin.saturating_sub(STATIC_BYTES + FIXED_BYTES) / SLOT_BYTES).min(MAX_SLOTS);
+        let (kernel, threads, static_bytes) = options.kernel();
+        let slots = (optin.saturating_sub(static_bytes + FIXED_BYTES) / SLOT_BYTES).min(MAX_SLOTS);
         if slots < MIN_SLOTS {
             return Err(CudaError::Shape(format!(
                 "expert_stack: {optin} bytes of shared memory a block hold {slots} ring slots (at least {MIN_SLOTS})"
             )));
         }
         let smem_bytes = FIXED_BYTES + slots * SLOT_BYTES;
-        let func = gpu.func("expert_stack_f16")?;
+        let func = gpu.func(kernel)?;
         gpu.ctx.bind_to_thread()?;
         func.set_attribute(
             sys::CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES,
@@ -227,14 +251,14 @@ impl ExpertStack {
             sys::cuOccupancyMaxActiveBlocksPerMultiprocessor(
                 &mut resident,
                 func.cu_function(),
-                THREADS as i32,
+                threads as i32,
                 smem_bytes,
             )
         }
         .result()?;
         if resident < 1 {
             return Err(CudaError::Shape(format!(
-                "expert_stack: no block of {THREADS} threads and {smem_bytes} bytes of shared memory fits a SM"
+                "expert_stack: no block of {threads} threads and {smem_bytes} bytes of shared memory fits a SM"
             )));
         }
         let a = geom.attn;
@@ -360,15 +384,16 @@ impl ExpertStack {
             },
             eps: f32::from_bits(g.eps_bits),
         };
+        let (kernel, threads, _) = self.options.kernel();
         let cfg = LaunchConfig {
             grid_dim: (self.blocks as u32, 1, 1),
-            block_dim: (THREADS, 1, 1),
+            block_dim: (threads, 1, 1),
             shared_mem_bytes: self.smem_bytes as u32,
         };
         let mut params = [&mut args as *mut StackArgs as *mut std::ffi::c_void];
         // SAFETY: one parameter, the kernel's `StackArgs`, mirrored above;
         // every buffer was checked to hold what the shapes read and write.
-        unsafe { gpu.launch_cooperative("expert_stack_f16", cfg, &mut params) }
+        unsafe { gpu.launch_cooperative(kernel, cfg, &mut params) }
     }
 }
 
