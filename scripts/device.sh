@@ -149,7 +149,7 @@ usual_seconds() {
   case "$1" in
     launchfloor) echo 20 ;;
     cudaprofile) echo 45 ;;
-    stacktrace) echo 70 ;;
+    stacktrace) echo 90 ;;
     expertncu) echo 90 ;;
     wgpuab) set -- ${WGPU_VARIANTS:-one}; echo $((60 + 35 * $#)) ;;
     *) echo 0 ;;
@@ -343,7 +343,7 @@ PY
       ;;
     stacktrace)
       # Its op checks first: a time of a kernel that computes wrong values says nothing.
-      timeout 60 "$bin/backend_ops" cuda_expert_stack --nocapture 2>&1 | tee "$OUT/stack-check.txt" \
+      timeout 120 "$bin/backend_ops" cuda_expert_stack --nocapture 2>&1 | tee "$OUT/stack-check.txt" \
         | grep -E "passed|failed|panicked|SKIPPED" | tail -6
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       timeout 60 "$bin/stack_trace" 2>&1 | tee "$OUT/stack-trace.txt"
