@@ -323,66 +323,84 @@ __device__ __forceinline__ void cp_async_wait_pending(int n) {
 }
 
 // f(r, u) for every 16-byte unit u < units of every row r < rows, shared by
-// `threads` threads (this one is `tid`) taking consecutive units: (r, u) is
-// stepped by `threads` units with a carry, so that only the first step
-// divides.
-template <class F>
-__device__ __forceinline__ void for_each_unit(int rows, int units, int tid, int threads, F&& f) {
-    const int step_r = threads / units, step_u = threads - step_r * units;
-    int r = tid / units, u = tid - r * units;
+// T threads (this one is `tid`), with no division past the first step:
+// whole rows a step where T is a multiple of units (256 threads: every
+// chunk but the o / down tails; the producer warp: the cache tiles), whole
+// steps a row where units is a multiple of T (the producer warp's weight
+// rows), else consecutive units stepped by T with a carry.
+template <int T, class F>
+__device__ __forceinline__ void for_each_unit(int rows, int units, int tid, F&& f) {
+    if (T % units == 0) {
+        const int per = T / units, r0 = tid / units, u = tid - r0 * units;
 #pragma unroll 1
-    while (r < rows) {
-        f(r, u);
-        u += step_u;
-        r += step_r;
-        if (u >= units) {
-            u -= units;
-            ++r;
+        for (int r = r0; r < rows; r += per) f(r, u);
+    } else if (units % T == 0) {
+#pragma unroll 1
+        for (int r = 0; r < rows; ++r)
+#pragma unroll 4
+            for (int u = tid; u < units; u += T) f(r, u);
+    } else {
+        const int step_r = T / units, step_u = T - step_r * units;
+        int r = tid / units, u = tid - r * units;
+#pragma unroll 1
+        while (r < rows) {
+            f(r, u);
+            u += step_u;
+            r += step_r;
+            if (u >= units) {
+                u -= units;
+                ++r;
+            }
         }
     }
 }
 
-// rows x cols halves (rows [0, 8) from src0, [8, 16) from src1, row stride
-// `stride`) into a slot as swizzled weight rows of `cols` halves.
-__device__ __forceinline__ void copy_weights(__half* slot, const __half* src0, const __half* src1, int rows,
-                                             size_t stride, int cols, int tid, int threads) {
-    const int units = cols / 8;
-    for_each_unit(rows, units, tid, threads, [&](int r, int u) {
-        const __half* src = (r < 8 ? src0 + (size_t)r * stride : src1 + (size_t)(r - 8) * stride) + u * 8;
-        cp_async16(slot + r * cols + swz(u, r, units) * 8, src, true);
-    });
-}
-
-// This thread's share (of `threads`) of the copies of chunk list entry e of
-// `layer` into the slot at dst.
+// This thread's share (of T) of the copies of chunk list entry e of `layer`
+// into the slot at dst: `rows` rows of `cols` halves, rows [0, 8) from src0
+// and the rest from src1 (row stride `stride`); weight rows swizzled (rows
+// `cols` apart), cache rows not (rows d + PAD apart), cache rows past the
+// split's last zero-filled (never read stale).
+template <int T>
 __device__ __forceinline__ void copy_chunk(const StackArgs& a, const Plan& p, unsigned e, int layer, __half* dst,
-                                           int tid, int threads) {
+                                           int tid) {
     const int kind = e >> 29;
     const StackLayer& L = a.layers[layer];
+    const __half *src0, *src1;
+    size_t stride;
+    int rows, cols, valid;
+    const bool swizzled = kind != E_KV;
     if (kind == E_KV) {
-        const int valid = ((e >> 22) & 63) + 1, kvh = (e >> 15) & 127, row0 = e & 0x7fff;
-        const int d = a.head_dim;
-        const __half* src = (((e >> 28) & 1) ? a.v_cache : a.k_cache) +
-                            (((size_t)layer * a.kv_heads + kvh) * a.capacity + row0) * d;
-        for_each_unit(KT, d / 8, tid, threads, [&](int r, int u) {
-            const bool ok = r < valid;  // rows past the split are zero-filled, never read stale
-            cp_async16(dst + r * (d + PAD) + u * 8, ok ? src + (size_t)r * d + u * 8 : src, ok);
-        });
-        return;
+        const int kvh = (e >> 15) & 127, row0 = e & 0x7fff, d = a.head_dim;
+        src0 = (((e >> 28) & 1) ? a.v_cache : a.k_cache) + (((size_t)layer * a.kv_heads + kvh) * a.capacity + row0) * d;
+        src1 = src0 + (size_t)8 * d;
+        stride = d;
+        rows = KT;
+        cols = d;
+        valid = ((e >> 22) & 63) + 1;
+    } else {
+        const int x = (e >> 13) & 0xffff, sub = e & 0x1fff;
+        if (kind == E_O || kind == E_DOWN) {
+            const bool o = kind == E_O;
+            const int K = o ? p.q_w : a.d_ff, c0 = sub * ES_KCHUNK;
+            src0 = src1 = (o ? L.wo : L.w_down) + (size_t)8 * x * K + c0;
+            stride = K;
+            rows = 8;
+            cols = min(ES_KCHUNK, K - c0);
+        } else {  // E_QKV: 16 rows; E_GU: gate rows 8x.. and the up rows d_ff + 8x..
+            src0 = (kind == E_QKV ? L.wqkv + (size_t)16 * x * a.width : L.w_gate_up + (size_t)8 * x * a.width);
+            src1 = src0 + (size_t)(kind == E_QKV ? 8 : a.d_ff) * a.width;
+            stride = a.width;
+            rows = 16;
+            cols = a.width;
+        }
+        valid = rows;
     }
-    const int x = (e >> 13) & 0xffff, sub = e & 0x1fff;
-    if (kind == E_QKV) {
-        const __half* w = L.wqkv + (size_t)16 * x * a.width;
-        copy_weights(dst, w, w + (size_t)8 * a.width, 16, a.width, a.width, tid, threads);
-    } else if (kind == E_O || kind == E_DOWN) {
-        const bool o = kind == E_O;
-        const int K = o ? p.q_w : a.d_ff, c0 = sub * ES_KCHUNK, cols = min(ES_KCHUNK, K - c0);
-        const __half* w = (o ? L.wo : L.w_down) + (size_t)8 * x * K + c0;
-        copy_weights(dst, w, w, 8, K, cols, tid, threads);
-    } else {  // E_GU: gate rows 8x.. and the up rows d_ff + 8x..
-        const __half* g = L.w_gate_up + (size_t)8 * x * a.width;
-        copy_weights(dst, g, g + (size_t)a.d_ff * a.width, 16, a.width, a.width, tid, threads);
-    }
+    const int units = cols / 8, dst_stride = swizzled ? cols : cols + PAD;
+    for_each_unit<T>(rows, units, tid, [&](int r, int u) {
+        const bool ok = r < valid;
+        const __half* src = (r < 8 ? src0 + (size_t)r * stride : src1 + (size_t)(r - 8) * stride) + u * 8;
+        cp_async16(dst + r * dst_stride + (swizzled ? swz(u, r, units) : u) * 8, ok ? src : src0, ok);
+    });
 }
 
 __device__ __forceinline__ __half* slot_at(unsigned char* base, int s) {
@@ -412,7 +430,7 @@ struct Ring {
     // so that the group count always matches the chunk count.
     __device__ __noinline__ void issue(const StackArgs& a, const Plan& p) {
         if (layer < layers) {
-            copy_chunk(a, p, list[next], layer, slot_at(base, issue_slot), threadIdx.x, ES_THREADS);
+            copy_chunk<ES_THREADS>(a, p, list[next], layer, slot_at(base, issue_slot), threadIdx.x);
             if (++next == per_layer) {
                 next = 0;
                 ++layer;
@@ -517,7 +535,7 @@ __device__ void produce(const StackArgs& a, const Plan& p, unsigned char* base, 
     for (int layer = 0; layer < a.n_layers; ++layer) {
         for (int i = 0; i < p.n; ++i) {
             if (round > 0) mbar_wait(empty + 8 * slot, (round - 1) & 1);
-            copy_chunk(a, p, p.list[i], layer, slot_at(base, slot), lane, 32);
+            copy_chunk<32>(a, p, p.list[i], layer, slot_at(base, slot), lane);
             mbar_arrive_on_copies(full + 8 * slot);
             if (++slot == slots) {
                 slot = 0;
