@@ -62,8 +62,8 @@
 #                                 attention and skinny projections, 8 launches (about 2 minutes)
 #   scripts/device.sh stack       the expert's layers as one persistent kernel
 #                                 (FASTSLOW_EXPERT_STACK=1): its op checks, then the expert
-#                                 tick fused and op by op on llama7b, and the whole tick with
-#                                 an append in flight (about 4 minutes)
+#                                 tick fused (both rings) and op by op on llama7b, and the whole
+#                                 tick with an append in flight (about 5 minutes)
 set -uo pipefail
 bin=.dev/bin
 OUT=${OUT:-/tmp/out}
@@ -375,13 +375,15 @@ PY
       timeout 150 "$bin/stack_trace" 2>&1 | tee "$OUT/stack-trace.txt"
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       llama7b_model
-      # fused (resetting barrier, cache splits), op by op, fused (counting barrier), fused (counting, one item a head)
-      for v in "1 reset 0" "0 reset 0" "1 count 0" "1 count 1"; do
+      # fused (resetting barrier, cache splits), op by op, fused (counting barrier), fused (counting, one item
+      # a head), then with the producer warp (v4): resetting and counting barrier
+      for v in "1 reset 0 0" "0 reset 0 0" "1 count 0 0" "1 count 1 0" "1 reset 0 1" "1 count 0 1"; do
         set -- $v
-        echo "=== expert tick, FASTSLOW_EXPERT_STACK=$1 FASTSLOW_STACK_BARRIER=$2 FASTSLOW_STACK_SPLITS=$3"
-        FASTSLOW_EXPERT_STACK=$1 FASTSLOW_STACK_BARRIER=$2 FASTSLOW_STACK_SPLITS=$3 timeout 200 "$bin/fastslow" bench --backend cuda $model \
-          --history 40,100 --stages expert --non-blocking false --json "$OUT/bench-stack$1-$2-$3.json" 2>&1 \
-          | tee "$OUT/bench-stack$1-$2-$3.log" | grep -E "^expert|ceiling|persistent|rror"
+        echo "=== expert tick, FASTSLOW_EXPERT_STACK=$1 FASTSLOW_STACK_BARRIER=$2 FASTSLOW_STACK_SPLITS=$3 FASTSLOW_STACK_PRODUCER=$4"
+        FASTSLOW_EXPERT_STACK=$1 FASTSLOW_STACK_BARRIER=$2 FASTSLOW_STACK_SPLITS=$3 FASTSLOW_STACK_PRODUCER=$4 timeout 200 \
+          "$bin/fastslow" bench --backend cuda $model --history 40,100 --stages expert --non-blocking false \
+          --json "$OUT/bench-stack$1-$2-$3-$4.json" 2>&1 \
+          | tee "$OUT/bench-stack$1-$2-$3-$4.log" | grep -E "^expert|ceiling|persistent|rror"
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
       echo "=== the whole tick with an append in flight, fused (FASTSLOW_EXPERT_STACK=1)"
