@@ -918,8 +918,11 @@ fn bench_json_round_trips_into_the_table() {
     let o = fastslow(&["bench-table", s(&json)]);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let table = stdout(&o);
-    // 5 stages at each of 2 histories, and the heads; then the 5 rows of
-    // the non-blocking table.
+    // 5 stages at each of 2 histories, and the heads; then the rows of the
+    // non-blocking table, one for each the report holds: idle and both sync
+    // rows always, an async row only where its slow work was still running
+    // when some tick's expert started (on a loaded host an append of the
+    // tiny preset can end first in all 3 runs).
     let rows = |prefix: &str| {
         table
             .lines()
@@ -927,7 +930,19 @@ fn bench_json_round_trips_into_the_table() {
             .count()
     };
     assert_eq!(rows("| ") - rows("| tick"), 11, "{table}");
-    assert_eq!(rows("| tick, "), 5, "{table}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let non_blocking = report["non_blocking"]
+        .as_array()
+        .expect("non_blocking rows");
+    assert_eq!(rows("| tick, "), non_blocking.len(), "{table}");
+    for row in [
+        "| tick, async, idle |",
+        "| tick, sync, with its append |",
+        "| tick, sync, with its rebuild |",
+    ] {
+        assert!(table.contains(row), "{row} missing:\n{table}");
+    }
     assert!(table.contains("| append (1 frame) | 3 |"), "{table}");
     // The checked-in H100 report parses too.
     let h100 = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
