@@ -8,7 +8,9 @@
 //! (`scripts/device.sh stack` runs the built example).
 
 use fastslow_kernels_cuda::ops::attention::AttnGeom;
-use fastslow_kernels_cuda::ops::expert_stack::{ExpertStack, LayerPtrs, StackGeom, StackOptions};
+use fastslow_kernels_cuda::ops::expert_stack::{
+    chunks_a_layer, ExpertStack, LayerPtrs, StackGeom, StackOptions,
+};
 use fastslow_kernels_cuda::{DevBuf, Gpu};
 
 const LAYERS: usize = 32;
@@ -148,7 +150,24 @@ fn main() {
             );
             stack.enable_trace(&gpu).unwrap();
             run(&stack);
-            print!("{}", stack.last_trace(&gpu).unwrap().expect("traced"));
+            let trace = stack.last_trace(&gpu).unwrap().expect("traced");
+            print!("{trace}");
+            // A phase's critical path over the busiest block's chunks in it:
+            // what a chunk costs where the phase is the ring's.
+            let chunks = chunks_a_layer(&geom, stack.blocks, stack.splits, nv);
+            println!(
+                "  chunks of the busiest block {chunks:?}; us a chunk {:?}",
+                trace
+                    .phase_us
+                    .iter()
+                    .zip(chunks)
+                    .map(|(us, n)| if n > 0 {
+                        (us / n as f64 * 100.0).round() / 100.0
+                    } else {
+                        0.0
+                    })
+                    .collect::<Vec<_>>()
+            );
             stack = prepare(); // untraced again for the next length
         }
     }

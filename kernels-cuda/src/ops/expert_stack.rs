@@ -187,6 +187,30 @@ fn as_i32(v: usize, what: &str) -> Result<i32> {
     i32::try_from(v).map_err(|_| CudaError::Shape(format!("expert_stack: {what} {v} too large")))
 }
 
+/// The most chunks a block takes from the ring in each phase of a layer
+/// (norm + QKV, attention, o-proj, norm + gate/up, down) with `keys` cache
+/// positions visible, over `blocks` blocks and `splits` cache splits a
+/// head: the kernel's `build_list` and `qkv_range` (where the attention
+/// items take at most half the blocks, the blocks without one take the QKV
+/// units).
+pub fn chunks_a_layer(geom: &StackGeom, blocks: usize, splits: usize, keys: usize) -> [usize; 5] {
+    let a = geom.attn;
+    let per_block = |units: usize| units.div_ceil(blocks);
+    let items = a.heads * splits;
+    let qkv_blocks = if items * 2 > blocks {
+        blocks
+    } else {
+        blocks - items
+    };
+    [
+        (a.qkv_width() / 16).div_ceil(qkv_blocks),
+        per_block(a.heads * splits) * 2 * keys.div_ceil(splits).div_ceil(64),
+        per_block(geom.width / 8) * (a.heads * a.head_dim).div_ceil(KCHUNK),
+        per_block(geom.d_ff / 8),
+        per_block(geom.width / 8) * geom.d_ff.div_ceil(KCHUNK),
+    ]
+}
+
 fn device_attr(gpu: &Gpu, a: sys::CUdevice_attribute) -> Result<usize> {
     Ok(gpu.ctx.attribute(a)?.max(0) as usize)
 }
@@ -276,13 +300,7 @@ impl ExpertStack {
         } else {
             (blocks / a.heads).max(1)
         };
-        let per_block = |units: usize| units.div_ceil(blocks);
-        let split_len = capacity.div_ceil(splits);
-        let list = per_block(a.qkv_width() / 16) * 2
-            + per_block(a.heads * splits) * 2 * split_len.div_ceil(64)
-            + per_block(geom.width / 8) * (a.heads * a.head_dim).div_ceil(KCHUNK)
-            + per_block(geom.d_ff / 8)
-            + per_block(geom.width / 8) * geom.d_ff.div_ceil(KCHUNK);
+        let list: usize = chunks_a_layer(&geom, blocks, splits, capacity).iter().sum();
         if list > MAX_LIST {
             return Err(CudaError::Shape(format!(
                 "expert_stack: a block would take {list} chunks a layer at capacity {capacity} (at most {MAX_LIST})"
@@ -537,6 +555,30 @@ mod tests {
         assert_eq!(FIXED_BYTES, 35392);
         assert_eq!((232448 - STATIC_BYTES - FIXED_BYTES) / SLOT_BYTES, 11);
         assert_eq!((101376 - STATIC_BYTES - FIXED_BYTES) / SLOT_BYTES, 3);
+        // The producer warp's mbarriers cost neither card a slot.
+        assert_eq!(
+            (232448 - STATIC_BYTES_WITH_PRODUCER - FIXED_BYTES) / SLOT_BYTES,
+            11
+        );
+        assert_eq!(
+            (101376 - STATIC_BYTES_WITH_PRODUCER - FIXED_BYTES) / SLOT_BYTES,
+            3
+        );
         assert_eq!(std::mem::size_of::<StackArgs>(), 152);
+    }
+
+    #[test]
+    fn chunks_a_layer_follow_the_kernels_work_split() {
+        // LLaMA-7B's expert on 132 SMs, 200 cache positions: 768 QKV units
+        // over every block (128 attention items take more than half), one
+        // item of 50 keys (a K and a V tile), 64 o-proj units of 4 chunks,
+        // 172 gate/up units, 64 down units of 2 chunks.
+        let g = geom(10, 512, 1376, 128);
+        assert_eq!(chunks_a_layer(&g, 132, 4, 200), [6, 2, 4, 2, 2]);
+        // One item a head: the 100 blocks without one take the QKV units,
+        // the 32 with one stream 200 keys (4 tiles each of K and V).
+        assert_eq!(chunks_a_layer(&g, 132, 1, 200), [8, 8, 4, 2, 2]);
+        // The bound the host checks: at the capacity the lists stay short.
+        assert!(chunks_a_layer(&g, 132, 4, 1088).iter().sum::<usize>() <= MAX_LIST);
     }
 }
