@@ -57,13 +57,14 @@ def run(total, slots, seed):
             yield
 
     def consumer():
-        take, rounds, release, mine = 0, 0, 0, None
+        take, rounds, taken, mine = 0, 0, 0, None
         for j in range(total):
             yield  # the consumer's barrier
-            if len(held) == 2:
+            if taken == 2:
                 held.pop(0)
-                empty[release].arrive()
-                release = (release + 1) % slots
+                empty[take - 2 if take >= 2 else take + slots - 2].arrive()
+            else:
+                taken += 1
             while not full[take].test_wait_parity(rounds & 1):
                 yield
             assert data[take] == j, f"chunk {j}: slot {take} holds {data[take]}"

@@ -498,20 +498,21 @@ struct Ring {
     unsigned full, empty;  // the slots' mbarriers (shared addresses, 8 bytes apart)
     int slots;
     int take_slot, take_round;  // the next chunk acquire returns: its slot, and how often the ring wrapped before it
-    int release_slot, held;     // the oldest chunk taken and not freed, and how many are (at most 2)
+    int taken;                  // chunks taken so far, counted up to 2 (from then on one is freed a take)
 
     __device__ Ring(unsigned char* base, unsigned full, unsigned empty, int slots)
-        : base(base), full(full), empty(empty), slots(slots), take_slot(0), take_round(0), release_slot(0),
-          held(0) {}
+        : base(base), full(full), empty(empty), slots(slots), take_slot(0), take_round(0), taken(0) {}
 
     __device__ void start(const StackArgs&, const Plan&) {}
 
     __device__ __half* acquire(const StackArgs&, const Plan&) {
         consumer_sync();  // every consumer thread is done with chunk j - 2 (and with the work area)
-        if (held == 2) {
-            if (threadIdx.x == 0) mbar_arrive(empty + 8 * release_slot);
-            if (++release_slot == slots) release_slot = 0;
-            --held;
+        if (taken == 2) {
+            // Frees chunk j - 2's slot, two behind this one.
+            const int freed = take_slot >= 2 ? take_slot - 2 : take_slot + slots - 2;
+            if (threadIdx.x == 0) mbar_arrive(empty + 8 * freed);
+        } else {
+            ++taken;
         }
         mbar_wait(full + 8 * take_slot, take_round & 1);
         __half* s = slot_at(base, take_slot);
@@ -519,7 +520,6 @@ struct Ring {
             take_slot = 0;
             ++take_round;
         }
-        ++held;
         return s;
     }
 };
