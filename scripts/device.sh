@@ -15,9 +15,10 @@
 #                                 prefix, e.g. "SPLIT_KEYS=24"; about 7 minutes; WGPU_QUICK=1: no
 #                                 opbench and no prefill, for a short call)
 #   scripts/device.sh wgpuab      a short wgpu A/B: the row attention's op checks on the GPU,
-#                                 then expert tick and append at 40 frames, the defaults and
-#                                 each of WGPU_VARIANTS (each after the f16 op checks under its
-#                                 switches), then CUDA (about 2 minutes)
+#                                 then expert tick and append at WGPU_HISTORY frames (40), the
+#                                 defaults and each of WGPU_VARIANTS (each after the f16 op checks
+#                                 under its switches), all WGPU_ROUNDS times (1) in turn, then
+#                                 CUDA (about 1-2 minutes a round)
 #   scripts/device.sh ab          prefill, append and expert on llama7b with programmatic
 #                                 dependent launch on and off (FASTSLOW_PDL), both
 #                                 tensor-core projection versions (FASTSLOW_TC), the
@@ -125,7 +126,8 @@ cuda_profile() {
 wgpu_variant() {
   settings=""
   [ "$1" = - ] || settings="FASTSLOW_WGPU_${1//,/ FASTSLOW_WGPU_}"
-  tag=$(echo "$1" | tr 'A-Z_,' 'a-z-+' | tr -d '=')
+  tag=$(echo "$1" | tr 'A-Z_,' 'a-z-.' | tr -d '=')
+  [ "$1" = - ] && tag=defaults
 }
 # ncu, as $ncu; false (the target fails) where the machine has none.
 find_ncu() {
@@ -151,7 +153,7 @@ usual_seconds() {
     cudaprofile) echo 45 ;;
     stacktrace) echo 90 ;;
     expertncu) echo 90 ;;
-    wgpuab) set -- ${WGPU_VARIANTS:-one}; echo $((60 + 35 * $#)) ;;
+    wgpuab) set -- - ${WGPU_VARIANTS:-one}; echo $((35 + (25 + 10 * $(echo "${WGPU_HISTORY:-40}" | tr ',' ' ' | wc -w)) * $# * ${WGPU_ROUNDS:-1})) ;;
     *) echo 0 ;;
   esac
 }
@@ -298,23 +300,27 @@ PY
       "$bin/wgpu_backend" wgpu_attention_by_row --nocapture --test-threads 1 2>&1 | grep -v XDG_RUNTIME \
         | tee "$OUT/wgpu_backend-row.log" | grep -E "op checks|passed|failed|panicked" | tail -4
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
-      for v in - ${WGPU_VARIANTS:-ROW_CAUSAL=1,ROW_EXPERT=1,SKINNY_ROWS=4,SUBMIT_EVERY=8,SUBMIT_GROW=1}; do
+      # WGPU_ROUNDS=N: the defaults and every variant N times, in turn (run to
+      # run spread); WGPU_HISTORY: the bench's frames (40; "40,100" both).
+      for round in $(seq "${WGPU_ROUNDS:-1}"); do
+      for v in - ${WGPU_VARIANTS:-ROW_PAIRS=1}; do
         wgpu_variant "$v"
-        if [ -n "$settings" ]; then
+        if [ -n "$settings" ] && [ "$round" = 1 ]; then
           # The f16 op checks under the variant's switches first (the f32 suite
           # runs some of them on lavapipe in CI, the GPU's f16 path nowhere else).
           env $settings "$bin/wgpu_backend" wgpu_ops_match_the_cpu_reference --exact --nocapture 2>&1 \
             | grep -v XDG_RUNTIME | tee "$OUT/wgpu_backend-ops-$tag.log" | grep -E "op checks|passed|failed|panicked" | tail -3
           [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
         fi
-        echo "=== wgpu, ${settings:-defaults}"
-        env $settings "$bin/fastslow" bench --backend wgpu $model --history 40 --stages "expert,append" --runs 50 \
-          --non-blocking false --json "$OUT/bench-wgpuab-$tag.json" 2>&1 | grep -v INFO | tee "$OUT/bench-wgpuab-$tag.log" \
+        echo "=== wgpu, ${settings:-defaults} (round $round)"
+        env $settings "$bin/fastslow" bench --backend wgpu $model --history "${WGPU_HISTORY:-40}" --stages "expert,append" --runs 50 \
+          --non-blocking false --json "$OUT/bench-wgpuab-$tag-r$round.json" 2>&1 | grep -v INFO | tee "$OUT/bench-wgpuab-$tag-r$round.log" \
           | grep -E "^(expert|append)|host a run|on the device|rror"
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
+      done
       echo "=== cuda"
-      "$bin/fastslow" bench --backend cuda $model --history 40 --stages "expert,append" --runs 50 --non-blocking false \
+      "$bin/fastslow" bench --backend cuda $model --history "${WGPU_HISTORY:-40}" --stages "expert,append" --runs 50 --non-blocking false \
         --json "$OUT/bench-wgpuab-cuda.json" 2>&1 | grep -v INFO | tee "$OUT/bench-wgpuab-cuda.log" | grep -E "^(expert|append)|rror"
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;

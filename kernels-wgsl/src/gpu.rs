@@ -71,12 +71,27 @@ pub struct GpuOptions {
     /// workgroup a (row, head), a key row read by consecutive threads with
     /// vector loads, every load of a block issued at once) where it does
     /// not take the split kernels; `None`: `FASTSLOW_WGPU_ROW_CAUSAL=1` on,
-    /// else off (`causal_attention.wgsl`).
+    /// `=0` off (`causal_attention.wgsl`), unset on except on a CPU adapter
+    /// (the H200, session 16: the append at 40 frames 9.11 -> 8.54 ms).
     pub row_causal: Option<bool>,
     /// The expert's attention through `row_attention.wgsl` (one dispatch, no
-    /// split and no merge); `None`: `FASTSLOW_WGPU_ROW_EXPERT=1` on, else
-    /// off (the split kernels).
+    /// split and no merge); `None`: `FASTSLOW_WGPU_ROW_EXPERT=1` on, `=0`
+    /// off (the split kernels), unset on except on a CPU adapter (the H200,
+    /// session 16: one layer's expert attention at 40 frames 34 -> 17 us on
+    /// the device).
     pub row_expert: Option<bool>,
+    /// The row attention (both users) takes two query rows a workgroup,
+    /// each loaded key and value serving both (`row_attention.wgsl` with
+    /// `ROWS = 2`: about 20 KB of workgroup memory, taken only where the
+    /// adapter allows [`ROW_PAIRS_WORKGROUP_BYTES`]); `None`:
+    /// `FASTSLOW_WGPU_ROW_PAIRS=1` on, else off (session 16: not yet on a
+    /// GPU).
+    pub row_pairs: Option<bool>,
+    /// The most loads a row-attention thread issues for a block of keys (4,
+    /// 8 or 16; blocks of 32, 64 or 128 keys at head_dim 128): fewer values
+    /// held at once, more blocks in turn. `None`: `FASTSLOW_WGPU_ROW_LOADS`,
+    /// else 16 (session 16: 8 and 4 not yet on a GPU).
+    pub row_loads: Option<usize>,
     /// Consecutive [`Gpu::run`] calls record into one open compute pass
     /// (each op its own pass otherwise: a pass boundary costs a command
     /// buffer split in wgpu, and on some drivers much more than a
@@ -107,11 +122,18 @@ pub struct GpuOptions {
     /// the expert tick 5.459 -> 5.016 ms against 32).
     pub skinny_min_lanes: Option<usize>,
     /// The most weight rows a skinny projection's thread takes over one x
-    /// load (1, 2 or 4): a projection takes the most that leave it at least
-    /// [`crate::ops::SKINNY_MIN_GROUPS`] workgroups (`ops::skinny_rows`), so
-    /// that each x value is loaded and converted once for that many rows.
-    /// `None`: `FASTSLOW_WGPU_SKINNY_ROWS`, else 1 (one row a thread).
+    /// load (1, 2 or 4) where a row has 32 lanes or more: a projection takes
+    /// the most that leave it at least [`crate::ops::SKINNY_MIN_GROUPS`]
+    /// workgroups (`ops::skinny_rows`), so that each x value is loaded and
+    /// converted once for that many rows. `None`:
+    /// `FASTSLOW_WGPU_SKINNY_ROWS`, else 2 on a GPU adapter (the H200,
+    /// session 16: the append at 40 / 100 frames 7.62 / 8.02 -> 7.12 / 7.52
+    /// ms; 4: slower than 1) and 1 on a CPU adapter.
     pub skinny_rows: Option<usize>,
+    /// The same for the short rows of 16 lanes (the expert's 512-wide
+    /// inputs: its QKV). `None`: `FASTSLOW_WGPU_SKINNY_ROWS_SHORT`, else 1
+    /// (the H200, session 16: 2 made the expert tick 1 % slower).
+    pub skinny_rows_short: Option<usize>,
     /// The fewest workgroups a projection keeps when its threads take
     /// several rows; `None`: [`crate::ops::SKINNY_MIN_GROUPS`] (the op
     /// checks set 1, so that small shapes take several rows too).
@@ -120,14 +142,18 @@ pub struct GpuOptions {
     /// only when something needs it: a read, a write, the argument ring
     /// full), so that the device starts on a tick's first layers while the
     /// host records the rest (a tick records its ~200 dispatches before the
-    /// device starts otherwise). `None`: `FASTSLOW_WGPU_SUBMIT_EVERY`, else 0.
+    /// device starts otherwise). `None`: `FASTSLOW_WGPU_SUBMIT_EVERY`, else 8
+    /// on a GPU adapter (with `submit_grow`, the H200, session 16: the
+    /// expert tick 4.42 -> 3.61 ms) and 0 on a CPU adapter (lavapipe runs a
+    /// submit only when the host waits, so early submits gain nothing).
     pub submit_every: Option<usize>,
     /// With `submit_every` N > 0: the first submit after the host last
     /// waited for the device comes after N dispatches, each next one after
     /// twice as many as the one before (N, 2N, 4N, ...), so that an idle
     /// device starts early and a long tick still takes few submits (each
     /// costs the host a fixed 15-40 us here). `None`:
-    /// `FASTSLOW_WGPU_SUBMIT_GROW=1` on, else off (every N).
+    /// `FASTSLOW_WGPU_SUBMIT_GROW=1` on, `=0` off (every N), unset on
+    /// except on a CPU adapter.
     pub submit_grow: Option<bool>,
     /// A device timestamp after every dispatch of each timed run
     /// ([`Gpu::timestamp_start`] .. [`Gpu::timestamp_end`]), summed by
@@ -282,6 +308,11 @@ pub struct ProfileTotals {
     pub untimed: u64,
 }
 
+/// Workgroup memory `row_attention.wgsl` takes at two rows a workgroup
+/// (queries 2 x 136, partial dots 2 x 2176, P 2 x 128 floats, the
+/// reduction prelude's 128): what [`GpuOptions::row_pairs`] needs of the adapter.
+pub const ROW_PAIRS_WORKGROUP_BYTES: u32 = 4 * (2 * 136 + 2 * 2176 + 2 * 128 + 128);
+
 /// The profile's row for the start of each new submit of a timed run: the
 /// device idle until the host submits, then the writes queued before it.
 pub const NEW_SUBMIT_MARK: &str = "(a new submit: waiting for the host, queued writes)";
@@ -323,6 +354,10 @@ pub struct Gpu {
     pub row_causal: bool,
     /// ([`GpuOptions::row_expert`]).
     pub row_expert: bool,
+    /// ([`GpuOptions::row_pairs`], where the adapter's workgroup memory allows it).
+    pub row_pairs: bool,
+    /// ([`GpuOptions::row_loads`]).
+    pub row_loads: usize,
     /// Ops share one open compute pass ([`GpuOptions::shared_pass`]).
     pub shared_pass: bool,
     /// Cache positions a split is sized for ([`GpuOptions::split_keys`]).
@@ -333,6 +368,8 @@ pub struct Gpu {
     pub skinny_min_lanes: usize,
     /// The most rows a thread ([`GpuOptions::skinny_rows`]).
     pub skinny_rows: usize,
+    /// The most rows a thread of a 16-lane row ([`GpuOptions::skinny_rows_short`]).
+    pub skinny_rows_short: usize,
     /// ([`GpuOptions::skinny_min_groups`]).
     pub skinny_min_groups: usize,
     /// Dispatches between submits, 0: none forced ([`GpuOptions::submit_every`]).
@@ -524,12 +561,25 @@ impl Gpu {
         let append_split = opts
             .append_split
             .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_APPEND_SPLIT", false));
+        // The row attentions, the growing submits: on for GPU adapters (the
+        // H200, session 16: expert tick 4.42 -> 3.09 ms with both); on
+        // lavapipe the row attention is slower and submits cost nothing.
+        let gpu_adapter = info.device_type != wgpu::DeviceType::Cpu;
         let row_causal = opts
             .row_causal
-            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_ROW_CAUSAL", false));
+            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_ROW_CAUSAL", gpu_adapter));
         let row_expert = opts
             .row_expert
-            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_ROW_EXPERT", false));
+            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_ROW_EXPERT", gpu_adapter));
+        let row_loads = match opts.row_loads {
+            Some(n) => n,
+            None => env_count("FASTSLOW_WGPU_ROW_LOADS", 16)?,
+        };
+        if ![4, 8, 16].contains(&row_loads) {
+            return Err(WgpuError::Device(format!(
+                "row_loads (FASTSLOW_WGPU_ROW_LOADS) {row_loads}: 4, 8 or 16"
+            )));
+        }
         let shared_pass = opts
             .shared_pass
             .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_SHARED_PASS", true));
@@ -560,25 +610,37 @@ impl Gpu {
                 "skinny_min_lanes (FASTSLOW_WGPU_SKINNY_MIN_LANES) {skinny_min_lanes}: 16 or 32"
             )));
         }
-        let skinny_rows = match opts.skinny_rows {
-            Some(r) => r,
-            None => env_count("FASTSLOW_WGPU_SKINNY_ROWS", 1)?,
+        let rows_a_thread = |asked: Option<usize>, var: &str, default: usize| {
+            let r = match asked {
+                Some(r) => r,
+                None => env_count(var, default)?,
+            };
+            if [1, 2, 4].contains(&r) {
+                Ok(r)
+            } else {
+                Err(WgpuError::Device(format!("{var} {r}: 1, 2 or 4")))
+            }
         };
-        if ![1, 2, 4].contains(&skinny_rows) {
-            return Err(WgpuError::Device(format!(
-                "skinny_rows (FASTSLOW_WGPU_SKINNY_ROWS) {skinny_rows}: 1, 2 or 4"
-            )));
-        }
+        let skinny_rows = rows_a_thread(
+            opts.skinny_rows,
+            "FASTSLOW_WGPU_SKINNY_ROWS",
+            if gpu_adapter { 2 } else { 1 },
+        )?;
+        let skinny_rows_short =
+            rows_a_thread(opts.skinny_rows_short, "FASTSLOW_WGPU_SKINNY_ROWS_SHORT", 1)?;
         let skinny_min_groups = opts
             .skinny_min_groups
             .unwrap_or(crate::ops::SKINNY_MIN_GROUPS);
         let submit_every = match opts.submit_every {
             Some(n) => n,
-            None => env_count("FASTSLOW_WGPU_SUBMIT_EVERY", 0)?,
+            None => env_count(
+                "FASTSLOW_WGPU_SUBMIT_EVERY",
+                if gpu_adapter { 8 } else { 0 },
+            )?,
         };
         let submit_grow = opts
             .submit_grow
-            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_SUBMIT_GROW", false));
+            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_SUBMIT_GROW", gpu_adapter));
         let has_subgroups = adapter.features().contains(wgpu::Features::SUBGROUP);
         let reduce = match opts.reduce {
             Some(Reduce::Subgroup) if !has_subgroups => {
@@ -620,6 +682,18 @@ impl Gpu {
             features |= need;
         }
         let limits = adapter.limits();
+        let row_pairs_asked = opts
+            .row_pairs
+            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_ROW_PAIRS", false));
+        let row_pairs = row_pairs_asked
+            && limits.max_compute_workgroup_storage_size >= ROW_PAIRS_WORKGROUP_BYTES;
+        if row_pairs_asked && !row_pairs {
+            tracing::warn!(
+                "wgpu: two rows a row-attention workgroup need {ROW_PAIRS_WORKGROUP_BYTES} bytes of workgroup memory, {} has {}: one row a workgroup",
+                info.name,
+                limits.max_compute_workgroup_storage_size
+            );
+        }
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("fastslow"),
             required_features: features,
@@ -688,6 +762,12 @@ impl Gpu {
             }
         );
         tracing::info!(
+            "wgpu attention by row: the append's {}, the expert's {}; {} a workgroup, up to {row_loads} loads a thread a block (FASTSLOW_WGPU_ROW_CAUSAL, FASTSLOW_WGPU_ROW_EXPERT, FASTSLOW_WGPU_ROW_PAIRS, FASTSLOW_WGPU_ROW_LOADS)",
+            on_off(row_causal),
+            on_off(row_expert),
+            if row_pairs { "two rows" } else { "one row" }
+        );
+        tracing::info!(
             "wgpu reductions: {}; buffers split above {} bytes",
             match (reduce, has_subgroups) {
                 (Reduce::Subgroup, _) =>
@@ -699,7 +779,7 @@ impl Gpu {
             max_buffer
         );
         tracing::info!(
-            "wgpu split attention: splits of about {split_keys} cache positions (FASTSLOW_WGPU_SPLIT_KEYS); skinny rows {skinny_min_lanes} to {skinny_lanes} lanes (FASTSLOW_WGPU_SKINNY_MIN_LANES, FASTSLOW_WGPU_SKINNY_LANES), up to {skinny_rows} a thread (FASTSLOW_WGPU_SKINNY_ROWS); {}; {}",
+            "wgpu split attention: splits of about {split_keys} cache positions (FASTSLOW_WGPU_SPLIT_KEYS); skinny rows {skinny_min_lanes} to {skinny_lanes} lanes (FASTSLOW_WGPU_SKINNY_MIN_LANES, FASTSLOW_WGPU_SKINNY_LANES), up to {skinny_rows} a thread, {skinny_rows_short} in a 16-lane row (FASTSLOW_WGPU_SKINNY_ROWS, FASTSLOW_WGPU_SKINNY_ROWS_SHORT); {}; {}",
             if shared_pass {
                 "ops in one open compute pass"
             } else {
@@ -724,11 +804,14 @@ impl Gpu {
             append_split,
             row_causal,
             row_expert,
+            row_pairs,
+            row_loads,
             shared_pass,
             split_keys,
             skinny_lanes,
             skinny_min_lanes,
             skinny_rows,
+            skinny_rows_short,
             skinny_min_groups,
             submit_every,
             submit_grow,
@@ -796,10 +879,13 @@ impl Gpu {
             append_split: self.append_split,
             row_causal: self.row_causal,
             row_expert: self.row_expert,
+            row_pairs: self.row_pairs,
+            row_loads: self.row_loads,
             shared_pass: self.shared_pass,
             split_keys: self.split_keys,
             skinny_lanes: self.skinny_lanes,
             skinny_rows: self.skinny_rows,
+            skinny_rows_short: self.skinny_rows_short,
             skinny_min_groups: self.skinny_min_groups,
             skinny_min_lanes: self.skinny_min_lanes,
             submit_every: self.submit_every,
@@ -1360,6 +1446,16 @@ impl Gpu {
             .clone()
     }
 
+    /// The most weight rows a skinny thread takes in a row of `lanes` lanes
+    /// ([`GpuOptions::skinny_rows`], [`GpuOptions::skinny_rows_short`]).
+    pub fn rows_a_thread(&self, lanes: usize) -> usize {
+        if lanes <= 16 {
+            self.skinny_rows_short
+        } else {
+            self.skinny_rows
+        }
+    }
+
     /// The projections' vector load: 8 packed halves (16 bytes) in f16
     /// storage where the adapter has `SHADER_F16_IN_F32`, else `vec4<S>`.
     pub fn vector_load(&self) -> Load {
@@ -1564,5 +1660,13 @@ impl Gpu {
             }
         }
         Ok(())
+    }
+}
+
+fn on_off(on: bool) -> &'static str {
+    if on {
+        "on"
+    } else {
+        "off"
     }
 }

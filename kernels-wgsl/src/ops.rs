@@ -353,7 +353,12 @@ fn project(
         .chunks
         .iter()
         .map(|c| {
-            let per_thread = skinny_rows(c.rows, lanes, gpu.skinny_rows, gpu.skinny_min_groups);
+            let per_thread = skinny_rows(
+                c.rows,
+                lanes,
+                gpu.rows_a_thread(lanes),
+                gpu.skinny_min_groups,
+            );
             Dispatch {
                 kernel,
                 vec4,
@@ -425,7 +430,7 @@ fn swiglu_with(
         let len = (cg.row0 + cg.rows - j)
             .min(cu.row0 + cu.rows - (f + j))
             .min(f - j);
-        let per_thread = skinny_rows(len, lanes, gpu.skinny_rows, gpu.skinny_min_groups);
+        let per_thread = skinny_rows(len, lanes, gpu.rows_a_thread(lanes), gpu.skinny_min_groups);
         ds.push(Dispatch {
             kernel,
             vec4,
@@ -635,8 +640,9 @@ enum RowKeys<'a> {
 }
 
 /// Attention of each row of `qkv` over its keys, a workgroup a (row,
-/// head), one dispatch (`row_attention.wgsl`); vector loads where the head
-/// and the `qkv` rows are whole loads.
+/// head), or a (pair of rows, head) with [`Gpu::row_pairs`], one dispatch
+/// (`row_attention.wgsl`); vector loads where the head and the `qkv` rows
+/// are whole loads.
 fn row_attention(
     gpu: &Gpu,
     qkv: &DevTensor,
@@ -652,10 +658,15 @@ fn row_attention(
         RowKeys::Causal(start) => (start, 1, 0, gpu.dummy()),
         RowKeys::Expert(b) => (u32::MAX, 0, u(qkv.rows), b),
     };
+    let (kernel, rows_a_group) = if gpu.row_pairs {
+        (Kernel::RowAttentionPairs, 2)
+    } else {
+        (Kernel::RowAttention, 1)
+    };
     gpu.run(&[Dispatch {
-        kernel: Kernel::RowAttention,
+        kernel,
         vec4,
-        consts: [0; 5],
+        consts: [u(gpu.row_loads), 0, 0, 0, 0],
         args: vec![
             u(g.heads),
             u(g.kv_heads),
@@ -666,6 +677,7 @@ fn row_attention(
             start,
             causal,
             own,
+            u(qkv.rows),
         ],
         bufs: vec![
             qkv.single("row attention qkv")?,
@@ -674,7 +686,7 @@ fn row_attention(
             visible,
             out.single("row attention out")?,
         ],
-        groups: [u(qkv.rows), u(g.heads), 1],
+        groups: [u(qkv.rows.div_ceil(rows_a_group)), u(g.heads), 1],
     }])
 }
 

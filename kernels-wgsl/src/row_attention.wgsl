@@ -1,6 +1,8 @@
-// Attention by row: one workgroup of 128 threads per (query row, query
-// head) over all of the row's keys, with no split and so no merge (one
-// dispatch). Two users:
+// Attention by row: one workgroup of 128 threads per ROWS consecutive
+// query rows of one query head, over all of the rows' keys, with no split
+// and so no merge (one dispatch). ROWS (1 or 2) is a constant the host puts
+// before this text (`shaders::ROW_ATTENTION`, `ROW_ATTENTION_PAIRS`). Two
+// users:
 //
 //   the backbone's causal attention (causal = 1, own = 0): row r at
 //     absolute position start + r sees cache positions 0 ..= start + r
@@ -14,27 +16,37 @@
 // cache is `[kv_head][position][d]`; `qkv` rows are `[q heads; k heads; v
 // heads]`, each head d values.
 //
-// Why this shape (docs/kernels/wgsl.md, session 12): the kernels before it
-// read a key with one thread, eight 2-byte loads at a time (16 dependent
-// round trips for d = 128), and the split one needs a second dispatch to
-// merge. Here a key row is TPK = d / VW loads of V (the prelude's load
-// type: 8 halves, 4 floats or 1 value), read by TPK consecutive threads:
-// thread (kp, s) = (lid / TPK, lid % TPK) takes slice s of keys kp, kp +
-// KPP, ... (KPP = 128 / TPK keys a pass), NP = min(16, TPK) passes a block
-// of KB = NP KPP <= 128 keys, every load of a block issued before any is
-// used: one round trip a block for its keys and one for its values (the
-// latter in flight during the softmax). Per block:
-//   1. each thread's partial dots of its slice with q (staged in fp32,
-//      pre-scaled) into `part` (row stride TPK + 1: no bank conflicts);
-//   2. threads lid < KB sum key lid's TPK partials: its score; an online
-//      softmax in fp32 (`wg_max`, `wg_sum`: the reduction prelude);
-//   3. P.V: each thread adds p[key] times its slice of the key's value for
-//      its keys, rescaled by the block's alpha, in fp32.
-// At the end the KPP key subsets' sums are added in workgroup memory.
-// Keys past the row's last are read clamped to it (a valid row) and
-// weigh 0, so a poisoned cache past the keys cannot leak in.
+// Why this shape (docs/kernels/wgsl.md, sessions 12 and 16): the kernels
+// before it read a key with one thread, eight 2-byte loads at a time (16
+// dependent round trips for d = 128), and the split one needs a second
+// dispatch to merge. Here a key row is TPK = d / VW loads of V (the
+// prelude's load type: 8 halves, 4 floats or 1 value), read by TPK
+// consecutive threads: thread (kp, s) = (lid / TPK, lid % TPK) takes slice
+// s of keys kp, kp + KPP, ... (KPP = 128 / TPK keys a pass), NP = min(LOADS,
+// TPK) passes a block of KB = NP KPP <= 128 keys (LOADS: 16, or 8 or 4 by
+// the host's choice), every load of a block
+// issued before any is used: one round trip a block for its keys and one
+// for its values (the latter in flight during the softmax). Every loaded
+// key and value serves the workgroup's ROWS rows: with one row a workgroup
+// the expert's 10 queries read their head's keys 10 times from L2 (34 MB a
+// layer at 40 frames, the H200's one-layer attention 17 us and 29 us at
+// 100: the L2's rate), two rows halve that. Per block:
+//   1. each thread's partial dots of its slice with each row's q (staged
+//      in fp32, pre-scaled) into `part` (row stride TPK + 1: no bank
+//      conflicts);
+//   2. threads lid < KB sum key lid's TPK partials for each row: its
+//      scores; an online softmax a row in fp32 (`wg_max`, `wg_sum`: the
+//      reduction prelude);
+//   3. P.V: each thread adds p[row][key] times its slice of the key's value
+//      for its keys, rescaled by the row's alpha, in fp32.
+// At the end the KPP key subsets' sums are added in workgroup memory (in
+// `part`, free by then). Keys past a row's last are read clamped to the
+// workgroup's last (a valid row) and weigh 0, so a poisoned cache past the
+// keys cannot leak in; a row past the last query loads nothing of its own
+// and writes nothing.
 // Limits: d divides 128, VW divides d (the host falls back to the scalar
-// load otherwise), nq <= 16 with own keys.
+// load otherwise), nq <= 16 with own keys; workgroup memory 10 KB at one
+// row, 20 KB at two (the host takes two only where the adapter allows it).
 
 struct Params {
     heads: u32,
@@ -49,6 +61,8 @@ struct Params {
     causal: u32,
     // Own keys and values of `qkv` after the cache part (0: none).
     own: u32,
+    // Query rows.
+    rows: u32,
 }
 
 @group(0) @binding(0) var<storage, read> p: Params;
@@ -59,12 +73,18 @@ struct Params {
 @group(0) @binding(5) var<storage, read_write> out: array<S>;
 
 const WG: u32 = 128u;
+// The most loads a thread issues for a block (4, 8 or 16): NP = min(LOADS,
+// TPK); fewer keys a block, fewer values held at once.
+override LOADS: u32 = 16u;
 const NEG: f32 = -3.0e38;
+// One row's share of `part`: KB x (TPK + 1) partial dots.
+const PART: u32 = 2176u;
+// One row's staged query: d values, zero past d (a slice reads 8).
+const QS: u32 = 136u;
 
-var<workgroup> qs: array<f32, 136>; // d pre-scaled query values, zero past d
-var<workgroup> part: array<f32, 2176>; // KB x (TPK + 1) partial dots
-var<workgroup> ps: array<f32, WG>; // the block's P
-var<workgroup> osum: array<f32, 1024>; // KPP x d partial outputs
+var<workgroup> qs: array<f32, QS * ROWS>; // pre-scaled query values, a row's at r QS
+var<workgroup> part: array<f32, PART * ROWS>; // partial dots, a row's at r PART; at the end its KPP x d sums
+var<workgroup> ps: array<f32, WG * ROWS>; // the block's P, a row's at r WG
 
 // Where a row's keys are: `nc` cache positions, then the own keys.
 struct Keys {
@@ -94,88 +114,96 @@ fn key_load(ks: Keys, kk_in: u32, s: u32, values: bool) -> V {
     return qkv[i];
 }
 
-fn partial_dot(qlo: vec4<f32>, qhi: vec4<f32>, k: V) -> f32 {
-    return dot(qlo, vlo(k)) + dot(qhi, vhi(k));
+// A block's keys (or values) for thread (kp, s): NP loads, all issued
+// before any is used.
+struct Loads {
+    v0: V,
+    v1: V,
+    v2: V,
+    v3: V,
+    v4: V,
+    v5: V,
+    v6: V,
+    v7: V,
+    v8: V,
+    v9: V,
+    v10: V,
+    v11: V,
+    v12: V,
+    v13: V,
+    v14: V,
+    v15: V,
+}
+
+fn block_loads(ks: Keys, b0: u32, kp: u32, s: u32, kpp: u32, np: u32, values: bool) -> Loads {
+    let b = b0 + kp;
+    let v0 = key_load(ks, b, s, values);
+    var r = Loads(v0, v0, v0, v0, v0, v0, v0, v0, v0, v0, v0, v0, v0, v0, v0, v0);
+    if (np > 1u) {
+        r.v1 = key_load(ks, b + kpp, s, values);
+    }
+    if (np > 2u) {
+        r.v2 = key_load(ks, b + 2u * kpp, s, values);
+        r.v3 = key_load(ks, b + 3u * kpp, s, values);
+    }
+    if (np > 4u) {
+        r.v4 = key_load(ks, b + 4u * kpp, s, values);
+        r.v5 = key_load(ks, b + 5u * kpp, s, values);
+        r.v6 = key_load(ks, b + 6u * kpp, s, values);
+        r.v7 = key_load(ks, b + 7u * kpp, s, values);
+    }
+    if (np > 8u) {
+        r.v8 = key_load(ks, b + 8u * kpp, s, values);
+        r.v9 = key_load(ks, b + 9u * kpp, s, values);
+        r.v10 = key_load(ks, b + 10u * kpp, s, values);
+        r.v11 = key_load(ks, b + 11u * kpp, s, values);
+        r.v12 = key_load(ks, b + 12u * kpp, s, values);
+        r.v13 = key_load(ks, b + 13u * kpp, s, values);
+        r.v14 = key_load(ks, b + 14u * kpp, s, values);
+        r.v15 = key_load(ks, b + 15u * kpp, s, values);
+    }
+    return r;
 }
 
 // Thread (kp, s)'s partial dots of the block's keys b0 + i KPP + kp, i <
-// NP, into part: all NP loads first.
-fn block_dots(ks: Keys, b0: u32, kp: u32, s: u32, kpp: u32, np: u32, tpk: u32) {
-    let qlo = vec4<f32>(qs[s * VW], qs[s * VW + 1u], qs[s * VW + 2u], qs[s * VW + 3u]);
-    let qhi = vec4<f32>(qs[s * VW + 4u], qs[s * VW + 5u], qs[s * VW + 6u], qs[s * VW + 7u]);
-    let b = b0 + kp;
-    let k0 = key_load(ks, b, s, false);
-    var k1 = k0;
-    var k2 = k0;
-    var k3 = k0;
-    var k4 = k0;
-    var k5 = k0;
-    var k6 = k0;
-    var k7 = k0;
-    var k8 = k0;
-    var k9 = k0;
-    var k10 = k0;
-    var k11 = k0;
-    var k12 = k0;
-    var k13 = k0;
-    var k14 = k0;
-    var k15 = k0;
-    if (np > 1u) {
-        k1 = key_load(ks, b + kpp, s, false);
-    }
-    if (np > 2u) {
-        k2 = key_load(ks, b + 2u * kpp, s, false);
-        k3 = key_load(ks, b + 3u * kpp, s, false);
-    }
-    if (np > 4u) {
-        k4 = key_load(ks, b + 4u * kpp, s, false);
-        k5 = key_load(ks, b + 5u * kpp, s, false);
-        k6 = key_load(ks, b + 6u * kpp, s, false);
-        k7 = key_load(ks, b + 7u * kpp, s, false);
-    }
-    if (np > 8u) {
-        k8 = key_load(ks, b + 8u * kpp, s, false);
-        k9 = key_load(ks, b + 9u * kpp, s, false);
-        k10 = key_load(ks, b + 10u * kpp, s, false);
-        k11 = key_load(ks, b + 11u * kpp, s, false);
-        k12 = key_load(ks, b + 12u * kpp, s, false);
-        k13 = key_load(ks, b + 13u * kpp, s, false);
-        k14 = key_load(ks, b + 14u * kpp, s, false);
-        k15 = key_load(ks, b + 15u * kpp, s, false);
-    }
-    // Key i kpp + kp of the block at row (i kpp + kp) (tpk + 1).
+// NP, with row r's query: key i KPP + kp of the block at row (i KPP + kp)
+// (TPK + 1) of the row's share of part.
+fn block_dots(r: u32, k: Loads, kp: u32, s: u32, kpp: u32, np: u32, tpk: u32) {
+    let q = r * QS + s * VW;
+    let qlo = vec4<f32>(qs[q], qs[q + 1u], qs[q + 2u], qs[q + 3u]);
+    let qhi = vec4<f32>(qs[q + 4u], qs[q + 5u], qs[q + 6u], qs[q + 7u]);
     let rs = tpk + 1u;
-    let at = kp * rs + s;
+    let at = r * PART + kp * rs + s;
     let step = kpp * rs;
-    part[at] = partial_dot(qlo, qhi, k0);
+    part[at] = dot(qlo, vlo(k.v0)) + dot(qhi, vhi(k.v0));
     if (np > 1u) {
-        part[at + step] = partial_dot(qlo, qhi, k1);
+        part[at + step] = dot(qlo, vlo(k.v1)) + dot(qhi, vhi(k.v1));
     }
     if (np > 2u) {
-        part[at + 2u * step] = partial_dot(qlo, qhi, k2);
-        part[at + 3u * step] = partial_dot(qlo, qhi, k3);
+        part[at + 2u * step] = dot(qlo, vlo(k.v2)) + dot(qhi, vhi(k.v2));
+        part[at + 3u * step] = dot(qlo, vlo(k.v3)) + dot(qhi, vhi(k.v3));
     }
     if (np > 4u) {
-        part[at + 4u * step] = partial_dot(qlo, qhi, k4);
-        part[at + 5u * step] = partial_dot(qlo, qhi, k5);
-        part[at + 6u * step] = partial_dot(qlo, qhi, k6);
-        part[at + 7u * step] = partial_dot(qlo, qhi, k7);
+        part[at + 4u * step] = dot(qlo, vlo(k.v4)) + dot(qhi, vhi(k.v4));
+        part[at + 5u * step] = dot(qlo, vlo(k.v5)) + dot(qhi, vhi(k.v5));
+        part[at + 6u * step] = dot(qlo, vlo(k.v6)) + dot(qhi, vhi(k.v6));
+        part[at + 7u * step] = dot(qlo, vlo(k.v7)) + dot(qhi, vhi(k.v7));
     }
     if (np > 8u) {
-        part[at + 8u * step] = partial_dot(qlo, qhi, k8);
-        part[at + 9u * step] = partial_dot(qlo, qhi, k9);
-        part[at + 10u * step] = partial_dot(qlo, qhi, k10);
-        part[at + 11u * step] = partial_dot(qlo, qhi, k11);
-        part[at + 12u * step] = partial_dot(qlo, qhi, k12);
-        part[at + 13u * step] = partial_dot(qlo, qhi, k13);
-        part[at + 14u * step] = partial_dot(qlo, qhi, k14);
-        part[at + 15u * step] = partial_dot(qlo, qhi, k15);
+        part[at + 8u * step] = dot(qlo, vlo(k.v8)) + dot(qhi, vhi(k.v8));
+        part[at + 9u * step] = dot(qlo, vlo(k.v9)) + dot(qhi, vhi(k.v9));
+        part[at + 10u * step] = dot(qlo, vlo(k.v10)) + dot(qhi, vhi(k.v10));
+        part[at + 11u * step] = dot(qlo, vlo(k.v11)) + dot(qhi, vhi(k.v11));
+        part[at + 12u * step] = dot(qlo, vlo(k.v12)) + dot(qhi, vhi(k.v12));
+        part[at + 13u * step] = dot(qlo, vlo(k.v13)) + dot(qhi, vhi(k.v13));
+        part[at + 14u * step] = dot(qlo, vlo(k.v14)) + dot(qhi, vhi(k.v14));
+        part[at + 15u * step] = dot(qlo, vlo(k.v15)) + dot(qhi, vhi(k.v15));
     }
 }
 
-// Key `lid` of the block's score: its tpk partials, four at a time.
-fn key_score(lid: u32, tpk: u32) -> f32 {
-    let base = lid * (tpk + 1u);
+// Key `lid` of the block's score for row r: its tpk partials, four at a time.
+fn key_score(r: u32, lid: u32, tpk: u32) -> f32 {
+    let base = r * PART + lid * (tpk + 1u);
     var a0 = 0.0;
     var a1 = 0.0;
     var a2 = 0.0;
@@ -197,7 +225,8 @@ fn key_score(lid: u32, tpk: u32) -> f32 {
     return (a0 + a1) + (a2 + a3);
 }
 
-// A thread's running P.V: its slice's VW dims in lo (0..3) and hi (4..7).
+// A thread's running P.V for one row: its slice's VW dims in lo (0..3) and
+// hi (4..7).
 struct Out {
     lo: vec4<f32>,
     hi: vec4<f32>,
@@ -207,84 +236,48 @@ fn pv(o: Out, pk: f32, v: V) -> Out {
     return Out(o.lo + pk * vlo(v), o.hi + pk * vhi(v));
 }
 
-// A block's values for thread (kp, s), loaded before the block's softmax.
-struct Vals {
-    v0: V,
-    v1: V,
-    v2: V,
-    v3: V,
-    v4: V,
-    v5: V,
-    v6: V,
-    v7: V,
-    v8: V,
-    v9: V,
-    v10: V,
-    v11: V,
-    v12: V,
-    v13: V,
-    v14: V,
-    v15: V,
-}
-
-fn block_values(ks: Keys, b0: u32, kp: u32, s: u32, kpp: u32, np: u32) -> Vals {
-    let b = b0 + kp;
-    let v0 = key_load(ks, b, s, true);
-    var r = Vals(v0, v0, v0, v0, v0, v0, v0, v0, v0, v0, v0, v0, v0, v0, v0, v0);
-    if (np > 1u) {
-        r.v1 = key_load(ks, b + kpp, s, true);
-    }
-    if (np > 2u) {
-        r.v2 = key_load(ks, b + 2u * kpp, s, true);
-        r.v3 = key_load(ks, b + 3u * kpp, s, true);
-    }
-    if (np > 4u) {
-        r.v4 = key_load(ks, b + 4u * kpp, s, true);
-        r.v5 = key_load(ks, b + 5u * kpp, s, true);
-        r.v6 = key_load(ks, b + 6u * kpp, s, true);
-        r.v7 = key_load(ks, b + 7u * kpp, s, true);
-    }
-    if (np > 8u) {
-        r.v8 = key_load(ks, b + 8u * kpp, s, true);
-        r.v9 = key_load(ks, b + 9u * kpp, s, true);
-        r.v10 = key_load(ks, b + 10u * kpp, s, true);
-        r.v11 = key_load(ks, b + 11u * kpp, s, true);
-        r.v12 = key_load(ks, b + 12u * kpp, s, true);
-        r.v13 = key_load(ks, b + 13u * kpp, s, true);
-        r.v14 = key_load(ks, b + 14u * kpp, s, true);
-        r.v15 = key_load(ks, b + 15u * kpp, s, true);
-    }
-    return r;
-}
-
-// o rescaled by alpha plus the block's P (ps) times the thread's values.
-fn block_pv(o_in: Out, alpha: f32, vs: Vals, kp: u32, kpp: u32, np: u32) -> Out {
+// Row r's o rescaled by alpha plus the block's P of the row (ps) times the
+// thread's values.
+fn block_pv(o_in: Out, alpha: f32, vs: Loads, r: u32, kp: u32, kpp: u32, np: u32) -> Out {
     var o = Out(o_in.lo * alpha, o_in.hi * alpha);
-    o = pv(o, ps[kp], vs.v0);
+    let pr = r * WG + kp;
+    o = pv(o, ps[pr], vs.v0);
     if (np > 1u) {
-        o = pv(o, ps[kp + kpp], vs.v1);
+        o = pv(o, ps[pr + kpp], vs.v1);
     }
     if (np > 2u) {
-        o = pv(o, ps[kp + 2u * kpp], vs.v2);
-        o = pv(o, ps[kp + 3u * kpp], vs.v3);
+        o = pv(o, ps[pr + 2u * kpp], vs.v2);
+        o = pv(o, ps[pr + 3u * kpp], vs.v3);
     }
     if (np > 4u) {
-        o = pv(o, ps[kp + 4u * kpp], vs.v4);
-        o = pv(o, ps[kp + 5u * kpp], vs.v5);
-        o = pv(o, ps[kp + 6u * kpp], vs.v6);
-        o = pv(o, ps[kp + 7u * kpp], vs.v7);
+        o = pv(o, ps[pr + 4u * kpp], vs.v4);
+        o = pv(o, ps[pr + 5u * kpp], vs.v5);
+        o = pv(o, ps[pr + 6u * kpp], vs.v6);
+        o = pv(o, ps[pr + 7u * kpp], vs.v7);
     }
     if (np > 8u) {
-        o = pv(o, ps[kp + 8u * kpp], vs.v8);
-        o = pv(o, ps[kp + 9u * kpp], vs.v9);
-        o = pv(o, ps[kp + 10u * kpp], vs.v10);
-        o = pv(o, ps[kp + 11u * kpp], vs.v11);
-        o = pv(o, ps[kp + 12u * kpp], vs.v12);
-        o = pv(o, ps[kp + 13u * kpp], vs.v13);
-        o = pv(o, ps[kp + 14u * kpp], vs.v14);
-        o = pv(o, ps[kp + 15u * kpp], vs.v15);
+        o = pv(o, ps[pr + 8u * kpp], vs.v8);
+        o = pv(o, ps[pr + 9u * kpp], vs.v9);
+        o = pv(o, ps[pr + 10u * kpp], vs.v10);
+        o = pv(o, ps[pr + 11u * kpp], vs.v11);
+        o = pv(o, ps[pr + 12u * kpp], vs.v12);
+        o = pv(o, ps[pr + 13u * kpp], vs.v13);
+        o = pv(o, ps[pr + 14u * kpp], vs.v14);
+        o = pv(o, ps[pr + 15u * kpp], vs.v15);
     }
     return o;
+}
+
+// Cache positions row `row` sees.
+fn cache_keys(row: u32) -> u32 {
+    var nc = p.start;
+    if (nc == 0xffffffffu) {
+        nc = visible[0];
+    }
+    if (p.causal != 0u) {
+        nc += row + 1u;
+    }
+    return min(nc, p.cap);
 }
 
 @compute @workgroup_size(128)
@@ -293,92 +286,122 @@ fn row_attention(
     @builtin(local_invocation_index) lid: u32,
     ln: Lanes,
 ) {
-    let row = wid.x;
+    let row0 = wid.x * ROWS;
     let h = wid.y;
     let d = p.d;
     let g = h / (p.heads / p.kv_heads);
     let dv = d / VW;
     let tpk = dv;
     let kpp = WG / tpk;
-    let np = min(16u, tpk);
+    let np = min(LOADS, tpk);
     let kb = np * kpp;
     let kp = lid / tpk;
     let s = lid % tpk;
-
-    var nc = p.start;
-    if (nc == 0xffffffffu) {
-        nc = visible[0];
-    }
-    if (p.causal != 0u) {
-        nc += row + 1u;
-    }
-    nc = min(nc, p.cap);
     let row_v = p.qkv_cols / VW;
+    let n_rows = p.rows;
+
+    // Each row's keys; the loads walk the workgroup's last row's (the most:
+    // causal rows see one more position each, the expert's all the same).
+    var nk: array<u32, ROWS>;
+    var last = row0;
+    for (var r = 0u; r < ROWS; r++) {
+        nk[r] = 0u;
+        if (row0 + r < n_rows) {
+            nk[r] = cache_keys(row0 + r) + p.own;
+            last = row0 + r;
+        }
+    }
+    let nc = cache_keys(last);
     let ks = Keys(nc, nc + p.own, g * p.cap * dv, (p.heads + g) * dv, row_v, dv);
 
-    // The query, pre-scaled, as fp32 (zero past d: the slices read 8).
-    if (lid < dv) {
-        let qv = qkv[row * row_v + h * dv + lid];
-        let lo = vlo(qv) * p.scale;
-        let hi = vhi(qv) * p.scale;
-        for (var c = 0u; c < VW; c++) {
-            if (c < 4u) {
-                qs[lid * VW + c] = lo[c];
-            } else {
-                qs[lid * VW + c] = hi[c - 4u];
+    // The queries, pre-scaled, as fp32 (zero past d, and for rows past the
+    // last).
+    for (var r = 0u; r < ROWS; r++) {
+        let q = r * QS;
+        if (lid < dv) {
+            var lo = vec4<f32>(0.0);
+            var hi = vec4<f32>(0.0);
+            if (row0 + r < n_rows) {
+                let qv = qkv[(row0 + r) * row_v + h * dv + lid];
+                lo = vlo(qv) * p.scale;
+                hi = vhi(qv) * p.scale;
+            }
+            for (var c = 0u; c < VW; c++) {
+                if (c < 4u) {
+                    qs[q + lid * VW + c] = lo[c];
+                } else {
+                    qs[q + lid * VW + c] = hi[c - 4u];
+                }
             }
         }
-    }
-    if (lid >= d && lid < 136u) {
-        qs[lid] = 0.0;
-    }
-    if (lid + WG < 136u) {
-        qs[lid + WG] = 0.0;
+        if (lid >= d && lid < QS) {
+            qs[q + lid] = 0.0;
+        }
+        if (lid + WG < QS) {
+            qs[q + lid + WG] = 0.0;
+        }
     }
     workgroupBarrier();
 
-    var m = NEG;
-    var l = 0.0;
-    var o = Out(vec4<f32>(0.0), vec4<f32>(0.0));
+    var m: array<f32, ROWS>;
+    var l: array<f32, ROWS>;
+    var o: array<Out, ROWS>;
+    for (var r = 0u; r < ROWS; r++) {
+        m[r] = NEG;
+        l[r] = 0.0;
+        o[r] = Out(vec4<f32>(0.0), vec4<f32>(0.0));
+    }
     for (var b0 = 0u; b0 < ks.nk; b0 += kb) {
-        block_dots(ks, b0, kp, s, kpp, np, tpk);
-        // The values are on their way during the softmax.
-        let vs = block_values(ks, b0, kp, s, kpp, np);
+        let keys = block_loads(ks, b0, kp, s, kpp, np, false);
+        // The values are on their way during the dots and the softmax.
+        let vs = block_loads(ks, b0, kp, s, kpp, np, true);
+        for (var r = 0u; r < ROWS; r++) {
+            block_dots(r, keys, kp, s, kpp, np, tpk);
+        }
         workgroupBarrier();
-        var sc = NEG;
-        if (lid < kb && b0 + lid < ks.nk) {
-            sc = key_score(lid, tpk);
+        for (var r = 0u; r < ROWS; r++) {
+            let visible_key = lid < kb && b0 + lid < nk[r];
+            var sc = NEG;
+            if (visible_key) {
+                sc = key_score(r, lid, tpk);
+            }
+            let m_new = max(m[r], wg_max(lid, ln, sc));
+            let alpha = exp(m[r] - m_new);
+            var pk = 0.0;
+            if (visible_key) {
+                pk = exp(sc - m_new);
+            }
+            ps[r * WG + lid] = pk;
+            // wg_sum's barriers also publish ps (and, after the last row,
+            // free `part`).
+            l[r] = l[r] * alpha + wg_sum(lid, ln, pk);
+            o[r] = block_pv(o[r], alpha, vs, r, kp, kpp, np);
+            m[r] = m_new;
         }
-        let m_new = max(m, wg_max(lid, ln, sc));
-        let alpha = exp(m - m_new);
-        var pk = 0.0;
-        if (lid < kb && b0 + lid < ks.nk) {
-            pk = exp(sc - m_new);
-        }
-        ps[lid] = pk;
-        // wg_sum's barriers also publish ps and free `part`.
-        l = l * alpha + wg_sum(lid, ln, pk);
-        o = block_pv(o, alpha, vs, kp, kpp, np);
-        m = m_new;
         workgroupBarrier();
     }
 
-    // The KPP key subsets' sums of each dim, then one thread a dim.
-    for (var c = 0u; c < VW; c++) {
-        var v = 0.0;
-        if (c < 4u) {
-            v = o.lo[c];
-        } else {
-            v = o.hi[c - 4u];
+    // Each row's KPP key subsets' sums of each dim (in part, free now),
+    // then one thread a dim.
+    for (var r = 0u; r < ROWS; r++) {
+        for (var c = 0u; c < VW; c++) {
+            var v = 0.0;
+            if (c < 4u) {
+                v = o[r].lo[c];
+            } else {
+                v = o[r].hi[c - 4u];
+            }
+            part[r * PART + kp * d + s * VW + c] = v;
         }
-        osum[kp * d + s * VW + c] = v;
     }
     workgroupBarrier();
-    if (lid < d) {
-        var total = 0.0;
-        for (var q = 0u; q < kpp; q++) {
-            total += osum[q * d + lid];
+    for (var r = 0u; r < ROWS; r++) {
+        if (lid < d && row0 + r < n_rows) {
+            var total = 0.0;
+            for (var q = 0u; q < kpp; q++) {
+                total += part[r * PART + q * d + lid];
+            }
+            out[(row0 + r) * p.heads * d + h * d + lid] = S(total / l[r]);
         }
-        out[row * p.heads * d + h * d + lid] = S(total / l);
     }
 }

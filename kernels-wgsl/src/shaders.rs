@@ -100,9 +100,25 @@ pub const CAUSAL_ATTENTION: Source = Source {
     reduces: true,
     projects: false,
 };
+/// One query row a workgroup.
 pub const ROW_ATTENTION: Source = Source {
     name: "row_attention.wgsl",
-    text: include_str!("row_attention.wgsl"),
+    text: concat!(
+        "const ROWS: u32 = 1u;\n",
+        include_str!("row_attention.wgsl")
+    ),
+    vector: true,
+    reduces: true,
+    projects: false,
+};
+/// The same text with two query rows a workgroup, each loaded key and
+/// value serving both (`Kernel::RowAttentionPairs`).
+pub const ROW_ATTENTION_PAIRS: Source = Source {
+    name: "row_attention.wgsl, two rows",
+    text: concat!(
+        "const ROWS: u32 = 2u;\n",
+        include_str!("row_attention.wgsl")
+    ),
     vector: true,
     reduces: true,
     projects: false,
@@ -116,7 +132,7 @@ pub const EXPERT_ATTENTION: Source = Source {
 };
 
 /// Every source file, for validation.
-pub const SOURCES: [Source; 9] = [
+pub const SOURCES: [Source; 10] = [
     RMSNORM,
     ADD,
     GATHER,
@@ -125,6 +141,7 @@ pub const SOURCES: [Source; 9] = [
     ROPE_APPEND,
     CAUSAL_ATTENTION,
     ROW_ATTENTION,
+    ROW_ATTENTION_PAIRS,
     EXPERT_ATTENTION,
 ];
 
@@ -142,12 +159,13 @@ pub enum Kernel {
     RopeKvAppend,
     CausalAttention,
     RowAttention,
+    RowAttentionPairs,
     ExpertSplit,
     ExpertMerge,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 12] = [
+    pub const ALL: [Kernel; 13] = [
         Kernel::Rmsnorm,
         Kernel::Add,
         Kernel::Gather,
@@ -158,6 +176,7 @@ impl Kernel {
         Kernel::RopeKvAppend,
         Kernel::CausalAttention,
         Kernel::RowAttention,
+        Kernel::RowAttentionPairs,
         Kernel::ExpertSplit,
         Kernel::ExpertMerge,
     ];
@@ -172,6 +191,7 @@ impl Kernel {
             Kernel::RopeKvAppend => ROPE_APPEND,
             Kernel::CausalAttention => CAUSAL_ATTENTION,
             Kernel::RowAttention => ROW_ATTENTION,
+            Kernel::RowAttentionPairs => ROW_ATTENTION_PAIRS,
             Kernel::ExpertSplit | Kernel::ExpertMerge => EXPERT_ATTENTION,
         }
     }
@@ -187,7 +207,7 @@ impl Kernel {
             Kernel::SwigluTiled => "swiglu_tiled",
             Kernel::RopeKvAppend => "rope_kv_append",
             Kernel::CausalAttention => "causal_attention",
-            Kernel::RowAttention => "row_attention",
+            Kernel::RowAttention | Kernel::RowAttentionPairs => "row_attention",
             Kernel::ExpertSplit => "expert_split",
             Kernel::ExpertMerge => "expert_merge",
         }
@@ -201,6 +221,7 @@ impl Kernel {
             }
             Kernel::ExpertSplit => &["NQ", "D", "CAUSAL"],
             Kernel::CausalAttention => &["STAGED"],
+            Kernel::RowAttention | Kernel::RowAttentionPairs => &["LOADS"],
             _ => &[],
         }
     }
@@ -226,7 +247,9 @@ impl Kernel {
             // qkv, k cache, v cache, out (rw)
             Kernel::CausalAttention => &[(1, true), (2, true), (3, true), (4, false)],
             // qkv, k cache, v cache, visible, out (rw)
-            Kernel::RowAttention => &[(1, true), (2, true), (3, true), (4, true), (5, false)],
+            Kernel::RowAttention | Kernel::RowAttentionPairs => {
+                &[(1, true), (2, true), (3, true), (4, true), (5, false)]
+            }
             // qkv (queries, and the own keys and values), k cache, v cache,
             // n_visible, partial o (rw), partial m/l (rw)
             Kernel::ExpertSplit => &[

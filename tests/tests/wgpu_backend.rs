@@ -158,20 +158,42 @@ fn attention_suite<B: Backend>(c: &mut Checker<'_, B>) {
 }
 
 /// The attention by row (`row_attention.wgsl`, `FASTSLOW_WGPU_ROW_CAUSAL`
-/// and `FASTSLOW_WGPU_ROW_EXPERT`): the attention checks in the adapter's
+/// and `FASTSLOW_WGPU_ROW_EXPERT`), one row a workgroup and two
+/// (`FASTSLOW_WGPU_ROW_PAIRS`: odd row counts leave a workgroup's second
+/// row empty), 16 loads a thread a block and fewer
+/// (`FASTSLOW_WGPU_ROW_LOADS`): the attention checks in the adapter's
 /// storage (packed loads of 8 halves where it has f16) and in f32 (loads
-/// of 4), and at LLaMA-7B's heads (blocks of 128 keys, 16 loads a thread).
+/// of 4), and at LLaMA-7B's heads (blocks of 128 keys at 16 loads).
 #[test]
 fn wgpu_attention_by_row_matches_the_cpu_reference() {
-    for storage in [None, Some(Storage::F32)] {
+    for (storage, pairs, loads) in [
+        (None, false, 16),
+        (Some(Storage::F32), false, 16),
+        (None, true, 16),
+        (Some(Storage::F32), true, 16),
+        (None, false, 8),
+        (None, true, 4),
+    ] {
         let Some(b) = backend_with(&GpuOptions {
             storage,
             row_causal: Some(true),
             row_expert: Some(true),
+            row_pairs: Some(pairs),
+            row_loads: Some(loads),
             ..GpuOptions::default()
         }) else {
             return;
         };
+        // Pairs asked for on an adapter without the workgroup memory fall
+        // back to one row: a failure here (lavapipe and NVIDIA have the
+        // room), not a silent pass of the one-row kernel.
+        assert_eq!(
+            b.gpu.row_pairs,
+            pairs,
+            "{}: {} bytes of workgroup memory",
+            b.name(),
+            b.gpu.limits.max_compute_workgroup_storage_size
+        );
         let mut c = Checker::new(&b, 0x20a);
         attention_suite(&mut c);
         let llama = AttnShape {
@@ -181,7 +203,9 @@ fn wgpu_attention_by_row_matches_the_cpu_reference() {
         };
         c.causal(llama, 203, 4);
         c.expert(llama, 448, &[0, 200, 440], 10);
-        report(&c, &format!("attention by row, {}", b.name()));
+        let rows = if pairs { "two rows" } else { "one row" };
+        let what = format!("attention by row, {rows} a workgroup, {loads} loads a block");
+        report(&c, &format!("{what}, {}", b.name()));
     }
 }
 
@@ -229,6 +253,7 @@ fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
         submit_every: Some(3),
         // Four rows a thread in every projection, however small.
         skinny_rows: Some(4),
+        skinny_rows_short: Some(4),
         skinny_min_groups: Some(1),
         ..GpuOptions::default()
     }) else {
@@ -285,6 +310,7 @@ fn wgpu_split_buffers_match_the_cpu_reference() {
         // Two rows a thread in every projection; and submits after 2, 4,
         // 8, ... dispatches.
         skinny_rows: Some(2),
+        skinny_rows_short: Some(2),
         skinny_min_groups: Some(1),
         submit_every: Some(2),
         submit_grow: Some(true),
