@@ -268,12 +268,13 @@ PY
       # The switches' A/Bs (docs/DEVICE.md), each its opbench and the expert
       # tick and append at 40 and 100 frames, the likeliest gains first (a
       # call cut by its limit keeps those):
-      #   SUBMIT_EVERY=32/16   a submit every N dispatches, so that the device starts
-      #                        while the host records the rest (session 11; default 0)
-      #   SUBMIT_EVERY=8,SUBMIT_GROW=1  submits after 8, 16, 32, ... dispatches (session 12)
-      #   SKINNY_ROWS=4/2      up to 4 (2) weight rows a skinny thread over one x load (session 12; 1)
-      #   ROW_CAUSAL=1 / ROW_EXPERT=1  the append's / the expert's attention by row
-      #                        (row_attention.wgsl: vector loads, no merge; session 12; off)
+      #   ROW_LOADS=8/4        fewer loads a row-attention thread a block (session 16; 16)
+      #   SKINNY_ROWS_SHORT=4  4 rows a thread in the 16-lane rows (the expert's QKV; session 16; 1)
+      #   SUBMIT_EVERY=16/32   the growing submits from 16 or 32 dispatches (8 since session 16)
+      #   SKINNY_ROWS=1/4      one (four) rows a skinny thread on long rows (2 on GPUs since session 16)
+      #   ROW_PAIRS=1          two query rows a row-attention workgroup (session 16: slower)
+      #   ROW_CAUSAL=0 / ROW_EXPERT=0  the append's / the expert's attention by the
+      #                        kernels before session 12 (by row on GPUs since session 16)
       #   SKINNY_PAIRS=0       single skinny steps (paired on GPUs since session 9)
       #   SKINNY_LANES=64      more lanes a long skinny row (128 doubled the append; 32)
       #   SKINNY_MIN_LANES=32  32 lanes a short skinny row (16 since session 11)
@@ -282,7 +283,7 @@ PY
       #   APPEND_SPLIT=1       the append's causal attention through the split
       #                        kernels (sessions 8-10; a workgroup a (row, head) since 11)
       # A variant may join several settings with commas (SPLIT_KEYS=24,SKINNY_MIN_LANES=16).
-      for v in ${WGPU_VARIANTS:-ROW_CAUSAL=1,ROW_EXPERT=1 SKINNY_ROWS=4 SUBMIT_EVERY=8,SUBMIT_GROW=1 SKINNY_ROWS=4,SUBMIT_EVERY=8,SUBMIT_GROW=1 SKINNY_ROWS=2 SUBMIT_EVERY=32 SUBMIT_EVERY=16 SPLIT_KEYS=48 SKINNY_LANES=64 SKINNY_MIN_LANES=32 APPEND_SPLIT=1 SKINNY_PAIRS=0 SHARED_PASS=0}; do
+      for v in ${WGPU_VARIANTS:-ROW_LOADS=8 ROW_LOADS=4 SKINNY_ROWS_SHORT=4 SUBMIT_EVERY=16 SUBMIT_EVERY=32 SKINNY_ROWS=1 ROW_PAIRS=1 ROW_CAUSAL=0,ROW_EXPERT=0 SKINNY_LANES=64 SKINNY_MIN_LANES=32 SKINNY_PAIRS=0 SHARED_PASS=0}; do
         wgpu_variant "$v"
         echo "=== opbench, then the expert tick and append, with $settings"
         [ "${WGPU_QUICK:-0}" = 1 ] || env $settings SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
