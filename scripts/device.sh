@@ -42,13 +42,14 @@
 #   scripts/device.sh profile     per-kernel GPU time (ncu) of one expert tick and one append
 #                                 on llama7b, summed by kernel (about 3 minutes)
 #   scripts/device.sh candidates  the switches that are off by default on (CANDIDATES_ON; default
-#                                 FASTSLOW_PREFETCH=1 FASTSLOW_NORM_STATS=1 FASTSLOW_SPLIT_K=1): every op check and
-#                                 the tiny end to end, then expert tick, one layer's attention and
-#                                 append on llama7b for each of CANDIDATES (default: the defaults,
-#                                 each of those alone, prefetch with split K, the defaults again;
-#                                 about 5 minutes), then the per-kernel profile
+#                                 FASTSLOW_PREFETCH=1 FASTSLOW_NORM_STATS=1 FASTSLOW_SPLIT_K=1
+#                                 FASTSLOW_ATTN_SPECIALIZED=1): every op check and the tiny end to
+#                                 end, then expert tick, one layer's attention and append on llama7b
+#                                 for each of CANDIDATES (default: the defaults, the specialized
+#                                 expert attention, the norm statistics at every width, both, the
+#                                 defaults again; about 5 minutes), then the per-kernel profile
 #                                 (FASTSLOW_CUDA_PROFILE) of each of CANDIDATES_PROFILE (default:
-#                                 the defaults and FASTSLOW_PREFETCH=1; " ": none)
+#                                 the defaults and FASTSLOW_ATTN_SPECIALIZED=1; " ": none)
 #   scripts/device.sh stackprofile  ncu (stall reasons, memory) on one launch of the persistent
 #                                 expert kernel (stack_trace)
 #   scripts/device.sh launchfloor what a dependent kernel costs apart from its work: chains of
@@ -408,7 +409,7 @@ PY
       #               comma-joined VAR=VALUE settings
       #   CANDIDATES_STAGES  the bench's stages (default expert,append; prefill for FASTSLOW_TC)
       # A failed check does not stop the timings: a switch whose op fails stays off.
-      on=${CANDIDATES_ON:-FASTSLOW_PREFETCH=1 FASTSLOW_NORM_STATS=1 FASTSLOW_SPLIT_K=1}
+      on=${CANDIDATES_ON:-FASTSLOW_PREFETCH=1 FASTSLOW_NORM_STATS=1 FASTSLOW_SPLIT_K=1 FASTSLOW_ATTN_SPECIALIZED=1}
       echo "=== backend_ops and cuda_end_to_end with $on"
       env $on timeout 150 "$bin/backend_ops" cuda_ops --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops-candidates.log" \
         | grep -E "projected rows over (0|416|1088) of 1088 AttnShape \{ heads: 32|residual then pre-norm (linear|swiglu), n (10|4) |op checks|passed|failed|panicked" | tail -16
@@ -417,7 +418,7 @@ PY
         | grep -E "mm|rel L2|passed|failed|panicked" | tail -8
       [ "${PIPESTATUS[0]}" -eq 0 ] || { status=1; echo "FAILED (the timings below still run; the failing check names its op)"; }
       llama7b_model
-      for v in ${CANDIDATES:-- FASTSLOW_PREFETCH=1 FASTSLOW_SPLIT_K=1 FASTSLOW_NORM_STATS=1 FASTSLOW_PREFETCH=1,FASTSLOW_SPLIT_K=1 -}; do
+      for v in ${CANDIDATES:-- FASTSLOW_ATTN_SPECIALIZED=1 FASTSLOW_NORM_STATS=1 FASTSLOW_ATTN_SPECIALIZED=1,FASTSLOW_NORM_STATS=1 -}; do
         candidate "$v"
         echo "=== expert tick and append, ${settings:-defaults}"
         env $settings timeout 120 "$bin/fastslow" bench --backend cuda $model \
@@ -428,7 +429,7 @@ PY
       # Where the CUDA expert tick and append spend their time: every kernel
       # between events, eagerly (FASTSLOW_CUDA_PROFILE), for each of
       # CANDIDATES_PROFILE (default: the defaults and the prefetch hints; " ": none).
-      for v in ${CANDIDATES_PROFILE:-- FASTSLOW_PREFETCH=1}; do
+      for v in ${CANDIDATES_PROFILE:-- FASTSLOW_ATTN_SPECIALIZED=1}; do
         cuda_profile "$v" "${CANDIDATES_STAGES:-expert,append}"
       done
       ;;

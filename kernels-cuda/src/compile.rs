@@ -84,6 +84,30 @@ pub const SOURCES: &[Source] = &[
         code: include_str!("expert_attention.cu"),
         kernels: &["expert_attention_f16"],
     },
+    // The same text with an entry point a (head_dim, key split)
+    // (`EA_SPECIALIZED`, `FASTSLOW_ATTN_SPECIALIZED=1`).
+    Source {
+        name: "expert_attention_dw.cu",
+        prelude: concat!(
+            include_str!("attention_tiles.cuh"),
+            "#define EA_SPECIALIZED 1\n"
+        ),
+        code: include_str!("expert_attention.cu"),
+        kernels: &[
+            "expert_attention_d16_w1_f16",
+            "expert_attention_d16_w2_f16",
+            "expert_attention_d16_w4_f16",
+            "expert_attention_d32_w1_f16",
+            "expert_attention_d32_w2_f16",
+            "expert_attention_d32_w4_f16",
+            "expert_attention_d64_w1_f16",
+            "expert_attention_d64_w2_f16",
+            "expert_attention_d64_w4_f16",
+            "expert_attention_d128_w1_f16",
+            "expert_attention_d128_w2_f16",
+            "expert_attention_d128_w4_f16",
+        ],
+    },
     Source {
         name: "prefetch.cu",
         prelude: "",

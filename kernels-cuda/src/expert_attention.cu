@@ -211,20 +211,23 @@ __device__ __forceinline__ void merge_group(const float* __restrict__ part_o, co
     }
 }
 
-// grid (splits + 1, kv_heads), block 128; n_q <= 16, head_dim in {16, 32, 64, 128};
-// min_split: keys a cache split takes at least (0: every split takes keys).
-// early != 0: the cache splits read the cache before the wait (early_cache_reads
-// above); the host passes it only when the kernel before writes no cache
-// (ops::attention::writes_no_cache: in the layers, the QKV projection).
-// merge_batch: partials the merge loads at once, 8 or 16 (merge_group).
-// k_cache / v_cache: the layer's base, [kv_head][capacity][head_dim].
-// done: kv_heads counters, zero before the launch, zero again after it.
-extern "C" __global__ void __launch_bounds__(ATT_THREADS)
-expert_attention_f16(const __half* __restrict__ qkv, const __half* __restrict__ k_cache,
-                     const __half* __restrict__ v_cache, const int* __restrict__ visible,
-                     float* __restrict__ part_o, float* __restrict__ part_ml, int* __restrict__ done,
-                     __half* __restrict__ out, int n_q, int heads, int kv_heads, int head_dim, int capacity,
-                     int splits, int min_split, int early, int merge_batch) {
+// The splits' 4 warps: one 16-row tile, 4 warps split the keys; two tiles,
+// 2 warps each; more, one each (split_body's WK).
+__device__ __forceinline__ int key_ways(int n_q, int heads, int kv_heads) {
+    const int tiles = (n_q * (heads / kv_heads) + 15) / 16;
+    return tiles == 1 ? 4 : tiles == 2 ? 2 : 1;
+}
+
+// The whole op (below) for head_dim D with the keys split WK ways, or, with
+// D = 0, for whichever of the 12 the arguments name (chosen at run time: one
+// entry point for every shape, every path's code and registers in it).
+template <int D, int WK>
+__device__ __forceinline__ void expert_attention(const __half* __restrict__ qkv, const __half* __restrict__ k_cache,
+                                                 const __half* __restrict__ v_cache, const int* __restrict__ visible,
+                                                 float* __restrict__ part_o, float* __restrict__ part_ml,
+                                                 int* __restrict__ done, __half* __restrict__ out, int n_q, int heads,
+                                                 int kv_heads, int head_dim, int capacity, int splits, int min_split,
+                                                 int early, int merge_batch) {
     // Without early reads every block waits first, as every other kernel does.
     if (!early) ordered_kernel_entry();
     const int used = splits_used(visible, capacity, splits, min_split);
@@ -232,30 +235,28 @@ expert_attention_f16(const __half* __restrict__ qkv, const __half* __restrict__ 
     __shared__ __align__(16) unsigned char smem[SMEM_BYTES];
     __shared__ float mbuf[ATT_WARPS * 16], lbuf[ATT_WARPS * 16];
     __shared__ int is_last;
-    // One 16-row tile: 4 warps split the keys; two tiles: 2 warps each.
-    const int tiles = (n_q * (heads / kv_heads) + 15) / 16;
-    const int wk = tiles == 1 ? 4 : tiles == 2 ? 2 : 1;
+    const int wk = key_ways(n_q, heads, kv_heads);
     bool known = false;
-#define SPLIT_CASE(D)                                                                               \
-    if (head_dim == D) {                                                                            \
-        known = true;                                                                               \
-        if (takes_keys && wk == 4)                                                                  \
-            split_body<D, 4>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, \
-                             heads, kv_heads, capacity, splits, used, early != 0);                  \
-        else if (takes_keys && wk == 2)                                                             \
-            split_body<D, 2>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, \
-                             heads, kv_heads, capacity, splits, used, early != 0);                  \
-        else if (takes_keys)                                                                        \
-            split_body<D, 1>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, \
-                             heads, kv_heads, capacity, splits, used, early != 0);                  \
+#define SPLIT_CASE(DD, WW)                                                                           \
+    if (head_dim == DD && wk == WW) {                                                                \
+        known = true;                                                                                \
+        if (takes_keys)                                                                              \
+            split_body<DD, WW>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, \
+                               heads, kv_heads, capacity, splits, used, early != 0);                 \
     }
-    SPLIT_CASE(16)
-    SPLIT_CASE(32)
-    SPLIT_CASE(64)
-    SPLIT_CASE(128)
+    if constexpr (D == 0) {
+#define SPLIT_CASES(DD) SPLIT_CASE(DD, 4) else SPLIT_CASE(DD, 2) else SPLIT_CASE(DD, 1)
+        SPLIT_CASES(16)
+        SPLIT_CASES(32)
+        SPLIT_CASES(64)
+        SPLIT_CASES(128)
+#undef SPLIT_CASES
+    } else {
+        SPLIT_CASE(D, WK)
+    }
 #undef SPLIT_CASE
-    // With early reads split_body waited; a block without keys (or of an
-    // unknown head_dim) waits here.
+    // With early reads split_body waited; a block without keys (or of a
+    // shape this entry point does not take) waits here.
     if (early && (!known || !takes_keys)) ordered_kernel_entry();
     if (!known) return;
     // This block's partials are written; the last block of the head merges.
@@ -272,3 +273,49 @@ expert_attention_f16(const __half* __restrict__ qkv, const __half* __restrict__ 
         merge_group<8>(part_o, part_ml, out, n_q, heads, kv_heads, head_dim, splits, used, kvh);
     if (threadIdx.x == 0) done[kvh] = 0;
 }
+
+// grid (splits + 1, kv_heads), block 128; n_q <= 16, head_dim in {16, 32, 64, 128};
+// min_split: keys a cache split takes at least (0: every split takes keys).
+// early != 0: the cache splits read the cache before the wait (early_cache_reads
+// above); the host passes it only when the kernel before writes no cache
+// (ops::attention::writes_no_cache: in the layers, the QKV projection).
+// merge_batch: partials the merge loads at once, 8 or 16 (merge_group).
+// k_cache / v_cache: the layer's base, [kv_head][capacity][head_dim].
+// done: kv_heads counters, zero before the launch, zero again after it.
+#define EXPERT_ATTENTION_PARAMS                                                                            \
+    const __half *__restrict__ qkv, const __half *__restrict__ k_cache, const __half *__restrict__ v_cache, \
+        const int *__restrict__ visible, float *__restrict__ part_o, float *__restrict__ part_ml,           \
+        int *__restrict__ done, __half *__restrict__ out, int n_q, int heads, int kv_heads, int head_dim,    \
+        int capacity, int splits, int min_split, int early, int merge_batch
+#define EXPERT_ATTENTION_ARGS                                                                                  \
+    qkv, k_cache, v_cache, visible, part_o, part_ml, done, out, n_q, heads, kv_heads, head_dim, capacity, splits, \
+        min_split, early, merge_batch
+
+#ifndef EA_SPECIALIZED
+extern "C" __global__ void __launch_bounds__(ATT_THREADS) expert_attention_f16(EXPERT_ATTENTION_PARAMS) {
+    expert_attention<0, 0>(EXPERT_ATTENTION_ARGS);
+}
+#else
+// One entry point a (head_dim, key split) (FASTSLOW_ATTN_SPECIALIZED=1, the
+// second source `expert_attention_dw.cu`): only that path's code and
+// registers (the generic entry point: 241 registers and 12 inlined bodies;
+// session 16's ncu found its warps stalled on instruction fetch).
+#define EXPERT_ATTENTION_KERNEL(DD, WW)                                                       \
+    extern "C" __global__ void __launch_bounds__(ATT_THREADS)                                 \
+        expert_attention_d##DD##_w##WW##_f16(EXPERT_ATTENTION_PARAMS) {                       \
+        expert_attention<DD, WW>(EXPERT_ATTENTION_ARGS);                                      \
+    }
+EXPERT_ATTENTION_KERNEL(16, 1)
+EXPERT_ATTENTION_KERNEL(16, 2)
+EXPERT_ATTENTION_KERNEL(16, 4)
+EXPERT_ATTENTION_KERNEL(32, 1)
+EXPERT_ATTENTION_KERNEL(32, 2)
+EXPERT_ATTENTION_KERNEL(32, 4)
+EXPERT_ATTENTION_KERNEL(64, 1)
+EXPERT_ATTENTION_KERNEL(64, 2)
+EXPERT_ATTENTION_KERNEL(64, 4)
+EXPERT_ATTENTION_KERNEL(128, 1)
+EXPERT_ATTENTION_KERNEL(128, 2)
+EXPERT_ATTENTION_KERNEL(128, 4)
+#undef EXPERT_ATTENTION_KERNEL
+#endif

@@ -147,6 +147,11 @@ pub struct Gpu {
     /// The expert attention's merge loads 16 partials at once, not 8
     /// (`FASTSLOW_ATTN_MERGE16=1`; off: slower on the H200).
     pub attn_merge16: bool,
+    /// The expert attention through an entry point a (head_dim, key split)
+    /// (`FASTSLOW_ATTN_SPECIALIZED=1`, `expert_attention_dw.cu`: LLaMA-7B's
+    /// path 162 registers against the generic entry point's 241; off until
+    /// a card has timed it).
+    pub attn_specialized: bool,
     /// The residual projections carry norm statistics (when `norm_stats` is
     /// on) only into residual streams at least this wide: 4096 by default,
     /// the backbone's (`FASTSLOW_NORM_STATS=1`: every width).
@@ -284,6 +289,7 @@ impl Gpu {
             .unwrap_or(64);
         let attn_early = std::env::var("FASTSLOW_ATTN_EARLY").map_or(true, |v| v != "0");
         let attn_merge16 = std::env::var("FASTSLOW_ATTN_MERGE16").is_ok_and(|v| v == "1");
+        let attn_specialized = std::env::var("FASTSLOW_ATTN_SPECIALIZED").is_ok_and(|v| v == "1");
         // On the H200 the statistics took the append 4.87 -> 4.75 ms but the
         // expert tick (512 wide) 1.02 -> 1.13 ms: by default only from 4096
         // columns up (docs/kernels/linear.md).
@@ -303,7 +309,7 @@ impl Gpu {
         let profile = std::env::var("FASTSLOW_CUDA_PROFILE").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {}; per-kernel profile {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {}, an entry point a shape {}; per-kernel profile {}",
             funcs.len(),
             on_off(pdl),
             on_off(tc_waves),
@@ -314,6 +320,7 @@ impl Gpu {
             l2_bytes >> 20,
             on_off(attn_early),
             if attn_merge16 { 16 } else { 8 },
+            on_off(attn_specialized),
             on_off(profile)
         );
         let gpu = Gpu {
@@ -333,6 +340,7 @@ impl Gpu {
             attn_min_split,
             attn_early,
             attn_merge16,
+            attn_specialized,
             norm_stats_min_cols,
             prefetch,
             l2_bytes,

@@ -265,7 +265,12 @@ pub fn expert_attention(
     // the QKV projection); after any other, after the wait.
     let early = i32::from(gpu.attn_early && writes_no_cache(gpu.previous_kernel()));
     let merge_batch: i32 = if gpu.attn_merge16 { 16 } else { 8 };
-    launch!(gpu, "expert_attention_f16", split_cfg;
+    let name = if gpu.attn_specialized {
+        specialized_expert_attention(geom, n_q)
+    } else {
+        "expert_attention_f16"
+    };
+    launch!(gpu, name, split_cfg;
         qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, head_dim, capacity, splits_, min_split, early,
         merge_batch)
 }
@@ -278,5 +283,77 @@ fn writes_no_cache(kernel: &str) -> bool {
     kernel.starts_with("linear_")
         || kernel.starts_with("swiglu_")
         || kernel == "rmsnorm_f16"
-        || kernel == "expert_attention_f16"
+        || kernel.starts_with("expert_attention_")
+}
+
+/// The expert attention's entry point for `geom`'s head_dim and `n_q` query
+/// rows (`expert_attention_dw.cu`): the 16-row tiles of the head group's
+/// (head, query) rows set how many ways the 4 warps split each key tile
+/// (`key_ways` there: 4 for one tile, 2 for two, else 1).
+fn specialized_expert_attention(geom: AttnGeom, n_q: usize) -> &'static str {
+    let tiles = (n_q * (geom.heads / geom.kv_heads)).div_ceil(16);
+    match (geom.head_dim, tiles) {
+        (16, 1) => "expert_attention_d16_w4_f16",
+        (16, 2) => "expert_attention_d16_w2_f16",
+        (16, _) => "expert_attention_d16_w1_f16",
+        (32, 1) => "expert_attention_d32_w4_f16",
+        (32, 2) => "expert_attention_d32_w2_f16",
+        (32, _) => "expert_attention_d32_w1_f16",
+        (64, 1) => "expert_attention_d64_w4_f16",
+        (64, 2) => "expert_attention_d64_w2_f16",
+        (64, _) => "expert_attention_d64_w1_f16",
+        // 128: the last head_dim `AttnGeom::check` admits.
+        (_, 1) => "expert_attention_d128_w4_f16",
+        (_, 2) => "expert_attention_d128_w2_f16",
+        _ => "expert_attention_d128_w1_f16",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn specialized_expert_attention_names_the_shape_and_the_key_split() {
+        let geom = |heads, kv_heads, head_dim| AttnGeom {
+            heads,
+            kv_heads,
+            head_dim,
+        };
+        // LLaMA-7B's expert: 10 queries of one head a kv head, one tile.
+        assert_eq!(
+            specialized_expert_attention(geom(32, 32, 128), 10),
+            "expert_attention_d128_w4_f16"
+        );
+        // 16 rows still one tile; 17 two; grouped heads multiply the rows.
+        assert_eq!(
+            specialized_expert_attention(geom(4, 2, 64), 8),
+            "expert_attention_d64_w4_f16"
+        );
+        assert_eq!(
+            specialized_expert_attention(geom(4, 2, 64), 9),
+            "expert_attention_d64_w2_f16"
+        );
+        assert_eq!(
+            specialized_expert_attention(geom(8, 1, 32), 16),
+            "expert_attention_d32_w1_f16"
+        );
+        assert_eq!(
+            specialized_expert_attention(geom(2, 1, 16), 1),
+            "expert_attention_d16_w4_f16"
+        );
+        // Every name is one the dw source compiles.
+        let dw = crate::compile::SOURCES
+            .iter()
+            .find(|s| s.name == "expert_attention_dw.cu")
+            .unwrap();
+        for d in [16, 32, 64, 128] {
+            for n_q in [1, 9, 16] {
+                for (heads, kv) in [(1, 1), (2, 1), (4, 1)] {
+                    let name = specialized_expert_attention(geom(heads, kv, d), n_q);
+                    assert!(dw.kernels.contains(&name), "{name}");
+                }
+            }
+        }
+    }
 }
