@@ -353,11 +353,13 @@ fn row_attention(
     }
     for (var b0 = 0u; b0 < ks.nk; b0 += kb) {
         let keys = block_loads(ks, b0, kp, s, kpp, np, false);
-        // The values are on their way during the dots and the softmax.
-        let vs = block_loads(ks, b0, kp, s, kpp, np, true);
         for (var r = 0u; r < ROWS; r++) {
             block_dots(r, keys, kp, s, kpp, np, tpk);
         }
+        // The values are on their way during the softmax (loaded after the
+        // dots, as session 12's kernel did: the keys' registers free by
+        // then; the H200 timed that order at 17 us a layer, 40 frames).
+        let vs = block_loads(ks, b0, kp, s, kpp, np, true);
         workgroupBarrier();
         for (var r = 0u; r < ROWS; r++) {
             let visible_key = lid < kb && b0 + lid < nk[r];
