@@ -209,6 +209,52 @@ fn wgpu_attention_by_row_matches_the_cpu_reference() {
     }
 }
 
+/// Options out of their range are refused with the setting named, before
+/// any kernel runs (an adapter is needed: they are checked after its choice).
+#[test]
+fn wgpu_refuses_out_of_range_options() {
+    // The adapter first (skips, or fails in CI, as every test here).
+    if backend().is_none() {
+        return;
+    }
+    let cases = [
+        (
+            GpuOptions {
+                skinny_rows: Some(3),
+                ..GpuOptions::default()
+            },
+            "FASTSLOW_WGPU_SKINNY_ROWS 3: 1, 2 or 4",
+        ),
+        (
+            GpuOptions {
+                skinny_rows_short: Some(8),
+                ..GpuOptions::default()
+            },
+            "FASTSLOW_WGPU_SKINNY_ROWS_SHORT 8: 1, 2 or 4",
+        ),
+        (
+            GpuOptions {
+                row_loads: Some(5),
+                ..GpuOptions::default()
+            },
+            "row_loads (FASTSLOW_WGPU_ROW_LOADS) 5: 4, 8 or 16",
+        ),
+        (
+            GpuOptions {
+                skinny_lanes: Some(48),
+                ..GpuOptions::default()
+            },
+            "skinny_lanes (FASTSLOW_WGPU_SKINNY_LANES) 48: 32, 64 or 128",
+        ),
+    ];
+    for (opts, says) in cases {
+        match WgpuBackend::with_options(&opts) {
+            Ok(_) => panic!("{says}: accepted"),
+            Err(e) => assert!(e.to_string().contains(says), "{e} (expected {says:?})"),
+        }
+    }
+}
+
 #[test]
 fn wgpu_ops_match_the_cpu_reference() {
     let Some(b) = backend() else { return };
