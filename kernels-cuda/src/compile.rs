@@ -84,30 +84,6 @@ pub const SOURCES: &[Source] = &[
         code: include_str!("expert_attention.cu"),
         kernels: &["expert_attention_f16"],
     },
-    // The same text with an entry point a (head_dim, key split)
-    // (`EA_SPECIALIZED`, `FASTSLOW_ATTN_SPECIALIZED=1`).
-    Source {
-        name: "expert_attention_dw.cu",
-        prelude: concat!(
-            include_str!("attention_tiles.cuh"),
-            "#define EA_SPECIALIZED 1\n"
-        ),
-        code: include_str!("expert_attention.cu"),
-        kernels: &[
-            "expert_attention_d16_w1_f16",
-            "expert_attention_d16_w2_f16",
-            "expert_attention_d16_w4_f16",
-            "expert_attention_d32_w1_f16",
-            "expert_attention_d32_w2_f16",
-            "expert_attention_d32_w4_f16",
-            "expert_attention_d64_w1_f16",
-            "expert_attention_d64_w2_f16",
-            "expert_attention_d64_w4_f16",
-            "expert_attention_d128_w1_f16",
-            "expert_attention_d128_w2_f16",
-            "expert_attention_d128_w4_f16",
-        ],
-    },
     Source {
         name: "prefetch.cu",
         prelude: "",
@@ -131,6 +107,37 @@ pub const SOURCES: &[Source] = &[
         kernels: &["expert_stack_ws_f16"],
     },
 ];
+
+/// The expert attention's entry points a (head_dim, key split): head_dim
+/// 16, 32, 64, 128 in turn, each with the keys split 1, 2 and 4 ways.
+pub const EXPERT_ATTENTION_SHAPES: [&str; 12] = [
+    "expert_attention_d16_w1_f16",
+    "expert_attention_d16_w2_f16",
+    "expert_attention_d16_w4_f16",
+    "expert_attention_d32_w1_f16",
+    "expert_attention_d32_w2_f16",
+    "expert_attention_d32_w4_f16",
+    "expert_attention_d64_w1_f16",
+    "expert_attention_d64_w2_f16",
+    "expert_attention_d64_w4_f16",
+    "expert_attention_d128_w1_f16",
+    "expert_attention_d128_w2_f16",
+    "expert_attention_d128_w4_f16",
+];
+
+/// Sources a start compiles and loads only with their switch
+/// ([`Gpu::load_sources`](crate::Gpu::load_sources)); NVRTC checks them
+/// with [`SOURCES`] (`tests/nvrtc.rs`): the expert attention's text again
+/// with an entry point a shape (`EA_SPECIALIZED`, `FASTSLOW_ATTN_SPECIALIZED=1`).
+pub const SWITCHED_SOURCES: &[Source] = &[Source {
+    name: "expert_attention_dw.cu",
+    prelude: concat!(
+        include_str!("attention_tiles.cuh"),
+        "#define EA_SPECIALIZED 1\n"
+    ),
+    code: include_str!("expert_attention.cu"),
+    kernels: &EXPERT_ATTENTION_SHAPES,
+}];
 
 /// Sources only benchmarks launch ([`Gpu::load_sources`](crate::Gpu::load_sources)
 /// loads them where wanted), so that no engine start compiles and loads

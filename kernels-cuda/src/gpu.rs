@@ -1,7 +1,7 @@
 //! One CUDA device: its context, the stream every launch goes on, the
 //! compiled kernels, and plain device buffers addressed by raw pointers.
 
-use crate::compile::{compile_all, compile_source, Source, SOURCES};
+use crate::compile::{compile_all, compile_source, Source, SOURCES, SWITCHED_SOURCES};
 use crate::profile::{KernelTimes, Profiler};
 use crate::{CudaError, Result};
 use cudarc::driver::{
@@ -148,9 +148,9 @@ pub struct Gpu {
     /// (`FASTSLOW_ATTN_MERGE16=1`; off: slower on the H200).
     pub attn_merge16: bool,
     /// The expert attention through an entry point a (head_dim, key split)
-    /// (`FASTSLOW_ATTN_SPECIALIZED=1`, `expert_attention_dw.cu`: LLaMA-7B's
-    /// path 162 registers against the generic entry point's 241; off until
-    /// a card has timed it).
+    /// (`FASTSLOW_ATTN_SPECIALIZED=1`, `expert_attention_dw.cu`, compiled and
+    /// loaded only then: LLaMA-7B's path 162 registers against the generic
+    /// entry point's 241; off until a card has timed it).
     pub attn_specialized: bool,
     /// The residual projections carry norm statistics (when `norm_stats` is
     /// on) only into residual streams at least this wide: 4096 by default,
@@ -323,7 +323,7 @@ impl Gpu {
             on_off(attn_specialized),
             on_off(profile)
         );
-        let gpu = Gpu {
+        let mut gpu = Gpu {
             ctx,
             stream,
             funcs,
@@ -351,6 +351,9 @@ impl Gpu {
             split_k: None,
             profile: profile.then(|| Arc::new(Mutex::new(Profiler::new()))),
         };
+        if attn_specialized {
+            gpu.load_sources(SWITCHED_SOURCES)?;
+        }
         let gpu = gpu.with_scratch(norm_stats, split_k)?;
         // Once, not per launch: the kernels' dynamic shared memory limits.
         crate::ops::linear::allow_dynamic_shared_memory(&gpu)?;

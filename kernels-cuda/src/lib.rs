@@ -23,7 +23,8 @@ mod profile;
 mod staging;
 
 pub use compile::{
-    compile_all, compile_source, cuda_include_dirs, nvrtc_available, Source, BENCH_SOURCES, SOURCES,
+    compile_all, compile_source, cuda_include_dirs, nvrtc_available, Source, BENCH_SOURCES,
+    EXPERT_ATTENTION_SHAPES, SOURCES, SWITCHED_SOURCES,
 };
 pub use gpu::{driver_available, DevBuf, Gpu, GpuGraph, Timer};
 pub use profile::KernelTimes;

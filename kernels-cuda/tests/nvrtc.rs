@@ -5,7 +5,7 @@
 //! which installs NVRTC), in which case absence fails.
 
 use fastslow_kernels_cuda::{
-    compile_source, cuda_include_dirs, nvrtc_available, BENCH_SOURCES, SOURCES,
+    compile_source, cuda_include_dirs, nvrtc_available, BENCH_SOURCES, SOURCES, SWITCHED_SOURCES,
 };
 use rayon::prelude::*;
 
@@ -27,6 +27,7 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
         .flat_map(|arch| {
             SOURCES
                 .iter()
+                .chain(SWITCHED_SOURCES)
                 .chain(BENCH_SOURCES)
                 .map(move |src| (arch, src))
         })

@@ -292,21 +292,19 @@ fn writes_no_cache(kernel: &str) -> bool {
 /// (`key_ways` there: 4 for one tile, 2 for two, else 1).
 fn specialized_expert_attention(geom: AttnGeom, n_q: usize) -> &'static str {
     let tiles = (n_q * (geom.heads / geom.kv_heads)).div_ceil(16);
-    match (geom.head_dim, tiles) {
-        (16, 1) => "expert_attention_d16_w4_f16",
-        (16, 2) => "expert_attention_d16_w2_f16",
-        (16, _) => "expert_attention_d16_w1_f16",
-        (32, 1) => "expert_attention_d32_w4_f16",
-        (32, 2) => "expert_attention_d32_w2_f16",
-        (32, _) => "expert_attention_d32_w1_f16",
-        (64, 1) => "expert_attention_d64_w4_f16",
-        (64, 2) => "expert_attention_d64_w2_f16",
-        (64, _) => "expert_attention_d64_w1_f16",
-        // 128: the last head_dim `AttnGeom::check` admits.
-        (_, 1) => "expert_attention_d128_w4_f16",
-        (_, 2) => "expert_attention_d128_w2_f16",
-        _ => "expert_attention_d128_w1_f16",
-    }
+    // 128: the last head_dim `AttnGeom::check` admits.
+    let dim = match geom.head_dim {
+        16 => 0,
+        32 => 1,
+        64 => 2,
+        _ => 3,
+    };
+    let ways = match tiles {
+        1 => 2,
+        2 => 1,
+        _ => 0,
+    };
+    crate::compile::EXPERT_ATTENTION_SHAPES[dim * 3 + ways]
 }
 
 #[cfg(test)]
@@ -343,7 +341,7 @@ mod tests {
             "expert_attention_d16_w4_f16"
         );
         // Every name is one the dw source compiles.
-        let dw = crate::compile::SOURCES
+        let dw = crate::compile::SWITCHED_SOURCES
             .iter()
             .find(|s| s.name == "expert_attention_dw.cu")
             .unwrap();
