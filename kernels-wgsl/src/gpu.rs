@@ -84,8 +84,8 @@ pub struct GpuOptions {
     /// each loaded key and value serving both (`row_attention.wgsl` with
     /// `ROWS = 2`: about 20 KB of workgroup memory, taken only where the
     /// adapter allows [`ROW_PAIRS_WORKGROUP_BYTES`]); `None`:
-    /// `FASTSLOW_WGPU_ROW_PAIRS=1` on, else off (session 16: not yet on a
-    /// GPU).
+    /// `FASTSLOW_WGPU_ROW_PAIRS=1` on, else off (the H200, session 16: the
+    /// expert tick 3.21 -> 3.37 ms at 40 frames with two).
     pub row_pairs: Option<bool>,
     /// The most loads a row-attention thread issues for a block of keys (4,
     /// 8 or 16; blocks of 32, 64 or 128 keys at head_dim 128): fewer values
@@ -610,7 +610,7 @@ impl Gpu {
                 "skinny_min_lanes (FASTSLOW_WGPU_SKINNY_MIN_LANES) {skinny_min_lanes}: 16 or 32"
             )));
         }
-        let rows_a_thread = |asked: Option<usize>, var: &str, default: usize| {
+        let rows_option = |asked: Option<usize>, var: &str, default: usize| {
             let r = match asked {
                 Some(r) => r,
                 None => env_count(var, default)?,
@@ -621,13 +621,13 @@ impl Gpu {
                 Err(WgpuError::Device(format!("{var} {r}: 1, 2 or 4")))
             }
         };
-        let skinny_rows = rows_a_thread(
+        let skinny_rows = rows_option(
             opts.skinny_rows,
             "FASTSLOW_WGPU_SKINNY_ROWS",
             if gpu_adapter { 2 } else { 1 },
         )?;
         let skinny_rows_short =
-            rows_a_thread(opts.skinny_rows_short, "FASTSLOW_WGPU_SKINNY_ROWS_SHORT", 1)?;
+            rows_option(opts.skinny_rows_short, "FASTSLOW_WGPU_SKINNY_ROWS_SHORT", 1)?;
         let skinny_min_groups = opts
             .skinny_min_groups
             .unwrap_or(crate::ops::SKINNY_MIN_GROUPS);

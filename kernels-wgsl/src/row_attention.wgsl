@@ -24,13 +24,13 @@
 // consecutive threads: thread (kp, s) = (lid / TPK, lid % TPK) takes slice
 // s of keys kp, kp + KPP, ... (KPP = 128 / TPK keys a pass), NP = min(LOADS,
 // TPK) passes a block of KB = NP KPP <= 128 keys (LOADS: 16, or 8 or 4 by
-// the host's choice), every load of a block
-// issued before any is used: one round trip a block for its keys and one
-// for its values (the latter in flight during the softmax). Every loaded
-// key and value serves the workgroup's ROWS rows: with one row a workgroup
-// the expert's 10 queries read their head's keys 10 times from L2 (34 MB a
-// layer at 40 frames, the H200's one-layer attention 17 us and 29 us at
-// 100: the L2's rate), two rows halve that. Per block:
+// the host's choice), every load of a block issued before any is used: one
+// round trip a block for its keys and one for its values (the latter in
+// flight during the softmax). Every loaded key and value serves the
+// workgroup's ROWS rows: with one row a workgroup the expert's 10 queries
+// read their head's keys 10 times from L2; two rows halve that, but were
+// slower on the H200 (session 16: the re-reads are not the bound), so one
+// row is the default. Per block:
 //   1. each thread's partial dots of its slice with each row's q (staged
 //      in fp32, pre-scaled) into `part` (row stride TPK + 1: no bank
 //      conflicts);
