@@ -83,7 +83,8 @@ pub struct GpuOptions {
     /// The row attention (both users) takes two query rows a workgroup,
     /// each loaded key and value serving both (`row_attention.wgsl` with
     /// `ROWS = 2`: about 20 KB of workgroup memory, taken only where the
-    /// adapter allows [`ROW_PAIRS_WORKGROUP_BYTES`]); `None`:
+    /// adapter allows [`row_attention_workgroup_bytes`]; 128 threads a
+    /// workgroup only); `None`:
     /// `FASTSLOW_WGPU_ROW_PAIRS=1` on, else off (the H200, session 16: the
     /// expert tick 3.21 -> 3.37 ms at 40 frames with two).
     pub row_pairs: Option<bool>,
@@ -92,6 +93,14 @@ pub struct GpuOptions {
     /// held at once, more blocks in turn. `None`: `FASTSLOW_WGPU_ROW_LOADS`,
     /// else 16 (session 16: 8 and 4 not yet on a GPU).
     pub row_loads: Option<usize>,
+    /// Threads a row-attention workgroup (128, 256 or 512): a wider one
+    /// takes a block of 2 or 4 times the keys, so fewer blocks in turn
+    /// (taken only where the adapter allows the threads and
+    /// [`row_attention_workgroup_bytes`], else 128; 8 loads a block at the
+    /// most at 512). `None`:
+    /// `FASTSLOW_WGPU_ROW_THREADS`, else 128 (session 17: 256 and 512 not
+    /// yet on a GPU).
+    pub row_threads: Option<usize>,
     /// Consecutive [`Gpu::run`] calls record into one open compute pass
     /// (each op its own pass otherwise: a pass boundary costs a command
     /// buffer split in wgpu, and on some drivers much more than a
@@ -308,10 +317,28 @@ pub struct ProfileTotals {
     pub untimed: u64,
 }
 
-/// Workgroup memory `row_attention.wgsl` takes at two rows a workgroup
-/// (queries 2 x 136, partial dots 2 x 2176, P 2 x 128 floats, the
-/// reduction prelude's 128): what [`GpuOptions::row_pairs`] needs of the adapter.
-pub const ROW_PAIRS_WORKGROUP_BYTES: u32 = 4 * (2 * 136 + 2 * 2176 + 2 * 128 + 128);
+/// The most loads a row-attention thread issues for a block at `threads`
+/// threads a workgroup: 16, or 8 at 512 (its partial dots in 23 KB of
+/// workgroup memory, not 39: lavapipe has 32). [`GpuOptions::row_loads`]
+/// is capped to it.
+pub const fn row_attention_max_loads(threads: u32) -> u32 {
+    if threads >= 512 {
+        8
+    } else {
+        16
+    }
+}
+
+/// Workgroup memory `row_attention.wgsl` takes at `rows` query rows and
+/// `threads` threads a workgroup (a row's query 136 floats, its partial
+/// dots `max loads + 1` a thread and its P one a thread, the reduction
+/// prelude's one a thread): what [`GpuOptions::row_pairs`] and
+/// [`GpuOptions::row_threads`] need of the adapter (10,272 bytes at one row
+/// and 128 threads).
+pub const fn row_attention_workgroup_bytes(rows: u32, threads: u32) -> u32 {
+    let part = row_attention_max_loads(threads) + 1;
+    4 * (rows * 136 + rows * part * threads + rows * threads + threads)
+}
 
 /// The profile's row for the start of each new submit of a timed run: the
 /// device idle until the host submits, then the writes queued before it.
@@ -356,8 +383,10 @@ pub struct Gpu {
     pub row_expert: bool,
     /// ([`GpuOptions::row_pairs`], where the adapter's workgroup memory allows it).
     pub row_pairs: bool,
-    /// ([`GpuOptions::row_loads`]).
+    /// ([`GpuOptions::row_loads`], at most [`row_attention_max_loads`]).
     pub row_loads: usize,
+    /// ([`GpuOptions::row_threads`], where the adapter allows it).
+    pub row_threads: usize,
     /// Ops share one open compute pass ([`GpuOptions::shared_pass`]).
     pub shared_pass: bool,
     /// Cache positions a split is sized for ([`GpuOptions::split_keys`]).
@@ -685,15 +714,48 @@ impl Gpu {
         let row_pairs_asked = opts
             .row_pairs
             .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_ROW_PAIRS", false));
-        let row_pairs = row_pairs_asked
-            && limits.max_compute_workgroup_storage_size >= ROW_PAIRS_WORKGROUP_BYTES;
+        let row_threads_asked = match opts.row_threads {
+            Some(n) => n,
+            None => env_count("FASTSLOW_WGPU_ROW_THREADS", 128)?,
+        };
+        if ![128, 256, 512].contains(&row_threads_asked) {
+            return Err(WgpuError::Device(format!(
+                "row_threads (FASTSLOW_WGPU_ROW_THREADS) {row_threads_asked}: 128, 256 or 512"
+            )));
+        }
+        if row_pairs_asked && row_threads_asked != 128 {
+            return Err(WgpuError::Device(format!(
+                "two rows a row-attention workgroup (FASTSLOW_WGPU_ROW_PAIRS) take 128 threads, not {row_threads_asked} (FASTSLOW_WGPU_ROW_THREADS)"
+            )));
+        }
+        let row_fits = |rows: u32, threads: u32| {
+            limits.max_compute_workgroup_storage_size
+                >= row_attention_workgroup_bytes(rows, threads)
+                && limits.max_compute_invocations_per_workgroup >= threads
+                && limits.max_compute_workgroup_size_x >= threads
+        };
+        let row_pairs = row_pairs_asked && row_fits(2, 128);
         if row_pairs_asked && !row_pairs {
             tracing::warn!(
-                "wgpu: two rows a row-attention workgroup need {ROW_PAIRS_WORKGROUP_BYTES} bytes of workgroup memory, {} has {}: one row a workgroup",
+                "wgpu: two rows a row-attention workgroup need {} bytes of workgroup memory, {} has {}: one row a workgroup",
+                row_attention_workgroup_bytes(2, 128),
                 info.name,
                 limits.max_compute_workgroup_storage_size
             );
         }
+        let row_threads = if row_fits(1, row_threads_asked as u32) {
+            row_threads_asked
+        } else {
+            tracing::warn!(
+                "wgpu: {row_threads_asked} threads a row-attention workgroup need {} bytes of workgroup memory, {} has {} (and {} threads a workgroup): 128 threads",
+                row_attention_workgroup_bytes(1, row_threads_asked as u32),
+                info.name,
+                limits.max_compute_workgroup_storage_size,
+                limits.max_compute_invocations_per_workgroup
+            );
+            128
+        };
+        let row_loads = row_loads.min(row_attention_max_loads(row_threads as u32) as usize);
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("fastslow"),
             required_features: features,
@@ -762,7 +824,7 @@ impl Gpu {
             }
         );
         tracing::info!(
-            "wgpu attention by row: the append's {}, the expert's {}; {} a workgroup, up to {row_loads} loads a thread a block (FASTSLOW_WGPU_ROW_CAUSAL, FASTSLOW_WGPU_ROW_EXPERT, FASTSLOW_WGPU_ROW_PAIRS, FASTSLOW_WGPU_ROW_LOADS)",
+            "wgpu attention by row: the append's {}, the expert's {}; {} a workgroup of {row_threads} threads, up to {row_loads} loads a thread a block (FASTSLOW_WGPU_ROW_CAUSAL, FASTSLOW_WGPU_ROW_EXPERT, FASTSLOW_WGPU_ROW_PAIRS, FASTSLOW_WGPU_ROW_THREADS, FASTSLOW_WGPU_ROW_LOADS)",
             on_off(row_causal),
             on_off(row_expert),
             if row_pairs { "two rows" } else { "one row" }
@@ -806,6 +868,7 @@ impl Gpu {
             row_expert,
             row_pairs,
             row_loads,
+            row_threads,
             shared_pass,
             split_keys,
             skinny_lanes,
@@ -881,6 +944,7 @@ impl Gpu {
             row_expert: self.row_expert,
             row_pairs: self.row_pairs,
             row_loads: self.row_loads,
+            row_threads: self.row_threads,
             shared_pass: self.shared_pass,
             split_keys: self.split_keys,
             skinny_lanes: self.skinny_lanes,

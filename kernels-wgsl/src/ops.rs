@@ -639,8 +639,9 @@ enum RowKeys<'a> {
     Expert(&'a Buf),
 }
 
-/// Attention of each row of `qkv` over its keys, a workgroup a (row,
-/// head), or a (pair of rows, head) with [`Gpu::row_pairs`], one dispatch
+/// Attention of each row of `qkv` over its keys, a workgroup (of
+/// [`Gpu::row_threads`]) a (row, head), or a (pair of rows, head) with
+/// [`Gpu::row_pairs`], one dispatch
 /// (`row_attention.wgsl`); vector loads where the head and the `qkv` rows
 /// are whole loads.
 fn row_attention(
@@ -658,10 +659,11 @@ fn row_attention(
         RowKeys::Causal(start) => (start, 1, 0, gpu.dummy()),
         RowKeys::Expert(b) => (u32::MAX, 0, u(qkv.rows), b),
     };
-    let (kernel, rows_a_group) = if gpu.row_pairs {
-        (Kernel::RowAttentionPairs, 2)
-    } else {
-        (Kernel::RowAttention, 1)
+    let (kernel, rows_a_group) = match (gpu.row_pairs, gpu.row_threads) {
+        (true, _) => (Kernel::RowAttentionPairs, 2),
+        (false, 256) => (Kernel::RowAttention256, 1),
+        (false, 512) => (Kernel::RowAttention512, 1),
+        (false, _) => (Kernel::RowAttention, 1),
     };
     gpu.run(&[Dispatch {
         kernel,

@@ -1,7 +1,8 @@
-// Attention by row: one workgroup of 128 threads per ROWS consecutive
+// Attention by row: one workgroup of WG threads per ROWS consecutive
 // query rows of one query head, over all of the rows' keys, with no split
-// and so no merge (one dispatch). ROWS (1 or 2) is a constant the host puts
-// before this text (`shaders::ROW_ATTENTION`, `ROW_ATTENTION_PAIRS`). Two
+// and so no merge (one dispatch). ROWS (1 or 2) and WG (128, 256 or 512)
+// are constants the host puts before this text (`shaders::ROW_ATTENTION`,
+// `ROW_ATTENTION_PAIRS`, `ROW_ATTENTION_256`, `ROW_ATTENTION_512`). Two
 // users:
 //
 //   the backbone's causal attention (causal = 1, own = 0): row r at
@@ -22,15 +23,18 @@
 // dispatch to merge. Here a key row is TPK = d / VW loads of V (the
 // prelude's load type: 8 halves, 4 floats or 1 value), read by TPK
 // consecutive threads: thread (kp, s) = (lid / TPK, lid % TPK) takes slice
-// s of keys kp, kp + KPP, ... (KPP = 128 / TPK keys a pass), NP = min(LOADS,
-// TPK) passes a block of KB = NP KPP <= 128 keys (LOADS: 16, or 8 or 4 by
-// the host's choice), every load of a block issued before any is used: one
+// s of keys kp, kp + KPP, ... (KPP = WG / TPK keys a pass), NP = min(LOADS,
+// TPK, MAX_LOADS) passes a block of KB = NP KPP <= WG keys (LOADS: 16, or 8
+// or 4 by the host's choice), every load of a block issued before any is
+// used: one
 // round trip a block for its keys and one for its values (the latter in
 // flight during the softmax). Every loaded key and value serves the
 // workgroup's ROWS rows: with one row a workgroup the expert's 10 queries
 // read their head's keys 10 times from L2; two rows halve that, but were
 // slower on the H200 (session 16: the re-reads are not the bound), so one
-// row is the default. Per block:
+// row is the default. A wider workgroup (WG 256 or 512) takes a block of
+// 2 or 4 times the keys: fewer blocks in turn, so a shorter chain of
+// round trips and barriers for the same keys (session 17). Per block:
 //   1. each thread's partial dots of its slice with each row's q (staged
 //      in fp32, pre-scaled) into `part` (row stride TPK + 1: no bank
 //      conflicts);
@@ -46,7 +50,9 @@
 // and writes nothing.
 // Limits: d divides 128, VW divides d (the host falls back to the scalar
 // load otherwise), nq <= 16 with own keys; workgroup memory 10 KB at one
-// row, 20 KB at two (the host takes two only where the adapter allows it).
+// row and 128 threads, 20 KB at two rows or 256 threads, 23 KB at 512
+// (`gpu::row_attention_workgroup_bytes`: the host takes a shape only where
+// the adapter allows it).
 
 struct Params {
     heads: u32,
@@ -72,13 +78,15 @@ struct Params {
 @group(0) @binding(4) var<storage, read> visible: array<u32>;
 @group(0) @binding(5) var<storage, read_write> out: array<S>;
 
-const WG: u32 = 128u;
 // The most loads a thread issues for a block (4, 8 or 16): NP = min(LOADS,
 // TPK); fewer keys a block, fewer values held at once.
 override LOADS: u32 = 16u;
 const NEG: f32 = -3.0e38;
-// One row's share of `part`: KB x (TPK + 1) partial dots.
-const PART: u32 = 2176u;
+// One row's share of `part`: KB x (TPK + 1) partial dots, KB = NP WG /
+// TPK, NP = min(LOADS, TPK, MAX_LOADS): at most (MAX_LOADS + 1) WG (at TPK
+// = MAX_LOADS). MAX_LOADS (16, or 8 at 512 threads: 23 KB, not 39) comes
+// with the shape constants.
+const PART: u32 = (MAX_LOADS + 1u) * WG;
 // One row's staged query: d values, zero past d (a slice reads 8).
 const QS: u32 = 136u;
 
@@ -280,7 +288,7 @@ fn cache_keys(row: u32) -> u32 {
     return min(nc, p.cap);
 }
 
-@compute @workgroup_size(128)
+@compute @workgroup_size(WG)
 fn row_attention(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
@@ -293,7 +301,7 @@ fn row_attention(
     let dv = d / VW;
     let tpk = dv;
     let kpp = WG / tpk;
-    let np = min(LOADS, tpk);
+    let np = min(min(LOADS, MAX_LOADS), tpk);
     let kb = np * kpp;
     let kp = lid / tpk;
     let s = lid % tpk;

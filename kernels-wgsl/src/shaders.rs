@@ -100,29 +100,43 @@ pub const CAUSAL_ATTENTION: Source = Source {
     reduces: true,
     projects: false,
 };
-/// One query row a workgroup.
-pub const ROW_ATTENTION: Source = Source {
-    name: "row_attention.wgsl",
-    text: concat!(
-        "const ROWS: u32 = 1u;\n",
-        include_str!("row_attention.wgsl")
-    ),
-    vector: true,
-    reduces: true,
-    projects: false,
-};
-/// The same text with two query rows a workgroup, each loaded key and
-/// value serving both (`Kernel::RowAttentionPairs`).
-pub const ROW_ATTENTION_PAIRS: Source = Source {
-    name: "row_attention.wgsl, two rows",
-    text: concat!(
-        "const ROWS: u32 = 2u;\n",
-        include_str!("row_attention.wgsl")
-    ),
-    vector: true,
-    reduces: true,
-    projects: false,
-};
+/// `row_attention.wgsl` with its shape constants: query rows a
+/// workgroup, threads a workgroup, the most loads a thread a block
+/// (`gpu::row_attention_max_loads`).
+macro_rules! row_attention_source {
+    ($name:literal, $rows:literal, $threads:literal, $max_loads:literal) => {
+        Source {
+            name: $name,
+            text: concat!(
+                "const ROWS: u32 = ",
+                $rows,
+                "u;\nconst WG: u32 = ",
+                $threads,
+                "u;\nconst MAX_LOADS: u32 = ",
+                $max_loads,
+                "u;\n",
+                include_str!("row_attention.wgsl")
+            ),
+            vector: true,
+            reduces: true,
+            projects: false,
+        }
+    };
+}
+/// One query row a workgroup of 128 threads.
+pub const ROW_ATTENTION: Source = row_attention_source!("row_attention.wgsl", 1, 128, 16);
+/// Two query rows a workgroup, each loaded key and value serving both
+/// (`Kernel::RowAttentionPairs`).
+pub const ROW_ATTENTION_PAIRS: Source =
+    row_attention_source!("row_attention.wgsl, two rows", 2, 128, 16);
+/// One query row a workgroup of 256 threads: blocks of twice the keys
+/// (`Kernel::RowAttention256`).
+pub const ROW_ATTENTION_256: Source =
+    row_attention_source!("row_attention.wgsl, 256 threads", 1, 256, 16);
+/// One query row a workgroup of 512 threads, at most 8 loads a thread a
+/// block (blocks of 256 keys at head_dim 128; `Kernel::RowAttention512`).
+pub const ROW_ATTENTION_512: Source =
+    row_attention_source!("row_attention.wgsl, 512 threads", 1, 512, 8);
 pub const EXPERT_ATTENTION: Source = Source {
     name: "expert_attention.wgsl",
     text: include_str!("expert_attention.wgsl"),
@@ -132,7 +146,7 @@ pub const EXPERT_ATTENTION: Source = Source {
 };
 
 /// Every source file, for validation.
-pub const SOURCES: [Source; 10] = [
+pub const SOURCES: [Source; 12] = [
     RMSNORM,
     ADD,
     GATHER,
@@ -142,6 +156,8 @@ pub const SOURCES: [Source; 10] = [
     CAUSAL_ATTENTION,
     ROW_ATTENTION,
     ROW_ATTENTION_PAIRS,
+    ROW_ATTENTION_256,
+    ROW_ATTENTION_512,
     EXPERT_ATTENTION,
 ];
 
@@ -160,12 +176,14 @@ pub enum Kernel {
     CausalAttention,
     RowAttention,
     RowAttentionPairs,
+    RowAttention256,
+    RowAttention512,
     ExpertSplit,
     ExpertMerge,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 13] = [
+    pub const ALL: [Kernel; 15] = [
         Kernel::Rmsnorm,
         Kernel::Add,
         Kernel::Gather,
@@ -177,6 +195,8 @@ impl Kernel {
         Kernel::CausalAttention,
         Kernel::RowAttention,
         Kernel::RowAttentionPairs,
+        Kernel::RowAttention256,
+        Kernel::RowAttention512,
         Kernel::ExpertSplit,
         Kernel::ExpertMerge,
     ];
@@ -192,6 +212,8 @@ impl Kernel {
             Kernel::CausalAttention => CAUSAL_ATTENTION,
             Kernel::RowAttention => ROW_ATTENTION,
             Kernel::RowAttentionPairs => ROW_ATTENTION_PAIRS,
+            Kernel::RowAttention256 => ROW_ATTENTION_256,
+            Kernel::RowAttention512 => ROW_ATTENTION_512,
             Kernel::ExpertSplit | Kernel::ExpertMerge => EXPERT_ATTENTION,
         }
     }
@@ -207,7 +229,10 @@ impl Kernel {
             Kernel::SwigluTiled => "swiglu_tiled",
             Kernel::RopeKvAppend => "rope_kv_append",
             Kernel::CausalAttention => "causal_attention",
-            Kernel::RowAttention | Kernel::RowAttentionPairs => "row_attention",
+            Kernel::RowAttention
+            | Kernel::RowAttentionPairs
+            | Kernel::RowAttention256
+            | Kernel::RowAttention512 => "row_attention",
             Kernel::ExpertSplit => "expert_split",
             Kernel::ExpertMerge => "expert_merge",
         }
@@ -221,7 +246,10 @@ impl Kernel {
             }
             Kernel::ExpertSplit => &["NQ", "D", "CAUSAL"],
             Kernel::CausalAttention => &["STAGED"],
-            Kernel::RowAttention | Kernel::RowAttentionPairs => &["LOADS"],
+            Kernel::RowAttention
+            | Kernel::RowAttentionPairs
+            | Kernel::RowAttention256
+            | Kernel::RowAttention512 => &["LOADS"],
             _ => &[],
         }
     }
@@ -247,9 +275,10 @@ impl Kernel {
             // qkv, k cache, v cache, out (rw)
             Kernel::CausalAttention => &[(1, true), (2, true), (3, true), (4, false)],
             // qkv, k cache, v cache, visible, out (rw)
-            Kernel::RowAttention | Kernel::RowAttentionPairs => {
-                &[(1, true), (2, true), (3, true), (4, true), (5, false)]
-            }
+            Kernel::RowAttention
+            | Kernel::RowAttentionPairs
+            | Kernel::RowAttention256
+            | Kernel::RowAttention512 => &[(1, true), (2, true), (3, true), (4, true), (5, false)],
             // qkv (queries, and the own keys and values), k cache, v cache,
             // n_visible, partial o (rw), partial m/l (rw)
             Kernel::ExpertSplit => &[

@@ -28,14 +28,14 @@ fn validate(label: &str, text: &str) -> naga::Module {
 #[test]
 fn every_wgsl_variant_validates_with_naga() {
     let variants = all_variants();
-    // Per file: 2 storages, and for the 4 that use `V` (the projections,
-    // the gather, the attention by row at one and two rows a workgroup) 3
-    // more loads (f16: packed and vec4 besides scalar; f32: vec4); twice
-    // each for the 4 that reduce.
+    // Per file: 2 storages, and for the 6 that use `V` (the projections,
+    // the gather, the attention by row at one and two rows a workgroup of
+    // 128 threads and one row at 256 and 512) 3 more loads (f16: packed and
+    // vec4 besides scalar; f32: vec4); twice each for the 6 that reduce.
     let reducing = SOURCES.iter().filter(|s| s.reduces).count();
-    assert_eq!(reducing, 4);
+    assert_eq!(reducing, 6);
     let vector = SOURCES.iter().filter(|s| s.vector).count();
-    assert_eq!(vector, 4);
+    assert_eq!(vector, 6);
     let expected: usize = SOURCES
         .iter()
         .map(|s| (if s.vector { 5 } else { 2 }) * (if s.reduces { 2 } else { 1 }))

@@ -160,39 +160,49 @@ fn attention_suite<B: Backend>(c: &mut Checker<'_, B>) {
 /// The attention by row (`row_attention.wgsl`, `FASTSLOW_WGPU_ROW_CAUSAL`
 /// and `FASTSLOW_WGPU_ROW_EXPERT`), one row a workgroup and two
 /// (`FASTSLOW_WGPU_ROW_PAIRS`: odd row counts leave a workgroup's second
-/// row empty), 16 loads a thread a block and fewer
-/// (`FASTSLOW_WGPU_ROW_LOADS`): the attention checks in the adapter's
-/// storage (packed loads of 8 halves where it has f16) and in f32 (loads
-/// of 4), and at LLaMA-7B's heads (blocks of 128 keys at 16 loads).
+/// row empty), 128, 256 and 512 threads a workgroup
+/// (`FASTSLOW_WGPU_ROW_THREADS`: blocks of up to 256 keys, most of them
+/// past the keys at the short lengths), 16 loads a thread a block and
+/// fewer (`FASTSLOW_WGPU_ROW_LOADS`): the attention checks in the
+/// adapter's storage (packed loads of 8 halves where it has f16) and in
+/// f32 (loads of 4), and at LLaMA-7B's heads (blocks of 128 keys at 16
+/// loads and 128 threads).
 #[test]
 fn wgpu_attention_by_row_matches_the_cpu_reference() {
-    for (storage, pairs, loads) in [
-        (None, false, 16),
-        (Some(Storage::F32), false, 16),
-        (None, true, 16),
-        (Some(Storage::F32), true, 16),
-        (None, false, 8),
-        (None, true, 4),
+    for (storage, pairs, threads, loads) in [
+        (None, false, 128, 16),
+        (Some(Storage::F32), false, 128, 16),
+        (None, true, 128, 16),
+        (Some(Storage::F32), true, 128, 16),
+        (None, false, 128, 8),
+        (None, true, 128, 4),
+        (None, false, 256, 16),
+        (Some(Storage::F32), false, 256, 16),
+        (None, false, 512, 8),
+        (Some(Storage::F32), false, 512, 4),
     ] {
         let Some(b) = backend_with(&GpuOptions {
             storage,
             row_causal: Some(true),
             row_expert: Some(true),
             row_pairs: Some(pairs),
+            row_threads: Some(threads),
             row_loads: Some(loads),
             ..GpuOptions::default()
         }) else {
             return;
         };
-        // Pairs asked for on an adapter without the workgroup memory fall
-        // back to one row: a failure here (lavapipe and NVIDIA have the
-        // room), not a silent pass of the one-row kernel.
+        // A shape asked for on an adapter without the workgroup memory (or
+        // the threads) falls back to one row of 128 threads: a failure
+        // here (lavapipe and NVIDIA have the room), not a silent pass of
+        // the narrow kernel.
         assert_eq!(
-            b.gpu.row_pairs,
-            pairs,
-            "{}: {} bytes of workgroup memory",
+            (b.gpu.row_pairs, b.gpu.row_threads),
+            (pairs, threads),
+            "{}: {} bytes of workgroup memory, {} threads",
             b.name(),
-            b.gpu.limits.max_compute_workgroup_storage_size
+            b.gpu.limits.max_compute_workgroup_storage_size,
+            b.gpu.limits.max_compute_invocations_per_workgroup
         );
         let mut c = Checker::new(&b, 0x20a);
         attention_suite(&mut c);
@@ -204,7 +214,9 @@ fn wgpu_attention_by_row_matches_the_cpu_reference() {
         c.causal(llama, 203, 4);
         c.expert(llama, 448, &[0, 200, 440], 10);
         let rows = if pairs { "two rows" } else { "one row" };
-        let what = format!("attention by row, {rows} a workgroup, {loads} loads a block");
+        let what = format!(
+            "attention by row, {rows} a workgroup of {threads} threads, {loads} loads a block"
+        );
         report(&c, &format!("{what}, {}", b.name()));
     }
 }
@@ -238,6 +250,21 @@ fn wgpu_refuses_out_of_range_options() {
                 ..GpuOptions::default()
             },
             "row_loads (FASTSLOW_WGPU_ROW_LOADS) 5: 4, 8 or 16",
+        ),
+        (
+            GpuOptions {
+                row_threads: Some(64),
+                ..GpuOptions::default()
+            },
+            "row_threads (FASTSLOW_WGPU_ROW_THREADS) 64: 128, 256 or 512",
+        ),
+        (
+            GpuOptions {
+                row_pairs: Some(true),
+                row_threads: Some(256),
+                ..GpuOptions::default()
+            },
+            "take 128 threads, not 256",
         ),
         (
             GpuOptions {
