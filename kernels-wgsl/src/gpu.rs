@@ -143,6 +143,15 @@ pub struct GpuOptions {
     /// inputs: its QKV). `None`: `FASTSLOW_WGPU_SKINNY_ROWS_SHORT`, else 1
     /// (the H200, session 16: 2 made the expert tick 1 % slower).
     pub skinny_rows_short: Option<usize>,
+    /// The skinny projections sum their lanes' partials by subgroup
+    /// shuffles (a butterfly over the adapter's least subgroup size, at
+    /// most the row's lanes; `linear_skinny.wgsl`'s SHUFFLE): no barrier or
+    /// workgroup memory in the epilogue where a subgroup holds a row's
+    /// lanes. Only with subgroup reductions ([`GpuOptions::reduce`]) and
+    /// a least subgroup size that is a power of two. `None`:
+    /// `FASTSLOW_WGPU_SKINNY_SHUFFLE=1` on, else off (session 17: not yet
+    /// on a GPU).
+    pub skinny_shuffle: Option<bool>,
     /// The fewest workgroups a projection keeps when its threads take
     /// several rows; `None`: [`crate::ops::SKINNY_MIN_GROUPS`] (the op
     /// checks set 1, so that small shapes take several rows too).
@@ -247,23 +256,28 @@ impl DevTensor {
 
 /// One kernel launch: the kernel, its variant, its argument words, its
 /// buffers (in [`Kernel::bindings`] order) and its grid.
+/// Pipeline constants a dispatch can set (the skinny projections set six).
+pub const MAX_CONSTS: usize = 6;
+
 pub struct Dispatch<'a> {
     pub kernel: Kernel,
     /// Vector loads (projections whose reduced dimension is a multiple of
     /// [`Gpu::vector_load`]'s values).
     pub vec4: bool,
     /// Values of the kernel's pipeline constants ([`Kernel::overrides`]):
-    /// the token count, the fused norm, the paired steps, the lanes a row
-    /// and the rows a thread of the skinny projections, the query count and head_dim of the expert attention,
-    /// the causal attention's staging; unused elsewhere.
-    pub consts: [u32; 5],
+    /// the token count, the fused norm, the paired steps, the lanes a row,
+    /// the rows a thread and the butterfly's lanes of the skinny
+    /// projections, the query count and head_dim of the expert attention,
+    /// the causal attention's staging, the row attention's loads; unused
+    /// elsewhere.
+    pub consts: [u32; MAX_CONSTS],
     pub args: Vec<u32>,
     pub bufs: Vec<&'a Buf>,
     pub groups: [u32; 3],
 }
 
 /// A pipeline's identity: kernel, vec4 loads, pipeline constants.
-type PipeKey = (Kernel, bool, [u32; 5]);
+type PipeKey = (Kernel, bool, [u32; MAX_CONSTS]);
 
 struct Pipe {
     pipeline: wgpu::ComputePipeline,
@@ -399,6 +413,9 @@ pub struct Gpu {
     pub skinny_rows: usize,
     /// The most rows a thread of a 16-lane row ([`GpuOptions::skinny_rows_short`]).
     pub skinny_rows_short: usize,
+    /// Lanes a skinny projection's butterfly sums, at most (0: none;
+    /// [`GpuOptions::skinny_shuffle`]: the adapter's least subgroup size).
+    pub skinny_shuffle: usize,
     /// ([`GpuOptions::skinny_min_groups`]).
     pub skinny_min_groups: usize,
     /// Dispatches between submits, 0: none forced ([`GpuOptions::submit_every`]).
@@ -684,6 +701,22 @@ impl Gpu {
             }
             None => Reduce::Workgroup,
         };
+        let shuffle_asked = opts
+            .skinny_shuffle
+            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_SKINNY_SHUFFLE", false));
+        let least_subgroup = info.subgroup_min_size as usize;
+        let skinny_shuffle = if !shuffle_asked {
+            0
+        } else if reduce == Reduce::Subgroup && least_subgroup.is_power_of_two() {
+            least_subgroup
+        } else {
+            tracing::warn!(
+                "wgpu: the skinny projections' shuffles need subgroup reductions and a power-of-two least subgroup size ({}: {}, {least_subgroup}): workgroup memory",
+                info.name,
+                reduce.as_str()
+            );
+            0
+        };
         let mut features = wgpu::Features::empty();
         if storage == Storage::F16 {
             features |= wgpu::Features::SHADER_F16;
@@ -841,7 +874,12 @@ impl Gpu {
             max_buffer
         );
         tracing::info!(
-            "wgpu split attention: splits of about {split_keys} cache positions (FASTSLOW_WGPU_SPLIT_KEYS); skinny rows {skinny_min_lanes} to {skinny_lanes} lanes (FASTSLOW_WGPU_SKINNY_MIN_LANES, FASTSLOW_WGPU_SKINNY_LANES), up to {skinny_rows} a thread, {skinny_rows_short} in a 16-lane row (FASTSLOW_WGPU_SKINNY_ROWS, FASTSLOW_WGPU_SKINNY_ROWS_SHORT); {}; {}",
+            "wgpu split attention: splits of about {split_keys} cache positions (FASTSLOW_WGPU_SPLIT_KEYS); skinny rows {skinny_min_lanes} to {skinny_lanes} lanes (FASTSLOW_WGPU_SKINNY_MIN_LANES, FASTSLOW_WGPU_SKINNY_LANES), up to {skinny_rows} a thread, {skinny_rows_short} in a 16-lane row (FASTSLOW_WGPU_SKINNY_ROWS, FASTSLOW_WGPU_SKINNY_ROWS_SHORT), {} (FASTSLOW_WGPU_SKINNY_SHUFFLE); {}; {}",
+            if skinny_shuffle > 0 {
+                format!("lanes summed by shuffles over {skinny_shuffle}")
+            } else {
+                "lanes summed in workgroup memory".to_string()
+            },
             if shared_pass {
                 "ops in one open compute pass"
             } else {
@@ -875,6 +913,7 @@ impl Gpu {
             skinny_min_lanes,
             skinny_rows,
             skinny_rows_short,
+            skinny_shuffle,
             skinny_min_groups,
             submit_every,
             submit_grow,
@@ -950,6 +989,7 @@ impl Gpu {
             skinny_lanes: self.skinny_lanes,
             skinny_rows: self.skinny_rows,
             skinny_rows_short: self.skinny_rows_short,
+            skinny_shuffle: self.skinny_shuffle,
             skinny_min_groups: self.skinny_min_groups,
             skinny_min_lanes: self.skinny_min_lanes,
             submit_every: self.submit_every,
@@ -1526,7 +1566,7 @@ impl Gpu {
         self.vector_load
     }
 
-    fn pipe(&self, k: Kernel, vec4: bool, consts: [u32; 5]) -> Result<Arc<Pipe>> {
+    fn pipe(&self, k: Kernel, vec4: bool, consts: [u32; MAX_CONSTS]) -> Result<Arc<Pipe>> {
         let names = k.overrides();
         let consts = std::array::from_fn(|i| if i < names.len() { consts[i] } else { 0 });
         let key = (k, vec4, consts);

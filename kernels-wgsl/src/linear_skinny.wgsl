@@ -31,6 +31,17 @@
 // products take the norm weight `gamma` (x . w becomes (x * gamma) . w), and
 // the epilogue scales by 1 / sqrt(mean(x^2) + eps): rmsnorm(x) * gamma . w
 // without a dispatch of its own (`in_f` and `eps` in the arguments).
+//
+// SHUFFLE = w > 0 (a pipeline constant, `FASTSLOW_WGPU_SKINNY_SHUFFLE`: the
+// host's min(LANES, the adapter's least subgroup size)): the lane partials
+// are summed in registers over aligned blocks of w lanes by subgroup
+// shuffles (`lanes_xor`, a butterfly: every lane of a block ends with its
+// sum), and through `red` across the LANES / w blocks only where w < LANES;
+// lane t of a row group then stores token t. At w = LANES the epilogue has
+// no barrier and no workgroup memory (the 2 ROWS + 2 barriers and the
+// stash of the default). Assumes a subgroup holds consecutive invocations
+// from a multiple of its size (NVIDIA, AMD, Intel and lavapipe do; the op
+// checks run it on lavapipe's subgroups of 8: two to sixteen blocks a row).
 
 struct Params {
     n: u32,
@@ -65,6 +76,8 @@ override LANES: u32 = 32u;
 const WG: u32 = 128u;
 override RPW: u32 = WG / LANES;
 override ROWS: u32 = 1u;
+// Lanes a butterfly sums (0: none, the workgroup-memory epilogue).
+override SHUFFLE: u32 = 0u;
 
 var<workgroup> red: array<f32, 2048>; // 16 tokens * WG
 
@@ -374,6 +387,57 @@ fn lane_sum(lid: u32) -> f32 {
     return (s0 + s1) + (s2 + s3);
 }
 
+// Sum of v over the SHUFFLE lanes of this lane's aligned block, in every
+// lane of it.
+fn block_sum(v: f32) -> f32 {
+    var s = v;
+    for (var m = SHUFFLE / 2u; m > 0u; m = m >> 1u) {
+        s += lanes_xor(s, m);
+    }
+    return s;
+}
+
+// With SHUFFLE: for lane t < NTOK of row group g, token t's sum of `vals`
+// over the group's LANES lanes (0 for the other lanes): a butterfly in
+// each block, then, where the row spans several blocks, the blocks' sums
+// through `red` (two barriers; every lane of the workgroup calls this).
+fn row_sums(lid: u32, lane: u32, vals: Acc) -> f32 {
+    var mine = 0.0;
+    for (var t = 0u; t < NTOK; t++) {
+        let s = block_sum(tok(vals, t));
+        if (LANES == SHUFFLE) {
+            if (lane == t) {
+                mine = s;
+            }
+        } else {
+            red[t * WG + lid] = s;
+        }
+    }
+    if (LANES > SHUFFLE) {
+        workgroupBarrier();
+        if (lane < NTOK) {
+            // Token `lane`'s block sums: one a block, from the group's lane 0.
+            let base = lane * WG + lid - lane;
+            var total = 0.0;
+            for (var j = 0u; j < LANES; j += SHUFFLE) {
+                total += red[base + j];
+            }
+            mine = total;
+        }
+        workgroupBarrier();
+    }
+    return mine;
+}
+
+// With NORM and SHUFFLE: 1 / rms of token `lane` (lanes < NTOK; 1 without
+// NORM).
+fn shuffled_norm_scale(lid: u32, lane: u32, sq: Acc) -> f32 {
+    if (NORM != 0u) {
+        return inv_rms(row_sums(lid, lane, sq));
+    }
+    return 1.0;
+}
+
 // The workgroup's rows: RPW row groups of ROWS rows each; thread (g, lane)
 // takes rows first + g + i RPW, i < ROWS (`first` = the workgroup's first).
 @compute @workgroup_size(128)
@@ -399,6 +463,17 @@ fn linear_skinny(
         for (; k < p.in_v; k += LANES) {
             a = rows_dots(a, k, wloads(b, k));
         }
+    }
+    if (SHUFFLE != 0u) {
+        let inv = shuffled_norm_scale(lid, lane, a.sq);
+        for (var i = 0u; i < ROWS; i++) {
+            let v = row_sums(lid, lane, row_of(a, i)) * inv;
+            let rr = r0 + i * RPW;
+            if (lane < NTOK && rr < p.rows) {
+                store_linear_out(lane, rr, v);
+            }
+        }
+        return;
     }
     let inv = norm_scale(lid, a.sq);
     for (var i = 0u; i < ROWS; i++) {
@@ -462,6 +537,18 @@ fn swiglu_skinny(
             ag = rows_dots(ag, k, wloads(gb, k));
             au = rows_dots(au, k, uloads(ub, k));
         }
+    }
+    if (SHUFFLE != 0u) {
+        let inv = shuffled_norm_scale(lid, lane, ag.sq);
+        for (var i = 0u; i < ROWS; i++) {
+            let gate = row_sums(lid, lane, row_of(ag, i)) * inv;
+            let up = row_sums(lid, lane, row_of(au, i)) * inv;
+            let rr = r0 + i * RPW;
+            if (lane < NTOK && rr < p.rows) {
+                store_swiglu_out(lane, rr, gate, up);
+            }
+        }
+        return;
     }
     let inv = norm_scale(lid, ag.sq);
     for (var i = 0u; i < ROWS; i++) {

@@ -2,7 +2,7 @@
 //! into the pending encoder (nothing is submitted here) and checks the
 //! limits of its kernel; the engine's adapter checks the shapes.
 
-use crate::gpu::{Buf, Chunk, DevTensor, Dispatch, Gpu, ARGS_WINDOW};
+use crate::gpu::{Buf, Chunk, DevTensor, Dispatch, Gpu, ARGS_WINDOW, MAX_CONSTS};
 use crate::shaders::Kernel;
 use crate::{Result, WgpuError};
 
@@ -57,7 +57,7 @@ pub fn rmsnorm(gpu: &Gpu, x: &DevTensor, w: &DevTensor, eps: f32, out: &DevTenso
         ds.push(Dispatch {
             kernel: Kernel::Rmsnorm,
             vec4: false,
-            consts: [0; 5],
+            consts: [0; MAX_CONSTS],
             args: vec![u(xc.rows), u(x.cols), eps.to_bits(), 0],
             bufs: vec![&xc.buf, wb, &oc.buf],
             groups: [u(xc.rows), 1, 1],
@@ -79,7 +79,7 @@ pub fn add(gpu: &Gpu, x: &DevTensor, y: &DevTensor) -> Result<()> {
             Dispatch {
                 kernel: Kernel::Add,
                 vec4: false,
-                consts: [0; 5],
+                consts: [0; MAX_CONSTS],
                 args: vec![u(n), 0, 0, 0],
                 bufs: vec![&xc.buf, &yc.buf],
                 groups: gpu.grid((n as u64).div_ceil(256)),
@@ -120,7 +120,7 @@ pub fn gather_rows(
             ds.push(Dispatch {
                 kernel: Kernel::Gather,
                 vec4,
-                consts: [0; 5],
+                consts: [0; MAX_CONSTS],
                 args,
                 bufs: vec![&c.buf, db],
                 groups: [u(row_words.div_ceil(256)), u(n), 1],
@@ -218,14 +218,21 @@ pub fn skinny_rows(rows: usize, lanes: usize, most: usize, min_groups: usize) ->
 }
 
 /// The skinny projections' pipeline constants (`NTOK`, `NORM`, `PAIRS`,
-/// `LANES`, `ROWS`; the tiled ones read none).
-fn skinny_consts(gpu: &Gpu, ntok: u32, norm_on: u32, lanes: usize, per_thread: usize) -> [u32; 5] {
+/// `LANES`, `ROWS`, `SHUFFLE`; the tiled ones read none).
+fn skinny_consts(
+    gpu: &Gpu,
+    ntok: u32,
+    norm_on: u32,
+    lanes: usize,
+    per_thread: usize,
+) -> [u32; MAX_CONSTS] {
     [
         ntok,
         norm_on,
         u32::from(gpu.skinny_pairs),
         u(lanes),
         u(per_thread),
+        u(gpu.skinny_shuffle.min(lanes)),
     ]
 }
 
@@ -501,7 +508,7 @@ pub fn rope_kv_append(
     gpu.run(&[Dispatch {
         kernel: Kernel::RopeKvAppend,
         vec4: false,
-        consts: [0; 5],
+        consts: [0; MAX_CONSTS],
         args: vec![
             u(qkv.rows),
             u(g.heads),
@@ -558,7 +565,7 @@ pub fn causal_attention(
     gpu.run(&[Dispatch {
         kernel: Kernel::CausalAttention,
         vec4: false,
-        consts: [u32::from(gpu.causal_staged), 0, 0, 0, 0],
+        consts: [u32::from(gpu.causal_staged), 0, 0, 0, 0, 0],
         args: vec![
             u(qkv.rows),
             u(g.heads),
@@ -668,7 +675,7 @@ fn row_attention(
     gpu.run(&[Dispatch {
         kernel,
         vec4,
-        consts: [u(gpu.row_loads), 0, 0, 0, 0],
+        consts: [u(gpu.row_loads), 0, 0, 0, 0, 0],
         args: vec![
             u(g.heads),
             u(g.kv_heads),
@@ -750,7 +757,7 @@ fn split_attention(
     ];
     let qb = qkv.single("expert qkv")?;
     let ob = out.single("expert out")?;
-    let consts = [u(nq), u(d), causal, 0, 0];
+    let consts = [u(nq), u(d), causal, 0, 0, 0];
     gpu.run(&[
         // The cache splits and, as split `splits`, the own keys.
         Dispatch {
@@ -764,7 +771,7 @@ fn split_attention(
         Dispatch {
             kernel: Kernel::ExpertMerge,
             vec4: false,
-            consts: [0; 5],
+            consts: [0; MAX_CONSTS],
             args,
             bufs: vec![&scratch.po, &scratch.ml, ob],
             groups: gpu.grid(((nq * g.heads * g.head_dim) as u64).div_ceil(128)),

@@ -43,3 +43,9 @@ fn wg_max(lid: u32, ln: Lanes, v: f32) -> f32 {
     workgroupBarrier();
     return total;
 }
+
+// v of the lane whose subgroup index is this lane's xor `mask` (the
+// skinny projections' butterflies: `linear_skinny.wgsl`, SHUFFLE).
+fn lanes_xor(v: f32, mask: u32) -> f32 {
+    return subgroupShuffleXor(v, mask);
+}

@@ -38,3 +38,10 @@ fn wg_max(lid: u32, ln: Lanes, v: f32) -> f32 {
     workgroupBarrier();
     return total;
 }
+
+// No shuffles without subgroups: the host never sets the skinny
+// projections' SHUFFLE here, so this is never reached; it keeps the file
+// one text for both preludes.
+fn lanes_xor(v: f32, mask: u32) -> f32 {
+    return v;
+}

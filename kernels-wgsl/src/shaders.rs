@@ -16,8 +16,8 @@ pub struct Source {
     pub text: &'static str,
     /// Whether the file uses `V` (the projections, with `vdot`; the row gather).
     pub vector: bool,
-    /// Whether the file uses `Lanes`, `wg_sum` and `wg_max` (the reduction
-    /// prelude, [`Reduce`]).
+    /// Whether the file uses the reduction prelude ([`Reduce`]): `Lanes`,
+    /// `wg_sum` and `wg_max`, or `lanes_xor`.
     pub reduces: bool,
     /// Whether the file uses the projections' epilogues
     /// (`projection_epilogue.wgsl`: `act`, `store_linear_out`, `store_swiglu_out`).
@@ -76,7 +76,8 @@ pub const LINEAR_SKINNY: Source = Source {
     name: "linear_skinny.wgsl",
     text: include_str!("linear_skinny.wgsl"),
     vector: true,
-    reduces: false,
+    // For `lanes_xor` (its SHUFFLE epilogue), not the workgroup reductions.
+    reduces: true,
     projects: true,
 };
 pub const LINEAR_TILED: Source = Source {
@@ -242,7 +243,7 @@ impl Kernel {
     pub fn overrides(self) -> &'static [&'static str] {
         match self {
             Kernel::LinearSkinny | Kernel::SwigluSkinny => {
-                &["NTOK", "NORM", "PAIRS", "LANES", "ROWS"]
+                &["NTOK", "NORM", "PAIRS", "LANES", "ROWS", "SHUFFLE"]
             }
             Kernel::ExpertSplit => &["NQ", "D", "CAUSAL"],
             Kernel::CausalAttention => &["STAGED"],

@@ -31,9 +31,11 @@ fn every_wgsl_variant_validates_with_naga() {
     // Per file: 2 storages, and for the 6 that use `V` (the projections,
     // the gather, the attention by row at one and two rows a workgroup of
     // 128 threads and one row at 256 and 512) 3 more loads (f16: packed and
-    // vec4 besides scalar; f32: vec4); twice each for the 6 that reduce.
+    // vec4 besides scalar; f32: vec4); twice each for the 7 that take the
+    // reduction prelude (the 6 that reduce and the skinny projections, for
+    // their shuffles).
     let reducing = SOURCES.iter().filter(|s| s.reduces).count();
-    assert_eq!(reducing, 6);
+    assert_eq!(reducing, 7);
     let vector = SOURCES.iter().filter(|s| s.vector).count();
     assert_eq!(vector, 6);
     let expected: usize = SOURCES

@@ -350,6 +350,46 @@ fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
     report(&c, &what);
 }
 
+/// The skinny projections' lane sums by subgroup shuffles
+/// (`FASTSLOW_WGPU_SKINNY_SHUFFLE`): the small suite in the adapter's
+/// storage and in f32, 16 to 128 lanes a row and one or four rows a thread.
+/// On lavapipe (subgroups of 8) every row spans 2 to 16 butterfly blocks,
+/// summed across in workgroup memory; on a GPU with subgroups of 32 the
+/// 16- and 32-lane rows take none.
+#[test]
+fn wgpu_skinny_shuffles_match_the_cpu_reference() {
+    for (storage, rows) in [(None, 1), (Some(Storage::F32), 4)] {
+        let Some(b) = backend_with(&GpuOptions {
+            storage,
+            skinny_shuffle: Some(true),
+            skinny_lanes: Some(128),
+            skinny_min_lanes: Some(16),
+            skinny_rows: Some(rows),
+            skinny_rows_short: Some(rows),
+            skinny_min_groups: Some(1),
+            ..GpuOptions::default()
+        }) else {
+            return;
+        };
+        if b.gpu.reduce != Reduce::Subgroup {
+            println!(
+                "SKIPPED: {} has no subgroup reductions, so no shuffles",
+                b.name()
+            );
+            assert_eq!(b.gpu.skinny_shuffle, 0);
+            return;
+        }
+        let least = b.gpu.info.subgroup_min_size as usize;
+        assert_eq!(b.gpu.skinny_shuffle, least, "{}", b.name());
+        let mut c = Checker::new(&b, 0x5f1);
+        small_suite(&mut c);
+        report(
+            &c,
+            &format!("skinny lanes summed by shuffles over {least}, {rows} rows a thread"),
+        );
+    }
+}
+
 /// Subgroup reductions are the default where the adapter has them (lavapipe
 /// does), and asking for them where it has not is an error, not a panic.
 #[test]
