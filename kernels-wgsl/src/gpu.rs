@@ -486,6 +486,33 @@ fn env_count(name: &str, default: usize) -> Result<usize> {
     }
 }
 
+/// An option of a few allowed counts: `asked`, else the environment's
+/// `var`, else `default`; a value outside `allowed` is an error naming the
+/// option, its variable and what it takes.
+fn one_of(
+    asked: Option<usize>,
+    field: &str,
+    var: &str,
+    default: usize,
+    allowed: &[usize],
+) -> Result<usize> {
+    let v = match asked {
+        Some(v) => v,
+        None => env_count(var, default)?,
+    };
+    if allowed.contains(&v) {
+        return Ok(v);
+    }
+    let names: Vec<String> = allowed.iter().map(|a| a.to_string()).collect();
+    let (last, rest) = names.split_last().expect("an allowed value");
+    let takes = if rest.is_empty() {
+        last.clone()
+    } else {
+        format!("{} or {last}", rest.join(", "))
+    };
+    Err(WgpuError::Device(format!("{field} ({var}) {v}: {takes}")))
+}
+
 fn adapter_rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
     let ty = match info.device_type {
         wgpu::DeviceType::DiscreteGpu => 0,
@@ -617,15 +644,13 @@ impl Gpu {
         let row_expert = opts
             .row_expert
             .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_ROW_EXPERT", gpu_adapter));
-        let row_loads = match opts.row_loads {
-            Some(n) => n,
-            None => env_count("FASTSLOW_WGPU_ROW_LOADS", 16)?,
-        };
-        if ![4, 8, 16].contains(&row_loads) {
-            return Err(WgpuError::Device(format!(
-                "row_loads (FASTSLOW_WGPU_ROW_LOADS) {row_loads}: 4, 8 or 16"
-            )));
-        }
+        let row_loads = one_of(
+            opts.row_loads,
+            "row_loads",
+            "FASTSLOW_WGPU_ROW_LOADS",
+            16,
+            &[4, 8, 16],
+        )?;
         let shared_pass = opts
             .shared_pass
             .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_SHARED_PASS", true));
@@ -638,42 +663,34 @@ impl Gpu {
                 "split_keys (FASTSLOW_WGPU_SPLIT_KEYS) must be at least 1".into(),
             ));
         }
-        let skinny_lanes = match opts.skinny_lanes {
-            Some(l) => l,
-            None => env_count("FASTSLOW_WGPU_SKINNY_LANES", 32)?,
-        };
-        if ![32, 64, 128].contains(&skinny_lanes) {
-            return Err(WgpuError::Device(format!(
-                "skinny_lanes (FASTSLOW_WGPU_SKINNY_LANES) {skinny_lanes}: 32, 64 or 128"
-            )));
-        }
-        let skinny_min_lanes = match opts.skinny_min_lanes {
-            Some(l) => l,
-            None => env_count("FASTSLOW_WGPU_SKINNY_MIN_LANES", 16)?,
-        };
-        if ![16, 32].contains(&skinny_min_lanes) {
-            return Err(WgpuError::Device(format!(
-                "skinny_min_lanes (FASTSLOW_WGPU_SKINNY_MIN_LANES) {skinny_min_lanes}: 16 or 32"
-            )));
-        }
-        let rows_option = |asked: Option<usize>, var: &str, default: usize| {
-            let r = match asked {
-                Some(r) => r,
-                None => env_count(var, default)?,
-            };
-            if [1, 2, 4].contains(&r) {
-                Ok(r)
-            } else {
-                Err(WgpuError::Device(format!("{var} {r}: 1, 2 or 4")))
-            }
-        };
-        let skinny_rows = rows_option(
+        let skinny_lanes = one_of(
+            opts.skinny_lanes,
+            "skinny_lanes",
+            "FASTSLOW_WGPU_SKINNY_LANES",
+            32,
+            &[32, 64, 128],
+        )?;
+        let skinny_min_lanes = one_of(
+            opts.skinny_min_lanes,
+            "skinny_min_lanes",
+            "FASTSLOW_WGPU_SKINNY_MIN_LANES",
+            16,
+            &[16, 32],
+        )?;
+        let skinny_rows = one_of(
             opts.skinny_rows,
+            "skinny_rows",
             "FASTSLOW_WGPU_SKINNY_ROWS",
             if gpu_adapter { 2 } else { 1 },
+            &[1, 2, 4],
         )?;
-        let skinny_rows_short =
-            rows_option(opts.skinny_rows_short, "FASTSLOW_WGPU_SKINNY_ROWS_SHORT", 1)?;
+        let skinny_rows_short = one_of(
+            opts.skinny_rows_short,
+            "skinny_rows_short",
+            "FASTSLOW_WGPU_SKINNY_ROWS_SHORT",
+            1,
+            &[1, 2, 4],
+        )?;
         let skinny_min_groups = opts
             .skinny_min_groups
             .unwrap_or(crate::ops::SKINNY_MIN_GROUPS);
@@ -747,15 +764,13 @@ impl Gpu {
         let row_pairs_asked = opts
             .row_pairs
             .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_ROW_PAIRS", false));
-        let row_threads_asked = match opts.row_threads {
-            Some(n) => n,
-            None => env_count("FASTSLOW_WGPU_ROW_THREADS", 128)?,
-        };
-        if ![128, 256, 512].contains(&row_threads_asked) {
-            return Err(WgpuError::Device(format!(
-                "row_threads (FASTSLOW_WGPU_ROW_THREADS) {row_threads_asked}: 128, 256 or 512"
-            )));
-        }
+        let row_threads_asked = one_of(
+            opts.row_threads,
+            "row_threads",
+            "FASTSLOW_WGPU_ROW_THREADS",
+            128,
+            &[128, 256, 512],
+        )?;
         if row_pairs_asked && row_threads_asked != 128 {
             return Err(WgpuError::Device(format!(
                 "two rows a row-attention workgroup (FASTSLOW_WGPU_ROW_PAIRS) take 128 threads, not {row_threads_asked} (FASTSLOW_WGPU_ROW_THREADS)"

@@ -235,14 +235,14 @@ fn wgpu_refuses_out_of_range_options() {
                 skinny_rows: Some(3),
                 ..GpuOptions::default()
             },
-            "FASTSLOW_WGPU_SKINNY_ROWS 3: 1, 2 or 4",
+            "skinny_rows (FASTSLOW_WGPU_SKINNY_ROWS) 3: 1, 2 or 4",
         ),
         (
             GpuOptions {
                 skinny_rows_short: Some(8),
                 ..GpuOptions::default()
             },
-            "FASTSLOW_WGPU_SKINNY_ROWS_SHORT 8: 1, 2 or 4",
+            "skinny_rows_short (FASTSLOW_WGPU_SKINNY_ROWS_SHORT) 8: 1, 2 or 4",
         ),
         (
             GpuOptions {
