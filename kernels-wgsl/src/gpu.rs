@@ -101,6 +101,11 @@ pub struct GpuOptions {
     /// `FASTSLOW_WGPU_ROW_THREADS`, else 128 (session 17: 256 and 512 not
     /// yet on a GPU).
     pub row_threads: Option<usize>,
+    /// The row attention's softmax sum kept a thread and reduced once
+    /// after the last block, not a block (`row_attention.wgsl`'s LATE_SUM:
+    /// 4 barriers a block, not 6). `None`: `FASTSLOW_WGPU_ROW_LATE_SUM=1`
+    /// on, else off (session 17: not yet on a GPU).
+    pub row_late_sum: Option<bool>,
     /// Consecutive [`Gpu::run`] calls record into one open compute pass
     /// (each op its own pass otherwise: a pass boundary costs a command
     /// buffer split in wgpu, and on some drivers much more than a
@@ -401,6 +406,8 @@ pub struct Gpu {
     pub row_loads: usize,
     /// ([`GpuOptions::row_threads`], where the adapter allows it).
     pub row_threads: usize,
+    /// ([`GpuOptions::row_late_sum`]).
+    pub row_late_sum: bool,
     /// Ops share one open compute pass ([`GpuOptions::shared_pass`]).
     pub shared_pass: bool,
     /// Cache positions a split is sized for ([`GpuOptions::split_keys`]).
@@ -804,6 +811,9 @@ impl Gpu {
             128
         };
         let row_loads = row_loads.min(row_attention_max_loads(row_threads as u32) as usize);
+        let row_late_sum = opts
+            .row_late_sum
+            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_ROW_LATE_SUM", false));
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("fastslow"),
             required_features: features,
@@ -872,10 +882,15 @@ impl Gpu {
             }
         );
         tracing::info!(
-            "wgpu attention by row: the append's {}, the expert's {}; {} a workgroup of {row_threads} threads, up to {row_loads} loads a thread a block (FASTSLOW_WGPU_ROW_CAUSAL, FASTSLOW_WGPU_ROW_EXPERT, FASTSLOW_WGPU_ROW_PAIRS, FASTSLOW_WGPU_ROW_THREADS, FASTSLOW_WGPU_ROW_LOADS)",
+            "wgpu attention by row: the append's {}, the expert's {}; {} a workgroup of {row_threads} threads, up to {row_loads} loads a thread a block, the softmax's sum {} (FASTSLOW_WGPU_ROW_CAUSAL, FASTSLOW_WGPU_ROW_EXPERT, FASTSLOW_WGPU_ROW_PAIRS, FASTSLOW_WGPU_ROW_THREADS, FASTSLOW_WGPU_ROW_LOADS, FASTSLOW_WGPU_ROW_LATE_SUM)",
             on_off(row_causal),
             on_off(row_expert),
-            if row_pairs { "two rows" } else { "one row" }
+            if row_pairs { "two rows" } else { "one row" },
+            if row_late_sum {
+                "once at the end"
+            } else {
+                "a block"
+            }
         );
         tracing::info!(
             "wgpu reductions: {}; buffers split above {} bytes",
@@ -922,6 +937,7 @@ impl Gpu {
             row_pairs,
             row_loads,
             row_threads,
+            row_late_sum,
             shared_pass,
             split_keys,
             skinny_lanes,
@@ -999,6 +1015,7 @@ impl Gpu {
             row_pairs: self.row_pairs,
             row_loads: self.row_loads,
             row_threads: self.row_threads,
+            row_late_sum: self.row_late_sum,
             shared_pass: self.shared_pass,
             split_keys: self.split_keys,
             skinny_lanes: self.skinny_lanes,

@@ -675,7 +675,7 @@ fn row_attention(
     gpu.run(&[Dispatch {
         kernel,
         vec4,
-        consts: [u(gpu.row_loads), 0, 0, 0, 0, 0],
+        consts: [u(gpu.row_loads), u32::from(gpu.row_late_sum), 0, 0, 0, 0],
         args: vec![
             u(g.heads),
             u(g.kv_heads),

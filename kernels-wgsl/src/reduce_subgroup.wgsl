@@ -31,6 +31,14 @@ fn wg_sum(lid: u32, ln: Lanes, v: f32) -> f32 {
 }
 
 fn wg_max(lid: u32, ln: Lanes, v: f32) -> f32 {
+    let total = wg_max_open(lid, ln, v);
+    workgroupBarrier();
+    return total;
+}
+
+// wg_max without its closing barrier: the caller puts a barrier between
+// this and wg_red's next use.
+fn wg_max_open(lid: u32, ln: Lanes, v: f32) -> f32 {
     let part = subgroupMax(v);
     if (ln.lane == 0u) {
         wg_red[ln.id] = part;
@@ -40,7 +48,6 @@ fn wg_max(lid: u32, ln: Lanes, v: f32) -> f32 {
     for (var i = 1u; i < ln.count; i++) {
         total = max(total, wg_red[i]);
     }
-    workgroupBarrier();
     return total;
 }
 

@@ -26,6 +26,14 @@ fn wg_sum(lid: u32, ln: Lanes, v: f32) -> f32 {
 }
 
 fn wg_max(lid: u32, ln: Lanes, v: f32) -> f32 {
+    let total = wg_max_open(lid, ln, v);
+    workgroupBarrier();
+    return total;
+}
+
+// wg_max without its closing barrier: the caller puts a barrier between
+// this and wg_red's next use.
+fn wg_max_open(lid: u32, ln: Lanes, v: f32) -> f32 {
     wg_red[lid] = v;
     workgroupBarrier();
     for (var s = WG / 2u; s > 0u; s = s >> 1u) {
@@ -34,9 +42,7 @@ fn wg_max(lid: u32, ln: Lanes, v: f32) -> f32 {
         }
         workgroupBarrier();
     }
-    let total = wg_red[0];
-    workgroupBarrier();
-    return total;
+    return wg_red[0];
 }
 
 // No shuffles without subgroups: the host never sets the skinny

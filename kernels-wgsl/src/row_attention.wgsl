@@ -43,6 +43,12 @@
 //      reduction prelude);
 //   3. P.V: each thread adds p[row][key] times its slice of the key's value
 //      for its keys, rescaled by the row's alpha, in fp32.
+// With LATE_SUM = 1 (a pipeline constant, `FASTSLOW_WGPU_ROW_LATE_SUM`) the
+// softmax's sum is not reduced a block: thread lid keeps its own keys'
+// share, rescaled by the same alpha (one running max for the workgroup), and
+// the shares are summed once after the last block; a block then waits at 4
+// barriers, not 6 (the max's closing one and the sum's two replaced by the
+// one that publishes P).
 // At the end the KPP key subsets' sums are added in workgroup memory (in
 // `part`, free by then). Keys past a row's last are read clamped to the
 // workgroup's last (a valid row) and weigh 0, so a poisoned cache past the
@@ -81,6 +87,8 @@ struct Params {
 // The most loads a thread issues for a block (4, 8 or 16): NP = min(LOADS,
 // TPK); fewer keys a block, fewer values held at once.
 override LOADS: u32 = 16u;
+// 1: the softmax's sum once at the end, not a block (see the header).
+override LATE_SUM: u32 = 0u;
 const NEG: f32 = -3.0e38;
 // One row's share of `part`: KB x (TPK + 1) partial dots, KB = NP WG /
 // TPK, NP = min(LOADS, TPK, MAX_LOADS): at most (MAX_LOADS + 1) WG (at TPK
@@ -352,6 +360,7 @@ fn row_attention(
     workgroupBarrier();
 
     var m: array<f32, ROWS>;
+    // The softmax's sum (with LATE_SUM: this thread's share of it).
     var l: array<f32, ROWS>;
     var o: array<Out, ROWS>;
     for (var r = 0u; r < ROWS; r++) {
@@ -375,22 +384,39 @@ fn row_attention(
             if (visible_key) {
                 sc = key_score(r, lid, tpk);
             }
-            let m_new = max(m[r], wg_max(lid, ln, sc));
+            var block_max = 0.0;
+            if (LATE_SUM != 0u) {
+                block_max = wg_max_open(lid, ln, sc);
+            } else {
+                block_max = wg_max(lid, ln, sc);
+            }
+            let m_new = max(m[r], block_max);
             let alpha = exp(m[r] - m_new);
             var pk = 0.0;
             if (visible_key) {
                 pk = exp(sc - m_new);
             }
             ps[r * WG + lid] = pk;
-            // wg_sum's barriers also publish ps (and, after the last row,
-            // free `part`).
-            l[r] = l[r] * alpha + wg_sum(lid, ln, pk);
+            if (LATE_SUM != 0u) {
+                l[r] = l[r] * alpha + pk;
+                // Publishes ps (and closes the max's use of wg_red).
+                workgroupBarrier();
+            } else {
+                // wg_sum's barriers also publish ps (and, after the last
+                // row, free `part`).
+                l[r] = l[r] * alpha + wg_sum(lid, ln, pk);
+            }
             o[r] = block_pv(o[r], alpha, vs, r, kp, kpp, np);
             m[r] = m_new;
         }
         workgroupBarrier();
     }
 
+    if (LATE_SUM != 0u) {
+        for (var r = 0u; r < ROWS; r++) {
+            l[r] = wg_sum(lid, ln, l[r]);
+        }
+    }
     // Each row's KPP key subsets' sums of each dim (in part, free now),
     // then one thread a dim.
     for (var r = 0u; r < ROWS; r++) {

@@ -162,32 +162,43 @@ fn attention_suite<B: Backend>(c: &mut Checker<'_, B>) {
 /// (`FASTSLOW_WGPU_ROW_PAIRS`: odd row counts leave a workgroup's second
 /// row empty), 128, 256 and 512 threads a workgroup
 /// (`FASTSLOW_WGPU_ROW_THREADS`: blocks of up to 256 keys, most of them
-/// past the keys at the short lengths), 16 loads a thread a block and
+/// past the keys at the short lengths), the softmax's sum a block or once
+/// at the end (`FASTSLOW_WGPU_ROW_LATE_SUM`), with subgroup and with
+/// workgroup-tree reductions, 16 loads a thread a block and
 /// fewer (`FASTSLOW_WGPU_ROW_LOADS`): the attention checks in the
 /// adapter's storage (packed loads of 8 halves where it has f16) and in
 /// f32 (loads of 4), and at LLaMA-7B's heads (blocks of 128 keys at 16
 /// loads and 128 threads).
 #[test]
 fn wgpu_attention_by_row_matches_the_cpu_reference() {
-    for (storage, pairs, threads, loads) in [
-        (None, false, 128, 16),
-        (Some(Storage::F32), false, 128, 16),
-        (None, true, 128, 16),
-        (Some(Storage::F32), true, 128, 16),
-        (None, false, 128, 8),
-        (None, true, 128, 4),
-        (None, false, 256, 16),
-        (Some(Storage::F32), false, 256, 16),
-        (None, false, 512, 8),
-        (Some(Storage::F32), false, 512, 4),
+    // (storage, two rows, threads, loads, the late sum, workgroup-tree
+    // reductions instead of the adapter's default)
+    for (storage, pairs, threads, loads, late_sum, tree) in [
+        (None, false, 128, 16, false, false),
+        (Some(Storage::F32), false, 128, 16, false, false),
+        (None, true, 128, 16, false, false),
+        (Some(Storage::F32), true, 128, 16, false, false),
+        (None, false, 128, 8, false, false),
+        (None, true, 128, 4, false, false),
+        (None, false, 256, 16, false, false),
+        (Some(Storage::F32), false, 256, 16, false, false),
+        (None, false, 512, 8, false, false),
+        (Some(Storage::F32), false, 512, 4, false, false),
+        (None, false, 128, 16, true, false),
+        (None, true, 128, 8, true, false),
+        (Some(Storage::F32), false, 256, 16, true, false),
+        (Some(Storage::F32), false, 128, 16, false, true),
+        (Some(Storage::F32), true, 128, 16, true, true),
     ] {
         let Some(b) = backend_with(&GpuOptions {
             storage,
+            reduce: tree.then_some(Reduce::Workgroup),
             row_causal: Some(true),
             row_expert: Some(true),
             row_pairs: Some(pairs),
             row_threads: Some(threads),
             row_loads: Some(loads),
+            row_late_sum: Some(late_sum),
             ..GpuOptions::default()
         }) else {
             return;
@@ -214,8 +225,10 @@ fn wgpu_attention_by_row_matches_the_cpu_reference() {
         c.causal(llama, 203, 4);
         c.expert(llama, 448, &[0, 200, 440], 10);
         let rows = if pairs { "two rows" } else { "one row" };
+        let sum = if late_sum { ", the sum at the end" } else { "" };
+        let reductions = b.gpu.reduce.as_str();
         let what = format!(
-            "attention by row, {rows} a workgroup of {threads} threads, {loads} loads a block"
+            "attention by row, {rows} a workgroup of {threads} threads, {loads} loads a block{sum}, {reductions} reductions"
         );
         report(&c, &format!("{what}, {}", b.name()));
     }
