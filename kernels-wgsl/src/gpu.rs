@@ -106,6 +106,14 @@ pub struct GpuOptions {
     /// 4 barriers a block, not 6). `None`: `FASTSLOW_WGPU_ROW_LATE_SUM=1`
     /// on, else off (session 17: not yet on a GPU).
     pub row_late_sum: Option<bool>,
+    /// The row attention's scores and P by subgroup shuffles within each
+    /// key row's threads (`row_attention.wgsl`'s SHUFFLED: two barriers a
+    /// block, no workgroup memory for them; the sum late), where a key
+    /// row's threads fit the adapter's least subgroup size and a workgroup
+    /// takes one row; only with subgroup reductions. `None`:
+    /// `FASTSLOW_WGPU_ROW_SHUFFLE=1` on, else off (session 17: not yet on
+    /// a GPU).
+    pub row_shuffle: Option<bool>,
     /// Consecutive [`Gpu::run`] calls record into one open compute pass
     /// (each op its own pass otherwise: a pass boundary costs a command
     /// buffer split in wgpu, and on some drivers much more than a
@@ -408,6 +416,9 @@ pub struct Gpu {
     pub row_threads: usize,
     /// ([`GpuOptions::row_late_sum`]).
     pub row_late_sum: bool,
+    /// The most threads a key row takes for the row attention's shuffles (0:
+    /// none; [`GpuOptions::row_shuffle`]: the adapter's least subgroup size).
+    pub row_shuffle: usize,
     /// Ops share one open compute pass ([`GpuOptions::shared_pass`]).
     pub shared_pass: bool,
     /// Cache positions a split is sized for ([`GpuOptions::split_keys`]).
@@ -725,22 +736,33 @@ impl Gpu {
             }
             None => Reduce::Workgroup,
         };
-        let shuffle_asked = opts
-            .skinny_shuffle
-            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_SKINNY_SHUFFLE", false));
+        // The shuffles' reach: the adapter's least subgroup size, where
+        // the reductions take subgroups and it is a power of two.
         let least_subgroup = info.subgroup_min_size as usize;
-        let skinny_shuffle = if !shuffle_asked {
-            0
-        } else if reduce == Reduce::Subgroup && least_subgroup.is_power_of_two() {
-            least_subgroup
-        } else {
-            tracing::warn!(
-                "wgpu: the skinny projections' shuffles need subgroup reductions and a power-of-two least subgroup size ({}: {}, {least_subgroup}): workgroup memory",
-                info.name,
-                reduce.as_str()
-            );
-            0
+        let shuffle_reach = |what: &str, asked: bool| {
+            if !asked {
+                0
+            } else if reduce == Reduce::Subgroup && least_subgroup.is_power_of_two() {
+                least_subgroup
+            } else {
+                tracing::warn!(
+                    "wgpu: {what} by shuffles need subgroup reductions and a power-of-two least subgroup size ({}: {}, {least_subgroup}): workgroup memory",
+                    info.name,
+                    reduce.as_str()
+                );
+                0
+            }
         };
+        let skinny_shuffle = shuffle_reach(
+            "the skinny projections' lane sums",
+            opts.skinny_shuffle
+                .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_SKINNY_SHUFFLE", false)),
+        );
+        let row_shuffle = shuffle_reach(
+            "the row attention's scores",
+            opts.row_shuffle
+                .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_ROW_SHUFFLE", false)),
+        );
         let mut features = wgpu::Features::empty();
         if storage == Storage::F16 {
             features |= wgpu::Features::SHADER_F16;
@@ -882,7 +904,7 @@ impl Gpu {
             }
         );
         tracing::info!(
-            "wgpu attention by row: the append's {}, the expert's {}; {} a workgroup of {row_threads} threads, up to {row_loads} loads a thread a block, the softmax's sum {} (FASTSLOW_WGPU_ROW_CAUSAL, FASTSLOW_WGPU_ROW_EXPERT, FASTSLOW_WGPU_ROW_PAIRS, FASTSLOW_WGPU_ROW_THREADS, FASTSLOW_WGPU_ROW_LOADS, FASTSLOW_WGPU_ROW_LATE_SUM)",
+            "wgpu attention by row: the append's {}, the expert's {}; {} a workgroup of {row_threads} threads, up to {row_loads} loads a thread a block, the softmax's sum {}, scores by shuffles over {row_shuffle} lanes at most (FASTSLOW_WGPU_ROW_CAUSAL, FASTSLOW_WGPU_ROW_EXPERT, FASTSLOW_WGPU_ROW_PAIRS, FASTSLOW_WGPU_ROW_THREADS, FASTSLOW_WGPU_ROW_LOADS, FASTSLOW_WGPU_ROW_LATE_SUM, FASTSLOW_WGPU_ROW_SHUFFLE)",
             on_off(row_causal),
             on_off(row_expert),
             if row_pairs { "two rows" } else { "one row" },
@@ -938,6 +960,7 @@ impl Gpu {
             row_loads,
             row_threads,
             row_late_sum,
+            row_shuffle,
             shared_pass,
             split_keys,
             skinny_lanes,
@@ -1016,6 +1039,7 @@ impl Gpu {
             row_loads: self.row_loads,
             row_threads: self.row_threads,
             row_late_sum: self.row_late_sum,
+            row_shuffle: self.row_shuffle,
             shared_pass: self.shared_pass,
             split_keys: self.split_keys,
             skinny_lanes: self.skinny_lanes,

@@ -672,10 +672,21 @@ fn row_attention(
         (false, 512) => (Kernel::RowAttention512, 1),
         (false, _) => (Kernel::RowAttention, 1),
     };
+    // A key row's threads (head_dim over the load's values) within one
+    // subgroup for the shuffles.
+    let key_threads = g.head_dim / if vec4 { width } else { 1 };
+    let shuffled = rows_a_group == 1 && key_threads <= gpu.row_shuffle;
     gpu.run(&[Dispatch {
         kernel,
         vec4,
-        consts: [u(gpu.row_loads), u32::from(gpu.row_late_sum), 0, 0, 0, 0],
+        consts: [
+            u(gpu.row_loads),
+            u32::from(gpu.row_late_sum),
+            u32::from(shuffled),
+            0,
+            0,
+            0,
+        ],
         args: vec![
             u(g.heads),
             u(g.kv_heads),

@@ -56,3 +56,13 @@ fn wg_max_open(lid: u32, ln: Lanes, v: f32) -> f32 {
 fn lanes_xor(v: f32, mask: u32) -> f32 {
     return subgroupShuffleXor(v, mask);
 }
+
+// v of subgroup lane `src` (the row attention's P, SHUFFLED).
+fn lanes_shuffle(v: f32, src: u32) -> f32 {
+    return subgroupShuffle(v, src);
+}
+
+// This invocation's index in its subgroup.
+fn lane_index(ln: Lanes) -> u32 {
+    return ln.lane;
+}

@@ -51,3 +51,12 @@ fn wg_max_open(lid: u32, ln: Lanes, v: f32) -> f32 {
 fn lanes_xor(v: f32, mask: u32) -> f32 {
     return v;
 }
+
+// As lanes_xor: never reached (the host sets SHUFFLED only with subgroups).
+fn lanes_shuffle(v: f32, src: u32) -> f32 {
+    return v;
+}
+
+fn lane_index(ln: Lanes) -> u32 {
+    return 0u;
+}

@@ -49,6 +49,16 @@
 // the shares are summed once after the last block; a block then waits at 4
 // barriers, not 6 (the max's closing one and the sum's two replaced by the
 // one that publishes P).
+// With SHUFFLED = 1 (`FASTSLOW_WGPU_ROW_SHUFFLE`; the host sets it only at
+// one row a workgroup, with subgroups, and where a key row's TPK threads
+// fit the adapter's least subgroup size) a block needs neither `part` nor
+// `ps`: a reduce-scatter of the TPK lanes of each key group
+// (`scatter_scores`, 8 + 4 + 2 + 1 shuffles at 16) leaves lane s with the
+// score of the group's pass-s key, the max is one `wg_max` (the block's
+// only two barriers), each thread takes its keys' P from its group's lanes
+// (`group_p`), and the sum is the late one. Assumes a subgroup holds
+// consecutive invocations from a multiple of its size, as the skinny
+// projections' shuffles do.
 // At the end the KPP key subsets' sums are added in workgroup memory (in
 // `part`, free by then). Keys past a row's last are read clamped to the
 // workgroup's last (a valid row) and weigh 0, so a poisoned cache past the
@@ -89,6 +99,9 @@ struct Params {
 override LOADS: u32 = 16u;
 // 1: the softmax's sum once at the end, not a block (see the header).
 override LATE_SUM: u32 = 0u;
+// 1: a block's scores and P by subgroup shuffles (see `shuffled_block`);
+// one row a workgroup, the sum late, TPK lanes within a subgroup.
+override SHUFFLED: u32 = 0u;
 const NEG: f32 = -3.0e38;
 // One row's share of `part`: KB x (TPK + 1) partial dots, KB = NP WG /
 // TPK, NP = min(LOADS, TPK, MAX_LOADS): at most (MAX_LOADS + 1) WG (at TPK
@@ -284,6 +297,165 @@ fn block_pv(o_in: Out, alpha: f32, vs: Loads, r: u32, kp: u32, kpp: u32, np: u32
     return o;
 }
 
+// With SHUFFLED (one row a workgroup): thread (kp, s)'s partial dots of its
+// block's keys i KPP + kp, i < NP, with the row's query, d{i}; zero past NP.
+struct Dots {
+    d0: f32,
+    d1: f32,
+    d2: f32,
+    d3: f32,
+    d4: f32,
+    d5: f32,
+    d6: f32,
+    d7: f32,
+    d8: f32,
+    d9: f32,
+    d10: f32,
+    d11: f32,
+    d12: f32,
+    d13: f32,
+    d14: f32,
+    d15: f32,
+}
+
+fn kdot(qlo: vec4<f32>, qhi: vec4<f32>, k: V) -> f32 {
+    return dot(qlo, vlo(k)) + dot(qhi, vhi(k));
+}
+
+fn block_partials(k: Loads, s: u32, np: u32) -> Dots {
+    let q = s * VW;
+    let qlo = vec4<f32>(qs[q], qs[q + 1u], qs[q + 2u], qs[q + 3u]);
+    let qhi = vec4<f32>(qs[q + 4u], qs[q + 5u], qs[q + 6u], qs[q + 7u]);
+    var d = Dots(kdot(qlo, qhi, k.v0), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    if (np > 1u) {
+        d.d1 = kdot(qlo, qhi, k.v1);
+    }
+    if (np > 2u) {
+        d.d2 = kdot(qlo, qhi, k.v2);
+        d.d3 = kdot(qlo, qhi, k.v3);
+    }
+    if (np > 4u) {
+        d.d4 = kdot(qlo, qhi, k.v4);
+        d.d5 = kdot(qlo, qhi, k.v5);
+        d.d6 = kdot(qlo, qhi, k.v6);
+        d.d7 = kdot(qlo, qhi, k.v7);
+    }
+    if (np > 8u) {
+        d.d8 = kdot(qlo, qhi, k.v8);
+        d.d9 = kdot(qlo, qhi, k.v9);
+        d.d10 = kdot(qlo, qhi, k.v10);
+        d.d11 = kdot(qlo, qhi, k.v11);
+        d.d12 = kdot(qlo, qhi, k.v12);
+        d.d13 = kdot(qlo, qhi, k.v13);
+        d.d14 = kdot(qlo, qhi, k.v14);
+        d.d15 = kdot(qlo, qhi, k.v15);
+    }
+    return d;
+}
+
+// One step of the reduce-scatter: the lane whose bit `m` is set keeps the
+// upper of a pair (lo, up) and sends the lower, its partner the opposite;
+// each adds what it keeps to what its partner sent.
+fn halve(lo: f32, up: f32, upper: bool, m: u32) -> f32 {
+    let keep = select(lo, up, upper);
+    let send = select(up, lo, upper);
+    return keep + lanes_xor(send, m);
+}
+
+// The reduce-scatter of the TPK lanes of a key group (tpk: 1 to 16, a
+// power of two): lane s ends with the sum over the group of d{s}, the
+// score of key s KPP + kp (8 + 4 + 2 + 1 shuffles at 16 lanes).
+fn scatter_scores(d_in: Dots, s: u32, tpk: u32) -> f32 {
+    var d = d_in;
+    if (tpk >= 16u) {
+        let u = (s & 8u) != 0u;
+        d.d0 = halve(d.d0, d.d8, u, 8u);
+        d.d1 = halve(d.d1, d.d9, u, 8u);
+        d.d2 = halve(d.d2, d.d10, u, 8u);
+        d.d3 = halve(d.d3, d.d11, u, 8u);
+        d.d4 = halve(d.d4, d.d12, u, 8u);
+        d.d5 = halve(d.d5, d.d13, u, 8u);
+        d.d6 = halve(d.d6, d.d14, u, 8u);
+        d.d7 = halve(d.d7, d.d15, u, 8u);
+    }
+    if (tpk >= 8u) {
+        let u = (s & 4u) != 0u;
+        d.d0 = halve(d.d0, d.d4, u, 4u);
+        d.d1 = halve(d.d1, d.d5, u, 4u);
+        d.d2 = halve(d.d2, d.d6, u, 4u);
+        d.d3 = halve(d.d3, d.d7, u, 4u);
+    }
+    if (tpk >= 4u) {
+        let u = (s & 2u) != 0u;
+        d.d0 = halve(d.d0, d.d2, u, 2u);
+        d.d1 = halve(d.d1, d.d3, u, 2u);
+    }
+    if (tpk >= 2u) {
+        d.d0 = halve(d.d0, d.d1, (s & 1u) != 0u, 1u);
+    }
+    return d.d0;
+}
+
+// The P of the group's keys i KPP + kp, i < NP (lane i of the group holds
+// key i's), by shuffles from the group's first lane `base`.
+fn group_p(pk: f32, base: u32, np: u32) -> Dots {
+    var p = Dots(lanes_shuffle(pk, base), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    if (np > 1u) {
+        p.d1 = lanes_shuffle(pk, base + 1u);
+    }
+    if (np > 2u) {
+        p.d2 = lanes_shuffle(pk, base + 2u);
+        p.d3 = lanes_shuffle(pk, base + 3u);
+    }
+    if (np > 4u) {
+        p.d4 = lanes_shuffle(pk, base + 4u);
+        p.d5 = lanes_shuffle(pk, base + 5u);
+        p.d6 = lanes_shuffle(pk, base + 6u);
+        p.d7 = lanes_shuffle(pk, base + 7u);
+    }
+    if (np > 8u) {
+        p.d8 = lanes_shuffle(pk, base + 8u);
+        p.d9 = lanes_shuffle(pk, base + 9u);
+        p.d10 = lanes_shuffle(pk, base + 10u);
+        p.d11 = lanes_shuffle(pk, base + 11u);
+        p.d12 = lanes_shuffle(pk, base + 12u);
+        p.d13 = lanes_shuffle(pk, base + 13u);
+        p.d14 = lanes_shuffle(pk, base + 14u);
+        p.d15 = lanes_shuffle(pk, base + 15u);
+    }
+    return p;
+}
+
+// o rescaled by alpha plus the group's P times the thread's values.
+fn block_pv_shuffled(o_in: Out, alpha: f32, vs: Loads, pg: Dots, np: u32) -> Out {
+    var o = Out(o_in.lo * alpha, o_in.hi * alpha);
+    o = pv(o, pg.d0, vs.v0);
+    if (np > 1u) {
+        o = pv(o, pg.d1, vs.v1);
+    }
+    if (np > 2u) {
+        o = pv(o, pg.d2, vs.v2);
+        o = pv(o, pg.d3, vs.v3);
+    }
+    if (np > 4u) {
+        o = pv(o, pg.d4, vs.v4);
+        o = pv(o, pg.d5, vs.v5);
+        o = pv(o, pg.d6, vs.v6);
+        o = pv(o, pg.d7, vs.v7);
+    }
+    if (np > 8u) {
+        o = pv(o, pg.d8, vs.v8);
+        o = pv(o, pg.d9, vs.v9);
+        o = pv(o, pg.d10, vs.v10);
+        o = pv(o, pg.d11, vs.v11);
+        o = pv(o, pg.d12, vs.v12);
+        o = pv(o, pg.d13, vs.v13);
+        o = pv(o, pg.d14, vs.v14);
+        o = pv(o, pg.d15, vs.v15);
+    }
+    return o;
+}
+
 // Cache positions row `row` sees.
 fn cache_keys(row: u32) -> u32 {
     var nc = p.start;
@@ -368,7 +540,32 @@ fn row_attention(
         l[r] = 0.0;
         o[r] = Out(vec4<f32>(0.0), vec4<f32>(0.0));
     }
-    for (var b0 = 0u; b0 < ks.nk; b0 += kb) {
+    // SHUFFLED: a block's scores by a reduce-scatter within each key
+    // group, its max by wg_max (the block's only two barriers), its P from
+    // the group's lanes; no `part`, no `ps`, the sum late.
+    for (var b0 = 0u; SHUFFLED != 0u && b0 < ks.nk; b0 += kb) {
+        let keys = block_loads(ks, b0, kp, s, kpp, np, false);
+        let d = block_partials(keys, s, np);
+        let vs = block_loads(ks, b0, kp, s, kpp, np, true);
+        let sum = scatter_scores(d, s, tpk);
+        // Lane s of group kp holds key s KPP + kp of the block.
+        let visible_key = s < np && b0 + s * kpp + kp < nk[0];
+        var sc = NEG;
+        if (visible_key) {
+            sc = sum;
+        }
+        let m_new = max(m[0], wg_max(lid, ln, sc));
+        let alpha = exp(m[0] - m_new);
+        var pk = 0.0;
+        if (visible_key) {
+            pk = exp(sc - m_new);
+        }
+        l[0] = l[0] * alpha + pk;
+        let pg = group_p(pk, lane_index(ln) - s, np);
+        o[0] = block_pv_shuffled(o[0], alpha, vs, pg, np);
+        m[0] = m_new;
+    }
+    for (var b0 = 0u; SHUFFLED == 0u && b0 < ks.nk; b0 += kb) {
         let keys = block_loads(ks, b0, kp, s, kpp, np, false);
         for (var r = 0u; r < ROWS; r++) {
             block_dots(r, keys, kp, s, kpp, np, tpk);
@@ -412,7 +609,7 @@ fn row_attention(
         workgroupBarrier();
     }
 
-    if (LATE_SUM != 0u) {
+    if (LATE_SUM != 0u || SHUFFLED != 0u) {
         for (var r = 0u; r < ROWS; r++) {
             l[r] = wg_sum(lid, ln, l[r]);
         }

@@ -250,7 +250,7 @@ impl Kernel {
             Kernel::RowAttention
             | Kernel::RowAttentionPairs
             | Kernel::RowAttention256
-            | Kernel::RowAttention512 => &["LOADS", "LATE_SUM"],
+            | Kernel::RowAttention512 => &["LOADS", "LATE_SUM", "SHUFFLED"],
             _ => &[],
         }
     }

@@ -172,23 +172,27 @@ fn attention_suite<B: Backend>(c: &mut Checker<'_, B>) {
 #[test]
 fn wgpu_attention_by_row_matches_the_cpu_reference() {
     // (storage, two rows, threads, loads, the late sum, workgroup-tree
-    // reductions instead of the adapter's default)
-    for (storage, pairs, threads, loads, late_sum, tree) in [
-        (None, false, 128, 16, false, false),
-        (Some(Storage::F32), false, 128, 16, false, false),
-        (None, true, 128, 16, false, false),
-        (Some(Storage::F32), true, 128, 16, false, false),
-        (None, false, 128, 8, false, false),
-        (None, true, 128, 4, false, false),
-        (None, false, 256, 16, false, false),
-        (Some(Storage::F32), false, 256, 16, false, false),
-        (None, false, 512, 8, false, false),
-        (Some(Storage::F32), false, 512, 4, false, false),
-        (None, false, 128, 16, true, false),
-        (None, true, 128, 8, true, false),
-        (Some(Storage::F32), false, 256, 16, true, false),
-        (Some(Storage::F32), false, 128, 16, false, true),
-        (Some(Storage::F32), true, 128, 16, true, true),
+    // reductions instead of the adapter's default, the scores by shuffles)
+    for (storage, pairs, threads, loads, late_sum, tree, shuffle) in [
+        (None, false, 128, 16, false, false, false),
+        (Some(Storage::F32), false, 128, 16, false, false, false),
+        (None, true, 128, 16, false, false, false),
+        (Some(Storage::F32), true, 128, 16, false, false, false),
+        (None, false, 128, 8, false, false, false),
+        (None, true, 128, 4, false, false, false),
+        (None, false, 256, 16, false, false, false),
+        (Some(Storage::F32), false, 256, 16, false, false, false),
+        (None, false, 512, 8, false, false, false),
+        (Some(Storage::F32), false, 512, 4, false, false, false),
+        (None, false, 128, 16, true, false, false),
+        (None, true, 128, 8, true, false, false),
+        (Some(Storage::F32), false, 256, 16, true, false, false),
+        (Some(Storage::F32), false, 128, 16, false, true, false),
+        (Some(Storage::F32), true, 128, 16, true, true, false),
+        (None, false, 128, 16, false, false, true),
+        (Some(Storage::F32), false, 256, 16, false, false, true),
+        (None, false, 512, 8, false, false, true),
+        (None, false, 128, 4, false, false, true),
     ] {
         let Some(b) = backend_with(&GpuOptions {
             storage,
@@ -199,6 +203,7 @@ fn wgpu_attention_by_row_matches_the_cpu_reference() {
             row_threads: Some(threads),
             row_loads: Some(loads),
             row_late_sum: Some(late_sum),
+            row_shuffle: Some(shuffle),
             ..GpuOptions::default()
         }) else {
             return;
@@ -226,6 +231,25 @@ fn wgpu_attention_by_row_matches_the_cpu_reference() {
         c.expert(llama, 448, &[0, 200, 440], 10);
         let rows = if pairs { "two rows" } else { "one row" };
         let sum = if late_sum { ", the sum at the end" } else { "" };
+        let sum = if shuffle {
+            // Which shapes take the shuffles: a key row's threads within
+            // the least subgroup (lavapipe's 8: head_dim up to 64 with
+            // packed loads, 32 with vec4; the GPU's 32: all).
+            assert_eq!(
+                b.gpu.row_shuffle,
+                if b.gpu.reduce == Reduce::Subgroup {
+                    b.gpu.info.subgroup_min_size as usize
+                } else {
+                    0
+                }
+            );
+            format!(
+                ", scores by shuffles over up to {} lanes",
+                b.gpu.row_shuffle
+            )
+        } else {
+            sum.to_string()
+        };
         let reductions = b.gpu.reduce.as_str();
         let what = format!(
             "attention by row, {rows} a workgroup of {threads} threads, {loads} loads a block{sum}, {reductions} reductions"
