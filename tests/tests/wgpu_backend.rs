@@ -229,6 +229,16 @@ fn wgpu_attention_by_row_matches_the_cpu_reference() {
         };
         c.causal(llama, 203, 4);
         c.expert(llama, 448, &[0, 200, 440], 10);
+        // Heads of 64: 8 threads a key row with packed loads, so lavapipe's
+        // subgroups of 8 take the shuffles' widest step it can (the GPU's
+        // 32 take LLaMA's 16 above).
+        let half = AttnShape {
+            heads: 4,
+            kv_heads: 2,
+            head_dim: 64,
+        };
+        c.causal(half, 150, 4);
+        c.expert(half, 300, &[0, 137, 290], 10);
         let rows = if pairs { "two rows" } else { "one row" };
         let sum = if late_sum { ", the sum at the end" } else { "" };
         let sum = if shuffle {
