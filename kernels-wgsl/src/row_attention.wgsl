@@ -26,9 +26,8 @@
 // s of keys kp, kp + KPP, ... (KPP = WG / TPK keys a pass), NP = min(LOADS,
 // TPK, MAX_LOADS) passes a block of KB = NP KPP <= WG keys (LOADS: 16, or 8
 // or 4 by the host's choice), every load of a block issued before any is
-// used: one
-// round trip a block for its keys and one for its values (the latter in
-// flight during the softmax). Every loaded key and value serves the
+// used: one round trip a block for its keys and one for its values (the
+// latter in flight during the softmax). Every loaded key and value serves the
 // workgroup's ROWS rows: with one row a workgroup the expert's 10 queries
 // read their head's keys 10 times from L2; two rows halve that, but were
 // slower on the H200 (session 16: the re-reads are not the bound), so one
