@@ -193,39 +193,93 @@ fn block_loads(ks: Keys, b0: u32, kp: u32, s: u32, kpp: u32, np: u32, values: bo
     return r;
 }
 
-// Thread (kp, s)'s partial dots of the block's keys b0 + i KPP + kp, i <
-// NP, with row r's query: key i KPP + kp of the block at row (i KPP + kp)
-// (TPK + 1) of the row's share of part.
-fn block_dots(r: u32, k: Loads, kp: u32, s: u32, kpp: u32, np: u32, tpk: u32) {
+// A value for each of thread (kp, s)'s block keys i KPP + kp in d{i}, i <
+// NP (zero past): their partial dots with a row's query, or their P.
+struct Dots {
+    d0: f32,
+    d1: f32,
+    d2: f32,
+    d3: f32,
+    d4: f32,
+    d5: f32,
+    d6: f32,
+    d7: f32,
+    d8: f32,
+    d9: f32,
+    d10: f32,
+    d11: f32,
+    d12: f32,
+    d13: f32,
+    d14: f32,
+    d15: f32,
+}
+
+fn kdot(qlo: vec4<f32>, qhi: vec4<f32>, k: V) -> f32 {
+    return dot(qlo, vlo(k)) + dot(qhi, vhi(k));
+}
+
+// The partial dots of the thread's slice of keys `k` with row r's query.
+fn block_partials(r: u32, k: Loads, s: u32, np: u32) -> Dots {
     let q = r * QS + s * VW;
     let qlo = vec4<f32>(qs[q], qs[q + 1u], qs[q + 2u], qs[q + 3u]);
     let qhi = vec4<f32>(qs[q + 4u], qs[q + 5u], qs[q + 6u], qs[q + 7u]);
+    var d = Dots(kdot(qlo, qhi, k.v0), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    if (np > 1u) {
+        d.d1 = kdot(qlo, qhi, k.v1);
+    }
+    if (np > 2u) {
+        d.d2 = kdot(qlo, qhi, k.v2);
+        d.d3 = kdot(qlo, qhi, k.v3);
+    }
+    if (np > 4u) {
+        d.d4 = kdot(qlo, qhi, k.v4);
+        d.d5 = kdot(qlo, qhi, k.v5);
+        d.d6 = kdot(qlo, qhi, k.v6);
+        d.d7 = kdot(qlo, qhi, k.v7);
+    }
+    if (np > 8u) {
+        d.d8 = kdot(qlo, qhi, k.v8);
+        d.d9 = kdot(qlo, qhi, k.v9);
+        d.d10 = kdot(qlo, qhi, k.v10);
+        d.d11 = kdot(qlo, qhi, k.v11);
+        d.d12 = kdot(qlo, qhi, k.v12);
+        d.d13 = kdot(qlo, qhi, k.v13);
+        d.d14 = kdot(qlo, qhi, k.v14);
+        d.d15 = kdot(qlo, qhi, k.v15);
+    }
+    return d;
+}
+
+// The same dots for row r into `part`: key i KPP + kp of the block at row
+// (i KPP + kp) (TPK + 1) of the row's share.
+fn block_dots(r: u32, k: Loads, kp: u32, s: u32, kpp: u32, np: u32, tpk: u32) {
+    let d = block_partials(r, k, s, np);
     let rs = tpk + 1u;
     let at = r * PART + kp * rs + s;
     let step = kpp * rs;
-    part[at] = dot(qlo, vlo(k.v0)) + dot(qhi, vhi(k.v0));
+    part[at] = d.d0;
     if (np > 1u) {
-        part[at + step] = dot(qlo, vlo(k.v1)) + dot(qhi, vhi(k.v1));
+        part[at + step] = d.d1;
     }
     if (np > 2u) {
-        part[at + 2u * step] = dot(qlo, vlo(k.v2)) + dot(qhi, vhi(k.v2));
-        part[at + 3u * step] = dot(qlo, vlo(k.v3)) + dot(qhi, vhi(k.v3));
+        part[at + 2u * step] = d.d2;
+        part[at + 3u * step] = d.d3;
     }
     if (np > 4u) {
-        part[at + 4u * step] = dot(qlo, vlo(k.v4)) + dot(qhi, vhi(k.v4));
-        part[at + 5u * step] = dot(qlo, vlo(k.v5)) + dot(qhi, vhi(k.v5));
-        part[at + 6u * step] = dot(qlo, vlo(k.v6)) + dot(qhi, vhi(k.v6));
-        part[at + 7u * step] = dot(qlo, vlo(k.v7)) + dot(qhi, vhi(k.v7));
+        part[at + 4u * step] = d.d4;
+        part[at + 5u * step] = d.d5;
+        part[at + 6u * step] = d.d6;
+        part[at + 7u * step] = d.d7;
     }
     if (np > 8u) {
-        part[at + 8u * step] = dot(qlo, vlo(k.v8)) + dot(qhi, vhi(k.v8));
-        part[at + 9u * step] = dot(qlo, vlo(k.v9)) + dot(qhi, vhi(k.v9));
-        part[at + 10u * step] = dot(qlo, vlo(k.v10)) + dot(qhi, vhi(k.v10));
-        part[at + 11u * step] = dot(qlo, vlo(k.v11)) + dot(qhi, vhi(k.v11));
-        part[at + 12u * step] = dot(qlo, vlo(k.v12)) + dot(qhi, vhi(k.v12));
-        part[at + 13u * step] = dot(qlo, vlo(k.v13)) + dot(qhi, vhi(k.v13));
-        part[at + 14u * step] = dot(qlo, vlo(k.v14)) + dot(qhi, vhi(k.v14));
-        part[at + 15u * step] = dot(qlo, vlo(k.v15)) + dot(qhi, vhi(k.v15));
+        part[at + 8u * step] = d.d8;
+        part[at + 9u * step] = d.d9;
+        part[at + 10u * step] = d.d10;
+        part[at + 11u * step] = d.d11;
+        part[at + 12u * step] = d.d12;
+        part[at + 13u * step] = d.d13;
+        part[at + 14u * step] = d.d14;
+        part[at + 15u * step] = d.d15;
     }
 }
 
@@ -264,92 +318,66 @@ fn pv(o: Out, pk: f32, v: V) -> Out {
     return Out(o.lo + pk * vlo(v), o.hi + pk * vhi(v));
 }
 
-// Row r's o rescaled by alpha plus the block's P of the row (ps) times the
-// thread's values.
-fn block_pv(o_in: Out, alpha: f32, vs: Loads, r: u32, kp: u32, kpp: u32, np: u32) -> Out {
-    var o = Out(o_in.lo * alpha, o_in.hi * alpha);
+// The block's P of row r for thread (kp, s)'s keys i KPP + kp, i < NP,
+// from `ps`.
+fn block_p(r: u32, kp: u32, kpp: u32, np: u32) -> Dots {
     let pr = r * WG + kp;
-    o = pv(o, ps[pr], vs.v0);
+    var p = Dots(ps[pr], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     if (np > 1u) {
-        o = pv(o, ps[pr + kpp], vs.v1);
+        p.d1 = ps[pr + kpp];
     }
     if (np > 2u) {
-        o = pv(o, ps[pr + 2u * kpp], vs.v2);
-        o = pv(o, ps[pr + 3u * kpp], vs.v3);
+        p.d2 = ps[pr + 2u * kpp];
+        p.d3 = ps[pr + 3u * kpp];
     }
     if (np > 4u) {
-        o = pv(o, ps[pr + 4u * kpp], vs.v4);
-        o = pv(o, ps[pr + 5u * kpp], vs.v5);
-        o = pv(o, ps[pr + 6u * kpp], vs.v6);
-        o = pv(o, ps[pr + 7u * kpp], vs.v7);
+        p.d4 = ps[pr + 4u * kpp];
+        p.d5 = ps[pr + 5u * kpp];
+        p.d6 = ps[pr + 6u * kpp];
+        p.d7 = ps[pr + 7u * kpp];
     }
     if (np > 8u) {
-        o = pv(o, ps[pr + 8u * kpp], vs.v8);
-        o = pv(o, ps[pr + 9u * kpp], vs.v9);
-        o = pv(o, ps[pr + 10u * kpp], vs.v10);
-        o = pv(o, ps[pr + 11u * kpp], vs.v11);
-        o = pv(o, ps[pr + 12u * kpp], vs.v12);
-        o = pv(o, ps[pr + 13u * kpp], vs.v13);
-        o = pv(o, ps[pr + 14u * kpp], vs.v14);
-        o = pv(o, ps[pr + 15u * kpp], vs.v15);
+        p.d8 = ps[pr + 8u * kpp];
+        p.d9 = ps[pr + 9u * kpp];
+        p.d10 = ps[pr + 10u * kpp];
+        p.d11 = ps[pr + 11u * kpp];
+        p.d12 = ps[pr + 12u * kpp];
+        p.d13 = ps[pr + 13u * kpp];
+        p.d14 = ps[pr + 14u * kpp];
+        p.d15 = ps[pr + 15u * kpp];
+    }
+    return p;
+}
+
+// o rescaled by alpha plus the P of the thread's keys (`pk`: from
+// `block_p`, or from its group's lanes with SHUFFLED) times its values.
+fn block_pv(o_in: Out, alpha: f32, vs: Loads, pk: Dots, np: u32) -> Out {
+    var o = Out(o_in.lo * alpha, o_in.hi * alpha);
+    o = pv(o, pk.d0, vs.v0);
+    if (np > 1u) {
+        o = pv(o, pk.d1, vs.v1);
+    }
+    if (np > 2u) {
+        o = pv(o, pk.d2, vs.v2);
+        o = pv(o, pk.d3, vs.v3);
+    }
+    if (np > 4u) {
+        o = pv(o, pk.d4, vs.v4);
+        o = pv(o, pk.d5, vs.v5);
+        o = pv(o, pk.d6, vs.v6);
+        o = pv(o, pk.d7, vs.v7);
+    }
+    if (np > 8u) {
+        o = pv(o, pk.d8, vs.v8);
+        o = pv(o, pk.d9, vs.v9);
+        o = pv(o, pk.d10, vs.v10);
+        o = pv(o, pk.d11, vs.v11);
+        o = pv(o, pk.d12, vs.v12);
+        o = pv(o, pk.d13, vs.v13);
+        o = pv(o, pk.d14, vs.v14);
+        o = pv(o, pk.d15, vs.v15);
     }
     return o;
-}
-
-// With SHUFFLED (one row a workgroup): thread (kp, s)'s partial dots of its
-// block's keys i KPP + kp, i < NP, with the row's query, d{i}; zero past NP.
-struct Dots {
-    d0: f32,
-    d1: f32,
-    d2: f32,
-    d3: f32,
-    d4: f32,
-    d5: f32,
-    d6: f32,
-    d7: f32,
-    d8: f32,
-    d9: f32,
-    d10: f32,
-    d11: f32,
-    d12: f32,
-    d13: f32,
-    d14: f32,
-    d15: f32,
-}
-
-fn kdot(qlo: vec4<f32>, qhi: vec4<f32>, k: V) -> f32 {
-    return dot(qlo, vlo(k)) + dot(qhi, vhi(k));
-}
-
-fn block_partials(k: Loads, s: u32, np: u32) -> Dots {
-    let q = s * VW;
-    let qlo = vec4<f32>(qs[q], qs[q + 1u], qs[q + 2u], qs[q + 3u]);
-    let qhi = vec4<f32>(qs[q + 4u], qs[q + 5u], qs[q + 6u], qs[q + 7u]);
-    var d = Dots(kdot(qlo, qhi, k.v0), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-    if (np > 1u) {
-        d.d1 = kdot(qlo, qhi, k.v1);
-    }
-    if (np > 2u) {
-        d.d2 = kdot(qlo, qhi, k.v2);
-        d.d3 = kdot(qlo, qhi, k.v3);
-    }
-    if (np > 4u) {
-        d.d4 = kdot(qlo, qhi, k.v4);
-        d.d5 = kdot(qlo, qhi, k.v5);
-        d.d6 = kdot(qlo, qhi, k.v6);
-        d.d7 = kdot(qlo, qhi, k.v7);
-    }
-    if (np > 8u) {
-        d.d8 = kdot(qlo, qhi, k.v8);
-        d.d9 = kdot(qlo, qhi, k.v9);
-        d.d10 = kdot(qlo, qhi, k.v10);
-        d.d11 = kdot(qlo, qhi, k.v11);
-        d.d12 = kdot(qlo, qhi, k.v12);
-        d.d13 = kdot(qlo, qhi, k.v13);
-        d.d14 = kdot(qlo, qhi, k.v14);
-        d.d15 = kdot(qlo, qhi, k.v15);
-    }
-    return d;
 }
 
 // One step of the reduce-scatter: the lane whose bit `m` is set keeps the
@@ -423,36 +451,6 @@ fn group_p(pk: f32, base: u32, np: u32) -> Dots {
         p.d15 = lanes_shuffle(pk, base + 15u);
     }
     return p;
-}
-
-// o rescaled by alpha plus the group's P times the thread's values.
-fn block_pv_shuffled(o_in: Out, alpha: f32, vs: Loads, pg: Dots, np: u32) -> Out {
-    var o = Out(o_in.lo * alpha, o_in.hi * alpha);
-    o = pv(o, pg.d0, vs.v0);
-    if (np > 1u) {
-        o = pv(o, pg.d1, vs.v1);
-    }
-    if (np > 2u) {
-        o = pv(o, pg.d2, vs.v2);
-        o = pv(o, pg.d3, vs.v3);
-    }
-    if (np > 4u) {
-        o = pv(o, pg.d4, vs.v4);
-        o = pv(o, pg.d5, vs.v5);
-        o = pv(o, pg.d6, vs.v6);
-        o = pv(o, pg.d7, vs.v7);
-    }
-    if (np > 8u) {
-        o = pv(o, pg.d8, vs.v8);
-        o = pv(o, pg.d9, vs.v9);
-        o = pv(o, pg.d10, vs.v10);
-        o = pv(o, pg.d11, vs.v11);
-        o = pv(o, pg.d12, vs.v12);
-        o = pv(o, pg.d13, vs.v13);
-        o = pv(o, pg.d14, vs.v14);
-        o = pv(o, pg.d15, vs.v15);
-    }
-    return o;
 }
 
 // Cache positions row `row` sees.
@@ -544,9 +542,9 @@ fn row_attention(
     // the group's lanes; no `part`, no `ps`, the sum late.
     for (var b0 = 0u; SHUFFLED != 0u && b0 < ks.nk; b0 += kb) {
         let keys = block_loads(ks, b0, kp, s, kpp, np, false);
-        let d = block_partials(keys, s, np);
+        let dots = block_partials(0u, keys, s, np);
         let vs = block_loads(ks, b0, kp, s, kpp, np, true);
-        let sum = scatter_scores(d, s, tpk);
+        let sum = scatter_scores(dots, s, tpk);
         // Lane s of group kp holds key s KPP + kp of the block.
         let visible_key = s < np && b0 + s * kpp + kp < nk[0];
         var sc = NEG;
@@ -561,7 +559,7 @@ fn row_attention(
         }
         l[0] = l[0] * alpha + pk;
         let pg = group_p(pk, lane_index(ln) - s, np);
-        o[0] = block_pv_shuffled(o[0], alpha, vs, pg, np);
+        o[0] = block_pv(o[0], alpha, vs, pg, np);
         m[0] = m_new;
     }
     for (var b0 = 0u; SHUFFLED == 0u && b0 < ks.nk; b0 += kb) {
@@ -602,7 +600,7 @@ fn row_attention(
                 // row, free `part`).
                 l[r] = l[r] * alpha + wg_sum(lid, ln, pk);
             }
-            o[r] = block_pv(o[r], alpha, vs, r, kp, kpp, np);
+            o[r] = block_pv(o[r], alpha, vs, block_p(r, kp, kpp, np), np);
             m[r] = m_new;
         }
         workgroupBarrier();
