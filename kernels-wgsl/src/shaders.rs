@@ -426,3 +426,30 @@ pub fn all_variants() -> Vec<(String, String)> {
     }
     out
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gpu::row_attention_max_loads;
+
+    /// The row attention's shape constants are written twice: as literals
+    /// in its sources (`concat!` takes no expression) and in the host's
+    /// `row_attention_max_loads` (the loads cap, the workgroup memory asked
+    /// of the adapter); they must agree.
+    #[test]
+    fn row_attention_sources_carry_the_hosts_shapes() {
+        for (kernel, rows, threads) in [
+            (Kernel::RowAttention, 1, 128),
+            (Kernel::RowAttentionPairs, 2, 128),
+            (Kernel::RowAttention256, 1, 256),
+            (Kernel::RowAttention512, 1, 512),
+        ] {
+            let text = kernel.source().text;
+            let max_loads = row_attention_max_loads(threads);
+            let prefix = format!(
+                "const ROWS: u32 = {rows}u;\nconst WG: u32 = {threads}u;\nconst MAX_LOADS: u32 = {max_loads}u;\n"
+            );
+            assert!(text.starts_with(&prefix), "{:?}: {prefix:?}", kernel);
+        }
+    }
+}

@@ -220,6 +220,19 @@ fn wgpu_attention_by_row_matches_the_cpu_reference() {
             b.gpu.limits.max_compute_workgroup_storage_size,
             b.gpu.limits.max_compute_invocations_per_workgroup
         );
+        if shuffle {
+            // Which shapes take the shuffles: a key row's threads within
+            // the least subgroup (lavapipe's 8: head_dim up to 64 with
+            // packed loads, 32 with vec4; the GPU's 32: all).
+            assert_eq!(
+                b.gpu.row_shuffle,
+                if b.gpu.reduce == Reduce::Subgroup {
+                    b.gpu.info.subgroup_min_size as usize
+                } else {
+                    0
+                }
+            );
+        }
         let mut c = Checker::new(&b, 0x20a);
         attention_suite(&mut c);
         let llama = AttnShape {
@@ -240,25 +253,15 @@ fn wgpu_attention_by_row_matches_the_cpu_reference() {
         c.causal(half, 150, 4);
         c.expert(half, 300, &[0, 137, 290], 10);
         let rows = if pairs { "two rows" } else { "one row" };
-        let sum = if late_sum { ", the sum at the end" } else { "" };
         let sum = if shuffle {
-            // Which shapes take the shuffles: a key row's threads within
-            // the least subgroup (lavapipe's 8: head_dim up to 64 with
-            // packed loads, 32 with vec4; the GPU's 32: all).
-            assert_eq!(
-                b.gpu.row_shuffle,
-                if b.gpu.reduce == Reduce::Subgroup {
-                    b.gpu.info.subgroup_min_size as usize
-                } else {
-                    0
-                }
-            );
             format!(
                 ", scores by shuffles over up to {} lanes",
                 b.gpu.row_shuffle
             )
+        } else if late_sum {
+            ", the sum at the end".to_string()
         } else {
-            sum.to_string()
+            String::new()
         };
         let reductions = b.gpu.reduce.as_str();
         let what = format!(
