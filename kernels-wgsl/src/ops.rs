@@ -648,9 +648,8 @@ enum RowKeys<'a> {
 
 /// Attention of each row of `qkv` over its keys, a workgroup (of
 /// [`Gpu::row_threads`]) a (row, head), or a (pair of rows, head) with
-/// [`Gpu::row_pairs`], one dispatch
-/// (`row_attention.wgsl`); vector loads where the head and the `qkv` rows
-/// are whole loads.
+/// [`Gpu::row_pairs`], one dispatch (`row_attention.wgsl`); vector loads
+/// where the head and the `qkv` rows are whole loads.
 fn row_attention(
     gpu: &Gpu,
     qkv: &DevTensor,

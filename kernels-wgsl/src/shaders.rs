@@ -17,7 +17,8 @@ pub struct Source {
     /// Whether the file uses `V` (the projections, with `vdot`; the row gather).
     pub vector: bool,
     /// Whether the file uses the reduction prelude ([`Reduce`]): `Lanes`,
-    /// `wg_sum` and `wg_max`, or `lanes_xor`.
+    /// `wg_sum`, `wg_max` and `wg_max_open`, or the shuffles (`lanes_xor`,
+    /// `lanes_shuffle`, `lane_index`).
     pub reduces: bool,
     /// Whether the file uses the projections' epilogues
     /// (`projection_epilogue.wgsl`: `act`, `store_linear_out`, `store_swiglu_out`).
