@@ -114,6 +114,12 @@ pub struct GpuOptions {
     /// `FASTSLOW_WGPU_ROW_SHUFFLE=1` on, else off (session 17: not yet on
     /// a GPU).
     pub row_shuffle: Option<bool>,
+    /// The row attention's next block of keys loaded with this block's
+    /// values (`row_attention.wgsl`'s PIPELINE: only the first block waits
+    /// for its keys; up to 16 more loaded registers a thread). `None`:
+    /// `FASTSLOW_WGPU_ROW_PIPELINE=1` on, else off (session 18: not yet on
+    /// a GPU).
+    pub row_pipeline: Option<bool>,
     /// Consecutive [`Gpu::run`] calls record into one open compute pass
     /// (each op its own pass otherwise: a pass boundary costs a command
     /// buffer split in wgpu, and on some drivers much more than a
@@ -419,6 +425,8 @@ pub struct Gpu {
     /// The most threads a key row takes for the row attention's shuffles (0:
     /// none; [`GpuOptions::row_shuffle`]: the adapter's least subgroup size).
     pub row_shuffle: usize,
+    /// ([`GpuOptions::row_pipeline`]).
+    pub row_pipeline: bool,
     /// Ops share one open compute pass ([`GpuOptions::shared_pass`]).
     pub shared_pass: bool,
     /// Cache positions a split is sized for ([`GpuOptions::split_keys`]).
@@ -836,6 +844,9 @@ impl Gpu {
         let row_late_sum = opts
             .row_late_sum
             .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_ROW_LATE_SUM", false));
+        let row_pipeline = opts
+            .row_pipeline
+            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_ROW_PIPELINE", false));
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("fastslow"),
             required_features: features,
@@ -904,7 +915,7 @@ impl Gpu {
             }
         );
         tracing::info!(
-            "wgpu attention by row: the append's {}, the expert's {}; {} a workgroup of {row_threads} threads, up to {row_loads} loads a thread a block, the softmax's sum {}, scores by shuffles over {row_shuffle} lanes at most (FASTSLOW_WGPU_ROW_CAUSAL, FASTSLOW_WGPU_ROW_EXPERT, FASTSLOW_WGPU_ROW_PAIRS, FASTSLOW_WGPU_ROW_THREADS, FASTSLOW_WGPU_ROW_LOADS, FASTSLOW_WGPU_ROW_LATE_SUM, FASTSLOW_WGPU_ROW_SHUFFLE)",
+            "wgpu attention by row: the append's {}, the expert's {}; {} a workgroup of {row_threads} threads, up to {row_loads} loads a thread a block, the softmax's sum {}, scores by shuffles over {row_shuffle} lanes at most, the next block's keys {} (FASTSLOW_WGPU_ROW_CAUSAL, FASTSLOW_WGPU_ROW_EXPERT, FASTSLOW_WGPU_ROW_PAIRS, FASTSLOW_WGPU_ROW_THREADS, FASTSLOW_WGPU_ROW_LOADS, FASTSLOW_WGPU_ROW_LATE_SUM, FASTSLOW_WGPU_ROW_SHUFFLE, FASTSLOW_WGPU_ROW_PIPELINE)",
             on_off(row_causal),
             on_off(row_expert),
             if row_pairs { "two rows" } else { "one row" },
@@ -912,6 +923,11 @@ impl Gpu {
                 "once at the end"
             } else {
                 "a block"
+            },
+            if row_pipeline {
+                "with this block's values"
+            } else {
+                "after this block"
             }
         );
         tracing::info!(
@@ -961,6 +977,7 @@ impl Gpu {
             row_threads,
             row_late_sum,
             row_shuffle,
+            row_pipeline,
             shared_pass,
             split_keys,
             skinny_lanes,
@@ -1040,6 +1057,7 @@ impl Gpu {
             row_threads: self.row_threads,
             row_late_sum: self.row_late_sum,
             row_shuffle: self.row_shuffle,
+            row_pipeline: self.row_pipeline,
             shared_pass: self.shared_pass,
             split_keys: self.split_keys,
             skinny_lanes: self.skinny_lanes,

@@ -682,7 +682,7 @@ fn row_attention(
             u(gpu.row_loads),
             u32::from(gpu.row_late_sum),
             u32::from(shuffled),
-            0,
+            u32::from(gpu.row_pipeline),
             0,
             0,
         ],

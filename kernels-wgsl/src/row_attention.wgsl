@@ -58,6 +58,12 @@
 // (`group_p`), and the sum is the late one. Assumes a subgroup holds
 // consecutive invocations from a multiple of its size, as the skinny
 // projections' shuffles do.
+// With PIPELINE = 1 (`FASTSLOW_WGPU_ROW_PIPELINE`) a block's keys were
+// loaded during the block before it (right after that block's values), so
+// only the first block waits for its keys: the chain of a block is its
+// values' round trip and its barriers, not both round trips. The next
+// keys' registers are live through the softmax and P.V (16 more loads a
+// thread at most).
 // At the end the KPP key subsets' sums are added in workgroup memory (in
 // `part`, free by then). Keys past a row's last are read clamped to the
 // workgroup's last (a valid row) and weigh 0, so a poisoned cache past the
@@ -98,9 +104,12 @@ struct Params {
 override LOADS: u32 = 16u;
 // 1: the softmax's sum once at the end, not a block (see the header).
 override LATE_SUM: u32 = 0u;
-// 1: a block's scores and P by subgroup shuffles (see `shuffled_block`);
-// one row a workgroup, the sum late, TPK lanes within a subgroup.
+// 1: a block's scores and P by subgroup shuffles (see the header); one
+// row a workgroup, the sum late, TPK lanes within a subgroup.
 override SHUFFLED: u32 = 0u;
+// 1: the next block's keys are loaded with this block's values, in flight
+// during this block's softmax and P.V (see the header).
+override PIPELINE: u32 = 0u;
 const NEG: f32 = -3.0e38;
 // One row's share of `part`: KB x (TPK + 1) partial dots, KB = NP WG /
 // TPK, NP = min(LOADS, TPK, MAX_LOADS): at most (MAX_LOADS + 1) WG (at TPK
@@ -540,10 +549,21 @@ fn row_attention(
     // SHUFFLED: a block's scores by a reduce-scatter within each key
     // group, its max by wg_max (the block's only two barriers), its P from
     // the group's lanes; no `part`, no `ps`, the sum late.
+    // PIPELINE: the first block's keys now, each next block's with the
+    // values of the one before it.
+    var keys: Loads;
+    if (PIPELINE != 0u) {
+        keys = block_loads(ks, 0u, kp, s, kpp, np, false);
+    }
     for (var b0 = 0u; SHUFFLED != 0u && b0 < ks.nk; b0 += kb) {
-        let keys = block_loads(ks, b0, kp, s, kpp, np, false);
+        if (PIPELINE == 0u) {
+            keys = block_loads(ks, b0, kp, s, kpp, np, false);
+        }
         let dots = block_partials(0u, keys, s, np);
         let vs = block_loads(ks, b0, kp, s, kpp, np, true);
+        if (PIPELINE != 0u && b0 + kb < ks.nk) {
+            keys = block_loads(ks, b0 + kb, kp, s, kpp, np, false);
+        }
         let sum = scatter_scores(dots, s, tpk);
         // Lane s of group kp holds key s KPP + kp of the block.
         let visible_key = s < np && b0 + s * kpp + kp < nk[0];
@@ -563,7 +583,9 @@ fn row_attention(
         m[0] = m_new;
     }
     for (var b0 = 0u; SHUFFLED == 0u && b0 < ks.nk; b0 += kb) {
-        let keys = block_loads(ks, b0, kp, s, kpp, np, false);
+        if (PIPELINE == 0u) {
+            keys = block_loads(ks, b0, kp, s, kpp, np, false);
+        }
         for (var r = 0u; r < ROWS; r++) {
             block_dots(r, keys, kp, s, kpp, np, tpk);
         }
@@ -571,6 +593,9 @@ fn row_attention(
         // dots, as session 12's kernel did: the keys' registers free by
         // then; the H200 timed that order at 17 us a layer, 40 frames).
         let vs = block_loads(ks, b0, kp, s, kpp, np, true);
+        if (PIPELINE != 0u && b0 + kb < ks.nk) {
+            keys = block_loads(ks, b0 + kb, kp, s, kpp, np, false);
+        }
         workgroupBarrier();
         for (var r = 0u; r < ROWS; r++) {
             let visible_key = lid < kb && b0 + lid < nk[r];

@@ -251,7 +251,7 @@ impl Kernel {
             Kernel::RowAttention
             | Kernel::RowAttentionPairs
             | Kernel::RowAttention256
-            | Kernel::RowAttention512 => &["LOADS", "LATE_SUM", "SHUFFLED"],
+            | Kernel::RowAttention512 => &["LOADS", "LATE_SUM", "SHUFFLED", "PIPELINE"],
             _ => &[],
         }
     }

@@ -157,6 +157,33 @@ fn attention_suite<B: Backend>(c: &mut Checker<'_, B>) {
     }
 }
 
+/// One configuration of the row attention under test.
+#[derive(Clone, Copy)]
+struct RowCase {
+    storage: Option<Storage>,
+    pairs: bool,
+    threads: usize,
+    loads: usize,
+    late_sum: bool,
+    /// Workgroup-tree reductions instead of the adapter's default.
+    tree: bool,
+    /// The scores by shuffles.
+    shuffle: bool,
+    /// The next block's keys loaded with this block's values.
+    pipeline: bool,
+}
+
+const ROW_BASE: RowCase = RowCase {
+    storage: None,
+    pairs: false,
+    threads: 128,
+    loads: 16,
+    late_sum: false,
+    tree: false,
+    shuffle: false,
+    pipeline: false,
+};
+
 /// The attention by row (`row_attention.wgsl`, `FASTSLOW_WGPU_ROW_CAUSAL`
 /// and `FASTSLOW_WGPU_ROW_EXPERT`), one row a workgroup and two
 /// (`FASTSLOW_WGPU_ROW_PAIRS`: odd row counts leave a workgroup's second
@@ -165,35 +192,148 @@ fn attention_suite<B: Backend>(c: &mut Checker<'_, B>) {
 /// past the keys at the short lengths), the softmax's sum a block or once
 /// at the end (`FASTSLOW_WGPU_ROW_LATE_SUM`), with subgroup and with
 /// workgroup-tree reductions, 16 loads a thread a block and
-/// fewer (`FASTSLOW_WGPU_ROW_LOADS`): the attention checks in the
+/// fewer (`FASTSLOW_WGPU_ROW_LOADS`), the scores by shuffles
+/// (`FASTSLOW_WGPU_ROW_SHUFFLE`), the next block's keys loaded early
+/// (`FASTSLOW_WGPU_ROW_PIPELINE`): the attention checks in the
 /// adapter's storage (packed loads of 8 halves where it has f16) and in
 /// f32 (loads of 4), and at LLaMA-7B's heads (blocks of 128 keys at 16
 /// loads and 128 threads).
 #[test]
 fn wgpu_attention_by_row_matches_the_cpu_reference() {
-    // (storage, two rows, threads, loads, the late sum, workgroup-tree
-    // reductions instead of the adapter's default, the scores by shuffles)
-    for (storage, pairs, threads, loads, late_sum, tree, shuffle) in [
-        (None, false, 128, 16, false, false, false),
-        (Some(Storage::F32), false, 128, 16, false, false, false),
-        (None, true, 128, 16, false, false, false),
-        (Some(Storage::F32), true, 128, 16, false, false, false),
-        (None, false, 128, 8, false, false, false),
-        (None, true, 128, 4, false, false, false),
-        (None, false, 256, 16, false, false, false),
-        (Some(Storage::F32), false, 256, 16, false, false, false),
-        (None, false, 512, 8, false, false, false),
-        (Some(Storage::F32), false, 512, 4, false, false, false),
-        (None, false, 128, 16, true, false, false),
-        (None, true, 128, 8, true, false, false),
-        (Some(Storage::F32), false, 256, 16, true, false, false),
-        (Some(Storage::F32), false, 128, 16, false, true, false),
-        (Some(Storage::F32), true, 128, 16, true, true, false),
-        (None, false, 128, 16, false, false, true),
-        (Some(Storage::F32), false, 256, 16, false, false, true),
-        (None, false, 512, 8, false, false, true),
-        (None, false, 128, 4, false, false, true),
+    let f32s = Some(Storage::F32);
+    let base = ROW_BASE;
+    for case in [
+        base,
+        RowCase {
+            storage: f32s,
+            ..base
+        },
+        RowCase {
+            pairs: true,
+            ..base
+        },
+        RowCase {
+            storage: f32s,
+            pairs: true,
+            ..base
+        },
+        RowCase { loads: 8, ..base },
+        RowCase {
+            pairs: true,
+            loads: 4,
+            ..base
+        },
+        RowCase {
+            threads: 256,
+            ..base
+        },
+        RowCase {
+            storage: f32s,
+            threads: 256,
+            ..base
+        },
+        RowCase {
+            threads: 512,
+            loads: 8,
+            ..base
+        },
+        RowCase {
+            storage: f32s,
+            threads: 512,
+            loads: 4,
+            ..base
+        },
+        RowCase {
+            late_sum: true,
+            ..base
+        },
+        RowCase {
+            pairs: true,
+            loads: 8,
+            late_sum: true,
+            ..base
+        },
+        RowCase {
+            storage: f32s,
+            threads: 256,
+            late_sum: true,
+            ..base
+        },
+        RowCase {
+            storage: f32s,
+            tree: true,
+            ..base
+        },
+        RowCase {
+            storage: f32s,
+            pairs: true,
+            late_sum: true,
+            tree: true,
+            ..base
+        },
+        RowCase {
+            shuffle: true,
+            ..base
+        },
+        RowCase {
+            storage: f32s,
+            threads: 256,
+            shuffle: true,
+            ..base
+        },
+        RowCase {
+            threads: 512,
+            loads: 8,
+            shuffle: true,
+            ..base
+        },
+        RowCase {
+            loads: 4,
+            shuffle: true,
+            ..base
+        },
+        // The next block's keys early: blocks of 128, 64 and 32 keys
+        // (several blocks a row at every length here), each path.
+        RowCase {
+            pipeline: true,
+            ..base
+        },
+        RowCase {
+            storage: f32s,
+            loads: 8,
+            pipeline: true,
+            ..base
+        },
+        RowCase {
+            pairs: true,
+            loads: 4,
+            late_sum: true,
+            pipeline: true,
+            ..base
+        },
+        RowCase {
+            shuffle: true,
+            pipeline: true,
+            ..base
+        },
+        RowCase {
+            storage: f32s,
+            threads: 256,
+            shuffle: true,
+            pipeline: true,
+            ..base
+        },
     ] {
+        let RowCase {
+            storage,
+            pairs,
+            threads,
+            loads,
+            late_sum,
+            tree,
+            shuffle,
+            pipeline,
+        } = case;
         let Some(b) = backend_with(&GpuOptions {
             storage,
             reduce: tree.then_some(Reduce::Workgroup),
@@ -204,6 +344,7 @@ fn wgpu_attention_by_row_matches_the_cpu_reference() {
             row_loads: Some(loads),
             row_late_sum: Some(late_sum),
             row_shuffle: Some(shuffle),
+            row_pipeline: Some(pipeline),
             ..GpuOptions::default()
         }) else {
             return;
@@ -264,8 +405,13 @@ fn wgpu_attention_by_row_matches_the_cpu_reference() {
             String::new()
         };
         let reductions = b.gpu.reduce.as_str();
+        let early = if pipeline {
+            ", the next block's keys early"
+        } else {
+            ""
+        };
         let what = format!(
-            "attention by row, {rows} a workgroup of {threads} threads, {loads} loads a block{sum}, {reductions} reductions"
+            "attention by row, {rows} a workgroup of {threads} threads, {loads} loads a block{sum}{early}, {reductions} reductions"
         );
         report(&c, &format!("{what}, {}", b.name()));
     }
