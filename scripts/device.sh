@@ -276,7 +276,7 @@ PY
       #   ROW_PAIRS=1          two query rows a row-attention workgroup (session 16: slower)
       #   ROW_CAUSAL=0 / ROW_EXPERT=0  the append's / the expert's attention by the
       #                        kernels before session 12 (by row on GPUs since session 16)
-      #   SKINNY_PAIRS=0       single skinny steps (paired on GPUs since session 9)
+      #   SKINNY_STEPS=1|4|8   skinny weight loads a row a lane in flight (2 on GPUs)
       #   SKINNY_LANES=64      more lanes a long skinny row (128 doubled the append; 32)
       #   SKINNY_MIN_LANES=32  32 lanes a short skinny row (16 since session 11)
       #   SPLIT_KEYS=48        larger splits of the split attention (24 since session 11)

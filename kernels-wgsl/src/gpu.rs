@@ -55,12 +55,14 @@ pub struct GpuOptions {
     /// `None`: `FASTSLOW_WGPU_CAUSAL_STAGED=1` (off: slower on lavapipe and
     /// on the H200).
     pub causal_staged: Option<bool>,
-    /// The skinny projections take their reduced dimension two loads a lane
-    /// at a time (both issued before either is used; the sums are the same
-    /// bits either way); `None`: `FASTSLOW_WGPU_SKINNY_PAIRS=1` on, `=0`
-    /// off, unset on except on a CPU adapter (faster on the H200 through
-    /// Vulkan, slower on lavapipe).
-    pub skinny_pairs: Option<bool>,
+    /// Weight loads a row a skinny projection's lane issues before it uses
+    /// any (1, 2, 4 or 8; capped at 16 a thread: fewer where a thread takes
+    /// several rows, or gate and up; the sums are the same bits for every
+    /// count). `None`: `FASTSLOW_WGPU_SKINNY_STEPS`, else 2 on GPU adapters
+    /// (two against one: the H200 through Vulkan's append 13.31 -> 12.47
+    /// ms, session 9; 4 and 8 not yet on a GPU, session 18) and 1 on CPU
+    /// adapters (lavapipe: 5-40 % slower with two).
+    pub skinny_steps: Option<usize>,
     /// Causal attention of up to 16 rows (the append) takes the expert
     /// attention's split kernels with a causal mask (else a workgroup a
     /// (row, head)); `None`: `FASTSLOW_WGPU_APPEND_SPLIT=1` on, else off
@@ -405,8 +407,9 @@ pub struct Gpu {
     vector_load: Load,
     /// The causal attention's staged scores ([`GpuOptions::causal_staged`]).
     pub causal_staged: bool,
-    /// The skinny projections' paired steps ([`GpuOptions::skinny_pairs`]).
-    pub skinny_pairs: bool,
+    /// The skinny projections' weight loads in flight a row
+    /// ([`GpuOptions::skinny_steps`]).
+    pub skinny_steps: usize,
     /// Short causal attention through the split kernels
     /// ([`GpuOptions::append_split`]).
     pub append_split: bool,
@@ -651,12 +654,17 @@ impl Gpu {
         let causal_staged = opts
             .causal_staged
             .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_CAUSAL_STAGED", false));
-        let skinny_pairs = opts.skinny_pairs.unwrap_or_else(|| {
-            env_switch(
-                "FASTSLOW_WGPU_SKINNY_PAIRS",
-                info.device_type != wgpu::DeviceType::Cpu,
-            )
-        });
+        let skinny_steps = one_of(
+            opts.skinny_steps,
+            "skinny_steps",
+            "FASTSLOW_WGPU_SKINNY_STEPS",
+            if info.device_type == wgpu::DeviceType::Cpu {
+                1
+            } else {
+                2
+            },
+            &[1, 2, 4, 8],
+        )?;
         let append_split = opts
             .append_split
             .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_APPEND_SPLIT", false));
@@ -895,18 +903,13 @@ impl Gpu {
             }
         );
         tracing::info!(
-            "wgpu projection loads: {}; skinny steps {}; causal scores {}",
+            "wgpu projection loads: {}; skinny steps: up to {skinny_steps} loads a row a lane in flight (FASTSLOW_WGPU_SKINNY_STEPS); causal scores {}",
             match vector_load {
                 Load::Packed8 => "16 bytes, 8 packed halves (the adapter has SHADER_F16_IN_F32)",
                 _ if storage == Storage::F16 => {
                     "8 bytes, vec4<f16> (the adapter lacks SHADER_F16_IN_F32)"
                 }
                 _ => "16 bytes, vec4<f32>",
-            },
-            if skinny_pairs {
-                "two loads a lane (FASTSLOW_WGPU_SKINNY_PAIRS)"
-            } else {
-                "one load a lane"
             },
             if causal_staged {
                 "from staged keys"
@@ -968,7 +971,7 @@ impl Gpu {
             storage,
             vector_load,
             causal_staged,
-            skinny_pairs,
+            skinny_steps,
             append_split,
             row_causal,
             row_expert,
@@ -1048,7 +1051,7 @@ impl Gpu {
             storage: self.storage,
             vector_load: self.vector_load,
             causal_staged: self.causal_staged,
-            skinny_pairs: self.skinny_pairs,
+            skinny_steps: self.skinny_steps,
             append_split: self.append_split,
             row_causal: self.row_causal,
             row_expert: self.row_expert,
@@ -1632,6 +1635,18 @@ impl Gpu {
         } else {
             self.skinny_rows
         }
+    }
+
+    /// Weight loads a row a skinny lane issues at once for `per_thread`
+    /// rows (`swiglu`: gate and up rows each): [`GpuOptions::skinny_steps`],
+    /// halved until a thread holds at most 16 loads.
+    pub fn steps_a_row(&self, per_thread: usize, swiglu: bool) -> usize {
+        let rows = per_thread * if swiglu { 2 } else { 1 };
+        let mut steps = self.skinny_steps;
+        while steps > 1 && steps * rows > 16 {
+            steps /= 2;
+        }
+        steps
     }
 
     /// The projections' vector load: 8 packed halves (16 bytes) in f16

@@ -68,8 +68,11 @@ struct Params {
 
 override NTOK: u32 = 16u;
 override NORM: u32 = 0u;
-// 1: the K loop takes two loads a lane a step (`FASTSLOW_WGPU_SKINNY_PAIRS=1`).
-override PAIRS: u32 = 0u;
+// Weight loads a row a lane issues before it uses any (1, 2, 4 or 8: the
+// host's `GpuOptions::skinny_steps`, capped at 16 loads a thread): the K
+// loop takes STEPS k-steps at a time, the last batch of a row only those
+// inside it.
+override STEPS: u32 = 1u;
 // Lanes a weight row (16, 32, 64 or 128: the host's `ops::skinny_lanes`),
 // row groups a workgroup, and rows a thread (1, 2 or 4: `ops::skinny_rows`).
 override LANES: u32 = 32u;
@@ -342,6 +345,110 @@ fn uloads(b: vec4<u32>, k: u32) -> W4 {
     return ws;
 }
 
+// A thread's weight loads for the k-steps k + i LANES, i < STEPS.
+struct Batch {
+    s0: W4,
+    s1: W4,
+    s2: W4,
+    s3: W4,
+    s4: W4,
+    s5: W4,
+    s6: W4,
+    s7: W4,
+}
+
+// Whether step i of the batch at k is taken: every step below STEPS of a
+// full batch (`full`: all inside the row), else those inside the row.
+fn in_batch(k: u32, i: u32, full: bool) -> bool {
+    return i < STEPS && (full || k + i * LANES < p.in_v);
+}
+
+// Every load of the batch at k from `w`, issued before any is used (the
+// steps not taken are not loaded). `ubatch` is the same from `u`: WGSL
+// takes no storage buffer as an argument, and naming `u` here would bind
+// it in the linear pipeline, which has none.
+fn wbatch(b: vec4<u32>, k: u32, full: bool) -> Batch {
+    let s0 = wloads(b, k);
+    var r = Batch(s0, s0, s0, s0, s0, s0, s0, s0);
+    if (in_batch(k, 1u, full)) {
+        r.s1 = wloads(b, k + LANES);
+    }
+    if (in_batch(k, 2u, full)) {
+        r.s2 = wloads(b, k + 2u * LANES);
+    }
+    if (in_batch(k, 3u, full)) {
+        r.s3 = wloads(b, k + 3u * LANES);
+    }
+    if (in_batch(k, 4u, full)) {
+        r.s4 = wloads(b, k + 4u * LANES);
+    }
+    if (in_batch(k, 5u, full)) {
+        r.s5 = wloads(b, k + 5u * LANES);
+    }
+    if (in_batch(k, 6u, full)) {
+        r.s6 = wloads(b, k + 6u * LANES);
+    }
+    if (in_batch(k, 7u, full)) {
+        r.s7 = wloads(b, k + 7u * LANES);
+    }
+    return r;
+}
+
+fn ubatch(b: vec4<u32>, k: u32, full: bool) -> Batch {
+    let s0 = uloads(b, k);
+    var r = Batch(s0, s0, s0, s0, s0, s0, s0, s0);
+    if (in_batch(k, 1u, full)) {
+        r.s1 = uloads(b, k + LANES);
+    }
+    if (in_batch(k, 2u, full)) {
+        r.s2 = uloads(b, k + 2u * LANES);
+    }
+    if (in_batch(k, 3u, full)) {
+        r.s3 = uloads(b, k + 3u * LANES);
+    }
+    if (in_batch(k, 4u, full)) {
+        r.s4 = uloads(b, k + 4u * LANES);
+    }
+    if (in_batch(k, 5u, full)) {
+        r.s5 = uloads(b, k + 5u * LANES);
+    }
+    if (in_batch(k, 6u, full)) {
+        r.s6 = uloads(b, k + 6u * LANES);
+    }
+    if (in_batch(k, 7u, full)) {
+        r.s7 = uloads(b, k + 7u * LANES);
+    }
+    return r;
+}
+
+// `a` plus the batch's steps in k order (the same sums, in the same
+// order, as one step at a time).
+fn batch_dots(a: Rows, k: u32, ws: Batch, full: bool) -> Rows {
+    var r = rows_dots(a, k, ws.s0);
+    if (in_batch(k, 1u, full)) {
+        r = rows_dots(r, k + LANES, ws.s1);
+    }
+    if (in_batch(k, 2u, full)) {
+        r = rows_dots(r, k + 2u * LANES, ws.s2);
+    }
+    if (in_batch(k, 3u, full)) {
+        r = rows_dots(r, k + 3u * LANES, ws.s3);
+    }
+    if (in_batch(k, 4u, full)) {
+        r = rows_dots(r, k + 4u * LANES, ws.s4);
+    }
+    if (in_batch(k, 5u, full)) {
+        r = rows_dots(r, k + 5u * LANES, ws.s5);
+    }
+    if (in_batch(k, 6u, full)) {
+        r = rows_dots(r, k + 6u * LANES, ws.s6);
+    }
+    if (in_batch(k, 7u, full)) {
+        r = rows_dots(r, k + 7u * LANES, ws.s7);
+    }
+    return r;
+}
+
 // The partials go through `red`, token-major; the sums of squares (NORM
 // only) the same way (every row group holds the same).
 fn stash(lid: u32, vals: Acc) {
@@ -453,15 +560,13 @@ fn linear_skinny(
     var a = zero_rows();
     if (r0 < p.rows) {
         let b = row_bases(r0, p.w_row0);
+        // Full batches of STEPS steps, then the row's last steps.
         var k = lane;
-        // PAIRS: two weight loads a row issued before either is used.
-        for (; PAIRS != 0u && k + LANES < p.in_v; k += 2u * LANES) {
-            let wa = wloads(b, k);
-            let wb = wloads(b, k + LANES);
-            a = rows_dots(rows_dots(a, k, wa), k + LANES, wb);
+        for (; k + (STEPS - 1u) * LANES < p.in_v; k += STEPS * LANES) {
+            a = batch_dots(a, k, wbatch(b, k, true), true);
         }
-        for (; k < p.in_v; k += LANES) {
-            a = rows_dots(a, k, wloads(b, k));
+        if (k < p.in_v) {
+            a = batch_dots(a, k, wbatch(b, k, false), false);
         }
     }
     if (SHUFFLE != 0u) {
@@ -525,17 +630,17 @@ fn swiglu_skinny(
         let gb = row_bases(r0, p.w_row0);
         let ub = row_bases(r0, p.up_row0);
         var k = lane;
-        for (; PAIRS != 0u && k + LANES < p.in_v; k += 2u * LANES) {
-            let ga = wloads(gb, k);
-            let gc = wloads(gb, k + LANES);
-            let ua = uloads(ub, k);
-            let uc = uloads(ub, k + LANES);
-            ag = rows_dots(rows_dots(ag, k, ga), k + LANES, gc);
-            au = rows_dots(rows_dots(au, k, ua), k + LANES, uc);
+        for (; k + (STEPS - 1u) * LANES < p.in_v; k += STEPS * LANES) {
+            let gw = wbatch(gb, k, true);
+            let uw = ubatch(ub, k, true);
+            ag = batch_dots(ag, k, gw, true);
+            au = batch_dots(au, k, uw, true);
         }
-        for (; k < p.in_v; k += LANES) {
-            ag = rows_dots(ag, k, wloads(gb, k));
-            au = rows_dots(au, k, uloads(ub, k));
+        if (k < p.in_v) {
+            let gw = wbatch(gb, k, false);
+            let uw = ubatch(ub, k, false);
+            ag = batch_dots(ag, k, gw, false);
+            au = batch_dots(au, k, uw, false);
         }
     }
     if (SHUFFLE != 0u) {

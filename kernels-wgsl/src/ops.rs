@@ -217,19 +217,19 @@ pub fn skinny_rows(rows: usize, lanes: usize, most: usize, min_groups: usize) ->
         .unwrap_or(1)
 }
 
-/// The skinny projections' pipeline constants (`NTOK`, `NORM`, `PAIRS`,
+/// The skinny projections' pipeline constants (`NTOK`, `NORM`, `STEPS`,
 /// `LANES`, `ROWS`, `SHUFFLE`; the tiled ones read none).
 fn skinny_consts(
     gpu: &Gpu,
-    ntok: u32,
-    norm_on: u32,
+    (ntok, norm_on): (u32, u32),
     lanes: usize,
     per_thread: usize,
+    swiglu: bool,
 ) -> [u32; MAX_CONSTS] {
     [
         ntok,
         norm_on,
-        u32::from(gpu.skinny_pairs),
+        u(gpu.steps_a_row(per_thread, swiglu)),
         u(lanes),
         u(per_thread),
         u(gpu.skinny_shuffle.min(lanes)),
@@ -369,7 +369,7 @@ fn project(
             Dispatch {
                 kernel,
                 vec4,
-                consts: skinny_consts(gpu, ntok, norm_on, lanes, per_thread),
+                consts: skinny_consts(gpu, (ntok, norm_on), lanes, per_thread, false),
                 args: proj_args(
                     n,
                     in_words,
@@ -441,7 +441,7 @@ fn swiglu_with(
         ds.push(Dispatch {
             kernel,
             vec4,
-            consts: skinny_consts(gpu, ntok, norm_on, lanes, per_thread),
+            consts: skinny_consts(gpu, (ntok, norm_on), lanes, per_thread, true),
             args: proj_args(
                 n,
                 in_words,

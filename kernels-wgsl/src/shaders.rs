@@ -244,7 +244,7 @@ impl Kernel {
     pub fn overrides(self) -> &'static [&'static str] {
         match self {
             Kernel::LinearSkinny | Kernel::SwigluSkinny => {
-                &["NTOK", "NORM", "PAIRS", "LANES", "ROWS", "SHUFFLE"]
+                &["NTOK", "NORM", "STEPS", "LANES", "ROWS", "SHUFFLE"]
             }
             Kernel::ExpertSplit => &["NQ", "D", "CAUSAL"],
             Kernel::CausalAttention => &["STAGED"],

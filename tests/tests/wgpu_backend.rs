@@ -507,13 +507,13 @@ fn wgpu_ops_match_the_cpu_reference() {
 fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
     // The skinny steps the adapter does not take by default.
     let Some(default) = backend() else { return };
-    let pairs = !default.gpu.skinny_pairs;
+    let steps = if default.gpu.skinny_steps == 1 { 2 } else { 1 };
     drop(default);
     let Some(b) = backend_with(&GpuOptions {
         storage: Some(Storage::F32),
         reduce: Some(Reduce::Workgroup),
         causal_staged: Some(true),
-        skinny_pairs: Some(pairs),
+        skinny_steps: Some(steps),
         shared_pass: Some(false),
         split_keys: Some(128),
         skinny_lanes: Some(128),
@@ -529,7 +529,7 @@ fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
         return;
     };
     assert!(b.name().ends_with("f32"), "{}", b.name());
-    assert_eq!(b.gpu.skinny_pairs, pairs);
+    assert_eq!(b.gpu.skinny_steps, steps);
     assert!(!b.gpu.shared_pass);
     assert_eq!(b.gpu.reduce, Reduce::Workgroup);
     let mut c = Checker::new(&b, 0xf32);
@@ -540,10 +540,54 @@ fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
         "a submit every 3 dispatches: {stats:?}"
     );
     let what = format!(
-        "f32 storage, workgroup reductions, staged causal scores, {} skinny steps, 32 to 128 lanes and four rows a thread, a pass an op, splits of 128 positions, the append through the split kernels, a submit every 3 dispatches",
-        if pairs { "paired" } else { "single" }
+        "f32 storage, workgroup reductions, staged causal scores, skinny steps of {steps}, 32 to 128 lanes and four rows a thread, a pass an op, splits of 128 positions, the append through the split kernels, a submit every 3 dispatches"
     );
     report(&c, &what);
+}
+
+/// Several weight loads a row a skinny lane in flight
+/// (`FASTSLOW_WGPU_SKINNY_STEPS`): 2, 4 and 8, in the adapter's storage and
+/// in f32, the small suite and rows long enough for full batches with a
+/// partial last one (512 words of 8 halves on 32 lanes: two full batches
+/// of 8; 172: a batch of 4 or 8 cut short), one and two rows a thread; the
+/// loads a thread holds capped at 16 (8 steps of one row, 4 of two rows or
+/// of gate and up, 2 of four).
+#[test]
+fn wgpu_skinny_steps_match_the_cpu_reference() {
+    for (storage, steps, rows) in [
+        (None, 2, 1),
+        (None, 4, 2),
+        (None, 8, 1),
+        (Some(Storage::F32), 8, 2),
+    ] {
+        let Some(b) = backend_with(&GpuOptions {
+            storage,
+            skinny_steps: Some(steps),
+            skinny_rows: Some(rows),
+            skinny_min_groups: Some(1),
+            ..GpuOptions::default()
+        }) else {
+            return;
+        };
+        assert_eq!(b.gpu.skinny_steps, steps);
+        assert_eq!(b.gpu.steps_a_row(1, false), steps);
+        assert_eq!(b.gpu.steps_a_row(2, true), steps.min(4));
+        assert_eq!(b.gpu.steps_a_row(4, true), steps.min(2));
+        let mut c = Checker::new(&b, 0x57e9);
+        small_suite(&mut c);
+        for n in [1, 4, 10] {
+            c.linear(n, 4096, 64, n == 4, Act::None);
+            c.linear(n, 1376, 40, false, Act::Silu);
+            c.linear_residual(n, 4096, 32);
+            c.swiglu(n, 1376, 24);
+            c.swiglu(n, 4096, 16);
+            c.rmsnorm_projection(n, 1376, 48, false);
+        }
+        report(
+            &c,
+            &format!("skinny steps of {steps}, up to {rows} rows a thread"),
+        );
+    }
 }
 
 /// The skinny projections' lane sums by subgroup shuffles
