@@ -547,19 +547,15 @@ fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
 
 /// Several weight loads a row a skinny lane in flight
 /// (`FASTSLOW_WGPU_SKINNY_STEPS`): 2, 4 and 8, in the adapter's storage and
-/// in f32, the small suite and rows long enough for full batches with a
-/// partial last one (512 words of 8 halves on 32 lanes: two full batches
-/// of 8; 172: a batch of 4 or 8 cut short), one and two rows a thread; the
-/// loads a thread holds capped at 16 (8 steps of one row, 4 of two rows or
-/// of gate and up, 2 of four).
+/// in f32, the small suite's projections and rows long enough for full
+/// batches with a partial last one (512 words of 8 halves on 32 lanes: two
+/// full batches of 8; 172: a batch of 4 or 8 cut short), one and two rows
+/// a thread; the loads a thread holds capped at 16 (8 steps of one row, 4
+/// of two rows or of gate and up, 2 of four). (Two steps, the GPU
+/// default, run in the f32 suite above on lavapipe.)
 #[test]
 fn wgpu_skinny_steps_match_the_cpu_reference() {
-    for (storage, steps, rows) in [
-        (None, 2, 1),
-        (None, 4, 2),
-        (None, 8, 1),
-        (Some(Storage::F32), 8, 2),
-    ] {
+    for (storage, steps, rows) in [(None, 4, 2), (None, 8, 1), (Some(Storage::F32), 8, 2)] {
         let Some(b) = backend_with(&GpuOptions {
             storage,
             skinny_steps: Some(steps),
@@ -574,7 +570,13 @@ fn wgpu_skinny_steps_match_the_cpu_reference() {
         assert_eq!(b.gpu.steps_a_row(2, true), steps.min(4));
         assert_eq!(b.gpu.steps_a_row(4, true), steps.min(2));
         let mut c = Checker::new(&b, 0x57e9);
-        small_suite(&mut c);
+        for n in [1, 4, 10, 17] {
+            for (in_f, out_f) in [(128, 256), (172, 64), (64, 172), (10, 7)] {
+                c.linear(n, in_f, out_f, n % 2 == 0, Act::Relu);
+            }
+            c.swiglu(n, 128, 344);
+            c.swiglu(n, 18, 30);
+        }
         for n in [1, 4, 10] {
             c.linear(n, 4096, 64, n == 4, Act::None);
             c.linear(n, 1376, 40, false, Act::Silu);
