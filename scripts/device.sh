@@ -18,7 +18,8 @@
 #                                 then expert tick and append at WGPU_HISTORY frames (40), the
 #                                 defaults and each of WGPU_VARIANTS (each after the f16 op checks
 #                                 under its switches), all WGPU_ROUNDS times (1) in turn, then
-#                                 CUDA (about 1-2 minutes a round)
+#                                 round 1's winners alone and merged against the defaults, twice
+#                                 (WGPU_SECOND=0: not), then CUDA (about 1-2 minutes a round)
 #   scripts/device.sh ab          prefill, append and expert on llama7b with programmatic
 #                                 dependent launch on and off (FASTSLOW_PDL), both
 #                                 tensor-core projection versions (FASTSLOW_TC), the
@@ -129,6 +130,23 @@ wgpu_variant() {
   [ "$1" = - ] || settings="FASTSLOW_WGPU_${1//,/ FASTSLOW_WGPU_}"
   tag=$(echo "$1" | tr 'A-Z_,' 'a-z-.' | tr -d '=')
   [ "$1" = - ] && tag=defaults
+}
+# One wgpu A/B bench of variant $1 (wgpu_variant's form), its files suffixed
+# $2: the f16 op checks under the variant's switches first, once a variant
+# (the f32 suite runs some of them on lavapipe in CI, the GPU's f16 path
+# nowhere else), then the expert tick and append at WGPU_HISTORY frames.
+wgpu_ab_bench() {
+  wgpu_variant "$1"
+  if [ -n "$settings" ] && [ ! -e "$OUT/wgpu_backend-ops-$tag.log" ]; then
+    env $settings "$bin/wgpu_backend" wgpu_ops_match_the_cpu_reference --exact --nocapture 2>&1 \
+      | grep -v XDG_RUNTIME | tee "$OUT/wgpu_backend-ops-$tag.log" | grep -E "op checks|passed|failed|panicked" | tail -3
+    [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+  fi
+  echo "=== wgpu, ${settings:-defaults} ($2)"
+  env $settings "$bin/fastslow" bench --backend wgpu $model --history "${WGPU_HISTORY:-40}" --stages "expert,append" --runs 50 \
+    --non-blocking false --json "$OUT/bench-wgpuab-$tag-$2.json" 2>&1 | grep -v INFO | tee "$OUT/bench-wgpuab-$tag-$2.log" \
+    | grep -E "^(expert|append)|host a run|on the device|rror"
+  [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
 }
 # ncu, as $ncu; false (the target fails) where the machine has none.
 find_ncu() {
@@ -305,22 +323,21 @@ PY
       # WGPU_ROUNDS=N: the defaults and every variant N times, in turn (run to
       # run spread); WGPU_HISTORY: the bench's frames (40; "40,100" both).
       for round in $(seq "${WGPU_ROUNDS:-1}"); do
-      for v in - ${WGPU_VARIANTS:-ROW_PAIRS=1}; do
-        wgpu_variant "$v"
-        if [ -n "$settings" ] && [ "$round" = 1 ]; then
-          # The f16 op checks under the variant's switches first (the f32 suite
-          # runs some of them on lavapipe in CI, the GPU's f16 path nowhere else).
-          env $settings "$bin/wgpu_backend" wgpu_ops_match_the_cpu_reference --exact --nocapture 2>&1 \
-            | grep -v XDG_RUNTIME | tee "$OUT/wgpu_backend-ops-$tag.log" | grep -E "op checks|passed|failed|panicked" | tail -3
-          [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+        for v in - ${WGPU_VARIANTS:-ROW_PAIRS=1}; do wgpu_ab_bench "$v" "r$round"; done
+      done
+      # The second round (WGPU_SECOND=0: none): round 1's winners
+      # (scripts/wgpuab-winners.py: a faster expert tick at every length, the
+      # append at most 3 % slower), the WGPU_SECOND_MOST (3) fastest alone and
+      # all of them merged, against the defaults, twice in turn.
+      if [ "${WGPU_SECOND:-1}" = 1 ]; then
+        winners=$(python3 scripts/wgpuab-winners.py --most "${WGPU_SECOND_MOST:-3}" "$OUT" ${WGPU_VARIANTS:-ROW_PAIRS=1})
+        echo "=== second round: round 1's winners ${winners:-(none)}" | tr '\n' ' '; echo
+        if [ -n "$winners" ]; then
+          for round in 1 2; do
+            for v in - $winners; do wgpu_ab_bench "$v" "s$round"; done
+          done
         fi
-        echo "=== wgpu, ${settings:-defaults} (round $round)"
-        env $settings "$bin/fastslow" bench --backend wgpu $model --history "${WGPU_HISTORY:-40}" --stages "expert,append" --runs 50 \
-          --non-blocking false --json "$OUT/bench-wgpuab-$tag-r$round.json" 2>&1 | grep -v INFO | tee "$OUT/bench-wgpuab-$tag-r$round.log" \
-          | grep -E "^(expert|append)|host a run|on the device|rror"
-        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
-      done
-      done
+      fi
       echo "=== cuda"
       "$bin/fastslow" bench --backend cuda $model --history "${WGPU_HISTORY:-40}" --stages "expert,append" --runs 50 --non-blocking false \
         --json "$OUT/bench-wgpuab-cuda.json" 2>&1 | grep -v INFO | tee "$OUT/bench-wgpuab-cuda.log" | grep -E "^(expert|append)|rror"
