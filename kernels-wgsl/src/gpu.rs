@@ -111,10 +111,13 @@ pub struct GpuOptions {
     /// The row attention's scores and P by subgroup shuffles within each
     /// key row's threads (`row_attention.wgsl`'s SHUFFLED: two barriers a
     /// block, no workgroup memory for them; the sum late), where a key
-    /// row's threads fit the adapter's least subgroup size and a workgroup
-    /// takes one row; only with subgroup reductions. `None`:
-    /// `FASTSLOW_WGPU_ROW_SHUFFLE=1` on, else off (session 17: not yet on
-    /// a GPU).
+    /// row's threads fit the adapter's least subgroup size and 16 lanes
+    /// ([`crate::ops::ROW_SHUFFLE_KEY_THREADS`]) and a workgroup takes one
+    /// row; only with subgroup reductions. `None`:
+    /// `FASTSLOW_WGPU_ROW_SHUFFLE=1` on, `=0` off, else on for GPU adapters
+    /// with subgroup reductions (the H100, session 18: the expert tick
+    /// 3.032 / 3.479 -> 2.859 / 3.183 ms at 40 / 100 frames, the append
+    /// 7.93 / 8.21 -> 7.76 / 8.12).
     pub row_shuffle: Option<bool>,
     /// The row attention's next block of keys loaded with this block's
     /// values (`row_attention.wgsl`'s PIPELINE: only the first block waits
@@ -774,10 +777,16 @@ impl Gpu {
             opts.skinny_shuffle
                 .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_SKINNY_SHUFFLE", false)),
         );
+        // On for GPU adapters with subgroups (the H100, session 18: the
+        // expert tick 3.032 / 3.479 -> 2.859 / 3.183 ms at 40 / 100 frames).
         let row_shuffle = shuffle_reach(
             "the row attention's scores",
-            opts.row_shuffle
-                .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_ROW_SHUFFLE", false)),
+            opts.row_shuffle.unwrap_or_else(|| {
+                env_switch(
+                    "FASTSLOW_WGPU_ROW_SHUFFLE",
+                    gpu_adapter && reduce == Reduce::Subgroup,
+                )
+            }),
         );
         let mut features = wgpu::Features::empty();
         if storage == Storage::F16 {

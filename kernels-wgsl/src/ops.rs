@@ -201,6 +201,12 @@ pub fn skinny_lanes(in_words: usize, least: usize, most: usize) -> usize {
         .unwrap_or(least)
 }
 
+/// The most threads a key row takes for the row attention's shuffles:
+/// `row_attention.wgsl`'s reduce-scatter spreads a thread's 16 partial dots
+/// over at most 16 lanes (f32 loads of head_dim 128 take 32 threads a key,
+/// and so the workgroup-memory path).
+pub const ROW_SHUFFLE_KEY_THREADS: usize = 16;
+
 /// The fewest workgroups a skinny projection keeps when its threads take
 /// several rows ([`skinny_rows`]) by default: about two an SM of a large GPU (132 on
 /// the H100 and H200), so that every SM streams weights.
@@ -674,7 +680,9 @@ fn row_attention(
     // A key row's threads (head_dim over the load's values) within one
     // subgroup for the shuffles.
     let key_threads = g.head_dim / if vec4 { width } else { 1 };
-    let shuffled = rows_a_group == 1 && key_threads <= gpu.row_shuffle;
+    let shuffled = rows_a_group == 1
+        && key_threads <= gpu.row_shuffle
+        && key_threads <= ROW_SHUFFLE_KEY_THREADS;
     gpu.run(&[Dispatch {
         kernel,
         vec4,
