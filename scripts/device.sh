@@ -161,6 +161,8 @@ vulkan_setup() {
   local icd=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
   [ -e "$icd" ] && export VK_DRIVER_FILES=$icd
   export WGPU_BACKEND=vulkan
+  # A wgpu test here that finds no adapter fails, never skips.
+  export FASTSLOW_REQUIRE_WGPU=1
 }
 # DEVICE_BUDGET=S: a target whose usual time (below; 0 where not known) no
 # longer fits in the S seconds from the script's start is skipped, so that a

@@ -25,17 +25,21 @@ fn required() -> bool {
 }
 
 /// The backend with `opts`, or `None` (after saying so) where there is no
-/// adapter and none is required.
+/// adapter and none is required. An adapter whose device fails (lost, or
+/// refusing the limits) is a failure, never a skip: on the H100 a lost
+/// device once turned eleven tests into skips (session 18).
 fn backend_with(opts: &GpuOptions) -> Option<WgpuBackend> {
     match WgpuBackend::with_options(opts) {
         Ok(b) => Some(b),
         Err(e) if required() => {
             panic!("no usable wgpu adapter, and CI or FASTSLOW_REQUIRE_WGPU=1 requires one: {e}")
         }
-        Err(e) => {
+        // WgpuError::NoAdapter's text.
+        Err(e) if e.to_string().contains("no wgpu adapter") => {
             println!("SKIPPED: no wgpu adapter ({e})");
             None
         }
+        Err(e) => panic!("the wgpu adapter is there but its device failed: {e}"),
     }
 }
 
