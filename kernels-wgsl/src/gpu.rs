@@ -63,6 +63,14 @@ pub struct GpuOptions {
     /// ms, session 9; 4 and 8 not yet on a GPU, session 18) and 1 on CPU
     /// adapters (lavapipe: 5-40 % slower with two).
     pub skinny_steps: Option<usize>,
+    /// The same for projections of fewer than
+    /// [`GpuOptions::skinny_min_groups`] workgroups (the expert's o_proj and
+    /// down: 128 workgroups, one an SM of a large GPU), where the grid
+    /// cannot hide a lane's round trips; `None`:
+    /// `FASTSLOW_WGPU_SKINNY_STEPS_FEW`, else [`GpuOptions::skinny_steps`]
+    /// (session 18: 4 and 8 everywhere were slower on the H100, the
+    /// wide grids' occupancy the likely cost; this split not yet on a GPU).
+    pub skinny_steps_few: Option<usize>,
     /// Causal attention of up to 16 rows (the append) takes the expert
     /// attention's split kernels with a causal mask (else a workgroup a
     /// (row, head)); `None`: `FASTSLOW_WGPU_APPEND_SPLIT=1` on, else off
@@ -413,6 +421,8 @@ pub struct Gpu {
     /// The skinny projections' weight loads in flight a row
     /// ([`GpuOptions::skinny_steps`]).
     pub skinny_steps: usize,
+    /// ([`GpuOptions::skinny_steps_few`]).
+    pub skinny_steps_few: usize,
     /// Short causal attention through the split kernels
     /// ([`GpuOptions::append_split`]).
     pub append_split: bool,
@@ -668,6 +678,13 @@ impl Gpu {
             },
             &[1, 2, 4, 8],
         )?;
+        let skinny_steps_few = one_of(
+            opts.skinny_steps_few,
+            "skinny_steps_few",
+            "FASTSLOW_WGPU_SKINNY_STEPS_FEW",
+            skinny_steps,
+            &[1, 2, 4, 8],
+        )?;
         let append_split = opts
             .append_split
             .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_APPEND_SPLIT", false));
@@ -912,7 +929,7 @@ impl Gpu {
             }
         );
         tracing::info!(
-            "wgpu projection loads: {}; skinny steps: up to {skinny_steps} loads a row a lane in flight (FASTSLOW_WGPU_SKINNY_STEPS); causal scores {}",
+            "wgpu projection loads: {}; skinny steps: up to {skinny_steps} loads a row a lane in flight, {skinny_steps_few} on grids of fewer than {skinny_min_groups} workgroups (FASTSLOW_WGPU_SKINNY_STEPS, FASTSLOW_WGPU_SKINNY_STEPS_FEW); causal scores {}",
             match vector_load {
                 Load::Packed8 => "16 bytes, 8 packed halves (the adapter has SHADER_F16_IN_F32)",
                 _ if storage == Storage::F16 => {
@@ -981,6 +998,7 @@ impl Gpu {
             vector_load,
             causal_staged,
             skinny_steps,
+            skinny_steps_few,
             append_split,
             row_causal,
             row_expert,
@@ -1061,6 +1079,7 @@ impl Gpu {
             vector_load: self.vector_load,
             causal_staged: self.causal_staged,
             skinny_steps: self.skinny_steps,
+            skinny_steps_few: self.skinny_steps_few,
             append_split: self.append_split,
             row_causal: self.row_causal,
             row_expert: self.row_expert,
@@ -1647,11 +1666,17 @@ impl Gpu {
     }
 
     /// Weight loads a row a skinny lane issues at once for `per_thread`
-    /// rows (`swiglu`: gate and up rows each): [`GpuOptions::skinny_steps`],
-    /// halved until a thread holds at most 16 loads.
-    pub fn steps_a_row(&self, per_thread: usize, swiglu: bool) -> usize {
+    /// rows (`swiglu`: gate and up rows each) in a grid of `workgroups`:
+    /// [`GpuOptions::skinny_steps`] ([`GpuOptions::skinny_steps_few`] under
+    /// [`GpuOptions::skinny_min_groups`] workgroups), halved until a thread
+    /// holds at most 16 loads.
+    pub fn steps_a_row(&self, per_thread: usize, swiglu: bool, workgroups: usize) -> usize {
         let rows = per_thread * if swiglu { 2 } else { 1 };
-        let mut steps = self.skinny_steps;
+        let mut steps = if workgroups < self.skinny_min_groups {
+            self.skinny_steps_few
+        } else {
+            self.skinny_steps
+        };
         while steps > 1 && steps * rows > 16 {
             steps /= 2;
         }

@@ -228,14 +228,14 @@ pub fn skinny_rows(rows: usize, lanes: usize, most: usize, min_groups: usize) ->
 fn skinny_consts(
     gpu: &Gpu,
     (ntok, norm_on): (u32, u32),
-    lanes: usize,
-    per_thread: usize,
+    (rows, lanes, per_thread): (usize, usize, usize),
     swiglu: bool,
 ) -> [u32; MAX_CONSTS] {
+    let workgroups = rows.div_ceil(128 / lanes * per_thread);
     [
         ntok,
         norm_on,
-        u(gpu.steps_a_row(per_thread, swiglu)),
+        u(gpu.steps_a_row(per_thread, swiglu, workgroups)),
         u(lanes),
         u(per_thread),
         u(gpu.skinny_shuffle.min(lanes)),
@@ -375,7 +375,7 @@ fn project(
             Dispatch {
                 kernel,
                 vec4,
-                consts: skinny_consts(gpu, (ntok, norm_on), lanes, per_thread, false),
+                consts: skinny_consts(gpu, (ntok, norm_on), (c.rows, lanes, per_thread), false),
                 args: proj_args(
                     n,
                     in_words,
@@ -447,7 +447,7 @@ fn swiglu_with(
         ds.push(Dispatch {
             kernel,
             vec4,
-            consts: skinny_consts(gpu, (ntok, norm_on), lanes, per_thread, true),
+            consts: skinny_consts(gpu, (ntok, norm_on), (len, lanes, per_thread), true),
             args: proj_args(
                 n,
                 in_words,

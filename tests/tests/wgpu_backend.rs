@@ -555,24 +555,36 @@ fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
 /// batches with a partial last one (512 words of 8 halves on 32 lanes: two
 /// full batches of 8; 172: a batch of 4 or 8 cut short), one and two rows
 /// a thread; the loads a thread holds capped at 16 (8 steps of one row, 4
-/// of two rows or of gate and up, 2 of four). (Two steps, the GPU
-/// default, run in the f32 suite above on lavapipe.)
+/// of two rows or of gate and up, 2 of four); and 8 steps only on the
+/// grids of fewer than 256 workgroups (`FASTSLOW_WGPU_SKINNY_STEPS_FEW`:
+/// every shape here but the 4096-row ones). (Two steps, the GPU default,
+/// run in the f32 suite above on lavapipe.)
 #[test]
 fn wgpu_skinny_steps_match_the_cpu_reference() {
-    for (storage, steps, rows) in [(None, 4, 2), (None, 8, 1), (Some(Storage::F32), 8, 2)] {
+    // (storage, steps, steps on few workgroups, rows a thread, the fewest
+    // workgroups of a wide grid)
+    for (storage, steps, few, rows, min_groups) in [
+        (None, 4, 4, 2, 1),
+        (None, 1, 8, 1, 256),
+        (Some(Storage::F32), 8, 8, 2, 1),
+    ] {
         let Some(b) = backend_with(&GpuOptions {
             storage,
             skinny_steps: Some(steps),
+            skinny_steps_few: Some(few),
             skinny_rows: Some(rows),
-            skinny_min_groups: Some(1),
+            skinny_min_groups: Some(min_groups),
             ..GpuOptions::default()
         }) else {
             return;
         };
-        assert_eq!(b.gpu.skinny_steps, steps);
-        assert_eq!(b.gpu.steps_a_row(1, false), steps);
-        assert_eq!(b.gpu.steps_a_row(2, true), steps.min(4));
-        assert_eq!(b.gpu.steps_a_row(4, true), steps.min(2));
+        assert_eq!((b.gpu.skinny_steps, b.gpu.skinny_steps_few), (steps, few));
+        let wide = 1000;
+        assert_eq!(b.gpu.steps_a_row(1, false, wide), steps);
+        assert_eq!(b.gpu.steps_a_row(2, true, wide), steps.min(4));
+        assert_eq!(b.gpu.steps_a_row(4, true, wide), steps.min(2));
+        let on_few = if min_groups > 1 { few } else { steps };
+        assert_eq!(b.gpu.steps_a_row(1, false, 128), on_few);
         let mut c = Checker::new(&b, 0x57e9);
         for n in [1, 4, 10, 17] {
             for (in_f, out_f) in [(128, 256), (172, 64), (64, 172), (10, 7)] {
@@ -585,13 +597,17 @@ fn wgpu_skinny_steps_match_the_cpu_reference() {
             c.linear(n, 4096, 64, n == 4, Act::None);
             c.linear(n, 1376, 40, false, Act::Silu);
             c.linear_residual(n, 4096, 32);
+            // 4096 rows of 32 lanes: 1024 workgroups, the wide grid's steps.
+            c.linear(n, 512, 4096, false, Act::None);
             c.swiglu(n, 1376, 24);
             c.swiglu(n, 4096, 16);
             c.rmsnorm_projection(n, 1376, 48, false);
         }
         report(
             &c,
-            &format!("skinny steps of {steps}, up to {rows} rows a thread"),
+            &format!(
+                "skinny steps of {steps} ({few} on few workgroups), up to {rows} rows a thread"
+            ),
         );
     }
 }
