@@ -297,11 +297,11 @@ pub struct Dispatch<'a> {
     /// [`Gpu::vector_load`]'s values).
     pub vec4: bool,
     /// Values of the kernel's pipeline constants ([`Kernel::overrides`]):
-    /// the token count, the fused norm, the paired steps, the lanes a row,
-    /// the rows a thread and the butterfly's lanes of the skinny
-    /// projections, the query count and head_dim of the expert attention,
-    /// the causal attention's staging, the row attention's loads; unused
-    /// elsewhere.
+    /// the token count, the fused norm, the loads in flight a row, the
+    /// lanes a row, the rows a thread and the butterfly's lanes of the
+    /// skinny projections, the query count and head_dim of the expert
+    /// attention, the causal attention's staging, the row attention's
+    /// loads, late sum, shuffles and early keys; unused elsewhere.
     pub consts: [u32; MAX_CONSTS],
     pub args: Vec<u32>,
     pub bufs: Vec<&'a Buf>,
