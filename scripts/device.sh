@@ -14,6 +14,9 @@
 #                                 space-separated list of FASTSLOW_WGPU_ settings without the
 #                                 prefix, e.g. "SPLIT_KEYS=24"; about 7 minutes; WGPU_QUICK=1: no
 #                                 opbench and no prefill, for a short call)
+#   scripts/device.sh wgpuops     the wgpu kernels alone at llama7b's shapes (opbench) and the
+#                                 expert tick's and append's device time by dispatch, at the
+#                                 defaults (about 1-2 minutes)
 #   scripts/device.sh wgpuab      a short wgpu A/B: the row attention's op checks on the GPU,
 #                                 then expert tick and append at WGPU_HISTORY frames (40), the
 #                                 defaults and each of WGPU_VARIANTS (each after the f16 op checks
@@ -304,7 +307,7 @@ PY
       #   APPEND_SPLIT=1       the append's causal attention through the split
       #                        kernels (sessions 8-10; a workgroup a (row, head) since 11)
       # A variant may join several settings with commas (SPLIT_KEYS=24,SKINNY_MIN_LANES=16).
-      for v in ${WGPU_VARIANTS:-ROW_LOADS=8 ROW_LOADS=4 SKINNY_ROWS_SHORT=4 SUBMIT_EVERY=16 SUBMIT_EVERY=32 SKINNY_ROWS=1 ROW_PAIRS=1 ROW_CAUSAL=0,ROW_EXPERT=0 SKINNY_LANES=64 SKINNY_MIN_LANES=32 SKINNY_PAIRS=0 SHARED_PASS=0}; do
+      for v in ${WGPU_VARIANTS:-ROW_LOADS=8 ROW_LOADS=4 SKINNY_ROWS_SHORT=4 SUBMIT_EVERY=16 SUBMIT_EVERY=32 SKINNY_ROWS=1 ROW_PAIRS=1 ROW_CAUSAL=0,ROW_EXPERT=0 SKINNY_LANES=64 SKINNY_MIN_LANES=32 SKINNY_STEPS=1 SHARED_PASS=0}; do
         wgpu_variant "$v"
         echo "=== opbench, then the expert tick and append, with $settings"
         [ "${WGPU_QUICK:-0}" = 1 ] || env $settings SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
@@ -315,6 +318,20 @@ PY
       done
       # (The causal attention's staged scores, FASTSLOW_WGPU_CAUSAL_STAGED=1, were
       # slower on the H200 in session 8 and are off; the op checks still run them.)
+      ;;
+    wgpuops)
+      # Where the wgpu expert tick's time goes at the defaults, without the
+      # suite or the variants: each WGSL kernel alone at llama7b's shapes
+      # (opbench, device timestamps), then the tick's and the append's
+      # device time by dispatch (FASTSLOW_WGPU_PROFILE: inflated by its
+      # timestamps, shares only).
+      vulkan_setup
+      llama7b_model
+      SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME | tee "$OUT/opbench-llama7b-wgpu.txt"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      FASTSLOW_WGPU_PROFILE=1 "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages "expert,append" \
+        --runs 10 --warmup 3 --non-blocking false 2>&1 | grep -v INFO | tee "$OUT/profile-llama7b-wgpu.log" | head -90
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     wgpuab)
       vulkan_setup
