@@ -18,11 +18,13 @@
 #                                 expert tick's and append's device time by dispatch, at the
 #                                 defaults (about 1-2 minutes)
 #   scripts/device.sh wgpuab      a short wgpu A/B: the row attention's op checks on the GPU,
-#                                 then expert tick and append at WGPU_HISTORY frames (40), the
-#                                 defaults and each of WGPU_VARIANTS (each after the f16 op checks
-#                                 under its switches), all WGPU_ROUNDS times (1) in turn, then
+#                                 the CUDA expert tick and append, then the wgpu ones at
+#                                 WGPU_HISTORY frames (40), the defaults and each of
+#                                 WGPU_VARIANTS (each after the f16 op checks under its
+#                                 switches), all WGPU_ROUNDS times (1) in turn, then
 #                                 round 1's winners alone and merged against the defaults, twice
-#                                 (WGPU_SECOND=0: not), then CUDA (about 1-2 minutes a round)
+#                                 (WGPU_SECOND=0: not); CUDA first (about 20 s a variant and round
+#                                 at two lengths with its op checks)
 #   scripts/device.sh ab          prefill, append and expert on llama7b with programmatic
 #                                 dependent launch on and off (FASTSLOW_PDL), both
 #                                 tensor-core projection versions (FASTSLOW_TC), the
@@ -339,6 +341,12 @@ PY
       "$bin/wgpu_backend" wgpu_attention_by_row --nocapture --test-threads 1 2>&1 | grep -v XDG_RUNTIME \
         | tee "$OUT/wgpu_backend-row.log" | grep -E "op checks|passed|failed|panicked" | tail -4
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      # CUDA first, so that a call cut off by its limit still has the ratios'
+      # denominator (session 18's lost it).
+      echo "=== cuda"
+      "$bin/fastslow" bench --backend cuda $model --history "${WGPU_HISTORY:-40}" --stages "expert,append" --runs 50 --non-blocking false \
+        --json "$OUT/bench-wgpuab-cuda.json" 2>&1 | grep -v INFO | tee "$OUT/bench-wgpuab-cuda.log" | grep -E "^(expert|append)|rror"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       # WGPU_ROUNDS=N: the defaults and every variant N times, in turn (run to
       # run spread); WGPU_HISTORY: the bench's frames (40; "40,100" both).
       for round in $(seq "${WGPU_ROUNDS:-1}"); do
@@ -357,10 +365,6 @@ PY
           done
         fi
       fi
-      echo "=== cuda"
-      "$bin/fastslow" bench --backend cuda $model --history "${WGPU_HISTORY:-40}" --stages "expert,append" --runs 50 --non-blocking false \
-        --json "$OUT/bench-wgpuab-cuda.json" 2>&1 | grep -v INFO | tee "$OUT/bench-wgpuab-cuda.log" | grep -E "^(expert|append)|rror"
-      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     ab)
       llama7b_model
