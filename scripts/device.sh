@@ -179,7 +179,8 @@ usual_seconds() {
     cudaprofile) echo 45 ;;
     stacktrace) echo 90 ;;
     expertncu) echo 90 ;;
-    wgpuab) set -- - ${WGPU_VARIANTS:-one}; echo $((35 + (25 + 10 * $(echo "${WGPU_HISTORY:-40}" | tr ',' ' ' | wc -w)) * $# * ${WGPU_ROUNDS:-1})) ;;
+    # (Session 18, an H100: about 23 s a variant at two lengths with its op checks.)
+    wgpuab) set -- - ${WGPU_VARIANTS:-one}; echo $((60 + (9 + 7 * $(echo "${WGPU_HISTORY:-40}" | tr ',' ' ' | wc -w)) * $# * ${WGPU_ROUNDS:-1})) ;;
     *) echo 0 ;;
   esac
 }
