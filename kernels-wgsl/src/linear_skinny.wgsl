@@ -11,6 +11,8 @@
 // tokens (a pipeline constant) and each of its rows, the partial dot
 // product over k = l, l + LANES, ...; the LANES partials of each (row,
 // token) are summed from workgroup memory by one thread, a row at a time.
+// A lane takes its k-steps STEPS at a time (`wbatch`: every weight load of
+// the batch issued before any is used; see STEPS below).
 //
 // The accumulators are the four named vec4s of `Acc` (tokens 4 q .. 4 q + 3
 // in `a{q}`), updated by straight-line code in which every token past NTOK
