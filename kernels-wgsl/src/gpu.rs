@@ -120,8 +120,8 @@ pub struct GpuOptions {
     /// key row's threads (`row_attention.wgsl`'s SHUFFLED: two barriers a
     /// block, no workgroup memory for them; the sum late), where a key
     /// row's threads fit the adapter's least subgroup size and 16 lanes
-    /// ([`crate::ops::ROW_SHUFFLE_KEY_THREADS`]) and a workgroup takes one
-    /// row; only with subgroup reductions. `None`:
+    /// ([`crate::ops::ROW_SHUFFLE_KEY_THREADS`]), at one row a workgroup or
+    /// two ([`GpuOptions::row_pairs`]); only with subgroup reductions. `None`:
     /// `FASTSLOW_WGPU_ROW_SHUFFLE=1` on, `=0` off, else on for GPU adapters
     /// with subgroup reductions (the H100, session 18: the expert tick
     /// 3.032 / 3.479 -> 2.859 / 3.183 ms at 40 / 100 frames, the append

@@ -680,9 +680,7 @@ fn row_attention(
     // A key row's threads (head_dim over the load's values) within one
     // subgroup for the shuffles.
     let key_threads = g.head_dim / if vec4 { width } else { 1 };
-    let shuffled = rows_a_group == 1
-        && key_threads <= gpu.row_shuffle
-        && key_threads <= ROW_SHUFFLE_KEY_THREADS;
+    let shuffled = key_threads <= gpu.row_shuffle && key_threads <= ROW_SHUFFLE_KEY_THREADS;
     gpu.run(&[Dispatch {
         kernel,
         vec4,

@@ -48,9 +48,10 @@
 // the shares are summed once after the last block; a block then waits at 4
 // barriers, not 6 (the max's closing one and the sum's two replaced by the
 // one that publishes P).
-// With SHUFFLED = 1 (`FASTSLOW_WGPU_ROW_SHUFFLE`; the host sets it only at
-// one row a workgroup, with subgroups, and where a key row's TPK threads
-// fit the adapter's least subgroup size) a block needs neither `part` nor
+// With SHUFFLED = 1 (`FASTSLOW_WGPU_ROW_SHUFFLE`; the host sets it only
+// with subgroups, and where a key row's TPK threads fit the adapter's
+// least subgroup size and 16 lanes; one row or two a workgroup, each row
+// its own scatter, max and P.V over the same loads) a block needs neither `part` nor
 // `ps`: a reduce-scatter of the TPK lanes of each key group
 // (`scatter_scores`, 8 + 4 + 2 + 1 shuffles at 16) leaves lane s with the
 // score of the group's pass-s key, the max is one `wg_max` (the block's
@@ -104,8 +105,8 @@ struct Params {
 override LOADS: u32 = 16u;
 // 1: the softmax's sum once at the end, not a block (see the header).
 override LATE_SUM: u32 = 0u;
-// 1: a block's scores and P by subgroup shuffles (see the header); one
-// row a workgroup, the sum late, TPK lanes within a subgroup.
+// 1: a block's scores and P by subgroup shuffles (see the header); the
+// sum late, TPK lanes within a subgroup.
 override SHUFFLED: u32 = 0u;
 // 1: the next block's keys are loaded with this block's values, in flight
 // during this block's softmax and P.V (see the header).
@@ -462,6 +463,32 @@ fn group_p(pk: f32, base: u32, np: u32) -> Dots {
     return p;
 }
 
+// A row's running softmax: its max, this thread's share of the sum (the
+// late sum), its P.V.
+struct Running {
+    m: f32,
+    l: f32,
+    o: Out,
+}
+
+// One shuffled block of one row: the block's max of the scores (`sum`:
+// this lane's key's, where `visible_key`) by wg_max, this lane's P, and
+// every thread's P.V over its keys with the P from its group's lanes.
+fn shuffled_step(r: Running, sum: f32, visible_key: bool, vs: Loads, lid: u32, ln: Lanes, s: u32, np: u32) -> Running {
+    var sc = NEG;
+    if (visible_key) {
+        sc = sum;
+    }
+    let m_new = max(r.m, wg_max(lid, ln, sc));
+    let alpha = exp(r.m - m_new);
+    var pk = 0.0;
+    if (visible_key) {
+        pk = exp(sc - m_new);
+    }
+    let pg = group_p(pk, lane_index(ln) - s, np);
+    return Running(m_new, r.l * alpha + pk, block_pv(r.o, alpha, vs, pg, np));
+}
+
 // Cache positions row `row` sees.
 fn cache_keys(row: u32) -> u32 {
     var nc = p.start;
@@ -555,32 +582,38 @@ fn row_attention(
     if (PIPELINE != 0u) {
         keys = block_loads(ks, 0u, kp, s, kpp, np, false);
     }
+    // With two rows (R1: the second row's index, 0 at one row, so that
+    // the arrays' constant index stays in bounds) each loaded key and value
+    // serves both: the L2 reads of a head's cache halve.
+    const R1 = min(1u, ROWS - 1u);
     for (var b0 = 0u; SHUFFLED != 0u && b0 < ks.nk; b0 += kb) {
         if (PIPELINE == 0u) {
             keys = block_loads(ks, b0, kp, s, kpp, np, false);
         }
-        let dots = block_partials(0u, keys, s, np);
+        let dots0 = block_partials(0u, keys, s, np);
+        var dots1 = dots0;
+        if (ROWS > 1u) {
+            dots1 = block_partials(R1, keys, s, np);
+        }
         let vs = block_loads(ks, b0, kp, s, kpp, np, true);
         if (PIPELINE != 0u && b0 + kb < ks.nk) {
             keys = block_loads(ks, b0 + kb, kp, s, kpp, np, false);
         }
-        let sum = scatter_scores(dots, s, tpk);
         // Lane s of group kp holds key s KPP + kp of the block.
-        let visible_key = s < np && b0 + s * kpp + kp < nk[0];
-        var sc = NEG;
-        if (visible_key) {
-            sc = sum;
+        let key = b0 + s * kpp + kp;
+        let here = s < np;
+        let sum0 = scatter_scores(dots0, s, tpk);
+        var st = shuffled_step(Running(m[0], l[0], o[0]), sum0, here && key < nk[0], vs, lid, ln, s, np);
+        m[0] = st.m;
+        l[0] = st.l;
+        o[0] = st.o;
+        if (ROWS > 1u) {
+            let sum1 = scatter_scores(dots1, s, tpk);
+            st = shuffled_step(Running(m[R1], l[R1], o[R1]), sum1, here && key < nk[R1], vs, lid, ln, s, np);
+            m[R1] = st.m;
+            l[R1] = st.l;
+            o[R1] = st.o;
         }
-        let m_new = max(m[0], wg_max(lid, ln, sc));
-        let alpha = exp(m[0] - m_new);
-        var pk = 0.0;
-        if (visible_key) {
-            pk = exp(sc - m_new);
-        }
-        l[0] = l[0] * alpha + pk;
-        let pg = group_p(pk, lane_index(ln) - s, np);
-        o[0] = block_pv(o[0], alpha, vs, pg, np);
-        m[0] = m_new;
     }
     for (var b0 = 0u; SHUFFLED == 0u && b0 < ks.nk; b0 += kb) {
         if (PIPELINE == 0u) {

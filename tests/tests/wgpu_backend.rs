@@ -296,6 +296,26 @@ fn wgpu_attention_by_row_matches_the_cpu_reference() {
             shuffle: true,
             ..base
         },
+        // Two rows a workgroup by shuffles: each row its own scatter and
+        // max over the same loads (odd row counts leave a second row empty).
+        RowCase {
+            pairs: true,
+            shuffle: true,
+            ..base
+        },
+        RowCase {
+            storage: f32s,
+            pairs: true,
+            loads: 4,
+            shuffle: true,
+            ..base
+        },
+        RowCase {
+            pairs: true,
+            shuffle: true,
+            pipeline: true,
+            ..base
+        },
         // The next block's keys early: blocks of 128, 64 and 32 keys
         // (several blocks a row at every length here), each path.
         RowCase {
