@@ -466,6 +466,20 @@ fn wgpu_refuses_out_of_range_options() {
         ),
         (
             GpuOptions {
+                skinny_steps: Some(3),
+                ..GpuOptions::default()
+            },
+            "skinny_steps (FASTSLOW_WGPU_SKINNY_STEPS) 3: 1, 2, 4 or 8",
+        ),
+        (
+            GpuOptions {
+                skinny_steps_few: Some(16),
+                ..GpuOptions::default()
+            },
+            "skinny_steps_few (FASTSLOW_WGPU_SKINNY_STEPS_FEW) 16: 1, 2, 4 or 8",
+        ),
+        (
+            GpuOptions {
                 row_loads: Some(5),
                 ..GpuOptions::default()
             },
