@@ -231,7 +231,7 @@ fn skinny_consts(
     (rows, lanes, per_thread): (usize, usize, usize),
     swiglu: bool,
 ) -> [u32; MAX_CONSTS] {
-    let workgroups = rows.div_ceil(128 / lanes * per_thread);
+    let workgroups = skinny_workgroups(rows, lanes, per_thread);
     [
         ntok,
         norm_on,
@@ -242,12 +242,18 @@ fn skinny_consts(
     ]
 }
 
+/// Workgroups of a skinny projection over `rows` weight rows: one for each
+/// `128 / lanes` row groups of `per_thread` rows.
+fn skinny_workgroups(rows: usize, lanes: usize, per_thread: usize) -> usize {
+    rows.div_ceil(128 / lanes * per_thread)
+}
+
 /// The grid of a projection of `n` tokens over `rows` weight rows: for the
 /// skinny kernels a workgroup of 128 threads for each `128 / lanes` row
 /// groups of `per_thread` rows (neither is read for the tiled ones).
 fn proj_grid(gpu: &Gpu, n: usize, rows: usize, lanes: usize, per_thread: usize) -> [u32; 3] {
     if n <= SKINNY_MAX_TOKENS {
-        gpu.grid(rows.div_ceil(128 / lanes * per_thread) as u64)
+        gpu.grid(skinny_workgroups(rows, lanes, per_thread) as u64)
     } else {
         [u(rows.div_ceil(64)), u(n.div_ceil(64)), 1]
     }
@@ -678,7 +684,7 @@ fn row_attention(
         (false, _) => (Kernel::RowAttention, 1),
     };
     // A key row's threads (head_dim over the load's values) within one
-    // subgroup for the shuffles.
+    // subgroup and the scatter's 16 lanes for the shuffles.
     let key_threads = g.head_dim / if vec4 { width } else { 1 };
     let shuffled = key_threads <= gpu.row_shuffle && key_threads <= ROW_SHUFFLE_KEY_THREADS;
     gpu.run(&[Dispatch {
