@@ -216,10 +216,9 @@ pub const SKINNY_MIN_GROUPS: usize = 256;
 /// most of 4, 2 and 1 up to `most` that leave `rows` rows at least
 /// `min_groups` workgroups of `128 / lanes` row groups (1 where none does).
 pub fn skinny_rows(rows: usize, lanes: usize, most: usize, min_groups: usize) -> usize {
-    let groups = 128 / lanes;
     [4, 2]
         .into_iter()
-        .find(|&r| r <= most && rows.div_ceil(groups * r) >= min_groups)
+        .find(|&r| r <= most && skinny_workgroups(rows, lanes, r) >= min_groups)
         .unwrap_or(1)
 }
 
