@@ -14,6 +14,8 @@
 #                                 space-separated list of FASTSLOW_WGPU_ settings without the
 #                                 prefix, e.g. "SPLIT_KEYS=24"; about 7 minutes; WGPU_QUICK=1: no
 #                                 opbench and no prefill, for a short call)
+#   scripts/device.sh wgpusuite   the wgpu suite on the GPU, each test in its own process, then
+#                                 all in one (about 2-3 minutes)
 #   scripts/device.sh wgpuops     the wgpu kernels alone at llama7b's shapes (opbench) and the
 #                                 expert tick's and append's device time by dispatch, at the
 #                                 defaults (about 1-2 minutes)
@@ -321,6 +323,23 @@ PY
       done
       # (The causal attention's staged scores, FASTSLOW_WGPU_CAUSAL_STAGED=1, were
       # slower on the H200 in session 8 and are off; the op checks still run them.)
+      ;;
+    wgpusuite)
+      # The wgpu suite on the GPU, each test in its own process (a device
+      # lost in one then fails only that one: session 18's H100 lost it
+      # after the f32 suite and the tests after it could not open one), then
+      # the whole suite in one process.
+      vulkan_setup
+      for t in $("$bin/wgpu_backend" --list 2>/dev/null | sed -n 's/: test$//p'); do
+        echo "=== $t"
+        timeout 120 "$bin/wgpu_backend" "$t" --exact --nocapture --test-threads 1 2>&1 | grep -v XDG_RUNTIME \
+          | tee "$OUT/wgpu-suite-$t.log" | grep -E "op checks|passed|failed|panicked|SKIPPED|lost|mm" | tail -4
+        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      done
+      echo "=== the whole suite in one process"
+      timeout 240 "$bin/wgpu_backend" --nocapture --test-threads 1 2>&1 | grep -v XDG_RUNTIME \
+        | tee "$OUT/wgpu-suite.log" | grep -E "^test |test result|panicked|lost" | tail -24
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     wgpuops)
       # Where the wgpu expert tick's time goes at the defaults, without the
