@@ -205,6 +205,16 @@ pub struct GpuOptions {
     /// `FASTSLOW_WGPU_SUBMIT_GROW=1` on, `=0` off (every N), unset on
     /// except on a CPU adapter.
     pub submit_grow: Option<bool>,
+    /// Argument blocks kept in the argument buffer by their contents: a
+    /// dispatch whose block is there already binds it where it is, and only
+    /// new blocks are written (at the next submit), so that a run repeated
+    /// with the same arguments (the expert tick: its visible length is read
+    /// on the device) writes none after the first, and no submit's write
+    /// waits for the previous submit's reads of the buffer. When the buffer
+    /// is full the host submits, waits for the device and starts it over.
+    /// `None`: `FASTSLOW_WGPU_ARGS_KEPT=1` on, else off (session 18: not
+    /// yet on a GPU).
+    pub args_kept: Option<bool>,
     /// A device timestamp after every dispatch of each timed run
     /// ([`Gpu::timestamp_start`] .. [`Gpu::timestamp_end`]), summed by
     /// kernel, grid and bound bytes ([`Gpu::profile_take`]): where a tick's device time
@@ -212,11 +222,15 @@ pub struct GpuOptions {
     /// Needs `TIMESTAMP_QUERY_INSIDE_PASSES` (an error otherwise). `None`:
     /// `FASTSLOW_WGPU_PROFILE=1` on, else off.
     pub profile: Option<bool>,
+    /// Bytes of the argument ring (at least [`ARGS_WINDOW`]); `None`: 1 MiB.
+    /// Small rings are for tests of what happens when it fills.
+    pub args_ring: Option<u64>,
 }
 
 /// Bytes of one argument block (the binding window of the argument ring).
 pub const ARGS_WINDOW: u64 = 4096;
-/// Bytes of the argument ring; when full, the pending work is submitted.
+/// Bytes of the argument ring by default; when full, the pending work is
+/// submitted ([`GpuOptions::args_ring`]).
 const ARGS_RING: u64 = 1 << 20;
 /// Writes bytes `at..at + piece.len()` of a tensor's storage encoding into
 /// `piece`; an error says what was wrong with the source.
@@ -325,6 +339,13 @@ struct Recorder {
     encoder: Option<wgpu::CommandEncoder>,
     /// Host copy of the argument ring's used part, written before each submit.
     args: Vec<u8>,
+    /// With [`GpuOptions::args_kept`]: the offset of every block in `args`
+    /// (a mirror of the buffer's used part, kept across submits), and the
+    /// first byte not yet written to the device.
+    kept: HashMap<Vec<u8>, u32>,
+    kept_written: usize,
+    /// Argument bytes written to the device, in all.
+    args_written: u64,
     bind_groups: HashMap<Vec<u64>, wgpu::BindGroup>,
     readback: Option<wgpu::Buffer>,
     dispatches: u64,
@@ -407,6 +428,8 @@ pub struct GpuStats {
     pub submit_ms: f64,
     pub pipelines: usize,
     pub bind_groups: usize,
+    /// Argument bytes written to the device.
+    pub args_written: u64,
 }
 
 pub struct Gpu {
@@ -464,6 +487,8 @@ pub struct Gpu {
     pub submit_every: usize,
     /// Whether that doubles after each submit ([`GpuOptions::submit_grow`]).
     pub submit_grow: bool,
+    /// Argument blocks kept by content ([`GpuOptions::args_kept`]).
+    pub args_kept: bool,
     /// How the kernels that reduce across a workgroup do it.
     pub reduce: Reduce,
     /// Whether the adapter has subgroup operations (`SUBGROUP`).
@@ -472,6 +497,8 @@ pub struct Gpu {
     pub max_buffer: u64,
     pub limits: wgpu::Limits,
     args_buf: wgpu::Buffer,
+    /// Bytes of `args_buf` the blocks fill before the window's tail.
+    args_ring: u64,
     args_align: u64,
     /// Bound where a kernel's optional input is absent (no bias).
     dummy: Option<Buf>,
@@ -758,6 +785,17 @@ impl Gpu {
         let submit_grow = opts
             .submit_grow
             .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_SUBMIT_GROW", gpu_adapter));
+        let args_kept = opts
+            .args_kept
+            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_ARGS_KEPT", false));
+        tracing::info!(
+            "wgpu argument blocks: {} (FASTSLOW_WGPU_ARGS_KEPT)",
+            if args_kept {
+                "kept by content, only new ones written"
+            } else {
+                "written a submit"
+            }
+        );
         let has_subgroups = adapter.features().contains(wgpu::Features::SUBGROUP);
         let reduce = match opts.reduce {
             Some(Reduce::Subgroup) if !has_subgroups => {
@@ -905,9 +943,10 @@ impl Gpu {
         }
         max_buffer = max_buffer / 4 * 4;
         let args_align = (limits.min_storage_buffer_offset_alignment as u64).max(4);
+        let args_ring = opts.args_ring.unwrap_or(ARGS_RING).max(ARGS_WINDOW);
         let args_buf = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("fastslow args ring"),
-            size: ARGS_RING + ARGS_WINDOW,
+            size: args_ring + ARGS_WINDOW,
             usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
@@ -1018,11 +1057,13 @@ impl Gpu {
             skinny_min_groups,
             submit_every,
             submit_grow,
+            args_kept,
             reduce,
             has_subgroups,
             max_buffer,
             limits,
             args_buf,
+            args_ring,
             args_align,
             dummy: None,
             ids: Arc::new(AtomicU64::new(1)),
@@ -1067,7 +1108,7 @@ impl Gpu {
     pub fn fork(&self) -> Result<Gpu> {
         let args_buf = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("fastslow args ring (fork)"),
-            size: ARGS_RING + ARGS_WINDOW,
+            size: self.args_ring + ARGS_WINDOW,
             usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
@@ -1099,11 +1140,13 @@ impl Gpu {
             skinny_min_lanes: self.skinny_min_lanes,
             submit_every: self.submit_every,
             submit_grow: self.submit_grow,
+            args_kept: self.args_kept,
             reduce: self.reduce,
             has_subgroups: self.has_subgroups,
             max_buffer: self.max_buffer,
             limits: self.limits.clone(),
             args_buf,
+            args_ring: self.args_ring,
             args_align: self.args_align,
             dummy: None,
             ids: self.ids.clone(),
@@ -1284,6 +1327,7 @@ impl Gpu {
             submit_ms: rec.submit_ns as f64 * 1e-6,
             pipelines: self.pipes.lock().unwrap().len(),
             bind_groups: rec.bind_groups.len(),
+            args_written: rec.args_written,
         }
     }
 
@@ -1590,8 +1634,18 @@ impl Gpu {
     /// Submits what `rec` holds: the argument blocks first, then the encoder.
     fn submit(&self, rec: &mut Recorder) {
         let started = std::time::Instant::now();
-        if !rec.args.is_empty() {
+        if self.args_kept {
+            // Only the blocks added since the last submit.
+            if rec.args.len() > rec.kept_written {
+                let from = rec.kept_written;
+                self.queue
+                    .write_buffer(&self.args_buf, from as u64, &rec.args[from..]);
+                rec.args_written += (rec.args.len() - from) as u64;
+                rec.kept_written = rec.args.len();
+            }
+        } else if !rec.args.is_empty() {
             self.queue.write_buffer(&self.args_buf, 0, &rec.args);
+            rec.args_written += rec.args.len() as u64;
             rec.args.clear();
         }
         rec.pass = None;
@@ -1779,22 +1833,43 @@ impl Gpu {
             .iter()
             .map(|d| align_up(4 * d.args.len() as u64, self.args_align))
             .sum();
-        if need > ARGS_RING {
+        if need > self.args_ring {
             return Err(WgpuError::Shape(format!(
-                "{} dispatches need {need} bytes of arguments, over the ring's {ARGS_RING}",
-                ds.len()
+                "{} dispatches need {need} bytes of arguments, over the ring's {}",
+                ds.len(),
+                self.args_ring
             )));
         }
         let mut rec = self.rec.lock().unwrap();
-        if rec.args.len() as u64 + need > ARGS_RING {
+        if rec.args.len() as u64 + need > self.args_ring {
             self.submit(&mut rec);
+            if self.args_kept {
+                // The kept blocks fill the buffer: once the device is done
+                // with every block, start it over.
+                self.device
+                    .poll(wgpu::PollType::wait_indefinitely())
+                    .map_err(|e| WgpuError::Device(format!("poll: {e}")))?;
+                rec.args.clear();
+                rec.kept.clear();
+                rec.kept_written = 0;
+            }
         }
         let mut recorded = Vec::with_capacity(ds.len());
         for (i, d) in ds.iter().enumerate() {
-            let offset = rec.args.len() as u32;
-            rec.args.extend_from_slice(bytemuck::cast_slice(&d.args));
-            let padded = align_up(rec.args.len() as u64, self.args_align) as usize;
-            rec.args.resize(padded, 0);
+            let block: &[u8] = bytemuck::cast_slice(&d.args);
+            let offset = match rec.kept.get(block) {
+                Some(&at) => at,
+                None => {
+                    let at = rec.args.len() as u32;
+                    rec.args.extend_from_slice(block);
+                    let padded = align_up(rec.args.len() as u64, self.args_align) as usize;
+                    rec.args.resize(padded, 0);
+                    if self.args_kept {
+                        rec.kept.insert(block.to_vec(), at);
+                    }
+                    at
+                }
+            };
             let mut key = Vec::with_capacity(1 + d.bufs.len());
             key.push(d.kernel as u64);
             key.extend(d.bufs.iter().map(|b| b.id));

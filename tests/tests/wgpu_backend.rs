@@ -992,3 +992,86 @@ fn wgpu_submits_every_n_dispatches_or_after_growing_runs() {
         .collect();
     assert_eq!(results[0], want);
 }
+
+/// Argument blocks kept by content (`FASTSLOW_WGPU_ARGS_KEPT`): the small
+/// suite with them; a run repeated with the same arguments writes none the
+/// second time; and a stream of distinct blocks past the argument buffer's
+/// capacity (a ring of 64 KiB here: the host waits for the device and
+/// starts the buffer over) still computes every op with its own arguments.
+#[test]
+fn wgpu_kept_arguments_match_the_cpu_reference() {
+    let ring = 64 << 10;
+    let Some(b) = backend_with(&GpuOptions {
+        args_kept: Some(true),
+        args_ring: Some(ring),
+        ..GpuOptions::default()
+    }) else {
+        return;
+    };
+    assert!(b.gpu.args_kept);
+    let mut c = Checker::new(&b, 0xa125);
+    small_suite(&mut c);
+    report(&c, "kept argument blocks");
+
+    let mut x = b.alloc(2, 64).unwrap();
+    let y = b.alloc(2, 64).unwrap();
+    let vals: Vec<f32> = (0..128).map(|i| (i % 5) as f32 * 0.5 - 1.0).collect();
+    b.write_rows(&mut x, 0, &vals).unwrap();
+    let mut y_mut = y;
+    b.write_rows(&mut y_mut, 0, &vals).unwrap();
+    let y = y_mut;
+    b.synchronize().unwrap();
+    let run = |x: &mut _| {
+        for _ in 0..4 {
+            b.add(x, &y).unwrap();
+        }
+        b.synchronize().unwrap();
+    };
+    run(&mut x);
+    let written = b.gpu.stats().args_written;
+    run(&mut x);
+    assert_eq!(
+        b.gpu.stats().args_written,
+        written,
+        "the same run again writes no argument block"
+    );
+    let got = b.read(&x).unwrap();
+    let want: Vec<f32> = vals.iter().map(|v| 9.0 * v).collect();
+    assert_eq!(got, want);
+
+    // Distinct blocks (each norm's eps) past the ring: kept blocks are
+    // written once each until the store starts over, so more bytes than
+    // the ring holds means it did; every norm has its own eps.
+    let w = b.alloc(1, 64).unwrap();
+    let mut wm = w;
+    b.write_rows(&mut wm, 0, &[1.0; 64]).unwrap();
+    let w = wm;
+    let mut out = b.alloc(2, 64).unwrap();
+    let before = b.gpu.stats().args_written;
+    let n = 10_000;
+    for i in 0..n {
+        b.rmsnorm(&x, &w, 1e-6 * (1 + i) as f32, &mut out).unwrap();
+    }
+    let written = b.gpu.stats().args_written - before;
+    assert!(
+        written > ring,
+        "{written} bytes of arguments for {n} distinct blocks, a ring of {ring}"
+    );
+    let eps = 1e-6 * n as f32;
+    let got = b.read(&out).unwrap();
+    let xs = b.read(&x).unwrap();
+    for (row_x, row_got) in xs.chunks(64).zip(got.chunks(64)) {
+        let ms = row_x.iter().map(|v| v * v).sum::<f32>() / 64.0;
+        for (v, g) in row_x.iter().zip(row_got) {
+            let want = v / (ms + eps).sqrt();
+            assert!(
+                (g - want).abs() <= 2e-3 * want.abs().max(1.0),
+                "{g} against {want}"
+            );
+        }
+    }
+    // A block kept before the store started over is written anew.
+    run(&mut x);
+    let want: Vec<f32> = vals.iter().map(|v| 13.0 * v).collect();
+    assert_eq!(b.read(&x).unwrap(), want);
+}
