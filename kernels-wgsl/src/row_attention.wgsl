@@ -582,10 +582,8 @@ fn row_attention(
     if (PIPELINE != 0u) {
         keys = block_loads(ks, 0u, kp, s, kpp, np, false);
     }
-    // With two rows (R1: the second row's index, 0 at one row, so that
-    // the arrays' constant index stays in bounds) each loaded key and value
-    // serves both: the L2 reads of a head's cache halve.
-    const R1 = min(1u, ROWS - 1u);
+    // With two rows each loaded key and value serves both: the L2 reads of
+    // a head's cache halve.
     for (var b0 = 0u; SHUFFLED != 0u && b0 < ks.nk; b0 += kb) {
         if (PIPELINE == 0u) {
             keys = block_loads(ks, b0, kp, s, kpp, np, false);
@@ -593,7 +591,7 @@ fn row_attention(
         let dots0 = block_partials(0u, keys, s, np);
         var dots1 = dots0;
         if (ROWS > 1u) {
-            dots1 = block_partials(R1, keys, s, np);
+            dots1 = block_partials(1u, keys, s, np);
         }
         let vs = block_loads(ks, b0, kp, s, kpp, np, true);
         if (PIPELINE != 0u && b0 + kb < ks.nk) {
@@ -602,17 +600,17 @@ fn row_attention(
         // Lane s of group kp holds key s KPP + kp of the block.
         let key = b0 + s * kpp + kp;
         let here = s < np;
-        let sum0 = scatter_scores(dots0, s, tpk);
-        var st = shuffled_step(Running(m[0], l[0], o[0]), sum0, here && key < nk[0], vs, lid, ln, s, np);
-        m[0] = st.m;
-        l[0] = st.l;
-        o[0] = st.o;
-        if (ROWS > 1u) {
-            let sum1 = scatter_scores(dots1, s, tpk);
-            st = shuffled_step(Running(m[R1], l[R1], o[R1]), sum1, here && key < nk[R1], vs, lid, ln, s, np);
-            m[R1] = st.m;
-            l[R1] = st.l;
-            o[R1] = st.o;
+        for (var r = 0u; r < ROWS; r++) {
+            var sum = 0.0;
+            if (r == 0u) {
+                sum = scatter_scores(dots0, s, tpk);
+            } else {
+                sum = scatter_scores(dots1, s, tpk);
+            }
+            let st = shuffled_step(Running(m[r], l[r], o[r]), sum, here && key < nk[r], vs, lid, ln, s, np);
+            m[r] = st.m;
+            l[r] = st.l;
+            o[r] = st.o;
         }
     }
     for (var b0 = 0u; SHUFFLED == 0u && b0 < ks.nk; b0 += kb) {
