@@ -25,8 +25,8 @@
 #                                 WGPU_VARIANTS (each after the f16 op checks under its
 #                                 switches), all WGPU_ROUNDS times (1) in turn, then
 #                                 round 1's winners alone and merged against the defaults, twice
-#                                 (WGPU_SECOND=0: not); CUDA first (about 20 s a variant and round
-#                                 at two lengths with its op checks)
+#                                 (WGPU_SECOND=0: not) (about 20 s a variant and round at two
+#                                 lengths with its op checks)
 #   scripts/device.sh ab          prefill, append and expert on llama7b with programmatic
 #                                 dependent launch on and off (FASTSLOW_PDL), both
 #                                 tensor-core projection versions (FASTSLOW_TC), the

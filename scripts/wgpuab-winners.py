@@ -19,6 +19,7 @@ import sys
 
 
 def tag(variant):
+    """A variant's file tag, as device.sh's wgpu_variant writes it."""
     if variant == "-":
         return "defaults"
     return variant.lower().replace("_", "-").replace(",", ".").replace("=", "")

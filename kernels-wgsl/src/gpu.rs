@@ -1857,8 +1857,13 @@ impl Gpu {
         let mut recorded = Vec::with_capacity(ds.len());
         for (i, d) in ds.iter().enumerate() {
             let block: &[u8] = bytemuck::cast_slice(&d.args);
-            let offset = match rec.kept.get(block) {
-                Some(&at) => at,
+            let kept = if self.args_kept {
+                rec.kept.get(block).copied()
+            } else {
+                None
+            };
+            let offset = match kept {
+                Some(at) => at,
                 None => {
                     let at = rec.args.len() as u32;
                     rec.args.extend_from_slice(block);

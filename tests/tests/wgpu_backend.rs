@@ -1014,12 +1014,10 @@ fn wgpu_kept_arguments_match_the_cpu_reference() {
     report(&c, "kept argument blocks");
 
     let mut x = b.alloc(2, 64).unwrap();
-    let y = b.alloc(2, 64).unwrap();
+    let mut y = b.alloc(2, 64).unwrap();
     let vals: Vec<f32> = (0..128).map(|i| (i % 5) as f32 * 0.5 - 1.0).collect();
     b.write_rows(&mut x, 0, &vals).unwrap();
-    let mut y_mut = y;
-    b.write_rows(&mut y_mut, 0, &vals).unwrap();
-    let y = y_mut;
+    b.write_rows(&mut y, 0, &vals).unwrap();
     b.synchronize().unwrap();
     let run = |x: &mut _| {
         for _ in 0..4 {
@@ -1042,10 +1040,8 @@ fn wgpu_kept_arguments_match_the_cpu_reference() {
     // Distinct blocks (each norm's eps) past the ring: kept blocks are
     // written once each until the store starts over, so more bytes than
     // the ring holds means it did; every norm has its own eps.
-    let w = b.alloc(1, 64).unwrap();
-    let mut wm = w;
-    b.write_rows(&mut wm, 0, &[1.0; 64]).unwrap();
-    let w = wm;
+    let mut w = b.alloc(1, 64).unwrap();
+    b.write_rows(&mut w, 0, &[1.0; 64]).unwrap();
     let mut out = b.alloc(2, 64).unwrap();
     let before = b.gpu.stats().args_written;
     let n = 10_000;
