@@ -328,9 +328,11 @@ PY
       # The wgpu suite on the GPU, each test in its own process (a device
       # lost in one then fails only that one: session 18's H100 lost it
       # after the f32 suite and the tests after it could not open one), then
-      # the whole suite in one process.
+      # the whole suite in one process (WGPU_SUITE_EACH=0: only that; the
+      # lost device was NVIDIA's driver after ~30 instances in one process,
+      # session 19: the backend keeps one now).
       vulkan_setup
-      for t in $("$bin/wgpu_backend" --list 2>/dev/null | sed -n 's/: test$//p'); do
+      [ "${WGPU_SUITE_EACH:-1}" = 0 ] || for t in $("$bin/wgpu_backend" --list 2>/dev/null | sed -n 's/: test$//p'); do
         echo "=== $t"
         timeout 120 "$bin/wgpu_backend" "$t" --exact --nocapture --test-threads 1 2>&1 | grep -v XDG_RUNTIME \
           | tee "$OUT/wgpu-suite-$t.log" | grep -E "op checks|passed|failed|panicked|SKIPPED|lost|mm" | tail -4
@@ -351,6 +353,15 @@ PY
       llama7b_model
       SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME | tee "$OUT/opbench-llama7b-wgpu.txt"
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      # WGPU_OPBENCH_VARIANTS: the opbench again under each (FASTSLOW_WGPU_
+      # settings without the prefix, as WGPU_VARIANTS), the kernels alone.
+      for v in ${WGPU_OPBENCH_VARIANTS:-}; do
+        wgpu_variant "$v"
+        echo "=== opbench, $settings"
+        env $settings SHAPES=llama7b "$bin/opbench" 2>&1 | grep -v XDG_RUNTIME \
+          | tee "$OUT/opbench-llama7b-wgpu-$tag.txt" | grep -E "skinny|swiglu|expert_attention|rmsnorm \[10"
+        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      done
       FASTSLOW_WGPU_PROFILE=1 "$bin/fastslow" bench --backend wgpu $model --history 40,100 --stages "expert,append" \
         --runs 10 --warmup 3 --non-blocking false 2>&1 | grep -v INFO | tee "$OUT/profile-llama7b-wgpu.log" | head -90
       [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
@@ -358,9 +369,13 @@ PY
     wgpuab)
       vulkan_setup
       llama7b_model
-      "$bin/wgpu_backend" wgpu_attention_by_row --nocapture --test-threads 1 2>&1 | grep -v XDG_RUNTIME \
-        | tee "$OUT/wgpu_backend-row.log" | grep -E "op checks|passed|failed|panicked" | tail -4
-      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      # WGPU_ROW_CHECKS=0: not the row attention's op checks (40 s on the
+      # H200; each variant's own op checks still run).
+      if [ "${WGPU_ROW_CHECKS:-1}" != 0 ]; then
+        "$bin/wgpu_backend" wgpu_attention_by_row --nocapture --test-threads 1 2>&1 | grep -v XDG_RUNTIME \
+          | tee "$OUT/wgpu_backend-row.log" | grep -E "op checks|passed|failed|panicked" | tail -4
+        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      fi
       # CUDA first, so that a call cut off by its limit still has the ratios'
       # denominator (session 18's lost it).
       echo "=== cuda"

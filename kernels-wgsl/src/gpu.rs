@@ -133,6 +133,16 @@ pub struct GpuOptions {
     /// `FASTSLOW_WGPU_ROW_PIPELINE=1` on, else off (session 18: not yet on
     /// a GPU).
     pub row_pipeline: Option<bool>,
+    /// The expert's row attention split along its keys, about this many
+    /// cache positions a split (0: no split): a (row, head) takes
+    /// `capacity / row_split_keys` workgroups (at most the split
+    /// attention's scratch), each over an even share of the keys, and the
+    /// split attention's merge combines them (two dispatches, not one: a
+    /// workgroup's chain of key blocks one block long, not the cache's
+    /// length over 128). One row and 128 threads a workgroup only. `None`:
+    /// `FASTSLOW_WGPU_ROW_SPLIT_KEYS`, else 0 (session 19: not yet on a
+    /// GPU).
+    pub row_split_keys: Option<usize>,
     /// Consecutive [`Gpu::run`] calls record into one open compute pass
     /// (each op its own pass otherwise: a pass boundary costs a command
     /// buffer split in wgpu, and on some drivers much more than a
@@ -194,7 +204,8 @@ pub struct GpuOptions {
     /// host records the rest (a tick records its ~200 dispatches before the
     /// device starts otherwise). `None`: `FASTSLOW_WGPU_SUBMIT_EVERY`, else 8
     /// on a GPU adapter (with `submit_grow`, the H200, session 16: the
-    /// expert tick 4.42 -> 3.61 ms) and 0 on a CPU adapter (lavapipe runs a
+    /// expert tick 4.42 -> 3.61 ms; 16 even with it in session 19) and 0 on
+    /// a CPU adapter (lavapipe runs a
     /// submit only when the host waits, so early submits gain nothing).
     pub submit_every: Option<usize>,
     /// With `submit_every` N > 0: the first submit after the host last
@@ -212,8 +223,11 @@ pub struct GpuOptions {
     /// on the device) writes none after the first, and no submit's write
     /// waits for the previous submit's reads of the buffer. When the buffer
     /// is full the host submits, waits for the device and starts it over.
-    /// `None`: `FASTSLOW_WGPU_ARGS_KEPT=1` on, else off (session 18: not
-    /// yet on a GPU).
+    /// `None`: `FASTSLOW_WGPU_ARGS_KEPT=1` on, else off (the H200, session
+    /// 19: with submits from 16 the expert tick 4 % faster in one call, 1 %
+    /// in the next; and where the arguments change from run to run, as in
+    /// the bench's copy ceiling, 1.7 times slower: a full ring waits for
+    /// the device).
     pub args_kept: Option<bool>,
     /// A device timestamp after every dispatch of each timed run
     /// ([`Gpu::timestamp_start`] .. [`Gpu::timestamp_end`]), summed by
@@ -466,6 +480,8 @@ pub struct Gpu {
     pub row_shuffle: usize,
     /// ([`GpuOptions::row_pipeline`]).
     pub row_pipeline: bool,
+    /// ([`GpuOptions::row_split_keys`]; 0: none).
+    pub row_split_keys: usize,
     /// Ops share one open compute pass ([`GpuOptions::shared_pass`]).
     pub shared_pass: bool,
     /// Cache positions a split is sized for ([`GpuOptions::split_keys`]).
@@ -601,6 +617,29 @@ fn describe(info: &wgpu::AdapterInfo) -> String {
     format!("{} ({:?}, {:?})", info.name, info.backend, info.device_type)
 }
 
+/// The process's one instance for `backends`, made on first use and kept.
+/// NVIDIA's Vulkan driver breaks after a few dozen instances made and
+/// destroyed in one process: on the H100 and the H200 (driver 580.178) the
+/// wgpu suite in one process found no adapter at all after about 30
+/// backends had come and gone (sessions 18 and 19), and others report its
+/// subgroup ids corrupted after about 11 such cycles. Devices still come
+/// and go with their backends; only the instance stays.
+fn instance_for(backends: wgpu::Backends) -> wgpu::Instance {
+    static INSTANCES: std::sync::OnceLock<Mutex<HashMap<u32, wgpu::Instance>>> =
+        std::sync::OnceLock::new();
+    let mut made = INSTANCES
+        .get_or_init(Default::default)
+        .lock()
+        .unwrap_or_else(|p| p.into_inner());
+    made.entry(backends.bits())
+        .or_insert_with(|| {
+            let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+            desc.backends = backends;
+            wgpu::Instance::new(desc)
+        })
+        .clone()
+}
+
 /// Picks the adapter: `WGPU_BACKEND` (a comma list: vulkan, metal, dx12, gl)
 /// restricts the backends (default: Vulkan, Metal and DX12, then GL if
 /// those have none); `name` or else `WGPU_ADAPTER_NAME` (case-insensitive
@@ -619,9 +658,7 @@ fn pick_adapter(name: Option<&str>) -> Result<wgpu::Adapter> {
     };
     let mut seen = Vec::new();
     for backends in tries {
-        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
-        desc.backends = backends;
-        let instance = wgpu::Instance::new(desc);
+        let instance = instance_for(backends);
         let adapters = pollster::block_on(instance.enumerate_adapters(backends));
         let mut usable: Vec<wgpu::Adapter> = adapters
             .into_iter()
@@ -919,6 +956,16 @@ impl Gpu {
         let row_pipeline = opts
             .row_pipeline
             .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_ROW_PIPELINE", false));
+        let row_split_keys = match opts.row_split_keys {
+            Some(n) => n,
+            None => env_count("FASTSLOW_WGPU_ROW_SPLIT_KEYS", 0)?,
+        };
+        if row_split_keys > 0 && (row_pairs || row_threads != 128) {
+            return Err(WgpuError::Device(format!(
+                "the split row attention (FASTSLOW_WGPU_ROW_SPLIT_KEYS={row_split_keys}) takes one row and 128 threads a workgroup, not {} and {row_threads} (FASTSLOW_WGPU_ROW_PAIRS, FASTSLOW_WGPU_ROW_THREADS)",
+                if row_pairs { "two rows" } else { "one row" }
+            )));
+        }
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("fastslow"),
             required_features: features,
@@ -983,7 +1030,7 @@ impl Gpu {
             }
         );
         tracing::info!(
-            "wgpu attention by row: the append's {}, the expert's {}; {} a workgroup of {row_threads} threads, up to {row_loads} loads a thread a block, the softmax's sum {}, scores by shuffles over {row_shuffle} lanes at most, the next block's keys {} (FASTSLOW_WGPU_ROW_CAUSAL, FASTSLOW_WGPU_ROW_EXPERT, FASTSLOW_WGPU_ROW_PAIRS, FASTSLOW_WGPU_ROW_THREADS, FASTSLOW_WGPU_ROW_LOADS, FASTSLOW_WGPU_ROW_LATE_SUM, FASTSLOW_WGPU_ROW_SHUFFLE, FASTSLOW_WGPU_ROW_PIPELINE)",
+            "wgpu attention by row: the append's {}, the expert's {}; {} a workgroup of {row_threads} threads, up to {row_loads} loads a thread a block, the softmax's sum {}, scores by shuffles over {row_shuffle} lanes at most, the next block's keys {}, the expert's keys {} (FASTSLOW_WGPU_ROW_CAUSAL, FASTSLOW_WGPU_ROW_EXPERT, FASTSLOW_WGPU_ROW_PAIRS, FASTSLOW_WGPU_ROW_THREADS, FASTSLOW_WGPU_ROW_LOADS, FASTSLOW_WGPU_ROW_LATE_SUM, FASTSLOW_WGPU_ROW_SHUFFLE, FASTSLOW_WGPU_ROW_PIPELINE, FASTSLOW_WGPU_ROW_SPLIT_KEYS)",
             on_off(row_causal),
             on_off(row_expert),
             if row_pairs { "two rows" } else { "one row" },
@@ -996,6 +1043,11 @@ impl Gpu {
                 "with this block's values"
             } else {
                 "after this block"
+            },
+            if row_split_keys > 0 {
+                format!("in splits of about {row_split_keys} cache positions, merged")
+            } else {
+                "in one workgroup a row and head".to_string()
             }
         );
         tracing::info!(
@@ -1047,6 +1099,7 @@ impl Gpu {
             row_late_sum,
             row_shuffle,
             row_pipeline,
+            row_split_keys,
             shared_pass,
             split_keys,
             skinny_lanes,
@@ -1130,6 +1183,7 @@ impl Gpu {
             row_late_sum: self.row_late_sum,
             row_shuffle: self.row_shuffle,
             row_pipeline: self.row_pipeline,
+            row_split_keys: self.row_split_keys,
             shared_pass: self.shared_pass,
             split_keys: self.split_keys,
             skinny_lanes: self.skinny_lanes,

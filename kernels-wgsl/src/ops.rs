@@ -570,7 +570,8 @@ pub fn causal_attention(
         return split_attention(gpu, qkv, g, kv, fixed, scratch, out);
     }
     if gpu.row_causal {
-        return row_attention(gpu, qkv, g, kv, RowKeys::Causal(u(start)), out);
+        let keys = RowKeys::Causal(u(start));
+        return row_attention(gpu, qkv, g, kv, keys, RowOut::Whole, out);
     }
     let scale = 1.0 / (g.head_dim as f32).sqrt();
     gpu.run(&[Dispatch {
@@ -642,7 +643,14 @@ pub fn expert_attention(
 ) -> Result<()> {
     // (The split kernels take the head dims that do not divide 128.)
     if gpu.row_expert && check_head_dim("expert_attention", g.head_dim).is_ok() {
-        return row_attention(gpu, qkv, g, kv, RowKeys::Expert(visible), out);
+        let keys = RowKeys::Expert(visible);
+        if gpu.row_split_keys > 0 && split_fits(qkv.rows, g.head_dim) {
+            check_scratch(scratch, g)?;
+            let splits = row_splits(kv.capacity, gpu.row_split_keys, scratch.splits + 1);
+            let to = RowOut::Split { scratch, splits };
+            return row_attention(gpu, qkv, g, kv, keys, to, out);
+        }
+        return row_attention(gpu, qkv, g, kv, keys, RowOut::Whole, out);
     }
     split_attention(gpu, qkv, g, kv, Visible::Device(visible), scratch, out)
 }
@@ -657,16 +665,38 @@ enum RowKeys<'a> {
     Expert(&'a Buf),
 }
 
+/// Where [`row_attention`] puts its rows' attention.
+#[derive(Clone, Copy)]
+enum RowOut<'a> {
+    /// Into `out`, one dispatch.
+    Whole,
+    /// Partials of `splits` splits of each row's keys into `scratch`, then
+    /// the split attention's merge into `out` (one row and 128 threads a
+    /// workgroup: [`Gpu::row_split_keys`]).
+    Split {
+        scratch: &'a ExpertScratch,
+        splits: usize,
+    },
+}
+
+/// Splits of the expert's row attention at a cache capacity: about
+/// `split_keys` positions each, 1 to `parts` (the scratch's).
+pub fn row_splits(capacity: usize, split_keys: usize, parts: usize) -> usize {
+    capacity.div_ceil(split_keys.max(1)).clamp(1, parts.max(1))
+}
+
 /// Attention of each row of `qkv` over its keys, a workgroup (of
 /// [`Gpu::row_threads`]) a (row, head), or a (pair of rows, head) with
 /// [`Gpu::row_pairs`], one dispatch (`row_attention.wgsl`); vector loads
-/// where the head and the `qkv` rows are whole loads.
+/// where the head and the `qkv` rows are whole loads. With
+/// [`RowOut::Split`] a workgroup a (row, head, split), then the merge.
 fn row_attention(
     gpu: &Gpu,
     qkv: &DevTensor,
     g: AttnGeom,
     kv: KvLayer<'_>,
     keys: RowKeys<'_>,
+    to: RowOut<'_>,
     out: &DevTensor,
 ) -> Result<()> {
     let width = gpu.vector_load().values();
@@ -686,7 +716,19 @@ fn row_attention(
     // subgroup and the scatter's 16 lanes for the shuffles.
     let key_threads = g.head_dim / if vec4 { width } else { 1 };
     let shuffled = key_threads <= gpu.row_shuffle && key_threads <= ROW_SHUFFLE_KEY_THREADS;
-    gpu.run(&[Dispatch {
+    let qb = qkv.single("row attention qkv")?;
+    let ob = out.single("row attention out")?;
+    let (kernel, out_bufs, splits) = match to {
+        RowOut::Whole => (kernel, vec![ob], 1),
+        RowOut::Split { scratch, splits } => (
+            Kernel::RowAttentionSplit,
+            vec![&scratch.po, &scratch.ml],
+            splits,
+        ),
+    };
+    let mut bufs = vec![qb, kv.k, kv.v, visible];
+    bufs.extend(out_bufs);
+    let attend = Dispatch {
         kernel,
         vec4,
         consts: [
@@ -709,15 +751,65 @@ fn row_attention(
             own,
             u(qkv.rows),
         ],
-        bufs: vec![
-            qkv.single("row attention qkv")?,
-            kv.k,
-            kv.v,
-            visible,
-            out.single("row attention out")?,
-        ],
-        groups: [u(qkv.rows.div_ceil(rows_a_group)), u(g.heads), 1],
-    }])
+        bufs,
+        groups: [u(qkv.rows.div_ceil(rows_a_group)), u(g.heads), u(splits)],
+    };
+    match to {
+        RowOut::Whole => gpu.run(&[attend]),
+        RowOut::Split { scratch, splits } => {
+            let merge = merge_dispatch(gpu, qkv.rows, g, kv.capacity, splits, scratch, ob);
+            gpu.run(&[attend, merge])
+        }
+    }
+}
+
+/// The split attention's scratch fits this geometry.
+fn check_scratch(scratch: &ExpertScratch, g: AttnGeom) -> Result<()> {
+    if scratch.heads != g.heads || scratch.head_dim != g.head_dim {
+        return Err(shape(
+            "expert_attention: scratch of another geometry".into(),
+        ));
+    }
+    Ok(())
+}
+
+/// The split expert attention's arguments (`expert_attention.wgsl`'s
+/// Params): `parts` partials a (query, head), the last the own keys' for
+/// the split kernels.
+fn split_args(nq: usize, g: AttnGeom, capacity: usize, parts: usize, nv_fixed: u32) -> Vec<u32> {
+    let scale = 1.0 / (g.head_dim as f32).sqrt();
+    vec![
+        u(nq),
+        u(g.heads),
+        u(g.kv_heads),
+        u(g.head_dim),
+        u(capacity),
+        u(g.qkv_cols()),
+        u(parts - 1),
+        scale.to_bits(),
+        nv_fixed,
+    ]
+}
+
+/// The log-sum-exp merge of `parts` partials a (query, head) in `scratch`
+/// into `out`.
+fn merge_dispatch<'a>(
+    gpu: &Gpu,
+    nq: usize,
+    g: AttnGeom,
+    capacity: usize,
+    parts: usize,
+    scratch: &'a ExpertScratch,
+    out: &'a Buf,
+) -> Dispatch<'a> {
+    Dispatch {
+        kernel: Kernel::ExpertMerge,
+        vec4: false,
+        consts: [0; MAX_CONSTS],
+        args: split_args(nq, g, capacity, parts, u32::MAX),
+        bufs: vec![&scratch.po, &scratch.ml, out],
+        groups: gpu.grid(((nq * g.heads * g.head_dim) as u64).div_ceil(128)),
+    }
 }
 
 /// How many cache positions the split attention takes.
@@ -754,49 +846,25 @@ fn split_attention(
             g.head_dim
         )));
     }
-    if scratch.heads != g.heads || scratch.head_dim != g.head_dim {
-        return Err(shape(
-            "expert_attention: scratch of another geometry".into(),
-        ));
-    }
-    let scale = 1.0 / (g.head_dim as f32).sqrt();
-    let d = g.head_dim;
+    check_scratch(scratch, g)?;
     let (visible, nv_fixed, causal) = match visible {
         Visible::Device(b) => (b, u32::MAX, 0),
         Visible::Fixed(n) => (gpu.dummy(), n, 1),
     };
-    let args = vec![
-        u(nq),
-        u(g.heads),
-        u(g.kv_heads),
-        u(d),
-        u(kv.capacity),
-        u(g.qkv_cols()),
-        u(scratch.splits),
-        scale.to_bits(),
-        nv_fixed,
-    ];
+    let parts = scratch.splits + 1;
     let qb = qkv.single("expert qkv")?;
     let ob = out.single("expert out")?;
-    let consts = [u(nq), u(d), causal, 0, 0, 0];
     gpu.run(&[
         // The cache splits and, as split `splits`, the own keys.
         Dispatch {
             kernel: Kernel::ExpertSplit,
             vec4: false,
-            consts,
-            args: args.clone(),
+            consts: [u(nq), u(g.head_dim), causal, 0, 0, 0],
+            args: split_args(nq, g, kv.capacity, parts, nv_fixed),
             bufs: vec![qb, kv.k, kv.v, visible, &scratch.po, &scratch.ml],
-            groups: [u(scratch.splits + 1), u(g.heads), 1],
+            groups: [u(parts), u(g.heads), 1],
         },
-        Dispatch {
-            kernel: Kernel::ExpertMerge,
-            vec4: false,
-            consts: [0; MAX_CONSTS],
-            args,
-            bufs: vec![&scratch.po, &scratch.ml, ob],
-            groups: gpu.grid(((nq * g.heads * g.head_dim) as u64).div_ceil(128)),
-        },
+        merge_dispatch(gpu, nq, g, kv.capacity, parts, scratch, ob),
     ])
 }
 

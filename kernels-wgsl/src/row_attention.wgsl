@@ -1,6 +1,10 @@
 // Attention by row: one workgroup of WG threads per ROWS consecutive
 // query rows of one query head, over all of the rows' keys, with no split
-// and so no merge (one dispatch). ROWS (1 or 2) and WG (128, 256 or 512)
+// and so no merge (one dispatch, `row_attention`); or, for the expert over
+// a long cache, per (row, head, split) over an even share of the keys,
+// writing partials for the split attention's merge (`row_attention_split`,
+// `FASTSLOW_WGPU_ROW_SPLIT_KEYS`: a workgroup's chain of blocks one block
+// long where the cache takes several). ROWS (1 or 2) and WG (128, 256 or 512)
 // are constants the host puts before this text (`shaders::ROW_ATTENTION`,
 // `ROW_ATTENTION_PAIRS`, `ROW_ATTENTION_256`, `ROW_ATTENTION_512`). Two
 // users:
@@ -99,6 +103,10 @@ struct Params {
 @group(0) @binding(3) var<storage, read> vc: array<V>;
 @group(0) @binding(4) var<storage, read> visible: array<u32>;
 @group(0) @binding(5) var<storage, read_write> out: array<S>;
+// The split entry's partials (`row_attention_split`), as the split expert
+// attention's: o, then m and l.
+@group(0) @binding(6) var<storage, read_write> po: array<f32>;
+@group(0) @binding(7) var<storage, read_write> ml: array<f32>;
 
 // The most loads a thread issues for a block (4, 8 or 16): NP = min(LOADS,
 // TPK); fewer keys a block, fewer values held at once.
@@ -501,14 +509,27 @@ fn cache_keys(row: u32) -> u32 {
     return min(nc, p.cap);
 }
 
-@compute @workgroup_size(WG)
-fn row_attention(
-    @builtin(workgroup_id) wid: vec3<u32>,
-    @builtin(local_invocation_index) lid: u32,
-    ln: Lanes,
-) {
-    let row0 = wid.x * ROWS;
-    let h = wid.y;
+// What `attend` leaves its caller: each row's max and sum (uniform over
+// the workgroup) and, in `part`, its KPP key subsets' sums of each dim.
+struct Ends {
+    m: array<f32, ROWS>,
+    l: array<f32, ROWS>,
+}
+
+// Row i's unnormalised output dim `j`: its KPP subsets' sums in `part`.
+fn part_total(r: u32, j: u32, kpp: u32) -> f32 {
+    var total = 0.0;
+    for (var q = 0u; q < kpp; q++) {
+        total += part[r * PART + q * p.d + j];
+    }
+    return total;
+}
+
+// Rows row0 .. row0 + ROWS of head h over split `split` of `nsplit` of
+// their keys: keys [split nk / nsplit, (split + 1) nk / nsplit) of the
+// concatenated [cache; own] (nk: the workgroup's last row's), all of them
+// at nsplit = 1.
+fn attend(row0: u32, h: u32, split: u32, nsplit: u32, lid: u32, ln: Lanes) -> Ends {
     let d = p.d;
     let g = h / (p.heads / p.kv_heads);
     let dv = d / VW;
@@ -533,7 +554,14 @@ fn row_attention(
         }
     }
     let nc = cache_keys(last);
-    let ks = Keys(nc, nc + p.own, g * p.cap * dv, (p.heads + g) * dv, row_v, dv);
+    // This split's keys [k_lo, k_hi): loads clamp to its last, so a split
+    // reads no key of the next.
+    let k_lo = split * (nc + p.own) / nsplit;
+    let k_hi = (split + 1u) * (nc + p.own) / nsplit;
+    for (var r = 0u; r < ROWS; r++) {
+        nk[r] = min(nk[r], k_hi);
+    }
+    let ks = Keys(nc, k_hi, g * p.cap * dv, (p.heads + g) * dv, row_v, dv);
 
     // The queries, pre-scaled, as fp32 (zero past d, and for rows past the
     // last).
@@ -579,12 +607,12 @@ fn row_attention(
     // PIPELINE: the first block's keys now, each next block's with the
     // values of the one before it.
     var keys: Loads;
-    if (PIPELINE != 0u) {
-        keys = block_loads(ks, 0u, kp, s, kpp, np, false);
+    if (PIPELINE != 0u && k_lo < k_hi) {
+        keys = block_loads(ks, k_lo, kp, s, kpp, np, false);
     }
     // With two rows each loaded key and value serves both: the L2 reads of
     // a head's cache halve.
-    for (var b0 = 0u; SHUFFLED != 0u && b0 < ks.nk; b0 += kb) {
+    for (var b0 = k_lo; SHUFFLED != 0u && b0 < ks.nk; b0 += kb) {
         if (PIPELINE == 0u) {
             keys = block_loads(ks, b0, kp, s, kpp, np, false);
         }
@@ -613,7 +641,7 @@ fn row_attention(
             o[r] = st.o;
         }
     }
-    for (var b0 = 0u; SHUFFLED == 0u && b0 < ks.nk; b0 += kb) {
+    for (var b0 = k_lo; SHUFFLED == 0u && b0 < ks.nk; b0 += kb) {
         if (PIPELINE == 0u) {
             keys = block_loads(ks, b0, kp, s, kpp, np, false);
         }
@@ -681,13 +709,61 @@ fn row_attention(
         }
     }
     workgroupBarrier();
+    var ends: Ends;
     for (var r = 0u; r < ROWS; r++) {
-        if (lid < d && row0 + r < n_rows) {
-            var total = 0.0;
-            for (var q = 0u; q < kpp; q++) {
-                total += part[r * PART + q * d + lid];
+        ends.m[r] = m[r];
+        ends.l[r] = l[r];
+    }
+    return ends;
+}
+
+// The rows' whole attention, one workgroup a (ROWS rows, head).
+@compute @workgroup_size(WG)
+fn row_attention(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+    ln: Lanes,
+) {
+    let row0 = wid.x * ROWS;
+    let h = wid.y;
+    let e = attend(row0, h, 0u, 1u, lid, ln);
+    let d = p.d;
+    let kpp = WG / (d / VW);
+    for (var r = 0u; r < ROWS; r++) {
+        if (lid < d && row0 + r < p.rows) {
+            out[(row0 + r) * p.heads * d + h * d + lid] = S(part_total(r, lid, kpp) / e.l[r]);
+        }
+    }
+}
+
+// Split z = wid.z of the grid's depth (`FASTSLOW_WGPU_ROW_SPLIT_KEYS`: the
+// expert over long caches): the rows' unnormalised partials in the split
+// expert attention's layout (query i of head h at q = (z heads + h) rows +
+// i: ml[2q] = m, ml[2q + 1] = l, po[q d + j] = o_j), for its merge
+// (`expert_merge`) to combine. A split with no keys writes m = -3e38, l =
+// 0, o = 0, which the merge skips.
+@compute @workgroup_size(WG)
+fn row_attention_split(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+    ln: Lanes,
+) {
+    let row0 = wid.x * ROWS;
+    let h = wid.y;
+    let e = attend(row0, h, wid.z, nwg.z, lid, ln);
+    let d = p.d;
+    let kpp = WG / (d / VW);
+    for (var r = 0u; r < ROWS; r++) {
+        if (row0 + r < p.rows) {
+            let q = (wid.z * p.heads + h) * p.rows + row0 + r;
+            if (lid < d) {
+                po[q * d + lid] = part_total(r, lid, kpp);
             }
-            out[(row0 + r) * p.heads * d + h * d + lid] = S(total / l[r]);
+            if (lid == 0u) {
+                ml[2u * q] = e.m[r];
+                ml[2u * q + 1u] = e.l[r];
+            }
         }
     }
 }

@@ -180,12 +180,14 @@ pub enum Kernel {
     RowAttentionPairs,
     RowAttention256,
     RowAttention512,
+    /// `ROW_ATTENTION`'s split entry (one row, 128 threads a workgroup).
+    RowAttentionSplit,
     ExpertSplit,
     ExpertMerge,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 15] = [
+    pub const ALL: [Kernel; 16] = [
         Kernel::Rmsnorm,
         Kernel::Add,
         Kernel::Gather,
@@ -199,6 +201,7 @@ impl Kernel {
         Kernel::RowAttentionPairs,
         Kernel::RowAttention256,
         Kernel::RowAttention512,
+        Kernel::RowAttentionSplit,
         Kernel::ExpertSplit,
         Kernel::ExpertMerge,
     ];
@@ -212,7 +215,7 @@ impl Kernel {
             Kernel::LinearTiled | Kernel::SwigluTiled => LINEAR_TILED,
             Kernel::RopeKvAppend => ROPE_APPEND,
             Kernel::CausalAttention => CAUSAL_ATTENTION,
-            Kernel::RowAttention => ROW_ATTENTION,
+            Kernel::RowAttention | Kernel::RowAttentionSplit => ROW_ATTENTION,
             Kernel::RowAttentionPairs => ROW_ATTENTION_PAIRS,
             Kernel::RowAttention256 => ROW_ATTENTION_256,
             Kernel::RowAttention512 => ROW_ATTENTION_512,
@@ -235,6 +238,7 @@ impl Kernel {
             | Kernel::RowAttentionPairs
             | Kernel::RowAttention256
             | Kernel::RowAttention512 => "row_attention",
+            Kernel::RowAttentionSplit => "row_attention_split",
             Kernel::ExpertSplit => "expert_split",
             Kernel::ExpertMerge => "expert_merge",
         }
@@ -251,7 +255,8 @@ impl Kernel {
             Kernel::RowAttention
             | Kernel::RowAttentionPairs
             | Kernel::RowAttention256
-            | Kernel::RowAttention512 => &["LOADS", "LATE_SUM", "SHUFFLED", "PIPELINE"],
+            | Kernel::RowAttention512
+            | Kernel::RowAttentionSplit => &["LOADS", "LATE_SUM", "SHUFFLED", "PIPELINE"],
             _ => &[],
         }
     }
@@ -281,6 +286,15 @@ impl Kernel {
             | Kernel::RowAttentionPairs
             | Kernel::RowAttention256
             | Kernel::RowAttention512 => &[(1, true), (2, true), (3, true), (4, true), (5, false)],
+            // qkv, k cache, v cache, visible, partial o (rw), partial m/l (rw)
+            Kernel::RowAttentionSplit => &[
+                (1, true),
+                (2, true),
+                (3, true),
+                (4, true),
+                (6, false),
+                (7, false),
+            ],
             // qkv (queries, and the own keys and values), k cache, v cache,
             // n_visible, partial o (rw), partial m/l (rw)
             Kernel::ExpertSplit => &[

@@ -175,6 +175,9 @@ struct RowCase {
     shuffle: bool,
     /// The next block's keys loaded with this block's values.
     pipeline: bool,
+    /// The expert's keys in splits of about this many cache positions,
+    /// merged (0: none).
+    split_keys: usize,
 }
 
 const ROW_BASE: RowCase = RowCase {
@@ -186,6 +189,7 @@ const ROW_BASE: RowCase = RowCase {
     tree: false,
     shuffle: false,
     pipeline: false,
+    split_keys: 0,
 };
 
 /// The attention by row (`row_attention.wgsl`, `FASTSLOW_WGPU_ROW_CAUSAL`
@@ -198,7 +202,8 @@ const ROW_BASE: RowCase = RowCase {
 /// workgroup-tree reductions, 16 loads a thread a block and
 /// fewer (`FASTSLOW_WGPU_ROW_LOADS`), the scores by shuffles
 /// (`FASTSLOW_WGPU_ROW_SHUFFLE`), the next block's keys loaded early
-/// (`FASTSLOW_WGPU_ROW_PIPELINE`): the attention checks in the
+/// (`FASTSLOW_WGPU_ROW_PIPELINE`), the expert's keys in splits
+/// (`FASTSLOW_WGPU_ROW_SPLIT_KEYS`): the attention checks in the
 /// adapter's storage (packed loads of 8 halves where it has f16) and in
 /// f32 (loads of 4), and at LLaMA-7B's heads (blocks of 128 keys at 16
 /// loads and 128 threads).
@@ -347,6 +352,32 @@ fn wgpu_attention_by_row_matches_the_cpu_reference() {
             pipeline: true,
             ..base
         },
+        // The expert's keys in splits, merged: at 24 positions a split more
+        // splits than keys at the short lengths (empty splits), blocks cut
+        // short by a split's end at every length; each path once.
+        RowCase {
+            split_keys: 24,
+            ..base
+        },
+        RowCase {
+            split_keys: 24,
+            shuffle: true,
+            ..base
+        },
+        RowCase {
+            storage: f32s,
+            split_keys: 128,
+            loads: 8,
+            pipeline: true,
+            ..base
+        },
+        RowCase {
+            storage: f32s,
+            split_keys: 64,
+            late_sum: true,
+            tree: true,
+            ..base
+        },
     ] {
         let RowCase {
             storage,
@@ -357,6 +388,7 @@ fn wgpu_attention_by_row_matches_the_cpu_reference() {
             tree,
             shuffle,
             pipeline,
+            split_keys,
         } = case;
         let Some(b) = backend_with(&GpuOptions {
             storage,
@@ -369,6 +401,7 @@ fn wgpu_attention_by_row_matches_the_cpu_reference() {
             row_late_sum: Some(late_sum),
             row_shuffle: Some(shuffle),
             row_pipeline: Some(pipeline),
+            row_split_keys: Some(split_keys),
             ..GpuOptions::default()
         }) else {
             return;
@@ -434,8 +467,13 @@ fn wgpu_attention_by_row_matches_the_cpu_reference() {
         } else {
             ""
         };
+        let split = if split_keys > 0 {
+            format!(", the expert's keys in splits of {split_keys} positions")
+        } else {
+            String::new()
+        };
         let what = format!(
-            "attention by row, {rows} a workgroup of {threads} threads, {loads} loads a block{sum}{early}, {reductions} reductions"
+            "attention by row, {rows} a workgroup of {threads} threads, {loads} loads a block{sum}{early}{split}, {reductions} reductions"
         );
         report(&c, &format!("{what}, {}", b.name()));
     }
@@ -499,6 +537,14 @@ fn wgpu_refuses_out_of_range_options() {
                 ..GpuOptions::default()
             },
             "take 128 threads, not 256",
+        ),
+        (
+            GpuOptions {
+                row_split_keys: Some(64),
+                row_threads: Some(256),
+                ..GpuOptions::default()
+            },
+            "takes one row and 128 threads a workgroup, not one row and 256",
         ),
         (
             GpuOptions {
@@ -684,6 +730,47 @@ fn wgpu_skinny_shuffles_match_the_cpu_reference() {
             &format!("skinny lanes summed by shuffles over {least}, {rows} rows a thread"),
         );
     }
+}
+
+/// Open file descriptors of this process (Linux; 0 elsewhere).
+fn open_fds() -> usize {
+    std::fs::read_dir("/proc/self/fd").map_or(0, |d| d.count())
+}
+
+/// Backends made and dropped one after another in one process each open
+/// and compute right, and what a dropped backend held is released. On
+/// NVIDIA's Vulkan driver about 30 instances made and destroyed in one
+/// process left no adapter at all (sessions 18 and 19): the backend keeps
+/// one instance for the process, and this is the check.
+#[test]
+fn wgpu_backends_come_and_go_in_one_process() {
+    const CYCLES: usize = 40;
+    let mut fds_settled = 0;
+    let mut name = String::new();
+    for i in 0..CYCLES {
+        let Some(b) = backend() else { return };
+        let mut c = Checker::new(&b, 0xc0 + i as u64);
+        // A subgroup reduction and the expert attention (by row with
+        // shuffles on GPU adapters: subgroup ids) on every cycle.
+        c.rmsnorm(3, 1000);
+        c.expert(FIXTURE, 64, &[0, 17, 64], 10);
+        name = b.name().to_string();
+        drop(c);
+        drop(b);
+        // The first few cycles may open what a driver keeps for good.
+        if i == 4 {
+            fds_settled = open_fds();
+        }
+    }
+    let fds = open_fds();
+    println!(
+        "{CYCLES} backends made and dropped on {name}: every one opened and matched the CPU; \
+         {fds} open files after the last, {fds_settled} after the fifth"
+    );
+    assert!(
+        fds <= fds_settled + 2,
+        "dropped backends leave files open: {fds_settled} after the fifth, {fds} after the last"
+    );
 }
 
 /// Subgroup reductions are the default where the adapter has them (lavapipe
