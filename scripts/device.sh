@@ -15,10 +15,12 @@
 #                                 prefix, e.g. "SPLIT_KEYS=24"; about 7 minutes; WGPU_QUICK=1: no
 #                                 opbench and no prefill, for a short call)
 #   scripts/device.sh wgpusuite   the wgpu suite on the GPU, each test in its own process, then
-#                                 all in one (about 2-3 minutes)
+#                                 all in one (about 2-3 minutes each; WGPU_SUITE_EACH=0: only
+#                                 the whole)
 #   scripts/device.sh wgpuops     the wgpu kernels alone at llama7b's shapes (opbench) and the
 #                                 expert tick's and append's device time by dispatch, at the
-#                                 defaults (about 1-2 minutes)
+#                                 defaults (about 1-2 minutes); WGPU_OPBENCH_VARIANTS: the
+#                                 opbench again under each (as WGPU_VARIANTS)
 #   scripts/device.sh wgpuab      a short wgpu A/B: the row attention's op checks on the GPU,
 #                                 the CUDA expert tick and append, then the wgpu ones at
 #                                 WGPU_HISTORY frames (40), the defaults and each of
@@ -26,7 +28,8 @@
 #                                 switches), all WGPU_ROUNDS times (1) in turn, then
 #                                 round 1's winners alone and merged against the defaults, twice
 #                                 (WGPU_SECOND=0: not) (about 20 s a variant and round at two
-#                                 lengths with its op checks)
+#                                 lengths with its op checks; WGPU_ROW_CHECKS=0: not the row
+#                                 attention's op checks, 40 s on the H200)
 #   scripts/device.sh ab          prefill, append and expert on llama7b with programmatic
 #                                 dependent launch on and off (FASTSLOW_PDL), both
 #                                 tensor-core projection versions (FASTSLOW_TC), the

@@ -115,14 +115,14 @@ impl Bench<'_> {
     }
 
     fn rmsnorm(&self, n: usize, d: usize, reps: usize) {
+        self.rmsnorm_named(&format!("rmsnorm [{n}, {d}]"), n, d, reps);
+    }
+
+    fn rmsnorm_named(&self, name: &str, n: usize, d: usize, reps: usize) {
         let (x, w, o) = (self.tensor(n, d), self.tensor(1, d), self.tensor(n, d));
-        self.time(
-            &format!("rmsnorm [{n}, {d}]"),
-            (2 * n * d + d) as f64,
-            0.0,
-            reps,
-            || ops::rmsnorm(self.gpu, &x, &w, 1e-6, &o).unwrap(),
-        );
+        self.time(name, (2 * n * d + d) as f64, 0.0, reps, || {
+            ops::rmsnorm(self.gpu, &x, &w, 1e-6, &o).unwrap()
+        });
     }
 
     fn gather(&self, rows: usize, cols: usize, reps: usize) {
@@ -290,6 +290,23 @@ fn main() {
         b.swiglu(200, 1024, 1024, 3);
         b.gather(10000, 64, 50);
     }
+    // The dispatch floor: one tiny op after another on the same output
+    // (a barrier between each two), recorded whole before one submit, so
+    // that the device, not the host's recording, is the slower side (the
+    // rows above submit as they record, where the adapter is a GPU: for
+    // their small ops they time the host; FASTSLOW_WGPU_SUBMIT_EVERY=0
+    // times them all this way).
+    let chain_gpu = Gpu::new(&GpuOptions {
+        storage,
+        submit_every: Some(0),
+        ..GpuOptions::default()
+    })
+    .unwrap();
+    let chain = Bench {
+        gpu: &chain_gpu,
+        value_bytes: b.value_bytes,
+    };
+    chain.rmsnorm_named("dispatch floor: rmsnorm [1, 64], one submit", 1, 64, 1000);
     println!(
         "{:?}; {:.1} s in all",
         gpu.stats(),

@@ -738,24 +738,30 @@ fn open_fds() -> usize {
 }
 
 /// Backends made and dropped one after another in one process each open
-/// and compute right, and what a dropped backend held is released. On
-/// NVIDIA's Vulkan driver about 30 instances made and destroyed in one
-/// process left no adapter at all (sessions 18 and 19): the backend keeps
-/// one instance for the process, and this is the check.
+/// (and compute right, checked on some), and what a dropped backend held
+/// is released. On NVIDIA's Vulkan driver about 30 instances made and
+/// destroyed in one process left no adapter at all (sessions 18 and 19):
+/// the backend keeps one instance for the process, and this is the check
+/// on a GPU (lavapipe passes either way: it leaks nothing).
 #[test]
 fn wgpu_backends_come_and_go_in_one_process() {
     const CYCLES: usize = 40;
     let mut fds_settled = 0;
+    let mut checked = 0;
     let mut name = String::new();
     for i in 0..CYCLES {
         let Some(b) = backend() else { return };
-        let mut c = Checker::new(&b, 0xc0 + i as u64);
         // A subgroup reduction and the expert attention (by row with
-        // shuffles on GPU adapters: subgroup ids) on every cycle.
-        c.rmsnorm(3, 1000);
-        c.expert(FIXTURE, 64, &[0, 17, 64], 10);
+        // shuffles on GPU adapters: subgroup ids) on the first cycle and
+        // every tenth to the last (the pipelines' builds are most of a
+        // cycle on lavapipe).
+        if i % 10 == 9 || i == 0 {
+            let mut c = Checker::new(&b, 0xc0 + i as u64);
+            c.rmsnorm(3, 1000);
+            c.expert(FIXTURE, 64, &[0, 17, 64], 10);
+            checked += 1;
+        }
         name = b.name().to_string();
-        drop(c);
         drop(b);
         // The first few cycles may open what a driver keeps for good.
         if i == 4 {
@@ -764,8 +770,9 @@ fn wgpu_backends_come_and_go_in_one_process() {
     }
     let fds = open_fds();
     println!(
-        "{CYCLES} backends made and dropped on {name}: every one opened and matched the CPU; \
-         {fds} open files after the last, {fds_settled} after the fifth"
+        "{CYCLES} backends made and dropped on {name}: every one opened, {checked} of them \
+         (the first, then every tenth up to the last) matched the CPU; {fds} open files after the last, \
+         {fds_settled} after the fifth"
     );
     assert!(
         fds <= fds_settled + 2,
