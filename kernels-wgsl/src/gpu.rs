@@ -60,16 +60,17 @@ pub struct GpuOptions {
     /// several rows, or gate and up; the sums are the same bits for every
     /// count). `None`: `FASTSLOW_WGPU_SKINNY_STEPS`, else 2 on GPU adapters
     /// (two against one: the H200 through Vulkan's append 13.31 -> 12.47
-    /// ms, session 9; 4 and 8 not yet on a GPU, session 18) and 1 on CPU
-    /// adapters (lavapipe: 5-40 % slower with two).
+    /// ms, session 9; 4 and 8 slower on the H100, session 18, and 1 on the
+    /// H200, session 19) and 1 on CPU adapters (lavapipe: 5-40 % slower
+    /// with two).
     pub skinny_steps: Option<usize>,
     /// The same for projections of fewer than
     /// [`GpuOptions::skinny_min_groups`] workgroups (the expert's o_proj and
     /// down: 128 workgroups, one an SM of a large GPU), where the grid
     /// cannot hide a lane's round trips; `None`:
     /// `FASTSLOW_WGPU_SKINNY_STEPS_FEW`, else [`GpuOptions::skinny_steps`]
-    /// (session 18: 4 and 8 everywhere were slower on the H100, the
-    /// wide grids' occupancy the likely cost; this split not yet on a GPU).
+    /// (session 18: 4 and 8 everywhere were slower on the H100; session 19
+    /// on the H200: 4 even, 8 slower, on the short grids alone).
     pub skinny_steps_few: Option<usize>,
     /// Causal attention of up to 16 rows (the append) takes the expert
     /// attention's split kernels with a causal mask (else a workgroup a
@@ -101,20 +102,23 @@ pub struct GpuOptions {
     /// The most loads a row-attention thread issues for a block of keys (4,
     /// 8 or 16; blocks of 32, 64 or 128 keys at head_dim 128): fewer values
     /// held at once, more blocks in turn. `None`: `FASTSLOW_WGPU_ROW_LOADS`,
-    /// else 16 (session 16: 8 and 4 not yet on a GPU).
+    /// else 16 (the H200, session 19: the one-layer attention 25 / 38 us
+    /// at 40 / 100 frames with 16, 32 / 48 with 8, 34 / 58 with 4).
     pub row_loads: Option<usize>,
     /// Threads a row-attention workgroup (128, 256 or 512): a wider one
     /// takes a block of 2 or 4 times the keys, so fewer blocks in turn
     /// (taken only where the adapter allows the threads and
     /// [`row_attention_workgroup_bytes`], else 128; 8 loads a block at the
     /// most at 512). `None`:
-    /// `FASTSLOW_WGPU_ROW_THREADS`, else 128 (session 17: 256 and 512 not
-    /// yet on a GPU).
+    /// `FASTSLOW_WGPU_ROW_THREADS`, else 128 (the H100, session 18: 256
+    /// and 512 slower, the one-layer attention 20 -> 25 and 36 us at 40
+    /// frames).
     pub row_threads: Option<usize>,
     /// The row attention's softmax sum kept a thread and reduced once
     /// after the last block, not a block (`row_attention.wgsl`'s LATE_SUM:
     /// 4 barriers a block, not 6). `None`: `FASTSLOW_WGPU_ROW_LATE_SUM=1`
-    /// on, else off (session 17: not yet on a GPU).
+    /// on, else off (the H200, session 19, without the shuffles: even; the
+    /// shuffles, the default on GPUs, have a late sum of their own).
     pub row_late_sum: Option<bool>,
     /// The row attention's scores and P by subgroup shuffles within each
     /// key row's threads (`row_attention.wgsl`'s SHUFFLED: two barriers a
@@ -140,8 +144,9 @@ pub struct GpuOptions {
     /// split attention's merge combines them (two dispatches, not one: a
     /// workgroup's chain of key blocks one block long, not the cache's
     /// length over 128). One row and 128 threads a workgroup only. `None`:
-    /// `FASTSLOW_WGPU_ROW_SPLIT_KEYS`, else 0 (session 19: not yet on a
-    /// GPU).
+    /// `FASTSLOW_WGPU_ROW_SPLIT_KEYS`, else 0 (the H200, session 19: the
+    /// one-layer attention 25 / 38 us at 40 / 100 frames without, 31 / 43
+    /// at 256, 43 / 43 at 128, 57 / 60 at 64: slower at every size).
     pub row_split_keys: Option<usize>,
     /// Consecutive [`Gpu::run`] calls record into one open compute pass
     /// (each op its own pass otherwise: a pass boundary costs a command
