@@ -174,9 +174,20 @@ pub struct GpuOptions {
     /// 16 (8 rows a workgroup) for short rows (fewer than 128 load words:
     /// the expert's 512-wide inputs), whose lanes then take 4 steps each
     /// instead of 2 and whose lane sums are half as long. `None`:
-    /// `FASTSLOW_WGPU_SKINNY_MIN_LANES`, else 16 (the H200, session 11:
-    /// the expert tick 5.459 -> 5.016 ms against 32).
+    /// `FASTSLOW_WGPU_SKINNY_MIN_LANES` (8, 16 or 32), else 16 (the H200,
+    /// session 11: the expert tick 5.459 -> 5.016 ms against 32; session
+    /// 19: 32 again +0.3 ms). 8 takes effect with
+    /// [`GpuOptions::skinny_lane_words`] above 4.
     pub skinny_min_lanes: Option<usize>,
+    /// The fewest load words a skinny lane takes of a row (4, 8 or 16): a
+    /// row of W words gets the most lanes L (between the fewest and the
+    /// most) with W >= words L, so more words a lane means fewer lanes, more
+    /// rows a workgroup and a shorter lane sum for the same weight bytes
+    /// (the expert's 512-wide rows, 64 words of 8 halves: 16 lanes at 4,
+    /// 8 lanes at 8 with `skinny_min_lanes` 8; its 1376-wide down rows: 32
+    /// lanes at 4, 16 at 8). `None`: `FASTSLOW_WGPU_SKINNY_LANE_WORDS`,
+    /// else 4 (session 19: 8 and 16 not yet on a GPU).
+    pub skinny_lane_words: Option<usize>,
     /// The most weight rows a skinny projection's thread takes over one x
     /// load (1, 2 or 4) where a row has 32 lanes or more: a projection takes
     /// the most that leave it at least [`crate::ops::SKINNY_MIN_GROUPS`]
@@ -495,6 +506,8 @@ pub struct Gpu {
     pub skinny_lanes: usize,
     /// The fewest ([`GpuOptions::skinny_min_lanes`]).
     pub skinny_min_lanes: usize,
+    /// Load words a lane at least ([`GpuOptions::skinny_lane_words`]).
+    pub skinny_lane_words: usize,
     /// The most rows a thread ([`GpuOptions::skinny_rows`]).
     pub skinny_rows: usize,
     /// The most rows a thread of a 16-lane row ([`GpuOptions::skinny_rows_short`]).
@@ -798,7 +811,14 @@ impl Gpu {
             "skinny_min_lanes",
             "FASTSLOW_WGPU_SKINNY_MIN_LANES",
             16,
-            &[16, 32],
+            &[8, 16, 32],
+        )?;
+        let skinny_lane_words = one_of(
+            opts.skinny_lane_words,
+            "skinny_lane_words",
+            "FASTSLOW_WGPU_SKINNY_LANE_WORDS",
+            4,
+            &[4, 8, 16],
         )?;
         let skinny_rows = one_of(
             opts.skinny_rows,
@@ -1067,7 +1087,7 @@ impl Gpu {
             max_buffer
         );
         tracing::info!(
-            "wgpu split attention: splits of about {split_keys} cache positions (FASTSLOW_WGPU_SPLIT_KEYS); skinny rows {skinny_min_lanes} to {skinny_lanes} lanes (FASTSLOW_WGPU_SKINNY_MIN_LANES, FASTSLOW_WGPU_SKINNY_LANES), up to {skinny_rows} a thread, {skinny_rows_short} in a 16-lane row (FASTSLOW_WGPU_SKINNY_ROWS, FASTSLOW_WGPU_SKINNY_ROWS_SHORT), {} (FASTSLOW_WGPU_SKINNY_SHUFFLE); {}; {}",
+            "wgpu split attention: splits of about {split_keys} cache positions (FASTSLOW_WGPU_SPLIT_KEYS); skinny rows {skinny_min_lanes} to {skinny_lanes} lanes, at least {skinny_lane_words} load words a lane (FASTSLOW_WGPU_SKINNY_MIN_LANES, FASTSLOW_WGPU_SKINNY_LANES, FASTSLOW_WGPU_SKINNY_LANE_WORDS), up to {skinny_rows} a thread, {skinny_rows_short} in a 16-lane row (FASTSLOW_WGPU_SKINNY_ROWS, FASTSLOW_WGPU_SKINNY_ROWS_SHORT), {} (FASTSLOW_WGPU_SKINNY_SHUFFLE); {}; {}",
             if skinny_shuffle > 0 {
                 format!("lanes summed by shuffles over {skinny_shuffle}")
             } else {
@@ -1109,6 +1129,7 @@ impl Gpu {
             split_keys,
             skinny_lanes,
             skinny_min_lanes,
+            skinny_lane_words,
             skinny_rows,
             skinny_rows_short,
             skinny_shuffle,
@@ -1197,6 +1218,7 @@ impl Gpu {
             skinny_shuffle: self.skinny_shuffle,
             skinny_min_groups: self.skinny_min_groups,
             skinny_min_lanes: self.skinny_min_lanes,
+            skinny_lane_words: self.skinny_lane_words,
             submit_every: self.submit_every,
             submit_grow: self.submit_grow,
             args_kept: self.args_kept,

@@ -5,9 +5,9 @@
 // `S` otherwise (in_v = in_f); `vdot` multiplies two of them in fp32.
 //
 // Workgroup: 128 threads = RPW row groups x LANES lanes (4 x 32 by
-// default; 8 x 16 for short rows, 2 x 64 or 1 x 128 for long rows on few
-// outputs), each row group ROWS weight rows (1, 2 or 4; all pipeline
-// constants). Lane l of row group g accumulates, for each of the NTOK
+// default; 8 x 16 for short rows, 16 x 8 with `FASTSLOW_WGPU_SKINNY_
+// LANE_WORDS`, 2 x 64 or 1 x 128 for long rows on few outputs), each row
+// group ROWS weight rows (1, 2 or 4; all pipeline constants). Lane l of row group g accumulates, for each of the NTOK
 // tokens (a pipeline constant) and each of its rows, the partial dot
 // product over k = l, l + LANES, ...; the LANES partials of each (row,
 // token) are summed from workgroup memory by one thread, a row at a time.
@@ -39,7 +39,8 @@
 // are summed in registers over aligned blocks of w lanes by subgroup
 // shuffles (`lanes_xor`, a butterfly: every lane of a block ends with its
 // sum), and through `red` across the LANES / w blocks only where w < LANES;
-// lane t of a row group then stores token t. At w = LANES the epilogue has
+// lane t of a row group then stores token t (so the host takes it only
+// where LANES >= NTOK). At w = LANES the epilogue has
 // no barrier and no workgroup memory (the 2 ROWS + 2 barriers and the
 // stash of the default). Assumes a subgroup holds consecutive invocations
 // from a multiple of its size (NVIDIA, AMD, Intel and lavapipe do; the op
@@ -75,7 +76,7 @@ override NORM: u32 = 0u;
 // loop takes STEPS k-steps at a time, the last batch of a row only those
 // inside it.
 override STEPS: u32 = 1u;
-// Lanes a weight row (16, 32, 64 or 128: the host's `ops::skinny_lanes`),
+// Lanes a weight row (8, 16, 32, 64 or 128: the host's `ops::skinny_lanes`),
 // row groups a workgroup, and rows a thread (1, 2 or 4: `ops::skinny_rows`).
 override LANES: u32 = 32u;
 const WG: u32 = 128u;
@@ -467,27 +468,27 @@ fn group_index(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return wid.x + wid.y * nwg.x;
 }
 
-// Sums the LANES lane partials of (row group g, token t) for thread lid <
-// RPW * NTOK. Thread lid starts at lane lid % LANES and wraps: at each step
+// Sums the LANES lane partials of (row group g, token t) = pair j (j <
+// RPW * NTOK; `pair`). Pair j starts at lane j % LANES and wraps: at each step
 // the threads of a warp read different banks (in lane order they would all
 // read the same one, the rows of `red` being 32-float aligned). Four partials a step, all
 // read before any is added, into four sums (one read a step waits a
 // workgroup-memory round trip each where the driver does not unroll the
 // loop: 32 in a row before v3, session 9). Each sum still takes its
 // partials in a fixed order.
-fn lane_sum(lid: u32) -> f32 {
-    let g = lid % RPW;
-    let t = lid / RPW;
+fn lane_sum(j: u32) -> f32 {
+    let g = j % RPW;
+    let t = j / RPW;
     let base = t * WG + g * LANES;
     var s0 = 0.0;
     var s1 = 0.0;
     var s2 = 0.0;
     var s3 = 0.0;
     for (var l = 0u; l < LANES; l += 4u) {
-        let v0 = red[base + (l + lid) % LANES];
-        let v1 = red[base + (l + 1u + lid) % LANES];
-        let v2 = red[base + (l + 2u + lid) % LANES];
-        let v3 = red[base + (l + 3u + lid) % LANES];
+        let v0 = red[base + (l + j) % LANES];
+        let v1 = red[base + (l + 1u + j) % LANES];
+        let v2 = red[base + (l + 2u + j) % LANES];
+        let v3 = red[base + (l + 3u + j) % LANES];
         s0 += v0;
         s1 += v1;
         s2 += v2;
@@ -586,28 +587,42 @@ fn linear_skinny(
     for (var i = 0u; i < ROWS; i++) {
         stash(lid, row_of(a, i));
         workgroupBarrier();
-        if (lid < RPW * NTOK) {
-            let rr = first + i * RPW + lid % RPW;
-            let t = lid / RPW;
-            let v = lane_sum(lid) * inv;
-            if (rr < p.rows) {
-                store_linear_out(t, rr, v);
+        for (var q = 0u; q < PAIRS_A_THREAD; q++) {
+            let j = pair(lid, q);
+            if (j < RPW * NTOK) {
+                let rr = first + i * RPW + j % RPW;
+                let v = lane_sum(j) * inv[q];
+                if (rr < p.rows) {
+                    store_linear_out(j / RPW, rr, v);
+                }
             }
         }
         workgroupBarrier();
     }
 }
 
-// With NORM, 1 / rms of token lid / RPW for the threads lid < RPW * NTOK
+// The (row group, token) pairs a workgroup's epilogue sums, RPW NTOK, are
+// up to 2 WG (16 row groups of 8 lanes, 16 tokens): thread lid takes pairs
+// lid and lid + WG.
+const PAIRS_A_THREAD: u32 = 2u;
+
+fn pair(lid: u32, q: u32) -> u32 {
+    return lid + q * WG;
+}
+
+// With NORM, 1 / rms of the token of each of the thread's pairs (`pair`)
 // that sum a row's lanes (every row group holds the same sums of squares);
 // 1 elsewhere. Ends with a barrier (`red` is free again).
-fn norm_scale(lid: u32, sq: Acc) -> f32 {
-    var inv = 1.0;
+fn norm_scale(lid: u32, sq: Acc) -> vec2<f32> {
+    var inv = vec2<f32>(1.0);
     if (NORM != 0u) {
         stash(lid, sq);
         workgroupBarrier();
-        if (lid < RPW * NTOK) {
-            inv = inv_rms(lane_sum(lid));
+        for (var q = 0u; q < PAIRS_A_THREAD; q++) {
+            let j = pair(lid, q);
+            if (j < RPW * NTOK) {
+                inv[q] = inv_rms(lane_sum(j));
+            }
         }
         workgroupBarrier();
     }
@@ -661,19 +676,24 @@ fn swiglu_skinny(
     for (var i = 0u; i < ROWS; i++) {
         stash(lid, row_of(ag, i));
         workgroupBarrier();
-        var gate = 0.0;
-        if (lid < RPW * NTOK) {
-            gate = lane_sum(lid) * inv;
+        var gate = vec2<f32>(0.0);
+        for (var q = 0u; q < PAIRS_A_THREAD; q++) {
+            let j = pair(lid, q);
+            if (j < RPW * NTOK) {
+                gate[q] = lane_sum(j) * inv[q];
+            }
         }
         workgroupBarrier();
         stash(lid, row_of(au, i));
         workgroupBarrier();
-        if (lid < RPW * NTOK) {
-            let up = lane_sum(lid) * inv;
-            let rr = first + i * RPW + lid % RPW;
-            let t = lid / RPW;
-            if (rr < p.rows) {
-                store_swiglu_out(t, rr, gate, up);
+        for (var q = 0u; q < PAIRS_A_THREAD; q++) {
+            let j = pair(lid, q);
+            if (j < RPW * NTOK) {
+                let up = lane_sum(j) * inv[q];
+                let rr = first + i * RPW + j % RPW;
+                if (rr < p.rows) {
+                    store_swiglu_out(j / RPW, rr, gate[q], up);
+                }
             }
         }
         workgroupBarrier();

@@ -190,14 +190,14 @@ fn vector_words(gpu: &Gpu, len: usize) -> (bool, usize) {
     }
 }
 
-/// The grid of a projection over `rows` weight rows and `n` tokens.
 /// Lanes a skinny projection gives each weight row of `in_words` load
-/// words: the most of 16, 32, 64 and 128 from `least` up to `most` that
-/// leave every lane at least 4 steps of the row (`least` where none does).
-pub fn skinny_lanes(in_words: usize, least: usize, most: usize) -> usize {
-    [128, 64, 32, 16]
+/// words: the most of 8, 16, 32, 64 and 128 from `least` up to `most` that
+/// leave every lane at least `words` steps of the row (4 by default,
+/// [`crate::GpuOptions::skinny_lane_words`]; `least` where none does).
+pub fn skinny_lanes(in_words: usize, least: usize, most: usize, words: usize) -> usize {
+    [128, 64, 32, 16, 8]
         .into_iter()
-        .find(|&l| l <= most && l >= least && in_words >= 4 * l)
+        .find(|&l| l <= most && l >= least && in_words >= words * l)
         .unwrap_or(least)
 }
 
@@ -237,7 +237,13 @@ fn skinny_consts(
         u(gpu.steps_a_row(per_thread, swiglu, workgroups)),
         u(lanes),
         u(per_thread),
-        u(gpu.skinny_shuffle.min(lanes)),
+        // The shuffled epilogue stores token t from lane t: lanes enough
+        // for every token, or the workgroup-memory one.
+        if lanes >= ntok as usize {
+            u(gpu.skinny_shuffle.min(lanes))
+        } else {
+            0
+        },
     ]
 }
 
@@ -362,7 +368,12 @@ fn project(
             Kernel::LinearSkinny,
             u(n),
             words,
-            skinny_lanes(words, gpu.skinny_min_lanes, gpu.skinny_lanes),
+            skinny_lanes(
+                words,
+                gpu.skinny_min_lanes,
+                gpu.skinny_lanes,
+                gpu.skinny_lane_words,
+            ),
         )
     } else {
         (Kernel::LinearTiled, 0, in_f, 32)
@@ -435,7 +446,12 @@ fn swiglu_with(
             Kernel::SwigluSkinny,
             u(n),
             words,
-            skinny_lanes(words, gpu.skinny_min_lanes, gpu.skinny_lanes),
+            skinny_lanes(
+                words,
+                gpu.skinny_min_lanes,
+                gpu.skinny_lanes,
+                gpu.skinny_lane_words,
+            ),
         )
     } else {
         (Kernel::SwigluTiled, 0, in_f, 32)
@@ -908,21 +924,29 @@ mod tests {
     #[test]
     fn skinny_rows_take_lanes_by_their_length() {
         // 32 to 32 (the defaults): every row 32.
-        assert_eq!(skinny_lanes(512, 32, 32), 32);
-        assert_eq!(skinny_lanes(64, 32, 32), 32);
+        assert_eq!(skinny_lanes(512, 32, 32, 4), 32);
+        assert_eq!(skinny_lanes(64, 32, 32, 4), 32);
         // Up to 128: the expert's [4096 -> 512] (512 words of 8 halves)
         // 128 lanes, [1376 -> 512] (172) and [512 -> 12288] (64) 32; 64
         // where 128 would leave a lane under 4 steps.
-        assert_eq!(skinny_lanes(512, 32, 128), 128);
-        assert_eq!(skinny_lanes(172, 32, 128), 32);
-        assert_eq!(skinny_lanes(64, 32, 128), 32);
-        assert_eq!(skinny_lanes(300, 32, 128), 64);
-        assert_eq!(skinny_lanes(1376, 32, 64), 64);
+        assert_eq!(skinny_lanes(512, 32, 128, 4), 128);
+        assert_eq!(skinny_lanes(172, 32, 128, 4), 32);
+        assert_eq!(skinny_lanes(64, 32, 128, 4), 32);
+        assert_eq!(skinny_lanes(300, 32, 128, 4), 64);
+        assert_eq!(skinny_lanes(1376, 32, 64, 4), 64);
         // From 16: the short rows (64 words) 16, the others as before; a
         // row too short for 4 steps at 16 still takes 16.
-        assert_eq!(skinny_lanes(64, 16, 32), 16);
-        assert_eq!(skinny_lanes(172, 16, 32), 32);
-        assert_eq!(skinny_lanes(512, 16, 128), 128);
-        assert_eq!(skinny_lanes(10, 16, 32), 16);
+        assert_eq!(skinny_lanes(64, 16, 32, 4), 16);
+        assert_eq!(skinny_lanes(172, 16, 32, 4), 32);
+        assert_eq!(skinny_lanes(512, 16, 128, 4), 128);
+        assert_eq!(skinny_lanes(10, 16, 32, 4), 16);
+        // 8 words a lane from 8 lanes: the short rows 8, [1376 -> 512] 16,
+        // [4096 -> 512] 64; from 16 the short rows keep 16.
+        assert_eq!(skinny_lanes(64, 8, 32, 8), 8);
+        assert_eq!(skinny_lanes(172, 8, 32, 8), 16);
+        assert_eq!(skinny_lanes(512, 8, 128, 8), 64);
+        assert_eq!(skinny_lanes(64, 16, 32, 8), 16);
+        // 16 words a lane: [1376 -> 512] 8 lanes too.
+        assert_eq!(skinny_lanes(172, 8, 32, 16), 8);
     }
 }

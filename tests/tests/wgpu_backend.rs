@@ -553,6 +553,13 @@ fn wgpu_refuses_out_of_range_options() {
             },
             "skinny_lanes (FASTSLOW_WGPU_SKINNY_LANES) 48: 32, 64 or 128",
         ),
+        (
+            GpuOptions {
+                skinny_lane_words: Some(5),
+                ..GpuOptions::default()
+            },
+            "skinny_lane_words (FASTSLOW_WGPU_SKINNY_LANE_WORDS) 5: 4, 8 or 16",
+        ),
     ];
     for (opts, says) in cases {
         match WgpuBackend::with_options(&opts) {
@@ -627,6 +634,54 @@ fn wgpu_ops_match_the_cpu_reference_in_f32_storage_with_workgroup_reductions() {
         "f32 storage, workgroup reductions, staged causal scores, skinny steps of {steps}, 32 to 128 lanes and four rows a thread, a pass an op, splits of 128 positions, the append through the split kernels, a submit every 3 dispatches"
     );
     report(&c, &what);
+}
+
+/// Fewer lanes a skinny row, more rows a workgroup
+/// (`FASTSLOW_WGPU_SKINNY_LANE_WORDS`, `FASTSLOW_WGPU_SKINNY_MIN_LANES=8`):
+/// 8 lanes a row make 16 row groups, so a workgroup's epilogue has more
+/// (row group, token) sums than threads from 9 tokens on (two a thread);
+/// the fused norm, SwiGLU, the residual projections, 1 to 16 tokens, rows
+/// of 8 and 16 lanes, in the adapter's storage and in f32, and with the
+/// lane shuffles asked for (taken only where a row's lanes cover its
+/// tokens).
+#[test]
+fn wgpu_skinny_short_lanes_match_the_cpu_reference() {
+    // (storage, load words a lane at least, shuffled lane sums)
+    // (With the shuffles asked for, one token takes them and 10 and 16 the
+    // workgroup's sums.)
+    for (storage, words, shuffle) in [(None, 8, true), (Some(Storage::F32), 16, false)] {
+        let Some(b) = backend_with(&GpuOptions {
+            storage,
+            skinny_min_lanes: Some(8),
+            skinny_lane_words: Some(words),
+            skinny_shuffle: Some(shuffle),
+            ..GpuOptions::default()
+        }) else {
+            return;
+        };
+        // The expert's 512-wide rows take 8 lanes at every storage here.
+        let row_words = 512 / b.gpu.vector_load().values();
+        let lanes = fastslow_kernels_wgsl::ops::skinny_lanes(
+            row_words,
+            b.gpu.skinny_min_lanes,
+            b.gpu.skinny_lanes,
+            b.gpu.skinny_lane_words,
+        );
+        assert_eq!(lanes, 8, "{row_words} load words a row");
+        let mut c = Checker::new(&b, 0x1a4e);
+        for n in [1, 10, 16] {
+            c.linear(n, 512, 300, n % 2 == 0, Act::Silu);
+            c.linear(n, 1376, 40, false, Act::None);
+            c.rmsnorm_projection(n, 512, 200, false);
+            c.rmsnorm_projection(n, 512, 96, true);
+            c.linear_residual(n, 1376, 64);
+        }
+        c.swiglu(9, 512, 344);
+        report(
+            &c,
+            &format!("skinny rows of at least {words} load words a lane from 8 lanes, shuffles {shuffle}"),
+        );
+    }
 }
 
 /// Several weight loads a row a skinny lane in flight
