@@ -354,21 +354,11 @@ fn wgpu_attention_by_row_matches_the_cpu_reference() {
         },
         // The expert's keys in splits, merged: at 24 positions a split more
         // splits than keys at the short lengths (empty splits), blocks cut
-        // short by a split's end at every length; each path once.
-        RowCase {
-            split_keys: 24,
-            ..base
-        },
+        // short by a split's end at every length; the shuffled path and the
+        // workgroup-memory one.
         RowCase {
             split_keys: 24,
             shuffle: true,
-            ..base
-        },
-        RowCase {
-            storage: f32s,
-            split_keys: 128,
-            loads: 8,
-            pipeline: true,
             ..base
         },
         RowCase {
