@@ -93,7 +93,8 @@ pub fn add(gpu: &Gpu, x: &DevTensor, y: &DevTensor) -> Result<()> {
 }
 
 /// `dst[dst_row + i] = src[rows[i]]`; `src` may be split (one dispatch per
-/// chunk that holds picked rows).
+/// chunk that holds picked rows, per 500 or so of them in a list; a run of
+/// consecutive rows in a chunk takes one dispatch per 65535 rows).
 pub fn gather_rows(
     gpu: &Gpu,
     src: &DevTensor,
@@ -105,6 +106,7 @@ pub fn gather_rows(
     // Whole rows in 16-byte loads where the row length allows.
     let (vec4, row_words) = vector_words(gpu, src.cols);
     let per_dispatch = ((ARGS_WINDOW as usize) / 4 - 4) / 2;
+    let most_rows = gpu.limits.max_compute_workgroups_per_dimension.max(1) as usize;
     let mut ds = Vec::new();
     for c in &src.chunks {
         let pairs: Vec<u32> = rows
@@ -113,6 +115,33 @@ pub fn gather_rows(
             .filter(|(_, &r)| r >= c.row0 && r < c.row0 + c.rows)
             .flat_map(|(i, &r)| [u(dst_row + i), u(r - c.row0)])
             .collect();
+        // A run (consecutive destination and source rows): its first pair
+        // and its length, a dispatch for every `most_rows` rows.
+        let n = pairs.len() / 2;
+        let run = n > 1
+            && (1..n)
+                .all(|j| pairs[2 * j] == pairs[0] + u(j) && pairs[2 * j + 1] == pairs[1] + u(j));
+        if run {
+            for start in (0..n).step_by(most_rows) {
+                let len = most_rows.min(n - start);
+                ds.push(Dispatch {
+                    kernel: Kernel::Gather,
+                    vec4,
+                    consts: [0; MAX_CONSTS],
+                    args: vec![
+                        u(len),
+                        u(row_words),
+                        1,
+                        0,
+                        pairs[0] + u(start),
+                        pairs[1] + u(start),
+                    ],
+                    bufs: vec![&c.buf, db],
+                    groups: [u(row_words.div_ceil(256)), u(len), 1],
+                });
+            }
+            continue;
+        }
         for part in pairs.chunks(2 * per_dispatch) {
             let n = part.len() / 2;
             let mut args = vec![u(n), u(row_words), 0, 0];

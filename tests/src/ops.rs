@@ -252,9 +252,19 @@ impl<'a, B: Backend> Checker<'a, B> {
     pub fn gather_add(&mut self, rows: usize, cols: usize) {
         let (b, c) = (self.b, CpuBackend);
         let src = pair(b, rows, cols, &mut self.rng, 1.0);
+        // A list, a short run, and a long run: the middle half (across the
+        // chunks of a split source, whose destination must still fit one
+        // buffer), or every row of a long source (more than a dispatch's
+        // grid takes).
+        let long_run = if rows > 1000 {
+            0..rows
+        } else {
+            rows / 4..rows - rows / 4
+        };
         for picks in [
             vec![rows - 1, 0, rows / 2, rows / 2],
             (1..rows.min(5)).collect::<Vec<_>>(),
+            long_run.collect::<Vec<_>>(),
         ] {
             let mut o = out(b, picks.len() + 2, cols);
             b.gather_rows(&src.dev, &picks, &mut o.dev, 1).unwrap();

@@ -82,6 +82,9 @@ fn small_suite(c: &mut Checker<'_, WgpuBackend>) {
     c.gather_add(40, 128);
     c.gather_add(7, 10);
     c.gather_add(5, 172); // vec4 loads in f32 storage, scalar ones in packed f16
+                          // A run of more rows than a dispatch's grid takes (65535 on lavapipe
+                          // and NVIDIA): two dispatches.
+    c.gather_add(70_000, 4);
     let acts = [Act::None, Act::Relu, Act::Silu];
     for n in [1, 2, 4, 5, 10, 16, 17, 40] {
         for (i, (in_f, out_f)) in [(128, 256), (172, 64), (64, 172), (16, 64), (10, 7)]
