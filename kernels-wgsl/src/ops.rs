@@ -109,6 +109,20 @@ pub fn gather_rows(
     let most_rows = gpu.limits.max_compute_workgroups_per_dimension.max(1) as usize;
     let mut ds = Vec::new();
     for c in &src.chunks {
+        // `n` rows of chunk `c`: `run` 1 takes them as the run from the
+        // first pair of `pairs`, 0 as the list of pairs.
+        let dispatch = |n: usize, run: u32, pairs: &[u32]| {
+            let mut args = vec![u(n), u(row_words), run, 0];
+            args.extend_from_slice(pairs);
+            Dispatch {
+                kernel: Kernel::Gather,
+                vec4,
+                consts: [0; MAX_CONSTS],
+                args,
+                bufs: vec![&c.buf, db],
+                groups: [u(row_words.div_ceil(256)), u(n), 1],
+            }
+        };
         let pairs: Vec<u32> = rows
             .iter()
             .enumerate()
@@ -123,37 +137,13 @@ pub fn gather_rows(
                 .all(|j| pairs[2 * j] == pairs[0] + u(j) && pairs[2 * j + 1] == pairs[1] + u(j));
         if run {
             for start in (0..n).step_by(most_rows) {
-                let len = most_rows.min(n - start);
-                ds.push(Dispatch {
-                    kernel: Kernel::Gather,
-                    vec4,
-                    consts: [0; MAX_CONSTS],
-                    args: vec![
-                        u(len),
-                        u(row_words),
-                        1,
-                        0,
-                        pairs[0] + u(start),
-                        pairs[1] + u(start),
-                    ],
-                    bufs: vec![&c.buf, db],
-                    groups: [u(row_words.div_ceil(256)), u(len), 1],
-                });
+                let first = [pairs[0] + u(start), pairs[1] + u(start)];
+                ds.push(dispatch(most_rows.min(n - start), 1, &first));
             }
-            continue;
-        }
-        for part in pairs.chunks(2 * per_dispatch) {
-            let n = part.len() / 2;
-            let mut args = vec![u(n), u(row_words), 0, 0];
-            args.extend_from_slice(part);
-            ds.push(Dispatch {
-                kernel: Kernel::Gather,
-                vec4,
-                consts: [0; MAX_CONSTS],
-                args,
-                bufs: vec![&c.buf, db],
-                groups: [u(row_words.div_ceil(256)), u(n), 1],
-            });
+        } else {
+            for part in pairs.chunks(2 * per_dispatch) {
+                ds.push(dispatch(part.len() / 2, 0, part));
+            }
         }
     }
     if ds.is_empty() {

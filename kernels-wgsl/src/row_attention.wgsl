@@ -510,10 +510,12 @@ fn cache_keys(row: u32) -> u32 {
 }
 
 // What `attend` leaves its caller: each row's max and sum (uniform over
-// the workgroup) and, in `part`, its KPP key subsets' sums of each dim.
+// the workgroup), the key subsets a pass (KPP) and, in `part`, each row's
+// KPP subsets' sums of each dim.
 struct Ends {
     m: array<f32, ROWS>,
     l: array<f32, ROWS>,
+    kpp: u32,
 }
 
 // Row i's unnormalised output dim `j`: its KPP subsets' sums in `part`.
@@ -710,6 +712,7 @@ fn attend(row0: u32, h: u32, split: u32, nsplit: u32, lid: u32, ln: Lanes) -> En
     }
     workgroupBarrier();
     var ends: Ends;
+    ends.kpp = kpp;
     for (var r = 0u; r < ROWS; r++) {
         ends.m[r] = m[r];
         ends.l[r] = l[r];
@@ -728,10 +731,9 @@ fn row_attention(
     let h = wid.y;
     let e = attend(row0, h, 0u, 1u, lid, ln);
     let d = p.d;
-    let kpp = WG / (d / VW);
     for (var r = 0u; r < ROWS; r++) {
         if (lid < d && row0 + r < p.rows) {
-            out[(row0 + r) * p.heads * d + h * d + lid] = S(part_total(r, lid, kpp) / e.l[r]);
+            out[(row0 + r) * p.heads * d + h * d + lid] = S(part_total(r, lid, e.kpp) / e.l[r]);
         }
     }
 }
@@ -753,12 +755,11 @@ fn row_attention_split(
     let h = wid.y;
     let e = attend(row0, h, wid.z, nwg.z, lid, ln);
     let d = p.d;
-    let kpp = WG / (d / VW);
     for (var r = 0u; r < ROWS; r++) {
         if (row0 + r < p.rows) {
             let q = (wid.z * p.heads + h) * p.rows + row0 + r;
             if (lid < d) {
-                po[q * d + lid] = part_total(r, lid, kpp);
+                po[q * d + lid] = part_total(r, lid, e.kpp);
             }
             if (lid == 0u) {
                 ml[2u * q] = e.m[r];
