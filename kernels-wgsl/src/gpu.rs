@@ -255,6 +255,19 @@ pub struct GpuOptions {
     /// Bytes of the argument ring (at least [`ARGS_WINDOW`]); `None`: 1 MiB.
     /// Small rings are for tests of what happens when it fills.
     pub args_ring: Option<u64>,
+    /// The runtime checks wgpu's shader translation adds to every shader
+    /// (`wgpu::ShaderRuntimeChecks`): a clamp on every index into a local
+    /// or workgroup array (and into buffers where the driver has no robust
+    /// access of its own), a bounding counter in every loop, a guard on
+    /// every integer division. `false` builds the shaders with none of
+    /// them (`create_shader_module_trusted`): sound because the shaders
+    /// are this crate's own, their loops bounded, their indices and
+    /// divisors kept in range by the host's checks of every op's shapes,
+    /// and each op checked against the CPU reference with them off; buffer
+    /// accesses stay bounded by the driver's robust access where it has
+    /// it, as wgpu enables it. `None`: `FASTSLOW_WGPU_SHADER_CHECKS=0` off,
+    /// else on.
+    pub shader_checks: Option<bool>,
 }
 
 /// Bytes of one argument block (the binding window of the argument ring).
@@ -523,6 +536,8 @@ pub struct Gpu {
     pub submit_grow: bool,
     /// Argument blocks kept by content ([`GpuOptions::args_kept`]).
     pub args_kept: bool,
+    /// wgpu's runtime checks in the shaders ([`GpuOptions::shader_checks`]).
+    pub shader_checks: bool,
     /// How the kernels that reduce across a workgroup do it.
     pub reduce: Reduce,
     /// Whether the adapter has subgroup operations (`SUBGROUP`).
@@ -858,6 +873,13 @@ impl Gpu {
                 "written a submit"
             }
         );
+        let shader_checks = opts
+            .shader_checks
+            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_SHADER_CHECKS", true));
+        tracing::info!(
+            "wgpu shader runtime checks: {} (FASTSLOW_WGPU_SHADER_CHECKS)",
+            if shader_checks { "on" } else { "off" }
+        );
         let has_subgroups = adapter.features().contains(wgpu::Features::SUBGROUP);
         let reduce = match opts.reduce {
             Some(Reduce::Subgroup) if !has_subgroups => {
@@ -1137,6 +1159,7 @@ impl Gpu {
             submit_every,
             submit_grow,
             args_kept,
+            shader_checks,
             reduce,
             has_subgroups,
             max_buffer,
@@ -1222,6 +1245,7 @@ impl Gpu {
             submit_every: self.submit_every,
             submit_grow: self.submit_grow,
             args_kept: self.args_kept,
+            shader_checks: self.shader_checks,
             reduce: self.reduce,
             has_subgroups: self.has_subgroups,
             max_buffer: self.max_buffer,
@@ -1840,11 +1864,22 @@ impl Gpu {
                 .or_insert_with(|| {
                     let load = if vec4 { self.vector_load } else { Load::Scalar };
                     let text = compose(src, self.storage, load, self.reduce);
-                    self.device
-                        .create_shader_module(wgpu::ShaderModuleDescriptor {
-                            label: Some(src.name),
-                            source: wgpu::ShaderSource::Wgsl(text.into()),
-                        })
+                    let desc = wgpu::ShaderModuleDescriptor {
+                        label: Some(src.name),
+                        source: wgpu::ShaderSource::Wgsl(text.into()),
+                    };
+                    if self.shader_checks {
+                        self.device.create_shader_module(desc)
+                    } else {
+                        // SAFETY: GpuOptions::shader_checks says why these
+                        // shaders need none of wgpu's runtime checks.
+                        unsafe {
+                            self.device.create_shader_module_trusted(
+                                desc,
+                                wgpu::ShaderRuntimeChecks::unchecked(),
+                            )
+                        }
+                    }
                 })
                 .clone()
         };

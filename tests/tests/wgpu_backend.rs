@@ -1135,6 +1135,24 @@ fn wgpu_submits_every_n_dispatches_or_after_growing_runs() {
     assert_eq!(results[0], want);
 }
 
+/// The shaders built without wgpu's runtime checks (no index clamps, no
+/// loop bounding counters, no division guards:
+/// `GpuOptions::shader_checks`) compute every op of the small suite as
+/// the CPU does: nothing in them leans on a clamp or a guard.
+#[test]
+fn wgpu_ops_without_shader_checks_match_the_cpu_reference() {
+    let Some(b) = backend_with(&GpuOptions {
+        shader_checks: Some(false),
+        ..GpuOptions::default()
+    }) else {
+        return;
+    };
+    assert!(!b.gpu.shader_checks);
+    let mut c = Checker::new(&b, 0x5ec4);
+    small_suite(&mut c);
+    report(&c, "shaders without runtime checks");
+}
+
 /// Argument blocks kept by content (`FASTSLOW_WGPU_ARGS_KEPT`): the small
 /// suite with them; a run repeated with the same arguments writes none the
 /// second time; and a stream of distinct blocks past the argument buffer's
