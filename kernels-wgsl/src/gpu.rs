@@ -265,8 +265,11 @@ pub struct GpuOptions {
     /// divisors kept in range by the host's checks of every op's shapes,
     /// and each op checked against the CPU reference with them off; buffer
     /// accesses stay bounded by the driver's robust access where it has
-    /// it, as wgpu enables it. `None`: `FASTSLOW_WGPU_SHADER_CHECKS=0` off,
-    /// else on.
+    /// it, as wgpu enables it. `None`: `FASTSLOW_WGPU_SHADER_CHECKS=1` on,
+    /// else off (the H200, session 20: the expert tick 3.10 -> 2.55-2.61 ms
+    /// at 40 frames and 3.45-3.47 -> 2.93-3.00 at 100, the append 7.05 ->
+    /// 6.20-6.22 ms; wgpu 30 adds a counter to every loop, which the
+    /// driver's compiler keeps).
     pub shader_checks: Option<bool>,
 }
 
@@ -875,7 +878,7 @@ impl Gpu {
         );
         let shader_checks = opts
             .shader_checks
-            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_SHADER_CHECKS", true));
+            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_SHADER_CHECKS", false));
         tracing::info!(
             "wgpu shader runtime checks: {} (FASTSLOW_WGPU_SHADER_CHECKS)",
             if shader_checks { "on" } else { "off" }

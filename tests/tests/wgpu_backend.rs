@@ -1135,22 +1135,22 @@ fn wgpu_submits_every_n_dispatches_or_after_growing_runs() {
     assert_eq!(results[0], want);
 }
 
-/// The shaders built without wgpu's runtime checks (no index clamps, no
-/// loop bounding counters, no division guards:
-/// `GpuOptions::shader_checks`) compute every op of the small suite as
-/// the CPU does: nothing in them leans on a clamp or a guard.
+/// The shaders built with wgpu's runtime checks (index clamps, loop
+/// bounding counters, division guards: `GpuOptions::shader_checks`; off by
+/// default, so the rest of the suite runs without them) compute every op
+/// of the small suite as the CPU does, as they do without.
 #[test]
-fn wgpu_ops_without_shader_checks_match_the_cpu_reference() {
+fn wgpu_ops_with_shader_checks_match_the_cpu_reference() {
     let Some(b) = backend_with(&GpuOptions {
-        shader_checks: Some(false),
+        shader_checks: Some(true),
         ..GpuOptions::default()
     }) else {
         return;
     };
-    assert!(!b.gpu.shader_checks);
+    assert!(b.gpu.shader_checks);
     let mut c = Checker::new(&b, 0x5ec4);
     small_suite(&mut c);
-    report(&c, "shaders without runtime checks");
+    report(&c, "shaders with runtime checks");
 }
 
 /// Argument blocks kept by content (`FASTSLOW_WGPU_ARGS_KEPT`): the small
