@@ -271,6 +271,15 @@ pub struct GpuOptions {
     /// 6.20-6.22 ms; wgpu 30 adds a counter to every loop, which the
     /// driver's compiler keeps).
     pub shader_checks: Option<bool>,
+    /// Vulkan's robust buffer access (`robustBufferAccess` and
+    /// `robustBufferAccess2`, which wgpu enables on every Vulkan device it
+    /// opens): the driver bounds every storage access in every shader.
+    /// `false` opens the device without them (`device.rs`): sound for the
+    /// same reasons as [`GpuOptions::shader_checks`]'s `false`, every op
+    /// checked against the CPU reference without them; on other backends
+    /// it changes nothing. `None`: `FASTSLOW_WGPU_ROBUST_ACCESS=0` off,
+    /// else on.
+    pub robust_access: Option<bool>,
 }
 
 /// Bytes of one argument block (the binding window of the argument ring).
@@ -541,6 +550,9 @@ pub struct Gpu {
     pub args_kept: bool,
     /// wgpu's runtime checks in the shaders ([`GpuOptions::shader_checks`]).
     pub shader_checks: bool,
+    /// Whether the device bounds every storage access
+    /// ([`GpuOptions::robust_access`]; always true off Vulkan).
+    pub robust_access: bool,
     /// How the kernels that reduce across a workgroup do it.
     pub reduce: Reduce,
     /// Whether the adapter has subgroup operations (`SUBGROUP`).
@@ -1016,13 +1028,23 @@ impl Gpu {
                 if row_pairs { "two rows" } else { "one row" }
             )));
         }
-        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
-            label: Some("fastslow"),
-            required_features: features,
-            required_limits: limits.clone(),
-            ..Default::default()
-        }))
-        .map_err(|e| WgpuError::Device(format!("{}: {e}", info.name)))?;
+        let robust_asked = opts
+            .robust_access
+            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_ROBUST_ACCESS", true));
+        let (device, queue, robust_access) = crate::device::request_device(
+            &adapter,
+            &wgpu::DeviceDescriptor {
+                label: Some("fastslow"),
+                required_features: features,
+                required_limits: limits.clone(),
+                ..Default::default()
+            },
+            robust_asked,
+        )?;
+        tracing::info!(
+            "wgpu robust buffer access: {} (FASTSLOW_WGPU_ROBUST_ACCESS)",
+            if robust_access { "on" } else { "off" }
+        );
         let error: Arc<Mutex<Option<String>>> = Arc::new(Mutex::new(None));
         let sink = error.clone();
         device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
@@ -1163,6 +1185,7 @@ impl Gpu {
             submit_grow,
             args_kept,
             shader_checks,
+            robust_access,
             reduce,
             has_subgroups,
             max_buffer,
@@ -1249,6 +1272,7 @@ impl Gpu {
             submit_grow: self.submit_grow,
             args_kept: self.args_kept,
             shader_checks: self.shader_checks,
+            robust_access: self.robust_access,
             reduce: self.reduce,
             has_subgroups: self.has_subgroups,
             max_buffer: self.max_buffer,

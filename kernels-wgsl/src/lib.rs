@@ -9,13 +9,18 @@
 //! - [`shaders`]: the WGSL sources (`src/*.wgsl`, one kernel family per file)
 //!   and the preludes that pick the storage type (f16 or f32).
 //! - [`ops`]: one launch function per kernel family.
+//!
+//! The device is opened in `device.rs` (with or without Vulkan's robust
+//! buffer access). `wgpu` itself is re-exported, for the adapter's types.
 
+mod device;
 pub mod gpu;
 pub mod ops;
 pub mod shaders;
 
 pub use gpu::{Buf, DevTensor, Gpu, GpuOptions, ProfileTotals, Storage};
 pub use shaders::Reduce;
+pub use wgpu;
 
 /// Errors of the wgpu kernels.
 #[derive(Debug, thiserror::Error)]

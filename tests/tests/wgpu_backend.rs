@@ -1135,6 +1135,32 @@ fn wgpu_submits_every_n_dispatches_or_after_growing_runs() {
     assert_eq!(results[0], want);
 }
 
+/// A Vulkan device opened without robust buffer access
+/// (`GpuOptions::robust_access`: the device made by `vkCreateDevice` with
+/// wgpu's own extensions and features less the two robust accesses, then
+/// handed to wgpu) computes every op of the small suite as the CPU does:
+/// no shader reads or writes past its bindings.
+#[test]
+fn wgpu_ops_without_robust_access_match_the_cpu_reference() {
+    let Some(b) = backend_with(&GpuOptions {
+        robust_access: Some(false),
+        ..GpuOptions::default()
+    }) else {
+        return;
+    };
+    if b.gpu.info.backend == fastslow_kernels_wgsl::wgpu::Backend::Vulkan {
+        assert!(
+            !b.gpu.robust_access,
+            "a Vulkan device without robust access"
+        );
+    } else {
+        assert!(b.gpu.robust_access);
+    }
+    let mut c = Checker::new(&b, 0x70b5);
+    small_suite(&mut c);
+    report(&c, "no robust buffer access");
+}
+
 /// The shaders built with wgpu's runtime checks (index clamps, loop
 /// bounding counters, division guards: `GpuOptions::shader_checks`; off by
 /// default, so the rest of the suite runs without them) compute every op
