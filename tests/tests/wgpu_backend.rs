@@ -1135,6 +1135,19 @@ fn wgpu_submits_every_n_dispatches_or_after_growing_runs() {
     assert_eq!(results[0], want);
 }
 
+/// The small suite on a backend opened with `opts` (after `check` of
+/// what the backend took of them), reported as `what`; nothing without an
+/// adapter.
+fn small_suite_with(opts: &GpuOptions, seed: u64, what: &str, check: impl FnOnce(&WgpuBackend)) {
+    let Some(b) = backend_with(opts) else {
+        return;
+    };
+    check(&b);
+    let mut c = Checker::new(&b, seed);
+    small_suite(&mut c);
+    report(&c, what);
+}
+
 /// A Vulkan device opened without robust buffer access
 /// (`GpuOptions::robust_access`: the device made by `vkCreateDevice` with
 /// wgpu's own extensions and features less the two robust accesses, then
@@ -1142,23 +1155,17 @@ fn wgpu_submits_every_n_dispatches_or_after_growing_runs() {
 /// no shader reads or writes past its bindings.
 #[test]
 fn wgpu_ops_without_robust_access_match_the_cpu_reference() {
-    let Some(b) = backend_with(&GpuOptions {
+    let opts = GpuOptions {
         robust_access: Some(false),
         ..GpuOptions::default()
-    }) else {
-        return;
     };
-    if b.gpu.info.backend == fastslow_kernels_wgsl::wgpu::Backend::Vulkan {
-        assert!(
-            !b.gpu.robust_access,
-            "a Vulkan device without robust access"
+    small_suite_with(&opts, 0x70b5, "no robust buffer access", |b| {
+        let vulkan = b.gpu.info.backend == fastslow_kernels_wgsl::wgpu::Backend::Vulkan;
+        assert_eq!(
+            b.gpu.robust_access, !vulkan,
+            "robust access off on Vulkan only"
         );
-    } else {
-        assert!(b.gpu.robust_access);
-    }
-    let mut c = Checker::new(&b, 0x70b5);
-    small_suite(&mut c);
-    report(&c, "no robust buffer access");
+    });
 }
 
 /// The shaders built with wgpu's runtime checks (index clamps, loop
@@ -1167,16 +1174,13 @@ fn wgpu_ops_without_robust_access_match_the_cpu_reference() {
 /// of the small suite as the CPU does, as they do without.
 #[test]
 fn wgpu_ops_with_shader_checks_match_the_cpu_reference() {
-    let Some(b) = backend_with(&GpuOptions {
+    let opts = GpuOptions {
         shader_checks: Some(true),
         ..GpuOptions::default()
-    }) else {
-        return;
     };
-    assert!(b.gpu.shader_checks);
-    let mut c = Checker::new(&b, 0x5ec4);
-    small_suite(&mut c);
-    report(&c, "shaders with runtime checks");
+    small_suite_with(&opts, 0x5ec4, "shaders with runtime checks", |b| {
+        assert!(b.gpu.shader_checks)
+    });
 }
 
 /// Argument blocks kept by content (`FASTSLOW_WGPU_ARGS_KEPT`): the small
