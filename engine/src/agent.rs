@@ -638,6 +638,23 @@ impl<B: Backend> Agent<B> {
         Ok(())
     }
 
+    /// Between ticks, after a tick's output is used: where the backend
+    /// records captured work ahead (wgpu with `FASTSLOW_WGPU_RECORD_AHEAD`),
+    /// records the next expert tick now, so that its path is its input
+    /// writes and one submit of a finished command buffer; nothing on the
+    /// other backends. A tick not prepared runs its work directly.
+    pub fn prepare(&mut self) -> Result<()> {
+        if self.cfg.mode == Mode::Legacy {
+            return Ok(());
+        }
+        let cache = self.cache.clone();
+        let lease = cache.read();
+        let model = &self.model;
+        model
+            .expert
+            .prepare(&model.backend, lease.kv(), &mut self.expert_ws)
+    }
+
     /// One simulation tick.
     ///
     /// Bad input (no instruction yet, a frame or ego state of the wrong shape

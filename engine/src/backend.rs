@@ -258,6 +258,18 @@ pub trait Backend: Send + Sync + 'static {
     /// `None` where the backend has no graphs: then the caller runs the work directly.
     fn capture(&self, issue: &mut dyn FnMut() -> Result<()>) -> Result<Option<Self::Graph>>;
     fn replay(&self, graph: &Self::Graph) -> Result<()>;
+    /// Whether `graph` can be replayed now: a CUDA graph any number of
+    /// times; wgpu's recorded command buffer once, until [`Backend::rearm`]
+    /// records it again.
+    fn graph_ready(&self, _graph: &Self::Graph) -> bool {
+        true
+    }
+    /// Records `issue`'s work into `graph` again where a replay used it up
+    /// (wgpu), so that the next replay is one submit; between ticks, off
+    /// their path. Nothing where a graph replays any number of times.
+    fn rearm(&self, _graph: &Self::Graph, _issue: &mut dyn FnMut() -> Result<()>) -> Result<()> {
+        Ok(())
+    }
     /// Starts timing the work issued from now on.
     fn start_timer(&self) -> Result<Self::Timer>;
     /// Milliseconds the work issued since `start_timer` took; waits for it.

@@ -234,10 +234,23 @@ pub fn time<B: Backend>(
     b: &B,
     warmup: usize,
     runs: usize,
+    f: impl FnMut() -> Result<()>,
+) -> Result<Timing> {
+    time_between(b, warmup, runs, f, || Ok(()))
+}
+
+/// [`time`] with `between` run after every run, outside the timer (the
+/// expert tick's `prepare`: what an agent does between ticks).
+pub fn time_between<B: Backend>(
+    b: &B,
+    warmup: usize,
+    runs: usize,
     mut f: impl FnMut() -> Result<()>,
+    mut between: impl FnMut() -> Result<()>,
 ) -> Result<Timing> {
     for _ in 0..warmup {
         f()?;
+        between()?;
     }
     b.synchronize()?;
     // A profile (where the backend keeps one) of these runs only.
@@ -250,6 +263,7 @@ pub fn time<B: Backend>(
         f()?;
         samples.push(b.elapsed_ms(&t)?);
         device.extend(b.last_device_ms());
+        between()?;
     }
     let mut timing = Timing::of(samples);
     if device.len() == runs && runs > 0 {
@@ -535,12 +549,21 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
         }
 
         if cfg.wants("expert tick") {
-            let t = time(b, cfg.warmup, cfg.runs, || {
-                model
-                    .expert
-                    .forward(b, &state, &frames[h], &kv, n, &mut ews)
-                    .map(|_| ())
-            })?;
+            // The agent's `prepare` between ticks (wgpu recording ahead):
+            // outside the timer, as it is outside an agent's tick.
+            let ews = std::cell::RefCell::new(&mut ews);
+            let t = time_between(
+                b,
+                cfg.warmup,
+                cfg.runs,
+                || {
+                    model
+                        .expert
+                        .forward(b, &state, &frames[h], &kv, n, &mut ews.borrow_mut())
+                        .map(|_| ())
+                },
+                || model.expert.prepare(b, &kv, &mut ews.borrow_mut()),
+            )?;
             report("expert tick", h, t, Costs::expert(c, n));
         }
         if !cfg.wants("expert attention (1 layer)") {
@@ -789,6 +812,7 @@ pub fn non_blocking<B: Backend>(
             agent.wait_slow_idle();
             std::thread::sleep(std::time::Duration::from_secs_f64(last_ms / 1e3));
             let out = agent.tick(&frames[t % frames.len()], &ego)?;
+            agent.prepare()?;
             last_ms = out.latency_ms;
             t += 1;
             if i < 2 * cfg.warmup {

@@ -288,6 +288,7 @@ pub fn run<B: Backend>(
             agent.notice(&notice)?;
         }
         let out = agent.tick(&pool[(t % pool.len() as u64) as usize], &ego)?;
+        agent.prepare()?;
         episode_tick += 1;
         match out.slow {
             SlowWork::Append => report.appends += 1,

@@ -74,6 +74,13 @@ impl WgpuKv {
     }
 }
 
+/// The wgpu backend's graph: work recorded ahead into a command buffer
+/// (`Gpu::record_ahead`), submitted once by `replay`; empty after that
+/// until `rearm`.
+pub struct RecordedWork {
+    recorded: Mutex<Option<fastslow_kernels_wgsl::Recorded>>,
+}
+
 pub struct WgpuBackend {
     pub gpu: Gpu,
     /// Rotary frequencies uploaded once per distinct table.
@@ -188,7 +195,7 @@ impl Backend for WgpuBackend {
     type Tensor = WgpuTensor;
     type Kv = WgpuKv;
     type Scalar = Buf;
-    type Graph = ();
+    type Graph = RecordedWork;
     type Timer = Instant;
 
     fn value_bytes(&self) -> usize {
@@ -305,11 +312,49 @@ impl Backend for WgpuBackend {
         Ok(self.gpu.write_raw(s, 0, &v.to_le_bytes())?)
     }
 
-    fn capture(&self, _issue: &mut dyn FnMut() -> Result<()>) -> Result<Option<()>> {
-        Ok(None)
+    /// With `FASTSLOW_WGPU_RECORD_AHEAD` (`GpuOptions::record_ahead`): the
+    /// work recorded into a command buffer of its own, submitted whole by
+    /// `replay`, once; `rearm` records it again. Otherwise no graph: the
+    /// caller runs the work directly.
+    fn capture(&self, issue: &mut dyn FnMut() -> Result<()>) -> Result<Option<RecordedWork>> {
+        if !self.gpu.record_ahead {
+            return Ok(None);
+        }
+        let graph = RecordedWork {
+            recorded: Mutex::new(None),
+        };
+        self.rearm(&graph, issue)?;
+        Ok(self.graph_ready(&graph).then_some(graph))
     }
 
-    fn replay(&self, _graph: &()) -> Result<()> {
+    fn replay(&self, graph: &RecordedWork) -> Result<()> {
+        let recorded = graph.recorded.lock().unwrap().take().ok_or_else(|| {
+            EngineError::Backend("wgpu: recorded work replayed twice without a rearm".into())
+        })?;
+        self.gpu.submit_recorded(recorded);
+        Ok(())
+    }
+
+    fn graph_ready(&self, graph: &RecordedWork) -> bool {
+        graph.recorded.lock().unwrap().is_some()
+    }
+
+    fn rearm(&self, graph: &RecordedWork, issue: &mut dyn FnMut() -> Result<()>) -> Result<()> {
+        let mut failure = None;
+        let recorded = self.gpu.record_ahead(|| {
+            issue().map_err(|e| {
+                let msg = e.to_string();
+                failure = Some(e);
+                WgpuError::Device(msg)
+            })
+        });
+        if let Some(e) = failure {
+            return Err(e);
+        }
+        // `None`: nothing recorded ahead (argument blocks kept, profiling,
+        // or the work submitted on the way): the graph stays spent and the
+        // next tick runs directly.
+        *graph.recorded.lock().unwrap() = recorded?;
         Ok(())
     }
 

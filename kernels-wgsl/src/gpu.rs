@@ -280,6 +280,12 @@ pub struct GpuOptions {
     /// it changes nothing. `None`: `FASTSLOW_WGPU_ROBUST_ACCESS=0` off,
     /// else on.
     pub robust_access: Option<bool>,
+    /// The engine's captured work (the expert tick) recorded ahead into a
+    /// command buffer of its own ([`Gpu::record_ahead`]) and submitted
+    /// whole when it runs, so that a tick is one command buffer and its
+    /// recording happens between ticks (the engine's `Backend::rearm`).
+    /// `None`: `FASTSLOW_WGPU_RECORD_AHEAD=1` on, else off.
+    pub record_ahead: Option<bool>,
 }
 
 /// Bytes of one argument block (the binding window of the argument ring).
@@ -384,6 +390,24 @@ struct Pipe {
     pipeline: wgpu::ComputePipeline,
 }
 
+/// Work recorded ahead ([`Gpu::record_ahead`]): a finished command buffer
+/// and the argument blocks its dispatches bind, from offset 0 of the ring.
+pub struct Recorded {
+    commands: wgpu::CommandBuffer,
+    args: Vec<u8>,
+    /// Dispatches in it.
+    pub dispatches: u64,
+}
+
+impl std::fmt::Debug for Recorded {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Recorded")
+            .field("dispatches", &self.dispatches)
+            .field("arg_bytes", &self.args.len())
+            .finish()
+    }
+}
+
 #[derive(Default)]
 struct Recorder {
     /// The open compute pass of `encoder`, kept across [`Gpu::run`] calls
@@ -406,6 +430,11 @@ struct Recorder {
     dispatches: u64,
     /// Dispatches recorded since the last submit.
     unsubmitted: usize,
+    /// Recording ahead ([`Gpu::record_ahead`]): no submit is forced, and
+    /// one that happens anyway (a host transfer, a full argument ring)
+    /// sets `ahead_broken`, which gives up the recording.
+    ahead: bool,
+    ahead_broken: bool,
     /// Dispatches the next forced submit waits for (with `submit_grow`;
     /// 0: `submit_every`, as after the host waited for the device).
     submit_after: usize,
@@ -553,6 +582,8 @@ pub struct Gpu {
     /// Whether the device bounds every storage access
     /// ([`GpuOptions::robust_access`]; always true off Vulkan).
     pub robust_access: bool,
+    /// Captured work recorded ahead ([`GpuOptions::record_ahead`]).
+    pub record_ahead: bool,
     /// How the kernels that reduce across a workgroup do it.
     pub reduce: Reduce,
     /// Whether the adapter has subgroup operations (`SUBGROUP`).
@@ -895,6 +926,17 @@ impl Gpu {
             "wgpu shader runtime checks: {} (FASTSLOW_WGPU_SHADER_CHECKS)",
             if shader_checks { "on" } else { "off" }
         );
+        let record_ahead = opts
+            .record_ahead
+            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_RECORD_AHEAD", false));
+        tracing::info!(
+            "wgpu captured work: {} (FASTSLOW_WGPU_RECORD_AHEAD)",
+            if record_ahead {
+                "recorded ahead, submitted whole"
+            } else {
+                "recorded when it runs"
+            }
+        );
         let has_subgroups = adapter.features().contains(wgpu::Features::SUBGROUP);
         let reduce = match opts.reduce {
             Some(Reduce::Subgroup) if !has_subgroups => {
@@ -1186,6 +1228,7 @@ impl Gpu {
             args_kept,
             shader_checks,
             robust_access,
+            record_ahead,
             reduce,
             has_subgroups,
             max_buffer,
@@ -1273,6 +1316,7 @@ impl Gpu {
             args_kept: self.args_kept,
             shader_checks: self.shader_checks,
             robust_access: self.robust_access,
+            record_ahead: self.record_ahead,
             reduce: self.reduce,
             has_subgroups: self.has_subgroups,
             max_buffer: self.max_buffer,
@@ -1763,9 +1807,76 @@ impl Gpu {
         self.take_error()
     }
 
+    /// Records the work `issue` enqueues into a command buffer of its own,
+    /// finished but not submitted, for [`Gpu::submit_recorded`] to submit
+    /// later in one piece: the host's recording and wgpu's encoding (about
+    /// 5 us a dispatch) then happen here, off the path of the work's
+    /// latency. What was pending before is submitted first. `None` where
+    /// it cannot record ahead, with [`GpuOptions::args_kept`] (its blocks
+    /// live in the ring across submits) or while profiling (`issue` is not
+    /// called), and where `issue` submitted on the way (a host transfer, a
+    /// full argument ring: its work then runs as usual).
+    pub fn record_ahead(&self, issue: impl FnOnce() -> Result<()>) -> Result<Option<Recorded>> {
+        if self.args_kept || self.profile.is_some() {
+            return Ok(None);
+        }
+        {
+            let mut rec = self.rec.lock().unwrap();
+            self.submit(&mut rec);
+            rec.ahead = true;
+            rec.ahead_broken = false;
+        }
+        let before = self.rec.lock().unwrap().dispatches;
+        let issued = issue();
+        let mut rec = self.rec.lock().unwrap();
+        rec.ahead = false;
+        if let Err(e) = issued {
+            // Drop what was recorded: nothing of it was submitted whole.
+            rec.pass = None;
+            rec.encoder = None;
+            rec.args.clear();
+            rec.unsubmitted = 0;
+            return Err(e);
+        }
+        if rec.ahead_broken {
+            return Ok(None);
+        }
+        let started = std::time::Instant::now();
+        rec.pass = None;
+        let commands = rec.encoder.take().map(|e| e.finish());
+        let args = std::mem::take(&mut rec.args);
+        rec.unsubmitted = 0;
+        rec.submit_ns += started.elapsed().as_nanos() as u64;
+        Ok(commands.map(|commands| Recorded {
+            commands,
+            args,
+            dispatches: rec.dispatches - before,
+        }))
+    }
+
+    /// Submits work recorded by [`Gpu::record_ahead`], after what is
+    /// pending (and the buffer writes queued before it: they land first).
+    pub fn submit_recorded(&self, recorded: Recorded) {
+        let mut rec = self.rec.lock().unwrap();
+        self.submit(&mut rec);
+        let started = std::time::Instant::now();
+        if !recorded.args.is_empty() {
+            // The blocks sit at the offsets they were recorded at, from 0:
+            // the ring's writes are ordered after the work submitted before.
+            self.queue.write_buffer(&self.args_buf, 0, &recorded.args);
+            rec.args_written += recorded.args.len() as u64;
+        }
+        self.queue.submit([recorded.commands]);
+        rec.submits += 1;
+        rec.submit_ns += started.elapsed().as_nanos() as u64;
+    }
+
     /// Submits what `rec` holds: the argument blocks first, then the encoder.
     fn submit(&self, rec: &mut Recorder) {
         let started = std::time::Instant::now();
+        if rec.ahead {
+            rec.ahead_broken = true;
+        }
         if self.args_kept {
             // Only the blocks added since the last submit.
             if rec.args.len() > rec.kept_written {
@@ -2100,7 +2211,7 @@ impl Gpu {
         rec.dispatches += ds.len() as u64;
         rec.unsubmitted += ds.len();
         rec.record_ns += started.elapsed().as_nanos() as u64;
-        if self.submit_every > 0 {
+        if self.submit_every > 0 && !rec.ahead {
             let after = rec.submit_after.max(self.submit_every);
             if rec.unsubmitted >= after {
                 self.submit(rec);

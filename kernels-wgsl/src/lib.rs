@@ -18,7 +18,7 @@ pub mod gpu;
 pub mod ops;
 pub mod shaders;
 
-pub use gpu::{Buf, DevTensor, Gpu, GpuOptions, ProfileTotals, Storage};
+pub use gpu::{Buf, DevTensor, Gpu, GpuOptions, ProfileTotals, Recorded, Storage};
 pub use shaders::Reduce;
 pub use wgpu;
 

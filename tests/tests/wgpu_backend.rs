@@ -1261,3 +1261,76 @@ fn wgpu_kept_arguments_match_the_cpu_reference() {
     let want: Vec<f32> = vals.iter().map(|v| 13.0 * v).collect();
     assert_eq!(b.read(&x).unwrap(), want);
 }
+
+/// The expert tick recorded ahead (`GpuOptions::record_ahead`: its work a
+/// command buffer of its own, recorded between ticks by `Expert::prepare`
+/// and submitted whole by the tick) computes the same waypoints, bit for
+/// bit, as the tick recorded as it runs, over ticks with new inputs and
+/// visible lengths; a prepared tick is two submits (its recorded work, then
+/// the read of its waypoints), and a tick not prepared runs directly.
+#[test]
+fn wgpu_ticks_recorded_ahead_match_the_ticks_recorded_as_they_run() {
+    use fastslow_tests::{async_check::bits, end_to_end, random_state, random_tokens};
+    let Some(direct) = backend() else { return };
+    let Some(ahead) = backend_with(&GpuOptions {
+        record_ahead: Some(true),
+        ..GpuOptions::default()
+    }) else {
+        return;
+    };
+    assert!(ahead.gpu.record_ahead && !direct.gpu.record_ahead);
+    let cfg = Preset::Tiny.config();
+    let w = synth::in_memory(&cfg, 7, fastslow_loader::DType::F16);
+    let md = Model::load(direct, &w, &cfg).unwrap();
+    let ma = Model::load(ahead, &w, &cfg).unwrap();
+    let e = &cfg.expert;
+    let frame_values = e.n_visual * cfg.backbone.hidden_size;
+    let frames: Vec<Vec<f32>> = (0..6)
+        .map(|i| synth::Rng::new(40 + i).vec(frame_values, 1.0))
+        .collect();
+    let instr = random_tokens(12, cfg.backbone.vocab_size, 1);
+    let (kvd, _, n) = end_to_end::prefill(&md, &instr, &frames);
+    let (kva, _, _) = end_to_end::prefill(&ma, &instr, &frames);
+    let mut wsd = md.expert.workspace(&md.backend).unwrap();
+    let mut wsa = ma.expert.workspace(&ma.backend).unwrap();
+    let unprepared = 5;
+    for t in 0..9u64 {
+        let state = random_state(e.state_dim, 100 + t);
+        let frame = synth::Rng::new(200 + t).vec(frame_values, 1.0);
+        let visible = n - (t as usize % 3) * e.n_visual;
+        let want = md
+            .expert
+            .forward(&md.backend, &state, &frame, &kvd, visible, &mut wsd)
+            .unwrap();
+        let before = ma.backend.gpu.stats();
+        let got = ma
+            .expert
+            .forward(&ma.backend, &state, &frame, &kva, visible, &mut wsa)
+            .unwrap();
+        let after = ma.backend.gpu.stats();
+        assert_eq!(bits(&got), bits(&want), "tick {t}: waypoints");
+        if t >= 1 && t != unprepared + 1 {
+            // Tick 0 runs its work as it records it, then records it ahead
+            // (the first tick on a cache buffer); every prepared tick after
+            // it replays: its recorded work's submit, then the read's.
+            assert_eq!(after.submits - before.submits, 2, "tick {t}: submits");
+            assert_eq!(
+                after.dispatches, before.dispatches,
+                "tick {t}: recorded ahead"
+            );
+        }
+        if t == unprepared + 1 {
+            assert!(
+                after.dispatches > before.dispatches,
+                "tick {t}: ran directly"
+            );
+        }
+        if t != unprepared {
+            ma.expert.prepare(&ma.backend, &kva, &mut wsa).unwrap();
+        }
+    }
+    println!(
+        "9 expert ticks on {}, recorded ahead and as they run: the same waypoints, bit for bit",
+        ma.backend.name()
+    );
+}

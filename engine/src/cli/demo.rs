@@ -105,6 +105,7 @@ pub fn run<B: Backend>(
             target: [20.0, 0.5 * (t as f32 * 0.01).cos()],
         };
         let out = agent.tick(&frame, &ego)?;
+        agent.prepare()?;
         if t == 0 {
             started.phase("first tick");
         }

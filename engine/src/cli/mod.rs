@@ -880,6 +880,8 @@ pub fn replay<B: Backend>(
             if t == 0 {
                 startup.phase("first tick");
             }
+            // Between ticks: the next tick recorded ahead (wgpu).
+            agent.prepare()?;
             Ok(out)
         };
         match pacing {
@@ -956,8 +958,11 @@ pub fn replay<B: Backend>(
                 ..cfg.clone()
             };
             let mut agent = new_agent(&mode_cfg)?;
-            let (o, late) =
-                realtime::paced(ticks, p.tick_ms, |t| agent.tick(frame_at(t), &ego_at(t)))?;
+            let (o, late) = realtime::paced(ticks, p.tick_ms, |t| {
+                let out = agent.tick(frame_at(t), &ego_at(t))?;
+                agent.prepare()?;
+                Ok(out)
+            })?;
             reports.push(realtime::ModeReport::of(
                 mode,
                 cfg.execution,

@@ -137,7 +137,9 @@ impl<B: Backend> Expert<B> {
         b.set_scalar(&bufs.n_visible, n_visible)?;
         let id = b.kv_id(kv);
         match ws.graphs.iter().find(|(k, _)| *k == id) {
-            Some((_, graph)) => b.replay(graph)?,
+            Some((_, graph)) if b.graph_ready(graph) => b.replay(graph)?,
+            // Spent (wgpu's recorded work, not rearmed since): directly.
+            Some(_) => self.compute(b, kv, bufs)?,
             None => {
                 // The first tick on a buffer runs directly (lazy device
                 // allocations happen outside any capture), then its work is
@@ -150,6 +152,22 @@ impl<B: Backend> Expert<B> {
         }
         let out = b.read(&bufs.out)?;
         Ok(out.chunks_exact(2).map(|p| [p[0], p[1]]).collect())
+    }
+
+    /// Between ticks: where the last tick on `kv` used up its captured work
+    /// (wgpu's recorded command buffer, `FASTSLOW_WGPU_RECORD_AHEAD`),
+    /// records it again, so that the next tick is its input writes and one
+    /// submit; nothing elsewhere (a CUDA graph replays as it is). A tick
+    /// without it runs its work directly.
+    pub fn prepare(&self, b: &B, kv: &B::Kv, ws: &mut ExpertWorkspace<B>) -> Result<()> {
+        let id = b.kv_id(kv);
+        let bufs = &mut ws.bufs;
+        if let Some((_, graph)) = ws.graphs.iter().find(|(k, _)| *k == id) {
+            if !b.graph_ready(graph) {
+                b.rearm(graph, &mut || self.compute(b, kv, bufs))?;
+            }
+        }
+        Ok(())
     }
 
     /// The device work of a tick, from the staged inputs to `out`: no host
