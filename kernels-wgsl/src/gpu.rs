@@ -639,6 +639,14 @@ fn env_switch(name: &str, default: bool) -> bool {
     }
 }
 
+/// A switch: `opt` where given, else `var` (`1` on, `0` off), else
+/// `default`; logged as `wgpu {what}: {on or off text} ({var})`.
+fn logged_switch(opt: Option<bool>, var: &str, default: bool, what: &str, text: [&str; 2]) -> bool {
+    let on = opt.unwrap_or_else(|| env_switch(var, default));
+    tracing::info!("wgpu {what}: {} ({var})", text[usize::from(!on)]);
+    on
+}
+
 /// A count from the environment, `default` where unset; an error names a
 /// value that is not one.
 fn env_count(name: &str, default: usize) -> Result<usize> {
@@ -908,34 +916,26 @@ impl Gpu {
         let submit_grow = opts
             .submit_grow
             .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_SUBMIT_GROW", gpu_adapter));
-        let args_kept = opts
-            .args_kept
-            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_ARGS_KEPT", false));
-        tracing::info!(
-            "wgpu argument blocks: {} (FASTSLOW_WGPU_ARGS_KEPT)",
-            if args_kept {
-                "kept by content, only new ones written"
-            } else {
-                "written a submit"
-            }
+        let args_kept = logged_switch(
+            opts.args_kept,
+            "FASTSLOW_WGPU_ARGS_KEPT",
+            false,
+            "argument blocks",
+            ["kept by content, only new ones written", "written a submit"],
         );
-        let shader_checks = opts
-            .shader_checks
-            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_SHADER_CHECKS", false));
-        tracing::info!(
-            "wgpu shader runtime checks: {} (FASTSLOW_WGPU_SHADER_CHECKS)",
-            if shader_checks { "on" } else { "off" }
+        let shader_checks = logged_switch(
+            opts.shader_checks,
+            "FASTSLOW_WGPU_SHADER_CHECKS",
+            false,
+            "shader runtime checks",
+            ["on", "off"],
         );
-        let record_ahead = opts
-            .record_ahead
-            .unwrap_or_else(|| env_switch("FASTSLOW_WGPU_RECORD_AHEAD", false));
-        tracing::info!(
-            "wgpu captured work: {} (FASTSLOW_WGPU_RECORD_AHEAD)",
-            if record_ahead {
-                "recorded ahead, submitted whole"
-            } else {
-                "recorded when it runs"
-            }
+        let record_ahead = logged_switch(
+            opts.record_ahead,
+            "FASTSLOW_WGPU_RECORD_AHEAD",
+            false,
+            "captured work",
+            ["recorded ahead, submitted whole", "recorded when it runs"],
         );
         let has_subgroups = adapter.features().contains(wgpu::Features::SUBGROUP);
         let reduce = match opts.reduce {
