@@ -218,6 +218,8 @@ pub fn async_against_cpu<B: Backend>(device: B, ticks: usize) {
         let frame = &frames[rng.next_u64() as usize % frames.len()];
         let ego = random_ego(&mut rng);
         let out = agent.tick(frame, &ego).unwrap();
+        // Between ticks, as an agent's loop does (wgpu's recording ahead).
+        agent.prepare().unwrap();
         assert!(
             out.degraded.is_none(),
             "{name} tick {i}: {:?}",

@@ -143,12 +143,10 @@ pub fn against_cpu<B: Backend>(device: B) {
     });
     let t0 = std::time::Instant::now();
     let og = replay(&mut |f, e| {
-        ag.tick(f, e)
-            .unwrap()
-            .waypoints
-            .into_iter()
-            .flatten()
-            .collect()
+        let out = ag.tick(f, e).unwrap();
+        // Between ticks, as an agent's loop does (wgpu's recording ahead).
+        ag.prepare().unwrap();
+        out.waypoints.into_iter().flatten().collect()
     });
     let ms_per_tick = t0.elapsed().as_secs_f64() * 1e3 / 200.0;
     let e = rel_l2(&og, &oc);
