@@ -587,11 +587,23 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
         };
         // Once directly first: lazy device allocations must not happen inside a capture.
         all_layers()?;
-        let graph = b.capture(&mut all_layers)?;
-        let t = time(b, cfg.warmup, cfg.runs, || match &graph {
-            Some(g) => b.replay(g),
-            None => all_layers(),
-        })?
+        let all_layers = std::cell::RefCell::new(all_layers);
+        let graph = b.capture(&mut *all_layers.borrow_mut())?;
+        // A graph used up by its replay (wgpu's recorded work) is recorded
+        // again between runs, outside the timer.
+        let t = time_between(
+            b,
+            cfg.warmup,
+            cfg.runs,
+            || match &graph {
+                Some(g) if b.graph_ready(g) => b.replay(g),
+                _ => (*all_layers.borrow_mut())(),
+            },
+            || match &graph {
+                Some(g) if !b.graph_ready(g) => b.rearm(g, &mut *all_layers.borrow_mut()),
+                _ => Ok(()),
+            },
+        )?
         .scaled(1.0 / layers as f64);
         report(
             "expert attention (1 layer)",

@@ -1271,7 +1271,12 @@ fn wgpu_kept_arguments_match_the_cpu_reference() {
 #[test]
 fn wgpu_ticks_recorded_ahead_match_the_ticks_recorded_as_they_run() {
     use fastslow_tests::{async_check::bits, end_to_end, random_state, random_tokens};
-    let Some(direct) = backend() else { return };
+    let Some(direct) = backend_with(&GpuOptions {
+        record_ahead: Some(false),
+        ..GpuOptions::default()
+    }) else {
+        return;
+    };
     let Some(ahead) = backend_with(&GpuOptions {
         record_ahead: Some(true),
         ..GpuOptions::default()
