@@ -148,6 +148,11 @@ pub struct HostWork {
     /// Submitting (ending the pass, finishing the encoder, the queue's
     /// submit), ms.
     pub submit_ms: f64,
+    /// Of `submit_ms`, finishing the encoders (wgpu encodes a compute
+    /// pass's commands into the backend's there), ms; 0 in reports from
+    /// before it was counted.
+    #[serde(default)]
+    pub finish_ms: f64,
 }
 
 impl HostWork {
@@ -158,6 +163,7 @@ impl HostWork {
             submits: self.submits - before.submits,
             record_ms: self.record_ms - before.record_ms,
             submit_ms: self.submit_ms - before.submit_ms,
+            finish_ms: self.finish_ms - before.finish_ms,
         }
         .scaled(1.0 / runs.max(1) as f64)
     }
@@ -169,6 +175,7 @@ impl HostWork {
             submits: self.submits * factor,
             record_ms: self.record_ms * factor,
             submit_ms: self.submit_ms * factor,
+            finish_ms: self.finish_ms * factor,
         }
     }
 }

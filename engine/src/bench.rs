@@ -453,8 +453,8 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
         }
         if let Some(h) = timing.host {
             println!(
-                "{:<28} {:>4} host a run: {:.0} dispatches in {:.1} submits, recording {:.3} ms, submitting {:.3} ms",
-                "", "", h.dispatches, h.submits, h.record_ms, h.submit_ms
+                "{:<28} {:>4} host a run: {:.0} dispatches in {:.1} submits, recording {:.3} ms, submitting {:.3} ms ({:.3} of it finishing the encoders)",
+                "", "", h.dispatches, h.submits, h.record_ms, h.submit_ms, h.finish_ms
             );
         }
         if let Some(profile) = b.profile_report() {

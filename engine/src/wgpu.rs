@@ -386,6 +386,7 @@ impl Backend for WgpuBackend {
             submits: s.submits as f64,
             record_ms: s.record_ms,
             submit_ms: s.submit_ms,
+            finish_ms: s.finish_ms,
         })
     }
 

@@ -442,6 +442,9 @@ struct Recorder {
     /// Host time spent recording dispatches and submitting, nanoseconds.
     record_ns: u64,
     submit_ns: u64,
+    /// Of `submit_ns`, the encoders' `finish` (wgpu encoding the recorded
+    /// passes into the backend's commands).
+    finish_ns: u64,
     /// The dispatches of the timed run being recorded, where profiling
     /// ([`GpuOptions::profile`]): query `i + 1` is written after `marks[i]`.
     marks: Vec<String>,
@@ -510,6 +513,9 @@ pub struct GpuStats {
     /// Host time spent submitting (the argument ring's write, `finish`,
     /// `submit`), milliseconds.
     pub submit_ms: f64,
+    /// Of `submit_ms`, the encoders' `finish` (where wgpu encodes a
+    /// compute pass's commands into the backend's), milliseconds.
+    pub finish_ms: f64,
     pub pipelines: usize,
     pub bind_groups: usize,
     /// Argument bytes written to the device.
@@ -1501,6 +1507,7 @@ impl Gpu {
             submits: rec.submits,
             record_ms: rec.record_ns as f64 * 1e-6,
             submit_ms: rec.submit_ns as f64 * 1e-6,
+            finish_ms: rec.finish_ns as f64 * 1e-6,
             pipelines: self.pipes.lock().unwrap().len(),
             bind_groups: rec.bind_groups.len(),
             args_written: rec.args_written,
@@ -1846,7 +1853,9 @@ impl Gpu {
         let commands = rec.encoder.take().map(|e| e.finish());
         let args = std::mem::take(&mut rec.args);
         rec.unsubmitted = 0;
-        rec.submit_ns += started.elapsed().as_nanos() as u64;
+        let spent = started.elapsed().as_nanos() as u64;
+        rec.submit_ns += spent;
+        rec.finish_ns += spent;
         Ok(commands.map(|commands| Recorded {
             commands,
             args,
@@ -1893,7 +1902,10 @@ impl Gpu {
         }
         rec.pass = None;
         if let Some(enc) = rec.encoder.take() {
-            self.queue.submit([enc.finish()]);
+            let finishing = std::time::Instant::now();
+            let commands = enc.finish();
+            rec.finish_ns += finishing.elapsed().as_nanos() as u64;
+            self.queue.submit([commands]);
             rec.submits += 1;
         }
         rec.unsubmitted = 0;

@@ -1021,13 +1021,21 @@ fn wgpu_timings_carry_device_time_where_the_adapter_has_timestamps() {
     assert!(device > 0.0 && device <= t.median_ms, "{t:?}");
     let stats = b.gpu.stats();
     assert!(stats.record_ms > 0.0 && stats.submit_ms > 0.0, "{stats:?}");
+    // Finishing the encoders is part of submitting.
+    assert!(
+        stats.finish_ms > 0.0 && stats.finish_ms <= stats.submit_ms,
+        "{stats:?}"
+    );
     // The host's side, per run: one gather a run (one dispatch here, the
     // rows in order being one copy), and at least one submit a run (the
     // timer's end waits for the work).
     let host = t.host.expect("wgpu counts its host work");
     assert_eq!(host.dispatches, 1.0, "{host:?}");
     assert!(
-        host.submits >= 1.0 && host.record_ms > 0.0 && host.submit_ms > 0.0,
+        host.submits >= 1.0
+            && host.record_ms > 0.0
+            && host.submit_ms > 0.0
+            && host.finish_ms <= host.submit_ms,
         "{host:?}"
     );
 }
