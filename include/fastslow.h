@@ -442,6 +442,18 @@ FastslowStatus fastslow_agent_notice(struct FastslowAgent *agent, const uint32_t
 FastslowStatus fastslow_agent_reset(struct FastslowAgent *agent);
 
 /**
+ * Between ticks, after a tick's output is used: records the next expert
+ * tick ahead where the backend does that (wgpu with
+ * `FASTSLOW_WGPU_RECORD_AHEAD=1`), so that the tick's own path is its
+ * input writes and one submit; nothing on the other backends. Optional:
+ * a tick not prepared runs as usual.
+ *
+ * # Safety
+ * `agent` is live.
+ */
+FastslowStatus fastslow_agent_prepare(struct FastslowAgent *agent);
+
+/**
  * Blocks until the agent's slow system has nothing queued or running (its
  * results are taken by the next tick); returns at once in sync execution.
  *

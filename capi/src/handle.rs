@@ -276,6 +276,12 @@ impl DynAgent {
         dispatch!(&mut self.agents, a => a.tick(frame, ego))
     }
 
+    /// Between ticks: the next expert tick recorded ahead where the backend
+    /// does that (wgpu with `FASTSLOW_WGPU_RECORD_AHEAD=1`).
+    pub fn prepare(&mut self) -> Result<()> {
+        dispatch!(&mut self.agents, a => a.prepare())
+    }
+
     /// Slow-system work queued or running now (always `false` in `Sync`).
     pub fn slow_busy(&self) -> bool {
         dispatch!(&self.agents, a => a.slow_busy())

@@ -528,6 +528,22 @@ pub unsafe extern "C" fn fastslow_agent_reset(agent: *mut FastslowAgent) -> Fast
     })
 }
 
+/// Between ticks, after a tick's output is used: records the next expert
+/// tick ahead where the backend does that (wgpu with
+/// `FASTSLOW_WGPU_RECORD_AHEAD=1`), so that the tick's own path is its
+/// input writes and one submit; nothing on the other backends. Optional:
+/// a tick not prepared runs as usual.
+///
+/// # Safety
+/// `agent` is live.
+#[no_mangle]
+pub unsafe extern "C" fn fastslow_agent_prepare(agent: *mut FastslowAgent) -> FastslowStatus {
+    guard(|| {
+        agent_lock(non_null(agent, "agent")?)?.prepare()?;
+        Ok(())
+    })
+}
+
 /// Blocks until the agent's slow system has nothing queued or running (its
 /// results are taken by the next tick); returns at once in sync execution.
 ///

@@ -153,6 +153,8 @@ class Agent:
         """A new episode: instruction, history, cache and tick count cleared."""
     def wait_slow_idle(self) -> None:
         """Blocks (GIL released) until the slow system is idle."""
+    def prepare(self) -> None:
+        """Between ticks: the next expert tick recorded ahead where the backend does that (wgpu with FASTSLOW_WGPU_RECORD_AHEAD=1); optional."""
     def tick(
         self,
         frame_tokens: _Frame,

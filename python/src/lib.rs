@@ -670,6 +670,14 @@ impl PyAgent {
         })
     }
 
+    /// Between ticks (GIL released), after a tick's output is used: records
+    /// the next expert tick ahead where the backend does that (wgpu with
+    /// `FASTSLOW_WGPU_RECORD_AHEAD=1`); nothing elsewhere. Optional: a tick
+    /// not prepared runs as usual.
+    fn prepare(&self, py: Python<'_>) -> PyResult<()> {
+        py.detach(|| self.lock()?.prepare().map_err(py_err))
+    }
+
     /// Blocks (GIL released) until the slow system has nothing queued or
     /// running; its results are taken by the next tick.
     fn wait_slow_idle(&self, py: Python<'_>) -> PyResult<()> {

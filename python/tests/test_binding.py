@@ -187,6 +187,7 @@ def test_async_execution_never_waits(tiny_model):
         out = agent.tick(frame(t))
         assert out.tick == t and out.fresh and np.isfinite(out.waypoints).all()
         published += [c.work for c in out.completed if c.outcome == "published"]
+        agent.prepare()  # between ticks: nothing to record ahead on the CPU
         agent.wait_slow_idle()
     assert not agent.slow_busy and agent.degraded is None
     assert published == ["rebuild(instruction)", "append", "append"]

@@ -135,6 +135,8 @@ int main(int argc, char **argv) {
         ego.target[1] = 0.25f * (float)t;
         s = fastslow_agent_tick(agent, frame, 512, &ego, wp, 10, &ti);
         CHECK(s == FASTSLOW_OK, "tick %u: %d", t, s);
+        /* Between ticks (records the next one ahead where the backend does). */
+        CHECK(fastslow_agent_prepare(agent) == FASTSLOW_OK, "prepare after tick %u", t);
         CHECK(ti.tick == t && ti.fresh, "tick %u: counter %llu fresh %d", t,
               (unsigned long long)ti.tick, ti.fresh);
         unsigned want_slow = t == 0 || t == 6 ? FASTSLOW_SLOW_REBUILD
