@@ -180,6 +180,32 @@ impl HostWork {
     }
 }
 
+/// Runs `run`, a backend's own call that takes a closure returning the
+/// backend's error type `E` (a CUDA capture, wgpu's recording ahead),
+/// with a closure that runs `issue`: an error of `issue` comes back as the
+/// engine error it was, not as its message wrapped in `E` by `wrap`.
+pub(crate) fn keeping_issue_errors<T, E>(
+    issue: &mut dyn FnMut() -> Result<()>,
+    wrap: impl Fn(String) -> E,
+    run: impl FnOnce(&mut dyn FnMut() -> std::result::Result<(), E>) -> std::result::Result<T, E>,
+) -> Result<T>
+where
+    crate::EngineError: From<E>,
+{
+    let mut failure = None;
+    let out = run(&mut || {
+        issue().map_err(|e| {
+            let msg = e.to_string();
+            failure = Some(e);
+            wrap(msg)
+        })
+    });
+    match failure {
+        Some(e) => Err(e),
+        None => Ok(out?),
+    }
+}
+
 /// The ops the models are written against.
 pub trait Backend: Send + Sync + 'static {
     /// A 2-D row-major tensor in device memory (weights and activations).
@@ -633,5 +659,46 @@ pub mod check {
             );
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::keeping_issue_errors;
+    use crate::EngineError;
+
+    /// A backend-side error type, as CUDA's and wgpu's are.
+    #[derive(Debug)]
+    struct Other(String);
+    impl From<Other> for EngineError {
+        fn from(e: Other) -> EngineError {
+            EngineError::Backend(format!("other: {}", e.0))
+        }
+    }
+
+    #[test]
+    fn an_issue_error_comes_back_as_it_was_through_a_backend_closure() {
+        let mut failing = || Err(EngineError::input("bad shape"));
+        let got = keeping_issue_errors(&mut failing, Other, |f| f().map(|()| 1)).unwrap_err();
+        assert!(
+            matches!(got, EngineError::Input(ref m) if m == "bad shape"),
+            "{got:?}"
+        );
+
+        let mut fine = || Ok(());
+        assert_eq!(
+            keeping_issue_errors(&mut fine, Other, |f| f().map(|()| 7)).unwrap(),
+            7
+        );
+        // The backend's own error, where the issue succeeded, is converted.
+        let got = keeping_issue_errors(&mut fine, Other, |f| {
+            f()?;
+            Err::<(), _>(Other("lost".into()))
+        })
+        .unwrap_err();
+        assert!(
+            matches!(got, EngineError::Backend(ref m) if m == "other: lost"),
+            "{got:?}"
+        );
     }
 }

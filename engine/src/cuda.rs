@@ -387,18 +387,8 @@ impl Backend for CudaBackend {
         if self.gpu.profiling() {
             return Ok(None);
         }
-        let mut failure = None;
-        let graph = self.gpu.capture(|| {
-            issue().map_err(|e| {
-                let msg = e.to_string();
-                failure = Some(e);
-                CudaError::Shape(msg)
-            })
-        });
-        match (graph, failure) {
-            (_, Some(e)) => Err(e),
-            (g, None) => Ok(Some(g?)),
-        }
+        crate::backend::keeping_issue_errors(issue, CudaError::Shape, |f| self.gpu.capture(f))
+            .map(Some)
     }
 
     fn replay(&self, graph: &GpuGraph) -> Result<()> {

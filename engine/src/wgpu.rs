@@ -340,21 +340,13 @@ impl Backend for WgpuBackend {
     }
 
     fn rearm(&self, graph: &RecordedWork, issue: &mut dyn FnMut() -> Result<()>) -> Result<()> {
-        let mut failure = None;
-        let recorded = self.gpu.record_ahead(|| {
-            issue().map_err(|e| {
-                let msg = e.to_string();
-                failure = Some(e);
-                WgpuError::Device(msg)
-            })
-        });
-        if let Some(e) = failure {
-            return Err(e);
-        }
+        let recorded = crate::backend::keeping_issue_errors(issue, WgpuError::Device, |f| {
+            self.gpu.record_ahead(f)
+        })?;
         // `None`: nothing recorded ahead (argument blocks kept, profiling,
         // or the work submitted on the way): the graph stays spent and the
         // next tick runs directly.
-        *graph.recorded.lock().unwrap() = recorded?;
+        *graph.recorded.lock().unwrap() = recorded;
         Ok(())
     }
 

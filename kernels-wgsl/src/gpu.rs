@@ -395,16 +395,13 @@ struct Pipe {
 pub struct Recorded {
     commands: wgpu::CommandBuffer,
     args: Vec<u8>,
-    /// Dispatches in it.
-    pub dispatches: u64,
 }
 
 impl std::fmt::Debug for Recorded {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Recorded")
-            .field("dispatches", &self.dispatches)
             .field("arg_bytes", &self.args.len())
-            .finish()
+            .finish_non_exhaustive()
     }
 }
 
@@ -1833,7 +1830,6 @@ impl Gpu {
             rec.ahead = true;
             rec.ahead_broken = false;
         }
-        let before = self.rec.lock().unwrap().dispatches;
         let issued = issue();
         let mut rec = self.rec.lock().unwrap();
         rec.ahead = false;
@@ -1848,19 +1844,18 @@ impl Gpu {
         if rec.ahead_broken {
             return Ok(None);
         }
-        let started = std::time::Instant::now();
         rec.pass = None;
-        let commands = rec.encoder.take().map(|e| e.finish());
-        let args = std::mem::take(&mut rec.args);
         rec.unsubmitted = 0;
-        let spent = started.elapsed().as_nanos() as u64;
+        let args = std::mem::take(&mut rec.args);
+        let Some(encoder) = rec.encoder.take() else {
+            return Ok(None);
+        };
+        let finishing = std::time::Instant::now();
+        let commands = encoder.finish();
+        let spent = finishing.elapsed().as_nanos() as u64;
         rec.submit_ns += spent;
         rec.finish_ns += spent;
-        Ok(commands.map(|commands| Recorded {
-            commands,
-            args,
-            dispatches: rec.dispatches - before,
-        }))
+        Ok(Some(Recorded { commands, args }))
     }
 
     /// Submits work recorded by [`Gpu::record_ahead`], after what is
