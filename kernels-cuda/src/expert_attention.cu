@@ -156,58 +156,82 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
 // one a split), and folded into a running log-sum-exp state. MERGE_BATCH 8,
 // or 16 (merge_batch = 16, FASTSLOW_ATTN_MERGE16=1: one round trip for up
 // to 15 splits and the own keys instead of two at 9 + 1; same registers).
-template <int MERGE_BATCH>
+// A thread takes ITEMS (row, 4 columns) items at once, all their loads
+// issued together: ITEMS = 1 is a round trip an item (LLaMA-7B's 320 items
+// on 128 threads: three); ITEMS = 3 (merge_once, FASTSLOW_ATTN_MERGE_ONCE=1)
+// one for up to 384 items and MERGE_BATCH - 1 splits.
+template <int MERGE_BATCH, int ITEMS>
 __device__ __forceinline__ void merge_group(const float* __restrict__ part_o, const float* __restrict__ part_ml,
                                             __half* __restrict__ out, int n_q, int heads, int kv_heads,
                                             int head_dim, int splits, int used, int kvh) {
-    const int group = heads / kv_heads, c4 = head_dim / 4;
+    const int group = heads / kv_heads, c4 = head_dim / 4, items = group * n_q * c4;
     const size_t per_split = (size_t)heads * n_q;
-    for (int x = threadIdx.x; x < group * n_q * c4; x += ATT_THREADS) {
-        const int row = kvh * group * n_q + x / c4, c = (x % c4) * 4;
-        const int h = row / n_q, i = row % n_q;
-        // The used cache splits u < used, then the own keys (split `splits`) as u = used.
-        float m = NEG_INF, l = 0.f;
-        float4 o = make_float4(0.f, 0.f, 0.f, 0.f);
-        for (int u0 = 0; u0 <= used; u0 += MERGE_BATCH) {
-            float2 ml[MERGE_BATCH];
-            float4 v[MERGE_BATCH];
+    for (int x0 = threadIdx.x; x0 < items; x0 += ITEMS * ATT_THREADS) {
+        int row[ITEMS], c[ITEMS];
+        float m[ITEMS], l[ITEMS];
+        float4 o[ITEMS];
 #pragma unroll
-            for (int k = 0; k < MERGE_BATCH; ++k) {
-                const int u = u0 + k;
-                const size_t p = (size_t)(u >= used ? splits : u) * per_split + row;
-                const bool in = u <= used;
-                ml[k] = in ? __ldcg(reinterpret_cast<const float2*>(part_ml + p * 2)) : make_float2(NEG_INF, 0.f);
-                v[k] = in ? __ldcg(reinterpret_cast<const float4*>(part_o + p * head_dim + c))
-                          : make_float4(0.f, 0.f, 0.f, 0.f);
-            }
-            float bm = m;
-#pragma unroll
-            for (int k = 0; k < MERGE_BATCH; ++k) bm = fmaxf(bm, ml[k].x);
-            // Empty splits (m = -inf) weigh 0; so does the running state
-            // while it is still empty. bm is finite once the own keys are in.
-            const float rescale = m == NEG_INF ? 0.f : exp2f(m - bm);
-            l *= rescale;
-            o.x *= rescale;
-            o.y *= rescale;
-            o.z *= rescale;
-            o.w *= rescale;
-#pragma unroll
-            for (int k = 0; k < MERGE_BATCH; ++k) {
-                const float f = ml[k].x == NEG_INF ? 0.f : exp2f(ml[k].x - bm);
-                l += f * ml[k].y;
-                o.x += f * v[k].x;
-                o.y += f * v[k].y;
-                o.z += f * v[k].z;
-                o.w += f * v[k].w;
-            }
-            m = bm;
+        for (int r = 0; r < ITEMS; ++r) {
+            const int x = min(x0 + r * ATT_THREADS, items - 1);  // past the end: a copy of the last, not stored
+            row[r] = kvh * group * n_q + x / c4;
+            c[r] = (x % c4) * 4;
+            m[r] = NEG_INF;
+            l[r] = 0.f;
+            o[r] = make_float4(0.f, 0.f, 0.f, 0.f);
         }
-        const float inv = 1.f / l;  // l >= 1: the split holding the row's max adds exp2(0)
-        const __half2 lo = __floats2half2_rn(o.x * inv, o.y * inv), hi = __floats2half2_rn(o.z * inv, o.w * inv);
-        uint2 packed;
-        packed.x = *reinterpret_cast<const unsigned*>(&lo);
-        packed.y = *reinterpret_cast<const unsigned*>(&hi);
-        *reinterpret_cast<uint2*>(out + (size_t)i * heads * head_dim + (size_t)h * head_dim + c) = packed;
+        // The used cache splits u < used, then the own keys (split `splits`) as u = used.
+        for (int u0 = 0; u0 <= used; u0 += MERGE_BATCH) {
+            float2 ml[ITEMS][MERGE_BATCH];
+            float4 v[ITEMS][MERGE_BATCH];
+#pragma unroll
+            for (int r = 0; r < ITEMS; ++r)
+#pragma unroll
+                for (int k = 0; k < MERGE_BATCH; ++k) {
+                    const int u = u0 + k;
+                    const size_t p = (size_t)(u >= used ? splits : u) * per_split + row[r];
+                    const bool in = u <= used;
+                    ml[r][k] = in ? __ldcg(reinterpret_cast<const float2*>(part_ml + p * 2))
+                                  : make_float2(NEG_INF, 0.f);
+                    v[r][k] = in ? __ldcg(reinterpret_cast<const float4*>(part_o + p * head_dim + c[r]))
+                                 : make_float4(0.f, 0.f, 0.f, 0.f);
+                }
+#pragma unroll
+            for (int r = 0; r < ITEMS; ++r) {
+                float bm = m[r];
+#pragma unroll
+                for (int k = 0; k < MERGE_BATCH; ++k) bm = fmaxf(bm, ml[r][k].x);
+                // Empty splits (m = -inf) weigh 0; so does the running state
+                // while it is still empty. bm is finite once the own keys are in.
+                const float rescale = m[r] == NEG_INF ? 0.f : exp2f(m[r] - bm);
+                l[r] *= rescale;
+                o[r].x *= rescale;
+                o[r].y *= rescale;
+                o[r].z *= rescale;
+                o[r].w *= rescale;
+#pragma unroll
+                for (int k = 0; k < MERGE_BATCH; ++k) {
+                    const float f = ml[r][k].x == NEG_INF ? 0.f : exp2f(ml[r][k].x - bm);
+                    l[r] += f * ml[r][k].y;
+                    o[r].x += f * v[r][k].x;
+                    o[r].y += f * v[r][k].y;
+                    o[r].z += f * v[r][k].z;
+                    o[r].w += f * v[r][k].w;
+                }
+                m[r] = bm;
+            }
+        }
+#pragma unroll
+        for (int r = 0; r < ITEMS; ++r) {
+            if (x0 + r * ATT_THREADS >= items) continue;
+            const int h = row[r] / n_q, i = row[r] % n_q;
+            const float inv = 1.f / l[r];  // l >= 1: the split holding the row's max adds exp2(0)
+            const __half2 lo = __floats2half2_rn(o[r].x * inv, o[r].y * inv),
+                          hi = __floats2half2_rn(o[r].z * inv, o[r].w * inv);
+            uint2 packed;
+            packed.x = *reinterpret_cast<const unsigned*>(&lo);
+            packed.y = *reinterpret_cast<const unsigned*>(&hi);
+            *reinterpret_cast<uint2*>(out + (size_t)i * heads * head_dim + (size_t)h * head_dim + c[r]) = packed;
+        }
     }
 }
 
@@ -227,7 +251,7 @@ __device__ __forceinline__ void expert_attention(const __half* __restrict__ qkv,
                                                  float* __restrict__ part_o, float* __restrict__ part_ml,
                                                  int* __restrict__ done, __half* __restrict__ out, int n_q, int heads,
                                                  int kv_heads, int head_dim, int capacity, int splits, int min_split,
-                                                 int early, int merge_batch) {
+                                                 int early, int merge_batch, int merge_once) {
     // Without early reads every block waits first, as every other kernel does.
     if (!early) ordered_kernel_entry();
     const int used = splits_used(visible, capacity, splits, min_split);
@@ -268,9 +292,11 @@ __device__ __forceinline__ void expert_attention(const __half* __restrict__ qkv,
     if (!is_last) return;
     __threadfence();
     if (merge_batch == 16)
-        merge_group<16>(part_o, part_ml, out, n_q, heads, kv_heads, head_dim, splits, used, kvh);
+        merge_group<16, 1>(part_o, part_ml, out, n_q, heads, kv_heads, head_dim, splits, used, kvh);
+    else if (merge_once)
+        merge_group<8, 3>(part_o, part_ml, out, n_q, heads, kv_heads, head_dim, splits, used, kvh);
     else
-        merge_group<8>(part_o, part_ml, out, n_q, heads, kv_heads, head_dim, splits, used, kvh);
+        merge_group<8, 1>(part_o, part_ml, out, n_q, heads, kv_heads, head_dim, splits, used, kvh);
     if (threadIdx.x == 0) done[kvh] = 0;
 }
 
@@ -279,17 +305,18 @@ __device__ __forceinline__ void expert_attention(const __half* __restrict__ qkv,
 // early != 0: the cache splits read the cache before the wait (early_cache_reads
 // above); the host passes it only when the kernel before writes no cache
 // (ops::attention::writes_no_cache: in the layers, the QKV projection).
-// merge_batch: partials the merge loads at once, 8 or 16 (merge_group).
+// merge_batch: partials the merge loads at once, 8 or 16 (merge_group);
+// merge_once != 0 (with 8): three items a thread at once (merge_group's ITEMS).
 // k_cache / v_cache: the layer's base, [kv_head][capacity][head_dim].
 // done: kv_heads counters, zero before the launch, zero again after it.
 #define EXPERT_ATTENTION_PARAMS                                                                            \
     const __half *__restrict__ qkv, const __half *__restrict__ k_cache, const __half *__restrict__ v_cache, \
         const int *__restrict__ visible, float *__restrict__ part_o, float *__restrict__ part_ml,           \
         int *__restrict__ done, __half *__restrict__ out, int n_q, int heads, int kv_heads, int head_dim,    \
-        int capacity, int splits, int min_split, int early, int merge_batch
+        int capacity, int splits, int min_split, int early, int merge_batch, int merge_once
 #define EXPERT_ATTENTION_ARGS                                                                                  \
     qkv, k_cache, v_cache, visible, part_o, part_ml, done, out, n_q, heads, kv_heads, head_dim, capacity, splits, \
-        min_split, early, merge_batch
+        min_split, early, merge_batch, merge_once
 
 #ifndef EA_SPECIALIZED
 extern "C" __global__ void __launch_bounds__(ATT_THREADS) expert_attention_f16(EXPERT_ATTENTION_PARAMS) {

@@ -147,11 +147,23 @@ pub struct Gpu {
     /// The expert attention's merge loads 16 partials at once, not 8
     /// (`FASTSLOW_ATTN_MERGE16=1`; off: slower on the H200).
     pub attn_merge16: bool,
+    /// The expert attention's merge issues the loads of all of a thread's
+    /// (row, 4 columns) items at once: one L2 round trip where LLaMA-7B's
+    /// 320 items took three (`FASTSLOW_ATTN_MERGE_ONCE=1`; not yet timed).
+    pub attn_merge_once: bool,
     /// The expert attention through an entry point a (head_dim, key split)
     /// (`FASTSLOW_ATTN_SPECIALIZED=1`, `expert_attention_dw.cu`, compiled and
     /// loaded only then: LLaMA-7B's path 162 registers against the generic
     /// entry point's 241; off until a card has timed it).
     pub attn_specialized: bool,
+    /// The pre-norm skinny projections take their input's sums of squares
+    /// from their own loads of it, with no norm kernel and no statistics
+    /// from the producer (`FASTSLOW_SELF_NORM=1`; `ops::linear::rmsnorm_linear`).
+    pub self_norm: bool,
+    /// The skinny residual projections read the residual they add to right
+    /// after their wait, beside the weights (`FASTSLOW_EARLY_RESIDUAL=1`,
+    /// `EPI_EARLY_RESIDUAL`; `ops::linear::linear_residual`).
+    pub early_residual: bool,
     /// The residual projections carry norm statistics (when `norm_stats` is
     /// on) only into residual streams at least this wide: 4096 by default,
     /// the backbone's (`FASTSLOW_NORM_STATS=1`: every width).
@@ -289,6 +301,7 @@ impl Gpu {
             .unwrap_or(64);
         let attn_early = std::env::var("FASTSLOW_ATTN_EARLY").map_or(true, |v| v != "0");
         let attn_merge16 = std::env::var("FASTSLOW_ATTN_MERGE16").is_ok_and(|v| v == "1");
+        let attn_merge_once = std::env::var("FASTSLOW_ATTN_MERGE_ONCE").is_ok_and(|v| v == "1");
         let attn_specialized = std::env::var("FASTSLOW_ATTN_SPECIALIZED").is_ok_and(|v| v == "1");
         // On the H200 the statistics took the append 4.87 -> 4.75 ms but the
         // expert tick (512 wide) 1.02 -> 1.13 ms: by default only from 4096
@@ -300,6 +313,9 @@ impl Gpu {
         } else {
             4096
         };
+        // Not yet timed on a card (session 21, docs/kernels/linear.md).
+        let self_norm = std::env::var("FASTSLOW_SELF_NORM").is_ok_and(|v| v == "1");
+        let early_residual = std::env::var("FASTSLOW_EARLY_RESIDUAL").is_ok_and(|v| v == "1");
         // Off: its op checks pass, but the expert tick is slower on the H200 (session
         // 11, docs/kernels/linear.md).
         let split_k = std::env::var("FASTSLOW_SPLIT_K").is_ok_and(|v| v == "1");
@@ -309,17 +325,20 @@ impl Gpu {
         let profile = std::env::var("FASTSLOW_CUDA_PROFILE").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {}, an entry point a shape {}; per-kernel profile {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads {}, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}), an entry point a shape {}; per-kernel profile {}",
             funcs.len(),
             on_off(pdl),
             on_off(tc_waves),
             on_off(fuse_norm),
+            on_off(self_norm),
+            on_off(early_residual),
             on_off(norm_stats),
             on_off(split_k),
             on_off(prefetch),
             l2_bytes >> 20,
             on_off(attn_early),
             if attn_merge16 { 16 } else { 8 },
+            on_off(attn_merge_once),
             on_off(attn_specialized),
             on_off(profile)
         );
@@ -337,9 +356,12 @@ impl Gpu {
             tc_waves,
             smem_per_sm,
             fuse_norm,
+            self_norm,
+            early_residual,
             attn_min_split,
             attn_early,
             attn_merge16,
+            attn_merge_once,
             attn_specialized,
             norm_stats_min_cols,
             prefetch,

@@ -29,6 +29,10 @@
 //     (x * gamma) . w * inv = (rmsnorm(x) * gamma) . w. So the pre-norms of a
 //     layer need no kernel of their own, and no block re-reads x for them.
 //     Vector path only; the sums are taken in a fixed order (deterministic).
+//     parts == 0 (FASTSLOW_SELF_NORM=1): the block takes x's sums of squares
+//     from the x fragments it loads for the projection anyway (every block
+//     reads all of x's row), summed over its lanes and warps in a fixed
+//     order: no statistics from the producer, no extra round trip.
 //
 // Split K (linear_skinny_splitk_f16, FASTSLOW_SPLIT_K=1; the host decides
 // when, ops/linear.rs): the 8-row configuration with gridDim.y = ny > 1
@@ -157,11 +161,15 @@ __device__ __forceinline__ uint4 hmul8(uint4 v, uint4 g) {
 // What the norm-statistics variants add to a row block (see the header):
 // PRE reads gamma (shared, K halves) and inv (shared, one per token), STATS writes
 // ss_part through sq (shared, 16 x SK_MAX_ROWS floats).
+// SELF takes the sums of squares from the block's own x loads into ssw
+// (shared, SK_MAX_WARPS x 16 floats: a warp's per token) and eps.
 struct NormCarry {
     const __half* gamma;
     const float* inv;
     float* ss_part;
     float* sq;
+    float* ssw;
+    float eps;
 };
 
 // What the split-K variant adds to a row block (see the header).
@@ -212,11 +220,12 @@ __device__ __forceinline__ float warps_sum(const float* red, int nw, int c, int 
 
 // The linear epilogue of one output: act(s + bias[o]) (+ *dst with
 // EPI_ACCUMULATE), rounded once into *dst; returns what was stored.
+// `early`: the residual *dst already read (EPI_EARLY_RESIDUAL), else null.
 __device__ __forceinline__ __half store_linear_out(float s, const __half* __restrict__ bias, int o, int epi,
-                                                   __half* dst) {
+                                                   __half* dst, const __half* early = nullptr) {
     if (bias != nullptr) s += __half2float(bias[o]);
     s = act_apply(s, epi & EPI_ACT_MASK);
-    if (epi & EPI_ACCUMULATE) s += __half2float(*dst);
+    if (epi & EPI_ACCUMULATE) s += __half2float(early ? *early : *dst);
     const __half h = __float2half_rn(s);
     *dst = h;
     return h;
@@ -267,9 +276,11 @@ __device__ __forceinline__ unsigned dynamic_smem_bytes() {
 // rows d_ff + j0 + 8(i - G/2) + c; `rows` is d_ff then, else out_f.
 // NORM: the chunk's tokens come normalized from shared memory `hs` (row t at
 // t * norm_stride(K)) instead of from x.
-// PRE / STATS: the norm-statistics variants (NormCarry).
+// PRE / STATS: the norm-statistics variants (NormCarry); SELF (with PRE):
+// the statistics from this block's own x loads.
 // SPLIT: this block sums only its part of K (SplitK).
-template <int G, bool VEC, bool SWIGLU, bool NORM, bool PRE = false, bool STATS = false, bool SPLIT = false>
+template <int G, bool VEC, bool SWIGLU, bool NORM, bool PRE = false, bool STATS = false, bool SPLIT = false,
+          bool SELF = false>
 __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const __half* __restrict__ w,
                                              const __half* __restrict__ bias, __half* __restrict__ out, int n,
                                              int K, int rows, int epi, int t0, int rb, float* red,
@@ -278,6 +289,7 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
     static_assert(!PRE || (VEC && !NORM), "the pre-normed path is vector-only");
     static_assert(!STATS || !SWIGLU, "statistics come from the residual projection");
     static_assert(!SPLIT || (G == 1 && !SWIGLU && !NORM && !PRE && !STATS), "split K: plain linear, 8 rows a block");
+    static_assert(!SELF || PRE, "own statistics are the pre-normed path's");
     // k-steps in flight per warp (the general path holds 8 scalars per load: fewer).
     constexpr int U = VEC ? (G == 1 ? 8 : 4) : (G == 1 ? 2 : 1);
     constexpr int OUT_PER_BLOCK = SWIGLU ? 4 * G : 8 * G;
@@ -309,9 +321,26 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
         wr[i] = w + (size_t)(wok[i] ? r : 0) * K;
     }
 
+    // EPI_EARLY_RESIDUAL: this thread's first output's residual, read before
+    // the weights (the epilogue's first output of thread i is output i).
+    __half res0;
+    bool res0_ok = false;
+    if constexpr (!SWIGLU && !SPLIT && !PRE) {
+        if ((epi & EPI_ACCUMULATE) && (epi & EPI_EARLY_RESIDUAL) &&
+            threadIdx.x < (unsigned)(OUT_PER_BLOCK * min(16, n - t0))) {
+            const int c = threadIdx.x % OUT_PER_BLOCK, t = threadIdx.x / OUT_PER_BLOCK;
+            const int o = rb * OUT_PER_BLOCK + c;
+            if (o < rows) {
+                res0 = __ldcg(out + (size_t)(t0 + t) * rows + o);
+                res0_ok = true;
+            }
+        }
+    }
+
     float acc[G][4];
 #pragma unroll
     for (int i = 0; i < G; ++i) acc[i][0] = acc[i][1] = acc[i][2] = acc[i][3] = 0.f;
+    float ssa = 0.f, ssb = 0.f;  // SELF: this lane's sums of squares of tokens g and g + 8
 
     for (int ks0 = ks_lo + warp; ks0 < ks_hi; ks0 += nw * U) {
         uint4 av[U], bv[U], wv[U][G];
@@ -347,6 +376,10 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
                 // loads: 16 more registers a k-step would spill).
                 const int k = (ks0 + u * nw) * 32 + q * 8;
                 if (k < K) {
+                    if constexpr (SELF) {
+                        ssa += sumsq8(av[u]);
+                        ssb += sumsq8(bv[u]);
+                    }
                     const uint4 gv = *reinterpret_cast<const uint4*>(nc.gamma + k);
                     av[u] = hmul8(av[u], gv);
                     bv[u] = hmul8(bv[u], gv);
@@ -360,6 +393,18 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
         }
     }
 
+    if constexpr (SELF) {
+        // The quad's four lanes hold the same two tokens: their sum is the warp's.
+#pragma unroll
+        for (int x = 1; x <= 2; x <<= 1) {
+            ssa += __shfl_xor_sync(0xffffffffu, ssa, x);
+            ssb += __shfl_xor_sync(0xffffffffu, ssb, x);
+        }
+        if (q == 0) {
+            nc.ssw[warp * 16 + g] = ssa;
+            nc.ssw[warp * 16 + g + 8] = ssb;
+        }
+    }
     // C fragment: acc[i][0..1] = token g, rows 8i + 2q, 8i + 2q + 1; acc[i][2..3] = token g + 8.
 #pragma unroll
     for (int i = 0; i < G; ++i) {
@@ -383,18 +428,27 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
             if constexpr (STATS) nc.sq[t * SK_MAX_ROWS + c] = 0.f;
             continue;
         }
+        float inv = 1.f;
+        if constexpr (SELF) {
+            float ss = 0.f;
+            for (int wi = 0; wi < nw; ++wi) ss += nc.ssw[wi * 16 + t];
+            inv = rsqrtf(ss / (float)K + nc.eps);
+        } else if constexpr (PRE) {
+            inv = nc.inv[t];
+        }
         if constexpr (SWIGLU) {
             // gate row c of the block is reduced row (c / 8) * 8 + c % 8 = c (c < 4G), up is c + 4G.
             float gs = warps_sum(red, nw, c, t), us = warps_sum(red, nw, c + 4 * G, t);
             if constexpr (PRE) {
-                gs *= nc.inv[t];
-                us *= nc.inv[t];
+                gs *= inv;
+                us *= inv;
             }
             out[(size_t)(t0 + t) * rows + o] = __float2half_rn(gs / (1.f + __expf(-gs)) * us);
         } else {
             float s = warps_sum(red, nw, c, t);
-            if constexpr (PRE) s *= nc.inv[t];
-            const __half h = store_linear_out(s, bias, o, epi, out + (size_t)(t0 + t) * rows + o);
+            if constexpr (PRE) s *= inv;
+            const __half h = store_linear_out(s, bias, o, epi, out + (size_t)(t0 + t) * rows + o,
+                                              res0_ok && idx == (int)threadIdx.x ? &res0 : nullptr);
             if constexpr (STATS) {
                 const float f = __half2float(h);
                 nc.sq[t * SK_MAX_ROWS + c] = f * f;
@@ -427,13 +481,14 @@ __device__ __noinline__ void skinny_all(const __half* x, const __half* w, const 
 
 // The norm-statistics variants (n <= 16, one token chunk; vector path for
 // PRE), separate functions so that the plain variants keep their registers.
-template <int G, bool VEC, bool SWIGLU, bool PRE, bool STATS>
+template <int G, bool VEC, bool SWIGLU, bool PRE, bool STATS, bool SELF = false>
 __device__ __noinline__ void skinny_all_carry(const __half* x, const __half* w, __half* out, int n, int K,
                                               int rows, int epi, float* red, NormCarry nc) {
     const int per_block = SWIGLU ? 4 * G : 8 * G;
     const int nrb = (rows + per_block - 1) / per_block;
     for (int rb = blockIdx.x; rb < nrb; rb += gridDim.x)
-        skinny_block<G, VEC, SWIGLU, false, PRE, STATS>(x, w, nullptr, out, n, K, rows, epi, 0, rb, red, nullptr, nc);
+        skinny_block<G, VEC, SWIGLU, false, PRE, STATS, false, SELF>(x, w, nullptr, out, n, K, rows, epi, 0, rb, red,
+                                                                     nullptr, nc);
 }
 
 // The split-K variant (8 rows a block, n <= 16, one token chunk).
@@ -532,6 +587,7 @@ __device__ __forceinline__ void skinny_carry_dispatch(const __half* x, const __h
     __shared__ __align__(16) float red[SK_MAX_WARPS * SK_MAX_ROWS * SK_RED_STRIDE];
     __shared__ float sq[STATS ? 16 * SK_MAX_ROWS : 1];
     __shared__ float inv[16];
+    __shared__ float ssw[PRE ? SK_MAX_WARPS * 16 : 1];
     extern __shared__ __align__(16) __half sk_gamma[];  // PRE: K halves
     const bool small = gridDim.x >= (unsigned)((rows + 7) / 8);
     prefetch_first_rows<SWIGLU>(w, K, rows, small ? 8 : (SWIGLU ? 16 : 32));
@@ -548,7 +604,8 @@ __device__ __forceinline__ void skinny_carry_dispatch(const __half* x, const __h
     }
     ordered_kernel_entry();
     if ((blockDim.x & 31) != 0 || blockDim.x > 32 * SK_MAX_WARPS || n <= 0 || n > 16 || rows <= 0 || !fits) return;
-    if constexpr (PRE) {
+    const bool self_stats = PRE && parts == 0;
+    if (PRE && !self_stats) {
         // inv[t] from the producer's row blocks. Thread i takes token i % 16
         // and parts i / 16, i / 16 + ng, ... (ng = blockDim.x / 16 groups),
         // 16 loads issued at once a batch (they are L2 round trips on the
@@ -576,8 +633,15 @@ __device__ __forceinline__ void skinny_carry_dispatch(const __half* x, const __h
         }
         __syncthreads();
     }
-    const NormCarry nc{sk_gamma, inv, ss_part, sq};
+    const NormCarry nc{sk_gamma, inv, ss_part, sq, ssw, eps};
     constexpr int GS = SWIGLU ? 2 : 1;
+    if constexpr (PRE) {
+        if (self_stats) {
+            if (small) skinny_all_carry<GS, true, SWIGLU, true, false, true>(x, w, out, n, K, rows, epi, red, nc);
+            else skinny_all_carry<4, true, SWIGLU, true, false, true>(x, w, out, n, K, rows, epi, red, nc);
+            return;
+        }
+    }
     if (vec) {
         if (small) skinny_all_carry<GS, true, SWIGLU, PRE, STATS>(x, w, out, n, K, rows, epi, red, nc);
         else skinny_all_carry<4, true, SWIGLU, PRE, STATS>(x, w, out, n, K, rows, epi, red, nc);
@@ -597,7 +661,8 @@ linear_skinny_residual_stats_f16(const __half* __restrict__ x, const __half* __r
                                               0.f);
 }
 
-// out = (rmsnorm(x) * gamma) . w^T, x's statistics in ss_part (`parts` row blocks).
+// out = (rmsnorm(x) * gamma) . w^T, x's statistics in ss_part (`parts` row
+// blocks), or, with parts == 0, from the block's own loads of x (ss_part unused).
 extern "C" __global__ void __launch_bounds__(512)
 linear_skinny_prenormed_f16(const __half* __restrict__ x, const __half* __restrict__ w, __half* __restrict__ out,
                             int n, int in_f, int out_f, const __half* __restrict__ gamma,

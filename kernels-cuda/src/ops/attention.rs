@@ -265,6 +265,7 @@ pub fn expert_attention(
     // the QKV projection); after any other, after the wait.
     let early = i32::from(gpu.attn_early && writes_no_cache(gpu.previous_kernel()));
     let merge_batch: i32 = if gpu.attn_merge16 { 16 } else { 8 };
+    let merge_once = i32::from(gpu.attn_merge_once);
     let name = if gpu.attn_specialized {
         specialized_expert_attention(geom, n_q)
     } else {
@@ -272,7 +273,7 @@ pub fn expert_attention(
     };
     launch!(gpu, name, split_cfg;
         qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, head_dim, capacity, splits_, min_split, early,
-        merge_batch)
+        merge_batch, merge_once)
 }
 
 /// Kernels that never write a KV cache (they write activations, partials

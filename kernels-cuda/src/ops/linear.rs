@@ -24,6 +24,9 @@ const TC_THREADS: u32 = 256;
 
 /// `epilogue.cuh`: add the result to what the output holds.
 const EPI_ACCUMULATE: i32 = 4;
+/// `epilogue.cuh`: with [`EPI_ACCUMULATE`], the skinny kernels read the
+/// output they add to right after their wait (`FASTSLOW_EARLY_RESIDUAL=1`).
+const EPI_EARLY_RESIDUAL: i32 = 8;
 
 /// Most dynamic shared memory the skinny kernels take for the normalized
 /// tokens (on top of their 40 KB of static shared memory: 88 KB in all,
@@ -102,7 +105,7 @@ fn check(
             "swiglu bias",
         ),
     };
-    if !(ACT_NONE..=ACT_SILU).contains(&(act & !EPI_ACCUMULATE)) {
+    if !(ACT_NONE..=ACT_SILU).contains(&(act & !(EPI_ACCUMULATE | EPI_EARLY_RESIDUAL))) {
         return Err(CudaError::Shape(format!(
             "{name}: unknown activation code {act}"
         )));
@@ -522,8 +525,16 @@ pub fn linear_residual(
     in_f: usize,
     out_f: usize,
 ) -> Result<()> {
-    let epi = ACT_NONE | EPI_ACCUMULATE;
-    if let Some(stats) = &gpu.norm_stats {
+    let early = if gpu.early_residual {
+        EPI_EARLY_RESIDUAL
+    } else {
+        0
+    };
+    let epi = ACT_NONE | EPI_ACCUMULATE | early;
+    // With the pre-norms taken from the consumers' own loads nobody reads
+    // the statistics.
+    let norm_stats = gpu.norm_stats.as_ref().filter(|_| !gpu.self_norm);
+    if let Some(stats) = norm_stats {
         let cfg = skinny_cfg(gpu, Kind::Linear, in_f, out_f, 0);
         let parts = stats_parts(&cfg, out_f);
         let wide = out_f >= gpu.norm_stats_min_cols;
@@ -571,8 +582,9 @@ fn current_stats(gpu: &Gpu, bufs: [&DevBuf; 3], n: usize, in_f: usize) -> Option
 }
 
 /// `out = rmsnorm(x) * norm_w · wᵀ`: the norm inside the skinny kernel where
-/// it can be (`can_fuse_norm`), else `normed = rmsnorm(x) * norm_w` first
-/// (`normed` is scratch; unspecified afterwards).
+/// it can be (its own sums of squares with `FASTSLOW_SELF_NORM=1`, the
+/// producer's statistics, or `can_fuse_norm`), else `normed = rmsnorm(x) *
+/// norm_w` first (`normed` is scratch; unspecified afterwards).
 #[allow(clippy::too_many_arguments)]
 pub fn rmsnorm_linear(
     gpu: &Gpu,
@@ -633,7 +645,18 @@ fn pre_normed(
     out: &DevBuf,
     (n, in_f, rows): (usize, usize, usize),
 ) -> Result<()> {
-    if let Some((sp, parts)) = current_stats(gpu, [x, w, norm_w], n, in_f) {
+    // FASTSLOW_SELF_NORM: the pre-normed kernels with no statistics (parts
+    // 0) take them from their own loads of x; ss_part is then unused.
+    let own_stats = gpu.self_norm
+        && (1..=SKINNY_MAX_TOKENS).contains(&n)
+        && vector_layout(&[x, w, norm_w], in_f)
+        && in_f * 2 <= NORM_SMEM_MAX;
+    let stats = if own_stats {
+        Some((norm_w.ptr, 0))
+    } else {
+        current_stats(gpu, [x, w, norm_w], n, in_f)
+    };
+    if let Some((sp, parts)) = stats {
         let (nn, k, o) = check(kind, x, w, None, ACT_NONE, out, n, in_f, rows)?;
         need(norm_w, 0, in_f, "norm weight")?;
         let cfg = skinny_cfg(gpu, kind, in_f, rows, (in_f * 2) as u32);
