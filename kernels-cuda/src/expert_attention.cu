@@ -65,7 +65,7 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
                                            const __half* __restrict__ v_cache, const int* __restrict__ visible,
                                            float* __restrict__ part_o, float* __restrict__ part_ml, int n_q,
                                            int heads, int kv_heads, int capacity, int splits, int used,
-                                           bool early_reads) {
+                                           bool early_reads, float* own_part = nullptr) {
     constexpr int MPG = ATT_WARPS / WK;  // 16-row tiles processed at once
     constexpr int SK = KT / WK;          // keys of each tile per warp
     __half* ks = reinterpret_cast<__half*>(smem);
@@ -139,6 +139,13 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
             float m, l;
             float4 o;
             combine<D, WK>(obuf, mbuf, lbuf, r / 16, r % 16, c, m, l, o);
+            if (own_part) {
+                // The cluster's merge reads it from here (expert_attention_cluster_f16):
+                // row f's o at own_part[f * D], its (m, l) after the 16 rows.
+                *reinterpret_cast<float4*>(own_part + f * D + c) = o;
+                if (c == 0) *reinterpret_cast<float2*>(own_part + 16 * D + f * 2) = make_float2(m, l);
+                continue;
+            }
             const int h = kvh * group + f / n_q, i = f % n_q;
             const size_t p = ((size_t)s * heads + h) * n_q + i;
             *reinterpret_cast<float4*>(part_o + p * D + c) = o;
@@ -319,6 +326,123 @@ __device__ __forceinline__ void expert_attention(const __half* __restrict__ qkv,
         min_split, early, merge_batch, merge_once
 
 #ifndef EA_SPECIALIZED
+// ---- the merge through distributed shared memory (sm_90+, FASTSLOW_ATTN_CLUSTER=1) ----
+//
+// expert_attention_cluster_f16: the same op, grid (splits + 1, kv_heads)
+// launched as clusters of (splits + 1, 1, 1) blocks (splits + 1 <= 8, the
+// portable cluster size), so that a kv head's blocks are one cluster. Each
+// block leaves its partial in its own shared memory (`own`: up to 16 rows
+// of head_dim fp32 and their (m, l); the host takes this kernel only when
+// the head group's rows n_q * group fit one 16-row tile), the cluster
+// meets at one barrier, and then block r merges its share of the
+// (row, 4 columns) items, reading the used splits' and the own keys'
+// partials from their blocks' shared memory (ld.shared::cluster); a second
+// barrier keeps every block's memory alive until all have read it. No
+// partials through L2, no fence, no counter: the global path's fence,
+// atomic and merge loads (three or more dependent L2 round trips after
+// the last split) become two cluster barriers and one DSMEM round trip.
+// Before sm_90 the body is compiled out (the host never launches it there).
+
+__device__ __forceinline__ void cluster_barrier() {
+#if __CUDA_ARCH__ >= 900
+    asm volatile("barrier.cluster.arrive.release.aligned;\n"
+                 "barrier.cluster.wait.acquire.aligned;\n" ::: "memory");
+#endif
+}
+
+// Address of the same shared variable in cluster block `rank`.
+__device__ __forceinline__ unsigned cluster_addr(const void* p, unsigned rank) {
+    unsigned r = 0;
+#if __CUDA_ARCH__ >= 900
+    asm volatile("mapa.shared::cluster.u32 %0, %1, %2;\n" : "=r"(r) : "r"(smem_u32(p)), "r"(rank));
+#endif
+    return r;
+}
+
+__device__ __forceinline__ float4 ld_cluster4(unsigned a) {
+    float4 v = make_float4(0.f, 0.f, 0.f, 0.f);
+#if __CUDA_ARCH__ >= 900
+    asm volatile("ld.shared::cluster.v4.f32 {%0,%1,%2,%3}, [%4];\n"
+                 : "=f"(v.x), "=f"(v.y), "=f"(v.z), "=f"(v.w)
+                 : "r"(a));
+#endif
+    return v;
+}
+
+__device__ __forceinline__ float2 ld_cluster2(unsigned a) {
+    float2 v = make_float2(0.f, 0.f);
+#if __CUDA_ARCH__ >= 900
+    asm volatile("ld.shared::cluster.v2.f32 {%0,%1}, [%2];\n" : "=f"(v.x), "=f"(v.y) : "r"(a));
+#endif
+    return v;
+}
+
+extern "C" __global__ void __launch_bounds__(ATT_THREADS) expert_attention_cluster_f16(EXPERT_ATTENTION_PARAMS) {
+#if __CUDA_ARCH__ >= 900
+    constexpr int CM = 8;  // most blocks a cluster: the used splits and the own keys
+    if (!early) ordered_kernel_entry();
+    const int used = splits_used(visible, capacity, splits, min_split);
+    const bool takes_keys = blockIdx.x == splits || (int)blockIdx.x < used;
+    __shared__ __align__(16) unsigned char smem[SMEM_BYTES];
+    __shared__ float mbuf[ATT_WARPS * 16], lbuf[ATT_WARPS * 16];
+    __shared__ __align__(16) float own[16 * MAX_D + 32];
+    const int wk = key_ways(n_q, heads, kv_heads);
+    bool known = false;
+#define SPLIT_CASE(DD, WW)                                                                             \
+    if (head_dim == DD && wk == WW) {                                                                  \
+        known = true;                                                                                  \
+        if (takes_keys)                                                                                \
+            split_body<DD, WW>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q,   \
+                               heads, kv_heads, capacity, splits, used, early != 0, own);              \
+    }
+    SPLIT_CASE(16, 4) else SPLIT_CASE(32, 4) else SPLIT_CASE(64, 4) else SPLIT_CASE(128, 4)
+#undef SPLIT_CASE
+    if (early && (!known || !takes_keys)) ordered_kernel_entry();
+    // Every block of the cluster reaches both barriers, whatever it did.
+    cluster_barrier();
+    const int group = heads / kv_heads, rows = n_q * group, c4 = head_dim / 4, items = rows * c4;
+    const int kvh = blockIdx.y, nb = splits + 1, r = blockIdx.x;
+    if (known) {
+        for (int x = r * items / nb + threadIdx.x; x < (r + 1) * items / nb; x += ATT_THREADS) {
+            const int f = x / c4, c = (x % c4) * 4;
+            float2 ml[CM];
+            float4 v[CM];
+#pragma unroll
+            for (int k = 0; k < CM; ++k) {
+                // The used cache splits u < used, then the own keys (block `splits`) as u = used.
+                const int u = k;
+                const bool in = u <= used && u < nb;
+                const unsigned rank = u >= used ? splits : u;
+                ml[k] = in ? ld_cluster2(cluster_addr(own + 16 * head_dim + f * 2, rank)) : make_float2(NEG_INF, 0.f);
+                v[k] = in ? ld_cluster4(cluster_addr(own + f * head_dim + c, rank)) : make_float4(0.f, 0.f, 0.f, 0.f);
+            }
+            float m = NEG_INF;
+#pragma unroll
+            for (int k = 0; k < CM; ++k) m = fmaxf(m, ml[k].x);
+            float l = 0.f;
+            float4 o = make_float4(0.f, 0.f, 0.f, 0.f);
+#pragma unroll
+            for (int k = 0; k < CM; ++k) {
+                const float w = ml[k].x == NEG_INF ? 0.f : exp2f(ml[k].x - m);
+                l += w * ml[k].y;
+                o.x += w * v[k].x;
+                o.y += w * v[k].y;
+                o.z += w * v[k].z;
+                o.w += w * v[k].w;
+            }
+            const float inv = 1.f / l;  // the own keys' split is never empty: l >= 1
+            const int h = kvh * group + f / n_q, i = f % n_q;
+            const __half2 lo = __floats2half2_rn(o.x * inv, o.y * inv), hi = __floats2half2_rn(o.z * inv, o.w * inv);
+            uint2 packed;
+            packed.x = *reinterpret_cast<const unsigned*>(&lo);
+            packed.y = *reinterpret_cast<const unsigned*>(&hi);
+            *reinterpret_cast<uint2*>(out + (size_t)i * heads * head_dim + (size_t)h * head_dim + c) = packed;
+        }
+    }
+    cluster_barrier();
+#endif
+}
+
 extern "C" __global__ void __launch_bounds__(ATT_THREADS) expert_attention_f16(EXPERT_ATTENTION_PARAMS) {
     expert_attention<0, 0>(EXPERT_ATTENTION_ARGS);
 }

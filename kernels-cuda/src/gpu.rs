@@ -84,6 +84,9 @@ enum Launch {
     /// As `Ordered`, for a kernel that writes nothing: the stream's
     /// previous kernel and issued count stay.
     Hint,
+    /// As `Ordered`, in thread block clusters of this many blocks along x
+    /// (sm_90+).
+    Cluster(u32),
 }
 
 /// Loads each compiled source as a module and its kernels by name.
@@ -151,6 +154,14 @@ pub struct Gpu {
     /// (row, 4 columns) items at once: one L2 round trip where LLaMA-7B's
     /// 320 items took three (`FASTSLOW_ATTN_MERGE_ONCE=1`; not yet timed).
     pub attn_merge_once: bool,
+    /// The expert attention's merge through the shared memory of a kv
+    /// head's blocks launched as one thread block cluster, where the device
+    /// has clusters and the head group's rows fit one tile
+    /// (`FASTSLOW_ATTN_CLUSTER=1`, `expert_attention_cluster_f16`; not yet
+    /// timed).
+    pub attn_cluster: bool,
+    /// The device launches thread block clusters (sm_90 and newer).
+    pub clusters: bool,
     /// The expert attention through an entry point a (head_dim, key split)
     /// (`FASTSLOW_ATTN_SPECIALIZED=1`, `expert_attention_dw.cu`, compiled and
     /// loaded only then: LLaMA-7B's path 162 registers against the generic
@@ -302,6 +313,9 @@ impl Gpu {
         let attn_early = std::env::var("FASTSLOW_ATTN_EARLY").map_or(true, |v| v != "0");
         let attn_merge16 = std::env::var("FASTSLOW_ATTN_MERGE16").is_ok_and(|v| v == "1");
         let attn_merge_once = std::env::var("FASTSLOW_ATTN_MERGE_ONCE").is_ok_and(|v| v == "1");
+        let clusters = major >= 9;
+        let attn_cluster =
+            clusters && std::env::var("FASTSLOW_ATTN_CLUSTER").is_ok_and(|v| v == "1");
         let attn_specialized = std::env::var("FASTSLOW_ATTN_SPECIALIZED").is_ok_and(|v| v == "1");
         // On the H200 the statistics took the append 4.87 -> 4.75 ms but the
         // expert tick (512 wide) 1.02 -> 1.13 ms: by default only from 4096
@@ -325,7 +339,7 @@ impl Gpu {
         let profile = std::env::var("FASTSLOW_CUDA_PROFILE").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads {}, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}), an entry point a shape {}; per-kernel profile {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads {}, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {}), an entry point a shape {}; per-kernel profile {}",
             funcs.len(),
             on_off(pdl),
             on_off(tc_waves),
@@ -339,6 +353,7 @@ impl Gpu {
             on_off(attn_early),
             if attn_merge16 { 16 } else { 8 },
             on_off(attn_merge_once),
+            on_off(attn_cluster),
             on_off(attn_specialized),
             on_off(profile)
         );
@@ -362,6 +377,8 @@ impl Gpu {
             attn_early,
             attn_merge16,
             attn_merge_once,
+            attn_cluster,
+            clusters,
             attn_specialized,
             norm_stats_min_cols,
             prefetch,
@@ -497,6 +514,24 @@ impl Gpu {
         unsafe { self.launch_with(name, cfg, params, Launch::Hint) }
     }
 
+    /// Launches `name` as [`Gpu::launch_raw`] does, in thread block clusters
+    /// of `cluster_x` blocks along x (the grid's x a multiple of it; sm_90
+    /// and newer, [`Gpu::clusters`]), so that a cluster's blocks share their
+    /// shared memory.
+    ///
+    /// # Safety
+    /// As [`Gpu::launch_raw`].
+    pub unsafe fn launch_cluster(
+        &self,
+        name: &str,
+        cfg: LaunchConfig,
+        cluster_x: u32,
+        params: &mut [*mut std::ffi::c_void],
+    ) -> Result<()> {
+        // SAFETY: the caller's guarantee, passed on.
+        unsafe { self.launch_with(name, cfg, params, Launch::Cluster(cluster_x)) }
+    }
+
     /// Launches `name` cooperatively: every block of the grid is resident at
     /// once, so that they may wait for each other (a persistent kernel's grid
     /// barrier). The driver refuses a grid larger than the device holds.
@@ -540,16 +575,26 @@ impl Gpu {
             }
         }
         // SAFETY: a zeroed attribute value is a valid union (plain integers).
-        let mut attr: sys::CUlaunchAttribute = unsafe { std::mem::zeroed() };
+        let mut attrs: [sys::CUlaunchAttribute; 2] = unsafe { std::mem::zeroed() };
+        let mut n_attrs = 0;
         if cooperative {
-            attr.id = sys::CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_COOPERATIVE;
-            attr.value.cooperative = 1;
-        } else {
-            attr.id =
+            attrs[0].id = sys::CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_COOPERATIVE;
+            attrs[0].value.cooperative = 1;
+            n_attrs = 1;
+        } else if self.pdl {
+            attrs[0].id =
                 sys::CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_PROGRAMMATIC_STREAM_SERIALIZATION;
-            attr.value.programmaticStreamSerializationAllowed = 1;
+            attrs[0].value.programmaticStreamSerializationAllowed = 1;
+            n_attrs = 1;
         }
-        let with_attr = cooperative || self.pdl;
+        if let Launch::Cluster(x) = how {
+            let a = &mut attrs[n_attrs];
+            a.id = sys::CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_CLUSTER_DIMENSION;
+            a.value.clusterDim.x = x;
+            a.value.clusterDim.y = 1;
+            a.value.clusterDim.z = 1;
+            n_attrs += 1;
+        }
         let config = sys::CUlaunchConfig {
             gridDimX: cfg.grid_dim.0,
             gridDimY: cfg.grid_dim.1,
@@ -559,12 +604,12 @@ impl Gpu {
             blockDimZ: cfg.block_dim.2,
             sharedMemBytes: cfg.shared_mem_bytes,
             hStream: self.stream.cu_stream(),
-            attrs: if with_attr {
-                &mut attr
+            attrs: if n_attrs > 0 {
+                attrs.as_mut_ptr()
             } else {
                 std::ptr::null_mut()
             },
-            numAttrs: u32::from(with_attr),
+            numAttrs: n_attrs as u32,
         };
         let profiled = match &self.profile {
             Some(p) if !self.capturing()? => {
@@ -574,7 +619,7 @@ impl Gpu {
             }
             _ => None,
         };
-        // SAFETY: the caller vouches for the parameters; `config` and `attr`
+        // SAFETY: the caller vouches for the parameters; `config` and `attrs`
         // live until the call returns.
         unsafe {
             sys::cuLaunchKernelEx(
@@ -795,6 +840,15 @@ macro_rules! launch {
     (hint $gpu:expr, $name:expr, $cfg:expr; $($arg:expr),* $(,)?) => {
         $crate::launch!(@with launch_hint, $gpu, $name, $cfg; $($arg),*)
     };
+    (cluster $x:expr, $gpu:expr, $name:expr, $cfg:expr; $($arg:expr),* $(,)?) => {{
+        let cfg: cudarc::driver::LaunchConfig = $cfg;
+        let gpu: &$crate::Gpu = $gpu;
+        let name: &str = $name;
+        let cluster_x: u32 = $x;
+        let mut params = [$( &$arg as *const _ as *mut ::core::ffi::c_void ),*];
+        // SAFETY: as below; the grid's x is a multiple of `cluster_x` (the caller's).
+        unsafe { gpu.launch_cluster(name, cfg, cluster_x, &mut params) }
+    }};
     (@with $method:ident, $gpu:expr, $name:expr, $cfg:expr; $($arg:expr),* $(,)?) => {{
         let cfg: cudarc::driver::LaunchConfig = $cfg;
         let gpu: &$crate::Gpu = $gpu;

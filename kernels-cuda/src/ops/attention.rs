@@ -238,7 +238,16 @@ pub fn expert_attention(
         ));
     }
     let (kp, vp) = kv.layer_ptrs(geom, "expert_attention")?;
-    let splits = scratch.max_splits;
+    // FASTSLOW_ATTN_CLUSTER: a kv head's blocks as one cluster (at most
+    // CLUSTER_MAX: the cache splits and the own keys), the head group's rows
+    // one 16-row tile.
+    let cluster =
+        gpu.attn_cluster && !gpu.attn_specialized && n_q * (geom.heads / geom.kv_heads) <= 16;
+    let splits = if cluster {
+        scratch.max_splits.min(CLUSTER_MAX - 1)
+    } else {
+        scratch.max_splits
+    };
     let split_cfg = LaunchConfig {
         grid_dim: (splits as u32 + 1, geom.kv_heads as u32, 1),
         block_dim: (128, 1, 1),
@@ -266,6 +275,13 @@ pub fn expert_attention(
     let early = i32::from(gpu.attn_early && writes_no_cache(gpu.previous_kernel()));
     let merge_batch: i32 = if gpu.attn_merge16 { 16 } else { 8 };
     let merge_once = i32::from(gpu.attn_merge_once);
+    if cluster {
+        let name = "expert_attention_cluster_f16";
+        // The grid's x (the splits and the own keys) is one cluster.
+        return launch!(cluster splits as u32 + 1, gpu, name, split_cfg;
+            qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, head_dim, capacity, splits_, min_split,
+            early, merge_batch, merge_once);
+    }
     let name = if gpu.attn_specialized {
         specialized_expert_attention(geom, n_q)
     } else {
@@ -275,6 +291,10 @@ pub fn expert_attention(
         qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, head_dim, capacity, splits_, min_split, early,
         merge_batch, merge_once)
 }
+
+/// Most blocks of the expert attention's clusters (`FASTSLOW_ATTN_CLUSTER`):
+/// the portable cluster size.
+const CLUSTER_MAX: usize = 8;
 
 /// Kernels that never write a KV cache (they write activations, partials
 /// and counters), so the expert attention may read the cache while one of
