@@ -404,18 +404,44 @@ impl Backend for CudaBackend {
     }
 
     fn profile_report(&self) -> Option<String> {
-        let p = self.gpu.profile_take().filter(|p| p.runs > 0)?;
-        let mut rows = p.rows;
-        rows.push((
-            "(between kernels: the host's next launch, copies)".into(),
-            p.between_ns,
-            p.runs,
-        ));
-        Some(crate::bench::time_table(
-            "device time by kernel (FASTSLOW_CUDA_PROFILE: eager launches between events, no graph, no overlap)",
-            p.runs,
-            &rows,
-        ))
+        let profile = self.gpu.profile_take().filter(|p| p.runs > 0).map(|p| {
+            let mut rows = p.rows;
+            rows.push((
+                "(between kernels: the host's next launch, copies)".into(),
+                p.between_ns,
+                p.runs,
+            ));
+            crate::bench::time_table(
+                "device time by kernel (FASTSLOW_CUDA_PROFILE: eager launches between events, no graph, no overlap)",
+                p.runs,
+                &rows,
+            )
+        });
+        let trace = self.gpu.trace_take().and_then(|(t, mismatched)| {
+            let note = if mismatched > 0 {
+                format!("; {mismatched} runs whose stamps did not match their launches left out")
+            } else {
+                String::new()
+            };
+            if t.runs == 0 {
+                return (mismatched > 0).then(|| format!("  in-graph trace: no run counted{note}"));
+            }
+            let mut rows = t.rows;
+            rows.push((
+                "(the last kernel, and the run's start and end)".into(),
+                t.between_ns,
+                t.runs,
+            ));
+            Some(crate::bench::time_table(
+                &format!("in-graph time by kernel (FASTSLOW_CUDA_TRACE: each kernel's first block past its wait to the next kernel's{note})"),
+                t.runs,
+                &rows,
+            ))
+        });
+        match (profile, trace) {
+            (Some(p), Some(t)) => Some(format!("{p}\n{t}")),
+            (p, t) => p.or(t),
+        }
     }
 
     fn gather_rows(

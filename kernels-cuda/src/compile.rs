@@ -188,6 +188,12 @@ fn static_arch(arch: &str) -> Result<&'static str> {
 
 /// Compiles one source to PTX for `arch` (`"sm_86"`, `"sm_90"`, ...).
 pub fn compile_source(src: &Source, arch: &str) -> Result<Ptx> {
+    compile_source_with(src, arch, &[])
+}
+
+/// [`compile_source`] with NVRTC options beside the engine's own (`-D`
+/// defines: `-DFASTSLOW_TRACE` for the in-graph trace).
+pub fn compile_source_with(src: &Source, arch: &str, extra: &[&str]) -> Result<Ptx> {
     if !nvrtc_available() {
         return Err(CudaError::NoNvrtc(
             "libnvrtc.so.13 was not found on the library path (LD_LIBRARY_PATH)".into(),
@@ -199,7 +205,11 @@ pub fn compile_source(src: &Source, arch: &str) -> Result<Ptx> {
             .iter()
             .map(|d| d.display().to_string())
             .collect(),
-        options: vec!["--std=c++17".into(), "-default-device".into()],
+        options: ["--std=c++17", "-default-device"]
+            .iter()
+            .chain(extra)
+            .map(|o| o.to_string())
+            .collect(),
         name: Some(src.name.into()),
         ..Default::default()
     };
@@ -214,9 +224,14 @@ pub fn compile_source(src: &Source, arch: &str) -> Result<Ptx> {
 
 /// Compiles every source for `arch`, in parallel; returns `(source, ptx)` pairs.
 pub fn compile_all(arch: &str) -> Result<Vec<(&'static Source, Ptx)>> {
+    compile_all_with(arch, &[])
+}
+
+/// [`compile_all`] with the options of [`compile_source_with`].
+pub fn compile_all_with(arch: &str, extra: &[&str]) -> Result<Vec<(&'static Source, Ptx)>> {
     use rayon::prelude::*;
     SOURCES
         .par_iter()
-        .map(|s| Ok((s, compile_source(s, arch)?)))
+        .map(|s| Ok((s, compile_source_with(s, arch, extra)?)))
         .collect()
 }

@@ -1,8 +1,9 @@
 //! One CUDA device: its context, the stream every launch goes on, the
 //! compiled kernels, and plain device buffers addressed by raw pointers.
 
-use crate::compile::{compile_all, compile_source, Source, SOURCES, SWITCHED_SOURCES};
+use crate::compile::{compile_all_with, compile_source_with, Source, SOURCES, SWITCHED_SOURCES};
 use crate::profile::{KernelTimes, Profiler};
+use crate::trace::{Mark, TraceState, Tracer, TRACE_CAP};
 use crate::{CudaError, Result};
 use cudarc::driver::{
     result, sys, CudaContext, CudaEvent, CudaFunction, CudaGraph, CudaModule, CudaSlice,
@@ -40,6 +41,9 @@ pub struct GpuGraph {
     /// a replay issues work there too.
     issued: Arc<AtomicU64>,
     previous: Arc<Mutex<&'static str>>,
+    /// The in-graph trace and the graph's launches, in order
+    /// (`FASTSLOW_CUDA_TRACE=1`; `crate::trace`).
+    trace: Option<(Arc<TraceState>, Vec<Mark>)>,
 }
 
 // SAFETY: a graph exec handle may be launched from any thread; the driver
@@ -51,6 +55,9 @@ unsafe impl Sync for GpuGraph {}
 impl GpuGraph {
     pub fn replay(&self) -> Result<()> {
         self.graph.launch()?;
+        if let Some((t, marks)) = &self.trace {
+            t.tracer.lock().unwrap().replayed(marks);
+        }
         self.issued.fetch_add(1, Ordering::Relaxed);
         // What the graph's last kernel was is not tracked: count it as unknown.
         *self.previous.lock().unwrap() = "";
@@ -104,6 +111,15 @@ fn load_modules(
         modules.push(module);
     }
     Ok(())
+}
+
+/// NVRTC options of the kernels: with the in-graph trace, its stamps.
+fn trace_defines(tracing: bool) -> &'static [&'static str] {
+    if tracing {
+        &["-DFASTSLOW_TRACE"]
+    } else {
+        &[]
+    }
 }
 
 /// A clone shares the context, the stream and the kernels;
@@ -201,6 +217,9 @@ pub struct Gpu {
     /// Device time by kernel of the timed runs (`FASTSLOW_CUDA_PROFILE=1`,
     /// [`Gpu::set_profile`]); `None` when off. Each fork has its own.
     profile: Option<Arc<Mutex<Profiler>>>,
+    /// The in-graph trace (`FASTSLOW_CUDA_TRACE=1`, the kernels compiled
+    /// with its stamps; `crate::trace`); one a context, shared by forks.
+    trace: Option<Arc<TraceState>>,
 }
 
 /// What `linear_skinny_splitk_f16` needs beside its operands: the fp32 sums
@@ -270,8 +289,10 @@ impl Gpu {
             )));
         }
         let arch = format!("sm_{major}{minor}");
+        // A diagnostic: every kernel stamps the time it passed its wait.
+        let tracing = std::env::var("FASTSLOW_CUDA_TRACE").is_ok_and(|v| v == "1");
         let t0 = std::time::Instant::now();
-        let compiled = compile_all(&arch)?;
+        let compiled = compile_all_with(&arch, trace_defines(tracing))?;
         let compile_ms = t0.elapsed().as_secs_f64() * 1e3;
         let mut funcs = HashMap::new();
         let mut modules = Vec::new();
@@ -339,7 +360,7 @@ impl Gpu {
         let profile = std::env::var("FASTSLOW_CUDA_PROFILE").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads {}, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {}), an entry point a shape {}; per-kernel profile {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads {}, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {}), an entry point a shape {}; per-kernel profile {}, in-graph trace {}",
             funcs.len(),
             on_off(pdl),
             on_off(tc_waves),
@@ -355,7 +376,8 @@ impl Gpu {
             on_off(attn_merge_once),
             on_off(attn_cluster),
             on_off(attn_specialized),
-            on_off(profile)
+            on_off(profile),
+            on_off(tracing)
         );
         let mut gpu = Gpu {
             ctx,
@@ -389,7 +411,17 @@ impl Gpu {
             norm_stats: None,
             split_k: None,
             profile: profile.then(|| Arc::new(Mutex::new(Profiler::new()))),
+            trace: None,
         };
+        if tracing {
+            let buf = gpu.alloc(8 * (1 + TRACE_CAP))?;
+            gpu.trace = Some(Arc::new(TraceState {
+                buf,
+                tracer: Mutex::new(Tracer::default()),
+            }));
+            let modules = gpu._modules.clone();
+            gpu.point_trace_at_buffer(&modules)?;
+        }
         if attn_specialized {
             gpu.load_sources(SWITCHED_SOURCES)?;
         }
@@ -459,11 +491,39 @@ impl Gpu {
     /// benchmark's own, [`BENCH_SOURCES`](crate::BENCH_SOURCES)), for this
     /// handle and the clones made after.
     pub fn load_sources(&mut self, sources: &'static [Source]) -> Result<()> {
+        let defines = trace_defines(self.trace.is_some());
         let compiled = sources
             .iter()
-            .map(|s| Ok((s, compile_source(s, &self.arch)?)))
+            .map(|s| Ok((s, compile_source_with(s, &self.arch, defines)?)))
             .collect::<Result<Vec<_>>>()?;
-        load_modules(&self.ctx, compiled, &mut self.funcs, &mut self._modules)
+        let before = self._modules.len();
+        load_modules(&self.ctx, compiled, &mut self.funcs, &mut self._modules)?;
+        let added = self._modules[before..].to_vec();
+        self.point_trace_at_buffer(&added)
+    }
+
+    /// With the trace on, sets each module's `fastslow_trace` to the trace
+    /// buffer and `fastslow_trace_cap` to its stamps (`launch_order.cuh`).
+    fn point_trace_at_buffer(&self, modules: &[Arc<CudaModule>]) -> Result<()> {
+        let Some(t) = &self.trace else {
+            return Ok(());
+        };
+        for m in modules {
+            let mut ptr = m.get_global("fastslow_trace", &self.stream)?;
+            self.stream
+                .memcpy_htod(&t.buf.ptr.to_le_bytes(), &mut ptr)?;
+            let mut cap = m.get_global("fastslow_trace_cap", &self.stream)?;
+            self.stream
+                .memcpy_htod(&(TRACE_CAP as u64).to_le_bytes(), &mut cap)?;
+        }
+        self.sync()
+    }
+
+    /// The in-graph trace summed since the last call and the runs whose
+    /// stamps did not match their launches (`None` unless tracing), and a
+    /// fresh start.
+    pub fn trace_take(&self) -> Option<(KernelTimes, u64)> {
+        Some(self.trace.as_ref()?.tracer.lock().unwrap().take())
     }
 
     pub fn func(&self, name: &str) -> Result<&CudaFunction> {
@@ -637,6 +697,13 @@ impl Gpu {
             *self.previous.lock().unwrap() = key;
             self.note_issued();
         }
+        if let Some(t) = &self.trace {
+            let capturing = self.capturing()?;
+            t.tracer
+                .lock()
+                .unwrap()
+                .launched((key, cfg.grid_dim), capturing);
+        }
         if let Some(q) = queue.as_deref_mut() {
             let slot = q.launched % q.events.len();
             q.events[slot].record(&self.stream)?;
@@ -774,6 +841,13 @@ impl Gpu {
     }
 
     pub fn timer(&self) -> Result<Timer> {
+        if let Some(t) = &self.trace {
+            // The count back to 0 before the run's first kernel (not an
+            // issued operation: it touches only the trace).
+            // SAFETY: the buffer's first 8 bytes.
+            unsafe { result::memset_d8_async(t.buf.ptr, 0, 8, self.stream.cu_stream()) }?;
+            t.tracer.lock().unwrap().begin();
+        }
         let start = self
             .stream
             .record_event(Some(sys::CUevent_flags::CU_EVENT_DEFAULT))?;
@@ -792,7 +866,21 @@ impl Gpu {
         if let Some(p) = &self.profile {
             p.lock().unwrap().resolve(&timer.start, &end)?;
         }
-        Ok(timer.start.elapsed_ms(&end)?)
+        let ms = timer.start.elapsed_ms(&end)?;
+        if let Some(t) = &self.trace {
+            let mut count = [0u64];
+            self.download(&t.buf, 0, &mut count)?;
+            let n = (count[0] as usize).min(TRACE_CAP);
+            let mut stamps = vec![0u64; n];
+            if n > 0 {
+                self.download(&t.buf, 8, &mut stamps)?;
+            }
+            t.tracer
+                .lock()
+                .unwrap()
+                .resolve(&stamps, count[0], f64::from(ms) * 1e6);
+        }
+        Ok(ms)
     }
 
     /// Turns the per-kernel profile on or off (`FASTSLOW_CUDA_PROFILE=1`
@@ -821,12 +909,17 @@ impl Gpu {
         let issued = issue();
         let ended = self.stream.end_capture(sys::CUgraphInstantiate_flags(0));
         issued?;
+        let marks = self
+            .trace
+            .as_ref()
+            .map(|t| (t.clone(), t.tracer.lock().unwrap().take_captured()));
         let graph = ended?.ok_or_else(|| CudaError::Shape("captured an empty graph".into()))?;
         graph.upload()?;
         Ok(GpuGraph {
             graph,
             issued: self.issued.clone(),
             previous: self.previous.clone(),
+            trace: marks,
         })
     }
 }

@@ -13,10 +13,32 @@
 // `allow_next_kernel()` then lets the next kernel's blocks be scheduled as
 // soon as every block of this one is running. On sm_80/86/89 both are empty
 // and kernels run one after the other, as without the attribute.
+// The in-graph trace (FASTSLOW_CUDA_TRACE=1 compiles every source with
+// FASTSLOW_TRACE; kernels-cuda/src/trace.rs): thread 0 of block 0 stamps
+// the global timer right after the wait, into the buffer the host points
+// `fastslow_trace` at ([0]: the count, then the stamps in launch order), so
+// that each kernel's share of a captured tick is the time from its stamp
+// to the next kernel's. One atomic a kernel; nothing without the define.
+#ifdef FASTSLOW_TRACE
+__device__ unsigned long long* fastslow_trace;
+__device__ unsigned long long fastslow_trace_cap;
+#endif
+__device__ __forceinline__ void trace_stamp() {
+#ifdef FASTSLOW_TRACE
+    if (threadIdx.x == 0 && blockIdx.x == 0 && blockIdx.y == 0 && blockIdx.z == 0 && fastslow_trace != nullptr) {
+        unsigned long long t;
+        asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));
+        const unsigned long long i = atomicAdd(fastslow_trace, 1ull);
+        if (i < fastslow_trace_cap) fastslow_trace[1 + i] = t;
+    }
+#endif
+}
+
 __device__ __forceinline__ void wait_for_previous_kernel() {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
     asm volatile("griddepcontrol.wait;\n" ::: "memory");
 #endif
+    trace_stamp();
 }
 
 __device__ __forceinline__ void allow_next_kernel() {

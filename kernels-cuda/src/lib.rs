@@ -21,10 +21,11 @@ mod gpu;
 pub mod ops;
 mod profile;
 mod staging;
+mod trace;
 
 pub use compile::{
-    compile_all, compile_source, cuda_include_dirs, nvrtc_available, Source, BENCH_SOURCES,
-    EXPERT_ATTENTION_SHAPES, SOURCES, SWITCHED_SOURCES,
+    compile_all, compile_all_with, compile_source, compile_source_with, cuda_include_dirs,
+    nvrtc_available, Source, BENCH_SOURCES, EXPERT_ATTENTION_SHAPES, SOURCES, SWITCHED_SOURCES,
 };
 pub use gpu::{driver_available, DevBuf, Gpu, GpuGraph, Timer};
 pub use profile::KernelTimes;

@@ -32,7 +32,7 @@ pub struct KernelTimes {
 }
 
 impl KernelTimes {
-    fn add(&mut self, label: String, ns: f64) {
+    pub(crate) fn add(&mut self, label: String, ns: f64) {
         match self.rows.iter_mut().find(|r| r.0 == label) {
             Some(row) => {
                 row.1 += ns;

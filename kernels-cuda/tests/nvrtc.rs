@@ -5,7 +5,8 @@
 //! which installs NVRTC), in which case absence fails.
 
 use fastslow_kernels_cuda::{
-    compile_source, cuda_include_dirs, nvrtc_available, BENCH_SOURCES, SOURCES, SWITCHED_SOURCES,
+    compile_source, compile_source_with, cuda_include_dirs, nvrtc_available, BENCH_SOURCES,
+    SOURCES, SWITCHED_SOURCES,
 };
 use rayon::prelude::*;
 
@@ -37,6 +38,34 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
         .map(|&(arch, src)| (arch, src, compile_source(src, arch)))
         .collect();
     let mut failures = Vec::new();
+    // The in-graph trace's build (FASTSLOW_CUDA_TRACE=1): every source on
+    // sm_90 with the stamps, each module with the pointer the host sets.
+    let traced: Vec<_> = SOURCES
+        .iter()
+        .chain(SWITCHED_SOURCES)
+        .collect::<Vec<_>>()
+        .par_iter()
+        .map(|&src| {
+            (
+                src,
+                compile_source_with(src, "sm_90", &["-DFASTSLOW_TRACE"]),
+            )
+        })
+        .collect();
+    for (src, result) in traced {
+        match result {
+            Ok(ptx) => {
+                let text = ptx.to_src();
+                if !text.contains("fastslow_trace") || !text.contains("%globaltimer") {
+                    failures.push(format!(
+                        "{} for sm_90 with FASTSLOW_TRACE: no trace stamp in the PTX",
+                        src.name
+                    ));
+                }
+            }
+            Err(e) => failures.push(format!("with FASTSLOW_TRACE: {e}")),
+        }
+    }
     for (arch, src, result) in compiled {
         match result {
             Ok(ptx) => {
