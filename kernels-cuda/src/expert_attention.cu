@@ -249,23 +249,26 @@ __device__ __forceinline__ int key_ways(int n_q, int heads, int kv_heads) {
     return tiles == 1 ? 4 : tiles == 2 ? 2 : 1;
 }
 
-// The whole op (below) for head_dim D with the keys split WK ways, or, with
-// D = 0, for whichever of the 12 the arguments name (chosen at run time: one
-// entry point for every shape, every path's code and registers in it).
-template <int D, int WK>
-__device__ __forceinline__ void expert_attention(const __half* __restrict__ qkv, const __half* __restrict__ k_cache,
-                                                 const __half* __restrict__ v_cache, const int* __restrict__ visible,
-                                                 float* __restrict__ part_o, float* __restrict__ part_ml,
-                                                 int* __restrict__ done, __half* __restrict__ out, int n_q, int heads,
-                                                 int kv_heads, int head_dim, int capacity, int splits, int min_split,
-                                                 int early, int merge_batch, int merge_once) {
+// The splits' phase of both entry points, for head_dim D with the keys split
+// WK ways, or, with D = 0, for whichever the arguments name (chosen at run
+// time: one entry point for every shape, every path's code and registers in
+// it; ONE_TILE: only the one-16-row-tile shapes, WK = 4). Every block orders
+// itself behind the kernel before; a block with keys writes its partial, to
+// part_o / part_ml or, with `own`, to that shared memory (row f's o at
+// own[f * D], its (m, l) after 16 rows). `used`: the cache splits that take
+// keys. Returns whether the entry point takes the shape.
+template <int D, int WK, bool ONE_TILE>
+__device__ __forceinline__ bool split_phase(const __half* __restrict__ qkv, const __half* __restrict__ k_cache,
+                                            const __half* __restrict__ v_cache, const int* __restrict__ visible,
+                                            float* __restrict__ part_o, float* __restrict__ part_ml, int n_q,
+                                            int heads, int kv_heads, int head_dim, int capacity, int splits,
+                                            int min_split, int early, float* own, int& used) {
     // Without early reads every block waits first, as every other kernel does.
     if (!early) ordered_kernel_entry();
-    const int used = splits_used(visible, capacity, splits, min_split);
+    used = splits_used(visible, capacity, splits, min_split);
     const bool takes_keys = blockIdx.x == splits || (int)blockIdx.x < used;
     __shared__ __align__(16) unsigned char smem[SMEM_BYTES];
     __shared__ float mbuf[ATT_WARPS * 16], lbuf[ATT_WARPS * 16];
-    __shared__ int is_last;
     const int wk = key_ways(n_q, heads, kv_heads);
     bool known = false;
 #define SPLIT_CASE(DD, WW)                                                                           \
@@ -273,9 +276,11 @@ __device__ __forceinline__ void expert_attention(const __half* __restrict__ qkv,
         known = true;                                                                                \
         if (takes_keys)                                                                              \
             split_body<DD, WW>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, \
-                               heads, kv_heads, capacity, splits, used, early != 0);                 \
+                               heads, kv_heads, capacity, splits, used, early != 0, own);            \
     }
-    if constexpr (D == 0) {
+    if constexpr (D == 0 && ONE_TILE) {
+        SPLIT_CASE(16, 4) else SPLIT_CASE(32, 4) else SPLIT_CASE(64, 4) else SPLIT_CASE(128, 4)
+    } else if constexpr (D == 0) {
 #define SPLIT_CASES(DD) SPLIT_CASE(DD, 4) else SPLIT_CASE(DD, 2) else SPLIT_CASE(DD, 1)
         SPLIT_CASES(16)
         SPLIT_CASES(32)
@@ -289,6 +294,22 @@ __device__ __forceinline__ void expert_attention(const __half* __restrict__ qkv,
     // With early reads split_body waited; a block without keys (or of a
     // shape this entry point does not take) waits here.
     if (early && (!known || !takes_keys)) ordered_kernel_entry();
+    return known;
+}
+
+// The whole op (below) through the global partials and the last block's merge.
+template <int D, int WK>
+__device__ __forceinline__ void expert_attention(const __half* __restrict__ qkv, const __half* __restrict__ k_cache,
+                                                 const __half* __restrict__ v_cache, const int* __restrict__ visible,
+                                                 float* __restrict__ part_o, float* __restrict__ part_ml,
+                                                 int* __restrict__ done, __half* __restrict__ out, int n_q, int heads,
+                                                 int kv_heads, int head_dim, int capacity, int splits, int min_split,
+                                                 int early, int merge_batch, int merge_once) {
+    __shared__ int is_last;
+    int used;
+    const bool known = split_phase<D, WK, false>(qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads,
+                                                 kv_heads, head_dim, capacity, splits, min_split, early, nullptr,
+                                                 used);
     if (!known) return;
     // This block's partials are written; the last block of the head merges.
     __threadfence();
@@ -380,24 +401,10 @@ __device__ __forceinline__ float2 ld_cluster2(unsigned a) {
 extern "C" __global__ void __launch_bounds__(ATT_THREADS) expert_attention_cluster_f16(EXPERT_ATTENTION_PARAMS) {
 #if __CUDA_ARCH__ >= 900
     constexpr int CM = 8;  // most blocks a cluster: the used splits and the own keys
-    if (!early) ordered_kernel_entry();
-    const int used = splits_used(visible, capacity, splits, min_split);
-    const bool takes_keys = blockIdx.x == splits || (int)blockIdx.x < used;
-    __shared__ __align__(16) unsigned char smem[SMEM_BYTES];
-    __shared__ float mbuf[ATT_WARPS * 16], lbuf[ATT_WARPS * 16];
     __shared__ __align__(16) float own[16 * MAX_D + 32];
-    const int wk = key_ways(n_q, heads, kv_heads);
-    bool known = false;
-#define SPLIT_CASE(DD, WW)                                                                             \
-    if (head_dim == DD && wk == WW) {                                                                  \
-        known = true;                                                                                  \
-        if (takes_keys)                                                                                \
-            split_body<DD, WW>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q,   \
-                               heads, kv_heads, capacity, splits, used, early != 0, own);              \
-    }
-    SPLIT_CASE(16, 4) else SPLIT_CASE(32, 4) else SPLIT_CASE(64, 4) else SPLIT_CASE(128, 4)
-#undef SPLIT_CASE
-    if (early && (!known || !takes_keys)) ordered_kernel_entry();
+    int used;
+    const bool known = split_phase<0, 0, true>(qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads, kv_heads,
+                                               head_dim, capacity, splits, min_split, early, own, used);
     // Every block of the cluster reaches both barriers, whatever it did.
     cluster_barrier();
     const int group = heads / kv_heads, rows = n_q * group, c4 = head_dim / 4, items = rows * c4;
