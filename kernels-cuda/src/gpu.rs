@@ -113,6 +113,10 @@ fn load_modules(
     Ok(())
 }
 
+/// The residual width from which the norm statistics are carried by
+/// default (the backbone's 4096; below it the pre-norms take their own).
+const NORM_STATS_MIN_COLS: usize = 4096;
+
 /// NVRTC options of the kernels: with the in-graph trace, its stamps.
 fn trace_defines(tracing: bool) -> &'static [&'static str] {
     if tracing {
@@ -172,9 +176,9 @@ pub struct Gpu {
     pub attn_merge_once: bool,
     /// The expert attention's merge through the shared memory of a kv
     /// head's blocks launched as one thread block cluster, where the device
-    /// has clusters and the head group's rows fit one tile
-    /// (`FASTSLOW_ATTN_CLUSTER=1`, `expert_attention_cluster_f16`; not yet
-    /// timed).
+    /// has clusters and the head group's rows fit one tile (on since
+    /// session 21 with the two below; `FASTSLOW_ATTN_CLUSTER=0` turns it
+    /// off; `expert_attention_cluster_f16`).
     pub attn_cluster: bool,
     /// The device launches thread block clusters (sm_90 and newer).
     pub clusters: bool,
@@ -183,13 +187,17 @@ pub struct Gpu {
     /// loaded only then: LLaMA-7B's path 162 registers against the generic
     /// entry point's 241; off until a card has timed it).
     pub attn_specialized: bool,
-    /// The pre-norm skinny projections take their input's sums of squares
-    /// from their own loads of it, with no norm kernel and no statistics
-    /// from the producer (`FASTSLOW_SELF_NORM=1`; `ops::linear::rmsnorm_linear`).
-    pub self_norm: bool,
+    /// The pre-norm skinny projections of inputs narrower than this take
+    /// their sums of squares from their own loads of it, with no norm
+    /// kernel and no statistics from the producer: by default below the
+    /// statistics' 4096 columns (the expert; the backbone keeps the
+    /// statistics, faster for its append), `FASTSLOW_SELF_NORM=1` every
+    /// width, `=0` none (`ops::linear::rmsnorm_linear`).
+    pub self_norm_max_cols: usize,
     /// The skinny residual projections read the residual they add to right
-    /// after their wait, beside the weights (`FASTSLOW_EARLY_RESIDUAL=1`,
-    /// `EPI_EARLY_RESIDUAL`; `ops::linear::linear_residual`).
+    /// after their wait, beside the weights (on since session 21;
+    /// `FASTSLOW_EARLY_RESIDUAL=0` turns it off; `EPI_EARLY_RESIDUAL`,
+    /// `ops::linear::linear_residual`).
     pub early_residual: bool,
     /// The residual projections carry norm statistics (when `norm_stats` is
     /// on) only into residual streams at least this wide: 4096 by default,
@@ -335,8 +343,11 @@ impl Gpu {
         let attn_merge16 = std::env::var("FASTSLOW_ATTN_MERGE16").is_ok_and(|v| v == "1");
         let attn_merge_once = std::env::var("FASTSLOW_ATTN_MERGE_ONCE").is_ok_and(|v| v == "1");
         let clusters = major >= 9;
+        // The cluster merge, the early residual and the self norm below 4096
+        // columns: the expert tick 0.959-0.964 / 1.015-1.018 -> 0.941 / 0.951 ms
+        // at 40 / 100 frames on the H200, together (session 21, docs/kernels/linear.md).
         let attn_cluster =
-            clusters && std::env::var("FASTSLOW_ATTN_CLUSTER").is_ok_and(|v| v == "1");
+            clusters && std::env::var("FASTSLOW_ATTN_CLUSTER").map_or(true, |v| v != "0");
         let attn_specialized = std::env::var("FASTSLOW_ATTN_SPECIALIZED").is_ok_and(|v| v == "1");
         // On the H200 the statistics took the append 4.87 -> 4.75 ms but the
         // expert tick (512 wide) 1.02 -> 1.13 ms: by default only from 4096
@@ -346,11 +357,14 @@ impl Gpu {
         let norm_stats_min_cols = if norm_stats_env.as_deref() == Ok("1") {
             0
         } else {
-            4096
+            NORM_STATS_MIN_COLS
         };
-        // Not yet timed on a card (session 21, docs/kernels/linear.md).
-        let self_norm = std::env::var("FASTSLOW_SELF_NORM").is_ok_and(|v| v == "1");
-        let early_residual = std::env::var("FASTSLOW_EARLY_RESIDUAL").is_ok_and(|v| v == "1");
+        let self_norm_max_cols = match std::env::var("FASTSLOW_SELF_NORM").as_deref() {
+            Ok("1") => usize::MAX,
+            Ok("0") => 0,
+            _ => NORM_STATS_MIN_COLS,
+        };
+        let early_residual = std::env::var("FASTSLOW_EARLY_RESIDUAL").map_or(true, |v| v != "0");
         // Off: its op checks pass, but the expert tick is slower on the H200 (session
         // 11, docs/kernels/linear.md).
         let split_k = std::env::var("FASTSLOW_SPLIT_K").is_ok_and(|v| v == "1");
@@ -360,12 +374,11 @@ impl Gpu {
         let profile = std::env::var("FASTSLOW_CUDA_PROFILE").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads {}, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {}), an entry point a shape {}; per-kernel profile {}, in-graph trace {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads below {self_norm_max_cols} columns, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {}), an entry point a shape {}; per-kernel profile {}, in-graph trace {}",
             funcs.len(),
             on_off(pdl),
             on_off(tc_waves),
             on_off(fuse_norm),
-            on_off(self_norm),
             on_off(early_residual),
             on_off(norm_stats),
             on_off(split_k),
@@ -393,7 +406,7 @@ impl Gpu {
             tc_waves,
             smem_per_sm,
             fuse_norm,
-            self_norm,
+            self_norm_max_cols,
             early_residual,
             attn_min_split,
             attn_early,

@@ -512,9 +512,13 @@ pub fn swiglu(
 ///
 /// With norm statistics on ([`Gpu`]'s `FASTSLOW_NORM_STATS`), at most
 /// [`SKINNY_MAX_TOKENS`] tokens and a residual at least
-/// [`Gpu::norm_stats_min_cols`] wide, the kernel also leaves the sums of squares
-/// of `residual`'s rows on the stream, for the next pre-norm projection of
-/// `residual` to use if nothing else is issued in between ([`rmsnorm_linear`]).
+/// [`Gpu::norm_stats_min_cols`] wide (and not narrower than
+/// [`Gpu::self_norm_max_cols`], below which the next pre-norm takes its own),
+/// the kernel also leaves the sums of squares of `residual`'s rows on the
+/// stream, for the next pre-norm projection of `residual` to use if nothing
+/// else is issued in between ([`rmsnorm_linear`]). Otherwise the skinny
+/// kernel reads the residual it adds to right after its wait
+/// ([`Gpu::early_residual`]).
 #[allow(clippy::too_many_arguments)]
 pub fn linear_residual(
     gpu: &Gpu,
@@ -531,9 +535,11 @@ pub fn linear_residual(
         0
     };
     let epi = ACT_NONE | EPI_ACCUMULATE | early;
-    // With the pre-norms taken from the consumers' own loads nobody reads
-    // the statistics.
-    let norm_stats = gpu.norm_stats.as_ref().filter(|_| !gpu.self_norm);
+    // Where the next pre-norm takes its own statistics nobody reads these.
+    let norm_stats = gpu
+        .norm_stats
+        .as_ref()
+        .filter(|_| out_f >= gpu.self_norm_max_cols);
     if let Some(stats) = norm_stats {
         let cfg = skinny_cfg(gpu, Kind::Linear, in_f, out_f, 0);
         let parts = stats_parts(&cfg, out_f);
@@ -645,9 +651,10 @@ fn pre_normed(
     out: &DevBuf,
     (n, in_f, rows): (usize, usize, usize),
 ) -> Result<()> {
-    // FASTSLOW_SELF_NORM: the pre-normed kernels with no statistics (parts
-    // 0) take them from their own loads of x; ss_part is then unused.
-    let own_stats = gpu.self_norm
+    // Inputs narrower than `self_norm_max_cols` (FASTSLOW_SELF_NORM): the
+    // pre-normed kernels with no statistics (parts 0) take them from their
+    // own loads of x; ss_part is then unused.
+    let own_stats = in_f < gpu.self_norm_max_cols
         && (1..=SKINNY_MAX_TOKENS).contains(&n)
         && vector_layout(&[x, w, norm_w], in_f)
         && in_f * 2 <= NORM_SMEM_MAX;
