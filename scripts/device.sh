@@ -52,6 +52,12 @@
 #                                 expert against fastslow on the same llama7b checkpoint
 #   scripts/device.sh profile     per-kernel GPU time (ncu) of one expert tick and one append
 #                                 on llama7b, summed by kernel (about 3 minutes)
+#   scripts/device.sh trace       the in-graph time by kernel of the expert tick and the append on
+#                                 llama7b at 40 frames (FASTSLOW_CUDA_TRACE=1: each kernel's first
+#                                 block past its wait to the next kernel's, inside the captured
+#                                 graph), at the defaults and under each of TRACE_VARIANTS
+#                                 (candidates' syntax: "-" or comma-joined settings; about 1 minute
+#                                 a variant: the traced build compiles and the 7B model loads first)
 #   scripts/device.sh candidates  the switches that are off by default on (CANDIDATES_ON; default
 #                                 FASTSLOW_PREFETCH=1 FASTSLOW_NORM_STATS=1 FASTSLOW_SPLIT_K=1
 #                                 FASTSLOW_ATTN_SPECIALIZED=1): every op check and the tiny end to
@@ -595,6 +601,17 @@ PY
     peers)
       benches/peers/run-device.sh "$bin/fastslow" "$OUT"
       [ $? -eq 0 ] || status=1
+      ;;
+    trace)
+      llama7b_model
+      for v in - ${TRACE_VARIANTS:-}; do
+        candidate "$v"
+        echo "=== in-graph trace, llama7b at 40 frames, ${settings:-defaults}"
+        env $settings FASTSLOW_CUDA_TRACE=1 timeout 150 "$bin/fastslow" bench --backend cuda $model --history 40 \
+          --stages expert,append --runs 50 --non-blocking false 2>&1 | grep -v INFO \
+          | tee "$OUT/trace-cuda-$tag.log" | grep -E "^(expert|append)|all|last kernel| [0-9.]+%$" | head -40
+        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      done
       ;;
     profile)
       # Per-kernel GPU time (ncu, each kernel alone, caches flushed) of the expert tick and
