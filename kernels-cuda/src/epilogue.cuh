@@ -3,7 +3,7 @@
 // 1 ReLU, 2 SiLU; after the bias) and EPI_ACCUMULATE, which adds the result
 // to what the output already holds (the residual stream, x += a . W^T),
 // before the one rounding to fp16. EPI_EARLY_RESIDUAL (with EPI_ACCUMULATE,
-// skinny kernels only; FASTSLOW_EARLY_RESIDUAL=1): each thread reads the
+// skinny kernels only; on unless FASTSLOW_EARLY_RESIDUAL=0): each thread reads the
 // output it will add to right after the kernel's wait, so that the L2 round
 // trip overlaps the weights' loads instead of following the reduction.
 #define EPI_ACT_MASK 3

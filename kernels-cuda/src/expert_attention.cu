@@ -155,6 +155,45 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
     }
 }
 
+// Folds N partials (ml[k] = (m, l), v[k] = o at 4 columns) into a running
+// log-sum-exp state (m, l, o). Empty partials (m = -inf) weigh 0; so does
+// the running state while it is still empty.
+template <int N>
+__device__ __forceinline__ void fold_partials(float& m, float& l, float4& o, const float2 (&ml)[N],
+                                              const float4 (&v)[N]) {
+    float bm = m;
+#pragma unroll
+    for (int k = 0; k < N; ++k) bm = fmaxf(bm, ml[k].x);
+    const float rescale = m == NEG_INF ? 0.f : exp2f(m - bm);
+    l *= rescale;
+    o.x *= rescale;
+    o.y *= rescale;
+    o.z *= rescale;
+    o.w *= rescale;
+#pragma unroll
+    for (int k = 0; k < N; ++k) {
+        const float f = ml[k].x == NEG_INF ? 0.f : exp2f(ml[k].x - bm);
+        l += f * ml[k].y;
+        o.x += f * v[k].x;
+        o.y += f * v[k].y;
+        o.z += f * v[k].z;
+        o.w += f * v[k].w;
+    }
+    m = bm;
+}
+
+// out[i][h * head_dim + c .. c + 3] = o / l in fp16. l >= 1: the split
+// holding the row's max adds exp2(0), and the own keys' split is never empty.
+__device__ __forceinline__ void store_merged(__half* __restrict__ out, int heads, int head_dim, int h, int i, int c,
+                                             float4 o, float l) {
+    const float inv = 1.f / l;
+    const __half2 lo = __floats2half2_rn(o.x * inv, o.y * inv), hi = __floats2half2_rn(o.z * inv, o.w * inv);
+    uint2 packed;
+    packed.x = *reinterpret_cast<const unsigned*>(&lo);
+    packed.y = *reinterpret_cast<const unsigned*>(&hi);
+    *reinterpret_cast<uint2*>(out + (size_t)i * heads * head_dim + (size_t)h * head_dim + c) = packed;
+}
+
 // The merge of kv head kvh's rows (row = h * n_q + i for the group's heads
 // h), by the block that finished last. The partials were written by other
 // blocks of this launch: read through L2 (__ldcg), never a stale L1 line.
@@ -203,42 +242,12 @@ __device__ __forceinline__ void merge_group(const float* __restrict__ part_o, co
                                  : make_float4(0.f, 0.f, 0.f, 0.f);
                 }
 #pragma unroll
-            for (int r = 0; r < ITEMS; ++r) {
-                float bm = m[r];
-#pragma unroll
-                for (int k = 0; k < MERGE_BATCH; ++k) bm = fmaxf(bm, ml[r][k].x);
-                // Empty splits (m = -inf) weigh 0; so does the running state
-                // while it is still empty. bm is finite once the own keys are in.
-                const float rescale = m[r] == NEG_INF ? 0.f : exp2f(m[r] - bm);
-                l[r] *= rescale;
-                o[r].x *= rescale;
-                o[r].y *= rescale;
-                o[r].z *= rescale;
-                o[r].w *= rescale;
-#pragma unroll
-                for (int k = 0; k < MERGE_BATCH; ++k) {
-                    const float f = ml[r][k].x == NEG_INF ? 0.f : exp2f(ml[r][k].x - bm);
-                    l[r] += f * ml[r][k].y;
-                    o[r].x += f * v[r][k].x;
-                    o[r].y += f * v[r][k].y;
-                    o[r].z += f * v[r][k].z;
-                    o[r].w += f * v[r][k].w;
-                }
-                m[r] = bm;
-            }
+            for (int r = 0; r < ITEMS; ++r) fold_partials<MERGE_BATCH>(m[r], l[r], o[r], ml[r], v[r]);
         }
 #pragma unroll
-        for (int r = 0; r < ITEMS; ++r) {
-            if (x0 + r * ATT_THREADS >= items) continue;
-            const int h = row[r] / n_q, i = row[r] % n_q;
-            const float inv = 1.f / l[r];  // l >= 1: the split holding the row's max adds exp2(0)
-            const __half2 lo = __floats2half2_rn(o[r].x * inv, o[r].y * inv),
-                          hi = __floats2half2_rn(o[r].z * inv, o[r].w * inv);
-            uint2 packed;
-            packed.x = *reinterpret_cast<const unsigned*>(&lo);
-            packed.y = *reinterpret_cast<const unsigned*>(&hi);
-            *reinterpret_cast<uint2*>(out + (size_t)i * heads * head_dim + (size_t)h * head_dim + c[r]) = packed;
-        }
+        for (int r = 0; r < ITEMS; ++r)
+            if (x0 + r * ATT_THREADS < items)
+                store_merged(out, heads, head_dim, row[r] / n_q, row[r] % n_q, c[r], o[r], l[r]);
     }
 }
 
@@ -347,7 +356,7 @@ __device__ __forceinline__ void expert_attention(const __half* __restrict__ qkv,
         min_split, early, merge_batch, merge_once
 
 #ifndef EA_SPECIALIZED
-// ---- the merge through distributed shared memory (sm_90+, FASTSLOW_ATTN_CLUSTER=1) ----
+// ---- the merge through distributed shared memory (sm_90+; on unless FASTSLOW_ATTN_CLUSTER=0) ----
 //
 // expert_attention_cluster_f16: the same op, grid (splits + 1, kv_heads)
 // launched as clusters of (splits + 1, 1, 1) blocks (splits + 1 <= 8, the
@@ -423,27 +432,10 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS) expert_attention_clust
                 ml[k] = in ? ld_cluster2(cluster_addr(own + 16 * head_dim + f * 2, rank)) : make_float2(NEG_INF, 0.f);
                 v[k] = in ? ld_cluster4(cluster_addr(own + f * head_dim + c, rank)) : make_float4(0.f, 0.f, 0.f, 0.f);
             }
-            float m = NEG_INF;
-#pragma unroll
-            for (int k = 0; k < CM; ++k) m = fmaxf(m, ml[k].x);
-            float l = 0.f;
+            float m = NEG_INF, l = 0.f;
             float4 o = make_float4(0.f, 0.f, 0.f, 0.f);
-#pragma unroll
-            for (int k = 0; k < CM; ++k) {
-                const float w = ml[k].x == NEG_INF ? 0.f : exp2f(ml[k].x - m);
-                l += w * ml[k].y;
-                o.x += w * v[k].x;
-                o.y += w * v[k].y;
-                o.z += w * v[k].z;
-                o.w += w * v[k].w;
-            }
-            const float inv = 1.f / l;  // the own keys' split is never empty: l >= 1
-            const int h = kvh * group + f / n_q, i = f % n_q;
-            const __half2 lo = __floats2half2_rn(o.x * inv, o.y * inv), hi = __floats2half2_rn(o.z * inv, o.w * inv);
-            uint2 packed;
-            packed.x = *reinterpret_cast<const unsigned*>(&lo);
-            packed.y = *reinterpret_cast<const unsigned*>(&hi);
-            *reinterpret_cast<uint2*>(out + (size_t)i * heads * head_dim + (size_t)h * head_dim + c) = packed;
+            fold_partials<CM>(m, l, o, ml, v);
+            store_merged(out, heads, head_dim, kvh * group + f / n_q, f % n_q, c, o, l);
         }
     }
     cluster_barrier();

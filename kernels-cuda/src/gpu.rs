@@ -180,8 +180,6 @@ pub struct Gpu {
     /// session 21 with the two below; `FASTSLOW_ATTN_CLUSTER=0` turns it
     /// off; `expert_attention_cluster_f16`).
     pub attn_cluster: bool,
-    /// The device launches thread block clusters (sm_90 and newer).
-    pub clusters: bool,
     /// The expert attention through an entry point a (head_dim, key split)
     /// (`FASTSLOW_ATTN_SPECIALIZED=1`, `expert_attention_dw.cu`, compiled and
     /// loaded only then: LLaMA-7B's path 162 registers against the generic
@@ -342,12 +340,11 @@ impl Gpu {
         let attn_early = std::env::var("FASTSLOW_ATTN_EARLY").map_or(true, |v| v != "0");
         let attn_merge16 = std::env::var("FASTSLOW_ATTN_MERGE16").is_ok_and(|v| v == "1");
         let attn_merge_once = std::env::var("FASTSLOW_ATTN_MERGE_ONCE").is_ok_and(|v| v == "1");
-        let clusters = major >= 9;
-        // The cluster merge, the early residual and the self norm below 4096
+        // Thread block clusters need sm_90. The cluster merge, the early residual and the self norm below 4096
         // columns: the expert tick 0.959-0.964 / 1.015-1.018 -> 0.941 / 0.951 ms
         // at 40 / 100 frames on the H200, together (session 21, docs/kernels/linear.md).
         let attn_cluster =
-            clusters && std::env::var("FASTSLOW_ATTN_CLUSTER").map_or(true, |v| v != "0");
+            major >= 9 && std::env::var("FASTSLOW_ATTN_CLUSTER").map_or(true, |v| v != "0");
         let attn_specialized = std::env::var("FASTSLOW_ATTN_SPECIALIZED").is_ok_and(|v| v == "1");
         // On the H200 the statistics took the append 4.87 -> 4.75 ms but the
         // expert tick (512 wide) 1.02 -> 1.13 ms: by default only from 4096
@@ -413,7 +410,6 @@ impl Gpu {
             attn_merge16,
             attn_merge_once,
             attn_cluster,
-            clusters,
             attn_specialized,
             norm_stats_min_cols,
             prefetch,
@@ -589,7 +585,7 @@ impl Gpu {
 
     /// Launches `name` as [`Gpu::launch_raw`] does, in thread block clusters
     /// of `cluster_x` blocks along x (the grid's x a multiple of it; sm_90
-    /// and newer, [`Gpu::clusters`]), so that a cluster's blocks share their
+    /// and newer), so that a cluster's blocks share their
     /// shared memory.
     ///
     /// # Safety

@@ -29,10 +29,11 @@
 //     (x * gamma) . w * inv = (rmsnorm(x) * gamma) . w. So the pre-norms of a
 //     layer need no kernel of their own, and no block re-reads x for them.
 //     Vector path only; the sums are taken in a fixed order (deterministic).
-//     parts == 0 (FASTSLOW_SELF_NORM=1): the block takes x's sums of squares
-//     from the x fragments it loads for the projection anyway (every block
-//     reads all of x's row), summed over its lanes and warps in a fixed
-//     order: no statistics from the producer, no extra round trip.
+//     parts == 0 (FASTSLOW_SELF_NORM; by default below 4096 columns): the
+//     block takes x's sums of squares from the x fragments it loads for the
+//     projection anyway (every block reads all of x's row), summed over its
+//     lanes and warps in a fixed order: no statistics from the producer, no
+//     extra round trip.
 //
 // Split K (linear_skinny_splitk_f16, FASTSLOW_SPLIT_K=1; the host decides
 // when, ops/linear.rs): the 8-row configuration with gridDim.y = ny > 1

@@ -25,7 +25,7 @@ const TC_THREADS: u32 = 256;
 /// `epilogue.cuh`: add the result to what the output holds.
 const EPI_ACCUMULATE: i32 = 4;
 /// `epilogue.cuh`: with [`EPI_ACCUMULATE`], the skinny kernels read the
-/// output they add to right after their wait (`FASTSLOW_EARLY_RESIDUAL=1`).
+/// output they add to right after their wait (unless `FASTSLOW_EARLY_RESIDUAL=0`).
 const EPI_EARLY_RESIDUAL: i32 = 8;
 
 /// Most dynamic shared memory the skinny kernels take for the normalized
@@ -583,12 +583,18 @@ fn current_stats(gpu: &Gpu, bufs: [&DevBuf; 3], n: usize, in_f: usize) -> Option
     let of = stats.holds?;
     let x = bufs[0];
     let current = of.ptr == x.ptr && of.rows == n && of.cols == in_f && of.issued == gpu.issued();
-    let fits = vector_layout(&bufs, in_f) && in_f * 2 <= NORM_SMEM_MAX;
-    (current && fits).then_some((stats.buf.ptr, of.parts))
+    (current && prenormed_fits(bufs, in_f)).then_some((stats.buf.ptr, of.parts))
+}
+
+/// Whether the pre-normed kernels take these operands (`bufs`: x, w, the
+/// norm weight): the vector layout, and gamma's `in_f` halves within their
+/// dynamic shared memory.
+fn prenormed_fits(bufs: [&DevBuf; 3], in_f: usize) -> bool {
+    vector_layout(&bufs, in_f) && in_f * 2 <= NORM_SMEM_MAX
 }
 
 /// `out = rmsnorm(x) * norm_w · wᵀ`: the norm inside the skinny kernel where
-/// it can be (its own sums of squares with `FASTSLOW_SELF_NORM=1`, the
+/// it can be (its own sums of squares below [`Gpu::self_norm_max_cols`], the
 /// producer's statistics, or `can_fuse_norm`), else `normed = rmsnorm(x) *
 /// norm_w` first (`normed` is scratch; unspecified afterwards).
 #[allow(clippy::too_many_arguments)]
@@ -656,8 +662,7 @@ fn pre_normed(
     // own loads of x; ss_part is then unused.
     let own_stats = in_f < gpu.self_norm_max_cols
         && (1..=SKINNY_MAX_TOKENS).contains(&n)
-        && vector_layout(&[x, w, norm_w], in_f)
-        && in_f * 2 <= NORM_SMEM_MAX;
+        && prenormed_fits([x, w, norm_w], in_f);
     let stats = if own_stats {
         Some((norm_w.ptr, 0))
     } else {
