@@ -455,6 +455,26 @@ pub trait Backend: Send + Sync + 'static {
         n_visible: &Self::Scalar,
         out: &mut Self::Tensor,
     ) -> Result<()>;
+    /// The expert layer's front half: `qkv = (rmsnorm(x) * norm) · wqkvᵀ`
+    /// ([`Backend::rmsnorm_linear`], `normed` its scratch), then
+    /// [`Backend::expert_attention`] of those rows into `out`. A backend may
+    /// run both as one op (CUDA with `FASTSLOW_ATTN_QKV=1`: one launch that
+    /// projects each kv head's columns where its attention reads them);
+    /// `qkv` holds the projected rows afterwards either way.
+    #[allow(clippy::too_many_arguments)]
+    fn rmsnorm_qkv_expert_attention(
+        &self,
+        (x, norm, eps, wqkv): (&Self::Tensor, &Self::Tensor, f32, &Self::Tensor),
+        shape: AttnShape,
+        kv: &Self::Kv,
+        layer: usize,
+        n_visible: &Self::Scalar,
+        (normed, qkv): (&mut Self::Tensor, &mut Self::Tensor),
+        out: &mut Self::Tensor,
+    ) -> Result<()> {
+        self.rmsnorm_linear(x, norm, eps, wqkv, normed, qkv)?;
+        self.expert_attention(qkv, shape, kv, layer, n_visible, out)
+    }
     /// Every layer of `stack` with the expert attention, i.e. what
     /// [`Transformer::forward`] otherwise runs op by op, as one fused op
     /// where the backend has one for these shapes and has it switched on:

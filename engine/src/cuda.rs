@@ -193,6 +193,25 @@ impl CudaBackend {
         tables.push((rope.inv_freq.clone(), buf));
         Ok(ptr)
     }
+
+    /// The expert attention's scratch of `kv` (made at its first use; `Some`
+    /// inside the guard).
+    fn expert_scratch<'a>(
+        &self,
+        kv: &'a CudaKv,
+        shape: AttnShape,
+    ) -> Result<std::sync::MutexGuard<'a, Option<ExpertScratch>>> {
+        let mut scratch = kv.scratch.lock().unwrap();
+        if scratch.is_none() {
+            *scratch = Some(attention::expert_scratch(
+                &self.gpu,
+                EXPERT_MAX_QUERIES,
+                geom(shape),
+                kv.shape.capacity,
+            )?);
+        }
+        Ok(scratch)
+    }
 }
 
 fn shape_err(op: &str, what: String) -> EngineError {
@@ -639,7 +658,6 @@ impl Backend for CudaBackend {
         n_visible: &DevBuf,
         out: &mut CudaTensor,
     ) -> Result<()> {
-        let s = kv.shape;
         check::expert_attention(qkv, shape, kv.shape, layer, out)?;
         if qkv.rows > EXPERT_MAX_QUERIES {
             return Err(shape_err(
@@ -647,15 +665,7 @@ impl Backend for CudaBackend {
                 format!("{} query rows, at most {EXPERT_MAX_QUERIES}", qkv.rows),
             ));
         }
-        let mut scratch = kv.scratch.lock().unwrap();
-        if scratch.is_none() {
-            *scratch = Some(attention::expert_scratch(
-                &self.gpu,
-                EXPERT_MAX_QUERIES,
-                geom(shape),
-                s.capacity,
-            )?);
-        }
+        let scratch = self.expert_scratch(kv, shape)?;
         let scratch = scratch.as_ref().unwrap();
         Ok(attention::expert_attention(
             &self.gpu,
@@ -667,6 +677,41 @@ impl Backend for CudaBackend {
             scratch,
             &out.buf,
         )?)
+    }
+
+    /// One launch (`expert_attention_qkv_f16`) where `FASTSLOW_ATTN_QKV=1`
+    /// and the shapes fit it, else the projection and the attention.
+    fn rmsnorm_qkv_expert_attention(
+        &self,
+        (x, norm, eps, wqkv): (&CudaTensor, &CudaTensor, f32, &CudaTensor),
+        shape: AttnShape,
+        kv: &CudaKv,
+        layer: usize,
+        n_visible: &DevBuf,
+        (normed, qkv): (&mut CudaTensor, &mut CudaTensor),
+        out: &mut CudaTensor,
+    ) -> Result<()> {
+        check::rmsnorm(x, norm, normed)?;
+        check::linear(x, wqkv, None, qkv)?;
+        check::expert_attention(qkv, shape, kv.shape, layer, out)?;
+        if self.gpu.attn_qkv && qkv.rows <= EXPERT_MAX_QUERIES {
+            let scratch = self.expert_scratch(kv, shape)?;
+            let fused = attention::expert_attention_qkv(
+                &self.gpu,
+                (&x.buf, &norm.buf, eps, &wqkv.buf, x.cols),
+                x.rows,
+                geom(shape),
+                kv.layer(layer),
+                n_visible,
+                scratch.as_ref().unwrap(),
+                (&qkv.buf, &out.buf),
+            )?;
+            if fused {
+                return Ok(());
+            }
+        }
+        self.rmsnorm_linear(x, norm, eps, wqkv, normed, qkv)?;
+        self.expert_attention(qkv, shape, kv, layer, n_visible, out)
     }
 
     /// The persistent kernel where `fused_expert` is on and the shapes fit

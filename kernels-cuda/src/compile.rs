@@ -82,7 +82,11 @@ pub const SOURCES: &[Source] = &[
         name: "expert_attention.cu",
         prelude: ATTENTION_TILES,
         code: include_str!("expert_attention.cu"),
-        kernels: &["expert_attention_f16", "expert_attention_cluster_f16"],
+        kernels: &[
+            "expert_attention_f16",
+            "expert_attention_cluster_f16",
+            "expert_attention_qkv_f16",
+        ],
     },
     Source {
         name: "prefetch.cu",

@@ -59,13 +59,17 @@ __device__ __forceinline__ int splits_used(const int* __restrict__ visible, int 
     return max(1, min(splits, (nv + min_split - 1) / min_split));
 }
 
-template <int D, int WK>
+// `entry`: the block's step past the kernel before (ordered_kernel_entry, or
+// the fused QKV projection's, which waits first): run once, right after the
+// early tile's copies are issued when early_reads, else by the caller before.
+// Q_L2: the queries through L2 (written by another block of this launch).
+template <int D, int WK, bool Q_L2, class Entry>
 __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, float* lbuf,
                                            const __half* __restrict__ qkv, const __half* __restrict__ k_cache,
                                            const __half* __restrict__ v_cache, const int* __restrict__ visible,
                                            float* __restrict__ part_o, float* __restrict__ part_ml, int n_q,
                                            int heads, int kv_heads, int capacity, int splits, int used,
-                                           bool early_reads, float* own_part = nullptr) {
+                                           bool early_reads, float* own_part, Entry& entry) {
     constexpr int MPG = ATT_WARPS / WK;  // 16-row tiles processed at once
     constexpr int SK = KT / WK;          // keys of each tile per warp
     __half* ks = reinterpret_cast<__half*>(smem);
@@ -102,7 +106,7 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
     // one (early_cache_reads above): start copying it before the wait.
     const bool early = early_reads && s < splits && e > b;
     if (early) load_tile<D>(ks, vs, kg + (size_t)b * stride, vg + (size_t)b * stride, stride, e - b);
-    if (early_reads) ordered_kernel_entry();
+    if (early_reads) entry();
 
     for (int t0 = 0; t0 * 16 < rows; t0 += MPG) {
         const int f0 = (t0 + wm) * 16;  // this warp's first flattened row
@@ -113,7 +117,7 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
         const __half* qrb =
             fb < rows ? qkv + (fb % n_q) * width + (size_t)(kvh * group + fb / n_q) * D : nullptr;
         unsigned qa[D / 16][4];
-        load_q<D>(qa, qra, qrb);
+        load_q<D, Q_L2>(qa, qra, qrb);
         WarpAcc<D> acc;
         acc.init();
 
@@ -258,22 +262,23 @@ __device__ __forceinline__ int key_ways(int n_q, int heads, int kv_heads) {
     return tiles == 1 ? 4 : tiles == 2 ? 2 : 1;
 }
 
-// The splits' phase of both entry points, for head_dim D with the keys split
+// The splits' phase of the entry points, for head_dim D with the keys split
 // WK ways, or, with D = 0, for whichever the arguments name (chosen at run
 // time: one entry point for every shape, every path's code and registers in
-// it; ONE_TILE: only the one-16-row-tile shapes, WK = 4). Every block orders
-// itself behind the kernel before; a block with keys writes its partial, to
-// part_o / part_ml or, with `own`, to that shared memory (row f's o at
-// own[f * D], its (m, l) after 16 rows). `used`: the cache splits that take
-// keys. Returns whether the entry point takes the shape.
-template <int D, int WK, bool ONE_TILE>
+// it; ONE_TILE: only the one-16-row-tile shapes, WK = 4). Every block runs
+// `entry` exactly once (ordering itself behind the kernel before: after
+// its early tile's copies are issued, or first); a block with keys writes
+// its partial, to part_o / part_ml or, with `own`, to that shared memory
+// (row f's o at own[f * D], its (m, l) after 16 rows). `used`: the cache
+// splits that take keys. Returns whether the entry point takes the shape.
+template <int D, int WK, bool ONE_TILE, bool Q_L2 = false, class Entry>
 __device__ __forceinline__ bool split_phase(const __half* __restrict__ qkv, const __half* __restrict__ k_cache,
                                             const __half* __restrict__ v_cache, const int* __restrict__ visible,
                                             float* __restrict__ part_o, float* __restrict__ part_ml, int n_q,
                                             int heads, int kv_heads, int head_dim, int capacity, int splits,
-                                            int min_split, int early, float* own, int& used) {
+                                            int min_split, int early, float* own, int& used, Entry&& entry) {
     // Without early reads every block waits first, as every other kernel does.
-    if (!early) ordered_kernel_entry();
+    if (!early) entry();
     used = splits_used(visible, capacity, splits, min_split);
     const bool takes_keys = blockIdx.x == splits || (int)blockIdx.x < used;
     __shared__ __align__(16) unsigned char smem[SMEM_BYTES];
@@ -284,8 +289,8 @@ __device__ __forceinline__ bool split_phase(const __half* __restrict__ qkv, cons
     if (head_dim == DD && wk == WW) {                                                                \
         known = true;                                                                                \
         if (takes_keys)                                                                              \
-            split_body<DD, WW>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, \
-                               heads, kv_heads, capacity, splits, used, early != 0, own);            \
+            split_body<DD, WW, Q_L2>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml,   \
+                                     n_q, heads, kv_heads, capacity, splits, used, early != 0, own, entry); \
     }
     if constexpr (D == 0 && ONE_TILE) {
         SPLIT_CASE(16, 4) else SPLIT_CASE(32, 4) else SPLIT_CASE(64, 4) else SPLIT_CASE(128, 4)
@@ -302,7 +307,7 @@ __device__ __forceinline__ bool split_phase(const __half* __restrict__ qkv, cons
 #undef SPLIT_CASE
     // With early reads split_body waited; a block without keys (or of a
     // shape this entry point does not take) waits here.
-    if (early && (!known || !takes_keys)) ordered_kernel_entry();
+    if (early && (!known || !takes_keys)) entry();
     return known;
 }
 
@@ -318,7 +323,7 @@ __device__ __forceinline__ void expert_attention(const __half* __restrict__ qkv,
     int used;
     const bool known = split_phase<D, WK, false>(qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads,
                                                  kv_heads, head_dim, capacity, splits, min_split, early, nullptr,
-                                                 used);
+                                                 used, ordered_kernel_entry);
     if (!known) return;
     // This block's partials are written; the last block of the head merges.
     __threadfence();
@@ -407,37 +412,201 @@ __device__ __forceinline__ float2 ld_cluster2(unsigned a) {
     return v;
 }
 
+// The cluster's merge, after its first barrier: block r of the cluster's
+// nb = splits + 1 folds its share of the (row, 4 columns) items, reading
+// the used splits' and the own keys' partials from their blocks' `own`.
+__device__ __forceinline__ void cluster_merge(const float* own, __half* __restrict__ out, int n_q, int heads,
+                                              int kv_heads, int head_dim, int splits, int used) {
+    constexpr int CM = 8;  // most blocks a cluster: the used splits and the own keys
+    const int group = heads / kv_heads, rows = n_q * group, c4 = head_dim / 4, items = rows * c4;
+    const int kvh = blockIdx.y, nb = splits + 1, r = blockIdx.x;
+    for (int x = r * items / nb + threadIdx.x; x < (r + 1) * items / nb; x += ATT_THREADS) {
+        const int f = x / c4, c = (x % c4) * 4;
+        float2 ml[CM];
+        float4 v[CM];
+#pragma unroll
+        for (int k = 0; k < CM; ++k) {
+            // The used cache splits u < used, then the own keys (block `splits`) as u = used.
+            const int u = k;
+            const bool in = u <= used && u < nb;
+            const unsigned rank = u >= used ? splits : u;
+            ml[k] = in ? ld_cluster2(cluster_addr(own + 16 * head_dim + f * 2, rank)) : make_float2(NEG_INF, 0.f);
+            v[k] = in ? ld_cluster4(cluster_addr(own + f * head_dim + c, rank)) : make_float4(0.f, 0.f, 0.f, 0.f);
+        }
+        float m = NEG_INF, l = 0.f;
+        float4 o = make_float4(0.f, 0.f, 0.f, 0.f);
+        fold_partials<CM>(m, l, o, ml, v);
+        store_merged(out, heads, head_dim, kvh * group + f / n_q, f % n_q, c, o, l);
+    }
+}
+
 extern "C" __global__ void __launch_bounds__(ATT_THREADS) expert_attention_cluster_f16(EXPERT_ATTENTION_PARAMS) {
 #if __CUDA_ARCH__ >= 900
-    constexpr int CM = 8;  // most blocks a cluster: the used splits and the own keys
     __shared__ __align__(16) float own[16 * MAX_D + 32];
     int used;
     const bool known = split_phase<0, 0, true>(qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads, kv_heads,
-                                               head_dim, capacity, splits, min_split, early, own, used);
+                                               head_dim, capacity, splits, min_split, early, own, used,
+                                               ordered_kernel_entry);
     // Every block of the cluster reaches both barriers, whatever it did.
     cluster_barrier();
-    const int group = heads / kv_heads, rows = n_q * group, c4 = head_dim / 4, items = rows * c4;
-    const int kvh = blockIdx.y, nb = splits + 1, r = blockIdx.x;
-    if (known) {
-        for (int x = r * items / nb + threadIdx.x; x < (r + 1) * items / nb; x += ATT_THREADS) {
-            const int f = x / c4, c = (x % c4) * 4;
-            float2 ml[CM];
-            float4 v[CM];
+    if (known) cluster_merge(own, out, n_q, heads, kv_heads, head_dim, splits, used);
+    cluster_barrier();
+#endif
+}
+
+// ---- the layer's pre-norm QKV projection fused in (sm_90+; FASTSLOW_ATTN_QKV=1) ----
+//
+// expert_attention_qkv_f16: qkv = (rmsnorm(x) * gamma) . Wqkv^T (x [n_q,
+// in_f], Wqkv [qkv width, in_f], rmsnorm_f16's numerics), then the cluster
+// kernel's attention of those rows, in one launch with its clusters: kv
+// head g's cluster computes exactly the columns its attention reads (the
+// group's query heads, key head g and value head g: (group + 2) head_dim
+// rows of Wqkv), each of its nb = splits + 1 blocks an even share of their
+// 8-row tiles. The weights are constant, so every block copies its rows
+// (48 KB for the expert: 384 rows / 8 blocks x 512) into shared memory
+// *before* waiting for the kernel before, beside its early cache tile: the
+// projection's DRAM stream overlaps the previous kernel, and the layer has
+// one launch and one dependent round trip fewer. After the wait: x
+// through L2, normalized into shared memory (one warp a token), the
+// block's rows by mma.sync (A = the 16 normalized rows, B = the weight
+// rows, both by ldmatrix; each warp its 8-row tiles), rounded once to fp16
+// and stored into qkv (global, as the projection kernel would), a cluster
+// barrier (release / acquire: the head's q, k and v visible to its
+// blocks), and the attention reads them through L2. qkv is this launch's
+// output as well as its input: never read through the non-coherent path.
+//
+// Dynamic shared memory (the host sizes it, qkv_smem_bytes in
+// ops/attention.rs): tile_rows weight rows, then 16 normalized rows, each
+// in_f + 8 halves (row stride 16 bytes past a multiple of 128: the 8 rows
+// of an ldmatrix hit distinct banks). in_f % 32 == 0 (two k16 steps an
+// ldmatrix), 16-byte aligned x, gamma and Wqkv (the host checks both).
+
+__device__ __forceinline__ void cp_async_commit_group() { asm volatile("cp.async.commit_group;\n" ::: "memory"); }
+// Waits for every committed group; later uncommitted copies (the early cache tile) may still fly.
+__device__ __forceinline__ void cp_async_wait_committed() { asm volatile("cp.async.wait_group 0;\n" ::: "memory"); }
+
+// Wqkv row (= qkv column) of row j of kv head kvh's [query heads of its group; key head; value head].
+__device__ __forceinline__ int head_row(int j, int kvh, int heads, int kv_heads, int head_dim) {
+    const int group = heads / kv_heads, qrows = group * head_dim;
+    if (j < qrows) return kvh * qrows + j;
+    if (j < qrows + head_dim) return heads * head_dim + kvh * head_dim + (j - qrows);
+    return (heads + kv_heads) * head_dim + kvh * head_dim + (j - qrows - head_dim);
+}
+
+// This block's 8-row tiles [t0, t1) of its head's (group + 2) head_dim rows.
+__device__ __forceinline__ void qkv_tiles(int heads, int kv_heads, int head_dim, int nb, int& t0, int& t1) {
+    const int tiles = (heads / kv_heads + 2) * head_dim / 8, r = blockIdx.x;
+    t0 = r * tiles / nb;
+    t1 = (r + 1) * tiles / nb;
+}
+
+// Before the wait: the block's weight rows into ws (one committed cp.async group).
+__device__ __forceinline__ void qkv_weights_to_shared(__half* ws, const __half* __restrict__ wqkv, int in_f, int t0,
+                                                      int t1, int heads, int kv_heads, int head_dim) {
+    const int ldw = in_f + 8, units = in_f / 8, n = (t1 - t0) * 8 * units;
+    for (int c = threadIdx.x; c < n; c += ATT_THREADS) {
+        const int j = c / units, u = c % units;
+        const int row = head_row(t0 * 8 + j, blockIdx.y, heads, kv_heads, head_dim);
+        cp_async16(ws + j * ldw + u * 8, wqkv + (size_t)row * in_f + u * 8, true);
+    }
+    cp_async_commit_group();
+}
+
+// After the wait: the block's columns of qkv for the n_q rows of x.
+__device__ __forceinline__ void qkv_project(const __half* ws, __half* hs, const __half* __restrict__ x,
+                                            const __half* __restrict__ gamma, float eps, __half* qkv, int n_q,
+                                            int in_f, int t0, int t1, int heads, int kv_heads, int head_dim) {
+    const int ldw = in_f + 8, lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
+    // hs[t] = gamma * half(x[t] * rsqrt(mean(x[t]^2) + eps)); rows n_q..15 zero.
+    for (int t = warp; t < 16; t += ATT_WARPS) {
+        __half* hr = hs + t * ldw;
+        if (t >= n_q) {
+            for (int k = lane * 8; k < in_f; k += 256) *reinterpret_cast<uint4*>(hr + k) = make_uint4(0, 0, 0, 0);
+            continue;
+        }
+        const __half* xr = x + (size_t)t * in_f;
+        float ss = 0.f;
+        for (int k = lane * 8; k < in_f; k += 256) {
+            const uint4 v = __ldcg(reinterpret_cast<const uint4*>(xr + k));
+            *reinterpret_cast<uint4*>(hr + k) = v;
+            const __half2* h = reinterpret_cast<const __half2*>(&v);
 #pragma unroll
-            for (int k = 0; k < CM; ++k) {
-                // The used cache splits u < used, then the own keys (block `splits`) as u = used.
-                const int u = k;
-                const bool in = u <= used && u < nb;
-                const unsigned rank = u >= used ? splits : u;
-                ml[k] = in ? ld_cluster2(cluster_addr(own + 16 * head_dim + f * 2, rank)) : make_float2(NEG_INF, 0.f);
-                v[k] = in ? ld_cluster4(cluster_addr(own + f * head_dim + c, rank)) : make_float4(0.f, 0.f, 0.f, 0.f);
+            for (int i = 0; i < 4; ++i) {
+                const float2 f = __half22float2(h[i]);
+                ss += f.x * f.x + f.y * f.y;
             }
-            float m = NEG_INF, l = 0.f;
-            float4 o = make_float4(0.f, 0.f, 0.f, 0.f);
-            fold_partials<CM>(m, l, o, ml, v);
-            store_merged(out, heads, head_dim, kvh * group + f / n_q, f % n_q, c, o, l);
+        }
+#pragma unroll
+        for (int o = 16; o > 0; o >>= 1) ss += __shfl_xor_sync(0xffffffffu, ss, o);
+        const float inv = rsqrtf(ss / (float)in_f + eps);
+        for (int k = lane * 8; k < in_f; k += 256) {
+            uint4 v = *reinterpret_cast<const uint4*>(hr + k);
+            const uint4 g = *reinterpret_cast<const uint4*>(gamma + k);
+            __half2* h = reinterpret_cast<__half2*>(&v);
+            const __half2* w = reinterpret_cast<const __half2*>(&g);
+#pragma unroll
+            for (int i = 0; i < 4; ++i) {
+                const float2 f = __half22float2(h[i]);
+                h[i] = __hmul2(w[i], __floats2half2_rn(f.x * inv, f.y * inv));
+            }
+            *reinterpret_cast<uint4*>(hr + k) = v;
         }
     }
+    cp_async_wait_committed();  // this thread's weight copies
+    __syncthreads();            // everyone's, and hs
+    const Lane ln;
+    const size_t width = (size_t)(heads + 2 * kv_heads) * head_dim;
+    for (int nt = warp; nt < t1 - t0; nt += ATT_WARPS) {
+        // Two accumulators (even and odd k16 steps): half the dependent chain.
+        float c0[4] = {0.f, 0.f, 0.f, 0.f}, c1[4] = {0.f, 0.f, 0.f, 0.f};
+        const __half* wt = ws + nt * 8 * ldw;
+        for (int k = 0; k < in_f; k += 32) {
+            unsigned a0[4], a1[4], b[4];
+            // A: rows lane % 16, columns k (+ 8 for lanes 16..31); the next k16 step 16 further.
+            ldsm_x4(a0, hs + (lane & 15) * ldw + k + (lane >> 4) * 8);
+            ldsm_x4(a1, hs + (lane & 15) * ldw + k + 16 + (lane >> 4) * 8);
+            // B: the tile's 8 rows at columns k, k + 8, k + 16, k + 24 (matrix `mat`).
+            ldsm_x4(b, wt + ln.mrow * ldw + k + ln.mat * 8);
+            mma16816(c0, a0, b[0], b[1]);
+            mma16816(c1, a1, b[2], b[3]);
+        }
+        // Token g: rows 2q, 2q + 1 of the tile; token g + 8 likewise.
+        const int col = head_row((t0 + nt) * 8 + 2 * ln.q, blockIdx.y, heads, kv_heads, head_dim);
+        if (ln.g < n_q)
+            *reinterpret_cast<__half2*>(qkv + ln.g * width + col) = __floats2half2_rn(c0[0] + c1[0], c0[1] + c1[1]);
+        if (ln.g + 8 < n_q)
+            *reinterpret_cast<__half2*>(qkv + (ln.g + 8) * width + col) =
+                __floats2half2_rn(c0[2] + c1[2], c0[3] + c1[3]);
+    }
+}
+
+extern "C" __global__ void __launch_bounds__(ATT_THREADS)
+    expert_attention_qkv_f16(const __half* __restrict__ x, const __half* __restrict__ gamma,
+                             const __half* __restrict__ wqkv, int in_f, float eps, __half* qkv,
+                             const __half* __restrict__ k_cache, const __half* __restrict__ v_cache,
+                             const int* __restrict__ visible, float* __restrict__ part_o,
+                             float* __restrict__ part_ml, __half* __restrict__ out, int n_q, int heads, int kv_heads,
+                             int head_dim, int capacity, int splits, int min_split, int early) {
+#if __CUDA_ARCH__ >= 900
+    extern __shared__ __align__(16) unsigned char qkv_smem[];
+    __shared__ __align__(16) float own[16 * MAX_D + 32];
+    int t0, t1;
+    qkv_tiles(heads, kv_heads, head_dim, splits + 1, t0, t1);
+    const int tile_rows = ((heads / kv_heads + 2) * head_dim / 8 + splits) / (splits + 1) * 8;
+    __half* ws = reinterpret_cast<__half*>(qkv_smem);
+    __half* hs = ws + (size_t)tile_rows * (in_f + 8);
+    qkv_weights_to_shared(ws, wqkv, in_f, t0, t1, heads, kv_heads, head_dim);
+    auto project = [&] {
+        ordered_kernel_entry();
+        qkv_project(ws, hs, x, gamma, eps, qkv, n_q, in_f, t0, t1, heads, kv_heads, head_dim);
+        cluster_barrier();  // the head's q, k and v, stored by its blocks, visible to all of them
+    };
+    int used;
+    const bool known = split_phase<0, 0, true, true>(qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads,
+                                                     kv_heads, head_dim, capacity, splits, min_split, early, own,
+                                                     used, project);
+    cluster_barrier();
+    if (known) cluster_merge(own, out, n_q, heads, kv_heads, head_dim, splits, used);
     cluster_barrier();
 #endif
 }

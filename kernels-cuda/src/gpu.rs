@@ -180,6 +180,11 @@ pub struct Gpu {
     /// session 21 with the two below; `FASTSLOW_ATTN_CLUSTER=0` turns it
     /// off; `expert_attention_cluster_f16`).
     pub attn_cluster: bool,
+    /// The expert layer's pre-norm QKV projection inside the cluster
+    /// attention's launch, its weights copied before the wait
+    /// (`FASTSLOW_ATTN_QKV=1`, with the cluster merge; off until a card
+    /// has timed it; `expert_attention_qkv_f16`).
+    pub attn_qkv: bool,
     /// The expert attention through an entry point a (head_dim, key split)
     /// (`FASTSLOW_ATTN_SPECIALIZED=1`, `expert_attention_dw.cu`, compiled and
     /// loaded only then: LLaMA-7B's path 162 registers against the generic
@@ -345,6 +350,7 @@ impl Gpu {
         // at 40 / 100 frames on the H200, together (session 21, docs/kernels/linear.md).
         let attn_cluster =
             major >= 9 && std::env::var("FASTSLOW_ATTN_CLUSTER").map_or(true, |v| v != "0");
+        let attn_qkv = attn_cluster && std::env::var("FASTSLOW_ATTN_QKV").is_ok_and(|v| v == "1");
         let attn_specialized = std::env::var("FASTSLOW_ATTN_SPECIALIZED").is_ok_and(|v| v == "1");
         // On the H200 the statistics took the append 4.87 -> 4.75 ms but the
         // expert tick (512 wide) 1.02 -> 1.13 ms: by default only from 4096
@@ -371,7 +377,7 @@ impl Gpu {
         let profile = std::env::var("FASTSLOW_CUDA_PROFILE").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads below {self_norm_max_cols} columns, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {}), an entry point a shape {}; per-kernel profile {}, in-graph trace {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads below {self_norm_max_cols} columns, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {}), the QKV projection inside it {}, an entry point a shape {}; per-kernel profile {}, in-graph trace {}",
             funcs.len(),
             on_off(pdl),
             on_off(tc_waves),
@@ -385,6 +391,7 @@ impl Gpu {
             if attn_merge16 { 16 } else { 8 },
             on_off(attn_merge_once),
             on_off(attn_cluster),
+            on_off(attn_qkv),
             on_off(attn_specialized),
             on_off(profile),
             on_off(tracing)
@@ -410,6 +417,7 @@ impl Gpu {
             attn_merge16,
             attn_merge_once,
             attn_cluster,
+            attn_qkv,
             attn_specialized,
             norm_stats_min_cols,
             prefetch,
@@ -437,6 +445,9 @@ impl Gpu {
         let gpu = gpu.with_scratch(norm_stats, split_k)?;
         // Once, not per launch: the kernels' dynamic shared memory limits.
         crate::ops::linear::allow_dynamic_shared_memory(&gpu)?;
+        if gpu.attn_qkv {
+            crate::ops::attention::allow_dynamic_shared_memory(&gpu)?;
+        }
         Ok(gpu)
     }
 

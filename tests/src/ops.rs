@@ -361,9 +361,12 @@ impl<'a, B: Backend> Checker<'a, B> {
 
     /// The expert's attention of `n_q` rows over `n_visible` cache positions
     /// (and themselves), the same captured-style scalar set to each length;
-    /// at each length twice: on uploaded rows, and right after the
+    /// at each length three times: on uploaded rows; right after the
     /// projection that makes them, as in the tick (where the CUDA kernel
-    /// reads the cache while the projection still runs).
+    /// reads the cache while the projection still runs); and as the layer's
+    /// `rmsnorm_qkv_expert_attention` (CUDA with `FASTSLOW_ATTN_QKV=1`: one
+    /// launch; the expert's 512-wide rows for LLaMA's heads), both its
+    /// outputs compared.
     pub fn expert(&mut self, shape: AttnShape, capacity: usize, visible: &[usize], n_q: usize) {
         let rope = Rope::new(shape.head_dim, 10000.0, 1.0);
         let max = *visible.iter().max().unwrap();
@@ -372,9 +375,11 @@ impl<'a, B: Backend> Checker<'a, B> {
         let (b, c) = (self.b, CpuBackend);
         let (sd, sc) = (b.alloc_scalar().unwrap(), c.alloc_scalar().unwrap());
         const IN_F: usize = 64;
+        let fused_in_f = if shape.q_width() >= 4096 { 512 } else { IN_F };
         for &n_visible in visible {
             b.set_scalar(&sd, n_visible).unwrap();
             c.set_scalar(&sc, n_visible).unwrap();
+            self.expert_after_prenorm(shape, &kv, (&sd, &sc), fused_in_f, n_q);
             for projected in [false, true] {
                 // Poisoned first: no upload between the projection and the attention.
                 let mut o = out(b, n_q, shape.q_width());
@@ -402,6 +407,65 @@ impl<'a, B: Backend> Checker<'a, B> {
                 );
             }
         }
+    }
+
+    /// `rmsnorm_qkv_expert_attention` of `n_q` random `in_f`-wide rows on
+    /// both backends at the scalars' length: the attention and the
+    /// projected rows against the CPU's.
+    fn expert_after_prenorm(
+        &mut self,
+        shape: AttnShape,
+        kv: &(B::Kv, CpuKv),
+        (sd, sc): (&B::Scalar, &std::sync::atomic::AtomicUsize),
+        in_f: usize,
+        n_q: usize,
+    ) {
+        let (b, c) = (self.b, CpuBackend);
+        let x = pair(b, n_q, in_f, &mut self.rng, 1.5);
+        let norm = pair(b, 1, in_f, &mut self.rng, 1.0);
+        let w = pair(
+            b,
+            shape.qkv_width(),
+            in_f,
+            &mut self.rng,
+            1.0 / (in_f as f32).sqrt(),
+        );
+        let mut normed = out(b, n_q, in_f);
+        let mut qkv = out(b, n_q, shape.qkv_width());
+        let mut o = out(b, n_q, shape.q_width());
+        let eps = 1e-5;
+        b.rmsnorm_qkv_expert_attention(
+            (&x.dev, &norm.dev, eps, &w.dev),
+            shape,
+            &kv.0,
+            0,
+            sd,
+            (&mut normed.dev, &mut qkv.dev),
+            &mut o.dev,
+        )
+        .unwrap();
+        c.rmsnorm_qkv_expert_attention(
+            (&x.cpu, &norm.cpu, eps, &w.cpu),
+            shape,
+            &kv.1,
+            0,
+            sc,
+            (&mut normed.cpu, &mut qkv.cpu),
+            &mut o.cpu,
+        )
+        .unwrap();
+        let n_visible = sc.load(std::sync::atomic::Ordering::Relaxed);
+        let what = format!("{n_q} rows of {in_f} over {n_visible} {shape:?}");
+        self.compare(
+            format!("rmsnorm_qkv_expert_attention, the qkv rows, {what}"),
+            &qkv.dev,
+            &qkv.cpu,
+        );
+        self.compare(
+            format!("rmsnorm_qkv_expert_attention {what}"),
+            &o.dev,
+            &o.cpu,
+        );
     }
 
     /// The expert's whole layer stack: `layers` random layers of `width`,
@@ -665,6 +729,9 @@ impl<'a, B: Backend> Checker<'a, B> {
             self.causal(shape, 163, 200);
             self.expert(shape, 1088, &[0, 1, 5, 64, 137, 416, 1088], 10);
         }
+        // Grouped heads whose rows still fit one 16-row tile (the cluster
+        // kernels' shapes, CUDA's fused projection with them).
+        self.expert(tiny, 1088, &[0, 300, 1088], 5);
         self.expert_stacks();
     }
 }

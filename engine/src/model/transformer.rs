@@ -135,25 +135,31 @@ impl<B: Backend> Transformer<B> {
         mut attention: Attention<'_, B>,
     ) -> Result<()> {
         for (i, layer) in self.layers.iter().enumerate() {
-            b.rmsnorm_linear(
-                &ws.x,
-                &layer.attn_norm,
-                self.eps,
-                &layer.wqkv,
-                &mut ws.h,
-                &mut ws.qkv,
-            )?;
-            // The rest of the layer's weights start on their way while the
-            // attention waits on its own reads, the next layer's QKV while
-            // the FFN runs (a hint: `Backend::prefetch`).
-            b.prefetch(&[&layer.wo, &layer.w_gate_up, &layer.w_down])?;
+            let pre_norm = (&ws.x, &layer.attn_norm, self.eps, &layer.wqkv);
             match &mut attention {
                 Attention::Causal { kv, start, rope } => {
+                    let (x, norm, eps, wqkv) = pre_norm;
+                    b.rmsnorm_linear(x, norm, eps, wqkv, &mut ws.h, &mut ws.qkv)?;
+                    // The rest of the layer's weights start on their way
+                    // while the attention waits on its own reads, the next
+                    // layer's QKV while the FFN runs (a hint: `Backend::prefetch`).
+                    b.prefetch(&[&layer.wo, &layer.w_gate_up, &layer.w_down])?;
                     b.rope_kv_append(&mut ws.qkv, self.shape, rope, kv, i, *start)?;
                     b.causal_attention(&ws.qkv, self.shape, kv, i, *start, &mut ws.attn)?;
                 }
                 Attention::Expert { kv, n_visible } => {
-                    b.expert_attention(&ws.qkv, self.shape, kv, i, n_visible, &mut ws.attn)?;
+                    // The pre-norm QKV projection and the attention, fused
+                    // where the backend has that.
+                    b.rmsnorm_qkv_expert_attention(
+                        pre_norm,
+                        self.shape,
+                        kv,
+                        i,
+                        n_visible,
+                        (&mut ws.h, &mut ws.qkv),
+                        &mut ws.attn,
+                    )?;
+                    b.prefetch(&[&layer.wo, &layer.w_gate_up, &layer.w_down])?;
                 }
             }
             b.linear_residual(&ws.attn, &layer.wo, &mut ws.x)?;

@@ -196,6 +196,44 @@ pub fn expert_scratch(
     })
 }
 
+/// What both expert attention launches check; the layer's K and V pointers.
+fn expert_checks(
+    geom: AttnGeom,
+    kv: KvLayer<'_>,
+    n_q: usize,
+    visible: &DevBuf,
+    scratch: &ExpertScratch,
+    (qkv, out): (&DevBuf, &DevBuf),
+    what: &str,
+) -> Result<(u64, u64)> {
+    geom.check(what)?;
+    if geom != scratch.geom {
+        return Err(CudaError::Shape(format!(
+            "{what}: geometry {geom:?}, scratch sized for {:?}",
+            scratch.geom
+        )));
+    }
+    if n_q == 0 || n_q > scratch.n_q {
+        return Err(CudaError::Shape(format!(
+            "{what}: {n_q} query rows, scratch holds 1..={}",
+            scratch.n_q
+        )));
+    }
+    need(qkv, 0, n_q * geom.qkv_width(), &format!("{what} qkv"))?;
+    need(
+        out,
+        0,
+        n_q * geom.heads * geom.head_dim,
+        &format!("{what} out"),
+    )?;
+    if visible.bytes < 4 {
+        return Err(CudaError::Shape(format!(
+            "{what}: `visible` must hold one i32"
+        )));
+    }
+    kv.layer_ptrs(geom, what)
+}
+
 /// The expert's attention: every query row of `qkv` (`n_q` rows) over keys
 /// `[cache 0..n_visible; the rows' own keys]`, no mask, split across the
 /// cache length with a log-sum-exp merge. `n_visible` is read on the device
@@ -212,32 +250,15 @@ pub fn expert_attention(
     scratch: &ExpertScratch,
     out: &DevBuf,
 ) -> Result<()> {
-    geom.check("expert_attention")?;
-    if geom != scratch.geom {
-        return Err(CudaError::Shape(format!(
-            "expert_attention: geometry {geom:?}, scratch sized for {:?}",
-            scratch.geom
-        )));
-    }
-    if n_q == 0 || n_q > scratch.n_q {
-        return Err(CudaError::Shape(format!(
-            "expert_attention: {n_q} query rows, scratch holds 1..={}",
-            scratch.n_q
-        )));
-    }
-    need(qkv, 0, n_q * geom.qkv_width(), "expert_attention qkv")?;
-    need(
-        out,
-        0,
-        n_q * geom.heads * geom.head_dim,
-        "expert_attention out",
+    let (kp, vp) = expert_checks(
+        geom,
+        kv,
+        n_q,
+        visible,
+        scratch,
+        (qkv, out),
+        "expert_attention",
     )?;
-    if visible.bytes < 4 {
-        return Err(CudaError::Shape(
-            "expert_attention: `visible` must hold one i32".into(),
-        ));
-    }
-    let (kp, vp) = kv.layer_ptrs(geom, "expert_attention")?;
     // FASTSLOW_ATTN_CLUSTER: a kv head's blocks as one cluster (at most
     // CLUSTER_MAX: the cache splits and the own keys), the head group's rows
     // one 16-row tile.
@@ -295,6 +316,110 @@ pub fn expert_attention(
 /// Most blocks of the expert attention's clusters (`FASTSLOW_ATTN_CLUSTER`):
 /// the portable cluster size.
 const CLUSTER_MAX: usize = 8;
+
+/// Most dynamic shared memory of `expert_attention_qkv_f16` (a block's
+/// weight rows and the 16 normalized rows): with its 44 KB of static
+/// shared memory, two blocks an SM on sm_90 (the expert, 512 wide: 65 KB).
+const QKV_SMEM_MAX: usize = 96 << 10;
+
+/// The fused kernel's dynamic shared memory for `in_f`-wide rows and
+/// clusters of `blocks`: the most 8-row tiles of its head's (group + 2)
+/// head_dim rows a block takes, and 16 rows, each `in_f + 8` halves
+/// (expert_attention.cu, `expert_attention_qkv_f16`).
+fn qkv_smem_bytes(geom: AttnGeom, in_f: usize, blocks: usize) -> usize {
+    let tiles = (geom.heads / geom.kv_heads + 2) * geom.head_dim / 8;
+    (tiles.div_ceil(blocks) * 8 + 16) * (in_f + 8) * 2
+}
+
+/// Once, where the fused kernel may run: its dynamic shared memory limit.
+pub(crate) fn allow_dynamic_shared_memory(gpu: &Gpu) -> Result<()> {
+    gpu.ctx.bind_to_thread()?;
+    gpu.func("expert_attention_qkv_f16")?.set_attribute(
+        cudarc::driver::sys::CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES,
+        QKV_SMEM_MAX as i32,
+    )?;
+    Ok(())
+}
+
+/// The expert layer's pre-norm QKV projection, `qkv = (rmsnorm(x) * norm) ·
+/// wqkvᵀ` (`x` `[n_q, in_f]`, `eps`), and [`expert_attention`] of those
+/// rows as one launch (`expert_attention_qkv_f16`, `FASTSLOW_ATTN_QKV=1`):
+/// each kv head's cluster projects the columns its attention reads, its
+/// weights copied before the wait for the kernel before. `qkv` receives the
+/// projected rows. `Ok(false)` where the switch is off or the shapes do not
+/// fit the kernel (nothing launched: the caller runs the two ops).
+#[allow(clippy::too_many_arguments)]
+pub fn expert_attention_qkv(
+    gpu: &Gpu,
+    (x, norm, eps, wqkv, in_f): (&DevBuf, &DevBuf, f32, &DevBuf, usize),
+    n_q: usize,
+    geom: AttnGeom,
+    kv: KvLayer<'_>,
+    visible: &DevBuf,
+    scratch: &ExpertScratch,
+    (qkv, out): (&DevBuf, &DevBuf),
+) -> Result<bool> {
+    let blocks = scratch.max_splits.min(CLUSTER_MAX - 1) + 1;
+    let aligned = [x, norm, wqkv].iter().all(|b| b.ptr % 16 == 0);
+    if !gpu.attn_qkv
+        || gpu.attn_specialized
+        || geom.check("expert_attention_qkv").is_err()
+        || n_q * (geom.heads / geom.kv_heads) > 16
+        || in_f == 0
+        || !in_f.is_multiple_of(32)
+        || !aligned
+        || qkv_smem_bytes(geom, in_f, blocks) > QKV_SMEM_MAX
+    {
+        return Ok(false);
+    }
+    need(x, 0, n_q * in_f, "expert_attention_qkv x")?;
+    need(norm, 0, in_f, "expert_attention_qkv norm")?;
+    need(
+        wqkv,
+        0,
+        geom.qkv_width() * in_f,
+        "expert_attention_qkv weights",
+    )?;
+    let (kp, vp) = expert_checks(
+        geom,
+        kv,
+        n_q,
+        visible,
+        scratch,
+        (qkv, out),
+        "expert_attention_qkv",
+    )?;
+    let cfg = LaunchConfig {
+        grid_dim: (blocks as u32, geom.kv_heads as u32, 1),
+        block_dim: (128, 1, 1),
+        shared_mem_bytes: qkv_smem_bytes(geom, in_f, blocks) as u32,
+    };
+    let (xp, np, wp, qp, visp, pop, pmp, op) = (
+        x.ptr,
+        norm.ptr,
+        wqkv.ptr,
+        qkv.ptr,
+        visible.ptr,
+        scratch.partial_o.ptr,
+        scratch.partial_ml.ptr,
+        out.ptr,
+    );
+    let in_f_ = as_i32(in_f, "expert_attention_qkv in_f")?;
+    let n_q_ = n_q as i32;
+    let heads = as_i32(geom.heads, "expert_attention_qkv heads")?;
+    let kv_heads = as_i32(geom.kv_heads, "expert_attention_qkv kv_heads")?;
+    let head_dim = geom.head_dim as i32;
+    let capacity = as_i32(kv.capacity, "expert_attention_qkv capacity")?;
+    let splits = blocks as i32 - 1;
+    let min_split = as_i32(gpu.attn_min_split, "expert_attention_qkv min_split")?;
+    // As in expert_attention: the cache splits' first tile before the wait
+    // only behind a kernel that writes no cache (the weights always).
+    let early = i32::from(gpu.attn_early && writes_no_cache(gpu.previous_kernel()));
+    launch!(cluster blocks as u32, gpu, "expert_attention_qkv_f16", cfg;
+        xp, np, wp, in_f_, eps, qp, kp, vp, visp, pop, pmp, op, n_q_, heads, kv_heads, head_dim, capacity,
+        splits, min_split, early)?;
+    Ok(true)
+}
 
 /// Kernels that never write a KV cache (they write activations, partials
 /// and counters), so the expert attention may read the cache while one of
