@@ -496,7 +496,7 @@ PY
       on=${CANDIDATES_ON:-FASTSLOW_PREFETCH=1 FASTSLOW_NORM_STATS=1 FASTSLOW_SPLIT_K=1 FASTSLOW_ATTN_SPECIALIZED=1}
       echo "=== backend_ops and cuda_end_to_end with $on"
       env $on timeout 150 "$bin/backend_ops" cuda_ops --nocapture --test-threads 1 2>&1 | tee "$OUT/backend_ops-candidates.log" \
-        | grep -E "projected rows over (0|416|1088) of 1088 AttnShape \{ heads: 32|residual then pre-norm (linear|swiglu), n (10|4) |op checks|passed|failed|panicked" | tail -16
+        | grep -E "projected rows over (0|416|1088) of 1088 AttnShape \{ heads: 32|rmsnorm_qkv_expert_attention (the qkv rows, )?10 rows of 512 over (0|416|1088) |residual then pre-norm (linear|swiglu), n (10|4) |op checks|passed|failed|panicked" | tail -24
       [ "${PIPESTATUS[0]}" -eq 0 ] || { status=1; echo "FAILED (the timings below still run; the failing check names its op)"; }
       env $on timeout 150 "$bin/cuda_end_to_end" --nocapture --test-threads 1 2>&1 | tee "$OUT/cuda_end_to_end-candidates.log" \
         | grep -E "mm|rel L2|passed|failed|panicked" | tail -8
