@@ -458,6 +458,30 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_fused_qkv_attention_sizes_its_shared_memory_by_the_largest_share() {
+        let llama = AttnGeom {
+            heads: 32,
+            kv_heads: 32,
+            head_dim: 128,
+        };
+        // The expert: 384 rows a head (48 tiles) over 8 blocks, 48 rows
+        // each, and 16 normalized rows, 520 halves a row: two blocks an SM.
+        assert_eq!(qkv_smem_bytes(llama, 512, 8), (48 + 16) * 520 * 2);
+        assert!(2 * (qkv_smem_bytes(llama, 512, 8) + 43_648 + 1024) <= 228 << 10);
+        // An uneven share takes the larger: 48 tiles over 5 blocks, 10 at most.
+        assert_eq!(qkv_smem_bytes(llama, 512, 5), (80 + 16) * 520 * 2);
+        // Grouped heads: 2 query heads, k and v of 32 wide, 16 tiles over 8.
+        let tiny = AttnGeom {
+            heads: 4,
+            kv_heads: 2,
+            head_dim: 32,
+        };
+        assert_eq!(qkv_smem_bytes(tiny, 64, 8), (16 + 16) * 72 * 2);
+        // Rows too long for the limit: LLaMA's 4096-wide ones.
+        assert!(qkv_smem_bytes(llama, 4096, 8) > QKV_SMEM_MAX);
+    }
+
+    #[test]
     fn specialized_expert_attention_names_the_shape_and_the_key_split() {
         let geom = |heads, kv_heads, head_dim| AttnGeom {
             heads,
