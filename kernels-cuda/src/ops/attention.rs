@@ -359,7 +359,12 @@ pub fn expert_attention_qkv(
     scratch: &ExpertScratch,
     (qkv, out): (&DevBuf, &DevBuf),
 ) -> Result<bool> {
-    let blocks = scratch.max_splits.min(CLUSTER_MAX - 1) + 1;
+    // Always the full cluster: its partials stay in shared memory, so the
+    // scratch's splits do not bound it, and 8 blocks make the expert's share
+    // 48 rows (two blocks an SM). At 7 (LLaMA-7B at 100 frames' capacity)
+    // it was 56 rows, one block an SM, and the H100's tick 1.47 ms against
+    // 0.98 (session 22).
+    let blocks = CLUSTER_MAX;
     let aligned = [x, norm, wqkv].iter().all(|b| b.ptr % 16 == 0);
     if !gpu.attn_qkv
         || gpu.attn_specialized
