@@ -23,8 +23,19 @@ const LAUNCH_ORDER: &str = include_str!("launch_order.cuh");
 /// The tile machinery shared by the attention kernels and the expert stack.
 const ATTENTION_TILES: &str = include_str!("attention_tiles.cuh");
 
-/// The projections' epilogue (activation codes, accumulate into the output).
+/// The projections' epilogue (activation codes, accumulate into the output)
+/// and the norm's steps on 8 halves (`half8.cuh`, shared with the fused QKV
+/// attention).
+const SKINNY_PRELUDE: &str = concat!(include_str!("epilogue.cuh"), include_str!("half8.cuh"));
+
+/// The projections' epilogue alone (the tensor-core kernels).
 const EPILOGUE: &str = include_str!("epilogue.cuh");
+
+/// The expert attention's prelude: the tile machinery and `half8.cuh`.
+const EXPERT_ATTENTION_PRELUDE: &str = concat!(
+    include_str!("attention_tiles.cuh"),
+    include_str!("half8.cuh")
+);
 
 /// Every kernel source of the backend.
 pub const SOURCES: &[Source] = &[
@@ -42,7 +53,7 @@ pub const SOURCES: &[Source] = &[
     },
     Source {
         name: "linear_skinny.cu",
-        prelude: EPILOGUE,
+        prelude: SKINNY_PRELUDE,
         code: include_str!("linear_skinny.cu"),
         kernels: &[
             "linear_skinny_f16",
@@ -80,7 +91,7 @@ pub const SOURCES: &[Source] = &[
     },
     Source {
         name: "expert_attention.cu",
-        prelude: ATTENTION_TILES,
+        prelude: EXPERT_ATTENTION_PRELUDE,
         code: include_str!("expert_attention.cu"),
         kernels: &[
             "expert_attention_f16",
@@ -137,6 +148,7 @@ pub const SWITCHED_SOURCES: &[Source] = &[Source {
     name: "expert_attention_dw.cu",
     prelude: concat!(
         include_str!("attention_tiles.cuh"),
+        include_str!("half8.cuh"),
         "#define EA_SPECIALIZED 1\n"
     ),
     code: include_str!("expert_attention.cu"),

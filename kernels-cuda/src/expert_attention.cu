@@ -45,7 +45,7 @@
 //   before is one that writes no cache), and rows an append writes on another
 //   stream are never below the committed length. The own keys, the queries,
 //   the partials and the counters are touched only after the wait.
-// The shared tile machinery (attention_tiles.cuh) is placed before this text by compile.rs.
+// The shared tile machinery (attention_tiles.cuh) and half8.cuh are placed before this text by compile.rs.
 
 // ---- the kernels ----
 
@@ -529,28 +529,14 @@ __device__ __forceinline__ void qkv_project(const __half* ws, __half* hs, const 
         for (int k = lane * 8; k < in_f; k += 256) {
             const uint4 v = __ldcg(reinterpret_cast<const uint4*>(xr + k));
             *reinterpret_cast<uint4*>(hr + k) = v;
-            const __half2* h = reinterpret_cast<const __half2*>(&v);
-#pragma unroll
-            for (int i = 0; i < 4; ++i) {
-                const float2 f = __half22float2(h[i]);
-                ss += f.x * f.x + f.y * f.y;
-            }
+            ss += sumsq8(v);
         }
 #pragma unroll
         for (int o = 16; o > 0; o >>= 1) ss += __shfl_xor_sync(0xffffffffu, ss, o);
         const float inv = rsqrtf(ss / (float)in_f + eps);
-        for (int k = lane * 8; k < in_f; k += 256) {
-            uint4 v = *reinterpret_cast<const uint4*>(hr + k);
-            const uint4 g = *reinterpret_cast<const uint4*>(gamma + k);
-            __half2* h = reinterpret_cast<__half2*>(&v);
-            const __half2* w = reinterpret_cast<const __half2*>(&g);
-#pragma unroll
-            for (int i = 0; i < 4; ++i) {
-                const float2 f = __half22float2(h[i]);
-                h[i] = __hmul2(w[i], __floats2half2_rn(f.x * inv, f.y * inv));
-            }
-            *reinterpret_cast<uint4*>(hr + k) = v;
-        }
+        for (int k = lane * 8; k < in_f; k += 256)
+            *reinterpret_cast<uint4*>(hr + k) = norm8(*reinterpret_cast<const uint4*>(hr + k),
+                                                      *reinterpret_cast<const uint4*>(gamma + k), inv);
     }
     cp_async_wait_committed();  // this thread's weight copies
     __syncthreads();            // everyone's, and hs

@@ -138,18 +138,6 @@ __device__ __forceinline__ uint4 ld8_guarded(const __half* p, int k, int K) {
     return v;
 }
 
-// h = w * half(x * inv) on 8 halves, in rmsnorm_f16's order.
-__device__ __forceinline__ uint4 norm8(uint4 v, uint4 w, float inv) {
-    __half2* h = reinterpret_cast<__half2*>(&v);
-    const __half2* g = reinterpret_cast<const __half2*>(&w);
-#pragma unroll
-    for (int i = 0; i < 4; ++i) {
-        const float2 f = __half22float2(h[i]);
-        h[i] = __hmul2(g[i], __floats2half2_rn(f.x * inv, f.y * inv));
-    }
-    return v;
-}
-
 // v * g on 8 halves (fp16 products).
 __device__ __forceinline__ uint4 hmul8(uint4 v, uint4 g) {
     __half2* h = reinterpret_cast<__half2*>(&v);
@@ -179,17 +167,6 @@ struct SplitK {
     int* counters;  // one a row block, zero between launches
     int ky, ny;     // this block's part of K, and how many parts
 };
-
-__device__ __forceinline__ float sumsq8(uint4 v) {
-    const __half2* h = reinterpret_cast<const __half2*>(&v);
-    float s = 0.f;
-#pragma unroll
-    for (int i = 0; i < 4; ++i) {
-        const float2 f = __half22float2(h[i]);
-        s += f.x * f.x + f.y * f.y;
-    }
-    return s;
-}
 
 // hs[t][k] = rmsnorm(x[t0 + t])[k] for the chunk's tokens t < min(16, n - t0),
 // row stride norm_stride(K): one warp a token. Vector path only. Ends with a
