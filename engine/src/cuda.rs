@@ -691,10 +691,11 @@ impl Backend for CudaBackend {
         (normed, qkv): (&mut CudaTensor, &mut CudaTensor),
         out: &mut CudaTensor,
     ) -> Result<()> {
-        check::rmsnorm(x, norm, normed)?;
-        check::linear(x, wqkv, None, qkv)?;
-        check::expert_attention(qkv, shape, kv.shape, layer, out)?;
         if self.gpu.attn_qkv && qkv.rows <= EXPERT_MAX_QUERIES {
+            // The two ops' checks; the fallback below runs them itself.
+            check::rmsnorm(x, norm, normed)?;
+            check::linear(x, wqkv, None, qkv)?;
+            check::expert_attention(qkv, shape, kv.shape, layer, out)?;
             let scratch = self.expert_scratch(kv, shape)?;
             let fused = attention::expert_attention_qkv(
                 &self.gpu,

@@ -476,7 +476,7 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS) expert_attention_clust
 // output as well as its input: never read through the non-coherent path.
 //
 // Dynamic shared memory (the host sizes it, qkv_smem_bytes in
-// ops/attention.rs): tile_rows weight rows, then 16 normalized rows, each
+// ops/attention.rs): 16 normalized rows, then the block's weight rows, each
 // in_f + 8 halves (row stride 16 bytes past a multiple of 128: the 8 rows
 // of an ldmatrix hit distinct banks). in_f % 32 == 0 (two k16 steps an
 // ldmatrix), 16-byte aligned x, gamma and Wqkv (the host checks both).
@@ -578,9 +578,8 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS)
     __shared__ __align__(16) float own[16 * MAX_D + 32];
     int t0, t1;
     qkv_tiles(heads, kv_heads, head_dim, splits + 1, t0, t1);
-    const int tile_rows = ((heads / kv_heads + 2) * head_dim / 8 + splits) / (splits + 1) * 8;
-    __half* ws = reinterpret_cast<__half*>(qkv_smem);
-    __half* hs = ws + (size_t)tile_rows * (in_f + 8);
+    __half* hs = reinterpret_cast<__half*>(qkv_smem);
+    __half* ws = hs + 16 * (in_f + 8);
     qkv_weights_to_shared(ws, wqkv, in_f, t0, t1, heads, kv_heads, head_dim);
     auto project = [&] {
         ordered_kernel_entry();

@@ -323,8 +323,8 @@ const CLUSTER_MAX: usize = 8;
 const QKV_SMEM_MAX: usize = 96 << 10;
 
 /// The fused kernel's dynamic shared memory for `in_f`-wide rows and
-/// clusters of `blocks`: the most 8-row tiles of its head's (group + 2)
-/// head_dim rows a block takes, and 16 rows, each `in_f + 8` halves
+/// clusters of `blocks`: 16 normalized rows and the most 8-row tiles of
+/// its head's (group + 2) head_dim rows a block takes, each `in_f + 8` halves
 /// (expert_attention.cu, `expert_attention_qkv_f16`).
 fn qkv_smem_bytes(geom: AttnGeom, in_f: usize, blocks: usize) -> usize {
     let tiles = (geom.heads / geom.kv_heads + 2) * geom.head_dim / 8;
