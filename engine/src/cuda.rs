@@ -457,10 +457,13 @@ impl Backend for CudaBackend {
                 &rows,
             ))
         });
-        match (profile, trace) {
-            (Some(p), Some(t)) => Some(format!("{p}\n{t}")),
-            (p, t) => p.or(t),
-        }
+        let blocks = self
+            .gpu
+            .trace_blocks_take()
+            .filter(|b| b.runs > 0)
+            .map(|b| b.table());
+        let parts: Vec<String> = [profile, trace, blocks].into_iter().flatten().collect();
+        (!parts.is_empty()).then(|| parts.join("\n"))
     }
 
     fn gather_rows(

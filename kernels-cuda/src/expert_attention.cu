@@ -440,15 +440,26 @@ __device__ __forceinline__ void cluster_merge(const float* own, __half* __restri
     }
 }
 
-extern "C" __global__ void __launch_bounds__(ATT_THREADS) expert_attention_cluster_f16(EXPERT_ATTENTION_PARAMS) {
+// FASTSLOW_ATTN_MIN_BLOCKS (the host's define, `Gpu::attn_min_blocks`): the
+// blocks an SM its registers must allow; at 4, 128 registers, so that a
+// block fits beside three of the QKV projection's before it and its early
+// cache reads overlap that projection (at the default, 162 do not).
+#ifndef FASTSLOW_ATTN_MIN_BLOCKS
+#define FASTSLOW_ATTN_MIN_BLOCKS 1
+#endif
+extern "C" __global__ void __launch_bounds__(ATT_THREADS, FASTSLOW_ATTN_MIN_BLOCKS)
+    expert_attention_cluster_f16(EXPERT_ATTENTION_PARAMS) {
 #if __CUDA_ARCH__ >= 900
+    const BlockTrace block_trace;
     __shared__ __align__(16) float own[16 * MAX_D + 32];
     int used;
     const bool known = split_phase<0, 0, true>(qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads, kv_heads,
                                                head_dim, capacity, splits, min_split, early, own, used,
                                                ordered_kernel_entry);
+    trace_phase(2);  // this block's partial in shared memory
     // Every block of the cluster reaches both barriers, whatever it did.
     cluster_barrier();
+    trace_phase(3);  // the cluster's partials all there
     if (known) cluster_merge(own, out, n_q, heads, kv_heads, head_dim, splits, used);
     cluster_barrier();
 #endif
@@ -574,6 +585,7 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS)
                              float* __restrict__ part_ml, __half* __restrict__ out, int n_q, int heads, int kv_heads,
                              int head_dim, int capacity, int splits, int min_split, int early) {
 #if __CUDA_ARCH__ >= 900
+    const BlockTrace block_trace;
     extern __shared__ __align__(16) unsigned char qkv_smem[];
     __shared__ __align__(16) float own[16 * MAX_D + 32];
     int t0, t1;
@@ -585,11 +597,13 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS)
         ordered_kernel_entry();
         qkv_project(ws, hs, x, gamma, eps, qkv, n_q, in_f, t0, t1, heads, kv_heads, head_dim);
         cluster_barrier();  // the head's q, k and v, stored by its blocks, visible to all of them
+        trace_phase(2);     // the head's rows projected
     };
     int used;
     const bool known = split_phase<0, 0, true, true>(qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads,
                                                      kv_heads, head_dim, capacity, splits, min_split, early, own,
                                                      used, project);
+    trace_phase(3);  // this block's partial in shared memory
     cluster_barrier();
     if (known) cluster_merge(own, out, n_q, heads, kv_heads, head_dim, splits, used);
     cluster_barrier();

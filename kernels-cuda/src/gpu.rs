@@ -3,7 +3,7 @@
 
 use crate::compile::{compile_all_with, compile_source_with, Source, SOURCES, SWITCHED_SOURCES};
 use crate::profile::{KernelTimes, Profiler};
-use crate::trace::{Mark, TraceState, Tracer, TRACE_CAP};
+use crate::trace::{BlockTimes, Mark, TraceState, Tracer, BLOCK_CAP, BLOCK_WORDS, TRACE_CAP};
 use crate::{CudaError, Result};
 use cudarc::driver::{
     result, sys, CudaContext, CudaEvent, CudaFunction, CudaGraph, CudaModule, CudaSlice,
@@ -117,13 +117,22 @@ fn load_modules(
 /// default (the backbone's 4096; below it the pre-norms take their own).
 const NORM_STATS_MIN_COLS: usize = 4096;
 
-/// NVRTC options of the kernels: with the in-graph trace, its stamps.
-fn trace_defines(tracing: bool) -> &'static [&'static str] {
+/// NVRTC options of the kernels: with the in-graph trace, its stamps (and
+/// with the block trace, its records); the
+/// cluster attention's blocks an SM that its registers must allow
+/// (`FASTSLOW_ATTN_MIN_BLOCKS`, 1: whatever ptxas takes).
+fn kernel_defines(tracing: bool, trace_blocks: bool, attn_min_blocks: u32) -> Vec<String> {
+    let mut defines = Vec::new();
     if tracing {
-        &["-DFASTSLOW_TRACE"]
-    } else {
-        &[]
+        defines.push("-DFASTSLOW_TRACE".to_string());
     }
+    if tracing && trace_blocks {
+        defines.push("-DFASTSLOW_TRACE_BLOCKS".to_string());
+    }
+    if attn_min_blocks > 1 {
+        defines.push(format!("-DFASTSLOW_ATTN_MIN_BLOCKS={attn_min_blocks}"));
+    }
+    defines
 }
 
 /// A clone shares the context, the stream and the kernels;
@@ -141,6 +150,15 @@ pub struct Gpu {
     pub sm_count: usize,
     /// Wall-clock time NVRTC took for all sources (in parallel).
     pub compile_ms: f64,
+    /// The NVRTC defines every source was compiled with (`kernel_defines`).
+    defines: Arc<[String]>,
+    /// The cluster attention's registers allow this many blocks an SM
+    /// (`FASTSLOW_ATTN_MIN_BLOCKS`, 1 to 4; 1 by default).
+    pub attn_min_blocks: u32,
+    /// Most warps of a skinny projection's 8-row blocks (the short grids,
+    /// whose blocks should fit beside the kernel before them while their
+    /// weights stream; `FASTSLOW_SKINNY_WARPS`, 1 to 16; 16 by default).
+    pub skinny_small_warps: usize,
     /// Kernels are launched with programmatic dependent launch (sm_90+,
     /// unless `FASTSLOW_PDL=0`).
     pub pdl: bool,
@@ -301,9 +319,21 @@ impl Gpu {
         }
         let arch = format!("sm_{major}{minor}");
         // A diagnostic: every kernel stamps the time it passed its wait.
-        let tracing = std::env::var("FASTSLOW_CUDA_TRACE").is_ok_and(|v| v == "1");
+        // `blocks`: the block trace too (`crate::trace`).
+        let trace_env = std::env::var("FASTSLOW_CUDA_TRACE");
+        let trace_blocks = trace_env.as_deref() == Ok("blocks");
+        let tracing = trace_blocks || trace_env.as_deref() == Ok("1");
+        // Registers for this many cluster attention blocks an SM (at 4: 128,
+        // so that one fits beside three QKV blocks; not yet timed).
+        let attn_min_blocks = std::env::var("FASTSLOW_ATTN_MIN_BLOCKS")
+            .ok()
+            .and_then(|v| v.parse::<u32>().ok())
+            .unwrap_or(1)
+            .clamp(1, 4);
+        let defines = kernel_defines(tracing, trace_blocks, attn_min_blocks);
         let t0 = std::time::Instant::now();
-        let compiled = compile_all_with(&arch, trace_defines(tracing))?;
+        let defines_ref: Vec<&str> = defines.iter().map(String::as_str).collect();
+        let compiled = compile_all_with(&arch, &defines_ref)?;
         let compile_ms = t0.elapsed().as_secs_f64() * 1e3;
         let mut funcs = HashMap::new();
         let mut modules = Vec::new();
@@ -368,6 +398,11 @@ impl Gpu {
             _ => NORM_STATS_MIN_COLS,
         };
         let early_residual = std::env::var("FASTSLOW_EARLY_RESIDUAL").map_or(true, |v| v != "0");
+        let skinny_small_warps = std::env::var("FASTSLOW_SKINNY_WARPS")
+            .ok()
+            .and_then(|v| v.parse::<usize>().ok())
+            .unwrap_or(16)
+            .clamp(1, 16);
         // Off: its op checks pass, but the expert tick is slower on the H200 (session
         // 11, docs/kernels/linear.md).
         let split_k = std::env::var("FASTSLOW_SPLIT_K").is_ok_and(|v| v == "1");
@@ -377,7 +412,7 @@ impl Gpu {
         let profile = std::env::var("FASTSLOW_CUDA_PROFILE").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads below {self_norm_max_cols} columns, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {}), the QKV projection inside it {}, an entry point a shape {}; per-kernel profile {}, in-graph trace {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads below {self_norm_max_cols} columns, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {}), the QKV projection inside it {}, an entry point a shape {}, registers for {attn_min_blocks} cluster blocks an SM; at most {skinny_small_warps} warps a skinny 8-row block; per-kernel profile {}, in-graph trace {}",
             funcs.len(),
             on_off(pdl),
             on_off(tc_waves),
@@ -405,6 +440,9 @@ impl Gpu {
             arch,
             sm_count,
             compile_ms,
+            defines: defines.into(),
+            attn_min_blocks,
+            skinny_small_warps,
             pdl,
             tc_version,
             tc_waves,
@@ -432,8 +470,14 @@ impl Gpu {
         };
         if tracing {
             let buf = gpu.alloc(8 * (1 + TRACE_CAP))?;
+            let blocks = if trace_blocks {
+                Some(gpu.alloc(8 * BLOCK_WORDS * (1 + BLOCK_CAP))?)
+            } else {
+                None
+            };
             gpu.trace = Some(Arc::new(TraceState {
                 buf,
+                blocks,
                 tracer: Mutex::new(Tracer::default()),
             }));
             let modules = gpu._modules.clone();
@@ -511,10 +555,10 @@ impl Gpu {
     /// benchmark's own, [`BENCH_SOURCES`](crate::BENCH_SOURCES)), for this
     /// handle and the clones made after.
     pub fn load_sources(&mut self, sources: &'static [Source]) -> Result<()> {
-        let defines = trace_defines(self.trace.is_some());
+        let defines: Vec<&str> = self.defines.iter().map(String::as_str).collect();
         let compiled = sources
             .iter()
-            .map(|s| Ok((s, compile_source_with(s, &self.arch, defines)?)))
+            .map(|s| Ok((s, compile_source_with(s, &self.arch, &defines)?)))
             .collect::<Result<Vec<_>>>()?;
         let before = self._modules.len();
         load_modules(&self.ctx, compiled, &mut self.funcs, &mut self._modules)?;
@@ -535,6 +579,14 @@ impl Gpu {
             let mut cap = m.get_global("fastslow_trace_cap", &self.stream)?;
             self.stream
                 .memcpy_htod(&(TRACE_CAP as u64).to_le_bytes(), &mut cap)?;
+            if let Some(blocks) = &t.blocks {
+                let mut ptr = m.get_global("fastslow_blocks", &self.stream)?;
+                self.stream
+                    .memcpy_htod(&blocks.ptr.to_le_bytes(), &mut ptr)?;
+                let mut cap = m.get_global("fastslow_blocks_cap", &self.stream)?;
+                self.stream
+                    .memcpy_htod(&(BLOCK_CAP as u64).to_le_bytes(), &mut cap)?;
+            }
         }
         self.sync()
     }
@@ -544,6 +596,14 @@ impl Gpu {
     /// fresh start.
     pub fn trace_take(&self) -> Option<(KernelTimes, u64)> {
         Some(self.trace.as_ref()?.tracer.lock().unwrap().take())
+    }
+
+    /// The block trace summed since the last call (`None` unless
+    /// `FASTSLOW_CUDA_TRACE=blocks`), and a fresh start.
+    pub fn trace_blocks_take(&self) -> Option<BlockTimes> {
+        let t = self.trace.as_ref()?;
+        t.blocks.as_ref()?;
+        Some(t.tracer.lock().unwrap().take_blocks())
     }
 
     pub fn func(&self, name: &str) -> Result<&CudaFunction> {
@@ -866,6 +926,10 @@ impl Gpu {
             // issued operation: it touches only the trace).
             // SAFETY: the buffer's first 8 bytes.
             unsafe { result::memset_d8_async(t.buf.ptr, 0, 8, self.stream.cu_stream()) }?;
+            if let Some(blocks) = &t.blocks {
+                // SAFETY: the block buffer's count.
+                unsafe { result::memset_d8_async(blocks.ptr, 0, 8, self.stream.cu_stream()) }?;
+            }
             t.tracer.lock().unwrap().begin();
         }
         let start = self
@@ -895,10 +959,30 @@ impl Gpu {
             if n > 0 {
                 self.download(&t.buf, 8, &mut stamps)?;
             }
-            t.tracer
-                .lock()
-                .unwrap()
-                .resolve(&stamps, count[0], f64::from(ms) * 1e6);
+            let records = match &t.blocks {
+                Some(blocks) => {
+                    let mut count = [0u64];
+                    self.download(blocks, 0, &mut count)?;
+                    let n = (count[0] as usize).min(BLOCK_CAP);
+                    let mut words = vec![0u64; n * BLOCK_WORDS];
+                    if n > 0 {
+                        self.download(blocks, 8 * BLOCK_WORDS, &mut words)?;
+                    }
+                    Some(
+                        words
+                            .chunks_exact(BLOCK_WORDS)
+                            .map(|c| <[u64; BLOCK_WORDS]>::try_from(c).unwrap())
+                            .collect::<Vec<_>>(),
+                    )
+                }
+                None => None,
+            };
+            t.tracer.lock().unwrap().resolve(
+                &stamps,
+                count[0],
+                f64::from(ms) * 1e6,
+                records.as_deref(),
+            );
         }
         Ok(ms)
     }

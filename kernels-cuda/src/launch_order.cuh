@@ -19,26 +19,93 @@
 // `fastslow_trace` at ([0]: the count, then the stamps in launch order), so
 // that each kernel's share of a captured tick is the time from its stamp
 // to the next kernel's. One atomic a kernel; nothing without the define.
+// With FASTSLOW_TRACE_BLOCKS too (FASTSLOW_CUDA_TRACE=blocks), the kernels
+// that hold a BlockTrace (below) also write one record a block at its end:
+// when it became resident, passed its wait, two phases of its own
+// (trace_phase), and ended, with its SM and the stamp index of its launch
+// (block 0 publishes it in fastslow_kernel_seq as it stamps).
 #ifdef FASTSLOW_TRACE
 __device__ unsigned long long* fastslow_trace;
 __device__ unsigned long long fastslow_trace_cap;
 #endif
+#ifdef FASTSLOW_TRACE_BLOCKS
+__device__ unsigned long long* fastslow_blocks;  // [8]: the count; then records of 8 words
+__device__ unsigned long long fastslow_blocks_cap;
+__device__ unsigned long long fastslow_kernel_seq;
+// Thread 0's times of this block: resident, past the wait, phases 2 and 3.
+__device__ __forceinline__ unsigned long long* block_phases() {
+    __shared__ unsigned long long t[4];
+    return t;
+}
+#endif
+__device__ __forceinline__ unsigned long long global_timer() {
+    unsigned long long t;
+    asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));
+    return t;
+}
+
 __device__ __forceinline__ void trace_stamp() {
 #ifdef FASTSLOW_TRACE
     if (threadIdx.x == 0 && blockIdx.x == 0 && blockIdx.y == 0 && blockIdx.z == 0 && fastslow_trace != nullptr) {
-        unsigned long long t;
-        asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));
+        const unsigned long long t = global_timer();
         const unsigned long long i = atomicAdd(fastslow_trace, 1ull);
         if (i < fastslow_trace_cap) fastslow_trace[1 + i] = t;
+#ifdef FASTSLOW_TRACE_BLOCKS
+        *reinterpret_cast<volatile unsigned long long*>(&fastslow_kernel_seq) = i;
+#endif
     }
 #endif
 }
+
+// Phase k (1: past the wait; 2, 3: the kernel's own) of this block, by thread 0.
+__device__ __forceinline__ void trace_phase(int k) {
+#ifdef FASTSLOW_TRACE_BLOCKS
+    if (threadIdx.x == 0) block_phases()[k] = global_timer();
+#endif
+}
+
+// Held for a kernel's whole body: its block's record, written as it ends.
+struct BlockTrace {
+    __device__ __forceinline__ BlockTrace() {
+#ifdef FASTSLOW_TRACE_BLOCKS
+        if (threadIdx.x == 0) {
+            unsigned long long* t = block_phases();
+            t[0] = global_timer();
+            t[1] = t[2] = t[3] = 0;
+        }
+#endif
+    }
+    __device__ __forceinline__ ~BlockTrace() {
+#ifdef FASTSLOW_TRACE_BLOCKS
+        if (threadIdx.x == 0 && fastslow_blocks != nullptr) {
+            const unsigned long long end = global_timer();
+            unsigned smid;
+            asm volatile("mov.u32 %0, %%smid;\n" : "=r"(smid));
+            const unsigned long long seq = *reinterpret_cast<volatile unsigned long long*>(&fastslow_kernel_seq);
+            const unsigned long long i = atomicAdd(fastslow_blocks, 1ull);
+            if (i < fastslow_blocks_cap) {
+                const unsigned long long* t = block_phases();
+                unsigned long long* r = fastslow_blocks + 8 * (i + 1);
+                r[0] = t[0];
+                r[1] = t[1];
+                r[2] = t[2];
+                r[3] = t[3];
+                r[4] = end;
+                r[5] = seq;
+                r[6] = smid;
+                r[7] = blockIdx.x + gridDim.x * (blockIdx.y + gridDim.y * blockIdx.z);
+            }
+        }
+#endif
+    }
+};
 
 __device__ __forceinline__ void wait_for_previous_kernel() {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
     asm volatile("griddepcontrol.wait;\n" ::: "memory");
 #endif
     trace_stamp();
+    trace_phase(1);
 }
 
 __device__ __forceinline__ void allow_next_kernel() {

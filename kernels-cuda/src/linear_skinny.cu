@@ -514,6 +514,7 @@ template <bool SWIGLU>
 __device__ __forceinline__ void skinny_dispatch(const __half* x, const __half* w, const __half* bias, __half* out,
                                                 int n, int K, int rows, int epi) {
     __shared__ __align__(16) float red[SK_MAX_WARPS * SK_MAX_ROWS * SK_RED_STRIDE];
+    const BlockTrace block_trace;
     // Small configuration (8 rows a block) iff the grid has a block for each of them.
     const bool small = gridDim.x >= (unsigned)((rows + 7) / 8);
     prefetch_first_rows<SWIGLU>(w, K, rows, small ? 8 : (SWIGLU ? 16 : 32));
@@ -538,6 +539,7 @@ __device__ __forceinline__ void skinny_normed_dispatch(const __half* x, const __
                                                        __half* out, int n, int K, int rows, int epi,
                                                        const __half* norm_w, float eps) {
     __shared__ __align__(16) float red[SK_MAX_WARPS * SK_MAX_ROWS * SK_RED_STRIDE];
+    const BlockTrace block_trace;
     extern __shared__ __align__(16) __half sk_norm_rows[];
     const bool small = gridDim.x >= (unsigned)((rows + 7) / 8);
     prefetch_first_rows<SWIGLU>(w, K, rows, small ? 8 : (SWIGLU ? 16 : 32));
@@ -563,6 +565,7 @@ __device__ __forceinline__ void skinny_carry_dispatch(const __half* x, const __h
                                                       int rows, int epi, const __half* gamma, float* ss_part,
                                                       int parts, float eps) {
     __shared__ __align__(16) float red[SK_MAX_WARPS * SK_MAX_ROWS * SK_RED_STRIDE];
+    const BlockTrace block_trace;
     __shared__ float sq[STATS ? 16 * SK_MAX_ROWS : 1];
     __shared__ float inv[16];
     __shared__ float ssw[PRE ? SK_MAX_WARPS * 16 : 1];

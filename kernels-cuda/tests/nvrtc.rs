@@ -66,6 +66,53 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
             Err(e) => failures.push(format!("with FASTSLOW_TRACE: {e}")),
         }
     }
+    // The block trace's build (FASTSLOW_CUDA_TRACE=blocks) of the sources
+    // that write its records (the projections and the expert attention;
+    // the others only hold its unused variables), on sm_90, with
+    // FASTSLOW_ATTN_MIN_BLOCKS=4 beside it (one compile of the expert
+    // attention fewer): the cluster attention's launch bounds then ask
+    // ptxas for four blocks an SM.
+    let block_traced: Vec<_> = SOURCES
+        .iter()
+        .filter(|s| ["linear_skinny.cu", "expert_attention.cu"].contains(&s.name))
+        .collect::<Vec<_>>()
+        .par_iter()
+        .map(|&src| {
+            let defines = [
+                "-DFASTSLOW_TRACE",
+                "-DFASTSLOW_TRACE_BLOCKS",
+                "-DFASTSLOW_ATTN_MIN_BLOCKS=4",
+            ];
+            (src, compile_source_with(src, "sm_90", &defines))
+        })
+        .collect();
+    for (src, result) in block_traced {
+        match result {
+            Ok(ptx) => {
+                let text = ptx.to_src();
+                if !text.contains("fastslow_blocks") {
+                    failures.push(format!(
+                        "{} for sm_90 with FASTSLOW_TRACE_BLOCKS: no block record in the PTX",
+                        src.name
+                    ));
+                }
+                let cluster = text
+                    .split(".entry ")
+                    .find(|e| e.starts_with("expert_attention_cluster_f16("));
+                if src.name == "expert_attention.cu"
+                    && !cluster.is_some_and(|e| e.contains(".minnctapersm 4"))
+                {
+                    failures.push(
+                        "expert_attention.cu with FASTSLOW_ATTN_MIN_BLOCKS=4: no .minnctapersm 4 on the cluster kernel"
+                            .to_string(),
+                    );
+                }
+            }
+            Err(e) => failures.push(format!(
+                "with FASTSLOW_TRACE_BLOCKS and FASTSLOW_ATTN_MIN_BLOCKS=4: {e}"
+            )),
+        }
+    }
     for (arch, src, result) in compiled {
         match result {
             Ok(ptx) => {

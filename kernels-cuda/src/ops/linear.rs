@@ -162,7 +162,8 @@ fn skinny_cfg(
         )
     };
     let k_steps = in_f.div_ceil(32);
-    let warps = k_steps.div_ceil(k_steps_per_warp).clamp(1, 16);
+    let most = if big { 16 } else { gpu.skinny_small_warps };
+    let warps = k_steps.div_ceil(k_steps_per_warp).clamp(1, most);
     LaunchConfig {
         grid_dim: (blocks.clamp(1, i32::MAX as usize) as u32, 1, 1),
         block_dim: (32 * warps as u32, 1, 1),
