@@ -579,8 +579,11 @@ impl Gpu {
             let mut cap = m.get_global("fastslow_trace_cap", &self.stream)?;
             self.stream
                 .memcpy_htod(&(TRACE_CAP as u64).to_le_bytes(), &mut cap)?;
-            if let Some(blocks) = &t.blocks {
-                let mut ptr = m.get_global("fastslow_blocks", &self.stream)?;
+            // Only the modules whose kernels write block records may keep
+            // the variables (NVRTC drops unused ones).
+            if let (Some(blocks), Ok(mut ptr)) =
+                (&t.blocks, m.get_global("fastslow_blocks", &self.stream))
+            {
                 self.stream
                     .memcpy_htod(&blocks.ptr.to_le_bytes(), &mut ptr)?;
                 let mut cap = m.get_global("fastslow_blocks_cap", &self.stream)?;
