@@ -131,6 +131,7 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
                 attend_slice<D, SK>(acc, qa, ks + wk * SK * (D + PAD), vs + wk * SK * (D + PAD),
                                     fa < rows ? lim : -1, fb < rows ? lim : -1, qk_scale);
             __syncthreads();
+            trace_phase_once(2);  // block trace: the first tile attended (the queries in)
         }
 
         // An empty range leaves m = -inf, l = 0, o = 0: the neutral partial.
@@ -456,11 +457,12 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS, FASTSLOW_ATTN_MIN_BLOC
     const bool known = split_phase<0, 0, true>(qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads, kv_heads,
                                                head_dim, capacity, splits, min_split, early, own, used,
                                                ordered_kernel_entry);
-    trace_phase(2);  // this block's partial in shared memory
+    trace_phase(3);  // block trace: this block's partial in shared memory
     // Every block of the cluster reaches both barriers, whatever it did.
     cluster_barrier();
-    trace_phase(3);  // the cluster's partials all there
+    trace_phase(4);  // the cluster's partials all there
     if (known) cluster_merge(own, out, n_q, heads, kv_heads, head_dim, splits, used);
+    trace_phase(5);  // this block's share merged and stored
     cluster_barrier();
 #endif
 }
@@ -597,7 +599,7 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS)
         ordered_kernel_entry();
         qkv_project(ws, hs, x, gamma, eps, qkv, n_q, in_f, t0, t1, heads, kv_heads, head_dim);
         cluster_barrier();  // the head's q, k and v, stored by its blocks, visible to all of them
-        trace_phase(2);     // the head's rows projected
+        trace_phase(2);     // block trace: the head's rows projected
     };
     int used;
     const bool known = split_phase<0, 0, true, true>(qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads,
@@ -605,7 +607,9 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS)
                                                      used, project);
     trace_phase(3);  // this block's partial in shared memory
     cluster_barrier();
+    trace_phase(4);
     if (known) cluster_merge(own, out, n_q, heads, kv_heads, head_dim, splits, used);
+    trace_phase(5);
     cluster_barrier();
 #endif
 }

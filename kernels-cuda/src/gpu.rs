@@ -3,7 +3,9 @@
 
 use crate::compile::{compile_all_with, compile_source_with, Source, SOURCES, SWITCHED_SOURCES};
 use crate::profile::{KernelTimes, Profiler};
-use crate::trace::{BlockTimes, Mark, TraceState, Tracer, BLOCK_CAP, BLOCK_WORDS, TRACE_CAP};
+use crate::trace::{
+    BlockTimes, Mark, TraceState, Tracer, BLOCKS_PER_LAUNCH, BLOCK_LAUNCHES, BLOCK_WORDS, TRACE_CAP,
+};
 use crate::{CudaError, Result};
 use cudarc::driver::{
     result, sys, CudaContext, CudaEvent, CudaFunction, CudaGraph, CudaModule, CudaSlice,
@@ -471,7 +473,7 @@ impl Gpu {
         if tracing {
             let buf = gpu.alloc(8 * (1 + TRACE_CAP))?;
             let blocks = if trace_blocks {
-                Some(gpu.alloc(8 * BLOCK_WORDS * (1 + BLOCK_CAP))?)
+                Some(gpu.alloc(8 * BLOCK_WORDS * BLOCK_LAUNCHES * BLOCKS_PER_LAUNCH)?)
             } else {
                 None
             };
@@ -586,9 +588,12 @@ impl Gpu {
             {
                 self.stream
                     .memcpy_htod(&blocks.ptr.to_le_bytes(), &mut ptr)?;
-                let mut cap = m.get_global("fastslow_blocks_cap", &self.stream)?;
+                let mut per = m.get_global("fastslow_blocks_per_launch", &self.stream)?;
                 self.stream
-                    .memcpy_htod(&(BLOCK_CAP as u64).to_le_bytes(), &mut cap)?;
+                    .memcpy_htod(&(BLOCKS_PER_LAUNCH as u64).to_le_bytes(), &mut per)?;
+                let mut launches = m.get_global("fastslow_blocks_launches", &self.stream)?;
+                self.stream
+                    .memcpy_htod(&(BLOCK_LAUNCHES as u64).to_le_bytes(), &mut launches)?;
             }
         }
         self.sync()
@@ -930,8 +935,11 @@ impl Gpu {
             // SAFETY: the buffer's first 8 bytes.
             unsafe { result::memset_d8_async(t.buf.ptr, 0, 8, self.stream.cu_stream()) }?;
             if let Some(blocks) = &t.blocks {
-                // SAFETY: the block buffer's count.
-                unsafe { result::memset_d8_async(blocks.ptr, 0, 8, self.stream.cu_stream()) }?;
+                // No records: the run's blocks write theirs into zeros.
+                // SAFETY: the whole block buffer.
+                unsafe {
+                    result::memset_d8_async(blocks.ptr, 0, blocks.bytes, self.stream.cu_stream())
+                }?;
             }
             t.tracer.lock().unwrap().begin();
         }
@@ -964,12 +972,10 @@ impl Gpu {
             }
             let records = match &t.blocks {
                 Some(blocks) => {
-                    let mut count = [0u64];
-                    self.download(blocks, 0, &mut count)?;
-                    let n = (count[0] as usize).min(BLOCK_CAP);
-                    let mut words = vec![0u64; n * BLOCK_WORDS];
-                    if n > 0 {
-                        self.download(blocks, 8 * BLOCK_WORDS, &mut words)?;
+                    let launches = (count[0] as usize).min(BLOCK_LAUNCHES);
+                    let mut words = vec![0u64; launches * BLOCKS_PER_LAUNCH * BLOCK_WORDS];
+                    if launches > 0 {
+                        self.download(blocks, 0, &mut words)?;
                     }
                     Some(
                         words

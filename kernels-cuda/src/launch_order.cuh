@@ -20,21 +20,25 @@
 // that each kernel's share of a captured tick is the time from its stamp
 // to the next kernel's. One atomic a kernel; nothing without the define.
 // With FASTSLOW_TRACE_BLOCKS too (FASTSLOW_CUDA_TRACE=blocks), the kernels
-// that hold a BlockTrace (below) also write one record a block at its end:
-// when it became resident, passed its wait, two phases of its own
-// (trace_phase), and ended, with its SM and the stamp index of its launch
-// (block 0 publishes it in fastslow_kernel_seq as it stamps).
+// that hold a BlockTrace (below) also write one record a block as it ends:
+// when it became resident, passed its wait, reached four phases of its own
+// (trace_phase 2 to 5, 0 where not reached), and ended, with its SM. Block
+// 0 publishes its launch's stamp index in fastslow_kernel_seq as it stamps;
+// each block writes its record at slot (that index, its block index), so
+// no block takes an atomic for it (a block past fastslow_blocks_per_launch,
+// or a launch past fastslow_blocks_launches, writes none).
 #ifdef FASTSLOW_TRACE
 __device__ unsigned long long* fastslow_trace;
 __device__ unsigned long long fastslow_trace_cap;
 #endif
 #ifdef FASTSLOW_TRACE_BLOCKS
-__device__ unsigned long long* fastslow_blocks;  // [8]: the count; then records of 8 words
-__device__ unsigned long long fastslow_blocks_cap;
+__device__ unsigned long long* fastslow_blocks;  // records of 8 words
+__device__ unsigned long long fastslow_blocks_per_launch;
+__device__ unsigned long long fastslow_blocks_launches;
 __device__ unsigned long long fastslow_kernel_seq;
-// Thread 0's times of this block: resident, past the wait, phases 2 and 3.
+// Thread 0's times of this block: resident, past the wait, phases 2 to 5.
 __device__ __forceinline__ unsigned long long* block_phases() {
-    __shared__ unsigned long long t[4];
+    __shared__ unsigned long long t[6];
     return t;
 }
 #endif
@@ -57,10 +61,17 @@ __device__ __forceinline__ void trace_stamp() {
 #endif
 }
 
-// Phase k (1: past the wait; 2, 3: the kernel's own) of this block, by thread 0.
+// Phase k (1: past the wait; 2 to 5: the kernel's own) of this block, by thread 0.
 __device__ __forceinline__ void trace_phase(int k) {
 #ifdef FASTSLOW_TRACE_BLOCKS
     if (threadIdx.x == 0) block_phases()[k] = global_timer();
+#endif
+}
+
+// Phase k unless this block has reached it already.
+__device__ __forceinline__ void trace_phase_once(int k) {
+#ifdef FASTSLOW_TRACE_BLOCKS
+    if (threadIdx.x == 0 && block_phases()[k] == 0) block_phases()[k] = global_timer();
 #endif
 }
 
@@ -71,7 +82,7 @@ struct BlockTrace {
         if (threadIdx.x == 0) {
             unsigned long long* t = block_phases();
             t[0] = global_timer();
-            t[1] = t[2] = t[3] = 0;
+            t[1] = t[2] = t[3] = t[4] = t[5] = 0;
         }
 #endif
     }
@@ -82,18 +93,14 @@ struct BlockTrace {
             unsigned smid;
             asm volatile("mov.u32 %0, %%smid;\n" : "=r"(smid));
             const unsigned long long seq = *reinterpret_cast<volatile unsigned long long*>(&fastslow_kernel_seq);
-            const unsigned long long i = atomicAdd(fastslow_blocks, 1ull);
-            if (i < fastslow_blocks_cap) {
+            const unsigned long long b = blockIdx.x + gridDim.x * (blockIdx.y + gridDim.y * blockIdx.z);
+            if (seq < fastslow_blocks_launches && b < fastslow_blocks_per_launch) {
                 const unsigned long long* t = block_phases();
-                unsigned long long* r = fastslow_blocks + 8 * (i + 1);
-                r[0] = t[0];
-                r[1] = t[1];
-                r[2] = t[2];
-                r[3] = t[3];
-                r[4] = end;
-                r[5] = seq;
-                r[6] = smid;
-                r[7] = blockIdx.x + gridDim.x * (blockIdx.y + gridDim.y * blockIdx.z);
+                unsigned long long* r = fastslow_blocks + 8 * (seq * fastslow_blocks_per_launch + b);
+#pragma unroll
+                for (int k = 0; k < 6; ++k) r[k] = t[k];
+                r[6] = end;
+                r[7] = smid;
             }
         }
 #endif

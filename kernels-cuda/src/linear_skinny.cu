@@ -371,6 +371,7 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
         }
     }
 
+    trace_phase(2);  // block trace: warp 0's loads and mma done
     if constexpr (SELF) {
         // The quad's four lanes hold the same two tokens: their sum is the warp's.
 #pragma unroll
@@ -394,6 +395,7 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
         r1[g + 8] = acc[i][3];
     }
     __syncthreads();
+    trace_phase(3);  // every warp's sums in shared memory
     const int ntok = min(16, n - t0);
     if constexpr (SPLIT) {
         split_epilogue(bias, out, rows, epi, t0, rb, ntok, nw, red, sk);
@@ -433,6 +435,7 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
             }
         }
     }
+    trace_phase(4);  // thread 0's outputs stored
     if constexpr (STATS) {
         // The row block's sum of squares per token, in a fixed order.
         __syncthreads();

@@ -23,14 +23,15 @@
 //!
 //! `FASTSLOW_CUDA_TRACE=blocks` adds the block trace (`FASTSLOW_TRACE_BLOCKS`):
 //! every block of the kernels that hold a `BlockTrace` (the skinny
-//! projections and the expert attention) writes a record as it ends: when
-//! it became resident, passed its wait, reached its two own phases, ended,
-//! and which launch it belongs to (the stamp index its block 0 published).
+//! projections and the expert attention) writes a record as it ends, at
+//! the slot of its launch (the stamp index its block 0 published) and its
+//! block: when it became resident, passed its wait, reached its four own
+//! phases, and ended.
 //! [`BlockTimes`] puts each launch's blocks against its stamp: how many were
 //! resident before it (their pre-wait work overlapped the kernel before),
 //! when the last one arrived, when the median and the last one ended, and
 //! how long from the last end to the next kernel's stamp (the boundary).
-//! It perturbs more than the stamps: one more atomic a block, at its end.
+//! It perturbs more than the stamps: a few stores a block, at its end.
 
 use crate::profile::KernelTimes;
 use crate::DevBuf;
@@ -39,12 +40,14 @@ use std::sync::Mutex;
 /// Stamps the buffer holds (a tick is about 240 kernels, an append 200).
 pub(crate) const TRACE_CAP: usize = 1 << 16;
 
-/// Block records the block trace's buffer holds (a tick writes about 90,000).
-pub(crate) const BLOCK_CAP: usize = 1 << 18;
+/// The block trace's slots: launches of a run and blocks of a launch that
+/// get a record (a tick is about 170 launches, an append 200; the expert's
+/// grids are at most 384 blocks, the append's 688).
+pub(crate) const BLOCK_LAUNCHES: usize = 256;
+pub(crate) const BLOCKS_PER_LAUNCH: usize = 1024;
 
-/// Words of a block record (`launch_order.cuh`'s `BlockTrace`): resident,
-/// past the wait, phase 2, phase 3 (0: not reached), end, the launch's
-/// stamp index, the SM, the block's linear index.
+/// Words of a block record (`launch_order.cuh`'s `BlockTrace`): resident
+/// (0: no record), past the wait, phases 2 to 5 (0: not reached), end, SM.
 pub(crate) const BLOCK_WORDS: usize = 8;
 
 /// The block trace of the timed runs since it was last taken, a row for
@@ -77,68 +80,68 @@ pub struct BlockRow {
     /// that had a next kernel.
     pub boundary_ns: f64,
     pub boundary_launches: u64,
-    /// The median block's phases 2 and 3, and the launches that had them.
-    pub phase2_ns: f64,
-    pub phase3_ns: f64,
-    pub phase_launches: u64,
+    /// The median over the blocks that reached it of phases 2 to 5, and
+    /// the launches where any block did.
+    pub phase_ns: [f64; 4],
+    pub phase_launches: [u64; 4],
 }
 
 impl BlockTimes {
     /// The rows as a table, microseconds from each launch's stamp, means
-    /// over its launches (phases: the expert attention's, `BlockTrace`'s
-    /// 2 and 3 in expert_attention.cu).
+    /// over its launches (each kernel's phases: where its `trace_phase`
+    /// calls are, linear_skinny.cu and expert_attention.cu).
     pub fn table(&self) -> String {
         let us = |ns: f64, n: u64| ns / n.max(1) as f64 * 1e-3;
         let mut out = format!(
-            "  block trace (FASTSLOW_CUDA_TRACE=blocks), {} runs; us from each launch's stamp (its block 0 past the wait), mean of its launches:\n  {:<46} {:>8} {:>9} {:>7} {:>10} {:>10} {:>9} {:>10} {:>15}\n",
+            "  block trace (FASTSLOW_CUDA_TRACE=blocks), {} runs; us from each launch's stamp (its block 0 past the wait), mean of its launches:\n  {:<46} {:>8} {:>9} {:>7} {:>8} {:>27} {:>10} {:>9} {:>8}\n",
             self.runs,
             "kernel",
             "launches",
             "recorded",
             "early",
             "last in",
+            "median phases 2 / 3 / 4 / 5",
             "median end",
             "last end",
-            "to next",
-            "phases 2 / 3"
+            "to next"
         );
         for r in &self.rows {
-            let phases = if r.phase_launches > 0 {
-                format!(
-                    "{:.2} / {:.2}",
-                    us(r.phase2_ns, r.phase_launches),
-                    us(r.phase3_ns, r.phase_launches)
-                )
-            } else {
-                "-".into()
-            };
+            let phases: Vec<String> = (0..4)
+                .map(|k| {
+                    if r.phase_launches[k] > 0 {
+                        format!("{:.2}", us(r.phase_ns[k], r.phase_launches[k]))
+                    } else {
+                        "-".into()
+                    }
+                })
+                .collect();
             out += &format!(
-                "  {:<46} {:>8} {:>8.0}% {:>6.0}% {:>10.2} {:>10.2} {:>9.2} {:>10.2} {:>15}\n",
+                "  {:<46} {:>8} {:>8.0}% {:>6.0}% {:>8.2} {:>27} {:>10.2} {:>9.2} {:>8.2}\n",
                 r.label,
                 r.launches,
                 100.0 * r.blocks as f64 / r.grid_blocks.max(1) as f64,
                 100.0 * r.early as f64 / r.blocks.max(1) as f64,
                 us(r.last_entry_ns, r.launches),
+                phases.join(" / "),
                 us(r.median_end_ns, r.launches),
                 us(r.last_end_ns, r.launches),
                 us(r.boundary_ns, r.boundary_launches),
-                phases
             );
         }
         out.pop();
         out
     }
 
-    /// One run's records against its launches and stamps.
+    /// One run's records (`[launch][block]`, [`BLOCKS_PER_LAUNCH`] a launch)
+    /// against its launches and stamps.
     pub(crate) fn add_run(&mut self, run: &[Mark], stamps: &[u64], records: &[[u64; BLOCK_WORDS]]) {
         let n = run.len().min(stamps.len());
-        let mut by_launch: Vec<Vec<&[u64; BLOCK_WORDS]>> = vec![Vec::new(); n];
-        for r in records {
-            if let Some(v) = by_launch.get_mut(r[5] as usize) {
-                v.push(r);
-            }
-        }
-        for (j, recs) in by_launch.iter().enumerate() {
+        let median = |mut v: Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        for (j, launch) in records.chunks(BLOCKS_PER_LAUNCH).enumerate().take(n) {
+            let recs: Vec<&[u64; BLOCK_WORDS]> = launch.iter().filter(|r| r[0] != 0).collect();
             if recs.is_empty() {
                 continue;
             }
@@ -146,13 +149,9 @@ impl BlockTimes {
             let label = format!("{kernel} {x}x{y}x{z}");
             let at = stamps[j] as f64;
             let rel = |t: u64| t as f64 - at;
-            let median = |mut v: Vec<f64>| {
-                v.sort_by(f64::total_cmp);
-                v[v.len() / 2]
-            };
-            let ends: Vec<f64> = recs.iter().map(|r| rel(r[4])).collect();
+            let ends: Vec<f64> = recs.iter().map(|r| rel(r[6])).collect();
             let last_end = ends.iter().copied().fold(f64::MIN, f64::max);
-            let row = match self.rows.iter_mut().position(|r| r.label == label) {
+            let row = match self.rows.iter().position(|r| r.label == label) {
                 Some(i) => &mut self.rows[i],
                 None => {
                     self.rows.push(BlockRow {
@@ -173,11 +172,16 @@ impl BlockTimes {
                 row.boundary_ns += stamps[j + 1] as f64 - at - last_end;
                 row.boundary_launches += 1;
             }
-            let phased: Vec<_> = recs.iter().filter(|r| r[2] != 0 && r[3] != 0).collect();
-            if !phased.is_empty() {
-                row.phase2_ns += median(phased.iter().map(|r| rel(r[2])).collect());
-                row.phase3_ns += median(phased.iter().map(|r| rel(r[3])).collect());
-                row.phase_launches += 1;
+            for k in 0..4 {
+                let reached: Vec<f64> = recs
+                    .iter()
+                    .filter(|r| r[2 + k] != 0)
+                    .map(|r| rel(r[2 + k]))
+                    .collect();
+                if !reached.is_empty() {
+                    row.phase_ns[k] += median(reached);
+                    row.phase_launches[k] += 1;
+                }
             }
         }
         self.runs += 1;
@@ -192,8 +196,9 @@ pub(crate) type Mark = (&'static str, (u32, u32, u32));
 pub(crate) struct TraceState {
     /// `[count, stamp 0, stamp 1, ...]`, u64 each.
     pub buf: DevBuf,
-    /// With the block trace: `[count, 7 words unused, record 0, ...]`
-    /// (`fastslow_blocks`, [`BLOCK_WORDS`] u64 a record).
+    /// With the block trace: [`BLOCK_LAUNCHES`] x [`BLOCKS_PER_LAUNCH`]
+    /// records of [`BLOCK_WORDS`] u64 (`fastslow_blocks`), zeroed before
+    /// each timed run.
     pub blocks: Option<DevBuf>,
     pub tracer: Mutex<Tracer>,
 }
@@ -325,16 +330,14 @@ mod tests {
         t.begin();
         t.launched(("a", (2, 1, 1)), false);
         t.launched(("b", (3, 1, 1)), false);
-        // a: stamps at 1000; its two blocks resident at 900 (early) and
+        // a: stamp at 1000; its two blocks resident at 900 (early) and
         // 1100, ending at 1500 and 1700. b: stamp 2000, one of its three
-        // blocks recorded, with phases.
-        let rec = |entry, wait, p2, p3, end, seq| [entry, wait, p2, p3, end, seq, 0, 0];
-        let records = [
-            rec(900, 1000, 0, 0, 1500, 0),
-            rec(1100, 1100, 0, 0, 1700, 0),
-            rec(1900, 2000, 2100, 2200, 2500, 1),
-            rec(5, 5, 5, 5, 5, 7), // no such launch: dropped
-        ];
+        // blocks recorded, with phases 2 and 3.
+        let rec = |entry, wait, p2, p3, end| [entry, wait, p2, p3, 0, 0, end, 0];
+        let mut records = vec![[0u64; BLOCK_WORDS]; 2 * BLOCKS_PER_LAUNCH];
+        records[0] = rec(900, 1000, 0, 0, 1500);
+        records[1] = rec(1100, 1100, 0, 0, 1700);
+        records[BLOCKS_PER_LAUNCH + 2] = rec(1900, 2000, 2100, 2200, 2500);
         t.resolve(&[1000, 2000], 2, 5000.0, Some(&records));
         let b = t.take_blocks();
         assert_eq!(b.runs, 1);
@@ -353,19 +356,16 @@ mod tests {
             (a.last_entry_ns, a.median_end_ns, a.last_end_ns),
             (100.0, 700.0, 700.0)
         );
-        assert_eq!(
-            (a.boundary_ns, a.boundary_launches, a.phase_launches),
-            (300.0, 1, 0)
-        );
+        assert_eq!((a.boundary_ns, a.boundary_launches), (300.0, 1));
+        assert_eq!(a.phase_launches, [0; 4]);
         let bb = &b.rows[1];
         assert_eq!(
             (bb.grid_blocks, bb.blocks, bb.early, bb.boundary_launches),
             (3, 1, 1, 0)
         );
-        assert_eq!(
-            (bb.phase2_ns, bb.phase3_ns, bb.last_end_ns),
-            (100.0, 200.0, 500.0)
-        );
+        assert_eq!(bb.phase_ns, [100.0, 200.0, 0.0, 0.0]);
+        assert_eq!(bb.phase_launches, [1, 1, 0, 0]);
+        assert_eq!(bb.last_end_ns, 500.0);
     }
 
     #[test]
