@@ -475,28 +475,27 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS, FASTSLOW_ATTN_MIN_BLOC
 // head g's cluster computes exactly the columns its attention reads (the
 // group's query heads, key head g and value head g: (group + 2) head_dim
 // rows of Wqkv), each of its nb = splits + 1 blocks an even share of their
-// 8-row tiles. The weights are constant, so every block copies its rows
-// (48 KB for the expert: 384 rows / 8 blocks x 512) into shared memory
-// *before* waiting for the kernel before, beside its early cache tile: the
+// 8-row tiles. The weights are constant, so every block starts its rows
+// (48 KB for the expert: 384 rows / 8 blocks x 512) towards L2 *before*
+// waiting for the kernel before, beside its early cache tile: the
 // projection's DRAM stream overlaps the previous kernel, and the layer has
 // one launch and one dependent round trip fewer. After the wait: x
 // through L2, normalized into shared memory (one warp a token), the
-// block's rows by mma.sync (A = the 16 normalized rows, B = the weight
-// rows, both by ldmatrix; each warp its 8-row tiles), rounded once to fp16
-// and stored into qkv (global, as the projection kernel would), a cluster
-// barrier (release / acquire: the head's q, k and v visible to its
+// block's rows by mma.sync (A = the 16 normalized rows from shared memory,
+// B = the weight rows from L2, each lane 16 bytes of a row a k-step as the
+// skinny projections load them; each warp its 8-row tiles), rounded once
+// to fp16 and stored into qkv (global, as the projection kernel would), a
+// cluster barrier (release / acquire: the head's q, k and v visible to its
 // blocks), and the attention reads them through L2. qkv is this launch's
 // output as well as its input: never read through the non-coherent path.
+// (v1, session 22, copied the weight rows into shared memory before the
+// wait: 110 KB a block, two an SM, and not all of the 32 clusters fit at
+// once: the block trace of session 23 showed a second wave, 14 us late.)
 //
 // Dynamic shared memory (the host sizes it, qkv_smem_bytes in
-// ops/attention.rs): 16 normalized rows, then the block's weight rows, each
-// in_f + 8 halves (row stride 16 bytes past a multiple of 128: the 8 rows
-// of an ldmatrix hit distinct banks). in_f % 32 == 0 (two k16 steps an
-// ldmatrix), 16-byte aligned x, gamma and Wqkv (the host checks both).
-
-__device__ __forceinline__ void cp_async_commit_group() { asm volatile("cp.async.commit_group;\n" ::: "memory"); }
-// Waits for every committed group; later uncommitted copies (the early cache tile) may still fly.
-__device__ __forceinline__ void cp_async_wait_committed() { asm volatile("cp.async.wait_group 0;\n" ::: "memory"); }
+// ops/attention.rs): the 16 normalized rows, each in_f + 8 halves.
+// in_f % 32 == 0 (a k-step), 16-byte aligned x, gamma and Wqkv (the host
+// checks both).
 
 // Wqkv row (= qkv column) of row j of kv head kvh's [query heads of its group; key head; value head].
 __device__ __forceinline__ int head_row(int j, int kvh, int heads, int kv_heads, int head_dim) {
@@ -513,22 +512,24 @@ __device__ __forceinline__ void qkv_tiles(int heads, int kv_heads, int head_dim,
     t1 = (r + 1) * tiles / nb;
 }
 
-// Before the wait: the block's weight rows into ws (one committed cp.async group).
-__device__ __forceinline__ void qkv_weights_to_shared(__half* ws, const __half* __restrict__ wqkv, int in_f, int t0,
-                                                      int t1, int heads, int kv_heads, int head_dim) {
-    const int ldw = in_f + 8, units = in_f / 8, n = (t1 - t0) * 8 * units;
-    for (int c = threadIdx.x; c < n; c += ATT_THREADS) {
-        const int j = c / units, u = c % units;
-        const int row = head_row(t0 * 8 + j, blockIdx.y, heads, kv_heads, head_dim);
-        cp_async16(ws + j * ldw + u * 8, wqkv + (size_t)row * in_f + u * 8, true);
-    }
-    cp_async_commit_group();
+// Before the wait: the block's weight rows towards L2 (a hint: the rows are
+// constant), each 8-row tile contiguous in Wqkv.
+__device__ __forceinline__ void qkv_weights_to_l2(const __half* __restrict__ wqkv, int in_f, int t0, int t1,
+                                                  int heads, int kv_heads, int head_dim) {
+    for (int t = t0; t < t1; ++t)
+        prefetch_l2(wqkv + (size_t)head_row(t * 8, blockIdx.y, heads, kv_heads, head_dim) * in_f,
+                    8ull * in_f * 2);
 }
 
+// k-steps (32 columns) of weights a lane has in flight: the expert's 512
+// columns in two batches (16 spilled: ptxas took 168 registers).
+#define QKV_BATCH 8
+
 // After the wait: the block's columns of qkv for the n_q rows of x.
-__device__ __forceinline__ void qkv_project(const __half* ws, __half* hs, const __half* __restrict__ x,
-                                            const __half* __restrict__ gamma, float eps, __half* qkv, int n_q,
-                                            int in_f, int t0, int t1, int heads, int kv_heads, int head_dim) {
+__device__ __forceinline__ void qkv_project(__half* hs, const __half* __restrict__ x,
+                                            const __half* __restrict__ gamma, const __half* __restrict__ wqkv,
+                                            float eps, __half* qkv, int n_q, int in_f, int t0, int t1, int heads,
+                                            int kv_heads, int head_dim) {
     const int ldw = in_f + 8, lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
     // hs[t] = gamma * half(x[t] * rsqrt(mean(x[t]^2) + eps)); rows n_q..15 zero.
     for (int t = warp; t < 16; t += ATT_WARPS) {
@@ -551,31 +552,46 @@ __device__ __forceinline__ void qkv_project(const __half* ws, __half* hs, const 
             *reinterpret_cast<uint4*>(hr + k) = norm8(*reinterpret_cast<const uint4*>(hr + k),
                                                       *reinterpret_cast<const uint4*>(gamma + k), inv);
     }
-    cp_async_wait_committed();  // this thread's weight copies
-    __syncthreads();            // everyone's, and hs
+    __syncthreads();  // hs
     const Lane ln;
     const size_t width = (size_t)(heads + 2 * kv_heads) * head_dim;
     for (int nt = warp; nt < t1 - t0; nt += ATT_WARPS) {
-        // Two accumulators (even and odd k16 steps): half the dependent chain.
-        float c0[4] = {0.f, 0.f, 0.f, 0.f}, c1[4] = {0.f, 0.f, 0.f, 0.f};
-        const __half* wt = ws + nt * 8 * ldw;
-        for (int k = 0; k < in_f; k += 32) {
-            unsigned a0[4], a1[4], b[4];
-            // A: rows lane % 16, columns k (+ 8 for lanes 16..31); the next k16 step 16 further.
-            ldsm_x4(a0, hs + (lane & 15) * ldw + k + (lane >> 4) * 8);
-            ldsm_x4(a1, hs + (lane & 15) * ldw + k + 16 + (lane >> 4) * 8);
-            // B: the tile's 8 rows at columns k, k + 8, k + 16, k + 24 (matrix `mat`).
-            ldsm_x4(b, wt + ln.mrow * ldw + k + ln.mat * 8);
-            mma16816(c0, a0, b[0], b[1]);
-            mma16816(c1, a1, b[2], b[3]);
+        // As the skinny projections: lane (g, q) takes 8 consecutive columns
+        // of weight row g of the tile and of tokens g and g + 8 a k-step, in
+        // the same order for A and B (a dot product does not mind which
+        // column is which mma slot): one 16-byte load a row and k-step.
+        const __half* wr = wqkv + (size_t)head_row((t0 + nt) * 8 + ln.g, blockIdx.y, heads, kv_heads, head_dim) * in_f;
+        const __half* xa = hs + ln.g * ldw;
+        const __half* xb = hs + (ln.g + 8) * ldw;
+        // Two accumulators (each k-step's two halves): half the dependent chain.
+        float c[4] = {0.f, 0.f, 0.f, 0.f}, d[4] = {0.f, 0.f, 0.f, 0.f};
+        for (int k0 = 0; k0 < in_f; k0 += 32 * QKV_BATCH) {
+            uint4 wv[QKV_BATCH];
+#pragma unroll
+            for (int u = 0; u < QKV_BATCH; ++u) {
+                const int k = k0 + u * 32 + ln.q * 8;
+                wv[u] = k < in_f ? __ldg(reinterpret_cast<const uint4*>(wr + k)) : make_uint4(0, 0, 0, 0);
+            }
+#pragma unroll
+            for (int u = 0; u < QKV_BATCH; ++u) {
+                const int k = k0 + u * 32 + ln.q * 8;
+                if (k >= in_f) break;
+                const uint4 a = *reinterpret_cast<const uint4*>(xa + k);
+                const uint4 b = *reinterpret_cast<const uint4*>(xb + k);
+                const unsigned lo[4] = {a.x, b.x, a.y, b.y}, hi[4] = {a.z, b.z, a.w, b.w};
+                mma16816(c, lo, wv[u].x, wv[u].y);
+                mma16816(d, hi, wv[u].z, wv[u].w);
+            }
         }
+#pragma unroll
+        for (int i = 0; i < 4; ++i) c[i] += d[i];
         // Token g: rows 2q, 2q + 1 of the tile; token g + 8 likewise.
         const int col = head_row((t0 + nt) * 8 + 2 * ln.q, blockIdx.y, heads, kv_heads, head_dim);
         if (ln.g < n_q)
-            *reinterpret_cast<__half2*>(qkv + ln.g * width + col) = __floats2half2_rn(c0[0] + c1[0], c0[1] + c1[1]);
+            *reinterpret_cast<__half2*>(qkv + ln.g * width + col) = __floats2half2_rn(c[0], c[1]);
         if (ln.g + 8 < n_q)
             *reinterpret_cast<__half2*>(qkv + (ln.g + 8) * width + col) =
-                __floats2half2_rn(c0[2] + c1[2], c0[3] + c1[3]);
+                __floats2half2_rn(c[2], c[3]);
     }
 }
 
@@ -593,11 +609,10 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS)
     int t0, t1;
     qkv_tiles(heads, kv_heads, head_dim, splits + 1, t0, t1);
     __half* hs = reinterpret_cast<__half*>(qkv_smem);
-    __half* ws = hs + 16 * (in_f + 8);
-    qkv_weights_to_shared(ws, wqkv, in_f, t0, t1, heads, kv_heads, head_dim);
+    qkv_weights_to_l2(wqkv, in_f, t0, t1, heads, kv_heads, head_dim);
     auto project = [&] {
         ordered_kernel_entry();
-        qkv_project(ws, hs, x, gamma, eps, qkv, n_q, in_f, t0, t1, heads, kv_heads, head_dim);
+        qkv_project(hs, x, gamma, wqkv, eps, qkv, n_q, in_f, t0, t1, heads, kv_heads, head_dim);
         cluster_barrier();  // the head's q, k and v, stored by its blocks, visible to all of them
         trace_phase(2);     // block trace: the head's rows projected
     };

@@ -317,18 +317,16 @@ pub fn expert_attention(
 /// the portable cluster size.
 const CLUSTER_MAX: usize = 8;
 
-/// Most dynamic shared memory of `expert_attention_qkv_f16` (a block's
-/// weight rows and the 16 normalized rows): with its 44 KB of static
-/// shared memory, two blocks an SM on sm_90 (the expert, 512 wide: 65 KB).
+/// Most dynamic shared memory of `expert_attention_qkv_f16` (its 16
+/// normalized rows): with its 44 KB of static shared memory, at most about
+/// 3000 columns (the expert's 512: 17 KB, three blocks an SM on sm_90).
 const QKV_SMEM_MAX: usize = 96 << 10;
 
-/// The fused kernel's dynamic shared memory for `in_f`-wide rows and
-/// clusters of `blocks`: 16 normalized rows and the most 8-row tiles of
-/// its head's (group + 2) head_dim rows a block takes, each `in_f + 8` halves
-/// (expert_attention.cu, `expert_attention_qkv_f16`).
-fn qkv_smem_bytes(geom: AttnGeom, in_f: usize, blocks: usize) -> usize {
-    let tiles = (geom.heads / geom.kv_heads + 2) * geom.head_dim / 8;
-    (tiles.div_ceil(blocks) * 8 + 16) * (in_f + 8) * 2
+/// The fused kernel's dynamic shared memory for `in_f`-wide rows: 16
+/// normalized rows of `in_f + 8` halves (expert_attention.cu,
+/// `expert_attention_qkv_f16`; its weight rows stream from L2).
+fn qkv_smem_bytes(in_f: usize) -> usize {
+    16 * (in_f + 8) * 2
 }
 
 /// Once, where the fused kernel may run: its dynamic shared memory limit.
@@ -345,7 +343,7 @@ pub(crate) fn allow_dynamic_shared_memory(gpu: &Gpu) -> Result<()> {
 /// wqkvᵀ` (`x` `[n_q, in_f]`, `eps`), and [`expert_attention`] of those
 /// rows as one launch (`expert_attention_qkv_f16`, `FASTSLOW_ATTN_QKV=1`):
 /// each kv head's cluster projects the columns its attention reads, its
-/// weights copied before the wait for the kernel before. `qkv` receives the
+/// weights started towards L2 before the wait for the kernel before. `qkv` receives the
 /// projected rows. `Ok(false)` where the switch is off or the shapes do not
 /// fit the kernel (nothing launched: the caller runs the two ops).
 #[allow(clippy::too_many_arguments)]
@@ -360,10 +358,8 @@ pub fn expert_attention_qkv(
     (qkv, out): (&DevBuf, &DevBuf),
 ) -> Result<bool> {
     // Always the full cluster: its partials stay in shared memory, so the
-    // scratch's splits do not bound it, and 8 blocks make the expert's share
-    // 48 rows (two blocks an SM). At 7 (LLaMA-7B at 100 frames' capacity)
-    // it was 56 rows, one block an SM, and the H100's tick 1.47 ms against
-    // 0.98 (session 22).
+    // scratch's splits do not bound it, and the most blocks share the
+    // head's weight rows (the expert's: 48 rows a block).
     let blocks = CLUSTER_MAX;
     let aligned = [x, norm, wqkv].iter().all(|b| b.ptr % 16 == 0);
     if !gpu.attn_qkv
@@ -373,7 +369,7 @@ pub fn expert_attention_qkv(
         || in_f == 0
         || !in_f.is_multiple_of(32)
         || !aligned
-        || qkv_smem_bytes(geom, in_f, blocks) > QKV_SMEM_MAX
+        || qkv_smem_bytes(in_f) > QKV_SMEM_MAX
     {
         return Ok(false);
     }
@@ -397,7 +393,7 @@ pub fn expert_attention_qkv(
     let cfg = LaunchConfig {
         grid_dim: (blocks as u32, geom.kv_heads as u32, 1),
         block_dim: (128, 1, 1),
-        shared_mem_bytes: qkv_smem_bytes(geom, in_f, blocks) as u32,
+        shared_mem_bytes: qkv_smem_bytes(in_f) as u32,
     };
     let (xp, np, wp, qp, visp, pop, pmp, op) = (
         x.ptr,
@@ -463,27 +459,17 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_fused_qkv_attention_sizes_its_shared_memory_by_the_largest_share() {
-        let llama = AttnGeom {
-            heads: 32,
-            kv_heads: 32,
-            head_dim: 128,
-        };
-        // The expert: 384 rows a head (48 tiles) over 8 blocks, 48 rows
-        // each, and 16 normalized rows, 520 halves a row: two blocks an SM.
-        assert_eq!(qkv_smem_bytes(llama, 512, 8), (48 + 16) * 520 * 2);
-        assert!(2 * (qkv_smem_bytes(llama, 512, 8) + 43_648 + 1024) <= 228 << 10);
-        // An uneven share takes the larger: 48 tiles over 5 blocks, 10 at most.
-        assert_eq!(qkv_smem_bytes(llama, 512, 5), (80 + 16) * 520 * 2);
-        // Grouped heads: 2 query heads, k and v of 32 wide, 16 tiles over 8.
-        let tiny = AttnGeom {
-            heads: 4,
-            kv_heads: 2,
-            head_dim: 32,
-        };
-        assert_eq!(qkv_smem_bytes(tiny, 64, 8), (16 + 16) * 72 * 2);
-        // Rows too long for the limit: LLaMA's 4096-wide ones.
-        assert!(qkv_smem_bytes(llama, 4096, 8) > QKV_SMEM_MAX);
+    fn the_fused_qkv_attention_holds_only_its_normalized_rows() {
+        // The expert: 16 rows of 520 halves; with the cluster kernel's 44 KB
+        // of static shared memory, three blocks an SM (228 KB, 1 KB each
+        // reserved).
+        assert_eq!(qkv_smem_bytes(512), 16 * 520 * 2);
+        assert!(3 * (qkv_smem_bytes(512) + 43_648 + 1024) <= 228 << 10);
+        // The tiny preset's 64 columns; 2048-wide rows fit the limit, LLaMA's
+        // 4096 do not.
+        assert_eq!(qkv_smem_bytes(64), 16 * 72 * 2);
+        assert!(qkv_smem_bytes(2048) <= QKV_SMEM_MAX);
+        assert!(qkv_smem_bytes(4096) > QKV_SMEM_MAX);
     }
 
     #[test]
