@@ -201,9 +201,9 @@ pub struct Gpu {
     /// off; `expert_attention_cluster_f16`).
     pub attn_cluster: bool,
     /// The expert layer's pre-norm QKV projection inside the cluster
-    /// attention's launch, its weights copied before the wait
-    /// (`FASTSLOW_ATTN_QKV=1`, with the cluster merge; off until a card
-    /// has timed it; `expert_attention_qkv_f16`).
+    /// attention's launch, its weights prefetched into L2 before the wait
+    /// (`FASTSLOW_ATTN_QKV=1`, with the cluster merge; off: slower on the
+    /// H100 in sessions 22-23; `expert_attention_qkv_f16`).
     pub attn_qkv: bool,
     /// The expert attention through an entry point a (head_dim, key split)
     /// (`FASTSLOW_ATTN_SPECIALIZED=1`, `expert_attention_dw.cu`, compiled and
