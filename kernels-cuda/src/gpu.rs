@@ -120,9 +120,9 @@ fn load_modules(
 const NORM_STATS_MIN_COLS: usize = 4096;
 
 /// NVRTC options of the kernels: with the in-graph trace, its stamps (and
-/// with the block trace, its records); the
-/// cluster attention's blocks an SM that its registers must allow
-/// (`FASTSLOW_ATTN_MIN_BLOCKS`, 1: whatever ptxas takes).
+/// with the block trace, its records); the cluster attention's blocks an
+/// SM that its registers must allow (`FASTSLOW_ATTN_MIN_BLOCKS`; 1:
+/// whatever ptxas takes).
 fn kernel_defines(tracing: bool, trace_blocks: bool, attn_min_blocks: u32) -> Vec<String> {
     let mut defines = Vec::new();
     if tracing {
@@ -155,11 +155,12 @@ pub struct Gpu {
     /// The NVRTC defines every source was compiled with (`kernel_defines`).
     defines: Arc<[String]>,
     /// The cluster attention's registers allow this many blocks an SM
-    /// (`FASTSLOW_ATTN_MIN_BLOCKS`, 1 to 4; 1 by default).
+    /// (`FASTSLOW_ATTN_MIN_BLOCKS`, 1 to 4; 1 by default: 4 was slower on
+    /// the H100).
     pub attn_min_blocks: u32,
-    /// Most warps of a skinny projection's 8-row blocks (the short grids,
-    /// whose blocks should fit beside the kernel before them while their
-    /// weights stream; `FASTSLOW_SKINNY_WARPS`, 1 to 16; 16 by default).
+    /// Most warps of a skinny projection's 8-row blocks (the short grids;
+    /// `FASTSLOW_SKINNY_WARPS`, 1 to 16; 16 by default: 8 and 4 were
+    /// slower on the H100).
     pub skinny_small_warps: usize,
     /// Kernels are launched with programmatic dependent launch (sm_90+,
     /// unless `FASTSLOW_PDL=0`).
@@ -326,7 +327,8 @@ impl Gpu {
         let trace_blocks = trace_env.as_deref() == Ok("blocks");
         let tracing = trace_blocks || trace_env.as_deref() == Ok("1");
         // Registers for this many cluster attention blocks an SM (at 4: 128,
-        // so that one fits beside three QKV blocks; not yet timed).
+        // so that one fits beside three QKV blocks). 1: the expert tick
+        // 1.006 -> 1.086 ms at 4 on the H100 (session 23, docs/kernels/attention.md).
         let attn_min_blocks = std::env::var("FASTSLOW_ATTN_MIN_BLOCKS")
             .ok()
             .and_then(|v| v.parse::<u32>().ok())
@@ -400,6 +402,8 @@ impl Gpu {
             _ => NORM_STATS_MIN_COLS,
         };
         let early_residual = std::env::var("FASTSLOW_EARLY_RESIDUAL").map_or(true, |v| v != "0");
+        // 16: at 8 the expert tick 1.006 -> 1.216 ms on the H100 (session 23,
+        // docs/kernels/linear.md).
         let skinny_small_warps = std::env::var("FASTSLOW_SKINNY_WARPS")
             .ok()
             .and_then(|v| v.parse::<usize>().ok())

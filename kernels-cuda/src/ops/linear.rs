@@ -137,7 +137,8 @@ fn check(
 /// Launch of the skinny kernels. A block owns 32 weight rows (16 j of gate
 /// and up for swiglu) when that still gives about one block per SM, else 8
 /// rows (8 j); the kernel tells the two apart by the grid size. Its warps
-/// split K, each with 4 (8 for 8-row blocks) 32-wide k-steps in flight.
+/// split K, each with 4 (8 for 8-row blocks) 32-wide k-steps in flight, at
+/// most 16 warps (8-row blocks: `Gpu::skinny_small_warps`, 16 by default).
 fn skinny_cfg(
     gpu: &Gpu,
     kind: Kind,
