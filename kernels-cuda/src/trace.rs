@@ -25,13 +25,15 @@
 //! every block of the kernels that hold a `BlockTrace` (the skinny
 //! projections and the expert attention) writes a record as it ends, at
 //! the slot of its launch (the stamp index its block 0 published) and its
-//! block: when it became resident, passed its wait, reached its four own
-//! phases, and ended.
+//! block: when it became resident and ended (the global timer), and its
+//! SM's cycles past its wait and at its four own phases, put on the
+//! global timeline at the clock the run's blocks give.
 //! [`BlockTimes`] puts each launch's blocks against its stamp: how many were
 //! resident before it (their pre-wait work overlapped the kernel before),
 //! when the last one arrived, when the median and the last one ended, and
 //! how long from the last end to the next kernel's stamp (the boundary).
-//! It perturbs more than the stamps: a few stores a block, at its end.
+//! It perturbs more than the stamps: two global-timer reads and a few
+//! stores a block.
 
 use crate::profile::KernelTimes;
 use crate::DevBuf;
@@ -46,9 +48,11 @@ pub(crate) const TRACE_CAP: usize = 1 << 16;
 pub(crate) const BLOCK_LAUNCHES: usize = 256;
 pub(crate) const BLOCKS_PER_LAUNCH: usize = 1024;
 
-/// Words of a block record (`launch_order.cuh`'s `BlockTrace`): resident
-/// (0: no record), past the wait, phases 2 to 5 (0: not reached), end, SM.
-pub(crate) const BLOCK_WORDS: usize = 8;
+/// Words of a block record (`launch_order.cuh`'s `BlockTrace`): the global
+/// timer when the block became resident (0: no record) and when it ended;
+/// its SM's cycle counter then, past its wait, at phases 2 to 5 (0: not
+/// reached) and at its end; its SM (`BlockTrace`'s stride of 10 words).
+pub(crate) const BLOCK_WORDS: usize = 10;
 
 /// The block trace of the timed runs since it was last taken, a row for
 /// each kernel and grid, in the order first seen. Times are nanoseconds
@@ -57,6 +61,9 @@ pub(crate) const BLOCK_WORDS: usize = 8;
 pub struct BlockTimes {
     pub runs: u64,
     pub rows: Vec<BlockRow>,
+    /// The SM clock each run's records gave (cycles over global-timer
+    /// nanoseconds, every block's span), summed over the runs.
+    pub clock_ghz: f64,
 }
 
 /// One kernel and grid of [`BlockTimes`].
@@ -93,8 +100,9 @@ impl BlockTimes {
     pub fn table(&self) -> String {
         let us = |ns: f64, n: u64| ns / n.max(1) as f64 * 1e-3;
         let mut out = format!(
-            "  block trace (FASTSLOW_CUDA_TRACE=blocks), {} runs; us from each launch's stamp (its block 0 past the wait), mean of its launches:\n  {:<46} {:>8} {:>9} {:>7} {:>8} {:>27} {:>10} {:>9} {:>8}\n",
+            "  block trace (FASTSLOW_CUDA_TRACE=blocks), {} runs, phases at the SM clock of {:.3} GHz; us from each launch's stamp (its block 0 past the wait), mean of its launches:\n  {:<46} {:>8} {:>9} {:>7} {:>8} {:>27} {:>10} {:>9} {:>8}\n",
             self.runs,
+            self.clock_ghz / self.runs.max(1) as f64,
             "kernel",
             "launches",
             "recorded",
@@ -133,23 +141,39 @@ impl BlockTimes {
     }
 
     /// One run's records (`[launch][block]`, [`BLOCKS_PER_LAUNCH`] a launch)
-    /// against its launches and stamps.
+    /// against its launches and stamps. A block's cycle marks are put on the
+    /// global timeline from its entry at the run's clock: the sum of every
+    /// block's cycles from entry to end over the sum of its global-timer
+    /// nanoseconds (each span is a few microseconds of a timer that may step
+    /// in one; their sum is not). A run without a usable clock is skipped.
     pub(crate) fn add_run(&mut self, run: &[Mark], stamps: &[u64], records: &[[u64; BLOCK_WORDS]]) {
         let n = run.len().min(stamps.len());
+        let present = |r: &&[u64; BLOCK_WORDS]| r[0] != 0 && r[1] >= r[0] && r[8] >= r[2];
+        let used = &records[..(n * BLOCKS_PER_LAUNCH).min(records.len())];
+        let (cycles, ns) = used.iter().filter(present).fold((0.0, 0.0), |(c, t), r| {
+            (c + (r[8] - r[2]) as f64, t + (r[1] - r[0]) as f64)
+        });
+        let per_ns = cycles / ns;
+        if !(per_ns.is_finite() && per_ns > 0.0) {
+            return;
+        }
         let median = |mut v: Vec<f64>| {
             v.sort_by(f64::total_cmp);
             v[v.len() / 2]
         };
-        for (j, launch) in records.chunks(BLOCKS_PER_LAUNCH).enumerate().take(n) {
-            let recs: Vec<&[u64; BLOCK_WORDS]> = launch.iter().filter(|r| r[0] != 0).collect();
+        for (j, launch) in used.chunks(BLOCKS_PER_LAUNCH).enumerate() {
+            let recs: Vec<&[u64; BLOCK_WORDS]> = launch.iter().filter(present).collect();
             if recs.is_empty() {
                 continue;
             }
             let (kernel, (x, y, z)) = run[j];
             let label = format!("{kernel} {x}x{y}x{z}");
             let at = stamps[j] as f64;
-            let rel = |t: u64| t as f64 - at;
-            let ends: Vec<f64> = recs.iter().map(|r| rel(r[6])).collect();
+            // Nanoseconds from the stamp of a block's cycle mark.
+            let mark = |r: &[u64; BLOCK_WORDS], cycles: u64| {
+                r[0] as f64 + (cycles as f64 - r[2] as f64) / per_ns - at
+            };
+            let ends: Vec<f64> = recs.iter().map(|r| mark(r, r[8])).collect();
             let last_end = ends.iter().copied().fold(f64::MIN, f64::max);
             let row = match self.rows.iter().position(|r| r.label == label) {
                 Some(i) => &mut self.rows[i],
@@ -165,7 +189,10 @@ impl BlockTimes {
             row.grid_blocks += u64::from(x) * u64::from(y) * u64::from(z);
             row.blocks += recs.len() as u64;
             row.early += recs.iter().filter(|r| r[0] < stamps[j]).count() as u64;
-            row.last_entry_ns += recs.iter().map(|r| rel(r[0])).fold(f64::MIN, f64::max);
+            row.last_entry_ns += recs
+                .iter()
+                .map(|r| r[0] as f64 - at)
+                .fold(f64::MIN, f64::max);
             row.median_end_ns += median(ends);
             row.last_end_ns += last_end;
             if j + 1 < n {
@@ -175,8 +202,8 @@ impl BlockTimes {
             for k in 0..4 {
                 let reached: Vec<f64> = recs
                     .iter()
-                    .filter(|r| r[2 + k] != 0)
-                    .map(|r| rel(r[2 + k]))
+                    .filter(|r| r[4 + k] != 0)
+                    .map(|r| mark(r, r[4 + k]))
                     .collect();
                 if !reached.is_empty() {
                     row.phase_ns[k] += median(reached);
@@ -185,6 +212,7 @@ impl BlockTimes {
             }
         }
         self.runs += 1;
+        self.clock_ghz += per_ns;
     }
 }
 
@@ -330,17 +358,34 @@ mod tests {
         t.begin();
         t.launched(("a", (2, 1, 1)), false);
         t.launched(("b", (3, 1, 1)), false);
-        // a: stamp at 1000; its two blocks resident at 900 (early) and
-        // 1100, ending at 1500 and 1700. b: stamp 2000, one of its three
-        // blocks recorded, with phases 2 and 3.
-        let rec = |entry, wait, p2, p3, end| [entry, wait, p2, p3, 0, 0, end, 0];
+        // An SM clock of 2 cycles a nanosecond. a: stamp at 1000; its two
+        // blocks resident at 900 (early) and 1100, ending 600 ns later.
+        // b: stamp 2000, one of its three blocks recorded, resident at
+        // 1900, phases 2 and 3 at 200 and 300 ns after that, ending at 600.
+        let rec = |entry: u64, c0: u64, p2: u64, p3: u64| {
+            let at = |ns: u64| c0 + 2 * ns;
+            let phase = |ns: u64| if ns == 0 { 0 } else { at(ns) };
+            [
+                entry,
+                entry + 600,
+                c0,
+                at(10),
+                phase(p2),
+                phase(p3),
+                0,
+                0,
+                at(600),
+                0,
+            ]
+        };
         let mut records = vec![[0u64; BLOCK_WORDS]; 2 * BLOCKS_PER_LAUNCH];
-        records[0] = rec(900, 1000, 0, 0, 1500);
-        records[1] = rec(1100, 1100, 0, 0, 1700);
-        records[BLOCKS_PER_LAUNCH + 2] = rec(1900, 2000, 2100, 2200, 2500);
+        records[0] = rec(900, 5_000, 0, 0);
+        records[1] = rec(1100, 70_000, 0, 0);
+        records[BLOCKS_PER_LAUNCH + 2] = rec(1900, 123, 200, 300);
         t.resolve(&[1000, 2000], 2, 5000.0, Some(&records));
         let b = t.take_blocks();
         assert_eq!(b.runs, 1);
+        assert_eq!(b.clock_ghz, 2.0);
         let a = &b.rows[0];
         assert_eq!(
             (
@@ -352,6 +397,7 @@ mod tests {
             ),
             ("a 2x1x1", 1, 2, 2, 1)
         );
+        // Ends at 1500 and 1700: the median (the upper one of two) and the last.
         assert_eq!(
             (a.last_entry_ns, a.median_end_ns, a.last_end_ns),
             (100.0, 700.0, 700.0)
