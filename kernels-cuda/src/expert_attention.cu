@@ -483,8 +483,9 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS, FASTSLOW_ATTN_MIN_BLOC
 // through L2, normalized into shared memory (one warp a token), the
 // block's rows by mma.sync (A = the 16 normalized rows from shared memory,
 // B = the weight rows from L2, each lane 16 bytes of a row a k-step as the
-// skinny projections load them; each warp its 8-row tiles), rounded once
-// to fp16 and stored into qkv (global, as the projection kernel would), a
+// skinny projections load them; v2: each warp its 8-row tiles; v3: every
+// warp a quarter of every tile's k-steps, their sums added through shared
+// memory), rounded once to fp16 and stored into qkv (global, as the projection kernel would), a
 // cluster barrier (release / acquire: the head's q, k and v visible to its
 // blocks), and the attention reads them through L2. qkv is this launch's
 // output as well as its input: never read through the non-coherent path.
@@ -521,12 +522,23 @@ __device__ __forceinline__ void qkv_weights_to_l2(const __half* __restrict__ wqk
                     8ull * in_f * 2);
 }
 
-// k-steps (32 columns) of weights a lane has in flight: the expert's 512
-// columns in two batches (16 spilled: ptxas took 168 registers).
-#define QKV_BATCH 8
+// The projection's work split (v3): every warp takes every tile of the
+// block, QKV_TILES at a time, and the k-steps k = warp, warp + 4, ...,
+// QKV_STEPS of them at a time; a lane then has QKV_TILES x QKV_STEPS
+// 16-byte weight loads in flight (the expert's 6 tiles of 512 columns:
+// three batches of 8 for every warp, where v2's warps took whole tiles, 8
+// loads at a time, and the busiest of them 4 batches). The warps' sums
+// meet in shared memory. (3 x 4 spilled: ptxas kept the kernel at 168
+// registers; 2 x 4: 162, none.)
+#define QKV_TILES 2
+#define QKV_STEPS 4
+static_assert(QKV_TILES <= ATT_WARPS, "warp i stores tile i of a batch");
+static_assert(ATT_WARPS * QKV_TILES * 32 * 4 <= 16 * MAX_D + 32, "the warps' sums fit the kernel's `own`");
 
-// After the wait: the block's columns of qkv for the n_q rows of x.
-__device__ __forceinline__ void qkv_project(__half* hs, const __half* __restrict__ x,
+// After the wait: the block's columns of qkv for the n_q rows of x. `red`:
+// ATT_WARPS x QKV_TILES x 32 float4 of shared memory (the kernel's `own`,
+// free until its split phase).
+__device__ __forceinline__ void qkv_project(__half* hs, float* red, const __half* __restrict__ x,
                                             const __half* __restrict__ gamma, const __half* __restrict__ wqkv,
                                             float eps, __half* qkv, int n_q, int in_f, int t0, int t1, int heads,
                                             int kv_heads, int head_dim) {
@@ -555,43 +567,72 @@ __device__ __forceinline__ void qkv_project(__half* hs, const __half* __restrict
     __syncthreads();  // hs
     const Lane ln;
     const size_t width = (size_t)(heads + 2 * kv_heads) * head_dim;
-    for (int nt = warp; nt < t1 - t0; nt += ATT_WARPS) {
-        // As the skinny projections: lane (g, q) takes 8 consecutive columns
-        // of weight row g of the tile and of tokens g and g + 8 a k-step, in
-        // the same order for A and B (a dot product does not mind which
-        // column is which mma slot): one 16-byte load a row and k-step.
-        const __half* wr = wqkv + (size_t)head_row((t0 + nt) * 8 + ln.g, blockIdx.y, heads, kv_heads, head_dim) * in_f;
-        const __half* xa = hs + ln.g * ldw;
-        const __half* xb = hs + (ln.g + 8) * ldw;
-        // Two accumulators (each k-step's two halves): half the dependent chain.
-        float c[4] = {0.f, 0.f, 0.f, 0.f}, d[4] = {0.f, 0.f, 0.f, 0.f};
-        for (int k0 = 0; k0 < in_f; k0 += 32 * QKV_BATCH) {
-            uint4 wv[QKV_BATCH];
+    const int nks = in_f / 32, tiles = t1 - t0;
+    // As the skinny projections: lane (g, q) takes 8 consecutive columns of
+    // weight row g of a tile and of tokens g and g + 8 a k-step, in the same
+    // order for A and B (a dot product does not mind which column is which
+    // mma slot): one 16-byte load a row and k-step.
+    const __half* xa = hs + ln.g * ldw + ln.q * 8;
+    const __half* xb = hs + (ln.g + 8) * ldw + ln.q * 8;
+    for (int tb = 0; tb < tiles; tb += QKV_TILES) {
+        const __half* wr[QKV_TILES];
 #pragma unroll
-            for (int u = 0; u < QKV_BATCH; ++u) {
-                const int k = k0 + u * 32 + ln.q * 8;
-                wv[u] = k < in_f ? __ldg(reinterpret_cast<const uint4*>(wr + k)) : make_uint4(0, 0, 0, 0);
+        for (int i = 0; i < QKV_TILES; ++i) {
+            const int tile = min(tb + i, tiles - 1);  // past the end: a copy of the last, not stored
+            wr[i] = wqkv + (size_t)head_row((t0 + tile) * 8 + ln.g, blockIdx.y, heads, kv_heads, head_dim) * in_f +
+                    ln.q * 8;
+        }
+        float c[QKV_TILES][4];
+#pragma unroll
+        for (int i = 0; i < QKV_TILES; ++i) c[i][0] = c[i][1] = c[i][2] = c[i][3] = 0.f;
+        for (int ks0 = warp; ks0 < nks; ks0 += ATT_WARPS * QKV_STEPS) {
+            uint4 wv[QKV_TILES][QKV_STEPS];
+#pragma unroll
+            for (int u = 0; u < QKV_STEPS; ++u) {
+                const int ks = ks0 + u * ATT_WARPS;
+#pragma unroll
+                for (int i = 0; i < QKV_TILES; ++i)
+                    wv[i][u] = ks < nks ? __ldg(reinterpret_cast<const uint4*>(wr[i] + ks * 32)) : make_uint4(0, 0, 0, 0);
             }
 #pragma unroll
-            for (int u = 0; u < QKV_BATCH; ++u) {
-                const int k = k0 + u * 32 + ln.q * 8;
-                if (k >= in_f) break;
-                const uint4 a = *reinterpret_cast<const uint4*>(xa + k);
-                const uint4 b = *reinterpret_cast<const uint4*>(xb + k);
+            for (int u = 0; u < QKV_STEPS; ++u) {
+                const int ks = ks0 + u * ATT_WARPS;
+                if (ks >= nks) break;
+                const uint4 a = *reinterpret_cast<const uint4*>(xa + ks * 32);
+                const uint4 b = *reinterpret_cast<const uint4*>(xb + ks * 32);
                 const unsigned lo[4] = {a.x, b.x, a.y, b.y}, hi[4] = {a.z, b.z, a.w, b.w};
-                mma16816(c, lo, wv[u].x, wv[u].y);
-                mma16816(d, hi, wv[u].z, wv[u].w);
+#pragma unroll
+                for (int i = 0; i < QKV_TILES; ++i) {
+                    mma16816(c[i], lo, wv[i][u].x, wv[i][u].y);
+                    mma16816(c[i], hi, wv[i][u].z, wv[i][u].w);
+                }
             }
         }
+        // Each warp's C fragments of the batch's tiles; then warp i sums tile
+        // tb + i over the warps in order (deterministic) and stores it.
 #pragma unroll
-        for (int i = 0; i < 4; ++i) c[i] += d[i];
-        // Token g: rows 2q, 2q + 1 of the tile; token g + 8 likewise.
-        const int col = head_row((t0 + nt) * 8 + 2 * ln.q, blockIdx.y, heads, kv_heads, head_dim);
-        if (ln.g < n_q)
-            *reinterpret_cast<__half2*>(qkv + ln.g * width + col) = __floats2half2_rn(c[0], c[1]);
-        if (ln.g + 8 < n_q)
-            *reinterpret_cast<__half2*>(qkv + (ln.g + 8) * width + col) =
-                __floats2half2_rn(c[2], c[3]);
+        for (int i = 0; i < QKV_TILES; ++i)
+            *reinterpret_cast<float4*>(red + ((warp * QKV_TILES + i) * 32 + lane) * 4) =
+                make_float4(c[i][0], c[i][1], c[i][2], c[i][3]);
+        __syncthreads();
+        if (warp < QKV_TILES && tb + warp < tiles) {
+            float4 sum = make_float4(0.f, 0.f, 0.f, 0.f);
+#pragma unroll
+            for (int wi = 0; wi < ATT_WARPS; ++wi) {
+                const float4 v = *reinterpret_cast<const float4*>(red + ((wi * QKV_TILES + warp) * 32 + lane) * 4);
+                sum.x += v.x;
+                sum.y += v.y;
+                sum.z += v.z;
+                sum.w += v.w;
+            }
+            // Token g: rows 2q, 2q + 1 of the tile; token g + 8 likewise.
+            const int col = head_row((t0 + tb + warp) * 8 + 2 * ln.q, blockIdx.y, heads, kv_heads, head_dim);
+            if (ln.g < n_q)
+                *reinterpret_cast<__half2*>(qkv + ln.g * width + col) = __floats2half2_rn(sum.x, sum.y);
+            if (ln.g + 8 < n_q)
+                *reinterpret_cast<__half2*>(qkv + (ln.g + 8) * width + col) = __floats2half2_rn(sum.z, sum.w);
+        }
+        __syncthreads();  // red, for the next batch
     }
 }
 
@@ -612,7 +653,7 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS)
     qkv_weights_to_l2(wqkv, in_f, t0, t1, heads, kv_heads, head_dim);
     auto project = [&] {
         ordered_kernel_entry();
-        qkv_project(hs, x, gamma, wqkv, eps, qkv, n_q, in_f, t0, t1, heads, kv_heads, head_dim);
+        qkv_project(hs, own, x, gamma, wqkv, eps, qkv, n_q, in_f, t0, t1, heads, kv_heads, head_dim);
         cluster_barrier();  // the head's q, k and v, stored by its blocks, visible to all of them
         trace_phase(2);     // block trace: the head's rows projected
     };
