@@ -52,6 +52,10 @@
 #                                 expert against fastslow on the same llama7b checkpoint
 #   scripts/device.sh profile     per-kernel GPU time (ncu) of one expert tick and one append
 #                                 on llama7b, summed by kernel (about 3 minutes)
+#   scripts/device.sh blocks      the block trace (FASTSLOW_CUDA_TRACE=blocks) of the expert tick
+#                                 and its attention stage at 40 and 100 frames, each variant of
+#                                 TRACE_VARIANTS (and the defaults) untraced and traced (about 40 s
+#                                 a variant on a warm machine)
 #   scripts/device.sh trace       the in-graph time by kernel of the expert tick and the append on
 #                                 llama7b at 40 frames (FASTSLOW_CUDA_TRACE=1: each kernel's first
 #                                 block past its wait to the next kernel's, inside the captured
@@ -611,6 +615,23 @@ PY
           --stages expert,append --runs 50 --non-blocking false 2>&1 | grep -v INFO \
           | tee "$OUT/trace-cuda-$tag.log" | grep -E "^(expert|append)|all|last kernel| [0-9.]+%$" | head -40
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      done
+      ;;
+    blocks)
+      # The block trace (FASTSLOW_CUDA_TRACE=blocks) of the expert tick and its
+      # attention stage at 40 and 100 frames, at the defaults and under each of
+      # TRACE_VARIANTS, each beside an untraced run of the same variant (the
+      # trace perturbs: time with the untraced one, read the phases).
+      llama7b_model
+      for v in - ${TRACE_VARIANTS:-}; do
+        candidate "$v"
+        for mode in 0 blocks; do
+          echo "=== block trace $mode, llama7b at 40 and 100 frames, ${settings:-defaults}"
+          env $settings FASTSLOW_CUDA_TRACE=$mode timeout 120 "$bin/fastslow" bench --backend cuda $model --history 40,100 \
+            --stages expert --runs 100 --non-blocking false 2>&1 | grep -v INFO \
+            | tee "$OUT/blocks-$mode-$tag.log" | grep -E "^expert|block trace|^  kernel  .*launches|^  [a-z_0-9]+ [0-9]+x[0-9]+x[0-9]+ +[0-9]+ +[0-9]+%"
+          [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+        done
       done
       ;;
     profile)
