@@ -22,8 +22,8 @@
 // With FASTSLOW_TRACE_BLOCKS too (FASTSLOW_CUDA_TRACE=blocks), the kernels
 // that hold a BlockTrace (below) also write one record a block as it ends:
 // the global timer when it became resident and when it ended, and its SM's
-// cycle counter then, past its wait, and at four phases of its own
-// (trace_phase 2 to 5, 0 where not reached), with its SM. The cycle
+// cycle counter then and at four phases of its own (trace_phase 2 to 5, 0
+// where not reached). The cycle
 // counter is cheap to read where %globaltimer is not (session 23: a
 // version reading the global timer at every phase made the H100's tick
 // 0.99 -> 1.40 ms) and counts cycles, where the global timer steps in up
@@ -38,14 +38,14 @@ __device__ unsigned long long* fastslow_trace;
 __device__ unsigned long long fastslow_trace_cap;
 #endif
 #ifdef FASTSLOW_TRACE_BLOCKS
-__device__ unsigned long long* fastslow_blocks;  // records of 10 words
+__device__ unsigned long long* fastslow_blocks;  // records of 8 words
 __device__ unsigned long long fastslow_blocks_per_launch;
 __device__ unsigned long long fastslow_blocks_launches;
 __device__ unsigned long long fastslow_kernel_seq;
 // Thread 0's marks of this block: [0] the global timer when resident, [1]
-// the cycle counter then, [2] past the wait, [3..6] phases 2 to 5 (cycles).
+// the cycle counter then, [2..5] phases 2 to 5 (cycles).
 __device__ __forceinline__ unsigned long long* block_phases() {
-    __shared__ unsigned long long t[7];
+    __shared__ unsigned long long t[6];
     return t;
 }
 #endif
@@ -68,17 +68,17 @@ __device__ __forceinline__ void trace_stamp() {
 #endif
 }
 
-// Phase k (1: past the wait; 2 to 5: the kernel's own) of this block, by thread 0.
+// Phase k (2 to 5: the kernel's own) of this block, by thread 0.
 __device__ __forceinline__ void trace_phase(int k) {
 #ifdef FASTSLOW_TRACE_BLOCKS
-    if (threadIdx.x == 0) block_phases()[1 + k] = clock64();
+    if (threadIdx.x == 0) block_phases()[k] = clock64();
 #endif
 }
 
 // Phase k unless this block has reached it already.
 __device__ __forceinline__ void trace_phase_once(int k) {
 #ifdef FASTSLOW_TRACE_BLOCKS
-    if (threadIdx.x == 0 && block_phases()[1 + k] == 0) block_phases()[1 + k] = clock64();
+    if (threadIdx.x == 0 && block_phases()[k] == 0) block_phases()[k] = clock64();
 #endif
 }
 
@@ -90,7 +90,7 @@ struct BlockTrace {
             unsigned long long* t = block_phases();
             t[0] = global_timer();
             t[1] = clock64();
-            t[2] = t[3] = t[4] = t[5] = t[6] = 0;
+            t[2] = t[3] = t[4] = t[5] = 0;
         }
 #endif
     }
@@ -99,20 +99,17 @@ struct BlockTrace {
         if (threadIdx.x == 0 && fastslow_blocks != nullptr) {
             const unsigned long long end_cycles = clock64();
             const unsigned long long end = global_timer();
-            unsigned smid;
-            asm volatile("mov.u32 %0, %%smid;\n" : "=r"(smid));
             const unsigned long long seq = *reinterpret_cast<volatile unsigned long long*>(&fastslow_kernel_seq);
             const unsigned long long b = blockIdx.x + gridDim.x * (blockIdx.y + gridDim.y * blockIdx.z);
             if (seq < fastslow_blocks_launches && b < fastslow_blocks_per_launch) {
                 const unsigned long long* t = block_phases();
-                unsigned long long* r = fastslow_blocks + 10 * (seq * fastslow_blocks_per_launch + b);
-                // [entry, end] global timer; [entry, wait, phases 2-5, end] cycles; SM.
+                unsigned long long* r = fastslow_blocks + 8 * (seq * fastslow_blocks_per_launch + b);
+                // [entry, end] global timer; [entry, phases 2-5, end] cycles.
                 r[0] = t[0];
                 r[1] = end;
 #pragma unroll
-                for (int k = 1; k < 7; ++k) r[1 + k] = t[k];
-                r[8] = end_cycles;
-                r[9] = smid;
+                for (int k = 1; k < 6; ++k) r[1 + k] = t[k];
+                r[7] = end_cycles;
             }
         }
 #endif
@@ -124,7 +121,6 @@ __device__ __forceinline__ void wait_for_previous_kernel() {
     asm volatile("griddepcontrol.wait;\n" ::: "memory");
 #endif
     trace_stamp();
-    trace_phase(1);
 }
 
 __device__ __forceinline__ void allow_next_kernel() {

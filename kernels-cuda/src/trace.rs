@@ -26,8 +26,8 @@
 //! projections and the expert attention) writes a record as it ends, at
 //! the slot of its launch (the stamp index its block 0 published) and its
 //! block: when it became resident and ended (the global timer), and its
-//! SM's cycles past its wait and at its four own phases, put on the
-//! global timeline at the clock the run's blocks give.
+//! SM's cycles at its four own phases, put on the global timeline at the
+//! clock the run's blocks give.
 //! [`BlockTimes`] puts each launch's blocks against its stamp: how many were
 //! resident before it (their pre-wait work overlapped the kernel before),
 //! when the last one arrived, when the median and the last one ended, and
@@ -48,11 +48,16 @@ pub(crate) const TRACE_CAP: usize = 1 << 16;
 pub(crate) const BLOCK_LAUNCHES: usize = 256;
 pub(crate) const BLOCKS_PER_LAUNCH: usize = 1024;
 
-/// Words of a block record (`launch_order.cuh`'s `BlockTrace`): the global
-/// timer when the block became resident (0: no record) and when it ended;
-/// its SM's cycle counter then, past its wait, at phases 2 to 5 (0: not
-/// reached) and at its end; its SM (`BlockTrace`'s stride of 10 words).
-pub(crate) const BLOCK_WORDS: usize = 10;
+/// Words of a block record (`launch_order.cuh`'s `BlockTrace`, 8 a
+/// record): the global timer when the block became resident (0: no record)
+/// and when it ended; its SM's cycle counter then, at phases 2 to 5 (0: not
+/// reached) and at its end.
+pub(crate) const BLOCK_WORDS: usize = 8;
+const ENTRY_NS: usize = 0;
+const END_NS: usize = 1;
+const ENTRY_CYCLES: usize = 2;
+const PHASE_CYCLES: usize = 3;
+const END_CYCLES: usize = 7;
 
 /// The block trace of the timed runs since it was last taken, a row for
 /// each kernel and grid, in the order first seen. Times are nanoseconds
@@ -148,10 +153,15 @@ impl BlockTimes {
     /// in one; their sum is not). A run without a usable clock is skipped.
     pub(crate) fn add_run(&mut self, run: &[Mark], stamps: &[u64], records: &[[u64; BLOCK_WORDS]]) {
         let n = run.len().min(stamps.len());
-        let present = |r: &&[u64; BLOCK_WORDS]| r[0] != 0 && r[1] >= r[0] && r[8] >= r[2];
+        let present = |r: &&[u64; BLOCK_WORDS]| {
+            r[ENTRY_NS] != 0 && r[END_NS] >= r[ENTRY_NS] && r[END_CYCLES] >= r[ENTRY_CYCLES]
+        };
         let used = &records[..(n * BLOCKS_PER_LAUNCH).min(records.len())];
         let (cycles, ns) = used.iter().filter(present).fold((0.0, 0.0), |(c, t), r| {
-            (c + (r[8] - r[2]) as f64, t + (r[1] - r[0]) as f64)
+            (
+                c + (r[END_CYCLES] - r[ENTRY_CYCLES]) as f64,
+                t + (r[END_NS] - r[ENTRY_NS]) as f64,
+            )
         });
         let per_ns = cycles / ns;
         if !(per_ns.is_finite() && per_ns > 0.0) {
@@ -171,9 +181,9 @@ impl BlockTimes {
             let at = stamps[j] as f64;
             // Nanoseconds from the stamp of a block's cycle mark.
             let mark = |r: &[u64; BLOCK_WORDS], cycles: u64| {
-                r[0] as f64 + (cycles as f64 - r[2] as f64) / per_ns - at
+                r[ENTRY_NS] as f64 + (cycles as f64 - r[ENTRY_CYCLES] as f64) / per_ns - at
             };
-            let ends: Vec<f64> = recs.iter().map(|r| mark(r, r[8])).collect();
+            let ends: Vec<f64> = recs.iter().map(|r| mark(r, r[END_CYCLES])).collect();
             let last_end = ends.iter().copied().fold(f64::MIN, f64::max);
             let row = match self.rows.iter().position(|r| r.label == label) {
                 Some(i) => &mut self.rows[i],
@@ -188,10 +198,10 @@ impl BlockTimes {
             row.launches += 1;
             row.grid_blocks += u64::from(x) * u64::from(y) * u64::from(z);
             row.blocks += recs.len() as u64;
-            row.early += recs.iter().filter(|r| r[0] < stamps[j]).count() as u64;
+            row.early += recs.iter().filter(|r| r[ENTRY_NS] < stamps[j]).count() as u64;
             row.last_entry_ns += recs
                 .iter()
-                .map(|r| r[0] as f64 - at)
+                .map(|r| r[ENTRY_NS] as f64 - at)
                 .fold(f64::MIN, f64::max);
             row.median_end_ns += median(ends);
             row.last_end_ns += last_end;
@@ -202,8 +212,8 @@ impl BlockTimes {
             for k in 0..4 {
                 let reached: Vec<f64> = recs
                     .iter()
-                    .filter(|r| r[4 + k] != 0)
-                    .map(|r| mark(r, r[4 + k]))
+                    .filter(|r| r[PHASE_CYCLES + k] != 0)
+                    .map(|r| mark(r, r[PHASE_CYCLES + k]))
                     .collect();
                 if !reached.is_empty() {
                     row.phase_ns[k] += median(reached);
@@ -365,18 +375,7 @@ mod tests {
         let rec = |entry: u64, c0: u64, p2: u64, p3: u64| {
             let at = |ns: u64| c0 + 2 * ns;
             let phase = |ns: u64| if ns == 0 { 0 } else { at(ns) };
-            [
-                entry,
-                entry + 600,
-                c0,
-                at(10),
-                phase(p2),
-                phase(p3),
-                0,
-                0,
-                at(600),
-                0,
-            ]
+            [entry, entry + 600, c0, phase(p2), phase(p3), 0, 0, at(600)]
         };
         let mut records = vec![[0u64; BLOCK_WORDS]; 2 * BLOCKS_PER_LAUNCH];
         records[0] = rec(900, 5_000, 0, 0);
