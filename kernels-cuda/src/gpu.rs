@@ -2,6 +2,7 @@
 //! compiled kernels, and plain device buffers addressed by raw pointers.
 
 use crate::compile::{compile_all_with, compile_source_with, Source, SOURCES, SWITCHED_SOURCES};
+use crate::ops::prefetch::{L2Hint, Prefetch};
 use crate::profile::{KernelTimes, Profiler};
 use crate::trace::{
     BlockTimes, Mark, TraceState, Tracer, BLOCKS_PER_LAUNCH, BLOCK_LAUNCHES, BLOCK_WORDS, TRACE_CAP,
@@ -39,10 +40,10 @@ impl std::fmt::Debug for DevBuf {
 /// A captured sequence of launches, replayed with one call.
 pub struct GpuGraph {
     graph: CudaGraph,
-    /// The capturing stream's [`Gpu::issued`] and [`Gpu::previous_kernel`]:
+    /// The capturing stream's [`Gpu::issued`] and [`Gpu::may_overlap`]:
     /// a replay issues work there too.
     issued: Arc<AtomicU64>,
-    previous: Arc<Mutex<&'static str>>,
+    overlap: Arc<Mutex<Vec<&'static str>>>,
     /// The in-graph trace and the graph's launches, in order
     /// (`FASTSLOW_CUDA_TRACE=1`; `crate::trace`).
     trace: Option<(Arc<TraceState>, Vec<Mark>)>,
@@ -61,8 +62,8 @@ impl GpuGraph {
             t.tracer.lock().unwrap().replayed(marks);
         }
         self.issued.fetch_add(1, Ordering::Relaxed);
-        // What the graph's last kernel was is not tracked: count it as unknown.
-        *self.previous.lock().unwrap() = "";
+        // What the graph's last kernels were is not tracked: count them as unknown.
+        *self.overlap.lock().unwrap() = vec![""];
         Ok(())
     }
 }
@@ -81,6 +82,27 @@ struct InFlight {
     /// Called before each launch (the engine's `gate::yield_point`: waits
     /// while a tick runs).
     before_launch: fn(),
+}
+
+/// Whether `kernel` lets the next kernel be scheduled before its own wait
+/// when compiled with `FASTSLOW_SKINNY_ALLOW_EARLY` (the skinny projections,
+/// linear_skinny.cu's `skinny_kernel_entry`).
+fn allows_next_early(kernel: &str) -> bool {
+    kernel.starts_with("linear_skinny_") || kernel.starts_with("swiglu_skinny_")
+}
+
+/// [`Gpu::may_overlap`] after a launch of `kernel`: a kernel that lets the
+/// next one be scheduled before its own wait (`early` and
+/// [`allows_next_early`]) leaves the kernels it may overlap to the next one
+/// too; any other is the only one the next may overlap.
+fn note_launch(overlap: &mut Vec<&'static str>, kernel: &'static str, early: bool) {
+    if early && allows_next_early(kernel) {
+        if !overlap.contains(&kernel) {
+            overlap.push(kernel);
+        }
+    } else {
+        *overlap = vec![kernel];
+    }
 }
 
 /// How [`Gpu::launch_with`] launches.
@@ -123,7 +145,12 @@ const NORM_STATS_MIN_COLS: usize = 4096;
 /// with the block trace, its records); the cluster attention's blocks an
 /// SM that its registers must allow (`FASTSLOW_ATTN_MIN_BLOCKS`; 1:
 /// whatever ptxas takes).
-fn kernel_defines(tracing: bool, trace_blocks: bool, attn_min_blocks: u32) -> Vec<String> {
+fn kernel_defines(
+    tracing: bool,
+    trace_blocks: bool,
+    attn_min_blocks: u32,
+    skinny_allow_early: bool,
+) -> Vec<String> {
     let mut defines = Vec::new();
     if tracing {
         defines.push("-DFASTSLOW_TRACE".to_string());
@@ -133,6 +160,9 @@ fn kernel_defines(tracing: bool, trace_blocks: bool, attn_min_blocks: u32) -> Ve
     }
     if attn_min_blocks > 1 {
         defines.push(format!("-DFASTSLOW_ATTN_MIN_BLOCKS={attn_min_blocks}"));
+    }
+    if skinny_allow_early {
+        defines.push("-DFASTSLOW_SKINNY_ALLOW_EARLY".to_string());
     }
     defines
 }
@@ -227,15 +257,22 @@ pub struct Gpu {
     /// on) only into residual streams at least this wide: 4096 by default,
     /// the backbone's (`FASTSLOW_NORM_STATS=1`: every width).
     pub norm_stats_min_cols: usize,
-    /// Weight prefetch hints launch `prefetch_to_l2` (`FASTSLOW_PREFETCH=1`;
-    /// off: the expert tick 0.97 -> 1.09 ms on the H200; `ops::prefetch`).
-    pub prefetch: bool,
+    /// What weight prefetch hints do (`FASTSLOW_PREFETCH`, `ops::prefetch`).
+    pub prefetch: Prefetch,
+    /// The skinny projections let the next kernel be scheduled before their
+    /// own wait (`FASTSLOW_SKINNY_ALLOW_EARLY=1`; launch_order.cuh,
+    /// `skinny_kernel_entry`).
+    pub skinny_allow_early: bool,
     /// The device's L2 cache in bytes (a prefetch hint larger than half of
     /// it is dropped: it would evict itself).
     pub l2_bytes: usize,
-    /// The kernel launched last on this handle's stream (each fork has its
-    /// own): what a dependent launch may overlap ([`Gpu::previous_kernel`]).
-    previous: Arc<Mutex<&'static str>>,
+    /// The kernels on this handle's stream (each fork has its own) that
+    /// may still run while the next launch's early part does
+    /// ([`Gpu::may_overlap`]; "" for one not known).
+    overlap: Arc<Mutex<Vec<&'static str>>>,
+    /// The prefetch hint waiting for the next launch on this stream to
+    /// carry it (`Prefetch::Ride`; [`Gpu::take_ahead`]).
+    ahead: Arc<Mutex<L2Hint>>,
     /// Operations issued on this handle's stream so far (launches, copies,
     /// fills), so that a kernel can tell whether anything ran between it and
     /// another ([`Gpu::issued`]).
@@ -334,7 +371,10 @@ impl Gpu {
             .and_then(|v| v.parse::<u32>().ok())
             .unwrap_or(1)
             .clamp(1, 4);
-        let defines = kernel_defines(tracing, trace_blocks, attn_min_blocks);
+        // Off until a card has timed it (docs/kernels/linear.md).
+        let skinny_allow_early =
+            major >= 9 && std::env::var("FASTSLOW_SKINNY_ALLOW_EARLY").is_ok_and(|v| v == "1");
+        let defines = kernel_defines(tracing, trace_blocks, attn_min_blocks, skinny_allow_early);
         let t0 = std::time::Instant::now();
         let defines_ref: Vec<&str> = defines.iter().map(String::as_str).collect();
         let compiled = compile_all_with(&arch, &defines_ref)?;
@@ -412,13 +452,18 @@ impl Gpu {
         // Off: its op checks pass, but the expert tick is slower on the H200 (session
         // 11, docs/kernels/linear.md).
         let split_k = std::env::var("FASTSLOW_SPLIT_K").is_ok_and(|v| v == "1");
-        // Off: the expert tick slower on the H200 (session 11, docs/kernels/linear.md).
-        let prefetch = std::env::var("FASTSLOW_PREFETCH").is_ok_and(|v| v == "1");
+        // Off: as launches, the expert tick slower on the H200 (session 11,
+        // docs/kernels/linear.md); riding on the next projection not yet timed.
+        let prefetch = match std::env::var("FASTSLOW_PREFETCH").as_deref() {
+            Ok("1") => Prefetch::Launch,
+            Ok("ride") => Prefetch::Ride,
+            _ => Prefetch::Off,
+        };
         // A diagnostic: events around every launch of a timed run, no graphs.
         let profile = std::env::var("FASTSLOW_CUDA_PROFILE").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads below {self_norm_max_cols} columns, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {}), the QKV projection inside it {}, an entry point a shape {}, registers for {attn_min_blocks} cluster blocks an SM; at most {skinny_small_warps} warps a skinny 8-row block; per-kernel profile {}, in-graph trace {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads below {self_norm_max_cols} columns, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), the skinny projections' next kernel scheduled before their wait {}, expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {}), the QKV projection inside it {}, an entry point a shape {}, registers for {attn_min_blocks} cluster blocks an SM; at most {skinny_small_warps} warps a skinny 8-row block; per-kernel profile {}, in-graph trace {}",
             funcs.len(),
             on_off(pdl),
             on_off(tc_waves),
@@ -426,8 +471,9 @@ impl Gpu {
             on_off(early_residual),
             on_off(norm_stats),
             on_off(split_k),
-            on_off(prefetch),
+            prefetch.as_str(),
             l2_bytes >> 20,
+            on_off(skinny_allow_early),
             on_off(attn_early),
             if attn_merge16 { 16 } else { 8 },
             on_off(attn_merge_once),
@@ -465,9 +511,11 @@ impl Gpu {
             attn_specialized,
             norm_stats_min_cols,
             prefetch,
+            skinny_allow_early,
             l2_bytes,
             yielding: None,
-            previous: Arc::new(Mutex::new("")),
+            overlap: Arc::new(Mutex::new(vec![""])),
+            ahead: Arc::new(Mutex::new(L2Hint::default())),
             issued: Arc::new(AtomicU64::new(0)),
             norm_stats: None,
             split_k: None,
@@ -513,7 +561,8 @@ impl Gpu {
         let fork = Gpu {
             stream,
             yielding: None,
-            previous: Arc::new(Mutex::new("")),
+            overlap: Arc::new(Mutex::new(vec![""])),
+            ahead: Arc::new(Mutex::new(L2Hint::default())),
             issued: Arc::new(AtomicU64::new(0)),
             norm_stats: None,
             split_k: None,
@@ -622,7 +671,7 @@ impl Gpu {
         Ok(self.func_entry(name)?.1)
     }
 
-    /// The kernel and its name as compiled (`'static`, for `previous_kernel`).
+    /// The kernel and its name as compiled (`'static`, for `may_overlap`).
     fn func_entry(&self, name: &str) -> Result<(&'static str, &CudaFunction)> {
         self.funcs
             .get_key_value(name)
@@ -650,7 +699,7 @@ impl Gpu {
 
     /// Launches a kernel that writes nothing (a hint such as
     /// `prefetch_to_l2`) as [`Gpu::launch_raw`] does, but leaves
-    /// [`Gpu::previous_kernel`] and [`Gpu::issued`] as they were: what the
+    /// [`Gpu::may_overlap`] and [`Gpu::issued`] as they were: what the
     /// next kernel may overlap and whether the norm statistics are current
     /// do not change with it.
     ///
@@ -786,7 +835,10 @@ impl Gpu {
             p.lock().unwrap().after(i, &self.stream)?;
         }
         if how != Launch::Hint {
-            *self.previous.lock().unwrap() = key;
+            let early = how == Launch::Ordered && self.pdl && self.skinny_allow_early;
+            note_launch(&mut self.overlap.lock().unwrap(), key, early);
+            // A hint rides on the launch right after it or on none.
+            *self.ahead.lock().unwrap() = L2Hint::default();
             self.note_issued();
         }
         if let Some(t) = &self.trace {
@@ -831,13 +883,29 @@ impl Gpu {
         self.issued.fetch_add(1, Ordering::Relaxed);
     }
 
-    /// The name of the kernel launched last on this stream ("" before the
-    /// first). With programmatic dependent launch the next kernel may run
-    /// the code before its wait while that one still runs (but only after
-    /// the one before it has ended), so a kernel that reads data before its
-    /// wait asks whether that kernel could be writing it.
-    pub fn previous_kernel(&self) -> &'static str {
-        *self.previous.lock().unwrap()
+    /// The kernels that may still run while the next launch on this stream
+    /// runs the code before its wait ("" for one not known: before the
+    /// first launch, after a graph replay). With programmatic dependent
+    /// launch that is the kernel launched last, and, where that one lets
+    /// the next be scheduled before its own wait (a skinny projection with
+    /// `FASTSLOW_SKINNY_ALLOW_EARLY=1`), the ones it may overlap too; a
+    /// kernel that reads data before its wait asks whether any of them
+    /// could be writing it.
+    pub fn may_overlap(&self) -> Vec<&'static str> {
+        self.overlap.lock().unwrap().clone()
+    }
+
+    /// The prefetch hint waiting to ride on the next launch (empty if none),
+    /// taken: a launcher whose kernel carries hints passes it as the
+    /// kernel's `ahead` argument (launch_order.cuh, `L2Hint`).
+    pub fn take_ahead(&self) -> L2Hint {
+        std::mem::take(&mut *self.ahead.lock().unwrap())
+    }
+
+    /// Adds `hint`'s ranges to the hint waiting for the next launch, as many
+    /// as its free slots hold (`ops::prefetch`, `Prefetch::Ride`).
+    pub(crate) fn ride_ahead(&self, hint: &L2Hint) {
+        self.ahead.lock().unwrap().merge(hint);
     }
 
     /// Whether the stream is being captured into a graph.
@@ -1035,7 +1103,7 @@ impl Gpu {
         Ok(GpuGraph {
             graph,
             issued: self.issued.clone(),
-            previous: self.previous.clone(),
+            overlap: self.overlap.clone(),
             trace: marks,
         })
     }
@@ -1071,4 +1139,39 @@ macro_rules! launch {
     ($gpu:expr, $name:expr, $cfg:expr; $($arg:expr),* $(,)?) => {
         $crate::launch!(@with launch_raw, $gpu, $name, $cfg; $($arg),*)
     };
+}
+
+#[cfg(test)]
+mod tests {
+    use super::note_launch;
+
+    #[test]
+    fn kernels_that_let_the_next_go_early_pass_on_what_they_overlap() {
+        let mut overlap = vec![""];
+        // Allowing early off: each launch is all the next one may overlap.
+        note_launch(&mut overlap, "linear_skinny_f16", false);
+        assert_eq!(overlap, ["linear_skinny_f16"]);
+        note_launch(&mut overlap, "rope_kv_append_f16", false);
+        assert_eq!(overlap, ["rope_kv_append_f16"]);
+        // On: a skinny projection after the append leaves the append in the
+        // list (the attention after them must not read the cache early)...
+        note_launch(&mut overlap, "linear_skinny_prenormed_f16", true);
+        assert_eq!(
+            overlap,
+            ["rope_kv_append_f16", "linear_skinny_prenormed_f16"]
+        );
+        note_launch(&mut overlap, "swiglu_skinny_prenormed_f16", true);
+        note_launch(&mut overlap, "linear_skinny_prenormed_f16", true);
+        assert_eq!(
+            overlap,
+            [
+                "rope_kv_append_f16",
+                "linear_skinny_prenormed_f16",
+                "swiglu_skinny_prenormed_f16"
+            ]
+        );
+        // ...and any other kernel (it waits before it lets the next go) resets it.
+        note_launch(&mut overlap, "expert_attention_cluster_f16", true);
+        assert_eq!(overlap, ["expert_attention_cluster_f16"]);
+    }
 }

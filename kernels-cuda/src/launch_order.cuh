@@ -8,8 +8,10 @@
 // reading it), and it does so unconditionally, before any early return:
 // a kernel that finishes without waiting would let the next one overtake the
 // one before it. Only reads of constant data (weights) may come first
-// (and, in expert_attention.cu, cache rows that the host knows the kernel just
-// before does not write: anything older has ended before this kernel starts).
+// (and, in expert_attention.cu, cache rows that the host knows no kernel it
+// may overlap writes: the one just before, as anything older has ended
+// before this kernel starts, unless that one let this one go before its own
+// wait, skinny_kernel_entry below; Gpu::may_overlap).
 // `allow_next_kernel()` then lets the next kernel's blocks be scheduled as
 // soon as every block of this one is running. On sm_80/86/89 both are empty
 // and kernels run one after the other, as without the attribute.
@@ -135,10 +137,50 @@ __device__ __forceinline__ void ordered_kernel_entry() {
     allow_next_kernel();
 }
 
+// The skinny projections' step past the kernel before. With the NVRTC
+// define FASTSLOW_SKINNY_ALLOW_EARLY (`FASTSLOW_SKINNY_ALLOW_EARLY=1`,
+// `Gpu::skinny_allow_early`) they let the next kernel be scheduled before
+// their own wait, as soon as all their blocks are resident, so that its
+// constant reads (weights, hints) start one kernel earlier still; the next
+// kernel's early part may then overlap this one's predecessor too, which
+// the host accounts for (`Gpu::may_overlap`). Their wait stays unconditional.
+__device__ __forceinline__ void skinny_kernel_entry() {
+#ifdef FASTSLOW_SKINNY_ALLOW_EARLY
+    allow_next_kernel();
+    wait_for_previous_kernel();
+#else
+    ordered_kernel_entry();
+#endif
+}
+
 // Starts pulling `bytes` of constant data at `p` into L2 (128-byte lines,
 // spread over the block's threads); a hint, so it may run before the wait.
 __device__ __forceinline__ void prefetch_l2(const void* p, unsigned long long bytes) {
     const char* c = static_cast<const char*>(p);
     for (unsigned long long off = threadIdx.x * 128ull; off < bytes; off += blockDim.x * 128ull)
         asm volatile("prefetch.global.L2 [%0];\n" ::"l"(c + off));
+}
+
+// Up to four ranges of constant data (weights) that a later kernel of the
+// stream reads: the host's `Backend::prefetch` hints, launched on their own
+// (prefetch.cu) or riding on the next skinny projection (`ops::prefetch`,
+// `FASTSLOW_PREFETCH`). Passed by value; a zero size is no range.
+struct L2Hint {
+    const char* p[4];
+    unsigned long long bytes[4];
+};
+
+// This block's share of `h`: block b of the grid's B blocks takes the b-th
+// of B equal pieces (whole 128-byte lines) of each range, its threads over
+// the piece. A hint: it may run before the wait.
+__device__ __forceinline__ void prefetch_hint(const L2Hint& h) {
+    const unsigned long long blocks = (unsigned long long)gridDim.x * gridDim.y * gridDim.z;
+    const unsigned long long b = blockIdx.x + gridDim.x * (blockIdx.y + (unsigned long long)gridDim.y * blockIdx.z);
+#pragma unroll
+    for (int i = 0; i < 4; ++i) {
+        if (h.bytes[i] == 0) continue;
+        const unsigned long long piece = (h.bytes[i] + 128ull * blocks - 1) / (128ull * blocks) * 128ull;
+        const unsigned long long at = piece * b;
+        if (at < h.bytes[i]) prefetch_l2(h.p[i] + at, min(piece, h.bytes[i] - at));
+    }
 }

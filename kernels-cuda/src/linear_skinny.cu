@@ -35,6 +35,11 @@
 //     lanes and warps in a fixed order: no statistics from the producer, no
 //     extra round trip.
 //
+// Every entry point takes `ahead` last (launch_order.cuh's L2Hint): ranges
+// of constant data a later kernel of the stream reads, which the blocks
+// prefetch into L2 before their wait (the host's Backend::prefetch hints
+// riding on this launch, ops/prefetch.rs); zero sizes where none.
+//
 // Split K (linear_skinny_splitk_f16, FASTSLOW_SPLIT_K=1; the host decides
 // when, ops/linear.rs): the 8-row configuration with gridDim.y = ny > 1
 // parts of K. Block (rb, ky) sums its part's k-steps as above and writes
@@ -515,13 +520,14 @@ __device__ __forceinline__ void prefetch_first_rows(const __half* w, int K, int 
 
 template <bool SWIGLU>
 __device__ __forceinline__ void skinny_dispatch(const __half* x, const __half* w, const __half* bias, __half* out,
-                                                int n, int K, int rows, int epi) {
+                                                int n, int K, int rows, int epi, const L2Hint& ahead) {
     __shared__ __align__(16) float red[SK_MAX_WARPS * SK_MAX_ROWS * SK_RED_STRIDE];
     const BlockTrace block_trace;
     // Small configuration (8 rows a block) iff the grid has a block for each of them.
     const bool small = gridDim.x >= (unsigned)((rows + 7) / 8);
     prefetch_first_rows<SWIGLU>(w, K, rows, small ? 8 : (SWIGLU ? 16 : 32));
-    ordered_kernel_entry();
+    prefetch_hint(ahead);  // the host's hints riding on this launch (ops::prefetch)
+    skinny_kernel_entry();
     if ((blockDim.x & 31) != 0 || blockDim.x > 32 * SK_MAX_WARPS || n <= 0 || rows <= 0) return;
     const bool vec = (K & 7) == 0 && ((reinterpret_cast<size_t>(x) | reinterpret_cast<size_t>(w)) & 15) == 0;
     constexpr int GS = SWIGLU ? 2 : 1;
@@ -540,13 +546,14 @@ __device__ __forceinline__ void skinny_dispatch(const __half* x, const __half* w
 template <bool SWIGLU>
 __device__ __forceinline__ void skinny_normed_dispatch(const __half* x, const __half* w, const __half* bias,
                                                        __half* out, int n, int K, int rows, int epi,
-                                                       const __half* norm_w, float eps) {
+                                                       const __half* norm_w, float eps, const L2Hint& ahead) {
     __shared__ __align__(16) float red[SK_MAX_WARPS * SK_MAX_ROWS * SK_RED_STRIDE];
     const BlockTrace block_trace;
     extern __shared__ __align__(16) __half sk_norm_rows[];
     const bool small = gridDim.x >= (unsigned)((rows + 7) / 8);
     prefetch_first_rows<SWIGLU>(w, K, rows, small ? 8 : (SWIGLU ? 16 : 32));
-    ordered_kernel_entry();
+    prefetch_hint(ahead);  // the host's hints riding on this launch (ops::prefetch)
+    skinny_kernel_entry();
     if ((blockDim.x & 31) != 0 || blockDim.x > 32 * SK_MAX_WARPS || n <= 0 || rows <= 0) return;
     const unsigned dyn_smem = dynamic_smem_bytes();
     const bool aligned =
@@ -566,7 +573,7 @@ __device__ __forceinline__ void skinny_normed_dispatch(const __half* x, const __
 template <bool SWIGLU, bool PRE, bool STATS>
 __device__ __forceinline__ void skinny_carry_dispatch(const __half* x, const __half* w, __half* out, int n, int K,
                                                       int rows, int epi, const __half* gamma, float* ss_part,
-                                                      int parts, float eps) {
+                                                      int parts, float eps, const L2Hint& ahead) {
     __shared__ __align__(16) float red[SK_MAX_WARPS * SK_MAX_ROWS * SK_RED_STRIDE];
     const BlockTrace block_trace;
     __shared__ float sq[STATS ? 16 * SK_MAX_ROWS : 1];
@@ -586,7 +593,8 @@ __device__ __forceinline__ void skinny_carry_dispatch(const __half* x, const __h
             for (int k = threadIdx.x * 8; k < K; k += blockDim.x * 8)
                 *reinterpret_cast<uint4*>(sk_gamma + k) = ld_x(gamma + k, true);
     }
-    ordered_kernel_entry();
+    prefetch_hint(ahead);  // the host's hints riding on this launch (ops::prefetch)
+    skinny_kernel_entry();
     if ((blockDim.x & 31) != 0 || blockDim.x > 32 * SK_MAX_WARPS || n <= 0 || n > 16 || rows <= 0 || !fits) return;
     const bool self_stats = PRE && parts == 0;
     if (PRE && !self_stats) {
@@ -640,9 +648,9 @@ __device__ __forceinline__ void skinny_carry_dispatch(const __half* x, const __h
 extern "C" __global__ void __launch_bounds__(512)
 linear_skinny_residual_stats_f16(const __half* __restrict__ x, const __half* __restrict__ w,
                                  __half* __restrict__ residual, int n, int in_f, int out_f,
-                                 float* __restrict__ ss_part) {
+                                 float* __restrict__ ss_part, L2Hint ahead) {
     skinny_carry_dispatch<false, false, true>(x, w, residual, n, in_f, out_f, EPI_ACCUMULATE, nullptr, ss_part, 0,
-                                              0.f);
+                                              0.f, ahead);
 }
 
 // out = (rmsnorm(x) * gamma) . w^T, x's statistics in ss_part (`parts` row
@@ -650,22 +658,22 @@ linear_skinny_residual_stats_f16(const __half* __restrict__ x, const __half* __r
 extern "C" __global__ void __launch_bounds__(512)
 linear_skinny_prenormed_f16(const __half* __restrict__ x, const __half* __restrict__ w, __half* __restrict__ out,
                             int n, int in_f, int out_f, const __half* __restrict__ gamma,
-                            float* __restrict__ ss_part, int parts, float eps) {
-    skinny_carry_dispatch<false, true, false>(x, w, out, n, in_f, out_f, 0, gamma, ss_part, parts, eps);
+                            float* __restrict__ ss_part, int parts, float eps, L2Hint ahead) {
+    skinny_carry_dispatch<false, true, false>(x, w, out, n, in_f, out_f, 0, gamma, ss_part, parts, eps, ahead);
 }
 
 // out = swiglu(rmsnorm(x) * gamma), as linear_skinny_prenormed_f16.
 extern "C" __global__ void __launch_bounds__(512)
 swiglu_skinny_prenormed_f16(const __half* __restrict__ x, const __half* __restrict__ w_gate_up,
                             __half* __restrict__ out, int n, int in_f, int d_ff, const __half* __restrict__ gamma,
-                            float* __restrict__ ss_part, int parts, float eps) {
-    skinny_carry_dispatch<true, true, false>(x, w_gate_up, out, n, in_f, d_ff, 0, gamma, ss_part, parts, eps);
+                            float* __restrict__ ss_part, int parts, float eps, L2Hint ahead) {
+    skinny_carry_dispatch<true, true, false>(x, w_gate_up, out, n, in_f, d_ff, 0, gamma, ss_part, parts, eps, ahead);
 }
 
 extern "C" __global__ void __launch_bounds__(512)
 linear_skinny_f16(const __half* __restrict__ x, const __half* __restrict__ w, const __half* __restrict__ bias,
-                  __half* __restrict__ out, int n, int in_f, int out_f, int epi) {
-    skinny_dispatch<false>(x, w, bias, out, n, in_f, out_f, epi);
+                  __half* __restrict__ out, int n, int in_f, int out_f, int epi, L2Hint ahead) {
+    skinny_dispatch<false>(x, w, bias, out, n, in_f, out_f, epi, ahead);
 }
 
 // out = act(x . w^T + bias) (+ out), K split in gridDim.y parts (n <= 16;
@@ -673,10 +681,11 @@ linear_skinny_f16(const __half* __restrict__ x, const __half* __restrict__ w, co
 extern "C" __global__ void __launch_bounds__(512)
 linear_skinny_splitk_f16(const __half* __restrict__ x, const __half* __restrict__ w, const __half* __restrict__ bias,
                          __half* __restrict__ out, int n, int in_f, int out_f, int epi, float* __restrict__ part,
-                         int* __restrict__ counters) {
+                         int* __restrict__ counters, L2Hint ahead) {
     __shared__ __align__(16) float red[SK_MAX_WARPS * SK_MAX_ROWS * SK_RED_STRIDE];
     prefetch_first_rows<false>(w, in_f, out_f, 8);
-    ordered_kernel_entry();
+    prefetch_hint(ahead);  // the host's hints riding on this launch (ops::prefetch)
+    skinny_kernel_entry();
     if ((blockDim.x & 31) != 0 || blockDim.x > 32 * SK_MAX_WARPS || n <= 0 || n > 16 || out_f <= 0) return;
     const SplitK sk{part, counters, (int)blockIdx.y, (int)gridDim.y};
     const bool vec = (in_f & 7) == 0 && ((reinterpret_cast<size_t>(x) | reinterpret_cast<size_t>(w)) & 15) == 0;
@@ -686,22 +695,22 @@ linear_skinny_splitk_f16(const __half* __restrict__ x, const __half* __restrict_
 
 extern "C" __global__ void __launch_bounds__(512)
 swiglu_skinny_f16(const __half* __restrict__ x, const __half* __restrict__ w_gate_up, __half* __restrict__ out,
-                  int n, int in_f, int d_ff) {
-    skinny_dispatch<true>(x, w_gate_up, nullptr, out, n, in_f, d_ff, 0);
+                  int n, int in_f, int d_ff, L2Hint ahead) {
+    skinny_dispatch<true>(x, w_gate_up, nullptr, out, n, in_f, d_ff, 0, ahead);
 }
 
 // out = rmsnorm(x) * norm_w . w^T (+ the epilogue).
 extern "C" __global__ void __launch_bounds__(512)
 linear_skinny_normed_f16(const __half* __restrict__ x, const __half* __restrict__ w, const __half* __restrict__ bias,
                          __half* __restrict__ out, int n, int in_f, int out_f, int epi,
-                         const __half* __restrict__ norm_w, float eps) {
-    skinny_normed_dispatch<false>(x, w, bias, out, n, in_f, out_f, epi, norm_w, eps);
+                         const __half* __restrict__ norm_w, float eps, L2Hint ahead) {
+    skinny_normed_dispatch<false>(x, w, bias, out, n, in_f, out_f, epi, norm_w, eps, ahead);
 }
 
 // out = swiglu(rmsnorm(x) * norm_w).
 extern "C" __global__ void __launch_bounds__(512)
 swiglu_skinny_normed_f16(const __half* __restrict__ x, const __half* __restrict__ w_gate_up,
                          __half* __restrict__ out, int n, int in_f, int d_ff, const __half* __restrict__ norm_w,
-                         float eps) {
-    skinny_normed_dispatch<true>(x, w_gate_up, nullptr, out, n, in_f, d_ff, 0, norm_w, eps);
+                         float eps, L2Hint ahead) {
+    skinny_normed_dispatch<true>(x, w_gate_up, nullptr, out, n, in_f, d_ff, 0, norm_w, eps, ahead);
 }

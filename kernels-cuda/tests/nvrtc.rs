@@ -69,9 +69,10 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
     // The block trace's build (FASTSLOW_CUDA_TRACE=blocks) of the sources
     // that write its records (the projections and the expert attention;
     // the others only hold its unused variables), on sm_90, with
-    // FASTSLOW_ATTN_MIN_BLOCKS=4 beside it (one compile of the expert
-    // attention fewer): the cluster attention's launch bounds then ask
-    // ptxas for four blocks an SM.
+    // FASTSLOW_ATTN_MIN_BLOCKS=4 and FASTSLOW_SKINNY_ALLOW_EARLY beside it
+    // (two compiles fewer): the cluster attention's launch bounds then ask
+    // ptxas for four blocks an SM, and the skinny projections let the next
+    // kernel go before their own wait.
     let block_traced: Vec<_> = SOURCES
         .iter()
         .filter(|s| ["linear_skinny.cu", "expert_attention.cu"].contains(&s.name))
@@ -82,6 +83,7 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
                 "-DFASTSLOW_TRACE",
                 "-DFASTSLOW_TRACE_BLOCKS",
                 "-DFASTSLOW_ATTN_MIN_BLOCKS=4",
+                "-DFASTSLOW_SKINNY_ALLOW_EARLY",
             ];
             (src, compile_source_with(src, "sm_90", &defines))
         })
@@ -107,9 +109,21 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
                             .to_string(),
                     );
                 }
+                let skinny = text
+                    .split(".entry ")
+                    .find(|e| e.starts_with("linear_skinny_f16("));
+                let allow_first = skinny.and_then(|e| {
+                    Some(e.find("griddepcontrol.launch_dependents")? < e.find("griddepcontrol.wait")?)
+                });
+                if src.name == "linear_skinny.cu" && allow_first != Some(true) {
+                    failures.push(
+                        "linear_skinny.cu with FASTSLOW_SKINNY_ALLOW_EARLY: linear_skinny_f16 does not let the next kernel go before its wait"
+                            .to_string(),
+                    );
+                }
             }
             Err(e) => failures.push(format!(
-                "with FASTSLOW_TRACE_BLOCKS and FASTSLOW_ATTN_MIN_BLOCKS=4: {e}"
+                "with FASTSLOW_TRACE_BLOCKS, FASTSLOW_ATTN_MIN_BLOCKS=4 and FASTSLOW_SKINNY_ALLOW_EARLY: {e}"
             )),
         }
     }

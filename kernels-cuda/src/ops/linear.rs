@@ -392,15 +392,25 @@ fn run(
     let bp: u64 = bias.map_or(0, |b| b.ptr);
     if let (Some(sk), true, false) = (&gpu.split_k, skinny, norm.is_some()) {
         if let Some(cfg) = split_k_cfg(gpu.sm_count, kind, n, in_f, rows, &cfg) {
-            let (pp, cp) = (sk.part.ptr, sk.counters.ptr);
-            return launch!(gpu, "linear_skinny_splitk_f16", cfg; xp, wp, bp, op, nn, k, o, e, pp, cp);
+            let (pp, cp, ahead) = (sk.part.ptr, sk.counters.ptr, gpu.take_ahead());
+            return launch!(gpu, "linear_skinny_splitk_f16", cfg; xp, wp, bp, op, nn, k, o, e, pp, cp, ahead);
         }
     }
+    if !skinny {
+        return match kind {
+            Kind::Linear => launch!(gpu, name, cfg; xp, wp, bp, op, nn, k, o, e),
+            Kind::Swiglu => launch!(gpu, name, cfg; xp, wp, op, nn, k, o),
+        };
+    }
+    // The skinny kernels carry the prefetch hint left for this launch.
+    let ahead = gpu.take_ahead();
     match (kind, norm.is_some()) {
-        (Kind::Linear, true) => launch!(gpu, name, cfg; xp, wp, bp, op, nn, k, o, e, np, eps),
-        (Kind::Swiglu, true) => launch!(gpu, name, cfg; xp, wp, op, nn, k, o, np, eps),
-        (Kind::Linear, false) => launch!(gpu, name, cfg; xp, wp, bp, op, nn, k, o, e),
-        (Kind::Swiglu, false) => launch!(gpu, name, cfg; xp, wp, op, nn, k, o),
+        (Kind::Linear, true) => {
+            launch!(gpu, name, cfg; xp, wp, bp, op, nn, k, o, e, np, eps, ahead)
+        }
+        (Kind::Swiglu, true) => launch!(gpu, name, cfg; xp, wp, op, nn, k, o, np, eps, ahead),
+        (Kind::Linear, false) => launch!(gpu, name, cfg; xp, wp, bp, op, nn, k, o, e, ahead),
+        (Kind::Swiglu, false) => launch!(gpu, name, cfg; xp, wp, op, nn, k, o, ahead),
     }
 }
 
@@ -549,8 +559,9 @@ pub fn linear_residual(
         if (1..=SKINNY_MAX_TOKENS).contains(&n) && parts <= NormStats::MAX_PARTS && wide {
             let (nn, k, o) = check(Kind::Linear, x, w, None, epi, residual, n, in_f, out_f)?;
             let mut stats = stats.lock().unwrap();
-            let (xp, wp, rp, sp) = (x.ptr, w.ptr, residual.ptr, stats.buf.ptr);
-            launch!(gpu, "linear_skinny_residual_stats_f16", cfg; xp, wp, rp, nn, k, o, sp)?;
+            let (xp, wp, rp, sp, ahead) =
+                (x.ptr, w.ptr, residual.ptr, stats.buf.ptr, gpu.take_ahead());
+            launch!(gpu, "linear_skinny_residual_stats_f16", cfg; xp, wp, rp, nn, k, o, sp, ahead)?;
             stats.holds = Some(StatsOf {
                 ptr: residual.ptr,
                 rows: n,
@@ -680,7 +691,8 @@ fn pre_normed(
             Kind::Linear => "linear_skinny_prenormed_f16",
             Kind::Swiglu => "swiglu_skinny_prenormed_f16",
         };
-        return launch!(gpu, name, cfg; xp, wp, op, nn, k, o, gp, sp, parts, eps);
+        let ahead = gpu.take_ahead();
+        return launch!(gpu, name, cfg; xp, wp, op, nn, k, o, gp, sp, parts, eps, ahead);
     }
     if can_fuse_norm(gpu, x, w, norm_w, n, in_f) {
         let norm = Some((norm_w, eps));
