@@ -85,7 +85,14 @@ __device__ __forceinline__ void trace_phase_once(int k) {
 }
 
 // Held for a kernel's whole body: its block's record, written as it ends.
+// The record's place (the buffer and its bounds, constant for the run) is
+// read as the block becomes resident, so that at its end only the launch's
+// stamp index is a load on the way to the stores.
 struct BlockTrace {
+#ifdef FASTSLOW_TRACE_BLOCKS
+    unsigned long long* records = nullptr;
+    unsigned long long per_launch = 0, launches = 0;
+#endif
     __device__ __forceinline__ BlockTrace() {
 #ifdef FASTSLOW_TRACE_BLOCKS
         if (threadIdx.x == 0) {
@@ -93,19 +100,22 @@ struct BlockTrace {
             t[0] = global_timer();
             t[1] = clock64();
             t[2] = t[3] = t[4] = t[5] = 0;
+            records = fastslow_blocks;
+            per_launch = fastslow_blocks_per_launch;
+            launches = fastslow_blocks_launches;
         }
 #endif
     }
     __device__ __forceinline__ ~BlockTrace() {
 #ifdef FASTSLOW_TRACE_BLOCKS
-        if (threadIdx.x == 0 && fastslow_blocks != nullptr) {
+        if (threadIdx.x == 0 && records != nullptr) {
+            const unsigned long long seq = *reinterpret_cast<volatile unsigned long long*>(&fastslow_kernel_seq);
             const unsigned long long end_cycles = clock64();
             const unsigned long long end = global_timer();
-            const unsigned long long seq = *reinterpret_cast<volatile unsigned long long*>(&fastslow_kernel_seq);
             const unsigned long long b = blockIdx.x + gridDim.x * (blockIdx.y + gridDim.y * blockIdx.z);
-            if (seq < fastslow_blocks_launches && b < fastslow_blocks_per_launch) {
+            if (seq < launches && b < per_launch) {
                 const unsigned long long* t = block_phases();
-                unsigned long long* r = fastslow_blocks + 8 * (seq * fastslow_blocks_per_launch + b);
+                unsigned long long* r = records + 8 * (seq * per_launch + b);
                 // [entry, end] global timer; [entry, phases 2-5, end] cycles.
                 r[0] = t[0];
                 r[1] = end;
