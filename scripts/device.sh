@@ -52,6 +52,12 @@
 #                                 expert against fastslow on the same llama7b checkpoint
 #   scripts/device.sh profile     per-kernel GPU time (ncu) of one expert tick and one append
 #                                 on llama7b, summed by kernel (about 3 minutes)
+#   scripts/device.sh projections the expert tick and each of its layer's four projections
+#                                 alone (fastslow bench's "expert projections": every layer's
+#                                 weights in turn, and one layer's 32 times so that they stay
+#                                 in L2) at the defaults, each of PROJ_VARIANTS (candidates'
+#                                 syntax) and the defaults again, each its own process (about
+#                                 20 s a variant)
 #   scripts/device.sh blocks      the block trace (FASTSLOW_CUDA_TRACE=blocks) of the expert tick
 #                                 and its attention stage at 40 and 100 frames, each variant of
 #                                 TRACE_VARIANTS (and the defaults) untraced and traced (about 40 s
@@ -614,6 +620,22 @@ PY
         env $settings FASTSLOW_CUDA_TRACE=1 timeout 150 "$bin/fastslow" bench --backend cuda $model --history 40 \
           --stages expert,append --runs 50 --non-blocking false 2>&1 | grep -v INFO \
           | tee "$OUT/trace-cuda-$tag.log" | grep -E "^(expert|append)|all|last kernel| [0-9.]+%$" | head -40
+        [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+      done
+      ;;
+    projections)
+      # What each projection of the expert's layer costs alone, inside a
+      # graph as in the tick, with its weights from DRAM and from L2; the
+      # tick beside it, so that a variant's effect on both shows.
+      llama7b_model
+      i=0
+      for v in - ${PROJ_VARIANTS:-} -; do
+        candidate "$v"
+        i=$((i + 1))
+        echo "=== expert tick and projections, ${settings:-defaults}"
+        env $settings timeout 120 "$bin/fastslow" bench --backend cuda $model --history 40,100 \
+          --stages "expert tick,expert projections" --non-blocking false --json "$OUT/bench-projections-$i-$tag.json" 2>&1 \
+          | tee "$OUT/bench-projections-$i-$tag.log" | grep -E "^expert|ceiling|rror"
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
       ;;

@@ -8,7 +8,7 @@ use crate::backend::{Act, Backend, DeviceTensor, HostWork};
 use crate::cache::{plan, FrameRef};
 use crate::checkpoint::ModelConfig;
 use crate::error::{EngineError, Result};
-use crate::model::{Model, Piece, Workspace};
+use crate::model::{LayerWeights, Model, Piece, Workspace};
 use crate::synth::Rng;
 use serde::Serialize;
 
@@ -241,6 +241,38 @@ pub fn time<B: Backend>(
 
 /// [`time`] with `between` run after every run, outside the timer (the
 /// expert tick's `prepare`: what an agent does between ticks).
+/// `op(i)` for each `i < count`, in one graph where the backend has graphs
+/// (as the tick runs its kernels: one after the other, overlapping where the
+/// backend lets them), timed as one run and divided by `count`.
+fn time_per_call<B: Backend>(
+    b: &B,
+    cfg: &BenchConfig,
+    count: usize,
+    mut op: impl FnMut(usize) -> Result<()>,
+) -> Result<Timing> {
+    let mut all = || -> Result<()> { (0..count).try_for_each(&mut op) };
+    // Once directly first: lazy device allocations must not happen inside a capture.
+    all()?;
+    let all = std::cell::RefCell::new(all);
+    let graph = b.capture(&mut *all.borrow_mut())?;
+    // A graph used up by its replay (wgpu's recorded work) is recorded
+    // again between runs, outside the timer.
+    Ok(time_between(
+        b,
+        cfg.warmup,
+        cfg.runs,
+        || match &graph {
+            Some(g) if b.graph_ready(g) => b.replay(g),
+            _ => (*all.borrow_mut())(),
+        },
+        || match &graph {
+            Some(g) if !b.graph_ready(g) => b.rearm(g, &mut *all.borrow_mut()),
+            _ => Ok(()),
+        },
+    )?
+    .scaled(1.0 / count as f64))
+}
+
 pub fn time_between<B: Backend>(
     b: &B,
     warmup: usize,
@@ -384,13 +416,18 @@ pub struct BenchConfig {
     pub stages: Vec<String>,
 }
 
-/// The stages `run` times, in order.
-pub const STAGES: [&str; 6] = [
+/// The stages `run` times, in order. "expert projections" times each of
+/// the expert layer's four projections alone (rows `expert qkv`, `expert
+/// o_proj`, `expert gate/up`, `expert down`: every layer's weights in turn,
+/// as in the tick; and each `(L2)`: one layer's 32 times, so that its
+/// weights stay in L2), at no history (they read no cache).
+pub const STAGES: [&str; 7] = [
     "prefill / rebuild",
     "legacy full recompute",
     "append (1 frame)",
     "expert tick",
     "expert attention (1 layer)",
+    "expert projections",
     "LMDrive heads",
 ];
 
@@ -576,35 +613,11 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
         let visible = b.alloc_scalar()?;
         b.set_scalar(&visible, n)?;
         // One layer's attention as it runs in the tick: every layer's (each
-        // reads its own part of the cache, so nothing stays in L2) in one
-        // graph where the backend has graphs, the time divided by the layers.
+        // reads its own part of the cache, so nothing stays in L2).
         let layers = c.backbone.num_hidden_layers;
-        let mut all_layers = || -> Result<()> {
-            for layer in 0..layers {
-                b.expert_attention(&qkv, shape, &kv, layer, &visible, &mut out)?;
-            }
-            Ok(())
-        };
-        // Once directly first: lazy device allocations must not happen inside a capture.
-        all_layers()?;
-        let all_layers = std::cell::RefCell::new(all_layers);
-        let graph = b.capture(&mut *all_layers.borrow_mut())?;
-        // A graph used up by its replay (wgpu's recorded work) is recorded
-        // again between runs, outside the timer.
-        let t = time_between(
-            b,
-            cfg.warmup,
-            cfg.runs,
-            || match &graph {
-                Some(g) if b.graph_ready(g) => b.replay(g),
-                _ => (*all_layers.borrow_mut())(),
-            },
-            || match &graph {
-                Some(g) if !b.graph_ready(g) => b.rearm(g, &mut *all_layers.borrow_mut()),
-                _ => Ok(()),
-            },
-        )?
-        .scaled(1.0 / layers as f64);
+        let t = time_per_call(b, cfg, layers, |layer| {
+            b.expert_attention(&qkv, shape, &kv, layer, &visible, &mut out)
+        })?;
         report(
             "expert attention (1 layer)",
             h,
@@ -612,6 +625,58 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
             Costs::expert_attention_layer(c, n),
         );
         drop(ws);
+    }
+    if cfg.wants("expert projections") {
+        let stack = &model.expert.stack;
+        let tokens = c.expert.tokens();
+        let mut ws = Workspace::new(b, stack, tokens)?;
+        // Random activations (the expert's residual rows and the attention's
+        // and FFN's outputs): the values do not change the time, but zeros
+        // would normalize to nothing.
+        b.write_rows(&mut ws.x, 0, &rng.vec(tokens * stack.width, 1.0))?;
+        b.write_rows(
+            &mut ws.attn,
+            0,
+            &rng.vec(tokens * stack.shape.q_width(), 1.0),
+        )?;
+        b.write_rows(&mut ws.ffn, 0, &rng.vec(tokens * stack.d_ff, 1.0))?;
+        let layers = stack.layers.len();
+        for (name, weights) in [
+            ("expert qkv", 0),
+            ("expert o_proj", 1),
+            ("expert gate/up", 2),
+            ("expert down", 3),
+        ] {
+            let bytes = |l: &LayerWeights<B>| {
+                let w = [&l.wqkv, &l.wo, &l.w_gate_up, &l.w_down][weights];
+                (w.rows() * w.cols()) as f64 * 2.0
+            };
+            let cost = Cost {
+                bytes: bytes(&stack.layers[0]),
+                flops: bytes(&stack.layers[0]) * tokens as f64,
+            };
+            // Each as the tick runs it (x, h, qkv, attn and ffn stand in
+            // for the layer's activations; their values do not matter).
+            let mut project = |l: &LayerWeights<B>| -> Result<()> {
+                let Workspace {
+                    x,
+                    h,
+                    qkv,
+                    attn,
+                    ffn,
+                } = &mut ws;
+                match weights {
+                    0 => b.rmsnorm_linear(x, &l.attn_norm, stack.eps, &l.wqkv, h, qkv),
+                    1 => b.linear_residual(attn, &l.wo, x),
+                    2 => b.rmsnorm_swiglu(x, &l.ffn_norm, stack.eps, &l.w_gate_up, h, ffn),
+                    _ => b.linear_residual(ffn, &l.w_down, x),
+                }
+            };
+            let t = time_per_call(b, cfg, layers, |i| project(&stack.layers[i]))?;
+            report(name, 0, t, cost);
+            let t = time_per_call(b, cfg, layers, |_| project(&stack.layers[0]))?;
+            report(&format!("{name} (L2)"), 0, t, cost);
+        }
     }
     if cfg.wants("LMDrive heads") {
         let t = time(b, cfg.warmup, cfg.runs, || {

@@ -165,10 +165,19 @@ __device__ __forceinline__ void skinny_kernel_entry() {
 
 // Starts pulling `bytes` of constant data at `p` into L2 (128-byte lines,
 // spread over the block's threads); a hint, so it may run before the wait.
+// With the NVRTC define FASTSLOW_PREFETCH_EVICT_LAST
+// (`FASTSLOW_PREFETCH_EVICT_LAST=1`) the lines come in at the L2's
+// evict-last priority, so that the traffic between the prefetch and its
+// reader evicts other lines first (sm_80 PTX).
 __device__ __forceinline__ void prefetch_l2(const void* p, unsigned long long bytes) {
     const char* c = static_cast<const char*>(p);
-    for (unsigned long long off = threadIdx.x * 128ull; off < bytes; off += blockDim.x * 128ull)
+    for (unsigned long long off = threadIdx.x * 128ull; off < bytes; off += blockDim.x * 128ull) {
+#ifdef FASTSLOW_PREFETCH_EVICT_LAST
+        asm volatile("prefetch.global.L2::evict_last [%0];\n" ::"l"(c + off));
+#else
         asm volatile("prefetch.global.L2 [%0];\n" ::"l"(c + off));
+#endif
+    }
 }
 
 // Up to four ranges of constant data (weights) that a later kernel of the

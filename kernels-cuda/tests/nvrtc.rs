@@ -69,10 +69,11 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
     // The block trace's build (FASTSLOW_CUDA_TRACE=blocks) of the sources
     // that write its records (the projections and the expert attention;
     // the others only hold its unused variables), on sm_90, with
-    // FASTSLOW_ATTN_MIN_BLOCKS=4 and FASTSLOW_SKINNY_ALLOW_EARLY beside it
-    // (two compiles fewer): the cluster attention's launch bounds then ask
-    // ptxas for four blocks an SM, and the skinny projections let the next
-    // kernel go before their own wait.
+    // FASTSLOW_ATTN_MIN_BLOCKS=4, FASTSLOW_SKINNY_ALLOW_EARLY and
+    // FASTSLOW_PREFETCH_EVICT_LAST beside it (three compiles fewer): the
+    // cluster attention's launch bounds then ask ptxas for four blocks an
+    // SM, the skinny projections let the next kernel go before their own
+    // wait, and their L2 prefetches are evict-last.
     let block_traced: Vec<_> = SOURCES
         .iter()
         .filter(|s| ["linear_skinny.cu", "expert_attention.cu"].contains(&s.name))
@@ -84,6 +85,7 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
                 "-DFASTSLOW_TRACE_BLOCKS",
                 "-DFASTSLOW_ATTN_MIN_BLOCKS=4",
                 "-DFASTSLOW_SKINNY_ALLOW_EARLY",
+                "-DFASTSLOW_PREFETCH_EVICT_LAST",
             ];
             (src, compile_source_with(src, "sm_90", &defines))
         })
@@ -113,8 +115,19 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
                     .split(".entry ")
                     .find(|e| e.starts_with("linear_skinny_f16("));
                 let allow_first = skinny.and_then(|e| {
-                    Some(e.find("griddepcontrol.launch_dependents")? < e.find("griddepcontrol.wait")?)
+                    Some(
+                        e.find("griddepcontrol.launch_dependents")?
+                            < e.find("griddepcontrol.wait")?,
+                    )
                 });
+                if src.name == "linear_skinny.cu"
+                    && !text.contains("prefetch.global.L2::evict_last")
+                {
+                    failures.push(
+                        "linear_skinny.cu with FASTSLOW_PREFETCH_EVICT_LAST: no evict-last prefetch in the PTX"
+                            .to_string(),
+                    );
+                }
                 if src.name == "linear_skinny.cu" && allow_first != Some(true) {
                     failures.push(
                         "linear_skinny.cu with FASTSLOW_SKINNY_ALLOW_EARLY: linear_skinny_f16 does not let the next kernel go before its wait"
@@ -123,7 +136,7 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
                 }
             }
             Err(e) => failures.push(format!(
-                "with FASTSLOW_TRACE_BLOCKS, FASTSLOW_ATTN_MIN_BLOCKS=4 and FASTSLOW_SKINNY_ALLOW_EARLY: {e}"
+                "with FASTSLOW_TRACE_BLOCKS and the switches' defines: {e}"
             )),
         }
     }

@@ -12,7 +12,7 @@ use crate::checkpoint::{ModelConfig, WeightSource};
 use crate::error::Result;
 pub use backbone::{Backbone, HeadsOut, HeadsWorkspace, LmdriveHeads, Piece};
 pub use expert::{Expert, ExpertWorkspace};
-pub use transformer::Workspace;
+pub use transformer::{LayerWeights, Workspace};
 
 /// Everything loaded on one backend.
 pub struct Model<B: Backend> {
