@@ -151,6 +151,7 @@ fn kernel_defines(
     attn_min_blocks: u32,
     skinny_allow_early: bool,
     prefetch_evict_last: bool,
+    skinny_preload: bool,
 ) -> Vec<String> {
     let mut defines = Vec::new();
     if tracing {
@@ -167,6 +168,9 @@ fn kernel_defines(
     }
     if prefetch_evict_last {
         defines.push("-DFASTSLOW_PREFETCH_EVICT_LAST".to_string());
+    }
+    if skinny_preload {
+        defines.push("-DFASTSLOW_SKINNY_PRELOAD".to_string());
     }
     defines
 }
@@ -381,12 +385,16 @@ impl Gpu {
         // Off until a card has timed it (docs/kernels/linear.md).
         let prefetch_evict_last =
             std::env::var("FASTSLOW_PREFETCH_EVICT_LAST").is_ok_and(|v| v == "1");
+        // Off until a card has timed it (docs/kernels/linear.md).
+        let skinny_preload =
+            major >= 9 && std::env::var("FASTSLOW_SKINNY_PRELOAD").is_ok_and(|v| v == "1");
         let defines = kernel_defines(
             tracing,
             trace_blocks,
             attn_min_blocks,
             skinny_allow_early,
             prefetch_evict_last,
+            skinny_preload,
         );
         let t0 = std::time::Instant::now();
         let defines_ref: Vec<&str> = defines.iter().map(String::as_str).collect();
@@ -476,7 +484,7 @@ impl Gpu {
         let profile = std::env::var("FASTSLOW_CUDA_PROFILE").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads below {self_norm_max_cols} columns, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), the skinny projections' next kernel scheduled before their wait {}, L2 prefetches at evict-last priority {}, expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {}), the QKV projection inside it {}, an entry point a shape {}, registers for {attn_min_blocks} cluster blocks an SM; at most {skinny_small_warps} warps a skinny 8-row block; per-kernel profile {}, in-graph trace {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads below {self_norm_max_cols} columns, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), the skinny projections' next kernel scheduled before their wait {}, L2 prefetches at evict-last priority {}, the skinny projections' first weights loaded before their wait {}, expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {}), the QKV projection inside it {}, an entry point a shape {}, registers for {attn_min_blocks} cluster blocks an SM; at most {skinny_small_warps} warps a skinny 8-row block; per-kernel profile {}, in-graph trace {}",
             funcs.len(),
             on_off(pdl),
             on_off(tc_waves),
@@ -488,6 +496,7 @@ impl Gpu {
             l2_bytes >> 20,
             on_off(skinny_allow_early),
             on_off(prefetch_evict_last),
+            on_off(skinny_preload),
             on_off(attn_early),
             if attn_merge16 { 16 } else { 8 },
             on_off(attn_merge_once),

@@ -107,10 +107,19 @@ __device__ __forceinline__ void mma_16816(float (&c)[4], unsigned a0, unsigned a
 
 // 16-byte loads as single predicated instructions (zero when !pred), so that
 // a batch of them is straight-line code that ptxas issues back to back.
+// With FASTSLOW_SKINNY_PRELOAD a block's first weights are loaded before its
+// dependent-launch wait and its x after it, inside one function: the loads
+// are then volatile, so that the compiler keeps each on its side of the
+// wait (a plain asm reads no memory it knows of, and could be moved).
+#ifdef FASTSLOW_SKINNY_PRELOAD
+#define SK_LOAD_ASM asm volatile
+#else
+#define SK_LOAD_ASM asm
+#endif
 // Weights are streamed once: read-only path, no L1 allocation.
 __device__ __forceinline__ uint4 ld_weights(const __half* p, bool pred) {
     uint4 v;
-    asm("{\n .reg .pred p;\n setp.ne.b32 p, %5, 0;\n"
+    SK_LOAD_ASM("{\n .reg .pred p;\n setp.ne.b32 p, %5, 0;\n"
         " mov.b32 %0, 0;\n mov.b32 %1, 0;\n mov.b32 %2, 0;\n mov.b32 %3, 0;\n"
         " @p ld.global.nc.L1::no_allocate.v4.u32 {%0,%1,%2,%3}, [%4];\n}\n"
         : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w)
@@ -121,7 +130,7 @@ __device__ __forceinline__ uint4 ld_weights(const __half* p, bool pred) {
 // x is shared by every block: read-only path, cached in L1.
 __device__ __forceinline__ uint4 ld_x(const __half* p, bool pred) {
     uint4 v;
-    asm("{\n .reg .pred p;\n setp.ne.b32 p, %5, 0;\n"
+    SK_LOAD_ASM("{\n .reg .pred p;\n setp.ne.b32 p, %5, 0;\n"
         " mov.b32 %0, 0;\n mov.b32 %1, 0;\n mov.b32 %2, 0;\n mov.b32 %3, 0;\n"
         " @p ld.global.nc.v4.u32 {%0,%1,%2,%3}, [%4];\n}\n"
         : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w)
@@ -262,12 +271,18 @@ __device__ __forceinline__ unsigned dynamic_smem_bytes() {
 // PRE / STATS: the norm-statistics variants (NormCarry); SELF (with PRE):
 // the statistics from this block's own x loads.
 // SPLIT: this block sums only its part of K (SplitK).
+// pending: the block has not passed its dependent-launch wait yet (the
+// caller's skinny_preloads): each warp issues its first batch's weight loads,
+// then waits (skinny_kernel_entry), then reads anything an earlier kernel
+// wrote; a warp with no batch waits after its loop. So the first weights are
+// on their way while the kernel before still runs, not only towards L2.
 template <int G, bool VEC, bool SWIGLU, bool NORM, bool PRE = false, bool STATS = false, bool SPLIT = false,
           bool SELF = false>
 __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const __half* __restrict__ w,
                                              const __half* __restrict__ bias, __half* __restrict__ out, int n,
                                              int K, int rows, int epi, int t0, int rb, float* red,
-                                             const __half* hs, NormCarry nc = {}, SplitK sk = {}) {
+                                             const __half* hs, NormCarry nc = {}, SplitK sk = {},
+                                             bool pending = false) {
     static_assert(!NORM || VEC, "the normalized path is vector-only");
     static_assert(!PRE || (VEC && !NORM), "the pre-normed path is vector-only");
     static_assert(!STATS || !SWIGLU, "statistics come from the residual projection");
@@ -305,20 +320,24 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
     }
 
     // EPI_EARLY_RESIDUAL: this thread's first output's residual, read before
-    // the weights (the epilogue's first output of thread i is output i).
+    // the weights (the epilogue's first output of thread i is output i);
+    // with `pending`, right after the wait.
     __half res0;
     bool res0_ok = false;
-    if constexpr (!SWIGLU && !SPLIT && !PRE) {
-        if ((epi & EPI_ACCUMULATE) && (epi & EPI_EARLY_RESIDUAL) &&
-            threadIdx.x < (unsigned)(OUT_PER_BLOCK * min(16, n - t0))) {
-            const int c = threadIdx.x % OUT_PER_BLOCK, t = threadIdx.x / OUT_PER_BLOCK;
-            const int o = rb * OUT_PER_BLOCK + c;
-            if (o < rows) {
-                res0 = __ldcg(out + (size_t)(t0 + t) * rows + o);
-                res0_ok = true;
+    auto read_res0 = [&] {
+        if constexpr (!SWIGLU && !SPLIT && !PRE) {
+            if ((epi & EPI_ACCUMULATE) && (epi & EPI_EARLY_RESIDUAL) &&
+                threadIdx.x < (unsigned)(OUT_PER_BLOCK * min(16, n - t0))) {
+                const int c = threadIdx.x % OUT_PER_BLOCK, t = threadIdx.x / OUT_PER_BLOCK;
+                const int o = rb * OUT_PER_BLOCK + c;
+                if (o < rows) {
+                    res0 = __ldcg(out + (size_t)(t0 + t) * rows + o);
+                    res0_ok = true;
+                }
             }
         }
-    }
+    };
+    if (!pending) read_res0();
 
     float acc[G][4];
 #pragma unroll
@@ -327,29 +346,42 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
 
     for (int ks0 = ks_lo + warp; ks0 < ks_hi; ks0 += nw * U) {
         uint4 av[U], bv[U], wv[U][G];
-        // Issue every load of the batch first (weights from DRAM, x from L1/L2).
+        // Issue every load of the batch first (weights from DRAM, x from
+        // L1/L2), the weights before the x: with `pending` the wait between.
 #pragma unroll
         for (int u = 0; u < U; ++u) {
             const int k = (ks0 + u * nw) * 32 + q * 8;
             // VEC: K % 8 == 0, so the 8 halves are all in or all out.
             const bool kin = k < K && (!SPLIT || ks0 + u * nw < ks_hi);
-            if constexpr (NORM) {
-                const uint4 z = make_uint4(0, 0, 0, 0);
-                av[u] = (kin && ta_ok) ? *reinterpret_cast<const uint4*>(xa + k) : z;
-                bv[u] = (kin && tb_ok) ? *reinterpret_cast<const uint4*>(xb + k) : z;
-#pragma unroll
-                for (int i = 0; i < G; ++i) wv[u][i] = ld_weights(wr[i] + k, kin && wok[i]);
-            } else if constexpr (VEC) {
-                av[u] = ld_x(xa + k, kin && ta_ok);
-                bv[u] = ld_x(xb + k, kin && tb_ok);
+            if constexpr (NORM || VEC) {
 #pragma unroll
                 for (int i = 0; i < G; ++i) wv[u][i] = ld_weights(wr[i] + k, kin && wok[i]);
             } else {
                 const uint4 z = make_uint4(0, 0, 0, 0);
-                av[u] = (kin && ta_ok) ? ld8_guarded(xa + k, k, K) : z;
-                bv[u] = (kin && tb_ok) ? ld8_guarded(xb + k, k, K) : z;
 #pragma unroll
                 for (int i = 0; i < G; ++i) wv[u][i] = (kin && wok[i]) ? ld8_guarded(wr[i] + k, k, K) : z;
+            }
+        }
+        if (pending) {
+            skinny_kernel_entry();
+            pending = false;
+            read_res0();
+        }
+#pragma unroll
+        for (int u = 0; u < U; ++u) {
+            const int k = (ks0 + u * nw) * 32 + q * 8;
+            const bool kin = k < K && (!SPLIT || ks0 + u * nw < ks_hi);
+            if constexpr (NORM) {
+                const uint4 z = make_uint4(0, 0, 0, 0);
+                av[u] = (kin && ta_ok) ? *reinterpret_cast<const uint4*>(xa + k) : z;
+                bv[u] = (kin && tb_ok) ? *reinterpret_cast<const uint4*>(xb + k) : z;
+            } else if constexpr (VEC) {
+                av[u] = ld_x(xa + k, kin && ta_ok);
+                bv[u] = ld_x(xb + k, kin && tb_ok);
+            } else {
+                const uint4 z = make_uint4(0, 0, 0, 0);
+                av[u] = (kin && ta_ok) ? ld8_guarded(xa + k, k, K) : z;
+                bv[u] = (kin && tb_ok) ? ld8_guarded(xb + k, k, K) : z;
             }
         }
 #pragma unroll
@@ -376,6 +408,10 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
         }
     }
 
+    if (pending) {  // this warp had no batch
+        skinny_kernel_entry();
+        read_res0();
+    }
     trace_phase(2);  // block trace: warp 0's loads and mma done
     if constexpr (SELF) {
         // The quad's four lanes hold the same two tokens: their sum is the warp's.
@@ -457,24 +493,31 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
 // variant then gets its own register allocation.
 template <int G, bool VEC, bool SWIGLU>
 __device__ __noinline__ void skinny_all(const __half* x, const __half* w, const __half* bias, __half* out, int n,
-                                        int K, int rows, int epi, float* red) {
+                                        int K, int rows, int epi, float* red, bool pending) {
     const int per_block = SWIGLU ? 4 * G : 8 * G;
     const int nrb = (rows + per_block - 1) / per_block;
     for (int t0 = 0; t0 < n; t0 += 16)
-        for (int rb = blockIdx.x; rb < nrb; rb += gridDim.x)
-            skinny_block<G, VEC, SWIGLU, false>(x, w, bias, out, n, K, rows, epi, t0, rb, red, nullptr);
+        for (int rb = blockIdx.x; rb < nrb; rb += gridDim.x) {
+            skinny_block<G, VEC, SWIGLU, false>(x, w, bias, out, n, K, rows, epi, t0, rb, red, nullptr, {}, {},
+                                                pending);
+            pending = false;
+        }
+    if (pending) skinny_kernel_entry();
 }
 
 // The norm-statistics variants (n <= 16, one token chunk; vector path for
 // PRE), separate functions so that the plain variants keep their registers.
 template <int G, bool VEC, bool SWIGLU, bool PRE, bool STATS, bool SELF = false>
 __device__ __noinline__ void skinny_all_carry(const __half* x, const __half* w, __half* out, int n, int K,
-                                              int rows, int epi, float* red, NormCarry nc) {
+                                              int rows, int epi, float* red, NormCarry nc, bool pending) {
     const int per_block = SWIGLU ? 4 * G : 8 * G;
     const int nrb = (rows + per_block - 1) / per_block;
-    for (int rb = blockIdx.x; rb < nrb; rb += gridDim.x)
+    for (int rb = blockIdx.x; rb < nrb; rb += gridDim.x) {
         skinny_block<G, VEC, SWIGLU, false, PRE, STATS, false, SELF>(x, w, nullptr, out, n, K, rows, epi, 0, rb, red,
-                                                                     nullptr, nc);
+                                                                     nullptr, nc, {}, pending);
+        pending = false;
+    }
+    if (pending) skinny_kernel_entry();
 }
 
 // The split-K variant (8 rows a block, n <= 16, one token chunk).
@@ -503,6 +546,20 @@ __device__ __noinline__ void skinny_all_normed(const __half* x, const __half* w,
     }
 }
 
+// Whether this block loads its first batch of weights before its wait
+// (skinny_block's `pending`; the NVRTC define FASTSLOW_SKINNY_PRELOAD,
+// `FASTSLOW_SKINNY_PRELOAD=1`): where `able` (the vector path, and nothing
+// the block reads before its k-steps depends on the kernel before) and the
+// block has a row block of `per_block` outputs.
+__device__ __forceinline__ bool skinny_preloads(bool able, int rows, int per_block) {
+#ifdef FASTSLOW_SKINNY_PRELOAD
+    return able && (long long)blockIdx.x * per_block < rows;
+#else
+    (void)able, (void)rows, (void)per_block;
+    return false;
+#endif
+}
+
 // The weights of this block's first row block (`per_block` outputs: rows
 // for linear, j of gate and of up for swiglu) start towards L2 while the
 // previous kernel may still run (programmatic dependent launch): the
@@ -525,18 +582,21 @@ __device__ __forceinline__ void skinny_dispatch(const __half* x, const __half* w
     const BlockTrace block_trace;
     // Small configuration (8 rows a block) iff the grid has a block for each of them.
     const bool small = gridDim.x >= (unsigned)((rows + 7) / 8);
-    prefetch_first_rows<SWIGLU>(w, K, rows, small ? 8 : (SWIGLU ? 16 : 32));
+    const int per_block = small ? 8 : (SWIGLU ? 16 : 32);
+    prefetch_first_rows<SWIGLU>(w, K, rows, per_block);
     prefetch_hint(ahead);  // the host's hints riding on this launch (ops::prefetch)
-    skinny_kernel_entry();
-    if ((blockDim.x & 31) != 0 || blockDim.x > 32 * SK_MAX_WARPS || n <= 0 || rows <= 0) return;
+    const bool ok = (blockDim.x & 31) == 0 && blockDim.x <= 32 * SK_MAX_WARPS && n > 0 && rows > 0;
     const bool vec = (K & 7) == 0 && ((reinterpret_cast<size_t>(x) | reinterpret_cast<size_t>(w)) & 15) == 0;
+    const bool pre = skinny_preloads(ok && vec, rows, per_block);
+    if (!pre) skinny_kernel_entry();
+    if (!ok) return;
     constexpr int GS = SWIGLU ? 2 : 1;
     if (small) {
-        if (vec) skinny_all<GS, true, SWIGLU>(x, w, bias, out, n, K, rows, epi, red);
-        else skinny_all<GS, false, SWIGLU>(x, w, bias, out, n, K, rows, epi, red);
+        if (vec) skinny_all<GS, true, SWIGLU>(x, w, bias, out, n, K, rows, epi, red, pre);
+        else skinny_all<GS, false, SWIGLU>(x, w, bias, out, n, K, rows, epi, red, false);
     } else {
-        if (vec) skinny_all<4, true, SWIGLU>(x, w, bias, out, n, K, rows, epi, red);
-        else skinny_all<4, false, SWIGLU>(x, w, bias, out, n, K, rows, epi, red);
+        if (vec) skinny_all<4, true, SWIGLU>(x, w, bias, out, n, K, rows, epi, red, pre);
+        else skinny_all<4, false, SWIGLU>(x, w, bias, out, n, K, rows, epi, red, false);
     }
 }
 
@@ -581,22 +641,31 @@ __device__ __forceinline__ void skinny_carry_dispatch(const __half* x, const __h
     __shared__ float ssw[PRE ? SK_MAX_WARPS * 16 : 1];
     extern __shared__ __align__(16) __half sk_gamma[];  // PRE: K halves
     const bool small = gridDim.x >= (unsigned)((rows + 7) / 8);
-    prefetch_first_rows<SWIGLU>(w, K, rows, small ? 8 : (SWIGLU ? 16 : 32));
+    const int per_block = small ? 8 : (SWIGLU ? 16 : 32);
+    prefetch_first_rows<SWIGLU>(w, K, rows, per_block);
     const bool vec = (K & 7) == 0 &&
                      ((reinterpret_cast<size_t>(x) | reinterpret_cast<size_t>(w) |
                        reinterpret_cast<size_t>(PRE ? gamma : w)) & 15) == 0;
-    bool fits = true;
+    const bool fits = !PRE || (vec && dynamic_smem_bytes() >= (unsigned)K * 2);
+    const bool ok = (blockDim.x & 31) == 0 && blockDim.x <= 32 * SK_MAX_WARPS && n > 0 && n <= 16 && rows > 0 && fits;
+    const bool self_stats = PRE && parts == 0;
+    // The statistics from the producer are read after the wait: no preload then.
+    const bool pre = skinny_preloads(ok && vec && (!PRE || self_stats), rows, per_block);
     if constexpr (PRE) {
-        fits = vec && dynamic_smem_bytes() >= (unsigned)K * 2;
-        // gamma is a weight (constant): staged before the wait.
+        // gamma is a weight (constant): staged before the wait; every thread
+        // reads what the others staged, so a barrier before the k-steps (here
+        // where the weights go out before the wait, else after the wait).
         if (fits)
             for (int k = threadIdx.x * 8; k < K; k += blockDim.x * 8)
                 *reinterpret_cast<uint4*>(sk_gamma + k) = ld_x(gamma + k, true);
+        if (pre) __syncthreads();
     }
     prefetch_hint(ahead);  // the host's hints riding on this launch (ops::prefetch)
-    skinny_kernel_entry();
-    if ((blockDim.x & 31) != 0 || blockDim.x > 32 * SK_MAX_WARPS || n <= 0 || n > 16 || rows <= 0 || !fits) return;
-    const bool self_stats = PRE && parts == 0;
+    if (!pre) skinny_kernel_entry();
+    if (!ok) return;
+    if constexpr (PRE) {
+        if (!pre) __syncthreads();
+    }
     if (PRE && !self_stats) {
         // inv[t] from the producer's row blocks. Thread i takes token i % 16
         // and parts i / 16, i / 16 + ng, ... (ng = blockDim.x / 16 groups),
@@ -629,17 +698,17 @@ __device__ __forceinline__ void skinny_carry_dispatch(const __half* x, const __h
     constexpr int GS = SWIGLU ? 2 : 1;
     if constexpr (PRE) {
         if (self_stats) {
-            if (small) skinny_all_carry<GS, true, SWIGLU, true, false, true>(x, w, out, n, K, rows, epi, red, nc);
-            else skinny_all_carry<4, true, SWIGLU, true, false, true>(x, w, out, n, K, rows, epi, red, nc);
+            if (small) skinny_all_carry<GS, true, SWIGLU, true, false, true>(x, w, out, n, K, rows, epi, red, nc, pre);
+            else skinny_all_carry<4, true, SWIGLU, true, false, true>(x, w, out, n, K, rows, epi, red, nc, pre);
             return;
         }
     }
     if (vec) {
-        if (small) skinny_all_carry<GS, true, SWIGLU, PRE, STATS>(x, w, out, n, K, rows, epi, red, nc);
-        else skinny_all_carry<4, true, SWIGLU, PRE, STATS>(x, w, out, n, K, rows, epi, red, nc);
+        if (small) skinny_all_carry<GS, true, SWIGLU, PRE, STATS>(x, w, out, n, K, rows, epi, red, nc, pre);
+        else skinny_all_carry<4, true, SWIGLU, PRE, STATS>(x, w, out, n, K, rows, epi, red, nc, pre);
     } else if constexpr (!PRE) {
-        if (small) skinny_all_carry<GS, false, SWIGLU, false, STATS>(x, w, out, n, K, rows, epi, red, nc);
-        else skinny_all_carry<4, false, SWIGLU, false, STATS>(x, w, out, n, K, rows, epi, red, nc);
+        if (small) skinny_all_carry<GS, false, SWIGLU, false, STATS>(x, w, out, n, K, rows, epi, red, nc, false);
+        else skinny_all_carry<4, false, SWIGLU, false, STATS>(x, w, out, n, K, rows, epi, red, nc, false);
     }
 }
 

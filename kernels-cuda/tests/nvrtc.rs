@@ -69,11 +69,12 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
     // The block trace's build (FASTSLOW_CUDA_TRACE=blocks) of the sources
     // that write its records (the projections and the expert attention;
     // the others only hold its unused variables), on sm_90, with
-    // FASTSLOW_ATTN_MIN_BLOCKS=4, FASTSLOW_SKINNY_ALLOW_EARLY and
-    // FASTSLOW_PREFETCH_EVICT_LAST beside it (three compiles fewer): the
-    // cluster attention's launch bounds then ask ptxas for four blocks an
-    // SM, the skinny projections let the next kernel go before their own
-    // wait, and their L2 prefetches are evict-last.
+    // FASTSLOW_ATTN_MIN_BLOCKS=4, FASTSLOW_SKINNY_ALLOW_EARLY,
+    // FASTSLOW_PREFETCH_EVICT_LAST and FASTSLOW_SKINNY_PRELOAD beside it
+    // (four compiles fewer): the cluster attention's launch bounds then ask
+    // ptxas for four blocks an SM, the skinny projections let the next
+    // kernel go before their own wait, their L2 prefetches are evict-last,
+    // and they load their first weights before the wait.
     let block_traced: Vec<_> = SOURCES
         .iter()
         .filter(|s| ["linear_skinny.cu", "expert_attention.cu"].contains(&s.name))
@@ -86,6 +87,7 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
                 "-DFASTSLOW_ATTN_MIN_BLOCKS=4",
                 "-DFASTSLOW_SKINNY_ALLOW_EARLY",
                 "-DFASTSLOW_PREFETCH_EVICT_LAST",
+                "-DFASTSLOW_SKINNY_PRELOAD",
             ];
             (src, compile_source_with(src, "sm_90", &defines))
         })
