@@ -127,12 +127,22 @@ __device__ __forceinline__ uint4 ld_weights(const __half* p, bool pred) {
     return v;
 }
 
-// x is shared by every block: read-only path, cached in L1.
+// x is shared by every block: read-only path, cached in L1. Not with
+// FASTSLOW_SKINNY_PRELOAD: a non-coherent load promises data that is
+// constant for the kernel's lifetime, which x is not while the kernel
+// before may still write it, and ptxas may then hoist it above the
+// dependent-launch wait in the same function (session 24: the op-by-op
+// layers' checks failed so); x comes through L2 (.cg) there.
+#ifdef FASTSLOW_SKINNY_PRELOAD
+#define SK_X_LOAD " @p ld.global.cg.v4.u32 {%0,%1,%2,%3}, [%4];\n}\n"
+#else
+#define SK_X_LOAD " @p ld.global.nc.v4.u32 {%0,%1,%2,%3}, [%4];\n}\n"
+#endif
 __device__ __forceinline__ uint4 ld_x(const __half* p, bool pred) {
     uint4 v;
     SK_LOAD_ASM("{\n .reg .pred p;\n setp.ne.b32 p, %5, 0;\n"
         " mov.b32 %0, 0;\n mov.b32 %1, 0;\n mov.b32 %2, 0;\n mov.b32 %3, 0;\n"
-        " @p ld.global.nc.v4.u32 {%0,%1,%2,%3}, [%4];\n}\n"
+        SK_X_LOAD
         : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w)
         : "l"(p), "r"((int)pred));
     return v;
