@@ -11,8 +11,8 @@ fn main() {
     let defines: Vec<String> = args.collect();
     let defines: Vec<&str> = defines.iter().map(String::as_str).collect();
     std::fs::create_dir_all(&dir).expect("output folder");
-    let mut compiled = fastslow_kernels_cuda::compile_all_with(&arch, &defines)
-        .unwrap_or_else(|e| panic!("{e}"));
+    let mut compiled =
+        fastslow_kernels_cuda::compile_all_with(&arch, &defines).unwrap_or_else(|e| panic!("{e}"));
     for src in fastslow_kernels_cuda::SWITCHED_SOURCES {
         let ptx = fastslow_kernels_cuda::compile_source_with(src, &arch, &defines)
             .unwrap_or_else(|e| panic!("{e}"));

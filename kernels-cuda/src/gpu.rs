@@ -385,9 +385,10 @@ impl Gpu {
         // Off until a card has timed it (docs/kernels/linear.md).
         let prefetch_evict_last =
             std::env::var("FASTSLOW_PREFETCH_EVICT_LAST").is_ok_and(|v| v == "1");
-        // Off until a card has timed it (docs/kernels/linear.md).
+        // On since session 24 (the H100's expert tick 1.000 -> 0.971 ms at 40
+        // frames, 1.044 -> 0.996 at 100; docs/kernels/linear.md); `0` off.
         let skinny_preload =
-            major >= 9 && std::env::var("FASTSLOW_SKINNY_PRELOAD").is_ok_and(|v| v == "1");
+            major >= 9 && std::env::var("FASTSLOW_SKINNY_PRELOAD").map_or(true, |v| v != "0");
         let defines = kernel_defines(
             tracing,
             trace_blocks,

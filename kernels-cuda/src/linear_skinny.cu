@@ -557,15 +557,21 @@ __device__ __noinline__ void skinny_all_normed(const __half* x, const __half* w,
 }
 
 // Whether this block loads its first batch of weights before its wait
-// (skinny_block's `pending`; the NVRTC define FASTSLOW_SKINNY_PRELOAD,
-// `FASTSLOW_SKINNY_PRELOAD=1`): where `able` (the vector path, and nothing
-// the block reads before its k-steps depends on the kernel before) and the
-// block has a row block of `per_block` outputs.
-__device__ __forceinline__ bool skinny_preloads(bool able, int rows, int per_block) {
+// (skinny_block's `pending`; the NVRTC define FASTSLOW_SKINNY_PRELOAD, on by
+// default on sm_90, `FASTSLOW_SKINNY_PRELOAD=0` off): where `able` (the
+// vector path, and nothing the block reads before its k-steps depends on
+// the kernel before), the block has a row block of `per_block` outputs,
+// and the matrix (`weights` fp16 values) is at most SK_PRELOAD_MAX_WEIGHTS:
+// a small one (the expert's, at most 12.6 MB) is latency-bound, its first
+// round trip most of its time; a larger one (the backbone's, 32 MB and
+// more) streams, and with the preload on for every matrix the append was
+// 1 % slower (session 24, H100).
+constexpr long long SK_PRELOAD_MAX_WEIGHTS = 8ll << 20;  // 16 MB
+__device__ __forceinline__ bool skinny_preloads(bool able, int rows, long long weights, int per_block) {
 #ifdef FASTSLOW_SKINNY_PRELOAD
-    return able && (long long)blockIdx.x * per_block < rows;
+    return able && (long long)blockIdx.x * per_block < rows && weights <= SK_PRELOAD_MAX_WEIGHTS;
 #else
-    (void)able, (void)rows, (void)per_block;
+    (void)able, (void)rows, (void)weights, (void)per_block;
     return false;
 #endif
 }
@@ -597,7 +603,7 @@ __device__ __forceinline__ void skinny_dispatch(const __half* x, const __half* w
     prefetch_hint(ahead);  // the host's hints riding on this launch (ops::prefetch)
     const bool ok = (blockDim.x & 31) == 0 && blockDim.x <= 32 * SK_MAX_WARPS && n > 0 && rows > 0;
     const bool vec = (K & 7) == 0 && ((reinterpret_cast<size_t>(x) | reinterpret_cast<size_t>(w)) & 15) == 0;
-    const bool pre = skinny_preloads(ok && vec, rows, per_block);
+    const bool pre = skinny_preloads(ok && vec, rows, (SWIGLU ? 2ll : 1ll) * rows * K, per_block);
     if (!pre) skinny_kernel_entry();
     if (!ok) return;
     constexpr int GS = SWIGLU ? 2 : 1;
@@ -660,7 +666,8 @@ __device__ __forceinline__ void skinny_carry_dispatch(const __half* x, const __h
     const bool ok = (blockDim.x & 31) == 0 && blockDim.x <= 32 * SK_MAX_WARPS && n > 0 && n <= 16 && rows > 0 && fits;
     const bool self_stats = PRE && parts == 0;
     // The statistics from the producer are read after the wait: no preload then.
-    const bool pre = skinny_preloads(ok && vec && (!PRE || self_stats), rows, per_block);
+    const bool pre =
+        skinny_preloads(ok && vec && (!PRE || self_stats), rows, (SWIGLU ? 2ll : 1ll) * rows * K, per_block);
     if constexpr (PRE) {
         // gamma is a weight (constant): staged before the wait; every thread
         // reads what the others staged, so a barrier before the k-steps (here
