@@ -132,7 +132,8 @@ __device__ __forceinline__ uint4 ld_weights(const __half* p, bool pred) {
 // constant for the kernel's lifetime, which x is not while the kernel
 // before may still write it, and ptxas may then hoist it above the
 // dependent-launch wait in the same function (session 24: the op-by-op
-// layers' checks failed so); x comes through L2 (.cg) there.
+// layers' checks failed so); x comes through L2 (.cg) there, in every
+// block (also those that wait before the call: one code path, no spills).
 #ifdef FASTSLOW_SKINNY_PRELOAD
 #define SK_X_LOAD " @p ld.global.cg.v4.u32 {%0,%1,%2,%3}, [%4];\n}\n"
 #else
@@ -564,8 +565,10 @@ __device__ __noinline__ void skinny_all_normed(const __half* x, const __half* w,
 // and the matrix (`weights` fp16 values) is at most SK_PRELOAD_MAX_WEIGHTS:
 // a small one (the expert's, at most 12.6 MB) is latency-bound, its first
 // round trip most of its time; a larger one (the backbone's, 32 MB and
-// more) streams, and with the preload on for every matrix the append was
-// 1 % slower (session 24, H100).
+// more) streams, its first batch a small part of it. (The define also
+// takes every block's x through L2, ld_x below, which costs the backbone's
+// append 2 % on the H100, session 24: x through L2 only where a block
+// preloads is the next version.)
 constexpr long long SK_PRELOAD_MAX_WEIGHTS = 8ll << 20;  // 16 MB
 __device__ __forceinline__ bool skinny_preloads(bool able, int rows, long long weights, int per_block) {
 #ifdef FASTSLOW_SKINNY_PRELOAD

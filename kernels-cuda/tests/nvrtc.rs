@@ -66,6 +66,24 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
             Err(e) => failures.push(format!("with FASTSLOW_TRACE: {e}")),
         }
     }
+    // The default sm_90 build of the projections: the backend compiles them
+    // there with FASTSLOW_SKINNY_PRELOAD (kernel_defines in gpu.rs).
+    match compile_source_with(
+        SOURCES
+            .iter()
+            .find(|s| s.name == "linear_skinny.cu")
+            .expect("linear_skinny.cu"),
+        "sm_90",
+        &["-DFASTSLOW_SKINNY_PRELOAD"],
+    ) {
+        Ok(ptx) if ptx.to_src().contains("ld.global.cg.v4.u32") => {}
+        Ok(_) => failures.push(
+            "linear_skinny.cu with FASTSLOW_SKINNY_PRELOAD: x not read through L2".to_string(),
+        ),
+        Err(e) => failures.push(format!(
+            "linear_skinny.cu with FASTSLOW_SKINNY_PRELOAD: {e}"
+        )),
+    }
     // The block trace's build (FASTSLOW_CUDA_TRACE=blocks) of the sources
     // that write its records (the projections and the expert attention;
     // the others only hold its unused variables), on sm_90, with

@@ -284,7 +284,8 @@ pub struct GpuOptions {
     /// command buffer of its own ([`Gpu::record_ahead`]) and submitted
     /// whole when it runs, so that a tick is one command buffer and its
     /// recording happens between ticks (the engine's `Backend::rearm`).
-    /// `None`: `FASTSLOW_WGPU_RECORD_AHEAD=1` on, else off.
+    /// `None`: `FASTSLOW_WGPU_RECORD_AHEAD=1` on, `=0` off, unset on except
+    /// on a CPU adapter.
     pub record_ahead: Option<bool>,
 }
 
@@ -933,10 +934,12 @@ impl Gpu {
             "shader runtime checks",
             ["on", "off"],
         );
+        // On for GPU adapters since session 24 (the H100: the expert tick 2.64-2.76
+        // -> 2.55 ms at 40 frames, its p99 4.4-9.8 -> 2.8-3.2; docs/kernels/wgsl.md).
         let record_ahead = logged_switch(
             opts.record_ahead,
             "FASTSLOW_WGPU_RECORD_AHEAD",
-            false,
+            gpu_adapter,
             "captured work",
             ["recorded ahead, submitted whole", "recorded when it runs"],
         );
