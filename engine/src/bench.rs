@@ -417,9 +417,9 @@ pub struct BenchConfig {
 }
 
 /// The stages `run` times, in order. "expert projections" times each of
-/// the expert layer's four projections alone (rows `expert qkv`, `expert
-/// o_proj`, `expert gate/up`, `expert down`: every layer's weights in turn,
-/// as in the tick; and each `(L2)`: one layer's 32 times, so that its
+/// the expert layer's four projections alone (rows `expert projections
+/// qkv`, `... o_proj`, `... gate/up`, `... down`: every layer's weights in
+/// turn, as in the tick; and each `(L2)`: one layer's 32 times, so that its
 /// weights stay in L2), at no history (they read no cache).
 pub const STAGES: [&str; 7] = [
     "prefill / rebuild",
@@ -642,10 +642,10 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
         b.write_rows(&mut ws.ffn, 0, &rng.vec(tokens * stack.d_ff, 1.0))?;
         let layers = stack.layers.len();
         for (name, weights) in [
-            ("expert qkv", 0),
-            ("expert o_proj", 1),
-            ("expert gate/up", 2),
-            ("expert down", 3),
+            ("expert projections qkv", 0),
+            ("expert projections o_proj", 1),
+            ("expert projections gate/up", 2),
+            ("expert projections down", 3),
         ] {
             let bytes = |l: &LayerWeights<B>| {
                 let w = [&l.wqkv, &l.wo, &l.w_gate_up, &l.w_down][weights];

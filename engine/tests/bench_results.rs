@@ -191,8 +191,9 @@ fn library_bench_writes_results_json_and_valid_plots() {
         assert!(json[key].is_number(), "{key}");
     }
     let stages = json["stages"].as_array().unwrap();
-    // Five stages at each of two histories, and the heads.
-    assert_eq!(stages.len(), 11);
+    // Five stages at each of two histories, the heads, and the expert's
+    // four projections from DRAM and from L2.
+    assert_eq!(stages.len(), 19);
     for st in stages {
         for key in [
             "stage",
@@ -212,7 +213,13 @@ fn library_bench_writes_results_json_and_valid_plots() {
         }
     }
     for stage in bench::STAGES {
-        assert!(stages.iter().any(|s| s["stage"] == stage), "{stage}");
+        // A stage's rows are named for it (the projections' by it and the matrix).
+        assert!(
+            stages
+                .iter()
+                .any(|s| s["stage"].as_str().unwrap().starts_with(stage)),
+            "{stage}"
+        );
     }
     let schedules = json["schedules"].as_array().unwrap();
     let modes: Vec<&str> = schedules
@@ -234,7 +241,7 @@ fn library_bench_writes_results_json_and_valid_plots() {
     // It reads back as a report.
     let back: bench::Report =
         serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
-    assert_eq!(back.stages.len(), 11);
+    assert_eq!(back.stages.len(), 19);
     assert_eq!(back.schedules, report.schedules);
 
     check_figures(&out);
