@@ -151,7 +151,7 @@ fn kernel_defines(
     attn_min_blocks: u32,
     skinny_allow_early: bool,
     prefetch_evict_last: bool,
-    skinny_preload: bool,
+    skinny_preload: u8,
 ) -> Vec<String> {
     let mut defines = Vec::new();
     if tracing {
@@ -169,8 +169,11 @@ fn kernel_defines(
     if prefetch_evict_last {
         defines.push("-DFASTSLOW_PREFETCH_EVICT_LAST".to_string());
     }
-    if skinny_preload {
+    if skinny_preload > 0 {
         defines.push("-DFASTSLOW_SKINNY_PRELOAD".to_string());
+    }
+    if skinny_preload > 1 {
+        defines.push("-DFASTSLOW_SKINNY_X_L2_WHERE_PRELOADED".to_string());
     }
     defines
 }
@@ -386,9 +389,14 @@ impl Gpu {
         let prefetch_evict_last =
             std::env::var("FASTSLOW_PREFETCH_EVICT_LAST").is_ok_and(|v| v == "1");
         // On since session 24 (the H100's expert tick 1.000 -> 0.971 ms at 40
-        // frames, 1.044 -> 0.996 at 100; docs/kernels/linear.md); `0` off.
-        let skinny_preload =
-            major >= 9 && std::env::var("FASTSLOW_SKINNY_PRELOAD").map_or(true, |v| v != "0");
+        // frames, 1.044 -> 0.996 at 100; docs/kernels/linear.md); `0` off; `2`
+        // x through L2 only in the blocks that preload (not yet on a card).
+        let skinny_preload: u8 = match std::env::var("FASTSLOW_SKINNY_PRELOAD").as_deref() {
+            _ if major < 9 => 0,
+            Ok("0") => 0,
+            Ok("2") => 2,
+            _ => 1,
+        };
         let defines = kernel_defines(
             tracing,
             trace_blocks,
@@ -497,7 +505,7 @@ impl Gpu {
             l2_bytes >> 20,
             on_off(skinny_allow_early),
             on_off(prefetch_evict_last),
-            on_off(skinny_preload),
+            ["off", "on", "on (x through L2 only where a block preloads)"][usize::from(skinny_preload)],
             on_off(attn_early),
             if attn_merge16 { 16 } else { 8 },
             on_off(attn_merge_once),

@@ -133,17 +133,32 @@ __device__ __forceinline__ uint4 ld_weights(const __half* p, bool pred) {
 // before may still write it, and ptxas may then hoist it above the
 // dependent-launch wait in the same function (session 24: the op-by-op
 // layers' checks failed so); x comes through L2 (.cg) there, in every
-// block (also those that wait before the call: one code path, no spills).
-#ifdef FASTSLOW_SKINNY_PRELOAD
+// block (also those that wait before the call: one code path). With
+// FASTSLOW_SKINNY_X_L2_WHERE_PRELOADED too (`FASTSLOW_SKINNY_PRELOAD=2`)
+// only the blocks that preload read x through L2 (ld_x_l2, skinny_block's
+// X_L2), the others as without the define.
+#if defined(FASTSLOW_SKINNY_PRELOAD) && !defined(FASTSLOW_SKINNY_X_L2_WHERE_PRELOADED)
 #define SK_X_LOAD " @p ld.global.cg.v4.u32 {%0,%1,%2,%3}, [%4];\n}\n"
 #else
 #define SK_X_LOAD " @p ld.global.nc.v4.u32 {%0,%1,%2,%3}, [%4];\n}\n"
 #endif
+
 __device__ __forceinline__ uint4 ld_x(const __half* p, bool pred) {
     uint4 v;
     SK_LOAD_ASM("{\n .reg .pred p;\n setp.ne.b32 p, %5, 0;\n"
         " mov.b32 %0, 0;\n mov.b32 %1, 0;\n mov.b32 %2, 0;\n mov.b32 %3, 0;\n"
         SK_X_LOAD
+        : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w)
+        : "l"(p), "r"((int)pred));
+    return v;
+}
+
+// x through L2 (coherent) whatever the defines: skinny_block's X_L2.
+__device__ __forceinline__ uint4 ld_x_l2(const __half* p, bool pred) {
+    uint4 v;
+    asm volatile("{\n .reg .pred p;\n setp.ne.b32 p, %5, 0;\n"
+        " mov.b32 %0, 0;\n mov.b32 %1, 0;\n mov.b32 %2, 0;\n mov.b32 %3, 0;\n"
+        " @p ld.global.cg.v4.u32 {%0,%1,%2,%3}, [%4];\n}\n"
         : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w)
         : "l"(p), "r"((int)pred));
     return v;
@@ -287,8 +302,10 @@ __device__ __forceinline__ unsigned dynamic_smem_bytes() {
 // then waits (skinny_kernel_entry), then reads anything an earlier kernel
 // wrote; a warp with no batch waits after its loop. So the first weights are
 // on their way while the kernel before still runs, not only towards L2.
+// X_L2: x through L2 (ld_x_l2), for blocks that preload where the define
+// FASTSLOW_SKINNY_X_L2_WHERE_PRELOADED leaves ld_x non-coherent.
 template <int G, bool VEC, bool SWIGLU, bool NORM, bool PRE = false, bool STATS = false, bool SPLIT = false,
-          bool SELF = false>
+          bool SELF = false, bool X_L2 = false>
 __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const __half* __restrict__ w,
                                              const __half* __restrict__ bias, __half* __restrict__ out, int n,
                                              int K, int rows, int epi, int t0, int rb, float* red,
@@ -386,6 +403,9 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
                 const uint4 z = make_uint4(0, 0, 0, 0);
                 av[u] = (kin && ta_ok) ? *reinterpret_cast<const uint4*>(xa + k) : z;
                 bv[u] = (kin && tb_ok) ? *reinterpret_cast<const uint4*>(xb + k) : z;
+            } else if constexpr (VEC && X_L2) {
+                av[u] = ld_x_l2(xa + k, kin && ta_ok);
+                bv[u] = ld_x_l2(xb + k, kin && tb_ok);
             } else if constexpr (VEC) {
                 av[u] = ld_x(xa + k, kin && ta_ok);
                 bv[u] = ld_x(xb + k, kin && tb_ok);
@@ -502,15 +522,15 @@ __device__ __forceinline__ void skinny_block(const __half* __restrict__ x, const
 
 // Every row block and token chunk for one configuration. Not inlined: each
 // variant then gets its own register allocation.
-template <int G, bool VEC, bool SWIGLU>
+template <int G, bool VEC, bool SWIGLU, bool X_L2 = false>
 __device__ __noinline__ void skinny_all(const __half* x, const __half* w, const __half* bias, __half* out, int n,
                                         int K, int rows, int epi, float* red, bool pending) {
     const int per_block = SWIGLU ? 4 * G : 8 * G;
     const int nrb = (rows + per_block - 1) / per_block;
     for (int t0 = 0; t0 < n; t0 += 16)
         for (int rb = blockIdx.x; rb < nrb; rb += gridDim.x) {
-            skinny_block<G, VEC, SWIGLU, false>(x, w, bias, out, n, K, rows, epi, t0, rb, red, nullptr, {}, {},
-                                                pending);
+            skinny_block<G, VEC, SWIGLU, false, false, false, false, false, X_L2>(
+                x, w, bias, out, n, K, rows, epi, t0, rb, red, nullptr, {}, {}, pending);
             pending = false;
         }
     if (pending) skinny_kernel_entry();
@@ -518,14 +538,14 @@ __device__ __noinline__ void skinny_all(const __half* x, const __half* w, const 
 
 // The norm-statistics variants (n <= 16, one token chunk; vector path for
 // PRE), separate functions so that the plain variants keep their registers.
-template <int G, bool VEC, bool SWIGLU, bool PRE, bool STATS, bool SELF = false>
+template <int G, bool VEC, bool SWIGLU, bool PRE, bool STATS, bool SELF = false, bool X_L2 = false>
 __device__ __noinline__ void skinny_all_carry(const __half* x, const __half* w, __half* out, int n, int K,
                                               int rows, int epi, float* red, NormCarry nc, bool pending) {
     const int per_block = SWIGLU ? 4 * G : 8 * G;
     const int nrb = (rows + per_block - 1) / per_block;
     for (int rb = blockIdx.x; rb < nrb; rb += gridDim.x) {
-        skinny_block<G, VEC, SWIGLU, false, PRE, STATS, false, SELF>(x, w, nullptr, out, n, K, rows, epi, 0, rb, red,
-                                                                     nullptr, nc, {}, pending);
+        skinny_block<G, VEC, SWIGLU, false, PRE, STATS, false, SELF, X_L2>(x, w, nullptr, out, n, K, rows, epi, 0, rb,
+                                                                           red, nullptr, nc, {}, pending);
         pending = false;
     }
     if (pending) skinny_kernel_entry();
@@ -611,9 +631,17 @@ __device__ __forceinline__ void skinny_dispatch(const __half* x, const __half* w
     if (!ok) return;
     constexpr int GS = SWIGLU ? 2 : 1;
     if (small) {
+#ifdef FASTSLOW_SKINNY_X_L2_WHERE_PRELOADED
+        if (vec && pre) skinny_all<GS, true, SWIGLU, true>(x, w, bias, out, n, K, rows, epi, red, pre);
+        else
+#endif
         if (vec) skinny_all<GS, true, SWIGLU>(x, w, bias, out, n, K, rows, epi, red, pre);
         else skinny_all<GS, false, SWIGLU>(x, w, bias, out, n, K, rows, epi, red, false);
     } else {
+#ifdef FASTSLOW_SKINNY_X_L2_WHERE_PRELOADED
+        if (vec && pre) skinny_all<4, true, SWIGLU, true>(x, w, bias, out, n, K, rows, epi, red, pre);
+        else
+#endif
         if (vec) skinny_all<4, true, SWIGLU>(x, w, bias, out, n, K, rows, epi, red, pre);
         else skinny_all<4, false, SWIGLU>(x, w, bias, out, n, K, rows, epi, red, false);
     }
@@ -718,12 +746,23 @@ __device__ __forceinline__ void skinny_carry_dispatch(const __half* x, const __h
     constexpr int GS = SWIGLU ? 2 : 1;
     if constexpr (PRE) {
         if (self_stats) {
+#ifdef FASTSLOW_SKINNY_X_L2_WHERE_PRELOADED
+            if (small && pre) skinny_all_carry<GS, true, SWIGLU, true, false, true, true>(x, w, out, n, K, rows, epi, red, nc, pre);
+            else if (pre) skinny_all_carry<4, true, SWIGLU, true, false, true, true>(x, w, out, n, K, rows, epi, red, nc, pre);
+            else
+#endif
             if (small) skinny_all_carry<GS, true, SWIGLU, true, false, true>(x, w, out, n, K, rows, epi, red, nc, pre);
             else skinny_all_carry<4, true, SWIGLU, true, false, true>(x, w, out, n, K, rows, epi, red, nc, pre);
             return;
         }
     }
     if (vec) {
+#ifdef FASTSLOW_SKINNY_X_L2_WHERE_PRELOADED
+        // (pre only without PRE here: the producer's statistics come after the wait.)
+        if (!PRE && small && pre) skinny_all_carry<GS, true, SWIGLU, PRE, STATS, false, true>(x, w, out, n, K, rows, epi, red, nc, pre);
+        else if (!PRE && pre) skinny_all_carry<4, true, SWIGLU, PRE, STATS, false, true>(x, w, out, n, K, rows, epi, red, nc, pre);
+        else
+#endif
         if (small) skinny_all_carry<GS, true, SWIGLU, PRE, STATS>(x, w, out, n, K, rows, epi, red, nc, pre);
         else skinny_all_carry<4, true, SWIGLU, PRE, STATS>(x, w, out, n, K, rows, epi, red, nc, pre);
     } else if constexpr (!PRE) {

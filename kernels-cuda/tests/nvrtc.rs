@@ -88,11 +88,12 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
     // that write its records (the projections and the expert attention;
     // the others only hold its unused variables), on sm_90, with
     // FASTSLOW_ATTN_MIN_BLOCKS=4, FASTSLOW_SKINNY_ALLOW_EARLY,
-    // FASTSLOW_PREFETCH_EVICT_LAST and FASTSLOW_SKINNY_PRELOAD beside it
-    // (four compiles fewer): the cluster attention's launch bounds then ask
-    // ptxas for four blocks an SM, the skinny projections let the next
-    // kernel go before their own wait, their L2 prefetches are evict-last,
-    // and they load their first weights before the wait.
+    // FASTSLOW_PREFETCH_EVICT_LAST and FASTSLOW_SKINNY_PRELOAD=2's defines
+    // beside it (five compiles fewer): the cluster attention's launch bounds
+    // then ask ptxas for four blocks an SM, the skinny projections let the
+    // next kernel go before their own wait, their L2 prefetches are
+    // evict-last, and they load their first weights before the wait, x
+    // through L2 only where they do.
     let block_traced: Vec<_> = SOURCES
         .iter()
         .filter(|s| ["linear_skinny.cu", "expert_attention.cu"].contains(&s.name))
@@ -106,6 +107,7 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
                 "-DFASTSLOW_SKINNY_ALLOW_EARLY",
                 "-DFASTSLOW_PREFETCH_EVICT_LAST",
                 "-DFASTSLOW_SKINNY_PRELOAD",
+                "-DFASTSLOW_SKINNY_X_L2_WHERE_PRELOADED",
             ];
             (src, compile_source_with(src, "sm_90", &defines))
         })
