@@ -907,6 +907,7 @@ fn bench_json_round_trips_into_the_table() {
         "append (1 frame)",
         "expert tick",
         "expert attention (1 layer)",
+        "expert projections qkv (L2)",
         "LMDrive heads",
     ] {
         assert!(
@@ -918,7 +919,8 @@ fn bench_json_round_trips_into_the_table() {
     let o = fastslow(&["bench-table", s(&json)]);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let table = stdout(&o);
-    // 5 stages at each of 2 histories, and the heads; then the rows of the
+    // 5 stages at each of 2 histories, the heads and the expert's four
+    // projections from DRAM and from L2; then the rows of the
     // non-blocking table, one for each the report holds: idle and both sync
     // rows always, an async row only where its slow work was still running
     // when some tick's expert started (on a loaded host an append of the
@@ -929,7 +931,7 @@ fn bench_json_round_trips_into_the_table() {
             .filter(|l| l.starts_with(prefix) && !l.starts_with("| stage"))
             .count()
     };
-    assert_eq!(rows("| ") - rows("| tick"), 11, "{table}");
+    assert_eq!(rows("| ") - rows("| tick"), 19, "{table}");
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let non_blocking = report["non_blocking"]
