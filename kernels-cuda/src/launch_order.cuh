@@ -45,9 +45,10 @@ __device__ unsigned long long fastslow_blocks_per_launch;
 __device__ unsigned long long fastslow_blocks_launches;
 __device__ unsigned long long fastslow_kernel_seq;
 // Thread 0's marks of this block: [0] the global timer when resident, [1]
-// the cycle counter then, [2..5] phases 2 to 5 (cycles).
+// the cycle counter then, [2..5] phases 2 to 5 (cycles); and where its
+// record goes: [6] the buffer, [7] records a launch, [8] launches.
 __device__ __forceinline__ unsigned long long* block_phases() {
-    __shared__ unsigned long long t[6];
+    __shared__ unsigned long long t[9];
     return t;
 }
 #endif
@@ -87,12 +88,12 @@ __device__ __forceinline__ void trace_phase_once(int k) {
 // Held for a kernel's whole body: its block's record, written as it ends.
 // The record's place (the buffer and its bounds, constant for the run) is
 // read as the block becomes resident, so that at its end only the launch's
-// stamp index is a load on the way to the stores.
+// stamp index is a load on the way to the stores; it is kept in shared
+// memory with the marks, not in registers: values live across the kernels'
+// non-inlined calls are saved to the stack (session 24: 48-152 bytes of
+// spills in the traced skinny entry points, 186 registers in the traced
+// cluster attention against 162).
 struct BlockTrace {
-#ifdef FASTSLOW_TRACE_BLOCKS
-    unsigned long long* records = nullptr;
-    unsigned long long per_launch = 0, launches = 0;
-#endif
     __device__ __forceinline__ BlockTrace() {
 #ifdef FASTSLOW_TRACE_BLOCKS
         if (threadIdx.x == 0) {
@@ -100,22 +101,23 @@ struct BlockTrace {
             t[0] = global_timer();
             t[1] = clock64();
             t[2] = t[3] = t[4] = t[5] = 0;
-            records = fastslow_blocks;
-            per_launch = fastslow_blocks_per_launch;
-            launches = fastslow_blocks_launches;
+            t[6] = reinterpret_cast<unsigned long long>(fastslow_blocks);
+            t[7] = fastslow_blocks_per_launch;
+            t[8] = fastslow_blocks_launches;
         }
 #endif
     }
     __device__ __forceinline__ ~BlockTrace() {
 #ifdef FASTSLOW_TRACE_BLOCKS
-        if (threadIdx.x == 0 && records != nullptr) {
+        const unsigned long long* t = block_phases();
+        if (threadIdx.x == 0 && t[6] != 0) {
             const unsigned long long seq = *reinterpret_cast<volatile unsigned long long*>(&fastslow_kernel_seq);
             const unsigned long long end_cycles = clock64();
             const unsigned long long end = global_timer();
             const unsigned long long b = blockIdx.x + gridDim.x * (blockIdx.y + gridDim.y * blockIdx.z);
-            if (seq < launches && b < per_launch) {
-                const unsigned long long* t = block_phases();
-                unsigned long long* r = records + 8 * (seq * per_launch + b);
+            const unsigned long long per_launch = t[7];
+            if (seq < t[8] && b < per_launch) {
+                unsigned long long* r = reinterpret_cast<unsigned long long*>(t[6]) + 8 * (seq * per_launch + b);
                 // [entry, end] global timer; [entry, phases 2-5, end] cycles.
                 r[0] = t[0];
                 r[1] = end;
