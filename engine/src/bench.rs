@@ -239,8 +239,6 @@ pub fn time<B: Backend>(
     time_between(b, warmup, runs, f, || Ok(()))
 }
 
-/// [`time`] with `between` run after every run, outside the timer (the
-/// expert tick's `prepare`: what an agent does between ticks).
 /// `op(i)` for each `i < count`, in one graph where the backend has graphs
 /// (as the tick runs its kernels: one after the other, overlapping where the
 /// backend lets them), timed as one run and divided by `count`.
@@ -273,6 +271,8 @@ fn time_per_call<B: Backend>(
     .scaled(1.0 / count as f64))
 }
 
+/// [`time`] with `between` run after every run, outside the timer (the
+/// expert tick's `prepare`: what an agent does between ticks).
 pub fn time_between<B: Backend>(
     b: &B,
     warmup: usize,
@@ -647,13 +647,12 @@ pub fn run<B: Backend>(model: &Model<B>, cfg: &BenchConfig) -> Result<Report> {
             ("expert projections gate/up", 2),
             ("expert projections down", 3),
         ] {
-            let bytes = |l: &LayerWeights<B>| {
-                let w = [&l.wqkv, &l.wo, &l.w_gate_up, &l.w_down][weights];
-                (w.rows() * w.cols()) as f64 * 2.0
-            };
+            let l0 = &stack.layers[0];
+            let w = [&l0.wqkv, &l0.wo, &l0.w_gate_up, &l0.w_down][weights];
+            let params = (w.rows() * w.cols()) as f64;
             let cost = Cost {
-                bytes: bytes(&stack.layers[0]),
-                flops: bytes(&stack.layers[0]) * tokens as f64,
+                bytes: 2.0 * params,
+                flops: 2.0 * params * tokens as f64,
             };
             // Each as the tick runs it (x, h, qkv, attn and ffn stand in
             // for the layer's activations; their values do not matter).

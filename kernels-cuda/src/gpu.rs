@@ -101,7 +101,8 @@ fn note_launch(overlap: &mut Vec<&'static str>, kernel: &'static str, early: boo
             overlap.push(kernel);
         }
     } else {
-        *overlap = vec![kernel];
+        overlap.clear();
+        overlap.push(kernel);
     }
 }
 
@@ -382,10 +383,11 @@ impl Gpu {
             .and_then(|v| v.parse::<u32>().ok())
             .unwrap_or(1)
             .clamp(1, 4);
-        // Off until a card has timed it (docs/kernels/linear.md).
+        // Off: the expert tick 1.001 -> 1.021 ms on the H100 (session 24,
+        // docs/kernels/linear.md).
         let skinny_allow_early =
             major >= 9 && std::env::var("FASTSLOW_SKINNY_ALLOW_EARLY").is_ok_and(|v| v == "1");
-        // Off until a card has timed it (docs/kernels/linear.md).
+        // Off: even on the H100 (session 24, docs/kernels/linear.md).
         let prefetch_evict_last =
             std::env::var("FASTSLOW_PREFETCH_EVICT_LAST").is_ok_and(|v| v == "1");
         // On since session 24 (the H100's expert tick 1.000 -> 0.971 ms at 40
@@ -482,8 +484,9 @@ impl Gpu {
         // Off: its op checks pass, but the expert tick is slower on the H200 (session
         // 11, docs/kernels/linear.md).
         let split_k = std::env::var("FASTSLOW_SPLIT_K").is_ok_and(|v| v == "1");
-        // Off: as launches, the expert tick slower on the H200 (session 11,
-        // docs/kernels/linear.md); riding on the next projection not yet timed.
+        // Off: as launches, the expert tick slower on the H200 (session 11),
+        // riding on the next projection slower on the H100 (session 24;
+        // docs/kernels/linear.md).
         let prefetch = match std::env::var("FASTSLOW_PREFETCH").as_deref() {
             Ok("1") => Prefetch::Launch,
             Ok("ride") => Prefetch::Ride,

@@ -127,33 +127,10 @@ __device__ __forceinline__ uint4 ld_weights(const __half* p, bool pred) {
     return v;
 }
 
-// x is shared by every block: read-only path, cached in L1. Not with
-// FASTSLOW_SKINNY_PRELOAD: a non-coherent load promises data that is
-// constant for the kernel's lifetime, which x is not while the kernel
-// before may still write it, and ptxas may then hoist it above the
-// dependent-launch wait in the same function (session 24: the op-by-op
-// layers' checks failed so); x comes through L2 (.cg) there, in every
-// block (also those that wait before the call: one code path). With
-// FASTSLOW_SKINNY_X_L2_WHERE_PRELOADED too (`FASTSLOW_SKINNY_PRELOAD=2`)
-// only the blocks that preload read x through L2 (ld_x_l2, skinny_block's
-// X_L2), the others as without the define.
-#if defined(FASTSLOW_SKINNY_PRELOAD) && !defined(FASTSLOW_SKINNY_X_L2_WHERE_PRELOADED)
-#define SK_X_LOAD " @p ld.global.cg.v4.u32 {%0,%1,%2,%3}, [%4];\n}\n"
-#else
-#define SK_X_LOAD " @p ld.global.nc.v4.u32 {%0,%1,%2,%3}, [%4];\n}\n"
-#endif
-
-__device__ __forceinline__ uint4 ld_x(const __half* p, bool pred) {
-    uint4 v;
-    SK_LOAD_ASM("{\n .reg .pred p;\n setp.ne.b32 p, %5, 0;\n"
-        " mov.b32 %0, 0;\n mov.b32 %1, 0;\n mov.b32 %2, 0;\n mov.b32 %3, 0;\n"
-        SK_X_LOAD
-        : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w)
-        : "l"(p), "r"((int)pred));
-    return v;
-}
-
-// x through L2 (coherent) whatever the defines: skinny_block's X_L2.
+// x through L2 (coherent): where a block waits in the function that reads
+// x (skinny_block's `pending`), a non-coherent load, which promises data
+// constant for the kernel's lifetime, may be moved above the wait by ptxas
+// (session 24: the op-by-op layers' checks failed so).
 __device__ __forceinline__ uint4 ld_x_l2(const __half* p, bool pred) {
     uint4 v;
     asm volatile("{\n .reg .pred p;\n setp.ne.b32 p, %5, 0;\n"
@@ -162,6 +139,26 @@ __device__ __forceinline__ uint4 ld_x_l2(const __half* p, bool pred) {
         : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w)
         : "l"(p), "r"((int)pred));
     return v;
+}
+
+// x is shared by every block: read-only path, cached in L1. With
+// FASTSLOW_SKINNY_PRELOAD through L2 (ld_x_l2) in every block, also those
+// that wait before the call (one code path); with
+// FASTSLOW_SKINNY_X_L2_WHERE_PRELOADED too (`FASTSLOW_SKINNY_PRELOAD=2`)
+// only in the blocks that preload (skinny_block's X_L2), the others as
+// without the define.
+__device__ __forceinline__ uint4 ld_x(const __half* p, bool pred) {
+#if defined(FASTSLOW_SKINNY_PRELOAD) && !defined(FASTSLOW_SKINNY_X_L2_WHERE_PRELOADED)
+    return ld_x_l2(p, pred);
+#else
+    uint4 v;
+    SK_LOAD_ASM("{\n .reg .pred p;\n setp.ne.b32 p, %5, 0;\n"
+        " mov.b32 %0, 0;\n mov.b32 %1, 0;\n mov.b32 %2, 0;\n mov.b32 %3, 0;\n"
+        " @p ld.global.nc.v4.u32 {%0,%1,%2,%3}, [%4];\n}\n"
+        : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w)
+        : "l"(p), "r"((int)pred));
+    return v;
+#endif
 }
 
 // 8 consecutive halves p[0..8), those at k + i >= K read as zero (general path).
@@ -586,7 +583,7 @@ __device__ __noinline__ void skinny_all_normed(const __half* x, const __half* w,
 // a small one (the expert's, at most 12.6 MB) is latency-bound, its first
 // round trip most of its time; a larger one (the backbone's, 32 MB and
 // more) streams, its first batch a small part of it. (The define also
-// takes every block's x through L2, ld_x below, which costs the backbone's
+// takes every block's x through L2, ld_x above, which costs the backbone's
 // append 2 % on the H100, session 24: x through L2 only where a block
 // preloads is the next version.)
 constexpr long long SK_PRELOAD_MAX_WEIGHTS = 8ll << 20;  // 16 MB

@@ -289,13 +289,7 @@ pub fn expert_attention(
     let capacity = as_i32(kv.capacity, "expert_attention capacity")?;
     let splits_ = as_i32(splits, "expert_attention splits")?;
     let min_split = as_i32(gpu.attn_min_split, "expert_attention min_split")?;
-    // The cache splits copy their first tile before waiting for the kernel
-    // before them (expert_attention.cu, early_cache_reads) when every kernel
-    // they may overlap (`Gpu::may_overlap`: the one before, and those it may
-    // overlap in turn) is one that never writes a cache (in the expert's
-    // layers: the QKV projection, and with FASTSLOW_SKINNY_ALLOW_EARLY the
-    // down projection before it); after any other, after the wait.
-    let early = i32::from(gpu.attn_early && gpu.may_overlap().iter().all(|k| writes_no_cache(k)));
+    let early = i32::from(early_cache_reads(gpu));
     let merge_batch: i32 = if gpu.attn_merge16 { 16 } else { 8 };
     let merge_once = i32::from(gpu.attn_merge_once);
     if cluster {
@@ -415,13 +409,23 @@ pub fn expert_attention_qkv(
     let capacity = as_i32(kv.capacity, "expert_attention_qkv capacity")?;
     let splits = blocks as i32 - 1;
     let min_split = as_i32(gpu.attn_min_split, "expert_attention_qkv min_split")?;
-    // As in expert_attention: the cache splits' first tile before the wait
-    // only behind a kernel that writes no cache (the weights always).
-    let early = i32::from(gpu.attn_early && gpu.may_overlap().iter().all(|k| writes_no_cache(k)));
+    // The weights always before the wait; the cache splits' first tile as
+    // in expert_attention.
+    let early = i32::from(early_cache_reads(gpu));
     launch!(cluster blocks as u32, gpu, "expert_attention_qkv_f16", cfg;
         xp, np, wp, in_f_, eps, qp, kp, vp, visp, pop, pmp, op, n_q_, heads, kv_heads, head_dim, capacity,
         splits, min_split, early)?;
     Ok(true)
+}
+
+/// Whether the cache splits copy their first tile before waiting for the
+/// kernel before them (expert_attention.cu, early_cache_reads): where on
+/// (`FASTSLOW_ATTN_EARLY`) and every kernel they may overlap
+/// (`Gpu::may_overlap`: the one before, and those it may overlap in turn)
+/// never writes a cache (in the expert's layers: the QKV projection, and
+/// with FASTSLOW_SKINNY_ALLOW_EARLY the down projection before it).
+fn early_cache_reads(gpu: &Gpu) -> bool {
+    gpu.attn_early && gpu.may_overlap().iter().all(|k| writes_no_cache(k))
 }
 
 /// Kernels that never write a KV cache (they write activations, partials
