@@ -391,13 +391,15 @@ impl Gpu {
         let prefetch_evict_last =
             std::env::var("FASTSLOW_PREFETCH_EVICT_LAST").is_ok_and(|v| v == "1");
         // On since session 24 (the H100's expert tick 1.000 -> 0.971 ms at 40
-        // frames, 1.044 -> 0.996 at 100; docs/kernels/linear.md); `0` off; `2`
-        // x through L2 only in the blocks that preload (not yet on a card).
+        // frames, 1.044 -> 0.996 at 100; docs/kernels/linear.md), x through
+        // L2 only in the blocks that preload since session 25 (`2`: the
+        // H200's append 5.19 -> 5.10 ms, the tick even); `1` x through L2 in
+        // every skinny kernel (session 24's); `0` off.
         let skinny_preload: u8 = match std::env::var("FASTSLOW_SKINNY_PRELOAD").as_deref() {
             _ if major < 9 => 0,
             Ok("0") => 0,
-            Ok("2") => 2,
-            _ => 1,
+            Ok("1") => 1,
+            _ => 2,
         };
         let defines = kernel_defines(
             tracing,

@@ -582,10 +582,11 @@ __device__ __noinline__ void skinny_all_normed(const __half* x, const __half* w,
 // and the matrix (`weights` fp16 values) is at most SK_PRELOAD_MAX_WEIGHTS:
 // a small one (the expert's, at most 12.6 MB) is latency-bound, its first
 // round trip most of its time; a larger one (the backbone's, 32 MB and
-// more) streams, its first batch a small part of it. (The define also
-// takes every block's x through L2, ld_x above, which costs the backbone's
-// append 2 % on the H100, session 24: x through L2 only where a block
-// preloads is the next version.)
+// more) streams, its first batch a small part of it. (The define alone
+// takes every block's x through L2, ld_x above, which cost the backbone's
+// append 2 % on the H100, session 24; the default, `=2`, adds
+// FASTSLOW_SKINNY_X_L2_WHERE_PRELOADED: x through L2 only where a block
+// preloads, the append 1.7 % faster on the H200, session 25.)
 constexpr long long SK_PRELOAD_MAX_WEIGHTS = 8ll << 20;  // 16 MB
 __device__ __forceinline__ bool skinny_preloads(bool able, int rows, long long weights, int per_block) {
 #ifdef FASTSLOW_SKINNY_PRELOAD

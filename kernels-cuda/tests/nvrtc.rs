@@ -66,23 +66,46 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
             Err(e) => failures.push(format!("with FASTSLOW_TRACE: {e}")),
         }
     }
-    // The default sm_90 build of the projections: the backend compiles them
-    // there with FASTSLOW_SKINNY_PRELOAD (kernel_defines in gpu.rs).
-    match compile_source_with(
-        SOURCES
-            .iter()
-            .find(|s| s.name == "linear_skinny.cu")
-            .expect("linear_skinny.cu"),
-        "sm_90",
-        &["-DFASTSLOW_SKINNY_PRELOAD"],
-    ) {
-        Ok(ptx) if ptx.to_src().contains("ld.global.cg.v4.u32") => {}
-        Ok(_) => failures.push(
-            "linear_skinny.cu with FASTSLOW_SKINNY_PRELOAD: x not read through L2".to_string(),
+    // The sm_90 builds of the projections with the preload: the default
+    // (`FASTSLOW_SKINNY_PRELOAD=2`, x through L2 where a block preloads) and
+    // `=1` (x through L2 everywhere); kernel_defines in gpu.rs. Both read x
+    // through L2 somewhere, the default also non-coherently elsewhere.
+    let preload_builds: [(&str, &[&str], bool); 2] = [
+        (
+            "FASTSLOW_SKINNY_PRELOAD=2 (the default)",
+            &[
+                "-DFASTSLOW_SKINNY_PRELOAD",
+                "-DFASTSLOW_SKINNY_X_L2_WHERE_PRELOADED",
+            ],
+            true,
         ),
-        Err(e) => failures.push(format!(
-            "linear_skinny.cu with FASTSLOW_SKINNY_PRELOAD: {e}"
-        )),
+        (
+            "FASTSLOW_SKINNY_PRELOAD=1",
+            &["-DFASTSLOW_SKINNY_PRELOAD"],
+            false,
+        ),
+    ];
+    let skinny = SOURCES
+        .iter()
+        .find(|s| s.name == "linear_skinny.cu")
+        .expect("linear_skinny.cu");
+    for (name, defines, x_nc_elsewhere) in preload_builds {
+        match compile_source_with(skinny, "sm_90", defines) {
+            Ok(ptx) => {
+                let src = ptx.to_src();
+                if !src.contains("ld.global.cg.v4.u32") {
+                    failures.push(format!(
+                        "linear_skinny.cu with {name}: x not read through L2"
+                    ));
+                }
+                if x_nc_elsewhere && !src.contains("ld.global.nc.v4.u32") {
+                    failures.push(format!(
+                        "linear_skinny.cu with {name}: x nowhere read non-coherently"
+                    ));
+                }
+            }
+            Err(e) => failures.push(format!("linear_skinny.cu with {name}: {e}")),
+        }
     }
     // The block trace's build (FASTSLOW_CUDA_TRACE=blocks) of the sources
     // that write its records (the projections and the expert attention;
