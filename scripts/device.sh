@@ -5,6 +5,7 @@
 #   scripts/device.sh quicktests  the op checks (default, fused norms) and the tiny end to end
 #   scripts/device.sh loadtime    scripts/device-load-time.sh on /tmp/llama7b
 #   scripts/device.sh bench       the CUDA demo, and fastslow bench --backend cuda on llama7b
+#   scripts/device.sh prefill     the prefill / rebuild on llama7b at 40 and 100 frames (defaults)
 #   scripts/device.sh llama7b     llama7b end to end: synth, prefill cpu vs cuda, replay cpu vs cuda
 #   scripts/device.sh wgpu        wgpu through Vulkan on the GPU (carry .gl too, from
 #                                 scripts/fetch-vulkan-loader.sh): every WGSL op check on the GPU,
@@ -611,6 +612,15 @@ PY
     peers)
       benches/peers/run-device.sh "$bin/fastslow" "$OUT"
       [ $? -eq 0 ] || status=1
+      ;;
+    prefill)
+      # Issue 3's prefill target at the defaults: the whole history's prefill
+      # / rebuild on llama7b at 40 and 100 frames, beside its two floors.
+      llama7b_model
+      echo "=== prefill / rebuild, defaults"
+      timeout 200 "$bin/fastslow" bench --backend cuda $model --history 40,100 --stages prefill \
+        --non-blocking false --json "$OUT/bench-prefill.json" 2>&1 | tee "$OUT/bench-prefill.log" | grep -E "^prefill|ceiling|rror"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     trace)
       llama7b_model

@@ -59,11 +59,105 @@ __device__ __forceinline__ int splits_used(const int* __restrict__ visible, int 
     return max(1, min(splits, (nv + min_split - 1) / min_split));
 }
 
+// ---- a thread block cluster's primitives (sm_90+; no-ops before) ----
+
+__device__ __forceinline__ void cluster_barrier() {
+#if __CUDA_ARCH__ >= 900
+    asm volatile("barrier.cluster.arrive.release.aligned;\n"
+                 "barrier.cluster.wait.acquire.aligned;\n" ::: "memory");
+#endif
+}
+
+// The barrier split in two: every block arrives at its start and waits
+// before its first store into another block's shared memory, which must
+// not come before that block has started (the programming guide's rule
+// for distributed shared memory). By then all arrived long ago, so the
+// wait costs a look at the phase.
+__device__ __forceinline__ void cluster_arrive_started() {
+#if __CUDA_ARCH__ >= 900
+    asm volatile("barrier.cluster.arrive.relaxed.aligned;\n" ::: "memory");
+#endif
+}
+__device__ __forceinline__ void cluster_wait_started() {
+#if __CUDA_ARCH__ >= 900
+    asm volatile("barrier.cluster.wait.aligned;\n" ::: "memory");
+#endif
+}
+
+// Address of the same shared variable in cluster block `rank`.
+__device__ __forceinline__ unsigned cluster_addr(const void* p, unsigned rank) {
+    unsigned r = 0;
+#if __CUDA_ARCH__ >= 900
+    asm volatile("mapa.shared::cluster.u32 %0, %1, %2;\n" : "=r"(r) : "r"(smem_u32(p)), "r"(rank));
+#endif
+    return r;
+}
+
+__device__ __forceinline__ float4 ld_cluster4(unsigned a) {
+    float4 v = make_float4(0.f, 0.f, 0.f, 0.f);
+#if __CUDA_ARCH__ >= 900
+    asm volatile("ld.shared::cluster.v4.f32 {%0,%1,%2,%3}, [%4];\n"
+                 : "=f"(v.x), "=f"(v.y), "=f"(v.z), "=f"(v.w)
+                 : "r"(a));
+#endif
+    return v;
+}
+
+__device__ __forceinline__ float2 ld_cluster2(unsigned a) {
+    float2 v = make_float2(0.f, 0.f);
+#if __CUDA_ARCH__ >= 900
+    asm volatile("ld.shared::cluster.v2.f32 {%0,%1}, [%2];\n" : "=f"(v.x), "=f"(v.y) : "r"(a));
+#endif
+    return v;
+}
+
+__device__ __forceinline__ void st_cluster4(unsigned a, float4 v) {
+#if __CUDA_ARCH__ >= 900
+    asm volatile("st.shared::cluster.v4.f32 [%0], {%1,%2,%3,%4};\n" ::"r"(a), "f"(v.x), "f"(v.y), "f"(v.z),
+                 "f"(v.w)
+                 : "memory");
+#endif
+}
+
+__device__ __forceinline__ void st_cluster2(unsigned a, float2 v) {
+#if __CUDA_ARCH__ >= 900
+    asm volatile("st.shared::cluster.v2.f32 [%0], {%1,%2};\n" ::"r"(a), "f"(v.x), "f"(v.y) : "memory");
+#endif
+}
+
+// The pushed merge (FASTSLOW_ATTN_PUSH): the cluster's nb = splits + 1
+// blocks each merge a share of the items (row f, 4 columns c4i; items =
+// rows x c4 of them), block r the items [r items / nb, (r + 1) items / nb).
+// Each block with keys stores its partial's items straight into their
+// merging block's `own`, as source k (k < used: cache split k; k =
+// min(used, splits): the own keys, as cluster_merge orders them), laid out
+// there as
+//   o:      own[(k * share + item - first) * 4], share = ceil(items / nb)
+//   (m, l): own[PUSH_ML + (k * 16 + f) * 2], in every block whose share
+//           holds an item of row f
+// (at most nb x share <= items + 7 <= 519 float4s, then 8 x 16 float2s),
+// so that after one barrier each block merges from its own memory: no
+// remote loads after it, and no second barrier keeping memory alive.
+constexpr int PUSH_ML = 16 * MAX_D + 32;
+constexpr int PUSH_OWN_FLOATS = PUSH_ML + 8 * 16 * 2;
+__device__ __forceinline__ int push_owner(int item, int items, int nb) { return ((item + 1) * nb - 1) / items; }
+__device__ __forceinline__ void cluster_push(float* own, int f, int c4i, int c4, int rows, int splits, int k,
+                                             float4 o, float m, float l) {
+    const int items = rows * c4, nb = splits + 1, share = (items + nb - 1) / nb;
+    const int item = f * c4 + c4i, r = push_owner(item, items, nb);
+    st_cluster4(cluster_addr(own + (k * share + item - r * items / nb) * 4, r), o);
+    if (c4i == 0)
+        for (int q = r, last = push_owner(f * c4 + c4 - 1, items, nb); q <= last; ++q)
+            st_cluster2(cluster_addr(own + PUSH_ML + (k * 16 + f) * 2, q), make_float2(m, l));
+}
+
 // `entry`: the block's step past the kernel before (ordered_kernel_entry, or
 // the fused QKV projection's, which waits first): run once, right after the
 // early tile's copies are issued when early_reads, else by the caller before.
 // Q_L2: the queries through L2 (written by another block of this launch).
-template <int D, int WK, bool Q_L2, class Entry>
+// PUSH: the partial goes to the merging blocks' shared memory (own_part in
+// each, cluster_push below), not to this block's.
+template <int D, int WK, bool Q_L2, bool PUSH, class Entry>
 __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, float* lbuf,
                                            const __half* __restrict__ qkv, const __half* __restrict__ k_cache,
                                            const __half* __restrict__ v_cache, const int* __restrict__ visible,
@@ -137,6 +231,9 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
         // An empty range leaves m = -inf, l = 0, o = 0: the neutral partial.
         stash<D>(acc, obuf + warp * 16 * (D + 4), mbuf + warp * 16, lbuf + warp * 16);
         __syncthreads();
+        // Every block of the cluster has started (its shared memory is there)
+        // before the first store into another's (cluster_push).
+        if (PUSH && own_part && t0 == 0) cluster_wait_started();
         for (int x = threadIdx.x; x < MPG * 16 * (D / 4); x += ATT_THREADS) {
             const int r = x / (D / 4), c = (x % (D / 4)) * 4;
             const int f = t0 * 16 + r;
@@ -144,6 +241,10 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
             float m, l;
             float4 o;
             combine<D, WK>(obuf, mbuf, lbuf, r / 16, r % 16, c, m, l, o);
+            if (own_part && PUSH) {
+                cluster_push(own_part, f, c / 4, D / 4, rows, splits, s < splits ? s : min(used, splits), o, m, l);
+                continue;
+            }
             if (own_part) {
                 // The cluster's merge reads it from here (expert_attention_cluster_f16):
                 // row f's o at own_part[f * D], its (m, l) after the 16 rows.
@@ -272,7 +373,7 @@ __device__ __forceinline__ int key_ways(int n_q, int heads, int kv_heads) {
 // its partial, to part_o / part_ml or, with `own`, to that shared memory
 // (row f's o at own[f * D], its (m, l) after 16 rows). `used`: the cache
 // splits that take keys. Returns whether the entry point takes the shape.
-template <int D, int WK, bool ONE_TILE, bool Q_L2 = false, class Entry>
+template <int D, int WK, bool ONE_TILE, bool Q_L2 = false, bool PUSH = false, class Entry>
 __device__ __forceinline__ bool split_phase(const __half* __restrict__ qkv, const __half* __restrict__ k_cache,
                                             const __half* __restrict__ v_cache, const int* __restrict__ visible,
                                             float* __restrict__ part_o, float* __restrict__ part_ml, int n_q,
@@ -290,8 +391,9 @@ __device__ __forceinline__ bool split_phase(const __half* __restrict__ qkv, cons
     if (head_dim == DD && wk == WW) {                                                                \
         known = true;                                                                                \
         if (takes_keys)                                                                              \
-            split_body<DD, WW, Q_L2>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o, part_ml,   \
-                                     n_q, heads, kv_heads, capacity, splits, used, early != 0, own, entry); \
+            split_body<DD, WW, Q_L2, PUSH>(smem, mbuf, lbuf, qkv, k_cache, v_cache, visible, part_o,       \
+                                           part_ml, n_q, heads, kv_heads, capacity, splits, used, early != 0, \
+                                           own, entry);                                                     \
     }
     if constexpr (D == 0 && ONE_TILE) {
         SPLIT_CASE(16, 4) else SPLIT_CASE(32, 4) else SPLIT_CASE(64, 4) else SPLIT_CASE(128, 4)
@@ -379,40 +481,6 @@ __device__ __forceinline__ void expert_attention(const __half* __restrict__ qkv,
 // the last split) become two cluster barriers and one DSMEM round trip.
 // Before sm_90 the body is compiled out (the host never launches it there).
 
-__device__ __forceinline__ void cluster_barrier() {
-#if __CUDA_ARCH__ >= 900
-    asm volatile("barrier.cluster.arrive.release.aligned;\n"
-                 "barrier.cluster.wait.acquire.aligned;\n" ::: "memory");
-#endif
-}
-
-// Address of the same shared variable in cluster block `rank`.
-__device__ __forceinline__ unsigned cluster_addr(const void* p, unsigned rank) {
-    unsigned r = 0;
-#if __CUDA_ARCH__ >= 900
-    asm volatile("mapa.shared::cluster.u32 %0, %1, %2;\n" : "=r"(r) : "r"(smem_u32(p)), "r"(rank));
-#endif
-    return r;
-}
-
-__device__ __forceinline__ float4 ld_cluster4(unsigned a) {
-    float4 v = make_float4(0.f, 0.f, 0.f, 0.f);
-#if __CUDA_ARCH__ >= 900
-    asm volatile("ld.shared::cluster.v4.f32 {%0,%1,%2,%3}, [%4];\n"
-                 : "=f"(v.x), "=f"(v.y), "=f"(v.z), "=f"(v.w)
-                 : "r"(a));
-#endif
-    return v;
-}
-
-__device__ __forceinline__ float2 ld_cluster2(unsigned a) {
-    float2 v = make_float2(0.f, 0.f);
-#if __CUDA_ARCH__ >= 900
-    asm volatile("ld.shared::cluster.v2.f32 {%0,%1}, [%2];\n" : "=f"(v.x), "=f"(v.y) : "r"(a));
-#endif
-    return v;
-}
-
 // The cluster's merge, after its first barrier: block r of the cluster's
 // nb = splits + 1 folds its share of the (row, 4 columns) items, reading
 // the used splits' and the own keys' partials from their blocks' `own`.
@@ -441,6 +509,34 @@ __device__ __forceinline__ void cluster_merge(const float* own, __half* __restri
     }
 }
 
+// The pushed merge's fold (FASTSLOW_ATTN_PUSH), after the one barrier:
+// block r folds its share from its own `own` (cluster_push's layout), the
+// sources in cluster_merge's order (the same sums, the same result).
+__device__ __forceinline__ void pushed_merge(const float* own, __half* __restrict__ out, int n_q, int heads,
+                                             int kv_heads, int head_dim, int splits, int used) {
+    constexpr int CM = 8;
+    const int group = heads / kv_heads, rows = n_q * group, c4 = head_dim / 4, items = rows * c4;
+    const int kvh = blockIdx.y, nb = splits + 1, r = blockIdx.x, share = (items + nb - 1) / nb;
+    const int first = r * items / nb;
+    for (int x = first + threadIdx.x; x < (r + 1) * items / nb; x += ATT_THREADS) {
+        const int f = x / c4, c = (x % c4) * 4;
+        float2 ml[CM];
+        float4 v[CM];
+#pragma unroll
+        for (int k = 0; k < CM; ++k) {
+            const bool in = k <= used && k < nb;
+            ml[k] = in ? *reinterpret_cast<const float2*>(own + PUSH_ML + (k * 16 + f) * 2)
+                       : make_float2(NEG_INF, 0.f);
+            v[k] = in ? *reinterpret_cast<const float4*>(own + (k * share + x - first) * 4)
+                      : make_float4(0.f, 0.f, 0.f, 0.f);
+        }
+        float m = NEG_INF, l = 0.f;
+        float4 o = make_float4(0.f, 0.f, 0.f, 0.f);
+        fold_partials<CM>(m, l, o, ml, v);
+        store_merged(out, heads, head_dim, kvh * group + f / n_q, f % n_q, c, o, l);
+    }
+}
+
 // FASTSLOW_ATTN_MIN_BLOCKS (the host's define, `Gpu::attn_min_blocks`): the
 // blocks an SM its registers must allow; at 4, 128 registers, so that a
 // block fits beside three of the QKV projection's before it and its early
@@ -452,6 +548,24 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS, FASTSLOW_ATTN_MIN_BLOC
     expert_attention_cluster_f16(EXPERT_ATTENTION_PARAMS) {
 #if __CUDA_ARCH__ >= 900
     const BlockTrace block_trace;
+#ifdef FASTSLOW_ATTN_PUSH
+    // The partials pushed into the merging blocks (cluster_push): one
+    // barrier, every block's merge from its own memory.
+    __shared__ __align__(16) float own[PUSH_OWN_FLOATS];
+    cluster_arrive_started();
+    int used;
+    const bool known = split_phase<0, 0, true, false, true>(qkv, k_cache, v_cache, visible, part_o, part_ml, n_q,
+                                                            heads, kv_heads, head_dim, capacity, splits, min_split,
+                                                            early, own, used, ordered_kernel_entry);
+    // A block that pushed nothing waits for the cluster's start here (the
+    // others did before their first push), so that every block waits once.
+    if (!known || !(blockIdx.x == splits || (int)blockIdx.x < used)) cluster_wait_started();
+    trace_phase(3);  // block trace: this block's partial pushed
+    cluster_barrier();
+    trace_phase(4);  // the cluster's partials all there
+    if (known) pushed_merge(own, out, n_q, heads, kv_heads, head_dim, splits, used);
+    trace_phase(5);  // this block's share merged and stored
+#else
     __shared__ __align__(16) float own[16 * MAX_D + 32];
     int used;
     const bool known = split_phase<0, 0, true>(qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads, kv_heads,
@@ -464,6 +578,7 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS, FASTSLOW_ATTN_MIN_BLOC
     if (known) cluster_merge(own, out, n_q, heads, kv_heads, head_dim, splits, used);
     trace_phase(5);  // this block's share merged and stored
     cluster_barrier();
+#endif
 #endif
 }
 

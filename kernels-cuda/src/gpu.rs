@@ -153,6 +153,7 @@ fn kernel_defines(
     skinny_allow_early: bool,
     prefetch_evict_last: bool,
     skinny_preload: u8,
+    attn_push: bool,
 ) -> Vec<String> {
     let mut defines = Vec::new();
     if tracing {
@@ -175,6 +176,9 @@ fn kernel_defines(
     }
     if skinny_preload > 1 {
         defines.push("-DFASTSLOW_SKINNY_X_L2_WHERE_PRELOADED".to_string());
+    }
+    if attn_push {
+        defines.push("-DFASTSLOW_ATTN_PUSH".to_string());
     }
     defines
 }
@@ -401,6 +405,10 @@ impl Gpu {
             Ok("1") => 1,
             _ => 2,
         };
+        // The cluster merge's partials stored into the merging blocks (one
+        // barrier, no remote loads after it; docs/kernels/attention.md):
+        // off until a card has run it.
+        let attn_push = major >= 9 && std::env::var("FASTSLOW_ATTN_PUSH").is_ok_and(|v| v == "1");
         let defines = kernel_defines(
             tracing,
             trace_blocks,
@@ -408,6 +416,7 @@ impl Gpu {
             skinny_allow_early,
             prefetch_evict_last,
             skinny_preload,
+            attn_push,
         );
         let t0 = std::time::Instant::now();
         let defines_ref: Vec<&str> = defines.iter().map(String::as_str).collect();
@@ -498,7 +507,7 @@ impl Gpu {
         let profile = std::env::var("FASTSLOW_CUDA_PROFILE").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads below {self_norm_max_cols} columns, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), the skinny projections' next kernel scheduled before their wait {}, L2 prefetches at evict-last priority {}, the skinny projections' first weights loaded before their wait {}, expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {}), the QKV projection inside it {}, an entry point a shape {}, registers for {attn_min_blocks} cluster blocks an SM; at most {skinny_small_warps} warps a skinny 8-row block; per-kernel profile {}, in-graph trace {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads below {self_norm_max_cols} columns, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), the skinny projections' next kernel scheduled before their wait {}, L2 prefetches at evict-last priority {}, the skinny projections' first weights loaded before their wait {}, expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {}, its partials pushed to the merging blocks {}), the QKV projection inside it {}, an entry point a shape {}, registers for {attn_min_blocks} cluster blocks an SM; at most {skinny_small_warps} warps a skinny 8-row block; per-kernel profile {}, in-graph trace {}",
             funcs.len(),
             on_off(pdl),
             on_off(tc_waves),
@@ -515,6 +524,7 @@ impl Gpu {
             if attn_merge16 { 16 } else { 8 },
             on_off(attn_merge_once),
             on_off(attn_cluster),
+            on_off(attn_push),
             on_off(attn_qkv),
             on_off(attn_specialized),
             on_off(profile),
