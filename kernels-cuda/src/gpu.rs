@@ -407,7 +407,7 @@ impl Gpu {
         };
         // The cluster merge's partials stored into the merging blocks (one
         // barrier, no remote loads after it; docs/kernels/attention.md):
-        // off until a card has run it.
+        // off, correct and 0.2 us a layer slower on the H200 (session 25).
         let attn_push = major >= 9 && std::env::var("FASTSLOW_ATTN_PUSH").is_ok_and(|v| v == "1");
         let defines = kernel_defines(
             tracing,
