@@ -6,6 +6,7 @@
 #   scripts/device.sh loadtime    scripts/device-load-time.sh on /tmp/llama7b
 #   scripts/device.sh bench       the CUDA demo, and fastslow bench --backend cuda on llama7b
 #   scripts/device.sh prefill     the prefill / rebuild on llama7b at 40 and 100 frames (defaults)
+#   scripts/device.sh issue3      issue 3's four timed stages on llama7b at 40 and 100 frames (defaults)
 #   scripts/device.sh llama7b     llama7b end to end: synth, prefill cpu vs cuda, replay cpu vs cuda
 #   scripts/device.sh wgpu        wgpu through Vulkan on the GPU (carry .gl too, from
 #                                 scripts/fetch-vulkan-loader.sh): every WGSL op check on the GPU,
@@ -612,6 +613,17 @@ PY
     peers)
       benches/peers/run-device.sh "$bin/fastslow" "$OUT"
       [ $? -eq 0 ] || status=1
+      ;;
+    issue3)
+      # Issue 3's four speed targets at the defaults in one process: the
+      # expert tick, the one-layer expert attention, the one-frame append and
+      # the prefill / rebuild on llama7b at 40 and 100 frames.
+      llama7b_model
+      echo "=== issue 3's stages, defaults"
+      timeout 300 "$bin/fastslow" bench --backend cuda $model --history 40,100 \
+        --stages "expert tick,expert attention,append,prefill" --non-blocking false --json "$OUT/bench-issue3.json" 2>&1 \
+        | tee "$OUT/bench-issue3.log" | grep -E "^(expert|append|prefill)|ceiling|rror"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     prefill)
       # Issue 3's prefill target at the defaults: the whole history's prefill
