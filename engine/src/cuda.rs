@@ -679,11 +679,14 @@ impl Backend for CudaBackend {
             n_visible,
             scratch,
             &out.buf,
+            None,
         )?)
     }
 
     /// One launch (`expert_attention_qkv_f16`) where `FASTSLOW_ATTN_QKV=1`
-    /// and the shapes fit it, else the projection and the attention.
+    /// and the shapes fit it; the projection and the attention started by
+    /// readiness counters where `FASTSLOW_ATTN_READY=1` and they fit; else
+    /// the projection and the attention.
     fn rmsnorm_qkv_expert_attention(
         &self,
         (x, norm, eps, wqkv): (&CudaTensor, &CudaTensor, f32, &CudaTensor),
@@ -694,23 +697,31 @@ impl Backend for CudaBackend {
         (normed, qkv): (&mut CudaTensor, &mut CudaTensor),
         out: &mut CudaTensor,
     ) -> Result<()> {
-        if self.gpu.attn_qkv && qkv.rows <= EXPERT_MAX_QUERIES {
+        if (self.gpu.attn_qkv || self.gpu.attn_ready) && qkv.rows <= EXPERT_MAX_QUERIES {
             // The two ops' checks; the fallback below runs them itself.
             check::rmsnorm(x, norm, normed)?;
             check::linear(x, wqkv, None, qkv)?;
             check::expert_attention(qkv, shape, kv.shape, layer, out)?;
             let scratch = self.expert_scratch(kv, shape)?;
-            let fused = attention::expert_attention_qkv(
-                &self.gpu,
-                (&x.buf, &norm.buf, eps, &wqkv.buf, x.cols),
-                x.rows,
-                geom(shape),
-                kv.layer(layer),
-                n_visible,
-                scratch.as_ref().unwrap(),
-                (&qkv.buf, &out.buf),
-            )?;
-            if fused {
+            let op = attention::QkvAttention {
+                x: &x.buf,
+                norm: &norm.buf,
+                eps,
+                wqkv: &wqkv.buf,
+                in_f: x.cols,
+                n_q: x.rows,
+                geom: geom(shape),
+                kv: kv.layer(layer),
+                visible: n_visible,
+                scratch: scratch.as_ref().unwrap(),
+                qkv: &qkv.buf,
+                out: &out.buf,
+            };
+            // Each launches nothing and says so where its switch is off or
+            // the shapes do not fit it.
+            if attention::expert_attention_qkv(&self.gpu, &op)?
+                || attention::rmsnorm_qkv_expert_attention_ready(&self.gpu, &op)?
+            {
                 return Ok(());
             }
         }

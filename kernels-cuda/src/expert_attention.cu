@@ -544,36 +544,59 @@ __device__ __forceinline__ void pushed_merge(const float* own, __half* __restric
 #ifndef FASTSLOW_ATTN_MIN_BLOCKS
 #define FASTSLOW_ATTN_MIN_BLOCKS 1
 #endif
+// ready / ready_expected: with FASTSLOW_ATTN_READY and a non-null `ready`,
+// kv head g's cluster starts when ready[g] counts ready_expected columns of
+// qkv stored by the projection before it (launch_order.cuh, await_ready),
+// not when that projection has ended; its queries then come through L2, and
+// its block 0 zeroes the counter once the cluster has met.
 extern "C" __global__ void __launch_bounds__(ATT_THREADS, FASTSLOW_ATTN_MIN_BLOCKS)
-    expert_attention_cluster_f16(EXPERT_ATTENTION_PARAMS) {
+    expert_attention_cluster_f16(EXPERT_ATTENTION_PARAMS, int* __restrict__ ready, int ready_expected) {
 #if __CUDA_ARCH__ >= 900
     const BlockTrace block_trace;
+#ifdef FASTSLOW_ATTN_READY
+    constexpr bool Q_L2 = true;  // written by a kernel that may still run
+    auto entry = [&] {
+        if (ready) await_ready(ready + blockIdx.y, ready_expected);
+        else ordered_kernel_entry();
+    };
+    // After the cluster's first barrier every block has seen the counter full.
+    auto reset_ready = [&] {
+        if (ready && blockIdx.x == 0 && threadIdx.x == 0) ready[blockIdx.y] = 0;
+    };
+#else
+    constexpr bool Q_L2 = false;
+    auto entry = [] { ordered_kernel_entry(); };
+    auto reset_ready = [] {};
+    (void)ready, (void)ready_expected;
+#endif
 #ifdef FASTSLOW_ATTN_PUSH
     // The partials pushed into the merging blocks (cluster_push): one
     // barrier, every block's merge from its own memory.
     __shared__ __align__(16) float own[PUSH_OWN_FLOATS];
     cluster_arrive_started();
     int used;
-    const bool known = split_phase<0, 0, true, false, true>(qkv, k_cache, v_cache, visible, part_o, part_ml, n_q,
-                                                            heads, kv_heads, head_dim, capacity, splits, min_split,
-                                                            early, own, used, ordered_kernel_entry);
+    const bool known = split_phase<0, 0, true, Q_L2, true>(qkv, k_cache, v_cache, visible, part_o, part_ml, n_q,
+                                                           heads, kv_heads, head_dim, capacity, splits, min_split,
+                                                           early, own, used, entry);
     // A block that pushed nothing waits for the cluster's start here (the
     // others did before their first push), so that every block waits once.
     if (!known || !(blockIdx.x == splits || (int)blockIdx.x < used)) cluster_wait_started();
     trace_phase(3);  // block trace: this block's partial pushed
     cluster_barrier();
+    reset_ready();
     trace_phase(4);  // the cluster's partials all there
     if (known) pushed_merge(own, out, n_q, heads, kv_heads, head_dim, splits, used);
     trace_phase(5);  // this block's share merged and stored
 #else
     __shared__ __align__(16) float own[16 * MAX_D + 32];
     int used;
-    const bool known = split_phase<0, 0, true>(qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads, kv_heads,
-                                               head_dim, capacity, splits, min_split, early, own, used,
-                                               ordered_kernel_entry);
+    const bool known = split_phase<0, 0, true, Q_L2>(qkv, k_cache, v_cache, visible, part_o, part_ml, n_q, heads,
+                                                     kv_heads, head_dim, capacity, splits, min_split, early, own,
+                                                     used, entry);
     trace_phase(3);  // block trace: this block's partial in shared memory
     // Every block of the cluster reaches both barriers, whatever it did.
     cluster_barrier();
+    reset_ready();
     trace_phase(4);  // the cluster's partials all there
     if (known) cluster_merge(own, out, n_q, heads, kv_heads, head_dim, splits, used);
     trace_phase(5);  // this block's share merged and stored

@@ -145,7 +145,8 @@ const NORM_STATS_MIN_COLS: usize = 4096;
 /// NVRTC options of the kernels: with the in-graph trace, its stamps (and
 /// with the block trace, its records); the cluster attention's blocks an
 /// SM that its registers must allow (`FASTSLOW_ATTN_MIN_BLOCKS`; 1:
-/// whatever ptxas takes).
+/// whatever ptxas takes); the compiled-in switches' defines.
+#[allow(clippy::too_many_arguments)]
 fn kernel_defines(
     tracing: bool,
     trace_blocks: bool,
@@ -154,6 +155,7 @@ fn kernel_defines(
     prefetch_evict_last: bool,
     skinny_preload: u8,
     attn_push: bool,
+    attn_ready: bool,
 ) -> Vec<String> {
     let mut defines = Vec::new();
     if tracing {
@@ -179,6 +181,9 @@ fn kernel_defines(
     }
     if attn_push {
         defines.push("-DFASTSLOW_ATTN_PUSH".to_string());
+    }
+    if attn_ready {
+        defines.push("-DFASTSLOW_ATTN_READY".to_string());
     }
     defines
 }
@@ -252,6 +257,12 @@ pub struct Gpu {
     /// (`FASTSLOW_ATTN_QKV=1`, with the cluster merge; off: slower on the
     /// H100 in sessions 22-23; `expert_attention_qkv_f16`).
     pub attn_qkv: bool,
+    /// Readiness counters between the expert layer's QKV projection and its
+    /// cluster attention: each kv head's cluster starts when the projection
+    /// has stored its columns, not when the projection has ended
+    /// (`FASTSLOW_ATTN_READY=1`, with the cluster merge; NVRTC define
+    /// `FASTSLOW_ATTN_READY`; launch_order.cuh; off until a card has timed it).
+    pub attn_ready: bool,
     /// The expert attention through an entry point a (head_dim, key split)
     /// (`FASTSLOW_ATTN_SPECIALIZED=1`, `expert_attention_dw.cu`, compiled and
     /// loaded only then: LLaMA-7B's path 162 registers against the generic
@@ -409,6 +420,9 @@ impl Gpu {
         // barrier, no remote loads after it; docs/kernels/attention.md):
         // off, correct and 0.2 us a layer slower on the H200 (session 25).
         let attn_push = major >= 9 && std::env::var("FASTSLOW_ATTN_PUSH").is_ok_and(|v| v == "1");
+        let attn_ready = major >= 9
+            && std::env::var("FASTSLOW_ATTN_CLUSTER").map_or(true, |v| v != "0")
+            && std::env::var("FASTSLOW_ATTN_READY").is_ok_and(|v| v == "1");
         let defines = kernel_defines(
             tracing,
             trace_blocks,
@@ -417,6 +431,7 @@ impl Gpu {
             prefetch_evict_last,
             skinny_preload,
             attn_push,
+            attn_ready,
         );
         let t0 = std::time::Instant::now();
         let defines_ref: Vec<&str> = defines.iter().map(String::as_str).collect();
@@ -507,7 +522,7 @@ impl Gpu {
         let profile = std::env::var("FASTSLOW_CUDA_PROFILE").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads below {self_norm_max_cols} columns, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), the skinny projections' next kernel scheduled before their wait {}, L2 prefetches at evict-last priority {}, the skinny projections' first weights loaded before their wait {}, expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {}, its partials pushed to the merging blocks {}), the QKV projection inside it {}, an entry point a shape {}, registers for {attn_min_blocks} cluster blocks an SM; at most {skinny_small_warps} warps a skinny 8-row block; per-kernel profile {}, in-graph trace {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads below {self_norm_max_cols} columns, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), the skinny projections' next kernel scheduled before their wait {}, L2 prefetches at evict-last priority {}, the skinny projections' first weights loaded before their wait {}, expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {}, its partials pushed to the merging blocks {}), the QKV projection inside it {}, started by readiness counters {}, an entry point a shape {}, registers for {attn_min_blocks} cluster blocks an SM; at most {skinny_small_warps} warps a skinny 8-row block; per-kernel profile {}, in-graph trace {}",
             funcs.len(),
             on_off(pdl),
             on_off(tc_waves),
@@ -526,6 +541,7 @@ impl Gpu {
             on_off(attn_cluster),
             on_off(attn_push),
             on_off(attn_qkv),
+            on_off(attn_ready),
             on_off(attn_specialized),
             on_off(profile),
             on_off(tracing)
@@ -555,6 +571,7 @@ impl Gpu {
             attn_merge_once,
             attn_cluster,
             attn_qkv,
+            attn_ready,
             attn_specialized,
             norm_stats_min_cols,
             prefetch,

@@ -149,6 +149,72 @@ __device__ __forceinline__ void ordered_kernel_entry() {
     allow_next_kernel();
 }
 
+// Readiness counters between the expert's QKV projection and its attention
+// (the NVRTC define FASTSLOW_ATTN_READY, `FASTSLOW_ATTN_READY=1`, sm_90):
+// the projection's blocks count the qkv columns they have stored into one
+// counter a kv head (the columns its attention reads: its group's query
+// heads, its key head and its value head), and a kv head's attention
+// cluster starts when its counter is full, instead of waiting for the whole
+// projection to end and flush. The attention then does not wait on the
+// grid: what it reads from earlier kernels is ordered through the
+// projection's own wait (the attention is scheduled only once every
+// projection block is past it), and the kernels after the attention are
+// ordered behind the projection too, because every projection block counts
+// its columns only after all its reads and writes. The cluster resets its
+// counter once all its blocks have seen it full (the next writer is the
+// next layer's projection, four waits later).
+struct ReadySignal {
+    int* counters;  // kv_heads counters, zero before the projection; null: no signal
+    int head_dim, heads, kv_heads;
+};
+
+// The counter of qkv column `col`: query head h -> kv head h / group; the
+// key and value heads -> themselves.
+__device__ __forceinline__ int ready_counter(int col, const ReadySignal& r) {
+    const int s = col / r.head_dim;
+    return s < r.heads ? s / (r.heads / r.kv_heads) : s < r.heads + r.kv_heads ? s - r.heads : s - r.heads - r.kv_heads;
+}
+
+// The producer's count, by every thread of the block after its last store
+// and read: rows [r0, r0 + cols) of qkv in each of the block's row blocks
+// (whole row blocks of one head: the host checks that per_block divides
+// head_dim).
+__device__ __forceinline__ void signal_ready(const ReadySignal& r, int rows, int per_block) {
+    if (!r.counters) return;
+    __threadfence();  // this thread's stores, device-wide
+    __syncthreads();
+    if (threadIdx.x == 0) {
+        __threadfence();
+        const int nrb = (rows + per_block - 1) / per_block;
+        for (int rb = blockIdx.x; rb < nrb; rb += gridDim.x)
+            atomicAdd(r.counters + ready_counter(rb * per_block, r), min(per_block, rows - rb * per_block));
+    }
+}
+
+// The consumer's step past the projection (instead of ordered_kernel_entry):
+// thread 0 polls the counter (acquire) until it holds `expected` columns,
+// the block meets, then it lets the next kernel go. A counter that never
+// fills (a projection launched without the signal) traps after some four
+// million polls (a second or more) instead of hanging the device.
+__device__ __forceinline__ void await_ready(const int* counter, int expected) {
+    if (threadIdx.x == 0) {
+        int v = 0;
+        for (unsigned spins = 0;; ++spins) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+            asm volatile("ld.acquire.gpu.global.b32 %0, [%1];\n" : "=r"(v) : "l"(counter) : "memory");
+#else
+            v = *reinterpret_cast<const volatile int*>(counter);
+#endif
+            if (v >= expected) break;
+            if (spins > (1u << 22)) __trap();
+            __nanosleep(32);
+        }
+    }
+    __syncthreads();
+    trace_stamp();
+    allow_next_kernel();
+}
+
 // The skinny projections' step past the kernel before. With the NVRTC
 // define FASTSLOW_SKINNY_ALLOW_EARLY (`FASTSLOW_SKINNY_ALLOW_EARLY=1`,
 // `Gpu::skinny_allow_early`) they let the next kernel be scheduled before

@@ -674,9 +674,9 @@ __device__ __forceinline__ void skinny_normed_dispatch(const __half* x, const __
 // of the normalized residual from them (PRE; then x, w and gamma 16-byte
 // aligned, K % 8 == 0 and K halves of dynamic shared memory for gamma, else
 // the output is left untouched: the launcher never asks). n <= 16, else
-// nothing is written either.
+// nothing is written either. Returns whether the output was written.
 template <bool SWIGLU, bool PRE, bool STATS>
-__device__ __forceinline__ void skinny_carry_dispatch(const __half* x, const __half* w, __half* out, int n, int K,
+__device__ __forceinline__ bool skinny_carry_dispatch(const __half* x, const __half* w, __half* out, int n, int K,
                                                       int rows, int epi, const __half* gamma, float* ss_part,
                                                       int parts, float eps, const L2Hint& ahead) {
     __shared__ __align__(16) float red[SK_MAX_WARPS * SK_MAX_ROWS * SK_RED_STRIDE];
@@ -708,7 +708,7 @@ __device__ __forceinline__ void skinny_carry_dispatch(const __half* x, const __h
     }
     prefetch_hint(ahead);  // the host's hints riding on this launch (ops::prefetch)
     if (!pre) skinny_kernel_entry();
-    if (!ok) return;
+    if (!ok) return false;
     if constexpr (PRE) {
         if (!pre) __syncthreads();
     }
@@ -751,7 +751,7 @@ __device__ __forceinline__ void skinny_carry_dispatch(const __half* x, const __h
 #endif
             if (small) skinny_all_carry<GS, true, SWIGLU, true, false, true>(x, w, out, n, K, rows, epi, red, nc, pre);
             else skinny_all_carry<4, true, SWIGLU, true, false, true>(x, w, out, n, K, rows, epi, red, nc, pre);
-            return;
+            return true;
         }
     }
     if (vec) {
@@ -767,6 +767,7 @@ __device__ __forceinline__ void skinny_carry_dispatch(const __half* x, const __h
         if (small) skinny_all_carry<GS, false, SWIGLU, false, STATS>(x, w, out, n, K, rows, epi, red, nc, false);
         else skinny_all_carry<4, false, SWIGLU, false, STATS>(x, w, out, n, K, rows, epi, red, nc, false);
     }
+    return true;
 }
 
 // residual += x . w^T, and ss_part[rb * 16 + t] = the sums of squares of
@@ -781,11 +782,20 @@ linear_skinny_residual_stats_f16(const __half* __restrict__ x, const __half* __r
 
 // out = (rmsnorm(x) * gamma) . w^T, x's statistics in ss_part (`parts` row
 // blocks), or, with parts == 0, from the block's own loads of x (ss_part unused).
+// ready: with FASTSLOW_ATTN_READY, the columns stored counted for the
+// expert attention (launch_order.cuh; null counters: not).
 extern "C" __global__ void __launch_bounds__(512)
 linear_skinny_prenormed_f16(const __half* __restrict__ x, const __half* __restrict__ w, __half* __restrict__ out,
                             int n, int in_f, int out_f, const __half* __restrict__ gamma,
-                            float* __restrict__ ss_part, int parts, float eps, L2Hint ahead) {
-    skinny_carry_dispatch<false, true, false>(x, w, out, n, in_f, out_f, 0, gamma, ss_part, parts, eps, ahead);
+                            float* __restrict__ ss_part, int parts, float eps, L2Hint ahead, ReadySignal ready) {
+    const bool stored =
+        skinny_carry_dispatch<false, true, false>(x, w, out, n, in_f, out_f, 0, gamma, ss_part, parts, eps, ahead);
+#ifdef FASTSLOW_ATTN_READY
+    // (skinny_carry_dispatch's row blocks: 8 rows where the grid covers them, else 32.)
+    if (stored) signal_ready(ready, out_f, gridDim.x >= (unsigned)((out_f + 7) / 8) ? 8 : 32);
+#else
+    (void)stored, (void)ready;
+#endif
 }
 
 // out = swiglu(rmsnorm(x) * gamma), as linear_skinny_prenormed_f16.

@@ -111,14 +111,15 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
     // that write its records (the projections and the expert attention;
     // the others only hold its unused variables), on sm_90, with
     // FASTSLOW_ATTN_MIN_BLOCKS=4, FASTSLOW_SKINNY_ALLOW_EARLY,
-    // FASTSLOW_PREFETCH_EVICT_LAST, FASTSLOW_SKINNY_PRELOAD=2's and
-    // FASTSLOW_ATTN_PUSH's defines beside it (six compiles fewer): the
-    // cluster attention's launch bounds
+    // FASTSLOW_PREFETCH_EVICT_LAST, FASTSLOW_SKINNY_PRELOAD=2's,
+    // FASTSLOW_ATTN_PUSH's and FASTSLOW_ATTN_READY's defines beside it
+    // (seven compiles fewer): the cluster attention's launch bounds
     // then ask ptxas for four blocks an SM, the skinny projections let the
     // next kernel go before their own wait, their L2 prefetches are
     // evict-last, and they load their first weights before the wait, x
     // through L2 only where they do; the cluster attention pushes its
-    // partials into the merging blocks.
+    // partials into the merging blocks and starts on readiness counters,
+    // which the pre-normed projection fills.
     let block_traced: Vec<_> = SOURCES
         .iter()
         .filter(|s| ["linear_skinny.cu", "expert_attention.cu"].contains(&s.name))
@@ -134,6 +135,7 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
                 "-DFASTSLOW_SKINNY_PRELOAD",
                 "-DFASTSLOW_SKINNY_X_L2_WHERE_PRELOADED",
                 "-DFASTSLOW_ATTN_PUSH",
+                "-DFASTSLOW_ATTN_READY",
             ];
             (src, compile_source_with(src, "sm_90", &defines))
         })
@@ -151,6 +153,27 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
                 let cluster = text
                     .split(".entry ")
                     .find(|e| e.starts_with("expert_attention_cluster_f16("));
+                if src.name == "expert_attention.cu"
+                    && !cluster.is_some_and(|e| e.contains("ld.acquire.gpu"))
+                {
+                    failures.push(
+                        "expert_attention.cu with FASTSLOW_ATTN_READY: the cluster kernel polls no readiness counter"
+                            .to_string(),
+                    );
+                }
+                let prenormed = text
+                    .split(".entry ")
+                    .find(|e| e.starts_with("linear_skinny_prenormed_f16("));
+                if src.name == "linear_skinny.cu"
+                    && !prenormed.is_some_and(|e| {
+                        e.contains("atom.global.add") || e.contains("red.global.add")
+                    })
+                {
+                    failures.push(
+                        "linear_skinny.cu with FASTSLOW_ATTN_READY: the pre-normed projection counts no column"
+                            .to_string(),
+                    );
+                }
                 if src.name == "expert_attention.cu"
                     && !cluster.is_some_and(|e| e.contains("st.shared::cluster.v4.f32"))
                 {

@@ -91,6 +91,9 @@ pub struct ExpertScratch {
     pub partial_o: DevBuf,
     pub partial_ml: DevBuf,
     pub done: DevBuf,
+    /// The readiness counters (`FASTSLOW_ATTN_READY`): one a kv head, zero
+    /// between launches ([`rmsnorm_qkv_expert_attention_ready`]).
+    pub ready: DevBuf,
     pub max_splits: usize,
     /// The most query rows a launch may have.
     pub n_q: usize,
@@ -186,10 +189,13 @@ pub fn expert_scratch(
     let rows = (splits + 1) * geom.heads * n_q;
     let done = gpu.alloc(4 * geom.kv_heads)?;
     gpu.memset(&done, 0)?;
+    let ready = gpu.alloc(4 * geom.kv_heads)?;
+    gpu.memset(&ready, 0)?;
     Ok(ExpertScratch {
         partial_o: gpu.alloc(4 * rows * geom.head_dim)?,
         partial_ml: gpu.alloc(4 * rows * 2)?,
         done,
+        ready,
         max_splits: splits,
         n_q,
         geom,
@@ -238,7 +244,11 @@ fn expert_checks(
 /// `[cache 0..n_visible; the rows' own keys]`, no mask, split across the
 /// cache length with a log-sum-exp merge. `n_visible` is read on the device
 /// from `visible` (one i32, clamped to `0..=capacity`), so a captured graph
-/// serves every length.
+/// serves every length. `ready`: the readiness counters that start each kv
+/// head's cluster (their buffer, the columns a counter must reach; only
+/// after a projection that fills them,
+/// [`rmsnorm_qkv_expert_attention_ready`]); `None`: the attention waits for
+/// the kernel before, as every kernel does.
 #[allow(clippy::too_many_arguments)]
 pub fn expert_attention(
     gpu: &Gpu,
@@ -249,6 +259,7 @@ pub fn expert_attention(
     visible: &DevBuf,
     scratch: &ExpertScratch,
     out: &DevBuf,
+    ready: Option<(&DevBuf, i32)>,
 ) -> Result<()> {
     let (kp, vp) = expert_checks(
         geom,
@@ -262,8 +273,7 @@ pub fn expert_attention(
     // FASTSLOW_ATTN_CLUSTER: a kv head's blocks as one cluster (at most
     // CLUSTER_MAX: the cache splits and the own keys), the head group's rows
     // one 16-row tile.
-    let cluster =
-        gpu.attn_cluster && !gpu.attn_specialized && n_q * (geom.heads / geom.kv_heads) <= 16;
+    let cluster = takes_clusters(gpu, geom, n_q);
     let splits = if cluster {
         scratch.max_splits.min(CLUSTER_MAX - 1)
     } else {
@@ -294,10 +304,16 @@ pub fn expert_attention(
     let merge_once = i32::from(gpu.attn_merge_once);
     if cluster {
         let name = "expert_attention_cluster_f16";
+        let (rp, r_expected) = ready.map_or((0u64, 0i32), |(b, n)| (b.ptr, n));
         // The grid's x (the splits and the own keys) is one cluster.
         return launch!(cluster splits as u32 + 1, gpu, name, split_cfg;
             qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, head_dim, capacity, splits_, min_split,
-            early, merge_batch, merge_once);
+            early, merge_batch, merge_once, rp, r_expected);
+    }
+    if ready.is_some() {
+        return Err(CudaError::Shape(
+            "expert_attention: readiness counters without the cluster kernel".into(),
+        ));
     }
     let name = if gpu.attn_specialized {
         specialized_expert_attention(geom, n_q)
@@ -307,6 +323,70 @@ pub fn expert_attention(
     launch!(gpu, name, split_cfg;
         qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, head_dim, capacity, splits_, min_split, early,
         merge_batch, merge_once)
+}
+
+/// Whether the expert attention of `n_q` rows runs as clusters
+/// (`FASTSLOW_ATTN_CLUSTER`): a kv head's blocks one cluster, the head
+/// group's rows one 16-row tile.
+fn takes_clusters(gpu: &Gpu, geom: AttnGeom, n_q: usize) -> bool {
+    gpu.attn_cluster && !gpu.attn_specialized && n_q * (geom.heads / geom.kv_heads) <= 16
+}
+
+/// launch_order.cuh's `ReadySignal`, passed by value to the pre-normed
+/// projection (`linear_skinny_prenormed_f16`): the readiness counters (a
+/// device pointer, one `i32` a kv head; 0: no signal) and the geometry
+/// that maps a qkv column to its counter.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ReadySignal {
+    pub counters: u64,
+    pub head_dim: i32,
+    pub heads: i32,
+    pub kv_heads: i32,
+}
+
+/// The expert layer's pre-norm QKV projection and its attention with
+/// readiness counters (`FASTSLOW_ATTN_READY=1`, launch_order.cuh): the
+/// projection (`linear_skinny_prenormed_f16`, its own norm statistics)
+/// counts the columns each kv head's attention reads as it stores them,
+/// and the cluster attention starts each kv head when its count is full
+/// rather than when the projection has ended. `Ok(false)` (nothing
+/// launched: the caller runs the two ops) where the switch is off or the
+/// shapes take another path: the cluster attention, head_dim a multiple of
+/// the projection's 32-row blocks, the projection's own statistics.
+pub fn rmsnorm_qkv_expert_attention_ready(gpu: &Gpu, op: &QkvAttention<'_>) -> Result<bool> {
+    let (geom, n_q, scratch) = (op.geom, op.n_q, op.scratch);
+    if !gpu.attn_ready
+        || !takes_clusters(gpu, geom, n_q)
+        || geom.check("expert_attention").is_err()
+        || !geom.head_dim.is_multiple_of(32)
+        || scratch.geom != geom
+        || n_q > scratch.n_q
+    {
+        return Ok(false);
+    }
+    // The attention's checks before the projection counts anything.
+    op.attention_checks("expert_attention")?;
+    let signal = ReadySignal {
+        counters: scratch.ready.ptr,
+        head_dim: geom.head_dim as i32,
+        heads: as_i32(geom.heads, "expert_attention heads")?,
+        kv_heads: as_i32(geom.kv_heads, "expert_attention kv_heads")?,
+    };
+    let dims = (n_q, op.in_f, geom.qkv_width());
+    let (x, norm, wqkv, qkv) = (op.x, op.norm, op.wqkv, op.qkv);
+    if !super::linear::rmsnorm_linear_signalling(gpu, x, norm, op.eps, wqkv, qkv, dims, signal)? {
+        return Ok(false);
+    }
+    // Each kv head's columns: its group's query heads, its key and value heads.
+    let columns = (geom.heads / geom.kv_heads + 2) * geom.head_dim;
+    let ready = (
+        &scratch.ready,
+        as_i32(columns, "expert_attention ready columns")?,
+    );
+    let (kv, visible, out) = (op.kv, op.visible, op.out);
+    expert_attention(gpu, qkv, n_q, geom, kv, visible, scratch, out, Some(ready))?;
+    Ok(true)
 }
 
 /// Most blocks of the expert attention's clusters (`FASTSLOW_ATTN_CLUSTER`):
@@ -335,24 +415,65 @@ pub(crate) fn allow_dynamic_shared_memory(gpu: &Gpu) -> Result<()> {
     Ok(())
 }
 
-/// The expert layer's pre-norm QKV projection, `qkv = (rmsnorm(x) * norm) ·
-/// wqkvᵀ` (`x` `[n_q, in_f]`, `eps`), and [`expert_attention`] of those
-/// rows as one launch (`expert_attention_qkv_f16`, `FASTSLOW_ATTN_QKV=1`):
-/// each kv head's cluster projects the columns its attention reads, its
-/// weights started towards L2 before the wait for the kernel before. `qkv` receives the
-/// projected rows. `Ok(false)` where the switch is off or the shapes do not
-/// fit the kernel (nothing launched: the caller runs the two ops).
-#[allow(clippy::too_many_arguments)]
-pub fn expert_attention_qkv(
-    gpu: &Gpu,
-    (x, norm, eps, wqkv, in_f): (&DevBuf, &DevBuf, f32, &DevBuf, usize),
-    n_q: usize,
-    geom: AttnGeom,
-    kv: KvLayer<'_>,
-    visible: &DevBuf,
-    scratch: &ExpertScratch,
-    (qkv, out): (&DevBuf, &DevBuf),
-) -> Result<bool> {
+/// The operands of the expert layer's pre-norm QKV projection and its
+/// attention taken as one op ([`expert_attention_qkv`],
+/// [`rmsnorm_qkv_expert_attention_ready`]): `qkv = (rmsnorm(x) * norm) ·
+/// wqkvᵀ` (`x` `[n_q, in_f]`, `eps`), then [`expert_attention`] of those
+/// rows into `out`.
+#[derive(Clone, Copy)]
+pub struct QkvAttention<'a> {
+    pub x: &'a DevBuf,
+    pub norm: &'a DevBuf,
+    pub eps: f32,
+    pub wqkv: &'a DevBuf,
+    pub in_f: usize,
+    pub n_q: usize,
+    pub geom: AttnGeom,
+    pub kv: KvLayer<'a>,
+    pub visible: &'a DevBuf,
+    pub scratch: &'a ExpertScratch,
+    pub qkv: &'a DevBuf,
+    pub out: &'a DevBuf,
+}
+
+impl QkvAttention<'_> {
+    /// The attention's checks ([`expert_checks`]); the layer's K and V pointers.
+    fn attention_checks(&self, what: &str) -> Result<(u64, u64)> {
+        let io = (self.qkv, self.out);
+        expert_checks(
+            self.geom,
+            self.kv,
+            self.n_q,
+            self.visible,
+            self.scratch,
+            io,
+            what,
+        )
+    }
+}
+
+/// The expert layer's pre-norm QKV projection and its attention
+/// ([`QkvAttention`]) as one launch (`expert_attention_qkv_f16`,
+/// `FASTSLOW_ATTN_QKV=1`): each kv head's cluster projects the columns its
+/// attention reads, its weights started towards L2 before the wait for the
+/// kernel before. `qkv` receives the projected rows. `Ok(false)` where the
+/// switch is off or the shapes do not fit the kernel (nothing launched: the
+/// caller runs the two ops).
+pub fn expert_attention_qkv(gpu: &Gpu, op: &QkvAttention<'_>) -> Result<bool> {
+    let QkvAttention {
+        x,
+        norm,
+        eps,
+        wqkv,
+        in_f,
+        n_q,
+        geom,
+        kv,
+        visible,
+        scratch,
+        qkv,
+        out,
+    } = *op;
     // Always the full cluster: its partials stay in shared memory, so the
     // scratch's splits do not bound it, and the most blocks share the
     // head's weight rows (the expert's: 48 rows a block).
@@ -377,15 +498,7 @@ pub fn expert_attention_qkv(
         geom.qkv_width() * in_f,
         "expert_attention_qkv weights",
     )?;
-    let (kp, vp) = expert_checks(
-        geom,
-        kv,
-        n_q,
-        visible,
-        scratch,
-        (qkv, out),
-        "expert_attention_qkv",
-    )?;
+    let (kp, vp) = op.attention_checks("expert_attention_qkv")?;
     let cfg = LaunchConfig {
         grid_dim: (blocks as u32, geom.kv_heads as u32, 1),
         block_dim: (128, 1, 1),
@@ -463,6 +576,14 @@ fn specialized_expert_attention(geom: AttnGeom, n_q: usize) -> &'static str {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_ready_signal_has_the_kernels_layout() {
+        // launch_order.cuh: `int* counters; int head_dim, heads, kv_heads;`,
+        // padded to the pointer's 8-byte alignment.
+        assert_eq!(std::mem::size_of::<ReadySignal>(), 24);
+        assert_eq!(std::mem::align_of::<ReadySignal>(), 8);
+    }
 
     #[test]
     fn the_fused_qkv_attention_holds_only_its_normalized_rows() {

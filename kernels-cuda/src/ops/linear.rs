@@ -8,6 +8,7 @@
 //! (see the `.cu` headers), which is chosen here. `docs/kernels/linear.md`
 //! gives the design and the floors.
 
+use super::attention::ReadySignal;
 use super::{need, norm};
 use crate::gpu::{NormStats, SplitKScratch, StatsOf};
 use crate::{launch, CudaError, DevBuf, Gpu, Result, ACT_NONE, ACT_SILU};
@@ -673,26 +674,24 @@ fn pre_normed(
     // Inputs narrower than `self_norm_max_cols` (FASTSLOW_SELF_NORM): the
     // pre-normed kernels with no statistics (parts 0) take them from their
     // own loads of x; ss_part is then unused.
-    let own_stats = in_f < gpu.self_norm_max_cols
-        && (1..=SKINNY_MAX_TOKENS).contains(&n)
-        && prenormed_fits([x, w, norm_w], in_f);
-    let stats = if own_stats {
+    let stats = if own_stats(gpu, [x, w, norm_w], n, in_f) {
         Some((norm_w.ptr, 0))
     } else {
         current_stats(gpu, [x, w, norm_w], n, in_f)
     };
-    if let Some((sp, parts)) = stats {
-        let (nn, k, o) = check(kind, x, w, None, ACT_NONE, out, n, in_f, rows)?;
-        need(norm_w, 0, in_f, "norm weight")?;
-        let cfg = skinny_cfg(gpu, kind, in_f, rows, (in_f * 2) as u32);
-        let (xp, wp, op, gp) = (x.ptr, w.ptr, out.ptr, norm_w.ptr);
-        let parts = to_i32(parts, "norm statistics parts")?;
-        let name = match kind {
-            Kind::Linear => "linear_skinny_prenormed_f16",
-            Kind::Swiglu => "swiglu_skinny_prenormed_f16",
-        };
-        let ahead = gpu.take_ahead();
-        return launch!(gpu, name, cfg; xp, wp, op, nn, k, o, gp, sp, parts, eps, ahead);
+    if let Some(stats) = stats {
+        let signal = ReadySignal::default();
+        return launch_prenormed(
+            gpu,
+            kind,
+            x,
+            (norm_w, eps),
+            w,
+            out,
+            (n, in_f, rows),
+            stats,
+            signal,
+        );
     }
     if can_fuse_norm(gpu, x, w, norm_w, n, in_f) {
         let norm = Some((norm_w, eps));
@@ -726,6 +725,77 @@ fn pre_normed(
         in_f,
         rows,
     )
+}
+
+/// Inputs narrower than `self_norm_max_cols` (FASTSLOW_SELF_NORM): the
+/// pre-normed kernels with no statistics (parts 0) take them from their own
+/// loads of x.
+fn own_stats(gpu: &Gpu, bufs: [&DevBuf; 3], n: usize, in_f: usize) -> bool {
+    in_f < gpu.self_norm_max_cols
+        && (1..=SKINNY_MAX_TOKENS).contains(&n)
+        && prenormed_fits(bufs, in_f)
+}
+
+/// The pre-normed skinny kernel of `kind` with x's statistics `(ss_part,
+/// parts)` (parts 0: its own; ss_part then unused), `signal` its readiness
+/// count (the linear kind's; none: default).
+#[allow(clippy::too_many_arguments)]
+fn launch_prenormed(
+    gpu: &Gpu,
+    kind: Kind,
+    x: &DevBuf,
+    (norm_w, eps): (&DevBuf, f32),
+    w: &DevBuf,
+    out: &DevBuf,
+    (n, in_f, rows): (usize, usize, usize),
+    (sp, parts): (u64, usize),
+    signal: ReadySignal,
+) -> Result<()> {
+    let (nn, k, o) = check(kind, x, w, None, ACT_NONE, out, n, in_f, rows)?;
+    need(norm_w, 0, in_f, "norm weight")?;
+    let cfg = skinny_cfg(gpu, kind, in_f, rows, (in_f * 2) as u32);
+    let (xp, wp, op, gp) = (x.ptr, w.ptr, out.ptr, norm_w.ptr);
+    let parts = to_i32(parts, "norm statistics parts")?;
+    let ahead = gpu.take_ahead();
+    match kind {
+        Kind::Linear => launch!(gpu, "linear_skinny_prenormed_f16", cfg;
+            xp, wp, op, nn, k, o, gp, sp, parts, eps, ahead, signal),
+        Kind::Swiglu => launch!(gpu, "swiglu_skinny_prenormed_f16", cfg;
+            xp, wp, op, nn, k, o, gp, sp, parts, eps, ahead),
+    }
+}
+
+/// [`rmsnorm_linear`] on the pre-normed kernel with its own statistics,
+/// counting the columns it stores into `signal`'s readiness counters
+/// (`attention::rmsnorm_qkv_expert_attention_ready`). `Ok(false)`, nothing
+/// launched, where that kernel does not take the operands.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn rmsnorm_linear_signalling(
+    gpu: &Gpu,
+    x: &DevBuf,
+    norm_w: &DevBuf,
+    eps: f32,
+    w: &DevBuf,
+    out: &DevBuf,
+    (n, in_f, out_f): (usize, usize, usize),
+    signal: ReadySignal,
+) -> Result<bool> {
+    if !own_stats(gpu, [x, w, norm_w], n, in_f) {
+        return Ok(false);
+    }
+    let dims = (n, in_f, out_f);
+    launch_prenormed(
+        gpu,
+        Kind::Linear,
+        x,
+        (norm_w, eps),
+        w,
+        out,
+        dims,
+        (norm_w.ptr, 0),
+        signal,
+    )?;
+    Ok(true)
 }
 
 /// [`linear`] forced onto the skinny kernel (correct for any `n`, fast up to 16).
