@@ -64,7 +64,8 @@
 #                                 and its attention stage at 40 and 100 frames, each variant of
 #                                 TRACE_VARIANTS (and the defaults) untraced and traced (about 40 s
 #                                 a variant on a warm machine)
-#   scripts/device.sh trace       the in-graph time by kernel of the expert tick and the append on
+#   scripts/device.sh trace       the in-graph time by kernel of the expert tick and the append
+#                                 (TRACE_STAGES: the bench's stages, e.g. prefill) on
 #                                 llama7b at 40 frames (FASTSLOW_CUDA_TRACE=1: each kernel's first
 #                                 block past its wait to the next kernel's, inside the captured
 #                                 graph), at the defaults and under each of TRACE_VARIANTS
@@ -640,8 +641,8 @@ PY
         candidate "$v"
         echo "=== in-graph trace, llama7b at 40 frames, ${settings:-defaults}"
         env $settings FASTSLOW_CUDA_TRACE=1 timeout 150 "$bin/fastslow" bench --backend cuda $model --history 40 \
-          --stages expert,append --runs 50 --non-blocking false 2>&1 | grep -v INFO \
-          | tee "$OUT/trace-cuda-$tag.log" | grep -E "^(expert|append)|all|last kernel| [0-9.]+%$" | head -40
+          --stages "${TRACE_STAGES:-expert,append}" --runs 50 --non-blocking false 2>&1 | grep -v INFO \
+          | tee "$OUT/trace-cuda-$tag.log" | grep -E "^(expert|append|prefill)|all|last kernel| [0-9.]+%$" | head -60
         [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       done
       ;;
