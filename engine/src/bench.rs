@@ -110,6 +110,9 @@ pub struct Timing {
     pub median_ms: f64,
     pub p90_ms: f64,
     pub p99_ms: f64,
+    /// The fastest run (0 in reports made before it was recorded).
+    #[serde(default)]
+    pub min_ms: f64,
     pub runs: usize,
     /// The median of the device's own time where the timing is wall clock
     /// and the backend has device timestamps (wgpu): the difference to
@@ -130,6 +133,7 @@ impl Timing {
             median_ms: at(0.5),
             p90_ms: at(0.9),
             p99_ms: at(0.99),
+            min_ms: samples[0],
             runs: samples.len(),
             device_median_ms: None,
             host: None,
@@ -142,6 +146,7 @@ impl Timing {
             median_ms: self.median_ms * factor,
             p90_ms: self.p90_ms * factor,
             p99_ms: self.p99_ms * factor,
+            min_ms: self.min_ms * factor,
             runs: self.runs,
             device_median_ms: self.device_median_ms.map(|d| d * factor),
             host: self.host.map(|h| h.scaled(factor)),
@@ -389,7 +394,20 @@ pub fn ceilings<B: Backend>(b: &B, copy_values: usize, gemm: usize) -> Result<(f
     let t = time(b, 3, 20, || b.gather_rows(&src, &all, &mut dst, 0))?;
     let value_bytes = b.value_bytes() as f64;
     let copy_ms = t.device_median_ms.unwrap_or(t.median_ms);
-    let copy = 2.0 * (rows * cols) as f64 * value_bytes / (copy_ms * 1e-3) / 1e9;
+    let rate = |ms: f64| 2.0 * (rows * cols) as f64 * value_bytes / (ms * 1e-3) / 1e9;
+    let copy = rate(copy_ms);
+    // The copies' own spread: whether a process's ceiling moves because its
+    // copies do, or from one process to the next (sessions 23-25: 1.9-2.7
+    // TB/s between processes on one card, the stages' times steady).
+    if t.device_median_ms.is_none() && t.min_ms > 0.0 {
+        tracing::info!(
+            "copy ceiling: median of {} copies {} GB/s, fastest {}, p90 {}",
+            t.runs,
+            sig3(copy),
+            sig3(rate(t.min_ms)),
+            sig3(rate(t.p90_ms))
+        );
+    }
 
     let mut rng = Rng::new(1);
     let mut x = b.alloc(gemm, gemm)?;
