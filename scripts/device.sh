@@ -7,6 +7,8 @@
 #   scripts/device.sh bench       the CUDA demo, and fastslow bench --backend cuda on llama7b
 #   scripts/device.sh prefill     the prefill / rebuild on llama7b at 40 and 100 frames (defaults)
 #   scripts/device.sh issue3      issue 3's four timed stages on llama7b at 40 and 100 frames (defaults)
+#   scripts/device.sh against     AGAINST=VAR=VALUE,...: an A/B in one process (bench --against),
+#                                 AGAINST_STAGES (expert tick,expert attention), AGAINST_ROUNDS (4)
 #   scripts/device.sh llama7b     llama7b end to end: synth, prefill cpu vs cuda, replay cpu vs cuda
 #   scripts/device.sh wgpu        wgpu through Vulkan on the GPU (carry .gl too, from
 #                                 scripts/fetch-vulkan-loader.sh): every WGSL op check on the GPU,
@@ -614,6 +616,20 @@ PY
     peers)
       benches/peers/run-device.sh "$bin/fastslow" "$OUT"
       [ $? -eq 0 ] || status=1
+      ;;
+    against)
+      # An A/B in one process (fastslow bench --against): the defaults and
+      # AGAINST's settings (comma-joined VAR=VALUE), each its own backend and
+      # model, timed in alternating rounds on the same card, clocks and copy
+      # ceiling; the A/B table at the end (medians over the rounds, B/A and
+      # its range). Two llama7b models: about 28 GB of the card.
+      llama7b_model
+      echo "=== bench --against ${AGAINST:?AGAINST=VAR=VALUE,...}"
+      timeout 500 "$bin/fastslow" bench --backend cuda $model --history 40,100 \
+        --stages "${AGAINST_STAGES:-expert tick,expert attention}" --non-blocking false \
+        --rounds "${AGAINST_ROUNDS:-4}" --against "$AGAINST" --json "$OUT/bench-against.json" 2>&1 \
+        | tee "$OUT/bench-against.log" | grep -E "^(===|A/B|stage|expert|append|prefill|copy ceilings)|ceiling|rror"
+      [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
       ;;
     issue3)
       # Issue 3's four speed targets at the defaults in one process: the

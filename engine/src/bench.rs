@@ -345,6 +345,117 @@ pub fn time_table(heading: &str, runs: u64, rows: &[(String, f64, u64)]) -> Stri
     out
 }
 
+/// `--against`'s settings: comma-joined `VAR=VALUE` pairs.
+pub fn parse_settings(text: &str) -> Result<Vec<(String, String)>> {
+    text.split(',')
+        .filter(|p| !p.trim().is_empty())
+        .map(|p| match p.trim().split_once('=') {
+            Some((k, v)) if !k.is_empty() && !k.contains(char::is_whitespace) => {
+                Ok((k.to_string(), v.to_string()))
+            }
+            _ => Err(EngineError::input(format!(
+                "--against {text:?}: {p:?} is not VAR=VALUE"
+            ))),
+        })
+        .collect::<Result<Vec<_>>>()
+        .and_then(|v| {
+            if v.is_empty() {
+                Err(EngineError::input("--against names no setting"))
+            } else {
+                Ok(v)
+            }
+        })
+}
+
+/// `f` with `settings` in the process's environment, which is as before
+/// afterwards, whatever `f` returned. For making a backend whose switches
+/// are read when it is made, from the main thread before any work starts
+/// (no other thread reads the environment then).
+pub fn with_settings<T, E>(
+    settings: &[(String, String)],
+    f: impl FnOnce() -> std::result::Result<T, E>,
+) -> Result<T>
+where
+    EngineError: From<E>,
+{
+    let before: Vec<(String, Option<std::ffi::OsString>)> = settings
+        .iter()
+        .map(|(k, _)| (k.clone(), std::env::var_os(k)))
+        .collect();
+    for (k, v) in settings {
+        std::env::set_var(k, v);
+    }
+    let out = f();
+    for (k, v) in before {
+        match v {
+            Some(v) => std::env::set_var(&k, v),
+            None => std::env::remove_var(&k),
+        }
+    }
+    Ok(out?)
+}
+
+/// The A/B table of `bench --against`: for every stage and history the
+/// median over the rounds of A's and of B's medians, the median of the
+/// rounds' B/A and its range, then both sides' copy ceilings.
+pub fn ab_table(against: &str, a: &[Report], b: &[Report]) -> String {
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(|x, y| x.total_cmp(y));
+        match v.len() {
+            0 => f64::NAN,
+            n if n % 2 == 1 => v[n / 2],
+            n => 0.5 * (v[n / 2 - 1] + v[n / 2]),
+        }
+    };
+    let mut s = format!(
+        "A/B over {} rounds, B = {against}:\n{:<32} {:>5} {:>10} {:>10} {:>7} {:>17}\n",
+        a.len().min(b.len()),
+        "stage",
+        "hist",
+        "A ms",
+        "B ms",
+        "B/A",
+        "rounds' B/A"
+    );
+    let Some(first) = a.first() else {
+        return s;
+    };
+    for row in &first.stages {
+        let (stage, h) = (row.stage.as_str(), row.history_frames);
+        let pairs: Vec<(f64, f64)> = a
+            .iter()
+            .zip(b)
+            .filter_map(|(ra, rb)| Some((ra.median_ms(stage, h)?, rb.median_ms(stage, h)?)))
+            .collect();
+        if pairs.is_empty() {
+            continue;
+        }
+        let ratios: Vec<f64> = pairs.iter().map(|(x, y)| y / x).collect();
+        let (lo, hi) = ratios
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &r| {
+                (l.min(r), h.max(r))
+            });
+        s += &format!(
+            "{:<32} {:>5} {:>10.4} {:>10.4} {:>7.4} {:>8.4}-{:<8.4}\n",
+            stage,
+            h,
+            median(pairs.iter().map(|p| p.0).collect()),
+            median(pairs.iter().map(|p| p.1).collect()),
+            median(ratios.clone()),
+            lo,
+            hi
+        );
+    }
+    let ceilings = |r: &[Report]| median(r.iter().map(|x| x.copy_gbps).collect());
+    s += &format!(
+        "copy ceilings (median of the rounds): A {} GB/s, B {} GB/s\n",
+        sig3(ceilings(a)),
+        sig3(ceilings(b))
+    );
+    s
+}
+
 /// `v` with three significant digits and no exponent (2321, 92.3, 0.314):
 /// the rates span a CPU adapter's fractions of a GB/s to an H100's TB/s.
 fn sig3(v: f64) -> String {
@@ -991,6 +1102,90 @@ fn p99_against_idle(rows: &[StageReport], row: &StageReport) -> Option<f64> {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
+    /// A report of one stage at one history, `median` ms.
+    fn one_stage(median: f64, copy_gbps: f64) -> Report {
+        let timing = Timing::of(vec![median]);
+        let cost = Cost {
+            bytes: 1e9,
+            flops: 0.0,
+        };
+        Report {
+            backend: "test".into(),
+            card: String::new(),
+            driver: String::new(),
+            date_utc: String::new(),
+            host: String::new(),
+            command: String::new(),
+            copy_gbps,
+            matrix_tflops: 1.0,
+            instruction_tokens: 40,
+            stages: vec![StageReport::new(
+                "expert tick",
+                40,
+                timing,
+                cost,
+                copy_gbps,
+                1.0,
+            )],
+            schedules: Vec::new(),
+            non_blocking: Vec::new(),
+        }
+    }
+
+    /// `bench --against`: medians over the rounds (an even count averages
+    /// the middle two), B/A paired by round, and the rounds' range.
+    #[test]
+    fn the_ab_table_pairs_the_rounds() {
+        let a: Vec<Report> = [1.0, 1.2, 1.1, 0.9]
+            .iter()
+            .map(|&m| one_stage(m, 2000.0))
+            .collect();
+        let b: Vec<Report> = [0.9, 1.2, 1.0, 0.9]
+            .iter()
+            .map(|&m| one_stage(m, 2400.0))
+            .collect();
+        let t = ab_table("FASTSLOW_X=1", &a, &b);
+        let row = t.lines().find(|l| l.starts_with("expert tick")).expect(&t);
+        let f: Vec<&str> = row.split_whitespace().collect();
+        // stage (two words), hist, A, B, B/A, range.
+        assert_eq!(f[2], "40");
+        assert_eq!(f[3], "1.0500"); // (1.0 + 1.1) / 2
+        assert_eq!(f[4], "0.9500"); // (0.9 + 1.0) / 2
+                                    // Ratios 0.9, 1.0, 0.909.., 1.0: the median (0.909 + 1.0) / 2.
+        assert_eq!(f[5], "0.9545");
+        assert_eq!(f[6], "0.9000-1.0000");
+        assert!(t.contains("A 2000 GB/s, B 2400 GB/s"), "{t}");
+        assert!(t.starts_with("A/B over 4 rounds, B = FASTSLOW_X=1:"), "{t}");
+    }
+
+    #[test]
+    fn against_takes_var_value_pairs() {
+        let s = parse_settings("FASTSLOW_A=1,FASTSLOW_B=ride").unwrap();
+        assert_eq!(
+            s,
+            [
+                ("FASTSLOW_A".to_string(), "1".to_string()),
+                ("FASTSLOW_B".to_string(), "ride".to_string())
+            ]
+        );
+        assert!(parse_settings("FASTSLOW_A").is_err());
+        assert!(parse_settings("=1").is_err());
+        assert!(parse_settings(",").is_err());
+    }
+
+    #[test]
+    fn settings_hold_only_while_the_backend_is_made() {
+        let k = "FASTSLOW_BENCH_TEST_SETTING";
+        std::env::remove_var(k);
+        let settings = [(k.to_string(), "7".to_string())];
+        let seen =
+            with_settings(&settings, || Ok::<_, EngineError>(std::env::var(k).ok())).unwrap();
+        assert_eq!(seen.as_deref(), Some("7"));
+        assert!(std::env::var_os(k).is_none());
+    }
+
     #[test]
     fn rates_keep_three_significant_digits() {
         let cases = [
@@ -1002,7 +1197,7 @@ mod tests {
             (0.0, "0"),
         ];
         for (v, want) in cases {
-            assert_eq!(super::sig3(v), want, "{v}");
+            assert_eq!(sig3(v), want, "{v}");
         }
     }
 

@@ -883,6 +883,54 @@ fn bad_arguments_exit_2() {
 
 // ---------------------------------------------------------------- bench
 
+/// `bench --against`: both backends load the model, the rounds alternate,
+/// the A/B table closes the output and the JSON holds both sides' reports.
+#[test]
+fn bench_against_times_both_sides_in_alternating_rounds() {
+    let sc = scratch();
+    let json = sc.out.join("ab.json");
+    let mut args: Vec<&str> =
+        "bench --preset tiny --history 2 --runs 2 --warmup 1 --non-blocking false \
+                               --rounds 2 --against FASTSLOW_CLI_TEST_SETTING=1"
+            .split_whitespace()
+            .collect();
+    args.extend(["--stages", "expert tick", "--json", s(&json)]);
+    let o = fastslow(&args);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let out = stdout(&o);
+    let rounds: Vec<&str> = out.lines().filter(|l| l.starts_with("=== round")).collect();
+    assert_eq!(
+        rounds,
+        [
+            "=== round 1 of 2, A (as the environment is)",
+            "=== round 1 of 2, FASTSLOW_CLI_TEST_SETTING=1",
+            "=== round 2 of 2, FASTSLOW_CLI_TEST_SETTING=1",
+            "=== round 2 of 2, A (as the environment is)",
+        ],
+        "{out}"
+    );
+    assert!(
+        out.contains("A/B over 2 rounds, B = FASTSLOW_CLI_TEST_SETTING=1:"),
+        "{out}"
+    );
+    let row = out
+        .lines()
+        .rev()
+        .find(|l| l.starts_with("expert tick"))
+        .expect("the A/B row");
+    assert_eq!(row.split_whitespace().count(), 7, "{row}");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["against"], "FASTSLOW_CLI_TEST_SETTING=1");
+    for side in ["a", "b"] {
+        assert_eq!(v[side].as_array().map(Vec::len), Some(2), "{side}");
+    }
+    // A setting that is not VAR=VALUE: refused before anything loads.
+    let o = fastslow(&["bench", "--preset", "tiny", "--against", "FASTSLOW_X"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("is not VAR=VALUE"), "{}", stderr(&o));
+}
+
 #[test]
 fn bench_json_round_trips_into_the_table() {
     let sc = scratch();

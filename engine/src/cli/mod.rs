@@ -227,6 +227,15 @@ pub enum Command {
         /// flight, async and sync (`--non-blocking false` skips it).
         #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
         non_blocking: bool,
+        /// An A/B in one process: a second backend and model made with these
+        /// settings in the environment (comma-joined `VAR=VALUE`, e.g.
+        /// `FASTSLOW_ATTN_READY=1`), the two timed in alternating rounds
+        /// (A B, B A, ...), then each stage's medians and B/A per round.
+        #[arg(long, value_name = "VAR=VALUE,...")]
+        against: Option<String>,
+        /// Rounds of the A/B (`--against`).
+        #[arg(long, default_value_t = 4)]
+        rounds: usize,
     },
     /// Print a `bench --json` report as a Markdown table.
     BenchTable {
@@ -334,6 +343,33 @@ macro_rules! with_backend {
     };
 }
 
+/// Two backends of the kind `arg` names, the second made with `settings`
+/// in the environment (its switches are read when it is made), bound to
+/// `a` and `b` for `body` (`bench --against`).
+macro_rules! with_backend_pair {
+    ($arg:expr, $settings:expr, |$a:ident, $b:ident| $body:expr) => {
+        match $arg {
+            BackendArg::Cpu => {
+                let $a = CpuBackend;
+                let $b =
+                    crate::bench::with_settings($settings, || Ok::<_, EngineError>(CpuBackend))?;
+                $body
+            }
+            BackendArg::Cuda => {
+                let $a = crate::cuda::CudaBackend::new(0)?;
+                let $b =
+                    crate::bench::with_settings($settings, || crate::cuda::CudaBackend::new(0))?;
+                $body
+            }
+            BackendArg::Wgpu => {
+                let $a = crate::wgpu::WgpuBackend::new()?;
+                let $b = crate::bench::with_settings($settings, crate::wgpu::WgpuBackend::new)?;
+                $body
+            }
+        }
+    };
+}
+
 /// Runs one command.
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
@@ -411,6 +447,8 @@ pub fn run(cli: Cli) -> Result<()> {
             out,
             stages,
             non_blocking,
+            against,
+            rounds,
         } => {
             let cfg = crate::bench::BenchConfig {
                 histories: history,
@@ -419,6 +457,17 @@ pub fn run(cli: Cli) -> Result<()> {
                 runs,
                 stages,
             };
+            if let Some(against) = against {
+                let settings = crate::bench::parse_settings(&against)?;
+                return with_backend_pair!(backend, &settings, |a, b| bench_ab(
+                    (a, b),
+                    model.as_deref(),
+                    preset,
+                    &cfg,
+                    (&against, rounds),
+                    json.as_deref(),
+                ));
+            }
             with_backend!(backend, |b| bench(
                 b,
                 model.as_deref(),
@@ -574,22 +623,7 @@ fn bench<B: Backend>(
         ));
     }
     let t0 = std::time::Instant::now();
-    let model = match (dir, preset) {
-        (Some(dir), _) => {
-            let ck = Checkpoint::open(dir)?;
-            load_model(backend, &ck)?
-        }
-        (None, p) => {
-            let preset = if p == Some(PresetArg::Llama7b) {
-                Preset::Llama7b
-            } else {
-                Preset::Tiny
-            };
-            let mc = preset.config();
-            let w = synth::in_memory(&mc, 0, DType::F16);
-            Model::load(backend, &w, &mc)?
-        }
-    };
+    let model = bench_model(backend, dir, preset)?;
     println!("model loaded in {:.1} s", t0.elapsed().as_secs_f64());
     let mut report = crate::bench::run(&model, cfg)?;
     if non_blocking {
@@ -604,13 +638,92 @@ fn bench<B: Backend>(
         }
     }
     if let Some(path) = json {
-        let text = serde_json::to_string_pretty(&report).expect("report serializes");
-        fastslow_loader::write_text_atomic(path, &text).map_err(|source| EngineError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        write_json(path, &report)?;
     }
     Ok(())
+}
+
+/// `value` as pretty JSON at `path`, whole or not at all.
+fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
+    let text = serde_json::to_string_pretty(value).expect("reports serialize");
+    fastslow_loader::write_text_atomic(path, &text).map_err(|source| EngineError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// `bench --against`: backend A as the environment is, B made under the
+/// settings; both load the same model, then `rounds` rounds time every
+/// stage on each in turn (A then B, then B then A, ...), so that both see
+/// the same card, clocks and copy ceiling. Prints each round's rows, then
+/// the A/B table ([`crate::bench::ab_table`]); `json`: both sides' reports.
+fn bench_ab<B: Backend>(
+    (a, b): (B, B),
+    dir: Option<&Path>,
+    preset: Option<PresetArg>,
+    cfg: &crate::bench::BenchConfig,
+    (against, rounds): (&str, usize),
+    json: Option<&Path>,
+) -> Result<()> {
+    if cfg.runs == 0 || cfg.histories.is_empty() || rounds == 0 {
+        return Err(EngineError::input(
+            "bench --against needs at least one run, one history length and one round",
+        ));
+    }
+    let t0 = std::time::Instant::now();
+    let models = [bench_model(a, dir, preset)?, bench_model(b, dir, preset)?];
+    println!(
+        "models A and B loaded in {:.1} s",
+        t0.elapsed().as_secs_f64()
+    );
+    let names = ["A (as the environment is)", against];
+    let mut reports: [Vec<crate::bench::Report>; 2] = [Vec::new(), Vec::new()];
+    for round in 0..rounds {
+        let order = if round % 2 == 0 { [0, 1] } else { [1, 0] };
+        for side in order {
+            println!("=== round {} of {rounds}, {}", round + 1, names[side]);
+            reports[side].push(crate::bench::run(&models[side], cfg)?);
+        }
+    }
+    print!(
+        "{}",
+        crate::bench::ab_table(against, &reports[0], &reports[1])
+    );
+    if let Some(path) = json {
+        let both = serde_json::json!({
+            "command": crate::figures::command_line(std::env::args()),
+            "against": against,
+            "a": reports[0],
+            "b": reports[1],
+        });
+        write_json(path, &both)?;
+    }
+    Ok(())
+}
+
+/// The bench's model: the checkpoint in `dir`, else the preset built in
+/// memory (fp16, seed 0: the same weights every time).
+fn bench_model<B: Backend>(
+    backend: B,
+    dir: Option<&Path>,
+    preset: Option<PresetArg>,
+) -> Result<Model<B>> {
+    match (dir, preset) {
+        (Some(dir), _) => {
+            let ck = Checkpoint::open(dir)?;
+            load_model(backend, &ck)
+        }
+        (None, p) => {
+            let preset = if p == Some(PresetArg::Llama7b) {
+                Preset::Llama7b
+            } else {
+                Preset::Tiny
+            };
+            let mc = preset.config();
+            let w = synth::in_memory(&mc, 0, DType::F16);
+            Model::load(backend, &w, &mc)
+        }
+    }
 }
 
 fn inspect(dir: &Path, check_values: bool) -> Result<()> {
