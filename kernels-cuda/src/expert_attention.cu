@@ -481,26 +481,27 @@ __device__ __forceinline__ void expert_attention(const __half* __restrict__ qkv,
 // the last split) become two cluster barriers and one DSMEM round trip.
 // Before sm_90 the body is compiled out (the host never launches it there).
 
-// The cluster's merge, after its first barrier: block r of the cluster's
-// nb = splits + 1 folds its share of the (row, 4 columns) items, reading
-// the used splits' and the own keys' partials from their blocks' `own`.
-__device__ __forceinline__ void cluster_merge(const float* own, __half* __restrict__ out, int n_q, int heads,
-                                              int kv_heads, int head_dim, int splits, int used) {
+// Block r of the cluster's nb = splits + 1 folds its share of the (row, 4
+// columns) items, [r items / nb, (r + 1) items / nb): source k <= used of
+// item (row f, columns c..c+3; the share's `local`-th) comes from
+// `source.ml(k, f, local)` and `source.v(k, f, c, local)`, k < used the
+// used cache splits, k = used the own keys (the fold's order: the same sums
+// whatever the source).
+template <class Source>
+__device__ __forceinline__ void merge_share(__half* __restrict__ out, int n_q, int heads, int kv_heads, int head_dim,
+                                            int splits, int used, Source&& source) {
     constexpr int CM = 8;  // most blocks a cluster: the used splits and the own keys
     const int group = heads / kv_heads, rows = n_q * group, c4 = head_dim / 4, items = rows * c4;
-    const int kvh = blockIdx.y, nb = splits + 1, r = blockIdx.x;
-    for (int x = r * items / nb + threadIdx.x; x < (r + 1) * items / nb; x += ATT_THREADS) {
+    const int kvh = blockIdx.y, nb = splits + 1, r = blockIdx.x, first = r * items / nb;
+    for (int x = first + threadIdx.x; x < (r + 1) * items / nb; x += ATT_THREADS) {
         const int f = x / c4, c = (x % c4) * 4;
         float2 ml[CM];
         float4 v[CM];
 #pragma unroll
         for (int k = 0; k < CM; ++k) {
-            // The used cache splits u < used, then the own keys (block `splits`) as u = used.
-            const int u = k;
-            const bool in = u <= used && u < nb;
-            const unsigned rank = u >= used ? splits : u;
-            ml[k] = in ? ld_cluster2(cluster_addr(own + 16 * head_dim + f * 2, rank)) : make_float2(NEG_INF, 0.f);
-            v[k] = in ? ld_cluster4(cluster_addr(own + f * head_dim + c, rank)) : make_float4(0.f, 0.f, 0.f, 0.f);
+            const bool in = k <= used && k < nb;
+            ml[k] = in ? source.ml(k, f, x - first) : make_float2(NEG_INF, 0.f);
+            v[k] = in ? source.v(k, f, c, x - first) : make_float4(0.f, 0.f, 0.f, 0.f);
         }
         float m = NEG_INF, l = 0.f;
         float4 o = make_float4(0.f, 0.f, 0.f, 0.f);
@@ -509,32 +510,41 @@ __device__ __forceinline__ void cluster_merge(const float* own, __half* __restri
     }
 }
 
+// The cluster's merge, after its first barrier: each source's partial read
+// from its block's `own` (ld.shared::cluster; the own keys' block is
+// `splits`).
+__device__ __forceinline__ void cluster_merge(const float* own, __half* __restrict__ out, int n_q, int heads,
+                                              int kv_heads, int head_dim, int splits, int used) {
+    struct Remote {
+        const float* own;
+        int head_dim, splits, used;
+        __device__ unsigned rank(int k) const { return k >= used ? splits : k; }
+        __device__ float2 ml(int k, int f, int) const {
+            return ld_cluster2(cluster_addr(own + 16 * head_dim + f * 2, rank(k)));
+        }
+        __device__ float4 v(int k, int f, int c, int) const {
+            return ld_cluster4(cluster_addr(own + f * head_dim + c, rank(k)));
+        }
+    };
+    merge_share(out, n_q, heads, kv_heads, head_dim, splits, used, Remote{own, head_dim, splits, used});
+}
+
 // The pushed merge's fold (FASTSLOW_ATTN_PUSH), after the one barrier:
-// block r folds its share from its own `own` (cluster_push's layout), the
-// sources in cluster_merge's order (the same sums, the same result).
+// every source's partial from this block's own `own` (cluster_push's layout).
 __device__ __forceinline__ void pushed_merge(const float* own, __half* __restrict__ out, int n_q, int heads,
                                              int kv_heads, int head_dim, int splits, int used) {
-    constexpr int CM = 8;
-    const int group = heads / kv_heads, rows = n_q * group, c4 = head_dim / 4, items = rows * c4;
-    const int kvh = blockIdx.y, nb = splits + 1, r = blockIdx.x, share = (items + nb - 1) / nb;
-    const int first = r * items / nb;
-    for (int x = first + threadIdx.x; x < (r + 1) * items / nb; x += ATT_THREADS) {
-        const int f = x / c4, c = (x % c4) * 4;
-        float2 ml[CM];
-        float4 v[CM];
-#pragma unroll
-        for (int k = 0; k < CM; ++k) {
-            const bool in = k <= used && k < nb;
-            ml[k] = in ? *reinterpret_cast<const float2*>(own + PUSH_ML + (k * 16 + f) * 2)
-                       : make_float2(NEG_INF, 0.f);
-            v[k] = in ? *reinterpret_cast<const float4*>(own + (k * share + x - first) * 4)
-                      : make_float4(0.f, 0.f, 0.f, 0.f);
+    const int items = n_q * (heads / kv_heads) * (head_dim / 4), nb = splits + 1, share = (items + nb - 1) / nb;
+    struct Pushed {
+        const float* own;
+        int share;
+        __device__ float2 ml(int k, int f, int) const {
+            return *reinterpret_cast<const float2*>(own + PUSH_ML + (k * 16 + f) * 2);
         }
-        float m = NEG_INF, l = 0.f;
-        float4 o = make_float4(0.f, 0.f, 0.f, 0.f);
-        fold_partials<CM>(m, l, o, ml, v);
-        store_merged(out, heads, head_dim, kvh * group + f / n_q, f % n_q, c, o, l);
-    }
+        __device__ float4 v(int k, int, int, int local) const {
+            return *reinterpret_cast<const float4*>(own + (k * share + local) * 4);
+        }
+    };
+    merge_share(out, n_q, heads, kv_heads, head_dim, splits, used, Pushed{own, share});
 }
 
 // FASTSLOW_ATTN_MIN_BLOCKS (the host's define, `Gpu::attn_min_blocks`): the
