@@ -442,7 +442,7 @@ pub fn ab_table(against: &str, a: &[Report], b: &[Report]) -> String {
             h,
             median(pairs.iter().map(|p| p.0).collect()),
             median(pairs.iter().map(|p| p.1).collect()),
-            median(ratios.clone()),
+            median(ratios),
             lo,
             hi
         );

@@ -420,9 +420,13 @@ impl Gpu {
         // barrier, no remote loads after it; docs/kernels/attention.md):
         // off, correct and 0.2 us a layer slower on the H200 (session 25).
         let attn_push = major >= 9 && std::env::var("FASTSLOW_ATTN_PUSH").is_ok_and(|v| v == "1");
-        let attn_ready = major >= 9
-            && std::env::var("FASTSLOW_ATTN_CLUSTER").map_or(true, |v| v != "0")
-            && std::env::var("FASTSLOW_ATTN_READY").is_ok_and(|v| v == "1");
+        // Thread block clusters need sm_90. The cluster merge, the early residual and the self norm below 4096
+        // columns: the expert tick 0.959-0.964 / 1.015-1.018 -> 0.941 / 0.951 ms
+        // at 40 / 100 frames on the H200, together (session 21, docs/kernels/linear.md).
+        let attn_cluster =
+            major >= 9 && std::env::var("FASTSLOW_ATTN_CLUSTER").map_or(true, |v| v != "0");
+        let attn_ready =
+            attn_cluster && std::env::var("FASTSLOW_ATTN_READY").is_ok_and(|v| v == "1");
         let defines = kernel_defines(
             tracing,
             trace_blocks,
@@ -477,11 +481,6 @@ impl Gpu {
         let attn_early = std::env::var("FASTSLOW_ATTN_EARLY").map_or(true, |v| v != "0");
         let attn_merge16 = std::env::var("FASTSLOW_ATTN_MERGE16").is_ok_and(|v| v == "1");
         let attn_merge_once = std::env::var("FASTSLOW_ATTN_MERGE_ONCE").is_ok_and(|v| v == "1");
-        // Thread block clusters need sm_90. The cluster merge, the early residual and the self norm below 4096
-        // columns: the expert tick 0.959-0.964 / 1.015-1.018 -> 0.941 / 0.951 ms
-        // at 40 / 100 frames on the H200, together (session 21, docs/kernels/linear.md).
-        let attn_cluster =
-            major >= 9 && std::env::var("FASTSLOW_ATTN_CLUSTER").map_or(true, |v| v != "0");
         let attn_qkv = attn_cluster && std::env::var("FASTSLOW_ATTN_QKV").is_ok_and(|v| v == "1");
         let attn_specialized = std::env::var("FASTSLOW_ATTN_SPECIALIZED").is_ok_and(|v| v == "1");
         // On the H200 the statistics took the append 4.87 -> 4.75 ms but the

@@ -356,17 +356,15 @@ pub struct ReadySignal {
 /// the projection's 32-row blocks, the projection's own statistics.
 pub fn rmsnorm_qkv_expert_attention_ready(gpu: &Gpu, op: &QkvAttention<'_>) -> Result<bool> {
     let (geom, n_q, scratch) = (op.geom, op.n_q, op.scratch);
-    if !gpu.attn_ready
-        || !takes_clusters(gpu, geom, n_q)
-        || geom.check("expert_attention").is_err()
-        || !geom.head_dim.is_multiple_of(32)
-        || scratch.geom != geom
-        || n_q > scratch.n_q
-    {
+    if !gpu.attn_ready {
         return Ok(false);
     }
-    // The attention's checks before the projection counts anything.
+    // The attention's checks (the fallback's attention would make the same)
+    // before the projection counts anything.
     op.attention_checks("expert_attention")?;
+    if !takes_clusters(gpu, geom, n_q) || !geom.head_dim.is_multiple_of(32) {
+        return Ok(false);
+    }
     let signal = ReadySignal {
         counters: scratch.ready.ptr,
         head_dim: geom.head_dim as i32,
