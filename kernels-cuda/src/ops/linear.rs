@@ -671,9 +671,6 @@ fn pre_normed(
     out: &DevBuf,
     (n, in_f, rows): (usize, usize, usize),
 ) -> Result<()> {
-    // Inputs narrower than `self_norm_max_cols` (FASTSLOW_SELF_NORM): the
-    // pre-normed kernels with no statistics (parts 0) take them from their
-    // own loads of x; ss_part is then unused.
     let stats = if own_stats(gpu, [x, w, norm_w], n, in_f) {
         Some((norm_w.ptr, 0))
     } else {
