@@ -39,9 +39,10 @@
 #                                 tensor-core projection versions (FASTSLOW_TC), the
 #                                 norms fused into the projections (FASTSLOW_FUSE_NORM), and
 #                                 the expert attention's every split (FASTSLOW_ATTN_MIN_SPLIT=0)
-#   scripts/device.sh baseline    expert tick and append by .dev/bin/fastslow-baseline (built at
-#                                 FASTSLOW_BASELINE_REV) against .dev/bin/fastslow, alternating
-#                                 (BASELINE_WGPU=1: also on wgpu, carrying .gl)
+#   scripts/device.sh baseline    BASELINE_STAGES (append,expert) by .dev/bin/fastslow-baseline
+#                                 (built at FASTSLOW_BASELINE_REV) against .dev/bin/fastslow,
+#                                 alternating for BASELINE_ROUNDS (2) (BASELINE_WGPU=1: also on
+#                                 wgpu, carrying .gl)
 #   scripts/device.sh quick       the op checks, then expert tick and append with programmatic
 #                                 dependent launch on and off (about 4 minutes)
 #   scripts/device.sh realtime    replay --realtime on llama7b, with a plain slow stream
@@ -543,18 +544,21 @@ PY
       grep -vE "^==PROF==|^  *-+$" "$OUT/ncu-stack.txt" | grep -E "Duration|Throughput|Stall|Warp Cycles|Issued|Eligible|Active|Occupancy|Memory|L1|L2|DRAM|Barrier|Scoreboard|Throttle" | head -60
       ;;
     baseline)
-      # The expert tick and the append on llama7b by .dev/bin/fastslow-baseline (built at
-      # FASTSLOW_BASELINE_REV by scripts/build-device.sh) and by .dev/bin/fastslow,
-      # alternating, in one call: what changed between the two builds, on one card.
+      # BASELINE_STAGES (append,expert) on llama7b by .dev/bin/fastslow-baseline
+      # (built at FASTSLOW_BASELINE_REV by scripts/build-device.sh, or copied
+      # there with its baseline-rev.txt) and by .dev/bin/fastslow, alternating
+      # (A B, then B A) for BASELINE_ROUNDS (2) rounds, each its own process,
+      # in one call: what changed between the two builds, on one card.
       [ -x "$bin/fastslow-baseline" ] || { echo "baseline: no $bin/fastslow-baseline (FASTSLOW_BASELINE_REV)"; status=1; continue; }
       llama7b_inputs
       echo "baseline: $(cat "$bin/baseline-rev.txt" 2>/dev/null)"
-      # PDL on, then off, for both (the baseline predates it being the default).
-      for pdl in 1 0; do
-        for exe in fastslow-baseline fastslow; do
-          echo "=== $exe (FASTSLOW_PDL=$pdl)"
-          FASTSLOW_PDL=$pdl "$bin/$exe" bench --backend cuda --model /tmp/llama7b --history 40,100 --stages "append,expert" \
-            --non-blocking false --json "$OUT/bench-$exe-pdl$pdl.json" 2>&1 | grep -E "^(append|expert)|ceilings" | tee -a "$OUT/baseline.log"
+      for round in $(seq "${BASELINE_ROUNDS:-2}"); do
+        order="fastslow-baseline fastslow"
+        [ $((round % 2)) = 0 ] && order="fastslow fastslow-baseline"
+        for exe in $order; do
+          echo "=== round $round: $exe"
+          timeout 150 "$bin/$exe" bench --backend cuda --model /tmp/llama7b --history 40,100 --stages "${BASELINE_STAGES:-append,expert}" \
+            --non-blocking false --json "$OUT/bench-$exe-$round.json" 2>&1 | grep -E "^(append|expert|prefill)|ceilings" | tee -a "$OUT/baseline.log"
           [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
         done
       done

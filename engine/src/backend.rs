@@ -254,6 +254,25 @@ pub trait Backend: Send + Sync + 'static {
     fn alloc(&self, rows: usize, cols: usize) -> Result<Self::Tensor>;
     /// Writes host values into rows `row..row + data.len() / cols`.
     fn write_rows(&self, dst: &mut Self::Tensor, row: usize, data: &[f32]) -> Result<()>;
+    /// Writes `parts` (each whole rows) one after the other from row `row`
+    /// on: [`Self::write_rows`] of their concatenation, as one transfer where
+    /// the backend can (a history's frames in a prefill). Nothing is written
+    /// when a part is not whole rows or they do not fit.
+    fn write_rows_concat(
+        &self,
+        dst: &mut Self::Tensor,
+        row: usize,
+        parts: &[&[f32]],
+    ) -> Result<()> {
+        check::write_rows_concat(dst, row, parts)?;
+        let cols = dst.cols().max(1);
+        let mut at = row;
+        for p in parts {
+            self.write_rows(dst, at, p)?;
+            at += p.len() / cols;
+        }
+        Ok(())
+    }
     /// Reads a whole tensor back as f32.
     fn read(&self, t: &Self::Tensor) -> Result<Vec<f32>>;
     /// A new KV cache buffer (contents unspecified).
@@ -522,6 +541,22 @@ pub mod check {
             );
         }
         Ok(())
+    }
+
+    /// [`write_rows`] of `parts`' concatenation, each part whole rows.
+    pub fn write_rows_concat<T: DeviceTensor>(dst: &T, row: usize, parts: &[&[f32]]) -> Result<()> {
+        let cols = dst.cols().max(1);
+        if let Some(p) = parts.iter().position(|p| !p.len().is_multiple_of(cols)) {
+            return fail(
+                "write_rows",
+                format!(
+                    "part {p} has {} values, not whole rows of {}",
+                    parts[p].len(),
+                    dims(dst)
+                ),
+            );
+        }
+        write_rows(dst, row, parts.iter().map(|p| p.len()).sum())
     }
 
     pub fn gather_rows<T: DeviceTensor>(

@@ -10,7 +10,7 @@ use fastslow_kernels_cuda::ops::attention::{self, AttnGeom, ExpertScratch, KvLay
 use fastslow_kernels_cuda::ops::expert_stack::{ExpertStack, LayerPtrs, StackGeom, StackOptions};
 use fastslow_kernels_cuda::ops::{elementwise, linear, norm, rope};
 use fastslow_kernels_cuda::{
-    CudaError, DevBuf, Gpu, GpuGraph, Staging, Timer, ACT_NONE, ACT_RELU, ACT_SILU,
+    CudaError, DevBuf, Fill, Gpu, GpuGraph, Staging, Timer, ACT_NONE, ACT_RELU, ACT_SILU,
 };
 use fastslow_loader::TensorView;
 use half::f16;
@@ -65,6 +65,9 @@ pub struct CudaBackend {
     /// Page-locked staging of the weight uploads, made by the first large
     /// upload and freed by `finish_uploads`.
     staging: Mutex<Option<Staging>>,
+    /// Page-locked slots of the host inputs (`write_rows`: a tick's state
+    /// and frame, a prefill's history), made by the first write.
+    inputs: Mutex<Option<Staging>>,
     /// Large uploads go through `staging` (`FASTSLOW_STAGED_UPLOAD=1`; off
     /// by default until it has run on a card, docs/PERFORMANCE.md "Load time").
     pub staged_upload: bool,
@@ -92,6 +95,14 @@ const STAGED_MIN_BYTES: usize = 1 << 20;
 const STAGING_SLOTS: usize = 3;
 const STAGING_SLOT_BYTES: usize = 24 << 20;
 
+/// Input slots and their size: four, so that a tick's three copies (state,
+/// frame, visible length) never wait for a slot (the next tick's wait on the
+/// last tick's copies, long done), and a 40-frame history (1.3 MB) is copied
+/// in three pieces while the next is converted (2 MiB of page-locked memory
+/// a stream).
+const INPUT_SLOTS: usize = 4;
+const INPUT_SLOT_BYTES: usize = 1 << 19;
+
 /// Most query rows the expert attention takes at once.
 const EXPERT_MAX_QUERIES: usize = 16;
 
@@ -117,11 +128,6 @@ fn act_code(a: Act) -> i32 {
     }
 }
 
-fn f16_bytes(v: &[f16]) -> &[u16] {
-    // SAFETY: f16 is a transparent u16.
-    unsafe { std::slice::from_raw_parts(v.as_ptr() as *const u16, v.len()) }
-}
-
 impl CudaBackend {
     /// Opens device `ordinal`: a clear error, never a panic, when there is no
     /// driver or no device; compiles every kernel with NVRTC.
@@ -136,6 +142,7 @@ impl CudaBackend {
             gpu,
             rope_tables: Mutex::new(Vec::new()),
             staging: Mutex::new(None),
+            inputs: Mutex::new(None),
             staged_upload: std::env::var("FASTSLOW_STAGED_UPLOAD").is_ok_and(|v| v == "1"),
             fused_expert: std::env::var("FASTSLOW_EXPERT_STACK").is_ok_and(|v| v == "1"),
             stack_options: StackOptions {
@@ -173,6 +180,23 @@ impl CudaBackend {
         self.gpu
             .upload_staged(slots, &out.buf, 0, bytes, &mut fill)?;
         Ok(out)
+    }
+
+    /// `len` bytes of a host input to `dst` at `offset` through the input
+    /// slots (made by the first input), `fill` writing each piece.
+    fn upload_input(
+        &self,
+        dst: &DevBuf,
+        offset: usize,
+        len: usize,
+        fill: &mut Fill<'_>,
+    ) -> Result<()> {
+        let mut inputs = self.inputs.lock().unwrap();
+        if inputs.is_none() {
+            *inputs = Some(self.gpu.staging(INPUT_SLOTS, INPUT_SLOT_BYTES)?);
+        }
+        let slots = inputs.as_mut().expect("made above");
+        Ok(self.gpu.upload_staged(slots, dst, offset, len, fill)?)
     }
 
     fn tensor(&self, rows: usize, cols: usize) -> Result<CudaTensor> {
@@ -306,11 +330,22 @@ impl Backend for CudaBackend {
     }
 
     fn write_rows(&self, dst: &mut CudaTensor, row: usize, data: &[f32]) -> Result<()> {
-        check::write_rows(dst, row, data.len())?;
-        let vals: Vec<f16> = data.iter().map(|&v| f16::from_f32(v)).collect();
-        self.gpu
-            .upload(&dst.buf, 2 * row * dst.cols, f16_bytes(&vals))?;
-        Ok(())
+        self.write_rows_concat(dst, row, &[data])
+    }
+
+    /// Converted to fp16 straight into the page-locked input slots (in
+    /// parallel where there are many values) and copied from there, one
+    /// slot while the next is filled: no host vector, and no synchronous
+    /// staging of pageable memory by the driver.
+    fn write_rows_concat(&self, dst: &mut CudaTensor, row: usize, parts: &[&[f32]]) -> Result<()> {
+        check::write_rows_concat(dst, row, parts)?;
+        let values: usize = parts.iter().map(|p| p.len()).sum();
+        if values == 0 {
+            return Ok(());
+        }
+        let mut fill =
+            |at: usize, piece: &mut [u8]| crate::upload::f16_from_concat(parts, at, piece);
+        self.upload_input(&dst.buf, 2 * row * dst.cols, 2 * values, &mut fill)
     }
 
     fn read(&self, t: &CudaTensor) -> Result<Vec<f32>> {
@@ -375,6 +410,7 @@ impl Backend for CudaBackend {
             gpu,
             rope_tables: Mutex::new(Vec::new()),
             staging: Mutex::new(None),
+            inputs: Mutex::new(None),
             staged_upload: self.staged_upload,
             fused_expert: self.fused_expert,
             stack_options: self.stack_options,
@@ -398,7 +434,11 @@ impl Backend for CudaBackend {
     fn set_scalar(&self, s: &DevBuf, value: usize) -> Result<()> {
         let v = i32::try_from(value)
             .map_err(|_| shape_err("set_scalar", format!("{value} does not fit i32")))?;
-        Ok(self.gpu.upload(s, 0, &[v])?)
+        // Through an input slot too: a tick's third copy, none from pageable memory.
+        self.upload_input(s, 0, 4, &mut |_, piece: &mut [u8]| {
+            piece.copy_from_slice(&v.to_ne_bytes());
+            Ok(())
+        })
     }
 
     fn capture(&self, issue: &mut dyn FnMut() -> Result<()>) -> Result<Option<GpuGraph>> {

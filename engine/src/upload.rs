@@ -106,6 +106,60 @@ fn convert(p: &TensorView<'_>, src: &[u8], to: DType, dst: &mut [u8]) -> Result<
         })
 }
 
+/// Host input values one rayon task rounds, and the fewest worth the pool:
+/// a tick's frame (16 K values, 6 us on one core) stays on the calling
+/// thread, a 40-frame history (655 K, 0.25 ms) is spread.
+const INPUT_TASK: usize = 1 << 15;
+const INPUT_PARALLEL_MIN: usize = 1 << 17;
+
+/// Writes bytes `at..at + out.len()` of `parts`' concatenation as fp16
+/// (round to nearest, the F16C instructions where the CPU has them): a host
+/// input converted straight into a staging slot. `at` and `out.len()` are
+/// even and `out` 2-aligned (a page-locked slot is page-aligned).
+pub fn f16_from_concat(parts: &[&[f32]], at: usize, out: &mut [u8]) -> Result<(), String> {
+    use half::slice::HalfFloatSliceExt;
+    let bytes = out.len();
+    let out: &mut [half::f16] = bytemuck::try_cast_slice_mut(out)
+        .map_err(|e| format!("fp16 input: a piece of {bytes} bytes: {e}"))?;
+    if !at.is_multiple_of(2) {
+        return Err(format!("fp16 input: a piece at odd byte {at}"));
+    }
+    // The (source, destination) runs of at most INPUT_TASK values that make up `out`.
+    let mut tasks: Vec<(&[f32], &mut [half::f16])> = Vec::new();
+    let (mut skip, mut rest) = (at / 2, out);
+    for p in parts {
+        if rest.is_empty() {
+            break;
+        }
+        if skip >= p.len() {
+            skip -= p.len();
+            continue;
+        }
+        let src = &p[skip..(skip + rest.len()).min(p.len())];
+        skip = 0;
+        let (dst, tail) = std::mem::take(&mut rest).split_at_mut(src.len());
+        rest = tail;
+        tasks.extend(src.chunks(INPUT_TASK).zip(dst.chunks_mut(INPUT_TASK)));
+    }
+    if !rest.is_empty() {
+        return Err(format!(
+            "fp16 input: the values end {} before the piece at byte {at} does",
+            rest.len()
+        ));
+    }
+    let values: usize = tasks.iter().map(|t| t.0.len()).sum();
+    if values < INPUT_PARALLEL_MIN {
+        tasks
+            .into_iter()
+            .for_each(|(s, d)| d.convert_from_f32_slice(s));
+    } else {
+        tasks
+            .into_par_iter()
+            .for_each(|(s, d)| d.convert_from_f32_slice(s));
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -120,6 +174,47 @@ mod tests {
                     (name.to_string(), (*dtype, vec![*n], bytes.clone()))
                 })
                 .collect(),
+        }
+    }
+
+    /// Host inputs in parts (a frame's rows, a history of them), converted
+    /// piece by piece as the staging slots take them, on one thread and on
+    /// the pool: the bytes of rounding each value alone, in every split.
+    #[test]
+    fn host_inputs_in_pieces_match_each_value_rounded() {
+        let mut rng = crate::synth::Rng::new(5);
+        for (sizes, scale) in [
+            (vec![16384usize], 1.0f32),
+            (vec![4096; 40], 3.0),
+            (vec![7, 0, 65531, INPUT_PARALLEL_MIN], 9e4),
+        ] {
+            let owned: Vec<Vec<f32>> = sizes.iter().map(|&n| rng.vec(n, scale)).collect();
+            // Values that round in every way: subnormal, past the largest half, exact ties.
+            let mut owned = owned;
+            if let Some(p) = owned.iter_mut().find(|p| p.len() > 4) {
+                p[..4].copy_from_slice(&[3e-6, -7e4, 1.0 + 1.0 / 2048.0, 65519.0]);
+            }
+            let parts: Vec<&[f32]> = owned.iter().map(|p| p.as_slice()).collect();
+            let want: Vec<u16> = parts
+                .iter()
+                .flat_map(|p| p.iter())
+                .map(|&v| f16::from_f32(v).to_bits())
+                .collect();
+            for piece in [want.len(), INPUT_TASK + 3, 1000, 7] {
+                let mut got = vec![0xAAAAu16; want.len()];
+                for (i, chunk) in got.chunks_mut(piece).enumerate() {
+                    f16_from_concat(&parts, 2 * i * piece, bytemuck::cast_slice_mut(chunk))
+                        .unwrap();
+                }
+                assert!(
+                    got == want,
+                    "{} values in parts {sizes:?}, pieces of {piece}",
+                    want.len()
+                );
+            }
+            let mut over = vec![0u16; want.len() + 1];
+            let err = f16_from_concat(&parts, 0, bytemuck::cast_slice_mut(&mut over)).unwrap_err();
+            assert!(err.contains("the values end 1 before"), "{err}");
         }
     }
 

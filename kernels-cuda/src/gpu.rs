@@ -261,7 +261,7 @@ pub struct Gpu {
     /// cluster attention: each kv head's cluster starts when the projection
     /// has stored its columns, not when the projection has ended
     /// (`FASTSLOW_ATTN_READY=1`, with the cluster merge; NVRTC define
-    /// `FASTSLOW_ATTN_READY`; launch_order.cuh; off until a card has timed it).
+    /// `FASTSLOW_ATTN_READY`; launch_order.cuh; off: slower on the H100, session 26).
     pub attn_ready: bool,
     /// The expert attention through an entry point a (head_dim, key split)
     /// (`FASTSLOW_ATTN_SPECIALIZED=1`, `expert_attention_dw.cu`, compiled and

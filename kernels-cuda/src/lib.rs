@@ -29,7 +29,7 @@ pub use compile::{
 };
 pub use gpu::{driver_available, DevBuf, Gpu, GpuGraph, Timer};
 pub use profile::KernelTimes;
-pub use staging::Staging;
+pub use staging::{Fill, Staging};
 pub use trace::{BlockRow, BlockTimes};
 
 /// Errors of the CUDA backend. None of them panics.

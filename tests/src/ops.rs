@@ -249,6 +249,47 @@ impl<'a, B: Backend> Checker<'a, B> {
         self.compare(format!("swiglu n {n} [{in_f} -> {d_ff}]"), &o.dev, &o.cpu);
     }
 
+    /// `write_rows_concat` of `frames` parts of `rows_each` rows from row 1
+    /// of a poisoned tensor (a prefill's history: one transfer on a device,
+    /// several staging slots and the conversion pool where it is large),
+    /// after an instruction's row: the written rows hold the values, the rows
+    /// around them stay NaN.
+    pub fn write_rows_concat(&mut self, frames: usize, rows_each: usize, cols: usize) {
+        let b = self.b;
+        let rows = frames * rows_each;
+        let parts: Vec<Vec<f32>> = (0..frames)
+            .map(|_| {
+                let v = self.rng.vec(rows_each * cols, 1.0);
+                v.into_iter().map(round16).collect()
+            })
+            .collect();
+        let refs: Vec<&[f32]> = parts.iter().map(|p| p.as_slice()).collect();
+        let mut o = out(b, rows + 2, cols);
+        b.write_rows_concat(&mut o.dev, 1, &refs).unwrap();
+        let got = b.read(&o.dev).unwrap();
+        let want: Vec<f32> = parts.concat();
+        let e = rel_l2(&got[cols..(rows + 1) * cols], &want);
+        assert!(
+            got[..cols]
+                .iter()
+                .chain(&got[(rows + 1) * cols..])
+                .all(|v| v.is_nan()),
+            "write_rows_concat wrote outside its rows"
+        );
+        self.results.push(OpResult {
+            op: format!("write_rows_concat {frames} x {rows_each} rows of {cols}"),
+            rel_l2: e,
+        });
+        // The values are fp16 already: exact on every backend.
+        assert!(e == 0.0, "write_rows_concat: relative L2 {e:e}");
+        // A part that is not whole rows writes nothing and says which.
+        let mut o = out(b, 3, cols);
+        let ragged = [&want[..cols], &want[..cols - 1]];
+        let err = b.write_rows_concat(&mut o.dev, 0, &ragged).unwrap_err();
+        assert!(err.to_string().contains("part 1"), "{err}");
+        assert!(b.read(&o.dev).unwrap().iter().all(|v| v.is_nan()));
+    }
+
     pub fn gather_add(&mut self, rows: usize, cols: usize) {
         let (b, c) = (self.b, CpuBackend);
         let src = pair(b, rows, cols, &mut self.rng, 1.0);
@@ -622,6 +663,9 @@ impl<'a, B: Backend> Checker<'a, B> {
         }
         self.gather_add(10, 512);
         self.gather_add(40, 4096);
+        // A tick's frame; a 40-frame history (655 K values: two input slots).
+        self.write_rows_concat(1, 4, 4096);
+        self.write_rows_concat(40, 4, 4096);
         let acts = [Act::None, Act::Relu, Act::Silu];
         for n in [1, 2, 4, 5, 10, 16, 17, 64, 200] {
             for (in_f, out_f) in [(128, 256), (172, 64), (64, 172), (4096, 4096)] {

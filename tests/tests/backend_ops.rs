@@ -80,6 +80,7 @@ fn the_harness_runs_on_the_cpu_backend() {
     let mut c = Checker::new(&b, 7);
     c.rmsnorm(4, 128);
     c.gather_add(10, 64);
+    c.write_rows_concat(3, 2, 64);
     c.linear(5, 172, 64, true, Act::Silu);
     c.swiglu(3, 64, 172);
     c.linear_residual(3, 172, 64);

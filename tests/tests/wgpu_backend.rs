@@ -79,6 +79,7 @@ fn small_suite(c: &mut Checker<'_, WgpuBackend>) {
         c.rmsnorm(rows, cols);
     }
     c.gather_add(10, 64);
+    c.write_rows_concat(40, 4, 128);
     c.gather_add(40, 128);
     c.gather_add(7, 10);
     c.gather_add(5, 172); // vec4 loads in f32 storage, scalar ones in packed f16

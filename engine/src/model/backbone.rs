@@ -134,16 +134,28 @@ impl<B: Backend> Backbone<B> {
                 ws.x.rows()
             )));
         }
+        // Token pieces are gathered on the device; each run of embedded
+        // pieces (a history's frames) is written in one transfer.
+        let hidden = self.config.hidden_size;
         let mut row = 0;
-        for p in pieces {
-            match p {
-                Piece::Tokens(t) => {
+        for run in pieces.chunk_by(|a, b| matches!((a, b), (Piece::Embeds(_), Piece::Embeds(_)))) {
+            match run {
+                [Piece::Tokens(t)] => {
                     let ids: Vec<usize> = t.iter().map(|&i| i as usize).collect();
                     b.gather_rows(&self.embed, &ids, &mut ws.x, row)?;
                 }
-                Piece::Embeds(e) => b.write_rows(&mut ws.x, row, e)?,
+                _ => {
+                    let embeds: Vec<&[f32]> = run
+                        .iter()
+                        .filter_map(|p| match p {
+                            Piece::Embeds(e) => Some(*e),
+                            Piece::Tokens(_) => None,
+                        })
+                        .collect();
+                    b.write_rows_concat(&mut ws.x, row, &embeds)?;
+                }
             }
-            row += p.len(self.config.hidden_size);
+            row += run.iter().map(|p| p.len(hidden)).sum::<usize>();
         }
         self.stack.forward(
             b,
