@@ -22,6 +22,27 @@ impl From<CudaError> for EngineError {
     }
 }
 
+/// How host inputs reach the device (`write_rows`): the slots'
+/// page-locked memory write-combined (`FASTSLOW_INPUT_WC=0`: cached), and
+/// large inputs converted on the rayon pool (`FASTSLOW_INPUT_PARALLEL=0`:
+/// on the calling thread). Both on by default, until a card says which
+/// pays (docs/PERFORMANCE.md, session 26).
+#[derive(Clone, Copy, Debug)]
+pub struct InputOptions {
+    pub write_combined: bool,
+    pub parallel: bool,
+}
+
+impl InputOptions {
+    fn from_env() -> InputOptions {
+        let off = |name: &str| std::env::var(name).is_ok_and(|v| v == "0");
+        InputOptions {
+            write_combined: !off("FASTSLOW_INPUT_WC"),
+            parallel: !off("FASTSLOW_INPUT_PARALLEL"),
+        }
+    }
+}
+
 /// A row-major fp16 matrix on the device.
 pub struct CudaTensor {
     pub buf: DevBuf,
@@ -68,6 +89,8 @@ pub struct CudaBackend {
     /// Page-locked slots of the host inputs (`write_rows`: a tick's state
     /// and frame, a prefill's history), made by the first write.
     inputs: Mutex<Option<Staging>>,
+    /// How the inputs are converted into them and what memory they are.
+    pub input_options: InputOptions,
     /// Large uploads go through `staging` (`FASTSLOW_STAGED_UPLOAD=1`; off
     /// by default until it has run on a card, docs/PERFORMANCE.md "Load time").
     pub staged_upload: bool,
@@ -143,6 +166,7 @@ impl CudaBackend {
             rope_tables: Mutex::new(Vec::new()),
             staging: Mutex::new(None),
             inputs: Mutex::new(None),
+            input_options: InputOptions::from_env(),
             staged_upload: std::env::var("FASTSLOW_STAGED_UPLOAD").is_ok_and(|v| v == "1"),
             fused_expert: std::env::var("FASTSLOW_EXPERT_STACK").is_ok_and(|v| v == "1"),
             stack_options: StackOptions {
@@ -174,7 +198,7 @@ impl CudaBackend {
         }
         let mut staging = self.staging.lock().unwrap();
         if staging.is_none() {
-            *staging = Some(self.gpu.staging(STAGING_SLOTS, STAGING_SLOT_BYTES)?);
+            *staging = Some(self.gpu.staging(STAGING_SLOTS, STAGING_SLOT_BYTES, true)?);
         }
         let slots = staging.as_mut().expect("made above");
         self.gpu
@@ -193,7 +217,8 @@ impl CudaBackend {
     ) -> Result<()> {
         let mut inputs = self.inputs.lock().unwrap();
         if inputs.is_none() {
-            *inputs = Some(self.gpu.staging(INPUT_SLOTS, INPUT_SLOT_BYTES)?);
+            let wc = self.input_options.write_combined;
+            *inputs = Some(self.gpu.staging(INPUT_SLOTS, INPUT_SLOT_BYTES, wc)?);
         }
         let slots = inputs.as_mut().expect("made above");
         Ok(self.gpu.upload_staged(slots, dst, offset, len, fill)?)
@@ -343,8 +368,10 @@ impl Backend for CudaBackend {
         if values == 0 {
             return Ok(());
         }
-        let mut fill =
-            |at: usize, piece: &mut [u8]| crate::upload::f16_from_concat(parts, at, piece);
+        let parallel = self.input_options.parallel;
+        let mut fill = |at: usize, piece: &mut [u8]| {
+            crate::upload::f16_from_concat(parts, at, piece, parallel)
+        };
         self.upload_input(&dst.buf, 2 * row * dst.cols, 2 * values, &mut fill)
     }
 
@@ -411,6 +438,7 @@ impl Backend for CudaBackend {
             rope_tables: Mutex::new(Vec::new()),
             staging: Mutex::new(None),
             inputs: Mutex::new(None),
+            input_options: self.input_options,
             staged_upload: self.staged_upload,
             fused_expert: self.fused_expert,
             stack_options: self.stack_options,
