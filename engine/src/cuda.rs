@@ -22,27 +22,6 @@ impl From<CudaError> for EngineError {
     }
 }
 
-/// How host inputs reach the device (`write_rows`): the slots'
-/// page-locked memory write-combined (`FASTSLOW_INPUT_WC=0`: cached), and
-/// large inputs converted on the rayon pool (`FASTSLOW_INPUT_PARALLEL=0`:
-/// on the calling thread). Both on by default, until a card says which
-/// pays (docs/PERFORMANCE.md, session 26).
-#[derive(Clone, Copy, Debug)]
-pub struct InputOptions {
-    pub write_combined: bool,
-    pub parallel: bool,
-}
-
-impl InputOptions {
-    fn from_env() -> InputOptions {
-        let off = |name: &str| std::env::var(name).is_ok_and(|v| v == "0");
-        InputOptions {
-            write_combined: !off("FASTSLOW_INPUT_WC"),
-            parallel: !off("FASTSLOW_INPUT_PARALLEL"),
-        }
-    }
-}
-
 /// A row-major fp16 matrix on the device.
 pub struct CudaTensor {
     pub buf: DevBuf,
@@ -89,8 +68,6 @@ pub struct CudaBackend {
     /// Page-locked slots of the host inputs (`write_rows`: a tick's state
     /// and frame, a prefill's history), made by the first write.
     inputs: Mutex<Option<Staging>>,
-    /// How the inputs are converted into them and what memory they are.
-    pub input_options: InputOptions,
     /// Large uploads go through `staging` (`FASTSLOW_STAGED_UPLOAD=1`; off
     /// by default until it has run on a card, docs/PERFORMANCE.md "Load time").
     pub staged_upload: bool,
@@ -166,7 +143,6 @@ impl CudaBackend {
             rope_tables: Mutex::new(Vec::new()),
             staging: Mutex::new(None),
             inputs: Mutex::new(None),
-            input_options: InputOptions::from_env(),
             staged_upload: std::env::var("FASTSLOW_STAGED_UPLOAD").is_ok_and(|v| v == "1"),
             fused_expert: std::env::var("FASTSLOW_EXPERT_STACK").is_ok_and(|v| v == "1"),
             stack_options: StackOptions {
@@ -198,7 +174,7 @@ impl CudaBackend {
         }
         let mut staging = self.staging.lock().unwrap();
         if staging.is_none() {
-            *staging = Some(self.gpu.staging(STAGING_SLOTS, STAGING_SLOT_BYTES, true)?);
+            *staging = Some(self.gpu.staging(STAGING_SLOTS, STAGING_SLOT_BYTES)?);
         }
         let slots = staging.as_mut().expect("made above");
         self.gpu
@@ -217,8 +193,7 @@ impl CudaBackend {
     ) -> Result<()> {
         let mut inputs = self.inputs.lock().unwrap();
         if inputs.is_none() {
-            let wc = self.input_options.write_combined;
-            *inputs = Some(self.gpu.staging(INPUT_SLOTS, INPUT_SLOT_BYTES, wc)?);
+            *inputs = Some(self.gpu.staging(INPUT_SLOTS, INPUT_SLOT_BYTES)?);
         }
         let slots = inputs.as_mut().expect("made above");
         Ok(self.gpu.upload_staged(slots, dst, offset, len, fill)?)
@@ -368,10 +343,8 @@ impl Backend for CudaBackend {
         if values == 0 {
             return Ok(());
         }
-        let parallel = self.input_options.parallel;
-        let mut fill = |at: usize, piece: &mut [u8]| {
-            crate::upload::f16_from_concat(parts, at, piece, parallel)
-        };
+        let mut fill =
+            |at: usize, piece: &mut [u8]| crate::upload::f16_from_concat(parts, at, piece);
         self.upload_input(&dst.buf, 2 * row * dst.cols, 2 * values, &mut fill)
     }
 
@@ -438,7 +411,6 @@ impl Backend for CudaBackend {
             rope_tables: Mutex::new(Vec::new()),
             staging: Mutex::new(None),
             inputs: Mutex::new(None),
-            input_options: self.input_options,
             staged_upload: self.staged_upload,
             fused_expert: self.fused_expert,
             stack_options: self.stack_options,

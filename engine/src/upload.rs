@@ -116,13 +116,7 @@ const INPUT_PARALLEL_MIN: usize = 1 << 17;
 /// (round to nearest, the F16C instructions where the CPU has them): a host
 /// input converted straight into a staging slot. `at` and `out.len()` are
 /// even and `out` 2-aligned (a page-locked slot is page-aligned).
-/// `parallel`: large pieces on the rayon pool.
-pub fn f16_from_concat(
-    parts: &[&[f32]],
-    at: usize,
-    out: &mut [u8],
-    parallel: bool,
-) -> Result<(), String> {
+pub fn f16_from_concat(parts: &[&[f32]], at: usize, out: &mut [u8]) -> Result<(), String> {
     use half::slice::HalfFloatSliceExt;
     let bytes = out.len();
     let out: &mut [half::f16] = bytemuck::try_cast_slice_mut(out)
@@ -154,7 +148,7 @@ pub fn f16_from_concat(
         ));
     }
     let values: usize = tasks.iter().map(|t| t.0.len()).sum();
-    if !parallel || values < INPUT_PARALLEL_MIN {
+    if values < INPUT_PARALLEL_MIN {
         tasks
             .into_iter()
             .for_each(|(s, d)| d.convert_from_f32_slice(s));
@@ -206,32 +200,20 @@ mod tests {
                 .flat_map(|p| p.iter())
                 .map(|&v| f16::from_f32(v).to_bits())
                 .collect();
-            for (piece, parallel) in [
-                (want.len(), true),
-                (want.len(), false),
-                (INPUT_TASK + 3, true),
-                (1000, true),
-                (7, false),
-            ] {
+            for piece in [want.len(), INPUT_TASK + 3, 1000, 7] {
                 let mut got = vec![0xAAAAu16; want.len()];
                 for (i, chunk) in got.chunks_mut(piece).enumerate() {
-                    f16_from_concat(
-                        &parts,
-                        2 * i * piece,
-                        bytemuck::cast_slice_mut(chunk),
-                        parallel,
-                    )
-                    .unwrap();
+                    f16_from_concat(&parts, 2 * i * piece, bytemuck::cast_slice_mut(chunk))
+                        .unwrap();
                 }
                 assert!(
                     got == want,
-                    "{} values in parts {sizes:?}, pieces of {piece}, parallel {parallel}",
+                    "{} values in parts {sizes:?}, pieces of {piece}",
                     want.len()
                 );
             }
             let mut over = vec![0u16; want.len() + 1];
-            let err =
-                f16_from_concat(&parts, 0, bytemuck::cast_slice_mut(&mut over), true).unwrap_err();
+            let err = f16_from_concat(&parts, 0, bytemuck::cast_slice_mut(&mut over)).unwrap_err();
             assert!(err.contains("the values end 1 before"), "{err}");
         }
     }

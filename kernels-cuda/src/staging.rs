@@ -36,24 +36,13 @@ impl Drop for Staging {
 }
 
 impl Gpu {
-    /// `slots` page-locked buffers of `slot_bytes` each, write-combined
-    /// (uncached on the host: written once and only copied) or not.
-    pub fn staging(
-        &self,
-        slots: usize,
-        slot_bytes: usize,
-        write_combined: bool,
-    ) -> Result<Staging> {
+    /// `slots` page-locked buffers of `slot_bytes` each.
+    pub fn staging(&self, slots: usize, slot_bytes: usize) -> Result<Staging> {
         let ctx = &self.ctx;
-        let flags = if write_combined {
-            sys::CU_MEMHOSTALLOC_WRITECOMBINED
-        } else {
-            0
-        };
         let slots = (0..slots.max(1))
             .map(|_| {
                 // SAFETY: the contents are written by `fill` before a copy reads them.
-                let host = unsafe { ctx.alloc_pinned_with_flags::<u8>(slot_bytes.max(1), flags) }?;
+                let host = unsafe { ctx.alloc_pinned::<u8>(slot_bytes.max(1)) }?;
                 // Blocking: the loading thread sleeps while a slot drains.
                 let drained = ctx.new_event(Some(sys::CUevent_flags::CU_EVENT_BLOCKING_SYNC))?;
                 Ok(Slot { host, drained })

@@ -51,9 +51,11 @@ pub fn gather_rows(
         block_dim: (128, 1, 1),
         shared_mem_bytes: 0,
     };
-    launch!(gpu, "gather_rows_f16", cfg; sp, ip, dp, c)?;
-    // The index buffer must live until the kernel ran.
-    gpu.sync()
+    launch!(gpu, "gather_rows_f16", cfg; sp, ip, dp, c)
+    // The index buffer is freed in stream order (cudarc's free_async, or a
+    // synchronize before the free where the context has no pools): after
+    // the kernel, with no wait here (a suspect, in session 26, in the
+    // 0.9-1.3 ms before a prefill's first layer).
 }
 
 /// `dst[dst_at..][..n] = src[src_at..][..n]` (in values), with the copy
