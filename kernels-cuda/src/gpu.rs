@@ -310,6 +310,12 @@ pub struct Gpu {
     /// The split-K skinny projection's partial sums and counters on this
     /// stream (`FASTSLOW_SPLIT_K=1`, `ops::linear`); `None` when off.
     pub(crate) split_k: Option<Arc<SplitKScratch>>,
+    /// The row indices of this stream's gathers (`ops::elementwise::gather_rows`),
+    /// grown to the most a gather took: reused in stream order (each
+    /// upload lands after the gather before it), not allocated and waited
+    /// for per call (which a prefill's first op did: session 26's suspect
+    /// for the 0.9-1.3 ms before its first layer).
+    pub(crate) gather_index: Arc<Mutex<Option<DevBuf>>>,
     /// Device time by kernel of the timed runs (`FASTSLOW_CUDA_PROFILE=1`,
     /// [`Gpu::set_profile`]); `None` when off. Each fork has its own.
     profile: Option<Arc<Mutex<Profiler>>>,
@@ -582,6 +588,7 @@ impl Gpu {
             issued: Arc::new(AtomicU64::new(0)),
             norm_stats: None,
             split_k: None,
+            gather_index: Arc::new(Mutex::new(None)),
             profile: profile.then(|| Arc::new(Mutex::new(Profiler::new()))),
             trace: None,
         };
@@ -629,6 +636,7 @@ impl Gpu {
             issued: Arc::new(AtomicU64::new(0)),
             norm_stats: None,
             split_k: None,
+            gather_index: Arc::new(Mutex::new(None)),
             // Its own events and totals: a timer on the fork profiles the fork's launches.
             profile: self
                 .profile

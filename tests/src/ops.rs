@@ -302,8 +302,12 @@ impl<'a, B: Backend> Checker<'a, B> {
         } else {
             rows / 4..rows - rows / 4
         };
+        // The reversed rows after the short list: a device's index buffer
+        // grown and then reused.
         for picks in [
             vec![rows - 1, 0, rows / 2, rows / 2],
+            (0..rows.min(64)).rev().collect::<Vec<_>>(),
+            vec![rows / 2, 0],
             (1..rows.min(5)).collect::<Vec<_>>(),
             long_run.collect::<Vec<_>>(),
         ] {

@@ -38,8 +38,14 @@ pub fn gather_rows(
         );
     }
     let idx: Vec<i32> = rows.iter().map(|&r| r as i32).collect();
-    let idx_buf = gpu.alloc(4 * idx.len())?;
-    gpu.upload(&idx_buf, 0, &idx)?;
+    let mut held = gpu.gather_index.lock().unwrap();
+    if held.as_ref().is_none_or(|b| b.bytes < 4 * idx.len()) {
+        // Rarely: a longer list than any before (the old buffer is freed
+        // in stream order, after the gathers that read it).
+        *held = Some(gpu.alloc(4 * idx.len().next_power_of_two())?);
+    }
+    let idx_buf = held.as_ref().expect("made above");
+    gpu.upload(idx_buf, 0, &idx)?;
     let (sp, ip, dp, c) = (
         src.ptr,
         idx_buf.ptr,
@@ -51,11 +57,9 @@ pub fn gather_rows(
         block_dim: (128, 1, 1),
         shared_mem_bytes: 0,
     };
+    // No wait: the next upload into the index buffer is ordered after this
+    // kernel on the stream.
     launch!(gpu, "gather_rows_f16", cfg; sp, ip, dp, c)
-    // The index buffer is freed in stream order (cudarc's free_async, or a
-    // synchronize before the free where the context has no pools): after
-    // the kernel, with no wait here (a suspect, in session 26, in the
-    // 0.9-1.3 ms before a prefill's first layer).
 }
 
 /// `dst[dst_at..][..n] = src[src_at..][..n]` (in values), with the copy
