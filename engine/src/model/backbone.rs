@@ -135,7 +135,11 @@ impl<B: Backend> Backbone<B> {
             )));
         }
         // Token pieces are gathered on the device; each run of embedded
-        // pieces (a history's frames) is written in one transfer.
+        // pieces (a history's frames) is written in one transfer. The span
+        // gives the host's time for it (FASTSLOW_SPANS=1
+        // RUST_LOG=fastslow=debug): a prefill's time before its first
+        // layer was 0.9-1.3 ms on the H200s of session 26, not yet explained.
+        let inputs = tracing::debug_span!("inputs", rows = n).entered();
         let hidden = self.config.hidden_size;
         let mut row = 0;
         for run in pieces.chunk_by(|a, b| matches!((a, b), (Piece::Embeds(_), Piece::Embeds(_)))) {
@@ -157,6 +161,7 @@ impl<B: Backend> Backbone<B> {
             }
             row += run.iter().map(|p| p.len(hidden)).sum::<usize>();
         }
+        drop(inputs);
         self.stack.forward(
             b,
             ws,
