@@ -980,7 +980,7 @@ impl Gpu {
     }
 
     /// Whether the stream is being captured into a graph.
-    fn capturing(&self) -> Result<bool> {
+    pub(crate) fn capturing(&self) -> Result<bool> {
         Ok(self.stream.capture_status()?
             != sys::CUstreamCaptureStatus::CU_STREAM_CAPTURE_STATUS_NONE)
     }

@@ -67,6 +67,14 @@ impl Gpu {
     ) -> Result<()> {
         self.check(dst, offset, len, "upload")?;
         self.ctx.bind_to_thread()?;
+        // A capture would keep the copy from the slot, not the values: its
+        // replays would copy whatever the slot holds by then.
+        if self.capturing()? {
+            return Err(CudaError::Shape(
+                "a staged upload cannot be captured into a graph (upload before the capture)"
+                    .into(),
+            ));
+        }
         let mut at = 0;
         while at < len {
             let n = staging.slots.len();
