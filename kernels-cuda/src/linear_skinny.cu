@@ -674,9 +674,10 @@ __device__ __forceinline__ void skinny_normed_dispatch(const __half* x, const __
 // of the normalized residual from them (PRE; then x, w and gamma 16-byte
 // aligned, K % 8 == 0 and K halves of dynamic shared memory for gamma, else
 // the output is left untouched: the launcher never asks). n <= 16, else
-// nothing is written either. Returns whether the output was written.
+// nothing is written either. Returns the rows of a row block where the
+// output was written (8, 16 or 32), 0 where not.
 template <bool SWIGLU, bool PRE, bool STATS>
-__device__ __forceinline__ bool skinny_carry_dispatch(const __half* x, const __half* w, __half* out, int n, int K,
+__device__ __forceinline__ int skinny_carry_dispatch(const __half* x, const __half* w, __half* out, int n, int K,
                                                       int rows, int epi, const __half* gamma, float* ss_part,
                                                       int parts, float eps, const L2Hint& ahead) {
     __shared__ __align__(16) float red[SK_MAX_WARPS * SK_MAX_ROWS * SK_RED_STRIDE];
@@ -708,7 +709,7 @@ __device__ __forceinline__ bool skinny_carry_dispatch(const __half* x, const __h
     }
     prefetch_hint(ahead);  // the host's hints riding on this launch (ops::prefetch)
     if (!pre) skinny_kernel_entry();
-    if (!ok) return false;
+    if (!ok) return 0;
     if constexpr (PRE) {
         if (!pre) __syncthreads();
     }
@@ -751,7 +752,7 @@ __device__ __forceinline__ bool skinny_carry_dispatch(const __half* x, const __h
 #endif
             if (small) skinny_all_carry<GS, true, SWIGLU, true, false, true>(x, w, out, n, K, rows, epi, red, nc, pre);
             else skinny_all_carry<4, true, SWIGLU, true, false, true>(x, w, out, n, K, rows, epi, red, nc, pre);
-            return true;
+            return per_block;
         }
     }
     if (vec) {
@@ -767,7 +768,7 @@ __device__ __forceinline__ bool skinny_carry_dispatch(const __half* x, const __h
         if (small) skinny_all_carry<GS, false, SWIGLU, false, STATS>(x, w, out, n, K, rows, epi, red, nc, false);
         else skinny_all_carry<4, false, SWIGLU, false, STATS>(x, w, out, n, K, rows, epi, red, nc, false);
     }
-    return true;
+    return per_block;
 }
 
 // residual += x . w^T, and ss_part[rb * 16 + t] = the sums of squares of
@@ -788,13 +789,12 @@ extern "C" __global__ void __launch_bounds__(512)
 linear_skinny_prenormed_f16(const __half* __restrict__ x, const __half* __restrict__ w, __half* __restrict__ out,
                             int n, int in_f, int out_f, const __half* __restrict__ gamma,
                             float* __restrict__ ss_part, int parts, float eps, L2Hint ahead, ReadySignal ready) {
-    const bool stored =
+    const int per_block =
         skinny_carry_dispatch<false, true, false>(x, w, out, n, in_f, out_f, 0, gamma, ss_part, parts, eps, ahead);
 #ifdef FASTSLOW_ATTN_READY
-    // (skinny_carry_dispatch's row blocks: 8 rows where the grid covers them, else 32.)
-    if (stored) signal_ready(ready, out_f, gridDim.x >= (unsigned)((out_f + 7) / 8) ? 8 : 32);
+    if (per_block) signal_ready(ready, out_f, per_block);
 #else
-    (void)stored, (void)ready;
+    (void)per_block, (void)ready;
 #endif
 }
 

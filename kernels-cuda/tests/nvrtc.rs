@@ -150,50 +150,46 @@ fn every_source_compiles_for_sm80_sm86_sm90() {
                         src.name
                     ));
                 }
-                let cluster = text
-                    .split(".entry ")
-                    .find(|e| e.starts_with("expert_attention_cluster_f16("));
-                if src.name == "expert_attention.cu"
-                    && !cluster.is_some_and(|e| e.contains("ld.acquire.gpu"))
-                {
-                    failures.push(
-                        "expert_attention.cu with FASTSLOW_ATTN_READY: the cluster kernel polls no readiness counter"
-                            .to_string(),
-                    );
+                // An entry point's PTX, up to the next entry point.
+                let entry = |kernel: &str| {
+                    text.split(".entry ")
+                        .find(|e| e.strip_prefix(kernel).is_some_and(|r| r.starts_with('(')))
+                };
+                // (source, entry point, any of these in its PTX, what is missing otherwise)
+                let entry_checks: [(&str, &str, &[&str], &str); 4] = [
+                    (
+                        "expert_attention.cu",
+                        "expert_attention_cluster_f16",
+                        &["ld.acquire.gpu"],
+                        "with FASTSLOW_ATTN_READY: the cluster kernel polls no readiness counter",
+                    ),
+                    (
+                        "linear_skinny.cu",
+                        "linear_skinny_prenormed_f16",
+                        &["atom.global.add", "red.global.add"],
+                        "with FASTSLOW_ATTN_READY: the pre-normed projection counts no column",
+                    ),
+                    (
+                        "expert_attention.cu",
+                        "expert_attention_cluster_f16",
+                        &["st.shared::cluster.v4.f32"],
+                        "with FASTSLOW_ATTN_PUSH: the cluster kernel stores no partial into another block",
+                    ),
+                    (
+                        "expert_attention.cu",
+                        "expert_attention_cluster_f16",
+                        &[".minnctapersm 4"],
+                        "with FASTSLOW_ATTN_MIN_BLOCKS=4: no .minnctapersm 4 on the cluster kernel",
+                    ),
+                ];
+                for (source, kernel, any_of, missing) in entry_checks {
+                    if src.name == source
+                        && !entry(kernel).is_some_and(|e| any_of.iter().any(|n| e.contains(n)))
+                    {
+                        failures.push(format!("{source} {missing}"));
+                    }
                 }
-                let prenormed = text
-                    .split(".entry ")
-                    .find(|e| e.starts_with("linear_skinny_prenormed_f16("));
-                if src.name == "linear_skinny.cu"
-                    && !prenormed.is_some_and(|e| {
-                        e.contains("atom.global.add") || e.contains("red.global.add")
-                    })
-                {
-                    failures.push(
-                        "linear_skinny.cu with FASTSLOW_ATTN_READY: the pre-normed projection counts no column"
-                            .to_string(),
-                    );
-                }
-                if src.name == "expert_attention.cu"
-                    && !cluster.is_some_and(|e| e.contains("st.shared::cluster.v4.f32"))
-                {
-                    failures.push(
-                        "expert_attention.cu with FASTSLOW_ATTN_PUSH: the cluster kernel stores no partial into another block"
-                            .to_string(),
-                    );
-                }
-                if src.name == "expert_attention.cu"
-                    && !cluster.is_some_and(|e| e.contains(".minnctapersm 4"))
-                {
-                    failures.push(
-                        "expert_attention.cu with FASTSLOW_ATTN_MIN_BLOCKS=4: no .minnctapersm 4 on the cluster kernel"
-                            .to_string(),
-                    );
-                }
-                let skinny = text
-                    .split(".entry ")
-                    .find(|e| e.starts_with("linear_skinny_f16("));
-                let allow_first = skinny.and_then(|e| {
+                let allow_first = entry("linear_skinny_f16").and_then(|e| {
                     Some(
                         e.find("griddepcontrol.launch_dependents")?
                             < e.find("griddepcontrol.wait")?,
