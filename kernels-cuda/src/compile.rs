@@ -97,6 +97,10 @@ pub const SOURCES: &[Source] = &[
             "expert_attention_f16",
             "expert_attention_cluster_f16",
             "expert_attention_qkv_f16",
+            "expert_attention_resident_d16_f16",
+            "expert_attention_resident_d32_f16",
+            "expert_attention_resident_d64_f16",
+            "expert_attention_resident_d128_f16",
         ],
     },
     Source {

@@ -818,6 +818,154 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS)
 #endif
 }
 
+// ---- the cache keys resident in shared memory (FASTSLOW_ATTN_RESIDENT=T) ----
+//
+// expert_attention_resident_d<D>_f16: the same op for the shapes whose head
+// group's rows fit one 16-row tile, with few splits that each hold all their
+// keys at once: grid (kv_heads, nb), block 128, nb = ceil(capacity / (T KT))
+// blocks a kv head, each with room for T tiles of KT keys (dynamic shared
+// memory: the host's resident_smem_bytes, (T KT + 16) rows of K and of V).
+// At run time used = clamp(ceil(nv / (T KT)), 1, nb) blocks take
+// [s nv / used, (s + 1) nv / used) of the cache each (at most T KT keys), and
+// block 0 also the n_q own keys. A block copies its whole share before
+// waiting for the kernel before (as the cache splits' first tile above,
+// when early), then the queries and the own keys, and its 4 warps take the
+// 32-key slices of the share in turn (the own keys a 16-key slice of the
+// next warp), so that after the wait the chain is: the queries' round trip,
+// two or three slices a warp, the warps' combine. With one block a head (LLaMA-7B at
+// 40 frames, T = 4: 200 keys) the block stores out itself: no partials, no
+// counter, no merge, no cluster. With more, each writes its partial as a
+// cache split, and the last to count itself in `done` merges them
+// (merge_group) as the global path does.
+// Blocks s >= used have nothing to do and return at once, before the wait:
+// block 0 of every head always works and waits, so the launch as a whole
+// still ends after the kernel before it, and an idle block that leaves
+// early frees its SM for the next kernel's blocks.
+template <int D>
+__device__ __forceinline__ void resident_attention(const __half* __restrict__ qkv, const __half* __restrict__ k_cache,
+                                                   const __half* __restrict__ v_cache, const int* __restrict__ visible,
+                                                   float* __restrict__ part_o, float* __restrict__ part_ml,
+                                                   int* __restrict__ done, __half* __restrict__ out, int n_q, int heads,
+                                                   int kv_heads, int capacity, int tiles, int early) {
+    constexpr int LD = D + PAD;
+    constexpr int SLICE = 32;  // keys a warp takes at once from the share
+    extern __shared__ __align__(16) unsigned char resident_smem[];
+    __shared__ float mbuf[ATT_WARPS * 16], lbuf[ATT_WARPS * 16];
+    __shared__ int is_last;
+    const int kvh = blockIdx.x, s = blockIdx.y, nb = gridDim.y;
+    const int room = tiles * KT;  // cache rows a block holds
+    const int nv = min(max(*visible, 0), capacity);
+    const int used = max(1, min(nb, (nv + room - 1) / room));
+    if (s >= used) return;  // idle at this length (see above)
+    const int b = (int)((long long)s * nv / used), nk = (int)((long long)(s + 1) * nv / used) - b;
+    __half* ks = reinterpret_cast<__half*>(resident_smem);
+    __half* vs = ks + (room + 16) * LD;
+    const __half* kg = k_cache + ((size_t)kvh * capacity + b) * D;
+    const __half* vg = v_cache + ((size_t)kvh * capacity + b) * D;
+    // The share in tiles of KT rows; load_tile zero-fills a tile's rows past
+    // the share, so every 32-key slice below reads finite values.
+    auto load_share = [&] {
+        for (int t = 0; t * KT < nk; ++t)
+            load_tile<D>(ks + t * KT * LD, vs + t * KT * LD, kg + (size_t)t * KT * D, vg + (size_t)t * KT * D, D,
+                         nk - t * KT);
+    };
+    if (early) load_share();
+    ordered_kernel_entry();
+    if (!early) load_share();
+
+    const size_t width = (size_t)(heads + 2 * kv_heads) * D;
+    const bool own = s == 0;
+    if (own) {
+        // The own keys and values (rows n_q..15 zero-filled) after the share.
+        constexpr int CH = D / 8;
+        const __half* ko = qkv + (size_t)(heads + kvh) * D;
+        const __half* vo = qkv + (size_t)(heads + kv_heads + kvh) * D;
+        for (int c = threadIdx.x; c < 16 * CH; c += ATT_THREADS) {
+            const int j = c / CH, part = (c % CH) * 8;
+            const bool ok = j < n_q;
+            const size_t off = ok ? (size_t)j * width + part : 0;
+            cp_async16(ks + (room + j) * LD + part, ko + off, ok);
+            cp_async16(vs + (room + j) * LD + part, vo + off, ok);
+        }
+    }
+    const Lane ln;
+    const int warp = threadIdx.x >> 5;
+    const int group = heads / kv_heads, rows = n_q * group;
+    // Flattened row f = r * n_q + i: query row i of query head kvh * group + r.
+    const int fa = ln.g, fb = ln.g + 8;
+    const __half* qra = fa < rows ? qkv + (fa % n_q) * width + (size_t)(kvh * group + fa / n_q) * D : nullptr;
+    const __half* qrb = fb < rows ? qkv + (fb % n_q) * width + (size_t)(kvh * group + fb / n_q) * D : nullptr;
+    unsigned qa[D / 16][4];
+    load_q<D>(qa, qra, qrb);
+    cp_async_wait_all();
+    __syncthreads();
+    trace_phase(2);  // block trace: the share, the queries and the own keys in
+
+    const float qk_scale = rsqrtf((float)D) * LOG2E;
+    WarpAcc<D> acc;
+    acc.init();
+    const int slices = (nk + SLICE - 1) / SLICE;
+    for (int j = warp; j < slices; j += ATT_WARPS) {
+        const int lim = nk - 1 - j * SLICE;  // the slice's last key of the share
+        attend_slice<D, SLICE>(acc, qa, ks + j * SLICE * LD, vs + j * SLICE * LD, fa < rows ? lim : -1,
+                               fb < rows ? lim : -1, qk_scale);
+    }
+    if (own && warp == slices % ATT_WARPS)
+        attend_slice<D, 16>(acc, qa, ks + room * LD, vs + room * LD, fa < rows ? n_q - 1 : -1,
+                            fb < rows ? n_q - 1 : -1, qk_scale);
+    __syncthreads();  // every warp is done with the tiles: obuf takes their place
+    trace_phase(3);   // the slices attended
+    float* obuf = reinterpret_cast<float*>(resident_smem);  // [ATT_WARPS][16][D + 4]
+    stash<D>(acc, obuf + warp * 16 * (D + 4), mbuf + warp * 16, lbuf + warp * 16);
+    __syncthreads();
+    for (int x = threadIdx.x; x < rows * (D / 4); x += ATT_THREADS) {
+        const int f = x / (D / 4), c = (x % (D / 4)) * 4;
+        const int h = kvh * group + f / n_q, i = f % n_q;
+        float m, l;
+        float4 o;
+        combine<D, ATT_WARPS>(obuf, mbuf, lbuf, 0, f, c, m, l, o);
+        if (used == 1) {
+            store_merged(out, heads, D, h, i, c, o, l);  // l >= 1: the own keys are here
+            continue;
+        }
+        const size_t p = ((size_t)s * heads + h) * n_q + i;
+        *reinterpret_cast<float4*>(part_o + p * D + c) = o;
+        if (c == 0) *reinterpret_cast<float2*>(part_ml + p * 2) = make_float2(m, l);
+    }
+    trace_phase(4);  // stored: out (one block a head) or the partial
+    if (used == 1) return;
+    // The used blocks' partials are cache splits 0..used-1 (the own keys are
+    // in split 0's): merge_group with splits = used = used - 1 reads exactly those.
+    __threadfence();
+    __syncthreads();
+    if (threadIdx.x == 0) is_last = atomicAdd(done + kvh, 1) == used - 1;
+    __syncthreads();
+    if (!is_last) return;
+    __threadfence();
+    merge_group<8, 1>(part_o, part_ml, out, n_q, heads, kv_heads, D, used - 1, used - 1, kvh);
+    if (threadIdx.x == 0) done[kvh] = 0;
+    trace_phase(5);  // merged
+}
+
+// tiles: T, the KT-key tiles a block's shared memory holds (the host sized
+// the dynamic shared memory for them); the other arguments as
+// EXPERT_ATTENTION_PARAMS.
+#define EXPERT_ATTENTION_RESIDENT_KERNEL(DD)                                                                      \
+    extern "C" __global__ void __launch_bounds__(ATT_THREADS) expert_attention_resident_d##DD##_f16(              \
+        const __half* __restrict__ qkv, const __half* __restrict__ k_cache, const __half* __restrict__ v_cache,  \
+        const int* __restrict__ visible, float* __restrict__ part_o, float* __restrict__ part_ml,                \
+        int* __restrict__ done, __half* __restrict__ out, int n_q, int heads, int kv_heads, int capacity,        \
+        int tiles, int early) {                                                                                  \
+        const BlockTrace block_trace;                                                                            \
+        resident_attention<DD>(qkv, k_cache, v_cache, visible, part_o, part_ml, done, out, n_q, heads, kv_heads, \
+                               capacity, tiles, early);                                                          \
+    }
+EXPERT_ATTENTION_RESIDENT_KERNEL(16)
+EXPERT_ATTENTION_RESIDENT_KERNEL(32)
+EXPERT_ATTENTION_RESIDENT_KERNEL(64)
+EXPERT_ATTENTION_RESIDENT_KERNEL(128)
+#undef EXPERT_ATTENTION_RESIDENT_KERNEL
+
 extern "C" __global__ void __launch_bounds__(ATT_THREADS) expert_attention_f16(EXPERT_ATTENTION_PARAMS) {
     expert_attention<0, 0>(EXPERT_ATTENTION_ARGS);
 }

@@ -276,6 +276,16 @@ pub struct Gpu {
     /// has ended, so that its clusters are placed on an idle device, none
     /// beside the projection's blocks).
     pub attn_cluster_pdl: bool,
+    /// The expert attention's blocks hold this many tiles of 64 keys each
+    /// in shared memory, all copied before the wait, so that few blocks a
+    /// kv head take the whole cache (one at 40 frames and 4 tiles: no
+    /// merge); 0 off (`FASTSLOW_ATTN_RESIDENT=T`, 1 to 6, fewer where the
+    /// device's shared memory a block holds less; off until a card has
+    /// timed it; `ops::attention::resident_blocks`).
+    pub attn_resident: usize,
+    /// The most tiles a resident block may hold on this device (its shared
+    /// memory a block at head_dim 128; the kernels' limits are set for it).
+    pub attn_resident_max: usize,
     /// The expert layer's pre-norm QKV projection inside the cluster
     /// attention's launch, its weights prefetched into L2 before the wait
     /// (`FASTSLOW_ATTN_QKV=1`, with the cluster merge; off: slower on the
@@ -474,6 +484,20 @@ impl Gpu {
         let attn_ready =
             attn_cluster && std::env::var("FASTSLOW_ATTN_READY").is_ok_and(|v| v == "1");
         let attn_cluster_blocks = ClusterBlocks::from_env()?;
+        let resident_asked = crate::ops::attention::resident_tiles_from_env()?;
+        let smem_optin = ctx.attribute(
+            sys::CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MAX_SHARED_MEMORY_PER_BLOCK_OPTIN,
+        )? as usize;
+        let attn_resident_max = crate::ops::attention::resident_tiles_that_fit(
+            crate::ops::attention::RESIDENT_TILES_MAX,
+            smem_optin,
+        );
+        let attn_resident = resident_asked.min(attn_resident_max);
+        if attn_resident < resident_asked {
+            tracing::warn!(
+                "FASTSLOW_ATTN_RESIDENT={resident_asked}: {smem_optin} bytes of shared memory a block hold {attn_resident} tiles at head_dim 128"
+            );
+        }
         // `0` asks whether the block trace's late clusters (3 % of the
         // blocks about 4 us after the stamp on the H100, session 27) are the
         // untraced tick's too, placed late beside the QKV's blocks; not yet
@@ -574,7 +598,7 @@ impl Gpu {
         let profile = std::env::var("FASTSLOW_CUDA_PROFILE").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads below {self_norm_max_cols} columns, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), the skinny projections' next kernel scheduled before their wait {}, L2 prefetches at evict-last priority {}, the skinny projections' first weights loaded before their wait {} ({} of a 32-row block's 4 k-steps), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {} of {} blocks (launched early {}), its partials pushed to the merging blocks {}), the QKV projection inside it {}, started by readiness counters {}, an entry point a shape {}, registers for {attn_min_blocks} cluster blocks an SM; at most {skinny_small_warps} warps a skinny 8-row block; per-kernel profile {}, in-graph trace {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads below {self_norm_max_cols} columns, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), the skinny projections' next kernel scheduled before their wait {}, L2 prefetches at evict-last priority {}, the skinny projections' first weights loaded before their wait {} ({} of a 32-row block's 4 k-steps), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {} of {} blocks (launched early {}), its partials pushed to the merging blocks {}), its keys resident in shared memory {}, the QKV projection inside it {}, started by readiness counters {}, an entry point a shape {}, registers for {attn_min_blocks} cluster blocks an SM; at most {skinny_small_warps} warps a skinny 8-row block; per-kernel profile {}, in-graph trace {}",
             funcs.len(),
             on_off(pdl),
             on_off(tc_waves),
@@ -595,6 +619,11 @@ impl Gpu {
             attn_cluster_blocks,
             on_off(attn_cluster_pdl),
             on_off(attn_push),
+            if attn_resident == 0 {
+                "off".to_string()
+            } else {
+                format!("{attn_resident} tiles a block")
+            },
             on_off(attn_qkv),
             on_off(attn_ready),
             on_off(attn_specialized),
@@ -627,6 +656,8 @@ impl Gpu {
             attn_cluster,
             attn_cluster_blocks,
             attn_cluster_pdl,
+            attn_resident,
+            attn_resident_max,
             attn_qkv,
             attn_ready,
             attn_specialized,
@@ -668,6 +699,7 @@ impl Gpu {
         if gpu.attn_qkv {
             crate::ops::attention::allow_dynamic_shared_memory(&gpu)?;
         }
+        crate::ops::attention::allow_resident_shared_memory(&gpu)?;
         Ok(gpu)
     }
 

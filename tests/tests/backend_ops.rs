@@ -112,6 +112,98 @@ fn cuda_ops_at_every_expert_cluster_size_match_the_cpu_reference() {
     }
 }
 
+/// The expert attention with every block's keys resident in shared memory
+/// (`FASTSLOW_ATTN_RESIDENT`, set here on the handle whatever the
+/// environment says) at 2 and 4 tiles and the most the device holds: one
+/// block a head (no merge) up to 128 / 256 keys, several merged past that,
+/// on LLaMA-7B's heads and on the other head_dims whose rows fit one tile.
+#[test]
+fn cuda_ops_with_resident_expert_keys_match_the_cpu_reference() {
+    use fastslow::backend::AttnShape;
+    use fastslow_kernels_cuda::ops::attention::{expert_splits, resident_blocks, AttnGeom};
+    if !fastslow_kernels_cuda::driver_available() {
+        println!("SKIPPED: no CUDA driver on this machine; the resident expert attention was not run (the NVRTC compile test still checks the source)");
+        return;
+    }
+    let mut b = CudaBackend::new(0).expect("a CUDA device");
+    let most = b.gpu.attn_resident_max;
+    let mut tiles: Vec<usize> = [2, 4, most]
+        .into_iter()
+        .filter(|&t| t >= 1 && t <= most)
+        .collect();
+    tiles.dedup();
+    if tiles.is_empty() {
+        println!("SKIPPED: this device's shared memory a block holds no resident tile");
+        return;
+    }
+    let shapes = [
+        (
+            AttnShape {
+                heads: 32,
+                kv_heads: 32,
+                head_dim: 128,
+            },
+            1088,
+            10,
+            vec![0, 5, 127, 128, 200, 256, 257, 440, 1088],
+        ),
+        (
+            AttnShape {
+                heads: 8,
+                kv_heads: 4,
+                head_dim: 64,
+            },
+            600,
+            8,
+            vec![0, 63, 300, 600],
+        ),
+        (
+            AttnShape {
+                heads: 4,
+                kv_heads: 4,
+                head_dim: 32,
+            },
+            300,
+            1,
+            vec![1, 129, 300],
+        ),
+        (
+            AttnShape {
+                heads: 2,
+                kv_heads: 2,
+                head_dim: 16,
+            },
+            200,
+            16,
+            vec![0, 70, 200],
+        ),
+    ];
+    for t in tiles {
+        b.gpu.attn_resident = t;
+        for (shape, capacity, n_q, visible) in &shapes {
+            let geom = AttnGeom {
+                heads: shape.heads,
+                kv_heads: shape.kv_heads,
+                head_dim: shape.head_dim,
+            };
+            let splits = expert_splits(b.gpu.sm_count, geom.kv_heads, *capacity);
+            let taken = resident_blocks(&b.gpu, geom, *n_q, *capacity, splits);
+            assert!(
+                taken.is_some(),
+                "{t} tiles must take {shape:?} over {capacity} (splits {splits})"
+            );
+            let mut c = Checker::new(&b, 0x7e5u64 + t as u64);
+            c.expert(*shape, *capacity, visible, *n_q);
+            let worst = c.results.iter().map(|r| r.rel_l2).fold(0.0f64, f64::max);
+            println!(
+                "{t} tiles a block, {:?} blocks a head, {shape:?} over {capacity}: {} checks passed, worst rel L2 {worst:.2e} (tolerance {OP_TOL:e})",
+                taken.map(|(_, n)| n),
+                c.results.len()
+            );
+        }
+    }
+}
+
 /// The harness itself, CPU against CPU on the small shapes: every check runs
 /// and reports exact agreement (guards against a harness that compares nothing).
 #[test]

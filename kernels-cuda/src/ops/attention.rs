@@ -282,6 +282,22 @@ pub fn expert_attention(
         (qkv, out),
         "expert_attention",
     )?;
+    // FASTSLOW_ATTN_RESIDENT: few blocks a head, each with all its keys in
+    // shared memory (readiness counters only with the cluster kernel).
+    if ready.is_none() {
+        if let Some(shape) = resident_blocks(gpu, geom, n_q, kv.capacity, scratch.max_splits) {
+            return resident_attention(
+                gpu,
+                (qkv, n_q),
+                geom,
+                (kp, vp, kv.capacity),
+                visible,
+                scratch,
+                out,
+                shape,
+            );
+        }
+    }
     // FASTSLOW_ATTN_CLUSTER: a kv head's blocks as one cluster (at most
     // CLUSTER_MAX: the cache splits and the own keys), the head group's rows
     // one 16-row tile.
@@ -514,6 +530,138 @@ pub fn cluster_blocks(gpu: &Gpu, geom: AttnGeom, max_splits: usize) -> usize {
     blocks
 }
 
+/// Keys a shared tile of the attention kernels holds (attention_tiles.cuh's
+/// `KT`) and the halves of padding a shared row carries (`PAD`).
+const TILE_KEYS: usize = 64;
+const ROW_PAD: usize = 8;
+
+/// Most tiles a resident block may hold (`FASTSLOW_ATTN_RESIDENT`): 6 at
+/// head_dim 128 is 217 KB of shared memory, under sm_90's 227 KB a block.
+pub const RESIDENT_TILES_MAX: usize = 6;
+
+/// `FASTSLOW_ATTN_RESIDENT`: unset or `0` off, else the tiles of 64 keys a
+/// block of `expert_attention_resident_d<D>_f16` holds (1 to
+/// [`RESIDENT_TILES_MAX`]).
+pub fn resident_tiles_from_env() -> Result<usize> {
+    match std::env::var("FASTSLOW_ATTN_RESIDENT") {
+        Err(_) => Ok(0),
+        Ok(v) => v
+            .parse::<usize>()
+            .ok()
+            .filter(|&t| t <= RESIDENT_TILES_MAX)
+            .ok_or_else(|| {
+                CudaError::Shape(format!(
+                    "FASTSLOW_ATTN_RESIDENT={v}: expected 0 (off) or the tiles of {TILE_KEYS} keys a block holds, 1 to {RESIDENT_TILES_MAX}"
+                ))
+            }),
+    }
+}
+
+/// Dynamic shared memory of `expert_attention_resident_d<D>_f16` holding
+/// `tiles` tiles: the block's share of the cache and 16 rows of own keys,
+/// of K and of V, each row `head_dim + 8` halves (expert_attention.cu).
+pub fn resident_smem_bytes(tiles: usize, head_dim: usize) -> usize {
+    2 * (tiles * TILE_KEYS + 16) * (head_dim + ROW_PAD) * 2
+}
+
+/// The resident kernels, by head_dim (the four `AttnGeom::check` admits).
+const RESIDENT_KERNELS: [(usize, &str); 4] = [
+    (16, "expert_attention_resident_d16_f16"),
+    (32, "expert_attention_resident_d32_f16"),
+    (64, "expert_attention_resident_d64_f16"),
+    (128, "expert_attention_resident_d128_f16"),
+];
+
+fn resident_kernel(head_dim: usize) -> Option<&'static str> {
+    RESIDENT_KERNELS
+        .iter()
+        .find(|(d, _)| *d == head_dim)
+        .map(|(_, name)| *name)
+}
+
+/// The most tiles at or under `tiles` whose resident block fits the
+/// device's `smem_optin` bytes a block at head_dim 128 (0: none).
+pub fn resident_tiles_that_fit(tiles: usize, smem_optin: usize) -> usize {
+    (1..=tiles)
+        .rev()
+        .find(|&t| resident_smem_bytes(t, 128) <= smem_optin)
+        .unwrap_or(0)
+}
+
+/// `(tiles, blocks a kv head)` where the resident kernel runs the expert
+/// attention of `n_q` rows over a cache of `capacity` positions: the switch
+/// on (`Gpu::attn_resident`), the head group's rows one 16-row tile, and
+/// room in a scratch of `max_splits` cache splits for the blocks' partials
+/// (`capacity / (64 tiles)` rounded up, at most `max_splits + 1`). `None`:
+/// the split kernels run.
+pub fn resident_blocks(
+    gpu: &Gpu,
+    geom: AttnGeom,
+    n_q: usize,
+    capacity: usize,
+    max_splits: usize,
+) -> Option<(usize, usize)> {
+    let tiles = gpu.attn_resident.min(gpu.attn_resident_max);
+    if tiles == 0
+        || n_q * (geom.heads / geom.kv_heads) > 16
+        || resident_kernel(geom.head_dim).is_none()
+    {
+        return None;
+    }
+    let blocks = capacity.div_ceil(tiles * TILE_KEYS).max(1);
+    (blocks <= max_splits + 1).then_some((tiles, blocks))
+}
+
+/// Once: the resident kernels' dynamic shared memory limits, for the most
+/// tiles the device holds (`gpu.attn_resident_max`), so that any switch
+/// setting up to it launches.
+pub(crate) fn allow_resident_shared_memory(gpu: &Gpu) -> Result<()> {
+    gpu.ctx.bind_to_thread()?;
+    for (head_dim, name) in RESIDENT_KERNELS {
+        gpu.func(name)?.set_attribute(
+            cudarc::driver::sys::CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES,
+            resident_smem_bytes(gpu.attn_resident_max, head_dim) as i32,
+        )?;
+    }
+    Ok(())
+}
+
+/// The expert attention by the resident kernel: grid (kv heads, `blocks`).
+#[allow(clippy::too_many_arguments)]
+fn resident_attention(
+    gpu: &Gpu,
+    (qkv, n_q): (&DevBuf, usize),
+    geom: AttnGeom,
+    (kp, vp, capacity): (u64, u64, usize),
+    visible: &DevBuf,
+    scratch: &ExpertScratch,
+    out: &DevBuf,
+    (tiles, blocks): (usize, usize),
+) -> Result<()> {
+    let name = resident_kernel(geom.head_dim).expect("resident_blocks checked the head_dim");
+    let cfg = LaunchConfig {
+        grid_dim: (geom.kv_heads as u32, blocks as u32, 1),
+        block_dim: (128, 1, 1),
+        shared_mem_bytes: resident_smem_bytes(tiles, geom.head_dim) as u32,
+    };
+    let (qp, visp, pop, pmp, dp, op) = (
+        qkv.ptr,
+        visible.ptr,
+        scratch.partial_o.ptr,
+        scratch.partial_ml.ptr,
+        scratch.done.ptr,
+        out.ptr,
+    );
+    let n_q_ = n_q as i32;
+    let heads = as_i32(geom.heads, "expert_attention heads")?;
+    let kv_heads = as_i32(geom.kv_heads, "expert_attention kv_heads")?;
+    let capacity = as_i32(capacity, "expert_attention capacity")?;
+    let tiles_ = tiles as i32;
+    let early = i32::from(early_cache_reads(gpu));
+    launch!(gpu, name, cfg;
+        qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, capacity, tiles_, early)
+}
+
 /// Most dynamic shared memory of `expert_attention_qkv_f16` (its 16
 /// normalized rows): with its 44 KB of static shared memory, at most about
 /// 3000 columns (the expert's 512: 17 KB, three blocks an SM on sm_90).
@@ -697,6 +845,22 @@ fn specialized_expert_attention(geom: AttnGeom, n_q: usize) -> &'static str {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn resident_blocks_hold_their_tiles_and_the_own_keys_within_each_cards_limit() {
+        // 4 tiles at head_dim 128: 272 rows of K and of V, 136 halves each.
+        assert_eq!(resident_smem_bytes(4, 128), 2 * 272 * 136 * 2);
+        // sm_90's 227 KB a block, sm_80's 163 KB, sm_86's 99 KB.
+        assert_eq!(resident_tiles_that_fit(RESIDENT_TILES_MAX, 232_448), 6);
+        assert_eq!(resident_tiles_that_fit(RESIDENT_TILES_MAX, 166_912), 4);
+        assert_eq!(resident_tiles_that_fit(RESIDENT_TILES_MAX, 101_376), 2);
+        assert_eq!(resident_tiles_that_fit(3, 232_448), 3);
+        assert_eq!(resident_tiles_that_fit(RESIDENT_TILES_MAX, 40_000), 0);
+        // obuf ([4 warps][16][D + 4] fp32) reuses the tiles after the slices.
+        for d in [16, 32, 64, 128] {
+            assert!(4 * 16 * (d + 4) * 4 <= resident_smem_bytes(1, d));
+        }
+    }
 
     #[test]
     fn cluster_blocks_switch_parses_fit_and_two_to_eight() {
