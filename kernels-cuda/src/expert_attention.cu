@@ -311,20 +311,20 @@ __device__ __forceinline__ void store_merged(__half* __restrict__ out, int heads
 // A thread takes ITEMS (row, 4 columns) items at once, all their loads
 // issued together: ITEMS = 1 is a round trip an item (LLaMA-7B's 320 items
 // on 128 threads: three); ITEMS = 3 (merge_once, FASTSLOW_ATTN_MERGE_ONCE=1)
-// one for up to 384 items and MERGE_BATCH - 1 splits.
-template <int MERGE_BATCH, int ITEMS>
+// one for up to 384 items and MERGE_BATCH - 1 splits. THREADS: the block's.
+template <int MERGE_BATCH, int ITEMS, int THREADS = ATT_THREADS>
 __device__ __forceinline__ void merge_group(const float* __restrict__ part_o, const float* __restrict__ part_ml,
                                             __half* __restrict__ out, int n_q, int heads, int kv_heads,
                                             int head_dim, int splits, int used, int kvh) {
     const int group = heads / kv_heads, c4 = head_dim / 4, items = group * n_q * c4;
     const size_t per_split = (size_t)heads * n_q;
-    for (int x0 = threadIdx.x; x0 < items; x0 += ITEMS * ATT_THREADS) {
+    for (int x0 = threadIdx.x; x0 < items; x0 += ITEMS * THREADS) {
         int row[ITEMS], c[ITEMS];
         float m[ITEMS], l[ITEMS];
         float4 o[ITEMS];
 #pragma unroll
         for (int r = 0; r < ITEMS; ++r) {
-            const int x = min(x0 + r * ATT_THREADS, items - 1);  // past the end: a copy of the last, not stored
+            const int x = min(x0 + r * THREADS, items - 1);  // past the end: a copy of the last, not stored
             row[r] = kvh * group * n_q + x / c4;
             c[r] = (x % c4) * 4;
             m[r] = NEG_INF;
@@ -352,7 +352,7 @@ __device__ __forceinline__ void merge_group(const float* __restrict__ part_o, co
         }
 #pragma unroll
         for (int r = 0; r < ITEMS; ++r)
-            if (x0 + r * ATT_THREADS < items)
+            if (x0 + r * THREADS < items)
                 store_merged(out, heads, head_dim, row[r] / n_q, row[r] % n_q, c[r], o[r], l[r]);
     }
 }
@@ -820,19 +820,20 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS)
 
 // ---- the cache keys resident in shared memory (FASTSLOW_ATTN_RESIDENT=T) ----
 //
-// expert_attention_resident_d<D>_f16: the same op for the shapes whose head
-// group's rows fit one 16-row tile, with few splits that each hold all their
-// keys at once: grid (kv_heads, nb), block 128, nb = ceil(capacity / (T KT))
-// blocks a kv head, each with room for T tiles of KT keys (dynamic shared
-// memory: the host's resident_smem_bytes, (T KT + 16) rows of K and of V).
+// expert_attention_resident_d<D>_w<W>_f16: the same op for the shapes whose
+// head group's rows fit one 16-row tile, with few splits that each hold all
+// their keys at once: grid (kv_heads, nb), block W warps (4 or 8), nb =
+// ceil(capacity / (T KT)) blocks a kv head, each with room for T tiles of KT
+// keys (dynamic shared memory: the host's resident_smem_bytes, (T KT + 16)
+// rows of K and of V, or the warps' stash where that is larger).
 // At run time used = clamp(ceil(nv / (T KT)), 1, nb) blocks take
 // [s nv / used, (s + 1) nv / used) of the cache each (at most T KT keys), and
 // block 0 also the n_q own keys. A block copies its whole share before
 // waiting for the kernel before (as the cache splits' first tile above,
-// when early), then the queries and the own keys, and its 4 warps take the
+// when early), then the queries and the own keys, and its warps take the
 // 32-key slices of the share in turn (the own keys a 16-key slice of the
 // next warp), so that after the wait the chain is: the queries' round trip,
-// two or three slices a warp, the warps' combine. With one block a head (LLaMA-7B at
+// one to three slices a warp, the warps' combine. With one block a head (LLaMA-7B at
 // 40 frames, T = 4: 200 keys) the block stores out itself: no partials, no
 // counter, no merge, no cluster. With more, each writes its partial as a
 // cache split, and the last to count itself in `done` merges them
@@ -841,22 +842,27 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS)
 // block 0 of every head always works and waits, so the launch as a whole
 // still ends after the kernel before it, and an idle block that leaves
 // early frees its SM for the next kernel's blocks.
-template <int D>
+template <int D, int WARPS>
 __device__ __forceinline__ void resident_attention(const __half* __restrict__ qkv, const __half* __restrict__ k_cache,
                                                    const __half* __restrict__ v_cache, const int* __restrict__ visible,
                                                    float* __restrict__ part_o, float* __restrict__ part_ml,
                                                    int* __restrict__ done, __half* __restrict__ out, int n_q, int heads,
-                                                   int kv_heads, int capacity, int tiles, int early) {
+                                                   int kv_heads, int capacity, int tiles, int early,
+                                                   const BlockTrace& trace) {
     constexpr int LD = D + PAD;
     constexpr int SLICE = 32;  // keys a warp takes at once from the share
     extern __shared__ __align__(16) unsigned char resident_smem[];
-    __shared__ float mbuf[ATT_WARPS * 16], lbuf[ATT_WARPS * 16];
+    constexpr int THREADS = WARPS * 32;
+    __shared__ float mbuf[WARPS * 16], lbuf[WARPS * 16];
     __shared__ int is_last;
     const int kvh = blockIdx.x, s = blockIdx.y, nb = gridDim.y;
     const int room = tiles * KT;  // cache rows a block holds
     const int nv = min(max(*visible, 0), capacity);
     const int used = max(1, min(nb, (nv + room - 1) / room));
-    if (s >= used) return;  // idle at this length (see above)
+    if (s >= used) {  // idle at this length (see above)
+        trace.skip();
+        return;
+    }
     const int b = (int)((long long)s * nv / used), nk = (int)((long long)(s + 1) * nv / used) - b;
     __half* ks = reinterpret_cast<__half*>(resident_smem);
     __half* vs = ks + (room + 16) * LD;
@@ -866,8 +872,8 @@ __device__ __forceinline__ void resident_attention(const __half* __restrict__ qk
     // the share, so every 32-key slice below reads finite values.
     auto load_share = [&] {
         for (int t = 0; t * KT < nk; ++t)
-            load_tile<D>(ks + t * KT * LD, vs + t * KT * LD, kg + (size_t)t * KT * D, vg + (size_t)t * KT * D, D,
-                         nk - t * KT);
+            load_tile<D, THREADS>(ks + t * KT * LD, vs + t * KT * LD, kg + (size_t)t * KT * D,
+                                  vg + (size_t)t * KT * D, D, nk - t * KT);
     };
     if (early) load_share();
     ordered_kernel_entry();
@@ -880,7 +886,7 @@ __device__ __forceinline__ void resident_attention(const __half* __restrict__ qk
         constexpr int CH = D / 8;
         const __half* ko = qkv + (size_t)(heads + kvh) * D;
         const __half* vo = qkv + (size_t)(heads + kv_heads + kvh) * D;
-        for (int c = threadIdx.x; c < 16 * CH; c += ATT_THREADS) {
+        for (int c = threadIdx.x; c < 16 * CH; c += THREADS) {
             const int j = c / CH, part = (c % CH) * 8;
             const bool ok = j < n_q;
             const size_t off = ok ? (size_t)j * width + part : 0;
@@ -905,25 +911,25 @@ __device__ __forceinline__ void resident_attention(const __half* __restrict__ qk
     WarpAcc<D> acc;
     acc.init();
     const int slices = (nk + SLICE - 1) / SLICE;
-    for (int j = warp; j < slices; j += ATT_WARPS) {
+    for (int j = warp; j < slices; j += WARPS) {
         const int lim = nk - 1 - j * SLICE;  // the slice's last key of the share
         attend_slice<D, SLICE>(acc, qa, ks + j * SLICE * LD, vs + j * SLICE * LD, fa < rows ? lim : -1,
                                fb < rows ? lim : -1, qk_scale);
     }
-    if (own && warp == slices % ATT_WARPS)
+    if (own && warp == slices % WARPS)
         attend_slice<D, 16>(acc, qa, ks + room * LD, vs + room * LD, fa < rows ? n_q - 1 : -1,
                             fb < rows ? n_q - 1 : -1, qk_scale);
     __syncthreads();  // every warp is done with the tiles: obuf takes their place
     trace_phase(3);   // the slices attended
-    float* obuf = reinterpret_cast<float*>(resident_smem);  // [ATT_WARPS][16][D + 4]
+    float* obuf = reinterpret_cast<float*>(resident_smem);  // [WARPS][16][D + 4]
     stash<D>(acc, obuf + warp * 16 * (D + 4), mbuf + warp * 16, lbuf + warp * 16);
     __syncthreads();
-    for (int x = threadIdx.x; x < rows * (D / 4); x += ATT_THREADS) {
+    for (int x = threadIdx.x; x < rows * (D / 4); x += THREADS) {
         const int f = x / (D / 4), c = (x % (D / 4)) * 4;
         const int h = kvh * group + f / n_q, i = f % n_q;
         float m, l;
         float4 o;
-        combine<D, ATT_WARPS>(obuf, mbuf, lbuf, 0, f, c, m, l, o);
+        combine<D, WARPS>(obuf, mbuf, lbuf, 0, f, c, m, l, o);
         if (used == 1) {
             store_merged(out, heads, D, h, i, c, o, l);  // l >= 1: the own keys are here
             continue;
@@ -935,35 +941,42 @@ __device__ __forceinline__ void resident_attention(const __half* __restrict__ qk
     trace_phase(4);  // stored: out (one block a head) or the partial
     if (used == 1) return;
     // The used blocks' partials are cache splits 0..used-1 (the own keys are
-    // in split 0's): merge_group with splits = used = used - 1 reads exactly those.
+    // in split 0's): merge_group with splits = used = used - 1 reads exactly
+    // those, up to 4 of them and 3 items a thread in one round trip
+    // (LLaMA-7B's 320 items on 128 threads; 8 x 1 took three: 3.6 us from
+    // the partials stored to the merge's end at 100 frames on the H200).
     __threadfence();
     __syncthreads();
     if (threadIdx.x == 0) is_last = atomicAdd(done + kvh, 1) == used - 1;
     __syncthreads();
     if (!is_last) return;
     __threadfence();
-    merge_group<8, 1>(part_o, part_ml, out, n_q, heads, kv_heads, D, used - 1, used - 1, kvh);
+    merge_group<4, 3, THREADS>(part_o, part_ml, out, n_q, heads, kv_heads, D, used - 1, used - 1, kvh);
     if (threadIdx.x == 0) done[kvh] = 0;
     trace_phase(5);  // merged
 }
 
 // tiles: T, the KT-key tiles a block's shared memory holds (the host sized
 // the dynamic shared memory for them); the other arguments as
-// EXPERT_ATTENTION_PARAMS.
-#define EXPERT_ATTENTION_RESIDENT_KERNEL(DD)                                                                      \
-    extern "C" __global__ void __launch_bounds__(ATT_THREADS) expert_attention_resident_d##DD##_f16(              \
+// EXPERT_ATTENTION_PARAMS. A head_dim and a block of WW warps an entry point.
+#define EXPERT_ATTENTION_RESIDENT_KERNEL(DD, WW)                                                                  \
+    extern "C" __global__ void __launch_bounds__(WW * 32) expert_attention_resident_d##DD##_w##WW##_f16(         \
         const __half* __restrict__ qkv, const __half* __restrict__ k_cache, const __half* __restrict__ v_cache,  \
         const int* __restrict__ visible, float* __restrict__ part_o, float* __restrict__ part_ml,                \
         int* __restrict__ done, __half* __restrict__ out, int n_q, int heads, int kv_heads, int capacity,        \
         int tiles, int early) {                                                                                  \
         const BlockTrace block_trace;                                                                            \
-        resident_attention<DD>(qkv, k_cache, v_cache, visible, part_o, part_ml, done, out, n_q, heads, kv_heads, \
-                               capacity, tiles, early);                                                          \
+        resident_attention<DD, WW>(qkv, k_cache, v_cache, visible, part_o, part_ml, done, out, n_q, heads,       \
+                                   kv_heads, capacity, tiles, early, block_trace);                               \
     }
-EXPERT_ATTENTION_RESIDENT_KERNEL(16)
-EXPERT_ATTENTION_RESIDENT_KERNEL(32)
-EXPERT_ATTENTION_RESIDENT_KERNEL(64)
-EXPERT_ATTENTION_RESIDENT_KERNEL(128)
+EXPERT_ATTENTION_RESIDENT_KERNEL(16, 4)
+EXPERT_ATTENTION_RESIDENT_KERNEL(32, 4)
+EXPERT_ATTENTION_RESIDENT_KERNEL(64, 4)
+EXPERT_ATTENTION_RESIDENT_KERNEL(128, 4)
+EXPERT_ATTENTION_RESIDENT_KERNEL(16, 8)
+EXPERT_ATTENTION_RESIDENT_KERNEL(32, 8)
+EXPERT_ATTENTION_RESIDENT_KERNEL(64, 8)
+EXPERT_ATTENTION_RESIDENT_KERNEL(128, 8)
 #undef EXPERT_ATTENTION_RESIDENT_KERNEL
 
 extern "C" __global__ void __launch_bounds__(ATT_THREADS) expert_attention_f16(EXPERT_ATTENTION_PARAMS) {

@@ -280,12 +280,15 @@ pub struct Gpu {
     /// in shared memory, all copied before the wait, so that few blocks a
     /// kv head take the whole cache (one at 40 frames and 4 tiles: no
     /// merge); 0 off (`FASTSLOW_ATTN_RESIDENT=T`, 1 to 6, fewer where the
-    /// device's shared memory a block holds less; off until a card has
-    /// timed it; `ops::attention::resident_blocks`).
+    /// device's shared memory a block holds less; 4 by default on sm_90 and
+    /// newer, off before; `ops::attention::resident_blocks`).
     pub attn_resident: usize,
     /// The most tiles a resident block may hold on this device (its shared
     /// memory a block at head_dim 128; the kernels' limits are set for it).
     pub attn_resident_max: usize,
+    /// The warps of a resident block (`FASTSLOW_ATTN_RESIDENT_WARPS`, 4 or 8;
+    /// 4 by default).
+    pub attn_resident_warps: usize,
     /// The expert layer's pre-norm QKV projection inside the cluster
     /// attention's launch, its weights prefetched into L2 before the wait
     /// (`FASTSLOW_ATTN_QKV=1`, with the cluster merge; off: slower on the
@@ -484,7 +487,11 @@ impl Gpu {
         let attn_ready =
             attn_cluster && std::env::var("FASTSLOW_ATTN_READY").is_ok_and(|v| v == "1");
         let attn_cluster_blocks = ClusterBlocks::from_env()?;
-        let resident_asked = crate::ops::attention::resident_tiles_from_env()?;
+        let resident_asked = crate::ops::attention::resident_tiles_from_env(if major >= 9 {
+            crate::ops::attention::RESIDENT_TILES_DEFAULT
+        } else {
+            0
+        })?;
         let smem_optin = ctx.attribute(
             sys::CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MAX_SHARED_MEMORY_PER_BLOCK_OPTIN,
         )? as usize;
@@ -493,6 +500,7 @@ impl Gpu {
             smem_optin,
         );
         let attn_resident = resident_asked.min(attn_resident_max);
+        let attn_resident_warps = crate::ops::attention::resident_warps_from_env()?;
         if attn_resident < resident_asked {
             tracing::warn!(
                 "FASTSLOW_ATTN_RESIDENT={resident_asked}: {smem_optin} bytes of shared memory a block hold {attn_resident} tiles at head_dim 128"
@@ -622,7 +630,7 @@ impl Gpu {
             if attn_resident == 0 {
                 "off".to_string()
             } else {
-                format!("{attn_resident} tiles a block")
+                format!("{attn_resident} tiles a block of {attn_resident_warps} warps")
             },
             on_off(attn_qkv),
             on_off(attn_ready),
@@ -658,6 +666,7 @@ impl Gpu {
             attn_cluster_pdl,
             attn_resident,
             attn_resident_max,
+            attn_resident_warps,
             attn_qkv,
             attn_ready,
             attn_specialized,

@@ -107,6 +107,14 @@ struct BlockTrace {
         }
 #endif
     }
+    // No record for this block: one that leaves before its launch's block 0
+    // has stamped (an idle block of the resident expert attention) would
+    // read the launch before's index and write into that one's records.
+    __device__ __forceinline__ void skip() const {
+#ifdef FASTSLOW_TRACE_BLOCKS
+        if (threadIdx.x == 0) block_phases()[6] = 0;
+#endif
+    }
     __device__ __forceinline__ ~BlockTrace() {
 #ifdef FASTSLOW_TRACE_BLOCKS
         const unsigned long long* t = block_phases();

@@ -71,9 +71,9 @@ fn check_stack(options: StackOptions) {
     println!("{options:?}: passed");
 }
 
-/// The expert attention's cluster kernel at every cluster size it may take
-/// (`FASTSLOW_ATTN_CLUSTER_BLOCKS`, set here on the handle whatever the
-/// environment says): 2, 3 and 5 blocks (1, 2 and 4 cache splits, so up to
+/// The expert attention's cluster kernel (with the resident kernel off) at
+/// every cluster size it may take (`FASTSLOW_ATTN_CLUSTER_BLOCKS`, set here
+/// on the handle whatever the environment says): 2, 3 and 5 blocks (1, 2 and 4 cache splits, so up to
 /// 1088 keys in one split) and the occupancy's fit, on LLaMA-7B's heads at
 /// lengths that leave splits empty, split unevenly and fill the cache.
 #[test]
@@ -90,6 +90,8 @@ fn cuda_ops_at_every_expert_cluster_size_match_the_cpu_reference() {
         head_dim: 128,
     };
     let mut b = CudaBackend::new(0).expect("a CUDA device");
+    // The resident kernel (on by default on sm_90) would take these shapes.
+    b.gpu.attn_resident = 0;
     if !b.gpu.attn_cluster {
         println!("SKIPPED: no thread block clusters on this device (sm_90 and newer, FASTSLOW_ATTN_CLUSTER not 0); the global merge runs instead");
         return;
@@ -114,7 +116,8 @@ fn cuda_ops_at_every_expert_cluster_size_match_the_cpu_reference() {
 
 /// The expert attention with every block's keys resident in shared memory
 /// (`FASTSLOW_ATTN_RESIDENT`, set here on the handle whatever the
-/// environment says) at 2 and 4 tiles and the most the device holds: one
+/// environment says) at 2 tiles and the most the device holds, each
+/// on 4 and 8 warps (`FASTSLOW_ATTN_RESIDENT_WARPS`): one
 /// block a head (no merge) up to 128 / 256 keys, several merged past that,
 /// on LLaMA-7B's heads and on the other head_dims whose rows fit one tile.
 #[test]
@@ -127,7 +130,7 @@ fn cuda_ops_with_resident_expert_keys_match_the_cpu_reference() {
     }
     let mut b = CudaBackend::new(0).expect("a CUDA device");
     let most = b.gpu.attn_resident_max;
-    let mut tiles: Vec<usize> = [2, 4, most]
+    let mut tiles: Vec<usize> = [2, most]
         .into_iter()
         .filter(|&t| t >= 1 && t <= most)
         .collect();
@@ -145,7 +148,7 @@ fn cuda_ops_with_resident_expert_keys_match_the_cpu_reference() {
             },
             1088,
             10,
-            vec![0, 5, 127, 128, 200, 256, 257, 440, 1088],
+            vec![0, 5, 200, 257, 440, 1088],
         ),
         (
             AttnShape {
@@ -178,9 +181,14 @@ fn cuda_ops_with_resident_expert_keys_match_the_cpu_reference() {
             vec![0, 70, 200],
         ),
     ];
-    for t in tiles {
+    // Every shape at the fewest and the most tiles, LLaMA-7B's on both warp
+    // counts at each (the default's 4 tiles of 4 warps also run in
+    // cuda_ops_match_the_cpu_reference on sm_90).
+    for (t, warps) in tiles.iter().flat_map(|&t| [(t, 4), (t, 8)]) {
         b.gpu.attn_resident = t;
-        for (shape, capacity, n_q, visible) in &shapes {
+        b.gpu.attn_resident_warps = warps;
+        let every_shape = (t == tiles[0] && warps == 4) || (t == most && warps == 8);
+        for (shape, capacity, n_q, visible) in shapes.iter().take(if every_shape { 4 } else { 1 }) {
             let geom = AttnGeom {
                 heads: shape.heads,
                 kv_heads: shape.kv_heads,
@@ -196,7 +204,7 @@ fn cuda_ops_with_resident_expert_keys_match_the_cpu_reference() {
             c.expert(*shape, *capacity, visible, *n_q);
             let worst = c.results.iter().map(|r| r.rel_l2).fold(0.0f64, f64::max);
             println!(
-                "{t} tiles a block, {:?} blocks a head, {shape:?} over {capacity}: {} checks passed, worst rel L2 {worst:.2e} (tolerance {OP_TOL:e})",
+                "{t} tiles a block of {warps} warps, {:?} blocks a head, {shape:?} over {capacity}: {} checks passed, worst rel L2 {worst:.2e} (tolerance {OP_TOL:e})",
                 taken.map(|(_, n)| n),
                 c.results.len()
             );

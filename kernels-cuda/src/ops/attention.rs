@@ -197,6 +197,12 @@ pub fn expert_scratch(
     } else {
         0
     };
+    if let Some((tiles, blocks)) = resident_blocks(gpu, geom, n_q, capacity, splits) {
+        tracing::info!(
+            "expert attention: keys resident in shared memory, {tiles} tiles of {TILE_KEYS} a block of {} warps, {blocks} blocks a kv head at the capacity of {capacity}",
+            gpu.attn_resident_warps
+        );
+    }
     let rows = (splits + 1) * geom.heads * n_q;
     let done = gpu.alloc(4 * geom.kv_heads)?;
     gpu.memset(&done, 0)?;
@@ -539,12 +545,19 @@ const ROW_PAD: usize = 8;
 /// head_dim 128 is 217 KB of shared memory, under sm_90's 227 KB a block.
 pub const RESIDENT_TILES_MAX: usize = 6;
 
-/// `FASTSLOW_ATTN_RESIDENT`: unset or `0` off, else the tiles of 64 keys a
-/// block of `expert_attention_resident_d<D>_f16` holds (1 to
-/// [`RESIDENT_TILES_MAX`]).
-pub fn resident_tiles_from_env() -> Result<usize> {
+/// Tiles a resident block holds by default on sm_90 and newer: 256 keys, so
+/// that LLaMA-7B's expert at 40 frames (200 keys) takes one block a kv
+/// head (the H200's tick 0.990 -> 0.905 ms at 40 frames, even at 100;
+/// session 28, docs/kernels/attention.md). Off before sm_90, where no
+/// card has timed it.
+pub const RESIDENT_TILES_DEFAULT: usize = 4;
+
+/// `FASTSLOW_ATTN_RESIDENT`: `0` off, else the tiles of 64 keys a block of
+/// `expert_attention_resident_d<D>_w<W>_f16` holds (1 to
+/// [`RESIDENT_TILES_MAX`]); unset, `default`.
+pub fn resident_tiles_from_env(default: usize) -> Result<usize> {
     match std::env::var("FASTSLOW_ATTN_RESIDENT") {
-        Err(_) => Ok(0),
+        Err(_) => Ok(default),
         Ok(v) => v
             .parse::<usize>()
             .ok()
@@ -557,34 +570,60 @@ pub fn resident_tiles_from_env() -> Result<usize> {
     }
 }
 
-/// Dynamic shared memory of `expert_attention_resident_d<D>_f16` holding
-/// `tiles` tiles: the block's share of the cache and 16 rows of own keys,
-/// of K and of V, each row `head_dim + 8` halves (expert_attention.cu).
-pub fn resident_smem_bytes(tiles: usize, head_dim: usize) -> usize {
-    2 * (tiles * TILE_KEYS + 16) * (head_dim + ROW_PAD) * 2
+/// Dynamic shared memory of `expert_attention_resident_d<D>_w<W>_f16`
+/// holding `tiles` tiles on `warps` warps: the block's share of the cache
+/// and 16 rows of own keys, of K and of V, each row `head_dim + 8` halves,
+/// or, where larger, the warps' stash that reuses them after the slices
+/// (`[warps][16][head_dim + 4]` fp32; expert_attention.cu).
+pub fn resident_smem_bytes(tiles: usize, head_dim: usize, warps: usize) -> usize {
+    let tiles_bytes = 2 * (tiles * TILE_KEYS + 16) * (head_dim + ROW_PAD) * 2;
+    tiles_bytes.max(warps * 16 * (head_dim + 4) * 4)
 }
 
-/// The resident kernels, by head_dim (the four `AttnGeom::check` admits).
-const RESIDENT_KERNELS: [(usize, &str); 4] = [
-    (16, "expert_attention_resident_d16_f16"),
-    (32, "expert_attention_resident_d32_f16"),
-    (64, "expert_attention_resident_d64_f16"),
-    (128, "expert_attention_resident_d128_f16"),
+/// The warps a resident block may have.
+pub const RESIDENT_WARPS: [usize; 2] = [4, 8];
+
+/// `FASTSLOW_ATTN_RESIDENT_WARPS`: the warps of a resident block, 4 or 8
+/// (unset: 4).
+pub fn resident_warps_from_env() -> Result<usize> {
+    match std::env::var("FASTSLOW_ATTN_RESIDENT_WARPS") {
+        Err(_) => Ok(4),
+        Ok(v) => v
+            .parse::<usize>()
+            .ok()
+            .filter(|w| RESIDENT_WARPS.contains(w))
+            .ok_or_else(|| {
+                CudaError::Shape(format!("FASTSLOW_ATTN_RESIDENT_WARPS={v}: expected 4 or 8"))
+            }),
+    }
+}
+
+/// The resident kernels, by (head_dim, warps): the four head_dims
+/// `AttnGeom::check` admits, each on 4 and on 8 warps.
+const RESIDENT_KERNELS: [(usize, usize, &str); 8] = [
+    (16, 4, "expert_attention_resident_d16_w4_f16"),
+    (32, 4, "expert_attention_resident_d32_w4_f16"),
+    (64, 4, "expert_attention_resident_d64_w4_f16"),
+    (128, 4, "expert_attention_resident_d128_w4_f16"),
+    (16, 8, "expert_attention_resident_d16_w8_f16"),
+    (32, 8, "expert_attention_resident_d32_w8_f16"),
+    (64, 8, "expert_attention_resident_d64_w8_f16"),
+    (128, 8, "expert_attention_resident_d128_w8_f16"),
 ];
 
-fn resident_kernel(head_dim: usize) -> Option<&'static str> {
+fn resident_kernel(head_dim: usize, warps: usize) -> Option<&'static str> {
     RESIDENT_KERNELS
         .iter()
-        .find(|(d, _)| *d == head_dim)
-        .map(|(_, name)| *name)
+        .find(|(d, w, _)| *d == head_dim && *w == warps)
+        .map(|(_, _, name)| *name)
 }
 
 /// The most tiles at or under `tiles` whose resident block fits the
-/// device's `smem_optin` bytes a block at head_dim 128 (0: none).
+/// device's `smem_optin` bytes a block at head_dim 128 on 8 warps (0: none).
 pub fn resident_tiles_that_fit(tiles: usize, smem_optin: usize) -> usize {
     (1..=tiles)
         .rev()
-        .find(|&t| resident_smem_bytes(t, 128) <= smem_optin)
+        .find(|&t| resident_smem_bytes(t, 128, 8) <= smem_optin)
         .unwrap_or(0)
 }
 
@@ -604,7 +643,7 @@ pub fn resident_blocks(
     let tiles = gpu.attn_resident.min(gpu.attn_resident_max);
     if tiles == 0
         || n_q * (geom.heads / geom.kv_heads) > 16
-        || resident_kernel(geom.head_dim).is_none()
+        || resident_kernel(geom.head_dim, gpu.attn_resident_warps).is_none()
     {
         return None;
     }
@@ -617,10 +656,10 @@ pub fn resident_blocks(
 /// setting up to it launches.
 pub(crate) fn allow_resident_shared_memory(gpu: &Gpu) -> Result<()> {
     gpu.ctx.bind_to_thread()?;
-    for (head_dim, name) in RESIDENT_KERNELS {
+    for (head_dim, warps, name) in RESIDENT_KERNELS {
         gpu.func(name)?.set_attribute(
             cudarc::driver::sys::CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES,
-            resident_smem_bytes(gpu.attn_resident_max, head_dim) as i32,
+            resident_smem_bytes(gpu.attn_resident_max.max(1), head_dim, warps) as i32,
         )?;
     }
     Ok(())
@@ -638,11 +677,12 @@ fn resident_attention(
     out: &DevBuf,
     (tiles, blocks): (usize, usize),
 ) -> Result<()> {
-    let name = resident_kernel(geom.head_dim).expect("resident_blocks checked the head_dim");
+    let warps = gpu.attn_resident_warps;
+    let name = resident_kernel(geom.head_dim, warps).expect("resident_blocks checked the shape");
     let cfg = LaunchConfig {
         grid_dim: (geom.kv_heads as u32, blocks as u32, 1),
-        block_dim: (128, 1, 1),
-        shared_mem_bytes: resident_smem_bytes(tiles, geom.head_dim) as u32,
+        block_dim: (32 * warps as u32, 1, 1),
+        shared_mem_bytes: resident_smem_bytes(tiles, geom.head_dim, warps) as u32,
     };
     let (qp, visp, pop, pmp, dp, op) = (
         qkv.ptr,
@@ -849,16 +889,21 @@ mod tests {
     #[test]
     fn resident_blocks_hold_their_tiles_and_the_own_keys_within_each_cards_limit() {
         // 4 tiles at head_dim 128: 272 rows of K and of V, 136 halves each.
-        assert_eq!(resident_smem_bytes(4, 128), 2 * 272 * 136 * 2);
+        assert_eq!(resident_smem_bytes(4, 128, 4), 2 * 272 * 136 * 2);
+        assert_eq!(resident_smem_bytes(4, 128, 8), 2 * 272 * 136 * 2);
+        // One tile on 8 warps: the stash is the larger.
+        assert_eq!(resident_smem_bytes(1, 128, 8), 8 * 16 * 132 * 4);
         // sm_90's 227 KB a block, sm_80's 163 KB, sm_86's 99 KB.
         assert_eq!(resident_tiles_that_fit(RESIDENT_TILES_MAX, 232_448), 6);
         assert_eq!(resident_tiles_that_fit(RESIDENT_TILES_MAX, 166_912), 4);
         assert_eq!(resident_tiles_that_fit(RESIDENT_TILES_MAX, 101_376), 2);
         assert_eq!(resident_tiles_that_fit(3, 232_448), 3);
         assert_eq!(resident_tiles_that_fit(RESIDENT_TILES_MAX, 40_000), 0);
-        // obuf ([4 warps][16][D + 4] fp32) reuses the tiles after the slices.
         for d in [16, 32, 64, 128] {
-            assert!(4 * 16 * (d + 4) * 4 <= resident_smem_bytes(1, d));
+            for w in RESIDENT_WARPS {
+                assert!(w * 16 * (d + 4) * 4 <= resident_smem_bytes(1, d, w));
+                assert!(resident_kernel(d, w).is_some());
+            }
         }
     }
 
