@@ -288,22 +288,6 @@ pub fn expert_attention(
         (qkv, out),
         "expert_attention",
     )?;
-    // FASTSLOW_ATTN_RESIDENT: few blocks a head, each with all its keys in
-    // shared memory (readiness counters only with the cluster kernel).
-    if ready.is_none() {
-        if let Some(shape) = resident_blocks(gpu, geom, n_q, kv.capacity, scratch.max_splits) {
-            return resident_attention(
-                gpu,
-                (qkv, n_q),
-                geom,
-                (kp, vp, kv.capacity),
-                visible,
-                scratch,
-                out,
-                shape,
-            );
-        }
-    }
     // FASTSLOW_ATTN_CLUSTER: a kv head's blocks as one cluster (at most
     // CLUSTER_MAX: the cache splits and the own keys), the head group's rows
     // one 16-row tile.
@@ -331,9 +315,27 @@ pub fn expert_attention(
     let kv_heads = as_i32(geom.kv_heads, "expert_attention kv_heads")?;
     let head_dim = geom.head_dim as i32;
     let capacity = as_i32(kv.capacity, "expert_attention capacity")?;
+    let early = i32::from(early_cache_reads(gpu));
+    // FASTSLOW_ATTN_RESIDENT: few blocks a head, each with all its keys in
+    // shared memory (readiness counters only with the cluster kernel).
+    if let (None, Some((tiles, blocks))) = (
+        ready,
+        resident_blocks(gpu, geom, n_q, kv.capacity, scratch.max_splits),
+    ) {
+        let warps = gpu.attn_resident_warps;
+        let name =
+            resident_kernel(geom.head_dim, warps).expect("resident_blocks checked the shape");
+        let cfg = LaunchConfig {
+            grid_dim: (geom.kv_heads as u32, blocks as u32, 1),
+            block_dim: (32 * warps as u32, 1, 1),
+            shared_mem_bytes: resident_smem_bytes(tiles, geom.head_dim, warps) as u32,
+        };
+        let tiles_ = tiles as i32;
+        return launch!(gpu, name, cfg;
+            qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, capacity, tiles_, early);
+    }
     let splits_ = as_i32(splits, "expert_attention splits")?;
     let min_split = as_i32(gpu.attn_min_split, "expert_attention min_split")?;
-    let early = i32::from(early_cache_reads(gpu));
     let merge_batch: i32 = if gpu.attn_merge16 { 16 } else { 8 };
     let merge_once = i32::from(gpu.attn_merge_once);
     if cluster {
@@ -663,43 +665,6 @@ pub(crate) fn allow_resident_shared_memory(gpu: &Gpu) -> Result<()> {
         )?;
     }
     Ok(())
-}
-
-/// The expert attention by the resident kernel: grid (kv heads, `blocks`).
-#[allow(clippy::too_many_arguments)]
-fn resident_attention(
-    gpu: &Gpu,
-    (qkv, n_q): (&DevBuf, usize),
-    geom: AttnGeom,
-    (kp, vp, capacity): (u64, u64, usize),
-    visible: &DevBuf,
-    scratch: &ExpertScratch,
-    out: &DevBuf,
-    (tiles, blocks): (usize, usize),
-) -> Result<()> {
-    let warps = gpu.attn_resident_warps;
-    let name = resident_kernel(geom.head_dim, warps).expect("resident_blocks checked the shape");
-    let cfg = LaunchConfig {
-        grid_dim: (geom.kv_heads as u32, blocks as u32, 1),
-        block_dim: (32 * warps as u32, 1, 1),
-        shared_mem_bytes: resident_smem_bytes(tiles, geom.head_dim, warps) as u32,
-    };
-    let (qp, visp, pop, pmp, dp, op) = (
-        qkv.ptr,
-        visible.ptr,
-        scratch.partial_o.ptr,
-        scratch.partial_ml.ptr,
-        scratch.done.ptr,
-        out.ptr,
-    );
-    let n_q_ = n_q as i32;
-    let heads = as_i32(geom.heads, "expert_attention heads")?;
-    let kv_heads = as_i32(geom.kv_heads, "expert_attention kv_heads")?;
-    let capacity = as_i32(capacity, "expert_attention capacity")?;
-    let tiles_ = tiles as i32;
-    let early = i32::from(early_cache_reads(gpu));
-    launch!(gpu, name, cfg;
-        qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, capacity, tiles_, early)
 }
 
 /// Most dynamic shared memory of `expert_attention_qkv_f16` (its 16
