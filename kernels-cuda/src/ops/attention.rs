@@ -642,10 +642,28 @@ pub fn resident_blocks(
     capacity: usize,
     max_splits: usize,
 ) -> Option<(usize, usize)> {
-    let tiles = gpu.attn_resident.min(gpu.attn_resident_max);
+    resident_shape(
+        gpu.attn_resident.min(gpu.attn_resident_max),
+        gpu.attn_resident_warps,
+        geom,
+        n_q,
+        capacity,
+        max_splits,
+    )
+}
+
+/// [`resident_blocks`] for `tiles` tiles a block of `warps` warps.
+fn resident_shape(
+    tiles: usize,
+    warps: usize,
+    geom: AttnGeom,
+    n_q: usize,
+    capacity: usize,
+    max_splits: usize,
+) -> Option<(usize, usize)> {
     if tiles == 0
         || n_q * (geom.heads / geom.kv_heads) > 16
-        || resident_kernel(geom.head_dim, gpu.attn_resident_warps).is_none()
+        || resident_kernel(geom.head_dim, warps).is_none()
     {
         return None;
     }
@@ -870,6 +888,41 @@ mod tests {
                 assert!(resident_kernel(d, w).is_some());
             }
         }
+    }
+
+    #[test]
+    fn resident_attention_takes_the_one_tile_shapes_whose_blocks_fit_the_scratch() {
+        let llama = AttnGeom {
+            heads: 32,
+            kv_heads: 32,
+            head_dim: 128,
+        };
+        // The agent's default cache (256 positions) and 40 frames of the
+        // bench: one block a head; the bench's 100-frame cache (448): two.
+        let splits = expert_splits(132, 32, 256);
+        assert_eq!(resident_shape(4, 4, llama, 10, 256, splits), Some((4, 1)));
+        assert_eq!(
+            resident_shape(4, 4, llama, 10, 448, expert_splits(132, 32, 448)),
+            Some((4, 2))
+        );
+        // Full capacity: 5 blocks at 4 tiles, 9 at 2, but 17 at 1 do not
+        // fit the scratch's 9 splits and the own keys.
+        let full = expert_splits(132, 32, 1088);
+        assert_eq!(full, 9);
+        assert_eq!(resident_shape(4, 8, llama, 10, 1088, full), Some((4, 5)));
+        assert_eq!(resident_shape(2, 4, llama, 10, 1088, full), Some((2, 9)));
+        assert_eq!(resident_shape(1, 4, llama, 10, 1088, full), None);
+        // Off; rows past one 16-row tile (a grouped-head expert of 10
+        // queries); an unknown warp count.
+        assert_eq!(resident_shape(0, 4, llama, 10, 256, splits), None);
+        let grouped = AttnGeom {
+            heads: 32,
+            kv_heads: 8,
+            head_dim: 64,
+        };
+        assert_eq!(resident_shape(4, 4, grouped, 10, 256, splits), None);
+        assert_eq!(resident_shape(4, 4, grouped, 4, 256, splits), Some((4, 1)));
+        assert_eq!(resident_shape(4, 6, llama, 10, 256, splits), None);
     }
 
     #[test]
