@@ -103,14 +103,14 @@ struct WarpAcc {
 };
 
 // Copies `valid` key and value rows (row stride `stride` fp16) into the
-// shared tile (KT rows of D + PAD), zero-filling rows valid..KT-1, on a
+// shared tile (ROWS rows of D + PAD), zero-filling rows valid..ROWS-1, on a
 // block of THREADS threads.
-template <int D, int THREADS = ATT_THREADS>
+template <int D, int THREADS = ATT_THREADS, int ROWS = KT>
 __device__ __forceinline__ void load_tile(__half* ks, __half* vs, const __half* kg, const __half* vg,
                                           size_t stride, int valid) {
     constexpr int CH = D / 8;  // 16-byte chunks per row
 #pragma unroll
-    for (int c = threadIdx.x; c < KT * CH; c += THREADS) {
+    for (int c = threadIdx.x; c < ROWS * CH; c += THREADS) {
         const int j = c / CH, part = (c % CH) * 8;
         const bool ok = j < valid;
         const size_t off = ok ? (size_t)j * stride + part : 0;

@@ -151,6 +151,16 @@ __device__ __forceinline__ void cluster_push(float* own, int f, int c4i, int c4,
             st_cluster2(cluster_addr(own + PUSH_ML + (k * 16 + f) * 2, q), make_float2(m, l));
 }
 
+// Split s's partial of (head h, query i) at columns c..c+3 (the layout of
+// part_o / part_ml above); (m, l) with the first columns.
+__device__ __forceinline__ void store_partial(float* __restrict__ part_o, float* __restrict__ part_ml, int s,
+                                              int heads, int n_q, int head_dim, int h, int i, int c, float4 o,
+                                              float m, float l) {
+    const size_t p = ((size_t)s * heads + h) * n_q + i;
+    *reinterpret_cast<float4*>(part_o + p * head_dim + c) = o;
+    if (c == 0) *reinterpret_cast<float2*>(part_ml + p * 2) = make_float2(m, l);
+}
+
 // `entry`: the block's step past the kernel before (ordered_kernel_entry, or
 // the fused QKV projection's, which waits first): run once, right after the
 // early tile's copies are issued when early_reads, else by the caller before.
@@ -252,10 +262,7 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
                 if (c == 0) *reinterpret_cast<float2*>(own_part + 16 * D + f * 2) = make_float2(m, l);
                 continue;
             }
-            const int h = kvh * group + f / n_q, i = f % n_q;
-            const size_t p = ((size_t)s * heads + h) * n_q + i;
-            *reinterpret_cast<float4*>(part_o + p * D + c) = o;
-            if (c == 0) *reinterpret_cast<float2*>(part_ml + p * 2) = make_float2(m, l);
+            store_partial(part_o, part_ml, s, heads, n_q, D, kvh * group + f / n_q, f % n_q, c, o, m, l);
         }
         __syncthreads();  // the next tile group reuses the shared memory
     }
@@ -881,19 +888,10 @@ __device__ __forceinline__ void resident_attention(const __half* __restrict__ qk
 
     const size_t width = (size_t)(heads + 2 * kv_heads) * D;
     const bool own = s == 0;
-    if (own) {
-        // The own keys and values (rows n_q..15 zero-filled) after the share.
-        constexpr int CH = D / 8;
-        const __half* ko = qkv + (size_t)(heads + kvh) * D;
-        const __half* vo = qkv + (size_t)(heads + kv_heads + kvh) * D;
-        for (int c = threadIdx.x; c < 16 * CH; c += THREADS) {
-            const int j = c / CH, part = (c % CH) * 8;
-            const bool ok = j < n_q;
-            const size_t off = ok ? (size_t)j * width + part : 0;
-            cp_async16(ks + (room + j) * LD + part, ko + off, ok);
-            cp_async16(vs + (room + j) * LD + part, vo + off, ok);
-        }
-    }
+    // The own keys and values after the share (rows n_q..15 zero-filled).
+    if (own)
+        load_tile<D, THREADS, 16>(ks + room * LD, vs + room * LD, qkv + (size_t)(heads + kvh) * D,
+                                  qkv + (size_t)(heads + kv_heads + kvh) * D, width, n_q);
     const Lane ln;
     const int warp = threadIdx.x >> 5;
     const int group = heads / kv_heads, rows = n_q * group;
@@ -934,9 +932,7 @@ __device__ __forceinline__ void resident_attention(const __half* __restrict__ qk
             store_merged(out, heads, D, h, i, c, o, l);  // l >= 1: the own keys are here
             continue;
         }
-        const size_t p = ((size_t)s * heads + h) * n_q + i;
-        *reinterpret_cast<float4*>(part_o + p * D + c) = o;
-        if (c == 0) *reinterpret_cast<float2*>(part_ml + p * 2) = make_float2(m, l);
+        store_partial(part_o, part_ml, s, heads, n_q, D, h, i, c, o, m, l);
     }
     trace_phase(4);  // stored: out (one block a head) or the partial
     if (used == 1) return;

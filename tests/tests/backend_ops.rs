@@ -188,7 +188,11 @@ fn cuda_ops_with_resident_expert_keys_match_the_cpu_reference() {
         b.gpu.attn_resident = t;
         b.gpu.attn_resident_warps = warps;
         let every_shape = (t == tiles[0] && warps == 4) || (t == most && warps == 8);
-        for (shape, capacity, n_q, visible) in shapes.iter().take(if every_shape { 4 } else { 1 }) {
+        for (shape, capacity, n_q, visible) in
+            shapes
+                .iter()
+                .take(if every_shape { shapes.len() } else { 1 })
+        {
             let geom = AttnGeom {
                 heads: shape.heads,
                 kv_heads: shape.kv_heads,

@@ -558,17 +558,31 @@ pub const RESIDENT_TILES_DEFAULT: usize = 4;
 /// `expert_attention_resident_d<D>_w<W>_f16` holds (1 to
 /// [`RESIDENT_TILES_MAX`]); unset, `default`.
 pub fn resident_tiles_from_env(default: usize) -> Result<usize> {
-    match std::env::var("FASTSLOW_ATTN_RESIDENT") {
+    env_count(
+        "FASTSLOW_ATTN_RESIDENT",
+        default,
+        |t| t <= RESIDENT_TILES_MAX,
+        &format!(
+            "0 (off) or the tiles of {TILE_KEYS} keys a block holds, 1 to {RESIDENT_TILES_MAX}"
+        ),
+    )
+}
+
+/// The count in `var`, `default` where unset; an error naming `expected`
+/// where it is not a count that `accept` takes.
+fn env_count(
+    var: &str,
+    default: usize,
+    accept: impl Fn(usize) -> bool,
+    expected: &str,
+) -> Result<usize> {
+    match std::env::var(var) {
         Err(_) => Ok(default),
         Ok(v) => v
             .parse::<usize>()
             .ok()
-            .filter(|&t| t <= RESIDENT_TILES_MAX)
-            .ok_or_else(|| {
-                CudaError::Shape(format!(
-                    "FASTSLOW_ATTN_RESIDENT={v}: expected 0 (off) or the tiles of {TILE_KEYS} keys a block holds, 1 to {RESIDENT_TILES_MAX}"
-                ))
-            }),
+            .filter(|&n| accept(n))
+            .ok_or_else(|| CudaError::Shape(format!("{var}={v}: expected {expected}"))),
     }
 }
 
@@ -588,16 +602,12 @@ pub const RESIDENT_WARPS: [usize; 2] = [4, 8];
 /// `FASTSLOW_ATTN_RESIDENT_WARPS`: the warps of a resident block, 4 or 8
 /// (unset: 4).
 pub fn resident_warps_from_env() -> Result<usize> {
-    match std::env::var("FASTSLOW_ATTN_RESIDENT_WARPS") {
-        Err(_) => Ok(4),
-        Ok(v) => v
-            .parse::<usize>()
-            .ok()
-            .filter(|w| RESIDENT_WARPS.contains(w))
-            .ok_or_else(|| {
-                CudaError::Shape(format!("FASTSLOW_ATTN_RESIDENT_WARPS={v}: expected 4 or 8"))
-            }),
-    }
+    env_count(
+        "FASTSLOW_ATTN_RESIDENT_WARPS",
+        4,
+        |w| RESIDENT_WARPS.contains(&w),
+        "4 or 8",
+    )
 }
 
 /// The resident kernels, by (head_dim, warps): the four head_dims
