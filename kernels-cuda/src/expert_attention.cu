@@ -494,13 +494,14 @@ __device__ __forceinline__ void expert_attention(const __half* __restrict__ qkv,
 // `source.ml(k, f, local)` and `source.v(k, f, c, local)`, k < used the
 // used cache splits, k = used the own keys (the fold's order: the same sums
 // whatever the source).
-template <class Source>
+// THREADS: the block's.
+template <int THREADS = ATT_THREADS, class Source>
 __device__ __forceinline__ void merge_share(__half* __restrict__ out, int n_q, int heads, int kv_heads, int head_dim,
                                             int splits, int used, Source&& source) {
     constexpr int CM = 8;  // most blocks a cluster: the used splits and the own keys
     const int group = heads / kv_heads, rows = n_q * group, c4 = head_dim / 4, items = rows * c4;
     const int kvh = blockIdx.y, nb = splits + 1, r = blockIdx.x, first = r * items / nb;
-    for (int x = first + threadIdx.x; x < (r + 1) * items / nb; x += ATT_THREADS) {
+    for (int x = first + threadIdx.x; x < (r + 1) * items / nb; x += THREADS) {
         const int f = x / c4, c = (x % c4) * 4;
         float2 ml[CM];
         float4 v[CM];
@@ -826,6 +827,27 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS)
 }
 
 // ---- the cache keys resident in shared memory (FASTSLOW_ATTN_RESIDENT=T) ----
+
+// A resident cluster's merge (grid (nb, kv_heads), after the barrier that
+// follows the partials): block r of the nb folds its share of the items from
+// the kept partials (`own`) of the used blocks 0..used-1 (ld.shared::cluster; the own keys
+// are in block 0's), in block order.
+template <int THREADS>
+__device__ __forceinline__ void resident_cluster_merge(const float* own, __half* __restrict__ out, int n_q,
+                                                       int heads, int kv_heads, int head_dim, int nb, int used) {
+    struct Remote {
+        const float* own;
+        int head_dim;
+        __device__ float2 ml(int k, int f, int) const {
+            return ld_cluster2(cluster_addr(own + 16 * head_dim + f * 2, k));
+        }
+        __device__ float4 v(int k, int f, int c, int) const {
+            return ld_cluster4(cluster_addr(own + f * head_dim + c, k));
+        }
+    };
+    // merge_share's sources k <= used - 1 are the blocks k, its splits nb - 1.
+    merge_share<THREADS>(out, n_q, heads, kv_heads, head_dim, nb - 1, used - 1, Remote{own, head_dim});
+}
 //
 // expert_attention_resident_d<D>_w<W>_f16: the same op for the shapes whose
 // head group's rows fit one 16-row tile, with few splits that each hold all
@@ -844,17 +866,26 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS)
 // 40 frames, T = 4: 200 keys) the block stores out itself: no partials, no
 // counter, no merge, no cluster. With more, each writes its partial as a
 // cache split, and the last to count itself in `done` merges them
-// (merge_group) as the global path does.
-// Blocks s >= used have nothing to do and return at once, before the wait:
-// block 0 of every head always works and waits, so the launch as a whole
-// still ends after the kernel before it, and an idle block that leaves
-// early frees its SM for the next kernel's blocks.
+// (merge_group) as the global path does; or, with `cluster`
+// (FASTSLOW_ATTN_RESIDENT_CLUSTER=1: grid (nb, kv_heads), a kv head's nb
+// blocks one cluster), each keeps its partial in its own shared memory
+// (`kept`, after the warps' stash, laid out as the cluster kernel's `own`), the cluster meets
+// at a barrier, every block folds its share of the items from the used
+// blocks' memory (merge_share, ld.shared::cluster) and stores out, and a
+// second barrier keeps each block's memory alive until all have read it: no
+// partials through L2, no fence, no counter, no last block.
+// Blocks s >= used have nothing to do and return at once, before the wait
+// (with `cluster` only where used == 1, when no block of the cluster meets
+// the others; else they take part in both barriers and their share of the
+// merge): block 0 of every head always works and waits, so the launch as a
+// whole still ends after the kernel before it, and an idle block that
+// leaves early frees its SM for the next kernel's blocks.
 template <int D, int WARPS>
 __device__ __forceinline__ void resident_attention(const __half* __restrict__ qkv, const __half* __restrict__ k_cache,
                                                    const __half* __restrict__ v_cache, const int* __restrict__ visible,
                                                    float* __restrict__ part_o, float* __restrict__ part_ml,
                                                    int* __restrict__ done, __half* __restrict__ out, int n_q, int heads,
-                                                   int kv_heads, int capacity, int tiles, int early,
+                                                   int kv_heads, int capacity, int tiles, int early, int cluster,
                                                    const BlockTrace& trace) {
     constexpr int LD = D + PAD;
     constexpr int SLICE = 32;  // keys a warp takes at once from the share
@@ -862,12 +893,19 @@ __device__ __forceinline__ void resident_attention(const __half* __restrict__ qk
     constexpr int THREADS = WARPS * 32;
     __shared__ float mbuf[WARPS * 16], lbuf[WARPS * 16];
     __shared__ int is_last;
-    const int kvh = blockIdx.x, s = blockIdx.y, nb = gridDim.y;
+    const int kvh = cluster ? blockIdx.y : blockIdx.x, s = cluster ? blockIdx.x : blockIdx.y;
+    const int nb = cluster ? gridDim.x : gridDim.y;
     const int room = tiles * KT;  // cache rows a block holds
     const int nv = min(max(*visible, 0), capacity);
     const int used = max(1, min(nb, (nv + room - 1) / room));
-    if (s >= used) {  // idle at this length (see above)
+    // The partial a cluster's block keeps for the others: [16][D] o, then [16] (m, l).
+    float* kept = reinterpret_cast<float*>(resident_smem) + WARPS * 16 * (D + 4);
+    if (s >= used) {  // idle at this length (see above); no record (its launch may not have stamped)
         trace.skip();
+        if (!cluster || used == 1) return;
+        cluster_barrier();  // the used blocks' partials in their `kept`
+        resident_cluster_merge<THREADS>(kept, out, n_q, heads, kv_heads, D, nb, used);
+        cluster_barrier();  // every block's `kept` read
         return;
     }
     const int b = (int)((long long)s * nv / used), nk = (int)((long long)(s + 1) * nv / used) - b;
@@ -932,10 +970,22 @@ __device__ __forceinline__ void resident_attention(const __half* __restrict__ qk
             store_merged(out, heads, D, h, i, c, o, l);  // l >= 1: the own keys are here
             continue;
         }
+        if (cluster) {
+            *reinterpret_cast<float4*>(kept + f * D + c) = o;
+            if (c == 0) *reinterpret_cast<float2*>(kept + 16 * D + f * 2) = make_float2(m, l);
+            continue;
+        }
         store_partial(part_o, part_ml, s, heads, n_q, D, h, i, c, o, m, l);
     }
     trace_phase(4);  // stored: out (one block a head) or the partial
     if (used == 1) return;
+    if (cluster) {
+        cluster_barrier();  // the used blocks' partials in their `kept`
+        resident_cluster_merge<THREADS>(kept, out, n_q, heads, kv_heads, D, nb, used);
+        trace_phase(5);  // this block's share merged and stored
+        cluster_barrier();  // every block's `kept` read
+        return;
+    }
     // The used blocks' partials are cache splits 0..used-1 (the own keys are
     // in split 0's): merge_group with splits = used = used - 1 reads exactly
     // those, up to 4 of them and 3 items a thread in one round trip
@@ -960,10 +1010,10 @@ __device__ __forceinline__ void resident_attention(const __half* __restrict__ qk
         const __half* __restrict__ qkv, const __half* __restrict__ k_cache, const __half* __restrict__ v_cache,  \
         const int* __restrict__ visible, float* __restrict__ part_o, float* __restrict__ part_ml,                \
         int* __restrict__ done, __half* __restrict__ out, int n_q, int heads, int kv_heads, int capacity,        \
-        int tiles, int early) {                                                                                  \
+        int tiles, int early, int cluster) {                                                                     \
         const BlockTrace block_trace;                                                                            \
         resident_attention<DD, WW>(qkv, k_cache, v_cache, visible, part_o, part_ml, done, out, n_q, heads,       \
-                                   kv_heads, capacity, tiles, early, block_trace);                               \
+                                   kv_heads, capacity, tiles, early, cluster, block_trace);                      \
     }
 EXPERT_ATTENTION_RESIDENT_KERNEL(16, 4)
 EXPERT_ATTENTION_RESIDENT_KERNEL(32, 4)

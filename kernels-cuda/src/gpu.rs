@@ -289,6 +289,12 @@ pub struct Gpu {
     /// The warps of a resident block (`FASTSLOW_ATTN_RESIDENT_WARPS`, 4 or 8;
     /// 4 by default).
     pub attn_resident_warps: usize,
+    /// Where a resident launch has 2 to 8 blocks a kv head (LLaMA-7B's 100
+    /// frames at 4 tiles: two), they run as one cluster and merge their
+    /// partials through shared memory instead of through L2 and a last
+    /// block (`FASTSLOW_ATTN_RESIDENT_CLUSTER=1`, sm_90 and newer; off:
+    /// not yet on a card; `ops::attention::resident_clusters`).
+    pub attn_resident_cluster: bool,
     /// The expert layer's pre-norm QKV projection inside the cluster
     /// attention's launch, its weights prefetched into L2 before the wait
     /// (`FASTSLOW_ATTN_QKV=1`, with the cluster merge; off: slower on the
@@ -501,6 +507,8 @@ impl Gpu {
         );
         let attn_resident = resident_asked.min(attn_resident_max);
         let attn_resident_warps = crate::ops::attention::resident_warps_from_env()?;
+        let attn_resident_cluster =
+            major >= 9 && std::env::var("FASTSLOW_ATTN_RESIDENT_CLUSTER").is_ok_and(|v| v == "1");
         if attn_resident < resident_asked {
             tracing::warn!(
                 "FASTSLOW_ATTN_RESIDENT={resident_asked}: {smem_optin} bytes of shared memory a block hold {attn_resident} tiles at head_dim 128"
@@ -606,7 +614,7 @@ impl Gpu {
         let profile = std::env::var("FASTSLOW_CUDA_PROFILE").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads below {self_norm_max_cols} columns, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), the skinny projections' next kernel scheduled before their wait {}, L2 prefetches at evict-last priority {}, the skinny projections' first weights loaded before their wait {} ({} of a 32-row block's 4 k-steps), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {} of {} blocks (launched early {}), its partials pushed to the merging blocks {}), its keys resident in shared memory {}, the QKV projection inside it {}, started by readiness counters {}, an entry point a shape {}, registers for {attn_min_blocks} cluster blocks an SM; at most {skinny_small_warps} warps a skinny 8-row block; per-kernel profile {}, in-graph trace {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads below {self_norm_max_cols} columns, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), the skinny projections' next kernel scheduled before their wait {}, L2 prefetches at evict-last priority {}, the skinny projections' first weights loaded before their wait {} ({} of a 32-row block's 4 k-steps), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {} of {} blocks (launched early {}), its partials pushed to the merging blocks {}), its keys resident in shared memory {} (merged through a cluster {}), the QKV projection inside it {}, started by readiness counters {}, an entry point a shape {}, registers for {attn_min_blocks} cluster blocks an SM; at most {skinny_small_warps} warps a skinny 8-row block; per-kernel profile {}, in-graph trace {}",
             funcs.len(),
             on_off(pdl),
             on_off(tc_waves),
@@ -632,6 +640,7 @@ impl Gpu {
             } else {
                 format!("{attn_resident} tiles a block of {attn_resident_warps} warps")
             },
+            on_off(attn_resident_cluster),
             on_off(attn_qkv),
             on_off(attn_ready),
             on_off(attn_specialized),
@@ -667,6 +676,7 @@ impl Gpu {
             attn_resident,
             attn_resident_max,
             attn_resident_warps,
+            attn_resident_cluster,
             attn_qkv,
             attn_ready,
             attn_specialized,

@@ -183,10 +183,25 @@ fn cuda_ops_with_resident_expert_keys_match_the_cpu_reference() {
     ];
     // Every shape at the fewest and the most tiles, LLaMA-7B's on both warp
     // counts at each (the default's 4 tiles of 4 warps also run in
-    // cuda_ops_match_the_cpu_reference on sm_90).
-    for (t, warps) in tiles.iter().flat_map(|&t| [(t, 4), (t, 8)]) {
+    // cuda_ops_match_the_cpu_reference on sm_90); on sm_90 and newer each
+    // again with the blocks of a head as one cluster
+    // (FASTSLOW_ATTN_RESIDENT_CLUSTER: where 2 to 8 blocks a head).
+    let sm90 = b
+        .gpu
+        .arch
+        .trim_start_matches("sm_")
+        .parse::<u32>()
+        .unwrap_or(0)
+        >= 90;
+    let cluster_runs: &[bool] = if sm90 { &[false, true] } else { &[false] };
+    for (t, warps, cluster) in tiles
+        .iter()
+        .flat_map(|&t| [(t, 4), (t, 8)])
+        .flat_map(|(t, w)| cluster_runs.iter().map(move |&c| (t, w, c)))
+    {
         b.gpu.attn_resident = t;
         b.gpu.attn_resident_warps = warps;
+        b.gpu.attn_resident_cluster = cluster;
         let every_shape = (t == tiles[0] && warps == 4) || (t == most && warps == 8);
         for (shape, capacity, n_q, visible) in
             shapes
@@ -207,8 +222,17 @@ fn cuda_ops_with_resident_expert_keys_match_the_cpu_reference() {
             let mut c = Checker::new(&b, 0x7e5u64 + t as u64);
             c.expert(*shape, *capacity, visible, *n_q);
             let worst = c.results.iter().map(|r| r.rel_l2).fold(0.0f64, f64::max);
+            let merge = match taken {
+                Some((_, n))
+                    if fastslow_kernels_cuda::ops::attention::resident_clusters(cluster, n) =>
+                {
+                    "through a cluster"
+                }
+                Some((_, 1)) => "none",
+                _ => "through L2",
+            };
             println!(
-                "{t} tiles a block of {warps} warps, {:?} blocks a head, {shape:?} over {capacity}: {} checks passed, worst rel L2 {worst:.2e} (tolerance {OP_TOL:e})",
+                "{t} tiles a block of {warps} warps, {:?} blocks a head (merge {merge}), {shape:?} over {capacity}: {} checks passed, worst rel L2 {worst:.2e} (tolerance {OP_TOL:e})",
                 taken.map(|(_, n)| n),
                 c.results.len()
             );

@@ -325,14 +325,28 @@ pub fn expert_attention(
         let warps = gpu.attn_resident_warps;
         let name =
             resident_kernel(geom.head_dim, warps).expect("resident_blocks checked the shape");
+        let shared_mem_bytes = resident_smem_bytes(tiles, geom.head_dim, warps) as u32;
+        let block_dim = (32 * warps as u32, 1, 1);
+        let tiles_ = tiles as i32;
+        if resident_clusters(gpu.attn_resident_cluster, blocks) {
+            // A kv head's blocks along x, one cluster (the kernel's `cluster`).
+            let cfg = LaunchConfig {
+                grid_dim: (blocks as u32, geom.kv_heads as u32, 1),
+                block_dim,
+                shared_mem_bytes,
+            };
+            let cluster = 1i32;
+            return launch!(cluster blocks as u32, gpu, name, cfg;
+                qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, capacity, tiles_, early, cluster);
+        }
         let cfg = LaunchConfig {
             grid_dim: (geom.kv_heads as u32, blocks as u32, 1),
-            block_dim: (32 * warps as u32, 1, 1),
-            shared_mem_bytes: resident_smem_bytes(tiles, geom.head_dim, warps) as u32,
+            block_dim,
+            shared_mem_bytes,
         };
-        let tiles_ = tiles as i32;
+        let cluster = 0i32;
         return launch!(gpu, name, cfg;
-            qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, capacity, tiles_, early);
+            qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, capacity, tiles_, early, cluster);
     }
     let splits_ = as_i32(splits, "expert_attention splits")?;
     let min_split = as_i32(gpu.attn_min_split, "expert_attention min_split")?;
@@ -589,11 +603,22 @@ fn env_count(
 /// Dynamic shared memory of `expert_attention_resident_d<D>_w<W>_f16`
 /// holding `tiles` tiles on `warps` warps: the block's share of the cache
 /// and 16 rows of own keys, of K and of V, each row `head_dim + 8` halves,
-/// or, where larger, the warps' stash that reuses them after the slices
-/// (`[warps][16][head_dim + 4]` fp32; expert_attention.cu).
+/// or, where larger, what reuses them after the slices: the warps' stash
+/// (`[warps][16][head_dim + 4]` fp32) and the partial a cluster's block
+/// keeps for the others (`[16][head_dim]` fp32 and 16 (m, l);
+/// expert_attention.cu).
 pub fn resident_smem_bytes(tiles: usize, head_dim: usize, warps: usize) -> usize {
     let tiles_bytes = 2 * (tiles * TILE_KEYS + 16) * (head_dim + ROW_PAD) * 2;
-    tiles_bytes.max(warps * 16 * (head_dim + 4) * 4)
+    tiles_bytes.max((warps * 16 * (head_dim + 4) + 16 * head_dim + 32) * 4)
+}
+
+/// Whether a resident launch of `blocks` blocks a kv head runs as clusters
+/// that merge through shared memory (`FASTSLOW_ATTN_RESIDENT_CLUSTER=1`,
+/// sm_90 and newer; `Gpu::attn_resident_cluster`): two to [`CLUSTER_MAX`]
+/// blocks. One block a head needs no merge; more than the portable cluster
+/// size merge through L2.
+pub fn resident_clusters(on: bool, blocks: usize) -> bool {
+    on && (2..=CLUSTER_MAX).contains(&blocks)
 }
 
 /// The warps a resident block may have.
@@ -884,8 +909,11 @@ mod tests {
         // 4 tiles at head_dim 128: 272 rows of K and of V, 136 halves each.
         assert_eq!(resident_smem_bytes(4, 128, 4), 2 * 272 * 136 * 2);
         assert_eq!(resident_smem_bytes(4, 128, 8), 2 * 272 * 136 * 2);
-        // One tile on 8 warps: the stash is the larger.
-        assert_eq!(resident_smem_bytes(1, 128, 8), 8 * 16 * 132 * 4);
+        // One tile on 8 warps: the stash and the cluster's partial are the larger.
+        assert_eq!(
+            resident_smem_bytes(1, 128, 8),
+            (8 * 16 * 132 + 16 * 128 + 32) * 4
+        );
         // sm_90's 227 KB a block, sm_80's 163 KB, sm_86's 99 KB.
         assert_eq!(resident_tiles_that_fit(RESIDENT_TILES_MAX, 232_448), 6);
         assert_eq!(resident_tiles_that_fit(RESIDENT_TILES_MAX, 166_912), 4);
@@ -894,7 +922,7 @@ mod tests {
         assert_eq!(resident_tiles_that_fit(RESIDENT_TILES_MAX, 40_000), 0);
         for d in [16, 32, 64, 128] {
             for w in RESIDENT_WARPS {
-                assert!(w * 16 * (d + 4) * 4 <= resident_smem_bytes(1, d, w));
+                assert!((w * 16 * (d + 4) + 16 * d + 32) * 4 <= resident_smem_bytes(1, d, w));
                 assert!(resident_kernel(d, w).is_some());
             }
         }
@@ -933,6 +961,15 @@ mod tests {
         assert_eq!(resident_shape(4, 4, grouped, 10, 256, splits), None);
         assert_eq!(resident_shape(4, 4, grouped, 4, 256, splits), Some((4, 1)));
         assert_eq!(resident_shape(4, 6, llama, 10, 256, splits), None);
+    }
+
+    #[test]
+    fn resident_clusters_take_two_to_eight_blocks_a_head() {
+        assert!(!resident_clusters(true, 1));
+        assert!(resident_clusters(true, 2));
+        assert!(resident_clusters(true, CLUSTER_MAX));
+        assert!(!resident_clusters(true, CLUSTER_MAX + 1));
+        assert!(!resident_clusters(false, 2));
     }
 
     #[test]
