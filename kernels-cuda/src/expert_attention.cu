@@ -866,8 +866,8 @@ __device__ __forceinline__ void resident_cluster_merge(const float* own, __half*
 // 40 frames, T = 4: 200 keys) the block stores out itself: no partials, no
 // counter, no merge, no cluster. With more, each writes its partial as a
 // cache split, and the last to count itself in `done` merges them
-// (merge_group) as the global path does; or, with `cluster`
-// (FASTSLOW_ATTN_RESIDENT_CLUSTER=1: grid (nb, kv_heads), a kv head's nb
+// (merge_group) as the global path does; or, with `cluster` (the default
+// on sm_90 where nb is 2 to 8; FASTSLOW_ATTN_RESIDENT_CLUSTER=0 off: grid (nb, kv_heads), a kv head's nb
 // blocks one cluster), each keeps its partial in its own shared memory
 // (`kept`, after the warps' stash, laid out as the cluster kernel's `own`), the cluster meets
 // at a barrier, every block folds its share of the items from the used

@@ -292,8 +292,10 @@ pub struct Gpu {
     /// Where a resident launch has 2 to 8 blocks a kv head (LLaMA-7B's 100
     /// frames at 4 tiles: two), they run as one cluster and merge their
     /// partials through shared memory instead of through L2 and a last
-    /// block (`FASTSLOW_ATTN_RESIDENT_CLUSTER=1`, sm_90 and newer; off:
-    /// not yet on a card; `ops::attention::resident_clusters`).
+    /// block (on by default on sm_90 and newer, where clusters exist: the
+    /// H200's 100-frame attention 7.3 -> 6.1 us, session 29;
+    /// `FASTSLOW_ATTN_RESIDENT_CLUSTER=0` off;
+    /// `ops::attention::resident_clusters`).
     pub attn_resident_cluster: bool,
     /// The expert layer's pre-norm QKV projection inside the cluster
     /// attention's launch, its weights prefetched into L2 before the wait
@@ -507,8 +509,8 @@ impl Gpu {
         );
         let attn_resident = resident_asked.min(attn_resident_max);
         let attn_resident_warps = crate::ops::attention::resident_warps_from_env()?;
-        let attn_resident_cluster =
-            major >= 9 && std::env::var("FASTSLOW_ATTN_RESIDENT_CLUSTER").is_ok_and(|v| v == "1");
+        let attn_resident_cluster = major >= 9
+            && std::env::var("FASTSLOW_ATTN_RESIDENT_CLUSTER").map_or(true, |v| v != "0");
         if attn_resident < resident_asked {
             tracing::warn!(
                 "FASTSLOW_ATTN_RESIDENT={resident_asked}: {smem_optin} bytes of shared memory a block hold {attn_resident} tiles at head_dim 128"
