@@ -125,6 +125,35 @@ __device__ __forceinline__ void st_cluster2(unsigned a, float2 v) {
 #endif
 }
 
+// An mbarrier that other blocks of the cluster arrive on: initialized for
+// `count` arrivals and fenced for the cluster (then a cluster barrier
+// before the first remote arrival); a remote arrival releases the
+// arriving thread's earlier stores at cluster scope; the wait acquires them.
+__device__ __forceinline__ void mbar_init_for_cluster(unsigned long long* bar, unsigned count) {
+#if __CUDA_ARCH__ >= 900
+    asm volatile("mbarrier.init.shared::cta.b64 [%0], %1;\n"
+                 "fence.mbarrier_init.release.cluster;\n" ::"r"(smem_u32(bar)), "r"(count)
+                 : "memory");
+#endif
+}
+__device__ __forceinline__ void mbar_arrive_remote(unsigned cluster_bar) {
+#if __CUDA_ARCH__ >= 900
+    asm volatile("mbarrier.arrive.release.cluster.shared::cluster.b64 _, [%0];\n" ::"r"(cluster_bar) : "memory");
+#endif
+}
+__device__ __forceinline__ void mbar_wait_cluster(unsigned long long* bar, unsigned parity) {
+#if __CUDA_ARCH__ >= 900
+    unsigned done = 0;
+    while (!done)
+        asm volatile(
+            "{\n .reg .pred p;\n mbarrier.try_wait.parity.acquire.cluster.shared::cta.b64 p, [%1], %2;\n"
+            " selp.u32 %0, 1, 0, p;\n}\n"
+            : "=r"(done)
+            : "r"(smem_u32(bar)), "r"(parity)
+            : "memory");
+#endif
+}
+
 // The pushed merge (FASTSLOW_ATTN_PUSH): the cluster's nb = splits + 1
 // blocks each merge a share of the items (row f, 4 columns c4i; items =
 // rows x c4 of them), block r the items [r items / nb, (r + 1) items / nb).
@@ -488,26 +517,23 @@ __device__ __forceinline__ void expert_attention(const __half* __restrict__ qkv,
 // the last split) become two cluster barriers and one DSMEM round trip.
 // Before sm_90 the body is compiled out (the host never launches it there).
 
-// Block r of the cluster's nb = splits + 1 folds its share of the (row, 4
-// columns) items, [r items / nb, (r + 1) items / nb): source k <= used of
-// item (row f, columns c..c+3; the share's `local`-th) comes from
-// `source.ml(k, f, local)` and `source.v(k, f, c, local)`, k < used the
-// used cache splits, k = used the own keys (the fold's order: the same sums
-// whatever the source).
-// THREADS: the block's.
-template <int THREADS = ATT_THREADS, class Source>
-__device__ __forceinline__ void merge_share(__half* __restrict__ out, int n_q, int heads, int kv_heads, int head_dim,
-                                            int splits, int used, Source&& source) {
-    constexpr int CM = 8;  // most blocks a cluster: the used splits and the own keys
-    const int group = heads / kv_heads, rows = n_q * group, c4 = head_dim / 4, items = rows * c4;
-    const int kvh = blockIdx.y, nb = splits + 1, r = blockIdx.x, first = r * items / nb;
-    for (int x = first + threadIdx.x; x < (r + 1) * items / nb; x += THREADS) {
+// Folds the (row, 4 columns) items [first, last) of kv head kvh: source
+// k < sources (at most 8) of item (row f, columns c..c+3; the range's
+// `local`-th) comes from `source.ml(k, f, local)` and `source.v(k, f, c,
+// local)`, folded in k order (the same sums whatever the source), and
+// stores out. THREADS: the block's.
+template <int THREADS, class Source>
+__device__ __forceinline__ void merge_items(__half* __restrict__ out, int n_q, int heads, int kv_heads, int head_dim,
+                                            int first, int last, int sources, int kvh, Source&& source) {
+    constexpr int CM = 8;  // most sources: a cluster's blocks
+    const int group = heads / kv_heads, c4 = head_dim / 4;
+    for (int x = first + threadIdx.x; x < last; x += THREADS) {
         const int f = x / c4, c = (x % c4) * 4;
         float2 ml[CM];
         float4 v[CM];
 #pragma unroll
         for (int k = 0; k < CM; ++k) {
-            const bool in = k <= used && k < nb;
+            const bool in = k < sources;
             ml[k] = in ? source.ml(k, f, x - first) : make_float2(NEG_INF, 0.f);
             v[k] = in ? source.v(k, f, c, x - first) : make_float4(0.f, 0.f, 0.f, 0.f);
         }
@@ -516,6 +542,17 @@ __device__ __forceinline__ void merge_share(__half* __restrict__ out, int n_q, i
         fold_partials<CM>(m, l, o, ml, v);
         store_merged(out, heads, head_dim, kvh * group + f / n_q, f % n_q, c, o, l);
     }
+}
+
+// Block r of the cluster's nb = splits + 1 folds its share of the items,
+// [r items / nb, (r + 1) items / nb): sources k <= used (k < used the used
+// cache splits, k = used the own keys), merge_items above.
+template <int THREADS = ATT_THREADS, class Source>
+__device__ __forceinline__ void merge_share(__half* __restrict__ out, int n_q, int heads, int kv_heads, int head_dim,
+                                            int splits, int used, Source&& source) {
+    const int items = n_q * (heads / kv_heads) * (head_dim / 4), nb = splits + 1, r = blockIdx.x;
+    merge_items<THREADS>(out, n_q, heads, kv_heads, head_dim, r * items / nb, (r + 1) * items / nb,
+                         min(used + 1, nb), blockIdx.y, source);
 }
 
 // The cluster's merge, after its first barrier: each source's partial read
@@ -873,7 +910,15 @@ __device__ __forceinline__ void resident_cluster_merge(const float* own, __half*
 // at a barrier, every block folds its share of the items from the used
 // blocks' memory (merge_share, ld.shared::cluster) and stores out, and a
 // second barrier keeps each block's memory alive until all have read it: no
-// partials through L2, no fence, no counter, no last block.
+// partials through L2, no fence, no counter, no last block. With cluster ==
+// 2 (FASTSLOW_ATTN_RESIDENT_PUSH=1, nb == 2 only) block 1 stores its partial
+// straight into block 0's `recv` (after everything else of block 0's
+// shared memory, so that it may land while block 0 still attends) and each
+// of its threads arrives on block 0's mbarrier; block 0 waits on that
+// mbarrier alone, folds the two partials from its own memory and stores
+// out: no cluster barrier after the start's (which only orders the
+// mbarrier's init before the remote arrivals, and which every block
+// reaches long before it pushes), and no block reads another's memory.
 // Blocks s >= used have nothing to do and return at once, before the wait
 // (with `cluster` only where used == 1, when no block of the cluster meets
 // the others; else they take part in both barriers and their share of the
@@ -900,6 +945,16 @@ __device__ __forceinline__ void resident_attention(const __half* __restrict__ qk
     const int used = max(1, min(nb, (nv + room - 1) / room));
     // The partial a cluster's block keeps for the others: [16][D] o, then [16] (m, l).
     float* kept = reinterpret_cast<float*>(resident_smem) + WARPS * 16 * (D + 4);
+    // Where block 1 pushes its partial into block 0 (cluster == 2): past the
+    // tiles and the stash (the host's resident_smem_bytes), laid out as `kept`.
+    const int tiles_bytes = 4 * (room + 16) * LD, stash_bytes = (WARPS * 16 * (D + 4) + 16 * D + 32) * 4;
+    float* recv = reinterpret_cast<float*>(resident_smem + max(tiles_bytes, stash_bytes));
+    __shared__ __align__(8) unsigned long long pushed;  // block 0's: block 1's THREADS arrivals
+    const bool push = cluster == 2 && used == 2;
+    if (push) {
+        if (s == 0 && threadIdx.x == 0) mbar_init_for_cluster(&pushed, THREADS);
+        cluster_arrive_started();  // block 1 waits for it before its first push
+    }
     if (s >= used) {  // idle at this length (see above); no record (its launch may not have stamped)
         trace.skip();
         if (!cluster || used == 1) return;
@@ -959,6 +1014,9 @@ __device__ __forceinline__ void resident_attention(const __half* __restrict__ qk
     trace_phase(3);   // the slices attended
     float* obuf = reinterpret_cast<float*>(resident_smem);  // [WARPS][16][D + 4]
     stash<D>(acc, obuf + warp * 16 * (D + 4), mbuf + warp * 16, lbuf + warp * 16);
+    // Every block has passed the start's arrival (block 0's mbarrier is
+    // initialized) long before: the wait costs a look at the phase.
+    if (push) cluster_wait_started();
     __syncthreads();
     for (int x = threadIdx.x; x < rows * (D / 4); x += THREADS) {
         const int f = x / (D / 4), c = (x % (D / 4)) * 4;
@@ -970,6 +1028,11 @@ __device__ __forceinline__ void resident_attention(const __half* __restrict__ qk
             store_merged(out, heads, D, h, i, c, o, l);  // l >= 1: the own keys are here
             continue;
         }
+        if (push && s == 1) {
+            st_cluster4(cluster_addr(recv + f * D + c, 0), o);
+            if (c == 0) st_cluster2(cluster_addr(recv + 16 * D + f * 2, 0), make_float2(m, l));
+            continue;
+        }
         if (cluster) {
             *reinterpret_cast<float4*>(kept + f * D + c) = o;
             if (c == 0) *reinterpret_cast<float2*>(kept + 16 * D + f * 2) = make_float2(m, l);
@@ -979,6 +1042,26 @@ __device__ __forceinline__ void resident_attention(const __half* __restrict__ qk
     }
     trace_phase(4);  // stored: out (one block a head) or the partial
     if (used == 1) return;
+    if (push) {
+        if (s == 1) {
+            mbar_arrive_remote(cluster_addr(&pushed, 0));  // after this thread's pushes
+            return;
+        }
+        __syncthreads();            // kept, by every thread of block 0
+        mbar_wait_cluster(&pushed, 0);  // block 1's partial in recv
+        struct Local {
+            const float *kept, *recv;
+            __device__ float2 ml(int k, int f, int) const {
+                return *reinterpret_cast<const float2*>((k ? recv : kept) + 16 * D + f * 2);
+            }
+            __device__ float4 v(int k, int f, int c, int) const {
+                return *reinterpret_cast<const float4*>((k ? recv : kept) + f * D + c);
+            }
+        };
+        merge_items<THREADS>(out, n_q, heads, kv_heads, D, 0, rows * (D / 4), 2, kvh, Local{kept, recv});
+        trace_phase(5);  // merged and stored
+        return;
+    }
     if (cluster) {
         cluster_barrier();  // the used blocks' partials in their `kept`
         resident_cluster_merge<THREADS>(kept, out, n_q, heads, kv_heads, D, nb, used);

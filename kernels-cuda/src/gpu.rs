@@ -297,6 +297,12 @@ pub struct Gpu {
     /// `FASTSLOW_ATTN_RESIDENT_CLUSTER=0` off;
     /// `ops::attention::resident_clusters`).
     pub attn_resident_cluster: bool,
+    /// With the clusters and two blocks a head, block 1 stores its
+    /// partial straight into block 0's shared memory and arrives on its
+    /// mbarrier, and block 0 alone folds both: no cluster barrier after the
+    /// start's, no remote reads (`FASTSLOW_ATTN_RESIDENT_PUSH=1`; off: not
+    /// yet on a card; `ops::attention::resident_cluster_mode`).
+    pub attn_resident_push: bool,
     /// The expert layer's pre-norm QKV projection inside the cluster
     /// attention's launch, its weights prefetched into L2 before the wait
     /// (`FASTSLOW_ATTN_QKV=1`, with the cluster merge; off: slower on the
@@ -511,6 +517,8 @@ impl Gpu {
         let attn_resident_warps = crate::ops::attention::resident_warps_from_env()?;
         let attn_resident_cluster = major >= 9
             && std::env::var("FASTSLOW_ATTN_RESIDENT_CLUSTER").map_or(true, |v| v != "0");
+        let attn_resident_push = attn_resident_cluster
+            && std::env::var("FASTSLOW_ATTN_RESIDENT_PUSH").is_ok_and(|v| v == "1");
         if attn_resident < resident_asked {
             tracing::warn!(
                 "FASTSLOW_ATTN_RESIDENT={resident_asked}: {smem_optin} bytes of shared memory a block hold {attn_resident} tiles at head_dim 128"
@@ -616,7 +624,7 @@ impl Gpu {
         let profile = std::env::var("FASTSLOW_CUDA_PROFILE").is_ok_and(|v| v == "1");
         let on_off = |b: bool| if b { "on" } else { "off" };
         tracing::info!(
-            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads below {self_norm_max_cols} columns, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), the skinny projections' next kernel scheduled before their wait {}, L2 prefetches at evict-last priority {}, the skinny projections' first weights loaded before their wait {} ({} of a 32-row block's 4 k-steps), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {} of {} blocks (launched early {}), its partials pushed to the merging blocks {}), its keys resident in shared memory {} (merged through a cluster {}), the QKV projection inside it {}, started by readiness counters {}, an entry point a shape {}, registers for {attn_min_blocks} cluster blocks an SM; at most {skinny_small_warps} warps a skinny 8-row block; per-kernel profile {}, in-graph trace {}",
+            "cuda: {name} ({arch}, {sm_count} SMs): {} kernels compiled with NVRTC in {compile_ms:.0} ms; programmatic dependent launch {}, tensor-core projections v{tc_version} (tiles by waves {}), norms fused into projections {}, pre-norms from the projections' own loads below {self_norm_max_cols} columns, residual read early {}, norm statistics carried by the residual projections {} (from {norm_stats_min_cols} columns), split K for the short skinny projections {}, weight prefetch hints {} ({} MB of L2), the skinny projections' next kernel scheduled before their wait {}, L2 prefetches at evict-last priority {}, the skinny projections' first weights loaded before their wait {} ({} of a 32-row block's 4 k-steps), expert attention splits of at least {attn_min_split} keys, its early cache reads {}, its merge batch {} (all of a thread's items at once {}; through a cluster's shared memory {} of {} blocks (launched early {}), its partials pushed to the merging blocks {}), its keys resident in shared memory {} (merged through a cluster {}, pushed into its first block {}), the QKV projection inside it {}, started by readiness counters {}, an entry point a shape {}, registers for {attn_min_blocks} cluster blocks an SM; at most {skinny_small_warps} warps a skinny 8-row block; per-kernel profile {}, in-graph trace {}",
             funcs.len(),
             on_off(pdl),
             on_off(tc_waves),
@@ -643,6 +651,7 @@ impl Gpu {
                 format!("{attn_resident} tiles a block of {attn_resident_warps} warps")
             },
             on_off(attn_resident_cluster),
+            on_off(attn_resident_push),
             on_off(attn_qkv),
             on_off(attn_ready),
             on_off(attn_specialized),
@@ -679,6 +688,7 @@ impl Gpu {
             attn_resident_max,
             attn_resident_warps,
             attn_resident_cluster,
+            attn_resident_push,
             attn_qkv,
             attn_ready,
             attn_specialized,

@@ -152,6 +152,16 @@ fn cuda_ops_with_resident_expert_keys_match_the_cpu_reference() {
         ),
         (
             AttnShape {
+                heads: 32,
+                kv_heads: 32,
+                head_dim: 128,
+            },
+            448,
+            10,
+            vec![5, 257, 440, 448],
+        ),
+        (
+            AttnShape {
                 heads: 8,
                 kv_heads: 4,
                 head_dim: 64,
@@ -185,7 +195,8 @@ fn cuda_ops_with_resident_expert_keys_match_the_cpu_reference() {
     // counts at each (the default's 4 tiles of 4 warps also run in
     // cuda_ops_match_the_cpu_reference on sm_90); on sm_90 and newer each
     // again with the blocks of a head as one cluster
-    // (FASTSLOW_ATTN_RESIDENT_CLUSTER: where 2 to 8 blocks a head).
+    // (FASTSLOW_ATTN_RESIDENT_CLUSTER: where 2 to 8 blocks a head), and with
+    // block 1 pushing into block 0 (FASTSLOW_ATTN_RESIDENT_PUSH: where 2).
     let sm90 = b
         .gpu
         .arch
@@ -193,8 +204,12 @@ fn cuda_ops_with_resident_expert_keys_match_the_cpu_reference() {
         .parse::<u32>()
         .unwrap_or(0)
         >= 90;
-    let cluster_runs: &[bool] = if sm90 { &[false, true] } else { &[false] };
-    for (t, warps, cluster) in tiles
+    let cluster_runs: &[(bool, bool)] = if sm90 {
+        &[(false, false), (true, false), (true, true)]
+    } else {
+        &[(false, false)]
+    };
+    for (t, warps, (cluster, push)) in tiles
         .iter()
         .flat_map(|&t| [(t, 4), (t, 8)])
         .flat_map(|(t, w)| cluster_runs.iter().map(move |&c| (t, w, c)))
@@ -202,6 +217,7 @@ fn cuda_ops_with_resident_expert_keys_match_the_cpu_reference() {
         b.gpu.attn_resident = t;
         b.gpu.attn_resident_warps = warps;
         b.gpu.attn_resident_cluster = cluster;
+        b.gpu.attn_resident_push = push;
         let every_shape = (t == tiles[0] && warps == 4) || (t == most && warps == 8);
         for (shape, capacity, n_q, visible) in
             shapes
@@ -222,13 +238,13 @@ fn cuda_ops_with_resident_expert_keys_match_the_cpu_reference() {
             let mut c = Checker::new(&b, 0x7e5u64 + t as u64);
             c.expert(*shape, *capacity, visible, *n_q);
             let worst = c.results.iter().map(|r| r.rel_l2).fold(0.0f64, f64::max);
-            let merge = match taken {
-                Some((_, n))
-                    if fastslow_kernels_cuda::ops::attention::resident_clusters(cluster, n) =>
-                {
-                    "through a cluster"
-                }
-                Some((_, 1)) => "none",
+            let mode = taken.map_or(0, |(_, n)| {
+                fastslow_kernels_cuda::ops::attention::resident_cluster_mode(cluster, push, n)
+            });
+            let merge = match (taken, mode) {
+                (Some((_, 1)), _) => "none",
+                (_, 2) => "pushed into block 0",
+                (_, 1) => "through a cluster",
                 _ => "through L2",
             };
             println!(

@@ -328,14 +328,15 @@ pub fn expert_attention(
         let shared_mem_bytes = resident_smem_bytes(tiles, geom.head_dim, warps) as u32;
         let block_dim = (32 * warps as u32, 1, 1);
         let tiles_ = tiles as i32;
-        if resident_clusters(gpu.attn_resident_cluster, blocks) {
-            // A kv head's blocks along x, one cluster (the kernel's `cluster`).
+        let cluster =
+            resident_cluster_mode(gpu.attn_resident_cluster, gpu.attn_resident_push, blocks);
+        if cluster > 0 {
+            // A kv head's blocks along x, one cluster.
             let cfg = LaunchConfig {
                 grid_dim: (blocks as u32, geom.kv_heads as u32, 1),
                 block_dim,
                 shared_mem_bytes,
             };
-            let cluster = 1i32;
             return launch!(cluster blocks as u32, gpu, name, cfg;
                 qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, capacity, tiles_, early, cluster);
         }
@@ -344,7 +345,6 @@ pub fn expert_attention(
             block_dim,
             shared_mem_bytes,
         };
-        let cluster = 0i32;
         return launch!(gpu, name, cfg;
             qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, capacity, tiles_, early, cluster);
     }
@@ -605,11 +605,14 @@ fn env_count(
 /// and 16 rows of own keys, of K and of V, each row `head_dim + 8` halves,
 /// or, where larger, what reuses them after the slices: the warps' stash
 /// (`[warps][16][head_dim + 4]` fp32) and the partial a cluster's block
-/// keeps for the others (`[16][head_dim]` fp32 and 16 (m, l);
+/// keeps for the others (`[16][head_dim]` fp32 and 16 (m, l)); then, past
+/// both, room for the partial another block pushes into it
+/// (`FASTSLOW_ATTN_RESIDENT_PUSH`, as large as the kept one;
 /// expert_attention.cu).
 pub fn resident_smem_bytes(tiles: usize, head_dim: usize, warps: usize) -> usize {
     let tiles_bytes = 2 * (tiles * TILE_KEYS + 16) * (head_dim + ROW_PAD) * 2;
-    tiles_bytes.max((warps * 16 * (head_dim + 4) + 16 * head_dim + 32) * 4)
+    let partial = (16 * head_dim + 32) * 4;
+    tiles_bytes.max(warps * 16 * (head_dim + 4) * 4 + partial) + partial
 }
 
 /// Whether a resident launch of `blocks` blocks a kv head runs as clusters
@@ -619,6 +622,18 @@ pub fn resident_smem_bytes(tiles: usize, head_dim: usize, warps: usize) -> usize
 /// size merge through L2.
 pub fn resident_clusters(on: bool, blocks: usize) -> bool {
     on && (2..=CLUSTER_MAX).contains(&blocks)
+}
+
+/// The resident kernel's `cluster` argument for a launch of `blocks`
+/// blocks a kv head: 0 the merge through L2, 1 the cluster's barriers and
+/// shared memory ([`resident_clusters`]), 2 block 1 pushing its partial
+/// into block 0 (`push`, `FASTSLOW_ATTN_RESIDENT_PUSH=1`; two blocks only).
+pub fn resident_cluster_mode(clusters: bool, push: bool, blocks: usize) -> i32 {
+    match (resident_clusters(clusters, blocks), push && blocks == 2) {
+        (false, _) => 0,
+        (true, false) => 1,
+        (true, true) => 2,
+    }
 }
 
 /// The warps a resident block may have.
@@ -906,13 +921,15 @@ mod tests {
 
     #[test]
     fn resident_blocks_hold_their_tiles_and_the_own_keys_within_each_cards_limit() {
-        // 4 tiles at head_dim 128: 272 rows of K and of V, 136 halves each.
-        assert_eq!(resident_smem_bytes(4, 128, 4), 2 * 272 * 136 * 2);
-        assert_eq!(resident_smem_bytes(4, 128, 8), 2 * 272 * 136 * 2);
-        // One tile on 8 warps: the stash and the cluster's partial are the larger.
+        // 4 tiles at head_dim 128: 272 rows of K and of V, 136 halves each,
+        // then room for a pushed partial.
+        let partial = (16 * 128 + 32) * 4;
+        assert_eq!(resident_smem_bytes(4, 128, 4), 2 * 272 * 136 * 2 + partial);
+        assert_eq!(resident_smem_bytes(4, 128, 8), 2 * 272 * 136 * 2 + partial);
+        // One tile on 8 warps: the stash and the kept partial are the larger.
         assert_eq!(
             resident_smem_bytes(1, 128, 8),
-            (8 * 16 * 132 + 16 * 128 + 32) * 4
+            8 * 16 * 132 * 4 + 2 * partial
         );
         // sm_90's 227 KB a block, sm_80's 163 KB, sm_86's 99 KB.
         assert_eq!(resident_tiles_that_fit(RESIDENT_TILES_MAX, 232_448), 6);
@@ -922,7 +939,7 @@ mod tests {
         assert_eq!(resident_tiles_that_fit(RESIDENT_TILES_MAX, 40_000), 0);
         for d in [16, 32, 64, 128] {
             for w in RESIDENT_WARPS {
-                assert!((w * 16 * (d + 4) + 16 * d + 32) * 4 <= resident_smem_bytes(1, d, w));
+                assert!((w * 16 * (d + 4) + 2 * (16 * d + 32)) * 4 <= resident_smem_bytes(1, d, w));
                 assert!(resident_kernel(d, w).is_some());
             }
         }
@@ -970,6 +987,12 @@ mod tests {
         assert!(resident_clusters(true, CLUSTER_MAX));
         assert!(!resident_clusters(true, CLUSTER_MAX + 1));
         assert!(!resident_clusters(false, 2));
+        // The push takes two blocks only; without the clusters, nothing.
+        assert_eq!(resident_cluster_mode(true, true, 2), 2);
+        assert_eq!(resident_cluster_mode(true, true, 3), 1);
+        assert_eq!(resident_cluster_mode(true, false, 2), 1);
+        assert_eq!(resident_cluster_mode(false, true, 2), 0);
+        assert_eq!(resident_cluster_mode(true, true, 1), 0);
     }
 
     #[test]
