@@ -617,7 +617,7 @@ pub fn resident_smem_bytes(tiles: usize, head_dim: usize, warps: usize) -> usize
 
 /// Whether a resident launch of `blocks` blocks a kv head runs as clusters
 /// that merge through shared memory (on sm_90 and newer,
-/// `FASTSLOW_ATTN_RESIDENT_CLUSTER=0` off; `Gpu::attn_resident_cluster`): two to [`CLUSTER_MAX`]
+/// `FASTSLOW_ATTN_RESIDENT_CLUSTER=0` off; `Gpu::attn_resident_cluster`): two to 8 (the portable cluster size)
 /// blocks. One block a head needs no merge; more than the portable cluster
 /// size merge through L2.
 pub fn resident_clusters(on: bool, blocks: usize) -> bool {
