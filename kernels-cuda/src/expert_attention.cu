@@ -141,16 +141,20 @@ __device__ __forceinline__ void mbar_arrive_remote(unsigned cluster_bar) {
     asm volatile("mbarrier.arrive.release.cluster.shared::cluster.b64 _, [%0];\n" ::"r"(cluster_bar) : "memory");
 #endif
 }
+// A phase that never completes (a protocol error) traps after some 16
+// million tries (seconds) instead of hanging the device.
 __device__ __forceinline__ void mbar_wait_cluster(unsigned long long* bar, unsigned parity) {
 #if __CUDA_ARCH__ >= 900
     unsigned done = 0;
-    while (!done)
+    for (unsigned tries = 0; !done; ++tries) {
+        if (tries > (1u << 24)) __trap();
         asm volatile(
             "{\n .reg .pred p;\n mbarrier.try_wait.parity.acquire.cluster.shared::cta.b64 p, [%1], %2;\n"
             " selp.u32 %0, 1, 0, p;\n}\n"
             : "=r"(done)
             : "r"(smem_u32(bar)), "r"(parity)
             : "memory");
+    }
 #endif
 }
 
