@@ -83,8 +83,10 @@ pub struct BlockRow {
     pub blocks: u64,
     /// Blocks resident before their launch's stamp.
     pub early: u64,
-    /// The last block to become resident, the median block's end and the
-    /// last block's end.
+    /// The median block's and the last block's residency (how many of a
+    /// grid start only as the kernel before leaves), the median block's end
+    /// and the last block's end.
+    pub median_entry_ns: f64,
     pub last_entry_ns: f64,
     pub median_end_ns: f64,
     pub last_end_ns: f64,
@@ -105,13 +107,14 @@ impl BlockTimes {
     pub fn table(&self) -> String {
         let us = |ns: f64, n: u64| ns / n.max(1) as f64 * 1e-3;
         let mut out = format!(
-            "  block trace (FASTSLOW_CUDA_TRACE=blocks), {} runs, phases at the SM clock of {:.3} GHz; us from each launch's stamp (its block 0 past the wait), mean of its launches:\n  {:<76} {:>8} {:>9} {:>7} {:>8} {:>27} {:>10} {:>9} {:>8}\n",
+            "  block trace (FASTSLOW_CUDA_TRACE=blocks), {} runs, phases at the SM clock of {:.3} GHz; us from each launch's stamp (its block 0 past the wait), mean of its launches:\n  {:<76} {:>8} {:>9} {:>7} {:>9} {:>8} {:>27} {:>10} {:>9} {:>8}\n",
             self.runs,
             self.clock_ghz / self.runs.max(1) as f64,
             "kernel",
             "launches",
             "recorded",
             "early",
+            "median in",
             "last in",
             "median phases 2 / 3 / 4 / 5",
             "median end",
@@ -129,11 +132,12 @@ impl BlockTimes {
                 })
                 .collect();
             out += &format!(
-                "  {:<76} {:>8} {:>8.0}% {:>6.0}% {:>8.2} {:>27} {:>10.2} {:>9.2} {:>8.2}\n",
+                "  {:<76} {:>8} {:>8.0}% {:>6.0}% {:>9.2} {:>8.2} {:>27} {:>10.2} {:>9.2} {:>8.2}\n",
                 r.label,
                 r.launches,
                 100.0 * r.blocks as f64 / r.grid_blocks.max(1) as f64,
                 100.0 * r.early as f64 / r.blocks.max(1) as f64,
+                us(r.median_entry_ns, r.launches),
                 us(r.last_entry_ns, r.launches),
                 phases.join(" / "),
                 us(r.median_end_ns, r.launches),
@@ -204,10 +208,9 @@ impl BlockTimes {
             row.grid_blocks += u64::from(x) * u64::from(y) * u64::from(z);
             row.blocks += recs.len() as u64;
             row.early += recs.iter().filter(|r| r[ENTRY_NS] < stamps[j]).count() as u64;
-            row.last_entry_ns += recs
-                .iter()
-                .map(|r| r[ENTRY_NS] as f64 - at)
-                .fold(f64::MIN, f64::max);
+            let entries: Vec<f64> = recs.iter().map(|r| r[ENTRY_NS] as f64 - at).collect();
+            row.last_entry_ns += entries.iter().copied().fold(f64::MIN, f64::max);
+            row.median_entry_ns += median(entries);
             row.median_end_ns += median(ends);
             row.last_end_ns += last_end;
             if j + 1 < n {
@@ -401,10 +404,16 @@ mod tests {
             ),
             ("a 2x1x1, then b", 1, 2, 2, 1)
         );
-        // Ends at 1500 and 1700: the median (the upper one of two) and the last.
+        // Resident at -100 and 100 from the stamp, ends at 1500 and 1700:
+        // the median (the upper one of two) and the last of each.
         assert_eq!(
-            (a.last_entry_ns, a.median_end_ns, a.last_end_ns),
-            (100.0, 700.0, 700.0)
+            (
+                a.median_entry_ns,
+                a.last_entry_ns,
+                a.median_end_ns,
+                a.last_end_ns
+            ),
+            (100.0, 100.0, 700.0, 700.0)
         );
         assert_eq!((a.boundary_ns, a.boundary_launches), (300.0, 1));
         assert_eq!(a.phase_launches, [0; 4]);
