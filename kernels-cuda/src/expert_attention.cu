@@ -895,7 +895,8 @@ __device__ __forceinline__ void resident_cluster_merge(const float* own, __half*
 // their keys at once: grid (kv_heads, nb), block W warps (4 or 8), nb =
 // ceil(capacity / (T KT)) blocks a kv head, each with room for T tiles of KT
 // keys (dynamic shared memory: the host's resident_smem_bytes, (T KT + 16)
-// rows of K and of V, or the warps' stash where that is larger).
+// rows of K and of V, or the warps' stash and the kept partial where those
+// are larger, then room for a pushed partial).
 // At run time used = clamp(ceil(nv / (T KT)), 1, nb) blocks take
 // [s nv / used, (s + 1) nv / used) of the cache each (at most T KT keys), and
 // block 0 also the n_q own keys. A block copies its whole share before
