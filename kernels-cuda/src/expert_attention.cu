@@ -194,6 +194,16 @@ __device__ __forceinline__ void store_partial(float* __restrict__ part_o, float*
     if (c == 0) *reinterpret_cast<float2*>(part_ml + p * 2) = make_float2(m, l);
 }
 
+// A block's partial kept in shared memory for its cluster's merge (the
+// cluster kernel's `own`, the resident kernel's `kept` and `recv`): row f's
+// o at [f * head_dim], its (m, l) after the 16 rows.
+__device__ __forceinline__ int kept_o(int head_dim, int f, int c) { return f * head_dim + c; }
+__device__ __forceinline__ int kept_ml(int head_dim, int f) { return 16 * head_dim + f * 2; }
+__device__ __forceinline__ void keep_partial(float* kept, int head_dim, int f, int c, float4 o, float m, float l) {
+    *reinterpret_cast<float4*>(kept + kept_o(head_dim, f, c)) = o;
+    if (c == 0) *reinterpret_cast<float2*>(kept + kept_ml(head_dim, f)) = make_float2(m, l);
+}
+
 // `entry`: the block's step past the kernel before (ordered_kernel_entry, or
 // the fused QKV projection's, which waits first): run once, right after the
 // early tile's copies are issued when early_reads, else by the caller before.
@@ -289,10 +299,8 @@ __device__ __forceinline__ void split_body(unsigned char* smem, float* mbuf, flo
                 continue;
             }
             if (own_part) {
-                // The cluster's merge reads it from here (expert_attention_cluster_f16):
-                // row f's o at own_part[f * D], its (m, l) after the 16 rows.
-                *reinterpret_cast<float4*>(own_part + f * D + c) = o;
-                if (c == 0) *reinterpret_cast<float2*>(own_part + 16 * D + f * 2) = make_float2(m, l);
+                // The cluster's merge reads it from here (expert_attention_cluster_f16).
+                keep_partial(own_part, D, f, c, o, m, l);
                 continue;
             }
             store_partial(part_o, part_ml, s, heads, n_q, D, kvh * group + f / n_q, f % n_q, c, o, m, l);
@@ -551,12 +559,12 @@ __device__ __forceinline__ void merge_items(__half* __restrict__ out, int n_q, i
 // Block r of the cluster's nb = splits + 1 folds its share of the items,
 // [r items / nb, (r + 1) items / nb): sources k <= used (k < used the used
 // cache splits, k = used the own keys), merge_items above.
-template <int THREADS = ATT_THREADS, class Source>
+template <class Source>
 __device__ __forceinline__ void merge_share(__half* __restrict__ out, int n_q, int heads, int kv_heads, int head_dim,
                                             int splits, int used, Source&& source) {
     const int items = n_q * (heads / kv_heads) * (head_dim / 4), nb = splits + 1, r = blockIdx.x;
-    merge_items<THREADS>(out, n_q, heads, kv_heads, head_dim, r * items / nb, (r + 1) * items / nb,
-                         min(used + 1, nb), blockIdx.y, source);
+    merge_items<ATT_THREADS>(out, n_q, heads, kv_heads, head_dim, r * items / nb, (r + 1) * items / nb,
+                             min(used + 1, nb), blockIdx.y, source);
 }
 
 // The cluster's merge, after its first barrier: each source's partial read
@@ -569,10 +577,10 @@ __device__ __forceinline__ void cluster_merge(const float* own, __half* __restri
         int head_dim, splits, used;
         __device__ unsigned rank(int k) const { return k >= used ? splits : k; }
         __device__ float2 ml(int k, int f, int) const {
-            return ld_cluster2(cluster_addr(own + 16 * head_dim + f * 2, rank(k)));
+            return ld_cluster2(cluster_addr(own + kept_ml(head_dim, f), rank(k)));
         }
         __device__ float4 v(int k, int f, int c, int) const {
-            return ld_cluster4(cluster_addr(own + f * head_dim + c, rank(k)));
+            return ld_cluster4(cluster_addr(own + kept_o(head_dim, f, c), rank(k)));
         }
     };
     merge_share(out, n_q, heads, kv_heads, head_dim, splits, used, Remote{own, head_dim, splits, used});
@@ -870,24 +878,26 @@ extern "C" __global__ void __launch_bounds__(ATT_THREADS)
 // ---- the cache keys resident in shared memory (FASTSLOW_ATTN_RESIDENT=T) ----
 
 // A resident cluster's merge (grid (nb, kv_heads), after the barrier that
-// follows the partials): block r of the nb folds its share of the items from
-// the kept partials (`own`) of the used blocks 0..used-1 (ld.shared::cluster; the own keys
-// are in block 0's), in block order.
+// follows the partials): block r of the nb folds its share of the items,
+// [r items / nb, (r + 1) items / nb), from the kept partials of the used
+// blocks 0..used-1 (ld.shared::cluster; the own keys are in block 0's), in
+// block order.
 template <int THREADS>
-__device__ __forceinline__ void resident_cluster_merge(const float* own, __half* __restrict__ out, int n_q,
+__device__ __forceinline__ void resident_cluster_merge(const float* kept, __half* __restrict__ out, int n_q,
                                                        int heads, int kv_heads, int head_dim, int nb, int used) {
     struct Remote {
-        const float* own;
+        const float* kept;
         int head_dim;
         __device__ float2 ml(int k, int f, int) const {
-            return ld_cluster2(cluster_addr(own + 16 * head_dim + f * 2, k));
+            return ld_cluster2(cluster_addr(kept + kept_ml(head_dim, f), k));
         }
         __device__ float4 v(int k, int f, int c, int) const {
-            return ld_cluster4(cluster_addr(own + f * head_dim + c, k));
+            return ld_cluster4(cluster_addr(kept + kept_o(head_dim, f, c), k));
         }
     };
-    // merge_share's sources k <= used - 1 are the blocks k, its splits nb - 1.
-    merge_share<THREADS>(out, n_q, heads, kv_heads, head_dim, nb - 1, used - 1, Remote{own, head_dim});
+    const int items = n_q * (heads / kv_heads) * (head_dim / 4), r = blockIdx.x;
+    merge_items<THREADS>(out, n_q, heads, kv_heads, head_dim, r * items / nb, (r + 1) * items / nb, used, blockIdx.y,
+                         Remote{kept, head_dim});
 }
 //
 // expert_attention_resident_d<D>_w<W>_f16: the same op for the shapes whose
@@ -913,7 +923,7 @@ __device__ __forceinline__ void resident_cluster_merge(const float* own, __half*
 // blocks one cluster), each keeps its partial in its own shared memory
 // (`kept`, after the warps' stash, laid out as the cluster kernel's `own`), the cluster meets
 // at a barrier, every block folds its share of the items from the used
-// blocks' memory (merge_share, ld.shared::cluster) and stores out, and a
+// blocks' memory (resident_cluster_merge, ld.shared::cluster) and stores out, and a
 // second barrier keeps each block's memory alive until all have read it: no
 // partials through L2, no fence, no counter, no last block. With cluster ==
 // 2 (FASTSLOW_ATTN_RESIDENT_PUSH=1, nb == 2 only) block 1 stores its partial
@@ -948,7 +958,7 @@ __device__ __forceinline__ void resident_attention(const __half* __restrict__ qk
     const int room = tiles * KT;  // cache rows a block holds
     const int nv = min(max(*visible, 0), capacity);
     const int used = max(1, min(nb, (nv + room - 1) / room));
-    // The partial a cluster's block keeps for the others: [16][D] o, then [16] (m, l).
+    // The partial a cluster's block keeps for the others (keep_partial's layout).
     float* kept = reinterpret_cast<float*>(resident_smem) + WARPS * 16 * (D + 4);
     // Where block 1 pushes its partial into block 0 (cluster == 2): past the
     // tiles and the stash (the host's resident_smem_bytes), laid out as `kept`.
@@ -1034,13 +1044,12 @@ __device__ __forceinline__ void resident_attention(const __half* __restrict__ qk
             continue;
         }
         if (push && s == 1) {
-            st_cluster4(cluster_addr(recv + f * D + c, 0), o);
-            if (c == 0) st_cluster2(cluster_addr(recv + 16 * D + f * 2, 0), make_float2(m, l));
+            st_cluster4(cluster_addr(recv + kept_o(D, f, c), 0), o);
+            if (c == 0) st_cluster2(cluster_addr(recv + kept_ml(D, f), 0), make_float2(m, l));
             continue;
         }
         if (cluster) {
-            *reinterpret_cast<float4*>(kept + f * D + c) = o;
-            if (c == 0) *reinterpret_cast<float2*>(kept + 16 * D + f * 2) = make_float2(m, l);
+            keep_partial(kept, D, f, c, o, m, l);
             continue;
         }
         store_partial(part_o, part_ml, s, heads, n_q, D, h, i, c, o, m, l);
@@ -1057,10 +1066,10 @@ __device__ __forceinline__ void resident_attention(const __half* __restrict__ qk
         struct Local {
             const float *kept, *recv;
             __device__ float2 ml(int k, int f, int) const {
-                return *reinterpret_cast<const float2*>((k ? recv : kept) + 16 * D + f * 2);
+                return *reinterpret_cast<const float2*>((k ? recv : kept) + kept_ml(D, f));
             }
             __device__ float4 v(int k, int f, int c, int) const {
-                return *reinterpret_cast<const float4*>((k ? recv : kept) + f * D + c);
+                return *reinterpret_cast<const float4*>((k ? recv : kept) + kept_o(D, f, c));
             }
         };
         merge_items<THREADS>(out, n_q, heads, kv_heads, D, 0, rows * (D / 4), 2, kvh, Local{kept, recv});

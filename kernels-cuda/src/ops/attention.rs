@@ -325,26 +325,24 @@ pub fn expert_attention(
         let warps = gpu.attn_resident_warps;
         let name =
             resident_kernel(geom.head_dim, warps).expect("resident_blocks checked the shape");
-        let shared_mem_bytes = resident_smem_bytes(tiles, geom.head_dim, warps) as u32;
-        let block_dim = (32 * warps as u32, 1, 1);
         let tiles_ = tiles as i32;
         let cluster =
             resident_cluster_mode(gpu.attn_resident_cluster, gpu.attn_resident_push, blocks);
+        let (kvh, nb) = (geom.kv_heads as u32, blocks as u32);
+        let cfg = LaunchConfig {
+            // Clusters: a kv head's blocks along x, one cluster.
+            grid_dim: if cluster > 0 {
+                (nb, kvh, 1)
+            } else {
+                (kvh, nb, 1)
+            },
+            block_dim: (32 * warps as u32, 1, 1),
+            shared_mem_bytes: resident_smem_bytes(tiles, geom.head_dim, warps) as u32,
+        };
         if cluster > 0 {
-            // A kv head's blocks along x, one cluster.
-            let cfg = LaunchConfig {
-                grid_dim: (blocks as u32, geom.kv_heads as u32, 1),
-                block_dim,
-                shared_mem_bytes,
-            };
-            return launch!(cluster blocks as u32, gpu, name, cfg;
+            return launch!(cluster nb, gpu, name, cfg;
                 qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, capacity, tiles_, early, cluster);
         }
-        let cfg = LaunchConfig {
-            grid_dim: (geom.kv_heads as u32, blocks as u32, 1),
-            block_dim,
-            shared_mem_bytes,
-        };
         return launch!(gpu, name, cfg;
             qp, kp, vp, visp, pop, pmp, dp, op, n_q_, heads, kv_heads, capacity, tiles_, early, cluster);
     }
